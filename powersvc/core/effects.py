@@ -1,0 +1,266 @@
+"""The catalog of physical effect terms: one implementation each, shared by the simulator
+(as truth) and the estimator (as its model).
+
+Each term has a stable id, its parameters (with units, defaults and bounds for fitting), its
+formula and its source. A profile's ``[effects]`` table lists the ids that are on and may
+override parameters: ``[effects.parasite_drag] drag_area_m2 = 0.03``.
+
+All functions are vectorised: arguments broadcast with numpy; rotor arrays have the rotor
+index last.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from types import MappingProxyType
+from typing import Any, Mapping
+
+import numpy as np
+
+# ISA troposphere (ICAO Doc 7488): sea-level density, lapse rate, exponent g/(R L) - 1.
+ISA_RHO0_KG_M3 = 1.225
+ISA_T0_K = 288.15
+ISA_LAPSE_K_M = 0.0065
+ISA_DENSITY_EXPONENT = 4.2558797
+# Cheeseman & Bennett (1955) ground-effect model is fitted for z/R >= 0.5; below that we hold it.
+GROUND_EFFECT_MIN_HEIGHT_RADII = 0.5
+# Newton iterations for Glauert's induced-velocity equation; converges to < 1e-9 relative in 6.
+INDUCED_NEWTON_ITERATIONS = 8
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    default: Any
+    unit: str
+    doc: str
+    lo: float = -np.inf
+    hi: float = np.inf
+
+
+@dataclass(frozen=True)
+class EffectSpec:
+    id: str
+    kind: str  # "aero", "force", "mass", "electrical", "battery", "environment"
+    summary: str
+    formula: str
+    source: str
+    params: Mapping[str, ParamSpec]
+
+
+def _spec(id, kind, summary, formula, source, **params):
+    return EffectSpec(id, kind, summary, formula, source, MappingProxyType(params))
+
+
+CATALOG: Mapping[str, EffectSpec] = MappingProxyType({
+    s.id: s
+    for s in (
+        _spec(
+            "rotor_drag_torque", "aero",
+            "Static rotor drag torque from the load-cell coefficient.",
+            "Q_i = k_M (rho/rho_ref) w_i^2 ; P_shaft_i = Q_i w_i",
+            "seed 000 (M = k_M w^2), seed 001 (d w^2, load-cell test)",
+        ),
+        _spec(
+            "induced", "aero",
+            "Induced power from momentum theory in hover, climb and forward flight (Glauert).",
+            "v_h = sqrt(T/(2 rho A)); v_i solves v_i = v_h^2 / sqrt(V_par^2 + (V_perp + v_i)^2); P = kappa T v_i",
+            "Leishman, Principles of Helicopter Aerodynamics (2006) eqs. 2.14, 5.10; seed 001 (T^1.5/sqrt(2 rho A))",
+            induced_power_factor=ParamSpec(1.15, "1", "kappa: non-ideal induced losses (1/FoM of the induced part)", 1.0, 2.5),
+        ),
+        _spec(
+            "blade_profile", "aero",
+            "Blade profile drag power with the advance-ratio term.",
+            "P = (sigma c_d0 / 8) rho A (w R)^3 (1 + k_mu mu^2), mu = V_par / (w R)",
+            "Leishman (2006) eq. 5.41; Zeng & Zhang 2017 / seed 002 (k_mu = 3)",
+            cd0=ParamSpec(0.012, "1", "blade section profile drag coefficient", 0.0, 0.2),
+            advance_ratio_coeff=ParamSpec(3.0, "1", "k_mu; 3 (Bramwell, Zeng) to 4.65 (Leishman)", 0.0, 6.0),
+            solidity=ParamSpec(0.0, "1", "rotor solidity; 0 = from rotor blades*chord/(pi R)", 0.0, 0.5),
+        ),
+        _spec(
+            "climb_power", "aero",
+            "Work done by the thrust on the air moving through the disc (climb, and the tilted disc against drag).",
+            "P = T V_perp, V_perp = inflow along the rotor axis (positive when the air flows down through the disc)",
+            "Leishman (2006) eq. 2.55 (P = T (V_c + v_i)); the T V_perp part",
+        ),
+        _spec(
+            "parasite_drag", "force",
+            "Fuselage drag force against the airspeed; its power appears as T V_perp of the tilted discs.",
+            "F = -1/2 rho CdA |v_air| v_air ; P_par = -F . v_air = 1/2 rho CdA |v_air|^3",
+            "Liu et al. 2017 (c4 V^3); Zeng & Zhang 2017 (1/2 d0 rho s A V^3)",
+            drag_area_m2=ParamSpec(0.02, "m^2", "drag area Cd*A of the body", 0.0, 5.0),
+        ),
+        _spec(
+            "ground_effect", "aero",
+            "Reduced induced velocity near the ground.",
+            "v_i,IGE = v_i (1 - c (R/(4 z))^2 / (1 + (V/v_i)^2)), z >= 0.5 R",
+            "Cheeseman & Bennett, ARC R&M 3021 (1955); Leishman (2006) eq. 13.38",
+            coefficient=ParamSpec(1.0, "1", "c, scale of the Cheeseman-Bennett term", 0.0, 10.0),
+        ),
+        _spec(
+            "wind", "environment",
+            "Air velocity differs from ground velocity by the wind.",
+            "v_air = v_ground - v_wind (NED)",
+            "Beard & McLain, Small Unmanned Aircraft (2012) eq. 2.6",
+            wind_ned_m_s=ParamSpec((0.0, 0.0, 0.0), "m/s", "wind velocity, NED (direction the air moves to)"),
+        ),
+        _spec(
+            "payload_mass", "mass",
+            "Extra mass carried.",
+            "m = m_airframe + m_payload",
+            "Liu et al. 2017 (power ~ (m g)^1.5)",
+            payload_kg=ParamSpec(0.0, "kg", "payload mass", 0.0, 100.0),
+        ),
+        _spec(
+            "avionics_load", "electrical",
+            "Constant electrical load besides the motors (flight controller, companion computer, radio, camera).",
+            "P = P_avionics",
+            "seed 002 (P_compute + P_comm)",
+            power_w=ParamSpec(0.0, "W", "constant electrical load", 0.0, 5000.0),
+        ),
+        _spec(
+            "motor_copper_loss", "electrical",
+            "Resistive loss in the motor windings and ESC.",
+            "P = R_a I^2 (and L_a I dI/dt) of V = R_a I + L_a dI/dt + K w",
+            "seed 000 (armature-controlled DC motor), seed 001 (R = 0.117 ohm)",
+            resistance_scale=ParamSpec(1.0, "1", "multiplies the profile's motor.resistance_ohm", 0.0, 20.0),
+        ),
+        _spec(
+            "battery_resistance", "battery",
+            "Internal resistance and RC polarisation of the pack: the terminal voltage sags under load.",
+            "V = OCV(SoC) - V_rc - R0 I ; dV_rc/dt = I/C1 - V_rc/(R1 C1)",
+            "Plett, Battery Management Systems vol. 1 (2015) ch. 2; seed 003 (V = E0 - R i)",
+            r0_scale=ParamSpec(1.0, "1", "multiplies battery.r0_ohm", 0.0, 20.0),
+        ),
+        _spec(
+            "air_density", "environment",
+            "Air density from altitude (ISA troposphere) instead of the reference density.",
+            "rho = rho_ref (1 - L h / T0)^4.2559",
+            "ICAO Standard Atmosphere (Doc 7488)",
+        ),
+    )
+})
+
+EFFECT_IDS = tuple(CATALOG)
+
+
+def build_effect_config(enabled, overrides: Mapping[str, Mapping[str, Any]], *, where: str = "effects"):
+    """Validate ids and parameters and fill in catalog defaults."""
+    from .profile import EffectConfig, ProfileError
+
+    enabled = tuple(dict.fromkeys(enabled))  # keep order, drop duplicates
+    for eid in enabled:
+        if eid not in CATALOG:
+            raise ProfileError(f"{where}: unknown effect id {eid!r}; known: {', '.join(EFFECT_IDS)}")
+    if ("induced" in enabled) == ("rotor_drag_torque" in enabled):
+        raise ProfileError(
+            f"{where}: exactly one of 'induced' (momentum theory) or 'rotor_drag_torque' (static k_M) "
+            "must be on to give the rotors a shaft power"
+        )
+    params: dict[str, dict[str, Any]] = {}
+    for eid, spec in CATALOG.items():
+        given = dict(overrides.get(eid, {}))
+        if not isinstance(overrides.get(eid, {}), Mapping):
+            raise ProfileError(f"{where}.{eid}: must be a table")
+        out: dict[str, Any] = {}
+        for pname, ps in spec.params.items():
+            v = given.pop(pname, ps.default)
+            if isinstance(ps.default, tuple):
+                v = tuple(float(x) for x in v)
+                if len(v) != len(ps.default) or not all(np.isfinite(v)):
+                    raise ProfileError(f"{where}.{eid}.{pname}: expected {len(ps.default)} finite numbers")
+            else:
+                if isinstance(v, bool) or not isinstance(v, (int, float)):
+                    raise ProfileError(f"{where}.{eid}.{pname}: expected a number, got {v!r}")
+                v = float(v)
+                if not (ps.lo <= v <= ps.hi):
+                    raise ProfileError(f"{where}.{eid}.{pname}: {v} outside [{ps.lo}, {ps.hi}] {ps.unit}")
+            out[pname] = v
+        if given:
+            raise ProfileError(f"{where}.{eid}: unknown parameter(s) {', '.join(sorted(given))}")
+        params[eid] = MappingProxyType(out)
+    for eid in overrides:
+        if eid not in CATALOG:
+            raise ProfileError(f"{where}: unknown effect table [{eid}]; known: {', '.join(EFFECT_IDS)}")
+    return EffectConfig(enabled=enabled, params=MappingProxyType(params))
+
+
+# ============================================================================================
+# Term implementations (pure functions). Every caller (simulator, rotor model, estimator,
+# discrepancy fitting) goes through these.
+
+def air_density_kg_m3(alt_amsl_m, rho_ref_kg_m3: float = ISA_RHO0_KG_M3, on: bool = True):
+    """``air_density``: ISA density at altitude, scaled so that sea level gives ``rho_ref``.
+
+    Unknown altitude (NaN) falls back to the reference density: density changes < 1 %/100 m,
+    so assuming the reference is a bounded error, unlike NaN power.
+    """
+    alt = np.asarray(alt_amsl_m, dtype=float)
+    if not on:
+        return np.full(alt.shape, rho_ref_kg_m3)
+    ratio = np.clip(1.0 - ISA_LAPSE_K_M * np.nan_to_num(alt, nan=0.0) / ISA_T0_K, 0.1, None)
+    return rho_ref_kg_m3 * ratio**ISA_DENSITY_EXPONENT
+
+
+def air_velocity(vel_ned_m_s, wind_ned_m_s, on: bool = True):
+    """``wind``: air-relative velocity (NED)."""
+    v = np.asarray(vel_ned_m_s, dtype=float)
+    return v - np.asarray(wind_ned_m_s, dtype=float) if on else v
+
+
+def parasite_drag_force_n(rho, drag_area_m2, v_air_m_s):
+    """``parasite_drag``: body drag force (same frame as ``v_air``)."""
+    v = np.asarray(v_air_m_s, dtype=float)
+    speed = np.linalg.norm(v, axis=-1, keepdims=True)
+    return -0.5 * np.asarray(rho)[..., None] * drag_area_m2 * speed * v
+
+
+def hover_induced_velocity_m_s(thrust_n, rho, disc_area_m2):
+    return np.sqrt(np.maximum(thrust_n, 0.0) / (2.0 * rho * disc_area_m2))
+
+
+def induced_velocity_m_s(thrust_n, rho, disc_area_m2, v_par_m_s, v_perp_m_s):
+    """Glauert's induced velocity of a rotor with in-plane airspeed ``v_par`` and axial
+    inflow ``v_perp`` (positive when the air flows down through the disc, i.e. climbing).
+
+    Solved by Newton's method on f(v) = v^2 (V_par^2 + (V_perp + v)^2) - v_h^4 from the
+    hover value; the branch is the physical one for climb, forward flight and moderate
+    descent (|V_perp| < 2 v_h, where multirotors operate).
+    """
+    vh = hover_induced_velocity_m_s(thrust_n, rho, disc_area_m2)
+    vpar = np.asarray(v_par_m_s, dtype=float)
+    vperp = np.asarray(v_perp_m_s, dtype=float)
+    vh4 = vh**4
+    v = np.broadcast_to(vh + np.maximum(-vperp, 0.0), np.broadcast_shapes(vh.shape, vpar.shape, vperp.shape)).copy()
+    for _ in range(INDUCED_NEWTON_ITERATIONS):
+        s = vperp + v
+        f = v * v * (vpar * vpar + s * s) - vh4
+        df = 2.0 * v * (vpar * vpar + s * s) + 2.0 * v * v * s
+        with np.errstate(divide="ignore", invalid="ignore"):
+            step = np.where(df > 0, f / df, 0.0)
+        v = np.maximum(v - step, 0.0)
+    return np.where(vh > 0, v, 0.0)
+
+
+def ground_effect_factor(height_m, rotor_radius_m, v_air_speed_m_s, v_induced_m_s, coefficient: float = 1.0):
+    """``ground_effect``: multiplier (<= 1) on the induced velocity at constant thrust.
+
+    Unknown height (NaN) gives 1: no ground effect can be claimed without a height.
+    """
+    z = np.maximum(np.asarray(height_m, dtype=float), GROUND_EFFECT_MIN_HEIGHT_RADII * rotor_radius_m)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        speed_ratio2 = np.where(v_induced_m_s > 0, (np.asarray(v_air_speed_m_s) / v_induced_m_s) ** 2, 0.0)
+    term = coefficient * (rotor_radius_m / (4.0 * z)) ** 2 / (1.0 + speed_ratio2)
+    out = 1.0 - term
+    return np.where(np.isfinite(out), np.clip(out, 0.0, 1.0), 1.0)
+
+
+def blade_profile_power_w(rho, disc_area_m2, rotor_radius_m, solidity, cd0, advance_ratio_coeff, omega_rad_s, v_par_m_s):
+    """``blade_profile``: profile power of one rotor at speed ``omega``."""
+    tip = np.abs(omega_rad_s) * rotor_radius_m
+    with np.errstate(divide="ignore", invalid="ignore"):
+        mu = np.where(tip > 0, np.asarray(v_par_m_s) / tip, 0.0)
+    return solidity * cd0 / 8.0 * rho * disc_area_m2 * tip**3 * (1.0 + advance_ratio_coeff * mu * mu)
+
+
+def payload_mass_kg(base_mass_kg, payload_kg, on: bool = True):
+    """``payload_mass``."""
+    return base_mass_kg + (payload_kg if on else 0.0)

@@ -1,0 +1,494 @@
+"""Vehicle profiles: immutable, validated parameter objects loaded from TOML.
+
+A profile describes one airframe (mass, inertia, rotor geometry), its propulsion (rotor
+aerodynamic coefficients, DC motor, ESC), its battery (equivalent circuit) and which terms of
+the effect catalog (:mod:`powersvc.core.effects`) are switched on with which coefficients.
+The simulator's truth and the estimator's model are both profiles; they differ only in what
+is switched on and in the coefficients, never in formulas.
+
+Frames: body FRD (x forward, y right, z down), world NED, as PX4. Rotor positions are body FRD
+metres. A rotor's ``direction`` is its spin seen from above: ``ccw`` or ``cw``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from .units import STANDARD_GRAVITY_M_S2, kv_rpm_per_v_to_ke_v_s_rad
+
+SCHEMA_VERSION = 1
+PROFILE_PACKAGE = "powersvc.core.profiles"
+
+
+class ProfileError(ValueError):
+    """A profile is missing a field, has a wrong type, or is physically inconsistent."""
+
+
+# --------------------------------------------------------------------------------------------
+# OCV(SoC) tables per chemistry, volts per cell at rest, SoC ascending 0..1.
+# LiPo: typical rest curve of a LiCoO2 polymer cell (3.27 V empty to 4.20 V full), as used by
+# ArduPilot SITL's battery model (libraries/SITL/SIM_Battery.cpp, table of 11 points) and
+# PX4's 3.5/4.05 V empty/full defaults bracketed by it.
+# Li-ion: typical NMC 18650/21700 rest curve (2.75 V empty to 4.20 V full, e.g. Samsung
+# INR21700-40T / Molicel P42A datasheet discharge at C/20).
+OCV_TABLES_V_PER_CELL: Mapping[str, tuple[tuple[float, ...], tuple[float, ...]]] = {
+    "lipo": (
+        (0.00, 0.05, 0.10, 0.20, 0.30, 0.40, 0.50, 0.60, 0.70, 0.80, 0.90, 1.00),
+        (3.27, 3.61, 3.69, 3.73, 3.77, 3.79, 3.82, 3.87, 3.93, 4.00, 4.08, 4.20),
+    ),
+    "liion": (
+        (0.00, 0.05, 0.10, 0.20, 0.30, 0.40, 0.50, 0.60, 0.70, 0.80, 0.90, 1.00),
+        (2.75, 3.20, 3.35, 3.49, 3.58, 3.64, 3.71, 3.79, 3.88, 3.98, 4.08, 4.20),
+    ),
+}
+#: Nominal cell voltage used for rated pack energy (capacity x nominal voltage), as packs are labelled
+#: (LiPo 3.7 V: seed 001 "1500 mAh at 14.8 V (22.2 Wh)" for 4S; Li-ion NMC 3.6 V, IEC 61960).
+NOMINAL_V_PER_CELL = {"lipo": 3.7, "liion": 3.6}
+CHEMISTRY_ALIASES = {"lipo": "lipo", "li-po": "lipo", "lipoly": "lipo", "liion": "liion", "li-ion": "liion"}
+
+
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Rotor:
+    x_m: float
+    y_m: float
+    z_m: float
+    #: +1 for counter-clockwise seen from above, -1 for clockwise.
+    spin: int
+
+    @property
+    def position_frd_m(self) -> np.ndarray:
+        return np.array([self.x_m, self.y_m, self.z_m])
+
+
+@dataclass(frozen=True)
+class Airframe:
+    mass_kg: float
+    inertia_kg_m2: tuple[tuple[float, float, float], ...]
+    g_m_s2: float = STANDARD_GRAVITY_M_S2
+    #: Maximum tilt the flight controller commands (simulator), PX4 MPC_TILTMAX_AIR default 45 deg.
+    max_tilt_deg: float = 35.0
+
+    @property
+    def inertia(self) -> np.ndarray:
+        return np.array(self.inertia_kg_m2, dtype=float)
+
+
+@dataclass(frozen=True)
+class RotorParams:
+    """Propeller/rotor aerodynamics, identical for every rotor of the airframe."""
+
+    radius_m: float
+    #: Static thrust coefficient k_F: T = k_F w^2 at the reference density [N s^2/rad^2].
+    thrust_coeff_n_s2: float
+    #: Static drag-torque coefficient k_M: Q = k_M w^2 at the reference density [N m s^2/rad^2].
+    torque_coeff_n_m_s2: float
+    reference_density_kg_m3: float = 1.225
+    #: Rotor + motor rotating inertia [kg m^2] (J of the DC motor model).
+    inertia_kg_m2: float = 0.0
+    max_speed_rad_s: float = math.inf
+    #: First-order speed response of the ESC/motor (simulator) [s].
+    time_constant_s: float = 0.02
+    blades: int = 2
+    chord_m: float = 0.0
+
+    @property
+    def disc_area_m2(self) -> float:
+        return math.pi * self.radius_m**2
+
+    @property
+    def solidity(self) -> float:
+        """Blade solidity sigma = N c / (pi R)."""
+        return self.blades * self.chord_m / (math.pi * self.radius_m)
+
+
+@dataclass(frozen=True)
+class MotorParams:
+    """Armature-controlled DC motor, V = R I + L dI/dt + Ke w, Kt I = J w' + B w + Q_load."""
+
+    ke_v_s_rad: float
+    resistance_ohm: float
+    inductance_h: float = 0.0
+    viscous_friction_n_m_s: float = 0.0
+    no_load_current_a: float = 0.0
+    esc_efficiency: float = 1.0
+
+    @property
+    def kt_n_m_a(self) -> float:
+        # SI units: torque constant equals back-EMF constant.
+        return self.ke_v_s_rad
+
+
+@dataclass(frozen=True)
+class BatteryParams:
+    chemistry: str
+    cells_series: int
+    capacity_ah: float
+    r0_ohm: float
+    rc_r1_ohm: float
+    rc_c1_f: float
+    cutoff_v_per_cell: float
+    reserve_ah: float = 0.0
+    cells_parallel: int = 1
+    #: Initial state of charge of a simulated pack (0..1].
+    initial_soc: float = 1.0
+
+    @property
+    def ocv_table(self) -> tuple[np.ndarray, np.ndarray]:
+        soc, v_cell = OCV_TABLES_V_PER_CELL[self.chemistry]
+        return np.asarray(soc), np.asarray(v_cell) * self.cells_series
+
+    @property
+    def full_voltage_v(self) -> float:
+        return OCV_TABLES_V_PER_CELL[self.chemistry][1][-1] * self.cells_series
+
+    @property
+    def cutoff_voltage_v(self) -> float:
+        return self.cutoff_v_per_cell * self.cells_series
+
+    @property
+    def nominal_voltage_v(self) -> float:
+        return NOMINAL_V_PER_CELL[self.chemistry] * self.cells_series
+
+    @property
+    def nominal_energy_wh(self) -> float:
+        """Rated pack energy: capacity x nominal voltage (how packs are labelled)."""
+        return self.capacity_ah * self.nominal_voltage_v
+
+    @property
+    def usable_energy_wh(self) -> float:
+        """Rated energy above the reserve."""
+        return self.usable_capacity_ah * self.nominal_voltage_v
+
+    @property
+    def usable_capacity_ah(self) -> float:
+        return self.capacity_ah - self.reserve_ah
+
+
+@dataclass(frozen=True)
+class EffectConfig:
+    """Which catalog terms are on, and the coefficients of every term (on or off)."""
+
+    enabled: tuple[str, ...]
+    #: id -> {parameter name -> value}; filled with the catalog defaults for every effect.
+    params: Mapping[str, Mapping[str, Any]]
+
+    def is_on(self, effect_id: str) -> bool:
+        return effect_id in self.enabled
+
+    def get(self, effect_id: str, name: str) -> Any:
+        return self.params[effect_id][name]
+
+
+@dataclass(frozen=True)
+class Profile:
+    name: str
+    description: str
+    airframe: Airframe
+    rotors: tuple[Rotor, ...]
+    rotor: RotorParams
+    motor: MotorParams
+    battery: BatteryParams
+    effects: EffectConfig
+    #: Coefficients of the closed-form literature models, by model id (``liu``, ``zeng``, ...).
+    literature: Mapping[str, Mapping[str, float]] = field(default_factory=dict)
+    source: str = ""
+
+    @property
+    def n_rotors(self) -> int:
+        return len(self.rotors)
+
+    @property
+    def rotor_positions_frd_m(self) -> np.ndarray:
+        return np.array([r.position_frd_m for r in self.rotors])
+
+    @property
+    def rotor_spins(self) -> np.ndarray:
+        return np.array([r.spin for r in self.rotors], dtype=float)
+
+    @property
+    def total_mass_kg(self) -> float:
+        """Airframe mass plus the payload when the ``payload_mass`` effect is on."""
+        extra = self.effects.get("payload_mass", "payload_kg") if self.effects.is_on("payload_mass") else 0.0
+        return self.airframe.mass_kg + float(extra)
+
+    def with_effects(self, enabled=None, **params) -> "Profile":
+        """A copy with other effects switched on and/or other coefficients.
+
+        ``params`` maps effect id -> {name: value}. Validated like a loaded profile.
+        """
+        from . import effects as catalog
+
+        new_enabled = tuple(self.effects.enabled if enabled is None else enabled)
+        merged = {k: dict(v) for k, v in self.effects.params.items()}
+        for eid, values in params.items():
+            if eid not in merged:
+                raise ProfileError(f"unknown effect id {eid!r}")
+            merged[eid].update(values)
+        cfg = catalog.build_effect_config(new_enabled, merged, where=self.name)
+        return dataclasses.replace(self, effects=cfg)
+
+    def replace(self, section: str | None = None, **changes) -> "Profile":
+        """A copy with fields of one section (``airframe``, ``rotor``, ``motor``, ``battery``) changed."""
+        if section is None:
+            return dataclasses.replace(self, **changes)
+        sub = dataclasses.replace(getattr(self, section), **changes)
+        out = dataclasses.replace(self, **{section: sub})
+        _validate(out)
+        return out
+
+
+# --------------------------------------------------------------------------------------------
+# Layouts: rotor positions and spins generated from an arm length, PX4 numbering.
+def layout_rotors(layout: str, arm_m: float) -> tuple[Rotor, ...]:
+    """Standard geometries (PX4 airframe reference numbering, body FRD).
+
+    quad_x: 1 front-right CCW, 2 rear-left CCW, 3 front-left CW, 4 rear-right CW.
+    quad_plus: 1 front CCW, 2 right CW, 3 rear CCW, 4 left CW (seed 000's plus, as 1 front,
+    then clockwise seen from above).
+    hexa_x / octo_x: rotors evenly spaced, starting front-right at half spacing, alternating spin.
+    octo_i: as octo_x but with a rotor straight ahead (seed 003's Octo-I).
+    """
+    lay = layout.lower()
+    if lay == "quad_x":
+        angles_deg = [45.0, 225.0, 315.0, 135.0]
+        spins = [1, 1, -1, -1]
+    elif lay == "quad_plus":
+        angles_deg = [0.0, 90.0, 180.0, 270.0]
+        spins = [1, -1, 1, -1]
+    elif lay in ("hexa_x", "hexa_plus", "octo_x", "octo_plus", "octo_i"):
+        n = 6 if lay.startswith("hexa") else 8
+        offset = 0.0 if lay in ("hexa_plus", "octo_plus", "octo_i") else 180.0 / n
+        angles_deg = [offset + k * 360.0 / n for k in range(n)]
+        spins = [1 if k % 2 == 0 else -1 for k in range(n)]
+    else:
+        raise ProfileError(f"unknown layout {layout!r} (quad_x, quad_plus, hexa_x, hexa_plus, octo_x, octo_plus, octo_i)")
+    # Angle measured from body x towards body y (clockwise seen from above in FRD).
+    return tuple(
+        Rotor(arm_m * math.cos(math.radians(a)), arm_m * math.sin(math.radians(a)), 0.0, s)
+        for a, s in zip(angles_deg, spins)
+    )
+
+
+# --------------------------------------------------------------------------------------------
+_SPIN = {"ccw": 1, "cw": -1}
+
+
+def _req(tbl: Mapping[str, Any], key: str, where: str) -> Any:
+    if key not in tbl:
+        raise ProfileError(f"{where}: missing field '{key}'")
+    return tbl[key]
+
+
+def _num(tbl: Mapping[str, Any], key: str, where: str, default=None, *, positive=False, nonneg=False) -> float:
+    if key not in tbl:
+        if default is None:
+            raise ProfileError(f"{where}: missing field '{key}'")
+        return float(default)
+    v = tbl[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ProfileError(f"{where}.{key}: expected a number, got {v!r}")
+    v = float(v)
+    if not math.isfinite(v) and not (key == "max_speed_rad_s" and v == math.inf):
+        raise ProfileError(f"{where}.{key}: must be finite, got {v}")
+    if positive and not v > 0:
+        raise ProfileError(f"{where}.{key}: must be > 0, got {v}")
+    if nonneg and v < 0:
+        raise ProfileError(f"{where}.{key}: must be >= 0, got {v}")
+    return v
+
+
+def _inertia(tbl: Mapping[str, Any], where: str) -> tuple[tuple[float, float, float], ...]:
+    if "inertia_diag_kg_m2" in tbl:
+        d = tbl["inertia_diag_kg_m2"]
+        if not (isinstance(d, list) and len(d) == 3):
+            raise ProfileError(f"{where}.inertia_diag_kg_m2: expected 3 numbers")
+        m = np.diag([float(x) for x in d])
+    elif "inertia_kg_m2" in tbl:
+        m = np.asarray(tbl["inertia_kg_m2"], dtype=float)
+        if m.shape != (3, 3):
+            raise ProfileError(f"{where}.inertia_kg_m2: expected a 3x3 matrix")
+    else:
+        raise ProfileError(f"{where}: missing field 'inertia_diag_kg_m2' (or 'inertia_kg_m2')")
+    if not np.allclose(m, m.T):
+        raise ProfileError(f"{where}: inertia matrix must be symmetric")
+    if np.any(np.linalg.eigvalsh(m) <= 0):
+        raise ProfileError(f"{where}: inertia matrix must be positive definite")
+    return tuple(tuple(float(x) for x in row) for row in m)
+
+
+def profile_from_dict(data: Mapping[str, Any], *, name: str | None = None, source: str = "") -> Profile:
+    """Build and validate a profile from a parsed TOML document."""
+    from . import effects as catalog
+
+    where = name or str(data.get("name", "profile"))
+    ver = data.get("schema_version", SCHEMA_VERSION)
+    if ver != SCHEMA_VERSION:
+        raise ProfileError(f"{where}: schema_version {ver!r} not supported (expected {SCHEMA_VERSION})")
+    for section in ("airframe", "geometry", "rotor", "motor", "battery"):
+        if not isinstance(data.get(section), dict):
+            raise ProfileError(f"{where}: missing section [{section}]")
+
+    af = data["airframe"]
+    airframe = Airframe(
+        mass_kg=_num(af, "mass_kg", f"{where}.airframe", positive=True),
+        inertia_kg_m2=_inertia(af, f"{where}.airframe"),
+        g_m_s2=_num(af, "g_m_s2", f"{where}.airframe", STANDARD_GRAVITY_M_S2, positive=True),
+        max_tilt_deg=_num(af, "max_tilt_deg", f"{where}.airframe", 35.0, positive=True),
+    )
+
+    geo = data["geometry"]
+    if "rotors" in geo:
+        rotors = []
+        for i, r in enumerate(geo["rotors"]):
+            w = f"{where}.geometry.rotors[{i}]"
+            d = str(_req(r, "direction", w)).lower()
+            if d not in _SPIN:
+                raise ProfileError(f"{w}.direction: expected 'ccw' or 'cw', got {d!r}")
+            rotors.append(Rotor(_num(r, "x_m", w), _num(r, "y_m", w), _num(r, "z_m", w, 0.0), _SPIN[d]))
+        rotors = tuple(rotors)
+    else:
+        layout = str(_req(geo, "layout", f"{where}.geometry"))
+        rotors = layout_rotors(layout, _num(geo, "arm_m", f"{where}.geometry", positive=True))
+    if len(rotors) < 3:
+        raise ProfileError(f"{where}.geometry: need at least 3 rotors, got {len(rotors)}")
+
+    ro = data["rotor"]
+    w = f"{where}.rotor"
+    rotor = RotorParams(
+        radius_m=_num(ro, "radius_m", w, positive=True),
+        thrust_coeff_n_s2=_num(ro, "thrust_coeff_n_s2", w, positive=True),
+        torque_coeff_n_m_s2=_num(ro, "torque_coeff_n_m_s2", w, positive=True),
+        reference_density_kg_m3=_num(ro, "reference_density_kg_m3", w, 1.225, positive=True),
+        inertia_kg_m2=_num(ro, "inertia_kg_m2", w, 0.0, nonneg=True),
+        max_speed_rad_s=_num(ro, "max_speed_rad_s", w, math.inf, positive=True),
+        time_constant_s=_num(ro, "time_constant_s", w, 0.02, positive=True),
+        blades=int(_num(ro, "blades", w, 2, positive=True)),
+        chord_m=_num(ro, "chord_m", w, 0.0, nonneg=True),
+    )
+
+    mo = data["motor"]
+    w = f"{where}.motor"
+    if ("kv_rpm_per_v" in mo) == ("ke_v_s_rad" in mo):
+        raise ProfileError(f"{w}: give exactly one of 'kv_rpm_per_v' or 'ke_v_s_rad'")
+    ke = (
+        kv_rpm_per_v_to_ke_v_s_rad(_num(mo, "kv_rpm_per_v", w, positive=True))
+        if "kv_rpm_per_v" in mo
+        else _num(mo, "ke_v_s_rad", w, positive=True)
+    )
+    motor = MotorParams(
+        ke_v_s_rad=ke,
+        resistance_ohm=_num(mo, "resistance_ohm", w, nonneg=True),
+        inductance_h=_num(mo, "inductance_h", w, 0.0, nonneg=True),
+        viscous_friction_n_m_s=_num(mo, "viscous_friction_n_m_s", w, 0.0, nonneg=True),
+        no_load_current_a=_num(mo, "no_load_current_a", w, 0.0, nonneg=True),
+        esc_efficiency=_num(mo, "esc_efficiency", w, 1.0, positive=True),
+    )
+
+    ba = data["battery"]
+    w = f"{where}.battery"
+    chem = CHEMISTRY_ALIASES.get(str(ba.get("chemistry", "lipo")).lower())
+    if chem is None:
+        raise ProfileError(f"{w}.chemistry: expected one of {sorted(set(CHEMISTRY_ALIASES))}, got {ba.get('chemistry')!r}")
+    battery = BatteryParams(
+        chemistry=chem,
+        cells_series=int(_num(ba, "cells_series", w, positive=True)),
+        capacity_ah=_num(ba, "capacity_ah", w, positive=True),
+        r0_ohm=_num(ba, "r0_ohm", w, nonneg=True),
+        rc_r1_ohm=_num(ba, "rc_r1_ohm", w, 0.0, nonneg=True),
+        rc_c1_f=_num(ba, "rc_c1_f", w, 1.0, positive=True),
+        cutoff_v_per_cell=_num(ba, "cutoff_v_per_cell", w, positive=True),
+        reserve_ah=_num(ba, "reserve_ah", w, 0.0, nonneg=True),
+        cells_parallel=int(_num(ba, "cells_parallel", w, 1, positive=True)),
+        initial_soc=_num(ba, "initial_soc", w, 1.0, positive=True),
+    )
+
+    eff = data.get("effects", {})
+    if not isinstance(eff, dict):
+        raise ProfileError(f"{where}: [effects] must be a table")
+    enabled = eff.get("enabled", [])
+    if not isinstance(enabled, list) or not all(isinstance(e, str) for e in enabled):
+        raise ProfileError(f"{where}.effects.enabled: expected a list of effect ids")
+    overrides = {k: v for k, v in eff.items() if k != "enabled"}
+    effects_cfg = catalog.build_effect_config(tuple(enabled), overrides, where=f"{where}.effects")
+
+    lit = data.get("literature", {})
+    literature = {str(k): {kk: float(vv) for kk, vv in v.items()} for k, v in lit.items()}
+
+    prof = Profile(
+        name=str(data.get("name", name or "profile")),
+        description=str(data.get("description", "")),
+        airframe=airframe,
+        rotors=rotors,
+        rotor=rotor,
+        motor=motor,
+        battery=battery,
+        effects=effects_cfg,
+        literature=literature,
+        source=source,
+    )
+    _validate(prof)
+    return prof
+
+
+def _validate(p: Profile) -> None:
+    """Cross-field physical consistency checks."""
+    b = p.battery
+    where = p.name
+    if b.chemistry not in OCV_TABLES_V_PER_CELL:
+        raise ProfileError(f"{where}.battery.chemistry: unknown {b.chemistry!r}")
+    soc, v_cell = OCV_TABLES_V_PER_CELL[b.chemistry]
+    if b.cutoff_v_per_cell >= v_cell[-1]:
+        raise ProfileError(
+            f"{where}.battery.cutoff_v_per_cell: {b.cutoff_v_per_cell} V is not below the full-charge voltage "
+            f"{v_cell[-1]} V of {b.chemistry}"
+        )
+    if b.cutoff_v_per_cell <= v_cell[0] * 0.8:
+        raise ProfileError(f"{where}.battery.cutoff_v_per_cell: {b.cutoff_v_per_cell} V is implausibly low")
+    if b.reserve_ah >= b.capacity_ah:
+        raise ProfileError(f"{where}.battery.reserve_ah: reserve {b.reserve_ah} Ah is not below capacity {b.capacity_ah} Ah")
+    if not 0 < b.initial_soc <= 1:
+        raise ProfileError(f"{where}.battery.initial_soc: must be in (0, 1], got {b.initial_soc}")
+    if p.motor.esc_efficiency > 1:
+        raise ProfileError(f"{where}.motor.esc_efficiency: must be <= 1, got {p.motor.esc_efficiency}")
+    pos = p.rotor_positions_frd_m
+    if np.linalg.matrix_rank(np.vstack([np.ones(p.n_rotors), -pos[:, 1], pos[:, 0], p.rotor_spins])) < 4:
+        raise ProfileError(f"{where}.geometry: rotor layout cannot control roll, pitch, yaw and thrust independently")
+    # The vehicle must be able to hover: max static thrust above weight.
+    t_max = p.rotor.thrust_coeff_n_s2 * p.rotor.max_speed_rad_s**2 * p.n_rotors
+    if t_max <= p.airframe.mass_kg * p.airframe.g_m_s2:
+        raise ProfileError(f"{where}.rotor.max_speed_rad_s: maximum thrust {t_max:.1f} N cannot lift the airframe")
+
+
+# --------------------------------------------------------------------------------------------
+def shipped_profile_names() -> list[str]:
+    return sorted(p.name[:-5] for p in resources.files(PROFILE_PACKAGE).iterdir() if p.name.endswith(".toml"))
+
+
+def load_profile(name_or_path: str | Path) -> Profile:
+    """Load a profile by shipped name (``f450``) or by path to a TOML file."""
+    s = str(name_or_path)
+    path = Path(s)
+    if s.endswith(".toml") or path.exists():
+        if not path.is_file():
+            raise ProfileError(f"profile file not found: {s}")
+        text = path.read_text(encoding="utf-8")
+        src = str(path)
+    else:
+        res = resources.files(PROFILE_PACKAGE).joinpath(f"{s}.toml")
+        if not res.is_file():
+            raise ProfileError(f"unknown profile {s!r}; shipped profiles: {', '.join(shipped_profile_names())}")
+        text = res.read_text(encoding="utf-8")
+        src = f"{PROFILE_PACKAGE}/{s}.toml"
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ProfileError(f"{src}: invalid TOML: {exc}") from exc
+    return profile_from_dict(data, name=data.get("name", path.stem), source=src)

@@ -1,0 +1,319 @@
+"""Maneuver-aware per-rotor power model (models.md section 1, seed 000), generalised to any
+rotor geometry and to the effect catalog.
+
+Two entry points share every formula:
+
+* :func:`rotor_power` — forward: from each rotor's thrust and speed and the air it sees, the
+  shaft power per term and the motor electrical power. The simulator calls this with its
+  integrated rotor speeds.
+* :func:`maneuver_power` — inverse: from a kinematic time series (velocity, acceleration,
+  attitude, rates, angular acceleration) the wrench the rotors must produce, its allocation
+  to rotors (pseudo-inverse built once per geometry), then :func:`rotor_power`. The estimator
+  and the discrepancy workflow call this on measured trajectories.
+
+Arrays: samples along axis -2 for per-rotor arrays (``(..., N, n_rotors)``) and along the last
+non-vector axis otherwise; any leading batch dimensions broadcast (a batch of vehicles).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import numpy as np
+
+from . import effects as fx
+from .profile import Profile
+from .rotation import rotate_to_body
+
+# A rotor cannot regenerate through a standard ESC: shaft power is bounded below by zero
+# (seed 002: "descent bounded below, motors idle").
+MIN_SHAFT_POWER_W = 0.0
+
+
+# --------------------------------------------------------------------------------------------
+class Allocation:
+    """Maps per-rotor thrust to the body wrench [T_total (up), L, M, N] and back.
+
+    Rows: collective thrust, roll moment (FRD x), pitch moment (FRD y), yaw moment (FRD z).
+    A rotor at (x, y) pushing up (-z) gives roll -y T and pitch x T; its drag torque reacts on the
+    body with +spin k_M/k_F T about z (a CCW rotor yaws the body clockwise, i.e. +z in FRD).
+    """
+
+    def __init__(self, positions_frd_m: np.ndarray, spins: np.ndarray, torque_to_thrust_m: float):
+        pos = np.asarray(positions_frd_m, dtype=float)
+        self.matrix = np.vstack([
+            np.ones(len(pos)),
+            -pos[:, 1],
+            pos[:, 0],
+            np.asarray(spins, dtype=float) * torque_to_thrust_m,
+        ])
+        self.pinv = np.linalg.pinv(self.matrix)
+        self.n_rotors = len(pos)
+
+    def thrusts(self, wrench):
+        """(..., 4) -> (..., n). Minimum-norm solution for more than four rotors."""
+        return np.einsum("ij,...j->...i", self.pinv, wrench)
+
+    def wrench(self, thrusts):
+        return np.einsum("ij,...j->...i", self.matrix, thrusts)
+
+
+@lru_cache(maxsize=64)
+def _allocation_cached(key) -> Allocation:
+    pos, spins, ratio = key
+    return Allocation(np.array(pos), np.array(spins), ratio)
+
+
+def allocation_for(profile: Profile) -> Allocation:
+    """The profile's allocation, built once per geometry."""
+    key = (
+        tuple(map(tuple, profile.rotor_positions_frd_m.round(12))),
+        tuple(profile.rotor_spins),
+        profile.rotor.torque_coeff_n_m_s2 / profile.rotor.thrust_coeff_n_s2,
+    )
+    return _allocation_cached(key)
+
+
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class RotorPower:
+    """Per-rotor results, arrays (..., n_rotors)."""
+
+    thrust_n: np.ndarray
+    omega_rad_s: np.ndarray
+    shaft_power_w: np.ndarray
+    #: Shaft power per aerodynamic term id (induced, climb_power, blade_profile, rotor_drag_torque).
+    shaft_terms_w: dict[str, np.ndarray]
+    current_a: np.ndarray
+    voltage_v: np.ndarray
+    electrical_power_w: np.ndarray
+    copper_loss_w: np.ndarray
+    #: True where the motor's shaft power was floored at idle (no regeneration).
+    idle_floor: np.ndarray
+
+
+def density_for(profile: Profile, alt_amsl_m) -> np.ndarray:
+    return fx.air_density_kg_m3(alt_amsl_m, profile.rotor.reference_density_kg_m3, profile.effects.is_on("air_density"))
+
+
+def thrust_from_omega(profile: Profile, omega_rad_s, rho):
+    return profile.rotor.thrust_coeff_n_s2 * (np.asarray(rho)[..., None] / profile.rotor.reference_density_kg_m3) * np.square(omega_rad_s)
+
+
+def omega_from_thrust(profile: Profile, thrust_n, rho):
+    k = profile.rotor.thrust_coeff_n_s2 * (np.asarray(rho)[..., None] / profile.rotor.reference_density_kg_m3)
+    return np.sqrt(np.maximum(thrust_n, 0.0) / k)
+
+
+def rotor_power(
+    profile: Profile,
+    thrust_n,
+    omega_rad_s,
+    rho,
+    v_par_m_s,
+    v_perp_m_s,
+    height_m=np.nan,
+    omega_dot_rad_s2=0.0,
+    current_dot_a_s=0.0,
+) -> RotorPower:
+    """Shaft power by term and DC-motor electrical power of every rotor.
+
+    ``rho`` and ``height_m`` have the sample shape (...); the rotor arrays (..., n).
+    ``omega_dot`` is the rotor acceleration (J w' term), ``current_dot`` dI/dt (L term).
+    """
+    eff = profile.effects
+    rp = profile.rotor
+    mp = profile.motor
+    T = np.asarray(thrust_n, dtype=float)
+    w = np.abs(np.asarray(omega_rad_s, dtype=float))
+    rho_r = np.asarray(rho, dtype=float)[..., None]
+    vpar = np.asarray(v_par_m_s, dtype=float)
+    vperp = np.asarray(v_perp_m_s, dtype=float)
+    area = rp.disc_area_m2
+    terms: dict[str, np.ndarray] = {}
+
+    if eff.is_on("rotor_drag_torque"):
+        terms["rotor_drag_torque"] = rp.torque_coeff_n_m_s2 * (rho_r / rp.reference_density_kg_m3) * w**3
+    if eff.is_on("induced"):
+        vi = fx.induced_velocity_m_s(T, rho_r, area, vpar, vperp)
+        if eff.is_on("ground_effect"):
+            speed = np.sqrt(vpar**2 + vperp**2)
+            vi = vi * fx.ground_effect_factor(
+                np.asarray(height_m, dtype=float)[..., None], rp.radius_m, speed, vi, eff.get("ground_effect", "coefficient")
+            )
+        terms["induced"] = eff.get("induced", "induced_power_factor") * np.maximum(T, 0.0) * vi
+    if eff.is_on("climb_power"):
+        terms["climb_power"] = np.maximum(T, 0.0) * vperp
+    if eff.is_on("blade_profile"):
+        sol = eff.get("blade_profile", "solidity") or rp.solidity
+        terms["blade_profile"] = fx.blade_profile_power_w(
+            rho_r, area, rp.radius_m, sol, eff.get("blade_profile", "cd0"),
+            eff.get("blade_profile", "advance_ratio_coeff"), w, vpar,
+        )
+    raw = sum(terms.values()) if terms else np.zeros(np.broadcast_shapes(T.shape, w.shape))
+    raw = np.broadcast_to(raw, np.broadcast_shapes(np.shape(raw), T.shape, w.shape))
+    idle = raw < MIN_SHAFT_POWER_W
+    shaft = np.maximum(raw, MIN_SHAFT_POWER_W)
+
+    # DC motor: Kt I = Q + B w + J w' (+ no-load current), V = R I + L I' + Ke w.
+    with np.errstate(divide="ignore", invalid="ignore"):
+        torque = np.where(w > 0, shaft / w, 0.0)
+    current = (torque + mp.viscous_friction_n_m_s * w + rp.inertia_kg_m2 * np.asarray(omega_dot_rad_s2)) / mp.kt_n_m_a
+    current = current + mp.no_load_current_a
+    r_a = mp.resistance_ohm * eff.get("motor_copper_loss", "resistance_scale") if eff.is_on("motor_copper_loss") else 0.0
+    l_a = mp.inductance_h if eff.is_on("motor_copper_loss") else 0.0
+    voltage = r_a * current + l_a * np.asarray(current_dot_a_s) + mp.ke_v_s_rad * w
+    p_el = voltage * current / mp.esc_efficiency
+    return RotorPower(
+        thrust_n=T,
+        omega_rad_s=w,
+        shaft_power_w=shaft,
+        shaft_terms_w=terms,
+        current_a=current,
+        voltage_v=voltage,
+        electrical_power_w=p_el,
+        copper_loss_w=r_a * current**2,
+        idle_floor=idle,
+    )
+
+
+def rotor_inflow(profile: Profile, v_air_frd_m_s, rates_frd_rad_s=None):
+    """In-plane speed and axial inflow at every rotor hub (rotor axes along body -z).
+
+    Returns (v_par (..., n), v_perp (..., n)); v_perp > 0 when air flows down through the disc.
+    """
+    v = np.asarray(v_air_frd_m_s, dtype=float)[..., None, :]
+    if rates_frd_rad_s is not None:
+        v = v + np.cross(np.asarray(rates_frd_rad_s, dtype=float)[..., None, :], profile.rotor_positions_frd_m)
+    v_par = np.hypot(v[..., 0], v[..., 1])
+    v_perp = -v[..., 2]
+    return v_par, v_perp
+
+
+def avionics_power_w(profile: Profile) -> float:
+    return profile.effects.get("avionics_load", "power_w") if profile.effects.is_on("avionics_load") else 0.0
+
+
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class KinematicState:
+    """A kinematic time series (or one sample) in NED/FRD. Shapes: (..., N, 3), R (..., N, 3, 3)."""
+
+    vel_ned_m_s: np.ndarray
+    acc_ned_m_s2: np.ndarray
+    r_world_from_body: np.ndarray
+    rates_frd_rad_s: np.ndarray
+    ang_acc_frd_rad_s2: np.ndarray | None = None
+    height_agl_m: np.ndarray | None = None
+    alt_amsl_m: np.ndarray | None = None
+    #: Sample times (N,), used for the rotor-acceleration and dI/dt terms; None = steady state.
+    t_s: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class ManeuverPower:
+    wrench: np.ndarray                 # (..., N, 4) [T up, L, M, N]
+    rotors: RotorPower                 # (..., N, n)
+    total_power_w: np.ndarray          # (..., N)
+    terms_w: dict[str, np.ndarray]     # (..., N) per term, sums (with idle floor) to total
+    saturated: np.ndarray              # (..., N, n) thrust outside [0, T_max]
+    rho_kg_m3: np.ndarray
+    extra: dict = field(default_factory=dict)
+
+
+def _time_derivative(x, t_s, axis):
+    if t_s is None or np.shape(x)[axis] < 2:
+        return np.zeros_like(x)
+    return np.gradient(x, t_s, axis=axis)
+
+
+def maneuver_power(profile: Profile, kin: KinematicState) -> ManeuverPower:
+    """Electrical power of every rotor and in total for a kinematic time series."""
+    eff = profile.effects
+    g = profile.airframe.g_m_s2
+    mass = profile.total_mass_kg
+    vel = np.asarray(kin.vel_ned_m_s, dtype=float)
+    acc = np.asarray(kin.acc_ned_m_s2, dtype=float)
+    R = np.asarray(kin.r_world_from_body, dtype=float)
+    rates = np.asarray(kin.rates_frd_rad_s, dtype=float)
+    sample_shape = vel.shape[:-1]
+    alt = np.zeros(sample_shape) if kin.alt_amsl_m is None else np.asarray(kin.alt_amsl_m, dtype=float)
+    height = np.full(sample_shape, np.nan) if kin.height_agl_m is None else np.asarray(kin.height_agl_m, dtype=float)
+    rho = density_for(profile, alt) * np.ones(sample_shape)
+
+    v_air = fx.air_velocity(vel, eff.get("wind", "wind_ned_m_s"), eff.is_on("wind"))
+    gravity = np.array([0.0, 0.0, g])
+    f_required = mass * (acc - gravity)  # force the rotors (+ drag) must supply, NED
+    drag = np.zeros_like(v_air)
+    if eff.is_on("parasite_drag"):
+        drag = fx.parasite_drag_force_n(rho, eff.get("parasite_drag", "drag_area_m2"), v_air)
+        f_required = f_required - drag
+    f_body = rotate_to_body(R, f_required)
+    collective = -f_body[..., 2]  # thrust acts along body -z
+
+    inertia = profile.airframe.inertia
+    ang_acc = (
+        _time_derivative(rates, kin.t_s, axis=-2) if kin.ang_acc_frd_rad_s2 is None else np.asarray(kin.ang_acc_frd_rad_s2, dtype=float)
+    )
+    i_w = np.einsum("ij,...j->...i", inertia, rates)
+    moments = np.einsum("ij,...j->...i", inertia, ang_acc) + np.cross(rates, i_w)
+    wrench = np.concatenate([collective[..., None], moments], axis=-1)
+
+    alloc = allocation_for(profile)
+    thrust = alloc.thrusts(wrench)
+    t_max = profile.rotor.thrust_coeff_n_s2 * profile.rotor.max_speed_rad_s**2
+    saturated = (thrust < 0) | (thrust > t_max)
+
+    v_air_b = rotate_to_body(R, v_air)
+    v_par, v_perp = rotor_inflow(profile, v_air_b, rates)
+    omega = omega_from_thrust(profile, thrust, rho)
+    omega_dot = _time_derivative(omega, kin.t_s, axis=-2)
+    first = rotor_power(profile, thrust, omega, rho, v_par, v_perp, height, omega_dot, 0.0)
+    if kin.t_s is not None and eff.is_on("motor_copper_loss") and profile.motor.inductance_h > 0:
+        i_dot = _time_derivative(first.current_a, kin.t_s, axis=-2)
+        rotors = rotor_power(profile, thrust, omega, rho, v_par, v_perp, height, omega_dot, i_dot)
+    else:
+        rotors = first
+
+    p_av = avionics_power_w(profile)
+    total = rotors.electrical_power_w.sum(axis=-1) + p_av
+    terms = {k: v.sum(axis=-1) for k, v in rotors.shaft_terms_w.items()}
+    terms["motor_copper_loss"] = rotors.copper_loss_w.sum(axis=-1) / profile.motor.esc_efficiency
+    # Everything the motor adds besides shaft power and copper: friction, no-load, inertia, back-EMF of L I'.
+    motor_other = total - p_av - rotors.shaft_power_w.sum(axis=-1) - terms["motor_copper_loss"]
+    terms["motor_other"] = motor_other
+    terms["avionics_load"] = np.full(sample_shape, p_av)
+    # Informational: the drag power contained in climb_power (not added again).
+    speed = np.linalg.norm(v_air, axis=-1)
+    extra = {"parasite_power_w": -np.einsum("...i,...i->...", drag, v_air), "airspeed_m_s": speed, "mass_kg": mass}
+    return ManeuverPower(wrench, rotors, total, terms, saturated, rho, extra)
+
+
+def steady_state(profile: Profile, speed_h_m_s=0.0, climb_m_s=0.0, *, yaw_rad=0.0, alt_amsl_m=0.0, height_agl_m=np.nan):
+    """Kinematic state of steady flight at horizontal speed ``speed_h`` (north) and climb rate
+    ``climb`` (up positive): zero acceleration, attitude trimmed so the thrust balances weight
+    and drag. Arrays broadcast; returns a KinematicState of the broadcast shape."""
+    vh, vz = np.broadcast_arrays(np.asarray(speed_h_m_s, dtype=float), np.asarray(climb_m_s, dtype=float))
+    shape = vh.shape
+    vel = np.stack([vh * np.cos(yaw_rad), vh * np.sin(yaw_rad), -vz], axis=-1)
+    eff = profile.effects
+    g = profile.airframe.g_m_s2
+    rho = density_for(profile, np.full(shape, alt_amsl_m))
+    v_air = fx.air_velocity(vel, eff.get("wind", "wind_ned_m_s"), eff.is_on("wind"))
+    f_req = np.broadcast_to(profile.total_mass_kg * np.array([0.0, 0.0, -g]), shape + (3,)).copy()
+    if eff.is_on("parasite_drag"):
+        f_req = f_req - fx.parasite_drag_force_n(rho, eff.get("parasite_drag", "drag_area_m2"), v_air)
+    R = attitude_for_thrust_direction(f_req, yaw_rad)
+    zeros = np.zeros(shape + (3,))
+    return KinematicState(vel, zeros, R, zeros, zeros, np.full(shape, height_agl_m), np.full(shape, alt_amsl_m))
+
+
+def attitude_for_thrust_direction(thrust_dir_ned, yaw_rad):
+    """Rotation whose body -z points along ``thrust_dir`` with the given heading (differential flatness)."""
+    f = np.asarray(thrust_dir_ned, dtype=float)
+    zb = -f / np.linalg.norm(f, axis=-1, keepdims=True)  # body z (down) opposite the thrust
+    xc = np.stack(np.broadcast_arrays(np.cos(yaw_rad), np.sin(yaw_rad), 0.0 * f[..., 0]), axis=-1)
+    yb = np.cross(zb, xc)
+    yb /= np.linalg.norm(yb, axis=-1, keepdims=True)
+    xb = np.cross(yb, zb)
+    return np.stack([xb, yb, zb], axis=-1)

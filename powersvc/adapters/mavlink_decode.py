@@ -1,0 +1,446 @@
+"""The one place that turns MAVLink messages into ``TelemetrySample``s.
+
+Used by the live link (``live.py``) and the ``.tlog`` reader (``logs.py``). A
+``SampleAssembler`` per vehicle (MAVLink system id) keeps the latest value of every field and
+emits a sample when a "clock" message arrives.
+
+Emit rule (documented in docs/sources.md):
+  * ``BATTERY_STATUS`` (battery id 0) emits;
+  * ``SYS_STATUS`` emits only while no ``BATTERY_STATUS`` has been seen from this vehicle in the
+    current segment (battery fallback, as MAVSDK does);
+  * ``LOCAL_POSITION_NED`` emits.
+  Every other message only updates the latest values.
+
+Time base: the message's own ``time_boot_ms`` / ``time_usec`` (boot-relative) when it has one;
+otherwise the log/receive timestamp shifted by the last observed (boot - log) offset. Emitted
+``t_s`` never goes backwards within a segment (small reordering between streams is clamped).
+A vehicle clock going backwards by more than ``REBOOT_BACKSTEP_S`` starts a new segment: a
+warning is logged, the assembler's state is reset, ``segment`` is incremented, emission goes on.
+
+Only messages from the autopilot component (1) are used, and only vehicle heartbeats (not GCS,
+companion, gimbal ...) update ``armed``: a companion's BATTERY_STATUS must not override the
+autopilot's numbers (models.md section 8).
+"""
+from __future__ import annotations
+
+import logging
+import math
+import os
+from dataclasses import MISSING, fields as dc_fields
+from typing import Any, Callable
+
+# The dialect must be chosen before mavutil is first imported (it reads the environment once).
+os.environ.setdefault("MAVLINK20", "1")
+os.environ.setdefault("MAVLINK_DIALECT", "ardupilotmega")
+
+from pymavlink import mavutil  # noqa: E402  (after the environment is set)
+from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
+
+from powersvc.core import units  # noqa: E402
+from powersvc.samples import TelemetrySample  # noqa: E402
+
+log = logging.getLogger(__name__)
+
+DIALECT = "ardupilotmega"
+
+# --- MAVLink sentinels (common.xml field descriptions) -------------------------------------
+UINT16_MAX = 65535
+INT16_MAX = 32767
+INT32_MAX = 2**31 - 1
+#: time_usec above this is UNIX-epoch time, not time since boot (1e12 us = 11.6 days of uptime).
+BOOT_TIME_USEC_MAX = 1e12
+#: A vehicle clock stepping back more than this is a reboot / new log segment (brief: 1 s).
+REBOOT_BACKSTEP_S = 1.0
+#: MAV_COMP_ID_AUTOPILOT1.
+AUTOPILOT_COMPONENT = mavlink.MAV_COMP_ID_AUTOPILOT1
+#: PWM range used to normalise SERVO_OUTPUT_RAW / RCOU to 0..1 (standard RC PWM, 1000-2000 us).
+PWM_MIN_US = 1000.0
+PWM_MAX_US = 2000.0
+
+#: MAV_TYPEs that are not vehicles: their heartbeats never set ``armed`` (models.md section 8).
+_NON_VEHICLE_TYPE_NAMES = (
+    "GCS", "ONBOARD_CONTROLLER", "GIMBAL", "ADSB", "CAMERA", "CHARGING_STATION", "FLARM",
+    "SERVO", "ODID", "ANTENNA_TRACKER", "BATTERY", "PARACHUTE", "LOG", "OSD", "IMU", "GPS",
+    "WINCH", "ILLUMINATOR", "GRIPPER",
+)
+NON_VEHICLE_MAV_TYPES = frozenset(
+    getattr(mavlink, "MAV_TYPE_" + n) for n in _NON_VEHICLE_TYPE_NAMES if hasattr(mavlink, "MAV_TYPE_" + n)
+)
+
+# --- unit helpers that units.py does not have yet ---------------------------------------------
+# units.py is not owned by this module; these are requested there (see docs/sources.md). Until they
+# exist we define the same one-line factors here, each with its unit in the name.
+try:  # pragma: no cover - depends on units.py growing these names
+    from powersvc.core.units import (  # type: ignore[attr-defined]
+        cm_to_m, cv_to_v, mg_to_m_s2, mm_to_m, mrad_to_rad, ms_to_s, percent_to_fraction, pwm_us_to_unit, us_to_s,
+    )
+except ImportError:
+    def cm_to_m(cm):
+        """centimetres (or cm/s) -> metres (m/s)."""
+        return cm / 100.0
+
+    def mm_to_m(mm):
+        return mm / 1000.0
+
+    def cv_to_v(cv):
+        """centivolts (ESC_TELEMETRY voltage, old DataFlash CURR.Volt) -> volts."""
+        return cv / 100.0
+
+    def mg_to_m_s2(mg):
+        """milli-g (SCALED_IMU / RAW_IMU accel) -> m/s^2."""
+        return mg * units.STANDARD_GRAVITY_M_S2 / 1000.0
+
+    def mrad_to_rad(mrad):
+        return mrad / 1000.0
+
+    def ms_to_s(ms):
+        return ms / 1000.0
+
+    def us_to_s(us):
+        return us / 1e6
+
+    def percent_to_fraction(pct):
+        return pct / 100.0
+
+    def pwm_us_to_unit(pwm_us, pwm_min_us=PWM_MIN_US, pwm_max_us=PWM_MAX_US):
+        """PWM pulse width -> normalised output 0..1 (clipped)."""
+        x = (pwm_us - pwm_min_us) / (pwm_max_us - pwm_min_us)
+        return min(1.0, max(0.0, x)) if isinstance(x, float) else x.clip(0.0, 1.0)
+
+
+def euler_zyx_to_quat_wxyz(roll_rad: float, pitch_rad: float, yaw_rad: float) -> tuple[float, float, float, float]:
+    """Aerospace Z-Y-X (yaw, pitch, roll) Euler angles -> quaternion body->NED (w, x, y, z).
+
+    MAVLink ATTITUDE and ArduPilot ATT use this sequence. Scalar version (per message).
+    """
+    cr, sr = math.cos(roll_rad * 0.5), math.sin(roll_rad * 0.5)
+    cp, sp = math.cos(pitch_rad * 0.5), math.sin(pitch_rad * 0.5)
+    cy, sy = math.cos(yaw_rad * 0.5), math.sin(yaw_rad * 0.5)
+    return (
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    )
+
+
+def euler_zyx_to_quat_wxyz_array(roll_rad, pitch_rad, yaw_rad):
+    """Vectorised ``euler_zyx_to_quat_wxyz``: arrays of angles -> (N, 4) array (w, x, y, z)."""
+    import numpy as np
+
+    r, p, y = (np.asarray(a, dtype=float) * 0.5 for a in (roll_rad, pitch_rad, yaw_rad))
+    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+    return np.stack(
+        [cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+         cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy], axis=-1)
+
+
+def _f(x) -> float:
+    """numpy scalar / int -> plain float."""
+    return float(x)
+
+
+_SAMPLE_DEFAULTS: dict[str, Any] = {
+    fd.name: (fd.default_factory() if fd.default is MISSING else fd.default)
+    for fd in dc_fields(TelemetrySample)
+    if fd.name not in ("t_s", "vehicle")
+}
+_NAN3 = (math.nan, math.nan, math.nan)
+_ESC_BANK_SIZE = 4
+
+
+class SampleAssembler:
+    """Latest-value state of one vehicle; see the module docstring for the emit rule."""
+
+    def __init__(self, vehicle: str, *, n_motors: int | None = None) -> None:
+        self.vehicle = vehicle
+        self.n_motors = n_motors
+        #: Index of the current segment (0 for the first boot seen; +1 per detected reboot).
+        self.segment = 0
+        #: Number of messages from this vehicle used / emitted samples.
+        self.n_used = 0
+        self.n_emitted = 0
+        self._handlers: dict[int, Callable[[Any], bool]] = {
+            mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
+            mavlink.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
+            mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: self._battery_status,
+            mavlink.MAVLINK_MSG_ID_ATTITUDE: self._attitude,
+            mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: self._attitude_quaternion,
+            mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._local_position_ned,
+            mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._global_position_int,
+            mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: self._gps_raw_int,
+            mavlink.MAVLINK_MSG_ID_HIGHRES_IMU: self._highres_imu,
+            mavlink.MAVLINK_MSG_ID_SCALED_IMU: self._scaled_imu,
+            mavlink.MAVLINK_MSG_ID_RAW_IMU: self._raw_imu,
+            mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._extended_sys_state,
+            mavlink.MAVLINK_MSG_ID_ESC_TELEMETRY_1_TO_4: self._esc_1_to_4,
+            mavlink.MAVLINK_MSG_ID_ESC_TELEMETRY_5_TO_8: self._esc_5_to_8,
+            mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: self._servo_output_raw,
+            mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: self._mission_current,
+            mavlink.MAVLINK_MSG_ID_VFR_HUD: self._vfr_hud,
+        }
+        self._reset()
+
+    # ------------------------------------------------------------------ state
+    def _reset(self) -> None:
+        self._v: dict[str, Any] = dict(_SAMPLE_DEFAULTS)
+        self._t_boot_max: float | None = None
+        self._offset_s: float | None = None  # boot time - log time, from the last timed message
+        self._t_last: float | None = None
+        self._t_emit_last: float = -math.inf
+        self._battery_status_seen = False
+        self._imu_rank = 0  # 3 HIGHRES, 2 SCALED, 1 RAW: a better IMU message wins for good
+        self._gpi_seen = False
+        self._esc_rpm = [math.nan] * 8
+        self._esc_v = [math.nan] * 8
+        self._esc_a = [math.nan] * 8
+        self._esc_n = 0
+
+    @property
+    def latest(self) -> dict[str, Any]:
+        """Copy of the latest values (field name -> value)."""
+        return dict(self._v)
+
+    def _observe_boot_time(self, t_boot: float, log_t: float | None) -> None:
+        if self._t_boot_max is not None and t_boot < self._t_boot_max - REBOOT_BACKSTEP_S:
+            log.warning("vehicle %s: clock went back %.3f s -> %.3f s: reboot or new segment %d",
+                        self.vehicle, self._t_boot_max, t_boot, self.segment + 1)
+            seg = self.segment + 1
+            self._reset()
+            self.segment = seg
+        if self._t_boot_max is None or t_boot > self._t_boot_max:
+            self._t_boot_max = t_boot
+        if log_t is not None:
+            self._offset_s = t_boot - log_t
+
+    def _time(self, msg, log_t: float | None) -> float:
+        t_boot: float | None = None
+        ms = getattr(msg, "time_boot_ms", None)
+        if ms is not None:
+            t_boot = ms_to_s(ms)
+        else:
+            us = getattr(msg, "time_usec", None)
+            if us is not None and 0 < us < BOOT_TIME_USEC_MAX:
+                t_boot = us_to_s(us)
+        if t_boot is not None:
+            self._observe_boot_time(t_boot, log_t)
+            t = t_boot
+        elif log_t is not None:
+            t = log_t + self._offset_s if self._offset_s is not None else log_t
+        else:
+            t = self._t_last if self._t_last is not None else math.nan
+        self._t_last = t
+        return t
+
+    # ------------------------------------------------------------------ entry point
+    def handle(self, msg, log_time_s: float | None = None) -> TelemetrySample | None:
+        """Feed one decoded message; return a sample when the emit rule fires, else None."""
+        h = self._handlers.get(msg.id)
+        if h is None:
+            return None
+        t = self._time(msg, log_time_s)
+        self.n_used += 1
+        if not h(msg):
+            return None
+        if not math.isfinite(t):
+            return None
+        # Streams are reordered by up to a few ms; keep t_s monotonic within a segment.
+        t = max(t, self._t_emit_last)
+        self._t_emit_last = t
+        self.n_emitted += 1
+        return TelemetrySample(t_s=t, vehicle=self.vehicle, **self._v)
+
+    # ------------------------------------------------------------------ handlers
+    # Each returns True when the message triggers an emission.
+    def _heartbeat(self, m) -> bool:
+        if m.type in NON_VEHICLE_MAV_TYPES or m.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
+            return False
+        self._v["armed"] = bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+        return False
+
+    def _sys_status(self, m) -> bool:
+        if self._battery_status_seen:
+            return False  # BATTERY_STATUS is authoritative; SYS_STATUS is only the fallback
+        v = self._v
+        v["voltage_v"] = math.nan if m.voltage_battery == UINT16_MAX else _f(units.mv_to_v(m.voltage_battery))
+        v["current_a"] = math.nan if m.current_battery < 0 else _f(units.ca_to_a(m.current_battery))
+        v["autopilot_remaining"] = math.nan if m.battery_remaining < 0 else percent_to_fraction(m.battery_remaining)
+        return True
+
+    def _battery_status(self, m) -> bool:
+        if m.id != 0:
+            return False  # only the primary battery feeds the sample
+        self._battery_status_seen = True
+        v = self._v
+        # Cells: UINT16_MAX = unused; a pack without cell monitoring puts the total in cell 0.
+        mv = sum(c for c in m.voltages if c != UINT16_MAX)
+        n_valid = sum(1 for c in m.voltages if c != UINT16_MAX)
+        # voltages_ext (cells 11..14): 0 = unused (a real 0 mV is sent as 1).
+        ext = getattr(m, "voltages_ext", None) or ()
+        mv += sum(c for c in ext if c != 0)
+        n_valid += sum(1 for c in ext if c != 0)
+        v["voltage_v"] = _f(units.mv_to_v(mv)) if n_valid else math.nan
+        v["current_a"] = math.nan if m.current_battery < 0 else _f(units.ca_to_a(m.current_battery))
+        v["consumed_ah"] = math.nan if m.current_consumed < 0 else _f(units.mah_to_ah(m.current_consumed))
+        v["consumed_wh"] = math.nan if m.energy_consumed < 0 else _f(units.hj_to_wh(m.energy_consumed))
+        v["autopilot_remaining"] = math.nan if m.battery_remaining < 0 else percent_to_fraction(m.battery_remaining)
+        tr = getattr(m, "time_remaining", 0)
+        v["autopilot_time_remaining_s"] = math.nan if tr <= 0 else float(tr)
+        return True
+
+    def _attitude(self, m) -> bool:
+        self._v["q_wxyz"] = euler_zyx_to_quat_wxyz(m.roll, m.pitch, m.yaw)
+        self._v["rates_frd_rad_s"] = (float(m.rollspeed), float(m.pitchspeed), float(m.yawspeed))
+        return False
+
+    def _attitude_quaternion(self, m) -> bool:
+        self._v["q_wxyz"] = (float(m.q1), float(m.q2), float(m.q3), float(m.q4))
+        self._v["rates_frd_rad_s"] = (float(m.rollspeed), float(m.pitchspeed), float(m.yawspeed))
+        return False
+
+    def _local_position_ned(self, m) -> bool:
+        self._v["pos_ned_m"] = (float(m.x), float(m.y), float(m.z))
+        self._v["vel_ned_m_s"] = (float(m.vx), float(m.vy), float(m.vz))
+        return True
+
+    def _global_position_int(self, m) -> bool:
+        v = self._v
+        self._gpi_seen = True
+        v["lat_deg"] = _f(units.degE7_to_deg(m.lat))
+        v["lon_deg"] = _f(units.degE7_to_deg(m.lon))
+        v["alt_amsl_m"] = mm_to_m(m.alt)
+        # relative_alt is above home, the best "above ground" a MAVLink vehicle reports here.
+        v["height_agl_m"] = mm_to_m(m.relative_alt)
+        v["vel_ned_m_s"] = (cm_to_m(m.vx), cm_to_m(m.vy), cm_to_m(m.vz))
+        return False
+
+    def _gps_raw_int(self, m) -> bool:
+        # The fused GLOBAL_POSITION_INT wins; raw GPS only where the vehicle sends no fused position.
+        if self._gpi_seen or m.fix_type < mavlink.GPS_FIX_TYPE_2D_FIX:
+            return False
+        self._v["lat_deg"] = _f(units.degE7_to_deg(m.lat))
+        self._v["lon_deg"] = _f(units.degE7_to_deg(m.lon))
+        if m.fix_type >= mavlink.GPS_FIX_TYPE_3D_FIX:
+            self._v["alt_amsl_m"] = mm_to_m(m.alt)
+        return False
+
+    def _imu(self, rank: int, acc: tuple[float, float, float]) -> bool:
+        if rank < self._imu_rank:
+            return False
+        self._imu_rank = rank
+        self._v["accel_frd_m_s2"] = acc
+        return False
+
+    def _highres_imu(self, m) -> bool:
+        return self._imu(3, (float(m.xacc), float(m.yacc), float(m.zacc)))  # already m/s^2
+
+    def _scaled_imu(self, m) -> bool:
+        return self._imu(2, (mg_to_m_s2(m.xacc), mg_to_m_s2(m.yacc), mg_to_m_s2(m.zacc)))
+
+    def _raw_imu(self, m) -> bool:
+        # Only the first IMU; ArduPilot scales RAW_IMU accel to mG (the message says "raw").
+        if getattr(m, "id", 0) != 0:
+            return False
+        return self._imu(1, (mg_to_m_s2(m.xacc), mg_to_m_s2(m.yacc), mg_to_m_s2(m.zacc)))
+
+    def _extended_sys_state(self, m) -> bool:
+        ls = m.landed_state
+        if ls == mavlink.MAV_LANDED_STATE_ON_GROUND:
+            self._v["in_air"] = False
+        elif ls in (mavlink.MAV_LANDED_STATE_IN_AIR, mavlink.MAV_LANDED_STATE_TAKEOFF,
+                    mavlink.MAV_LANDED_STATE_LANDING):
+            self._v["in_air"] = True
+        else:
+            self._v["in_air"] = None
+        return False
+
+    def _esc(self, m, base: int) -> bool:
+        for i in range(_ESC_BANK_SIZE):
+            self._esc_rpm[base + i] = float(m.rpm[i])
+            # An ESC that sends telemetry is powered: 0 cV means "not measured".
+            self._esc_v[base + i] = cv_to_v(m.voltage[i]) if m.voltage[i] > 0 else math.nan
+            self._esc_a[base + i] = _f(units.ca_to_a(m.current[i]))
+        self._esc_n = max(self._esc_n, base + _ESC_BANK_SIZE)
+        n = self._esc_n
+        self._v["esc_rpm"] = tuple(self._esc_rpm[:n])
+        self._v["esc_voltage_v"] = tuple(self._esc_v[:n])
+        self._v["esc_current_a"] = tuple(self._esc_a[:n])
+        return False
+
+    def _esc_1_to_4(self, m) -> bool:
+        return self._esc(m, 0)
+
+    def _esc_5_to_8(self, m) -> bool:
+        return self._esc(m, 4)
+
+    def _servo_output_raw(self, m) -> bool:
+        if getattr(m, "port", 0) != 0:
+            return False
+        pwm = (m.servo1_raw, m.servo2_raw, m.servo3_raw, m.servo4_raw,
+               m.servo5_raw, m.servo6_raw, m.servo7_raw, m.servo8_raw)
+        if self.n_motors is not None:
+            pwm = pwm[: self.n_motors]
+        else:  # motors are the leading channels; 0 us = channel not driven
+            n = 0
+            while n < len(pwm) and pwm[n] > 0:
+                n += 1
+            pwm = pwm[:n]
+        self._v["motor_outputs"] = tuple(pwm_us_to_unit(float(p)) if p > 0 else math.nan for p in pwm)
+        return False
+
+    def _mission_current(self, m) -> bool:
+        self._v["mission_seq"] = int(m.seq)
+        return False
+
+    def _vfr_hud(self, m) -> bool:
+        self._v["airspeed_m_s"] = float(m.airspeed)
+        return False
+
+
+#: Message ids the assembler uses (a reader may skip decoding everything else).
+USED_MSG_IDS = frozenset(SampleAssembler("0")._handlers)
+
+
+class MavlinkDecoder:
+    """Routes decoded messages to one ``SampleAssembler`` per system id.
+
+    ``decode(msg, log_time_s)`` returns a ``TelemetrySample`` or None. Messages from components
+    other than the autopilot are ignored (counted in ``n_ignored_component``).
+    """
+
+    def __init__(self, *, autopilot_component: int = AUTOPILOT_COMPONENT, n_motors: int | None = None) -> None:
+        self.autopilot_component = autopilot_component
+        self.n_motors = n_motors
+        self.assemblers: dict[int, SampleAssembler] = {}
+        self.n_ignored_component = 0
+        self.n_bad_data = 0
+
+    def assembler(self, sysid: int) -> SampleAssembler:
+        a = self.assemblers.get(sysid)
+        if a is None:
+            a = self.assemblers[sysid] = SampleAssembler(str(sysid), n_motors=self.n_motors)
+        return a
+
+    @property
+    def segments_started(self) -> int:
+        """Total number of new segments (reboots / clock steps back) over all vehicles."""
+        return sum(a.segment for a in self.assemblers.values())
+
+    def decode(self, msg, log_time_s: float | None = None) -> TelemetrySample | None:
+        if msg.id < 0 or msg.get_type() == "BAD_DATA":
+            self.n_bad_data += 1
+            return None
+        if msg.id not in USED_MSG_IDS:
+            return None
+        hdr = msg.get_header()
+        if hdr.srcComponent != self.autopilot_component:
+            self.n_ignored_component += 1
+            return None
+        return self.assembler(hdr.srcSystem).handle(msg, log_time_s)
+
+
+def new_mavlink() -> "mavlink.MAVLink":
+    """A bare ardupilotmega MAVLink codec (no I/O), for decoding/encoding bytes."""
+    mav = mavlink.MAVLink(None)
+    mav.robust_parsing = True
+    return mav

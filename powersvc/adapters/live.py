@@ -1,0 +1,334 @@
+"""Live MAVLink source: a pymavlink connection decoded into TelemetrySamples per vehicle.
+
+``LiveSource(url)`` accepts pymavlink connection strings (``udpin:HOST:PORT``, ``udpout:``,
+``tcp:HOST:PORT``, ``tcpin:``, a serial device ``/dev/ttyACM0[,baud]``). ``poll(timeout_s)`` is
+non-blocking beyond ``timeout_s`` and returns the samples emitted meanwhile (any vehicle on the
+link, ``sample.vehicle`` = system id). Garbage on the link is counted (``n_bad_data``) and
+skipped. Stream links (tcp, serial) are re-opened after a loss with exponential backoff when
+``reconnect`` is set. ``download_mission`` runs the MAVLink mission download protocol.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import select
+import socket
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+from powersvc.adapters import mavlink_decode as md
+from powersvc.adapters.mavlink_decode import mavlink, mavutil
+from powersvc.core import units
+from powersvc.samples import TelemetrySample
+
+log = logging.getLogger(__name__)
+
+#: Reconnect backoff: first retry after this, doubling up to the maximum (s).
+RECONNECT_BACKOFF_MIN_S = 0.5
+RECONNECT_BACKOFF_MAX_S = 10.0
+#: Mission protocol: resend a request after this long without an answer (MAVLink mission
+#: protocol default timeout is 1.5 s for items; shorter here since we retry).
+MISSION_RETRY_S = 0.5
+#: MAV_COMP_ID_MISSIONPLANNER: the component a ground-side reader identifies as by default.
+GCS_COMPONENT = mavlink.MAV_COMP_ID_MISSIONPLANNER
+#: Frames whose x/y are latitude/longitude (MAV_FRAME, common.xml).
+_GLOBAL_FRAMES = frozenset(getattr(mavlink, n) for n in (
+    "MAV_FRAME_GLOBAL", "MAV_FRAME_GLOBAL_RELATIVE_ALT", "MAV_FRAME_GLOBAL_INT",
+    "MAV_FRAME_GLOBAL_RELATIVE_ALT_INT", "MAV_FRAME_GLOBAL_TERRAIN_ALT", "MAV_FRAME_GLOBAL_TERRAIN_ALT_INT")
+    if hasattr(mavlink, n))
+
+
+class MissionDownloadError(RuntimeError):
+    """The vehicle did not complete the mission download in time (or refused it)."""
+
+
+@dataclass(frozen=True, slots=True)
+class MissionItemRecord:
+    """One mission item. lat/lon NaN for non-global frames (x/y then local, see x_m/y_m)."""
+
+    seq: int
+    command: int
+    frame: int
+    lat_deg: float
+    lon_deg: float
+    alt_m: float
+    params: tuple[float, float, float, float] = (math.nan, math.nan, math.nan, math.nan)
+    #: Local-frame x/y in m (MISSION_ITEM_INT: x/y * 1e-4 for local frames), NaN for global frames.
+    x_m: float = math.nan
+    y_m: float = math.nan
+
+    @classmethod
+    def from_message(cls, m) -> "MissionItemRecord":
+        """From MISSION_ITEM_INT (x/y int: degE7 global, m*1e4 local) or MISSION_ITEM (float)."""
+        is_int = m.id == mavlink.MAVLINK_MSG_ID_MISSION_ITEM_INT
+        glob = m.frame in _GLOBAL_FRAMES
+        if glob:
+            lat = float(units.degE7_to_deg(m.x)) if is_int else float(m.x)
+            lon = float(units.degE7_to_deg(m.y)) if is_int else float(m.y)
+            x_m = y_m = math.nan
+        else:
+            lat = lon = math.nan
+            # MISSION_ITEM_INT local frames: "x position in meters * 1e4" (common.xml).
+            x_m = m.x * 1e-4 if is_int else float(m.x)
+            y_m = m.y * 1e-4 if is_int else float(m.y)
+        return cls(seq=int(m.seq), command=int(m.command), frame=int(m.frame), lat_deg=lat, lon_deg=lon,
+                   alt_m=float(m.z), params=(float(m.param1), float(m.param2), float(m.param3), float(m.param4)),
+                   x_m=x_m, y_m=y_m)
+
+
+def _is_stream_url(url: str) -> bool:
+    """tcp / serial links can be lost and re-opened; udp is connectionless."""
+    return not url.startswith(("udp", "udpin", "udpout", "udpbcast", "mcast"))
+
+
+class LiveSource:
+    """Telemetry from a live MAVLink link, decoded per vehicle (system id)."""
+
+    def __init__(self, url: str, *, source_system: int = 255, source_component: int = GCS_COMPONENT,
+                 dialect: str = md.DIALECT, stale_after_s: float = 2.0, reconnect: bool = True,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.url = url
+        self.source_system = source_system
+        self.source_component = source_component
+        self.dialect = dialect
+        self.stale_after_s = stale_after_s
+        self.reconnect = reconnect
+        self.clock = clock
+        self.decoder = md.MavlinkDecoder()
+        self.n_bad_data = 0
+        self.n_messages = 0
+        self.n_reconnects = 0
+        self._last_rx: dict[str, float] = {}  # vehicle -> clock() of its last message
+        self._pending: list[TelemetrySample] = []  # samples decoded while inside download_mission
+        self._backoff_s = RECONNECT_BACKOFF_MIN_S
+        self._next_attempt = 0.0
+        self.conn = None
+        self._open()
+
+    # ------------------------------------------------------------------ connection
+    def _open(self) -> None:
+        self.conn = mavutil.mavlink_connection(
+            self.url, source_system=self.source_system, source_component=self.source_component,
+            dialect=self.dialect, autoreconnect=False)
+        self.conn.mav.robust_parsing = True
+        self._backoff_s = RECONNECT_BACKOFF_MIN_S
+
+    @property
+    def mav(self):
+        """The pymavlink MAVLink codec of the connection (for ``.mav.xxx_send``)."""
+        return self.conn.mav if self.conn is not None else None
+
+    @property
+    def connected(self) -> bool:
+        return self.conn is not None
+
+    def _link_lost(self, why: str) -> None:
+        log.warning("%s: link lost (%s)%s", self.url, why,
+                    f", reconnecting in {self._backoff_s:.1f} s" if self.reconnect else "")
+        self._close_conn()
+        self._next_attempt = self.clock() + self._backoff_s
+
+    def _close_conn(self) -> None:
+        if self.conn is not None:
+            try:
+                self.conn.close()
+            except OSError as e:
+                log.debug("close: %s", e)
+            self.conn = None
+
+    def _try_reconnect(self) -> None:
+        if not self.reconnect or self.clock() < self._next_attempt:
+            return
+        try:
+            self._open()
+        except (OSError, ValueError) as e:  # refused / device missing: back off and retry later
+            self._backoff_s = min(self._backoff_s * 2.0, RECONNECT_BACKOFF_MAX_S)
+            self._next_attempt = self.clock() + self._backoff_s
+            log.warning("%s: reconnect failed (%s); next try in %.1f s", self.url, e, self._backoff_s)
+            return
+        self.n_reconnects += 1
+        log.info("%s: reconnected (#%d)", self.url, self.n_reconnects)
+
+    def close(self) -> None:
+        self._close_conn()
+
+    def __enter__(self) -> "LiveSource":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ receiving
+    def _wait_readable(self, timeout_s: float) -> bool:
+        fd = getattr(self.conn, "fd", None)
+        if fd is None:  # no selectable fd (some serial backends): short sleep instead
+            time.sleep(min(timeout_s, 0.01))
+            return True
+        try:
+            r, _, _ = select.select([fd], [], [], max(0.0, timeout_s))
+        except (OSError, ValueError) as e:
+            self._link_lost(f"select: {e}")
+            return False
+        if r and isinstance(getattr(self.conn, "port", None), socket.socket) and \
+                self.conn.port.type == socket.SOCK_STREAM:
+            try:  # readable with 0 bytes = the peer closed the TCP stream
+                if self.conn.port.recv(1, socket.MSG_PEEK) == b"":
+                    self._link_lost("EOF")
+                    return False
+            except BlockingIOError:
+                return False
+            except OSError as e:
+                self._link_lost(str(e))
+                return False
+        return bool(r)
+
+    def _drain(self, out: list[TelemetrySample]) -> None:
+        """Read every message currently buffered; decode; append samples."""
+        while self.conn is not None:
+            try:
+                msg = self.conn.recv_msg()
+            except mavlink.MAVError as e:  # bad CRC / framing with robust parsing off somewhere
+                self.n_bad_data += 1
+                log.debug("bad data: %s", e)
+                continue
+            except OSError as e:
+                if _is_stream_url(self.url):
+                    self._link_lost(str(e))
+                else:
+                    log.debug("udp recv: %s", e)
+                return
+            if msg is None:
+                return
+            self._handle(msg, out)
+
+    def _handle(self, msg, out: list[TelemetrySample] | None) -> None:
+        if msg.get_type() == "BAD_DATA":
+            self.n_bad_data += 1
+            return
+        self.n_messages += 1
+        now = self.clock()
+        s = self.decoder.decode(msg, now)
+        try:
+            veh = str(msg.get_srcSystem())
+        except (AttributeError, TypeError):
+            return
+        if msg.id in md.USED_MSG_IDS and msg.get_srcComponent() == self.decoder.autopilot_component:
+            self._last_rx[veh] = now
+        if s is not None and out is not None:
+            out.append(s)
+
+    def poll(self, timeout_s: float = 0.0) -> list[TelemetrySample]:
+        """Samples emitted within ``timeout_s`` (returns early when some arrived)."""
+        out = self._pending
+        self._pending = []
+        deadline = self.clock() + max(0.0, timeout_s)
+        while True:
+            if self.conn is None:
+                self._try_reconnect()
+                if self.conn is None:
+                    rest = deadline - self.clock()
+                    if rest > 0:
+                        time.sleep(min(rest, 0.05))
+                        continue
+                    return out
+            self._drain(out)
+            rest = deadline - self.clock()
+            if out or rest <= 0:
+                return out
+            self._wait_readable(min(rest, 0.05))
+
+    # ------------------------------------------------------------------ state
+    @property
+    def vehicles(self) -> list[str]:
+        return sorted(self._last_rx)
+
+    def last_seen(self, vehicle: str | int) -> float:
+        return self._last_rx.get(str(vehicle), math.nan)
+
+    def stale(self, vehicle: str | int, now: float | None = None) -> bool:
+        """True when no telemetry came from ``vehicle`` for more than ``stale_after_s`` (or never)."""
+        t = self._last_rx.get(str(vehicle))
+        if t is None:
+            return True
+        return ((self.clock() if now is None else now) - t) > self.stale_after_s
+
+    def segment(self, vehicle: str | int) -> int:
+        """Segment index of a vehicle (increments at each detected reboot / clock step back)."""
+        a = self.decoder.assemblers.get(int(vehicle))
+        return a.segment if a is not None else 0
+
+    # ------------------------------------------------------------------ sending
+    def send(self, msg) -> None:
+        """Send a pymavlink message object on the link (with our source system/component)."""
+        if self.conn is None:
+            raise ConnectionError(f"{self.url}: not connected")
+        self.conn.mav.send(msg)
+
+    # ------------------------------------------------------------------ mission download
+    def _recv_until(self, match: Callable[[object], bool], timeout_s: float):
+        """Receive until ``match(msg)``; other telemetry keeps being decoded into ``_pending``."""
+        deadline = self.clock() + timeout_s
+        while True:
+            if self.conn is None:
+                self._try_reconnect()
+                if self.conn is None:
+                    return None
+            while self.conn is not None:
+                try:
+                    msg = self.conn.recv_msg()
+                except mavlink.MAVError:
+                    self.n_bad_data += 1
+                    continue
+                except OSError as e:
+                    if _is_stream_url(self.url):
+                        self._link_lost(str(e))
+                    break
+                if msg is None:
+                    break
+                self._handle(msg, self._pending)
+                if msg.get_type() != "BAD_DATA" and match(msg):
+                    return msg
+            rest = deadline - self.clock()
+            if rest <= 0:
+                return None
+            self._wait_readable(min(rest, 0.02))
+
+    def download_mission(self, sysid: int, timeout_s: float = 10.0, *, compid: int = md.AUTOPILOT_COMPONENT,
+                         mission_type: int = mavlink.MAV_MISSION_TYPE_MISSION) -> list[MissionItemRecord]:
+        """MISSION_REQUEST_LIST -> MISSION_COUNT -> (MISSION_REQUEST_INT -> MISSION_ITEM_INT)* -> MISSION_ACK.
+
+        Requests are re-sent every ``MISSION_RETRY_S`` without an answer; raises
+        ``MissionDownloadError`` when ``timeout_s`` runs out.
+        """
+        t_end = self.clock() + timeout_s
+
+        def left() -> float:
+            return t_end - self.clock()
+
+        def from_vehicle(m, typ: str) -> bool:
+            return m.get_type() == typ and m.get_srcSystem() == sysid and m.get_srcComponent() == compid \
+                and getattr(m, "mission_type", 0) == mission_type
+
+        count_msg = None
+        while count_msg is None:
+            if left() <= 0:
+                raise MissionDownloadError(f"vehicle {sysid}: no MISSION_COUNT within {timeout_s} s")
+            self.send(self.mav.mission_request_list_encode(sysid, compid, mission_type))
+            count_msg = self._recv_until(lambda m: from_vehicle(m, "MISSION_COUNT"), min(MISSION_RETRY_S, left()))
+        items: list[MissionItemRecord] = []
+        for seq in range(count_msg.count):
+            got = None
+            while got is None:
+                if left() <= 0:
+                    raise MissionDownloadError(f"vehicle {sysid}: item {seq}/{count_msg.count} not received "
+                                               f"within {timeout_s} s")
+                self.send(self.mav.mission_request_int_encode(sysid, compid, seq, mission_type))
+                got = self._recv_until(lambda m: (from_vehicle(m, "MISSION_ITEM_INT") and m.seq == seq)
+                                       or (from_vehicle(m, "MISSION_ACK")),
+                                       min(MISSION_RETRY_S, left()))
+                if got is not None and got.get_type() == "MISSION_ACK":
+                    raise MissionDownloadError(f"vehicle {sysid}: download aborted by MISSION_ACK type {got.type}")
+            items.append(MissionItemRecord.from_message(got))
+        self.send(self.mav.mission_ack_encode(sysid, compid, mavlink.MAV_MISSION_ACCEPTED, mission_type))
+        return items

@@ -1,0 +1,191 @@
+"""Battery pack equivalent circuit: OCV(SoC) + R0 + one RC pair, vectorised over a batch of packs.
+
+    V = OCV(SoC) - V_rc - R0 I
+    dV_rc/dt = I / C1 - V_rc / (R1 C1)
+    dSoC/dt = -I / (3600 Q_Ah)
+
+(Plett, Battery Management Systems vol. 1 (2015), ch. 2, the "Thevenin" model; the catalog term
+``battery_resistance``.) Current is positive on discharge.
+
+Every function broadcasts with numpy: the state fields and, for a batch of different packs, the
+numeric fields of :class:`~powersvc.core.profile.BatteryParams` may be arrays of one common shape
+(``dataclasses.replace(params, r0_ohm=np.array([...]))``); ``chemistry`` stays a scalar. The
+time step holds the current constant over ``dt`` and integrates the RC pair exactly for that
+current (zero-order hold), so the step is exact for piecewise-constant current at any ``dt``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .profile import OCV_TABLES_V_PER_CELL, BatteryParams, EffectConfig
+from .units import S_PER_H
+
+#: Below this pack resistance the quadratic is replaced by its R0 -> 0 limit I = P / E (the
+#: rationalised root used below is exact at R0 = 0 anyway; this only guards the max-power point).
+R0_MIN_OHM = 1e-12
+
+
+@dataclass(frozen=True)
+class BatteryState:
+    """State of one pack or of a batch (arrays of one shape)."""
+
+    #: State of charge, 0..1 of the rated capacity.
+    soc: Any
+    #: Voltage across the RC pair (polarisation), V, positive on discharge.
+    v_rc_v: Any
+    #: Charge drawn since the start, Ah.
+    consumed_ah: Any
+    #: Energy delivered at the terminals since the start, Wh.
+    consumed_wh: Any
+
+
+def initial_state(params: BatteryParams, soc=None) -> BatteryState:
+    """Pack at rest (no polarisation) at ``soc`` (default: the profile's ``initial_soc``)."""
+    s = np.asarray(params.initial_soc if soc is None else soc, dtype=float)
+    zeros = np.zeros(np.broadcast_shapes(s.shape, np.shape(params.capacity_ah)))
+    return BatteryState(soc=s + zeros, v_rc_v=zeros.copy(), consumed_ah=zeros.copy(), consumed_wh=zeros.copy())
+
+
+# --------------------------------------------------------------------------------------------
+def _table(params: BatteryParams) -> tuple[np.ndarray, np.ndarray]:
+    # Per-cell table times cells_series equals BatteryParams.ocv_table (interpolation is linear
+    # in the ordinates) but also works when cells_series is an array (a batch of packs).
+    soc, v_cell = OCV_TABLES_V_PER_CELL[params.chemistry]
+    return np.asarray(soc, dtype=float), np.asarray(v_cell, dtype=float)
+
+
+def ocv_v(params: BatteryParams, soc):
+    """Open-circuit voltage of the pack [V] at ``soc`` (table interpolation, held at the ends)."""
+    soc_t, v_t = _table(params)
+    return np.interp(np.asarray(soc, dtype=float), soc_t, v_t) * np.asarray(params.cells_series, dtype=float)
+
+
+def docv_dsoc_v(params: BatteryParams, soc):
+    """Slope dOCV/dSoC of the pack [V per unit SoC] of the table segment containing ``soc``.
+
+    Zero outside [0, 1] where :func:`ocv_v` is held constant; at a breakpoint the right segment.
+    """
+    soc_t, v_t = _table(params)
+    s = np.asarray(soc, dtype=float)
+    slopes = np.diff(v_t) / np.diff(soc_t)
+    idx = np.clip(np.searchsorted(soc_t, s, side="right") - 1, 0, len(slopes) - 1)
+    inside = (s >= soc_t[0]) & (s <= soc_t[-1])
+    return np.where(inside, slopes[idx], 0.0) * np.asarray(params.cells_series, dtype=float)
+
+
+# --------------------------------------------------------------------------------------------
+def solve_current(ocv_v, v_rc_v, r0_ohm, power_w):
+    """Current that delivers ``power_w`` at the terminals: P = V I with V = OCV - V_rc - R0 I.
+
+    I = (E - sqrt(E^2 - 4 R0 P)) / (2 R0), E = OCV - V_rc, computed in the rationalised form
+    I = 2 P / (E + sqrt(E^2 - 4 R0 P)), which is exact and finite at R0 = 0 (I = P / E).
+    Where E^2 < 4 R0 P the pack cannot deliver the power (``feasible`` False): the current is the
+    maximum-power point I = E / (2 R0), V = E / 2. Returns (current_a, voltage_v, feasible).
+    """
+    e = np.asarray(ocv_v, dtype=float) - np.asarray(v_rc_v, dtype=float)
+    r0 = np.asarray(r0_ohm, dtype=float)
+    p = np.asarray(power_w, dtype=float)
+    disc = e * e - 4.0 * r0 * p
+    feasible = (disc >= 0.0) & (e > 0.0)
+    root = np.sqrt(np.where(feasible, disc, 0.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        i_ok = np.where(feasible, 2.0 * p / (e + root), 0.0)
+        # Max-power point; with R0 = 0 and E <= 0 there is no current that helps: none flows.
+        i_max = np.where(r0 > R0_MIN_OHM, np.maximum(e, 0.0) / (2.0 * r0), 0.0)
+    current = np.where(feasible, i_ok, i_max)
+    voltage = e - r0 * current
+    # NaN power (or state) is unknown, not infeasible: NaN current and voltage, and not flagged
+    # infeasible (``feasible`` is False only where the power is known to exceed the maximum).
+    nan = np.isnan(p) | np.isnan(e) | np.isnan(r0)
+    current = np.where(nan, np.nan, current)
+    voltage = np.where(nan, np.nan, voltage)
+    return current, voltage, feasible | nan
+
+
+def _circuit(params: BatteryParams, effects: EffectConfig | None):
+    """(R0, R1, C1, rc_on) after the ``battery_resistance`` effect.
+
+    ``effects=None`` means the full circuit as parameterised (R0 scale 1); a config with
+    ``battery_resistance`` off means an ideal source (R0 = 0, no RC pair).
+    """
+    if effects is None:
+        return np.asarray(params.r0_ohm, dtype=float), params.rc_r1_ohm, params.rc_c1_f, True
+    if not effects.is_on("battery_resistance"):
+        return np.asarray(0.0), 0.0, params.rc_c1_f, False
+    scale = effects.get("battery_resistance", "r0_scale")
+    return np.asarray(params.r0_ohm, dtype=float) * scale, params.rc_r1_ohm, params.rc_c1_f, True
+
+
+def _advance(params: BatteryParams, soc, v_rc, consumed_ah, consumed_wh, current, voltage, dt_s, r1, c1, rc_on):
+    """Exact zero-order-hold update for one step of length ``dt_s`` at constant ``current``."""
+    cap_ah = np.asarray(params.capacity_ah, dtype=float)
+    dq_ah = current * dt_s / S_PER_H
+    soc_new = soc - dq_ah / cap_ah
+    if rc_on:
+        r1 = np.asarray(r1, dtype=float)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            decay = np.where(r1 > 0, np.exp(-dt_s / (r1 * np.asarray(c1, dtype=float))), 0.0)
+        v_rc_new = v_rc * decay + r1 * current * (1.0 - decay)
+    else:
+        v_rc_new = np.zeros_like(v_rc)
+    # Energy at the terminals: V I dt. V is the terminal voltage at the start of the step; over
+    # the step V drifts with SoC and V_rc (second order in dt), see docs/physics.md.
+    return soc_new, v_rc_new, consumed_ah + dq_ah, consumed_wh + voltage * current * dt_s / S_PER_H
+
+
+def step(params: BatteryParams, state: BatteryState, power_w, dt_s: float, *, effects: EffectConfig | None = None):
+    """Draw ``power_w`` for ``dt_s``. Returns (new_state, current_a, voltage_v, feasible).
+
+    The current is solved from P = V I at the start of the step and held over the step. Where the
+    power is infeasible the pack delivers its maximum power (current at the max-power point).
+    """
+    r0, r1, c1, rc_on = _circuit(params, effects)
+    v_rc = np.asarray(state.v_rc_v, dtype=float) if rc_on else np.zeros_like(np.asarray(state.v_rc_v, dtype=float))
+    current, voltage, feasible = solve_current(ocv_v(params, state.soc), v_rc, r0, power_w)
+    soc, v_rc_new, q, e = _advance(params, np.asarray(state.soc, dtype=float), v_rc, state.consumed_ah, state.consumed_wh,
+                                   current, voltage, dt_s, r1, c1, rc_on)
+    return BatteryState(soc, v_rc_new, q, e), current, voltage, feasible
+
+
+def step_current(params: BatteryParams, state: BatteryState, current_a, dt_s: float, *, effects: EffectConfig | None = None):
+    """Draw ``current_a`` for ``dt_s``. Returns (new_state, voltage_v at the start of the step)."""
+    r0, r1, c1, rc_on = _circuit(params, effects)
+    v_rc = np.asarray(state.v_rc_v, dtype=float) if rc_on else np.zeros_like(np.asarray(state.v_rc_v, dtype=float))
+    current = np.asarray(current_a, dtype=float)
+    voltage = ocv_v(params, state.soc) - v_rc - r0 * current
+    soc, v_rc_new, q, e = _advance(params, np.asarray(state.soc, dtype=float), v_rc, state.consumed_ah, state.consumed_wh,
+                                   current, voltage, dt_s, r1, c1, rc_on)
+    return BatteryState(soc, v_rc_new, q, e), voltage
+
+
+def terminal_voltage_v(params: BatteryParams, state: BatteryState, current_a, *, effects: EffectConfig | None = None):
+    """Terminal voltage [V] of the pack in ``state`` while ``current_a`` flows."""
+    r0, _, _, rc_on = _circuit(params, effects)
+    v_rc = np.asarray(state.v_rc_v, dtype=float) if rc_on else 0.0
+    return ocv_v(params, state.soc) - v_rc - r0 * np.asarray(current_a, dtype=float)
+
+
+def cutoff_reached(params: BatteryParams, voltage_v):
+    """True where the terminal voltage is at or below the cutoff (NaN voltage: False, unknown)."""
+    v = np.asarray(voltage_v, dtype=float)
+    return v <= np.asarray(params.cutoff_voltage_v, dtype=float)
+
+
+def remaining_charge_ah(params: BatteryParams, state: BatteryState):
+    """Charge left in the pack [Ah] (SoC x capacity)."""
+    return np.asarray(state.soc, dtype=float) * np.asarray(params.capacity_ah, dtype=float)
+
+
+def reserve_reached(params: BatteryParams, state: BatteryState):
+    """True where the charge left is at or below the reserve."""
+    return remaining_charge_ah(params, state) <= np.asarray(params.reserve_ah, dtype=float)
+
+
+def remaining_fraction(params: BatteryParams, state: BatteryState):
+    """Usable fraction left above the reserve, 0..1."""
+    cap = np.asarray(params.capacity_ah, dtype=float)
+    res = np.asarray(params.reserve_ah, dtype=float)
+    return np.clip((remaining_charge_ah(params, state) - res) / (cap - res), 0.0, 1.0)

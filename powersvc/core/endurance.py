@@ -1,0 +1,254 @@
+"""Flight time from a power demand: the ideal energy bound and the battery-model simulation.
+
+* :func:`flight_time_ideal_s`: usable rated energy / power (seed 001: 22.2 Wh / 137.46 W =
+  9.69 min = 581 s). No sag, no cutoff, no reserve effects beyond the reserve charge.
+* :func:`simulate_to_cutoff`: the equivalent circuit of :mod:`powersvc.core.battery` stepped at
+  the demanded power until the terminal voltage reaches the cutoff, the charge reaches the
+  reserve, or the pack cannot deliver the power. Vectorised over a batch (packs, powers, initial
+  states): one numpy step per time step for the whole batch, stopping when every member is done.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+from . import battery as bat
+from .profile import BatteryParams, EffectConfig, Profile
+from .units import S_PER_H
+
+#: Default simulation horizon: no battery multirotor flies 24 h; members still flying then end
+#: with reason "max_time" (a bound, not an estimate).
+DEFAULT_MAX_S = 24.0 * 3600.0
+
+REASONS = ("running", "cutoff_voltage", "reserve", "brownout", "max_time", "unknown_power")
+_RUNNING, _CUTOFF, _RESERVE, _BROWNOUT, _MAX_TIME, _UNKNOWN = range(len(REASONS))
+
+
+@dataclass(frozen=True)
+class EnduranceResult:
+    """Result of :func:`simulate_to_cutoff`; scalars for a scalar problem, else arrays of the batch shape.
+
+    ``reason`` is one of "cutoff_voltage", "reserve", "brownout" (power above the pack's maximum),
+    "max_time" (still flying at ``max_s``), "unknown_power" (NaN demand: time is NaN).
+    Traces have the step index first: (n_steps, *batch_shape); members that are done hold NaN.
+    """
+
+    time_s: Any
+    reason: Any
+    energy_wh: Any
+    charge_ah: Any
+    final_state: bat.BatteryState
+    trace_t_s: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
+    trace_voltage_v: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
+    trace_current_a: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
+    trace_soc: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
+    trace_power_w: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
+
+
+def flight_time_ideal_s(battery: BatteryParams, power_w):
+    """Usable rated energy (capacity above the reserve x nominal voltage) / power [s].
+
+    Non-positive or NaN power gives NaN (no finite endurance can be claimed from it).
+    """
+    p = np.asarray(power_w, dtype=float)
+    e_j = np.asarray(battery.usable_energy_wh, dtype=float) * S_PER_H
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = np.where(p > 0, e_j / p, np.nan)
+    return float(out) if out.ndim == 0 else out
+
+
+def simulate_to_cutoff(
+    params: BatteryParams,
+    power_w: float | np.ndarray | Callable[[float, bat.BatteryState], Any],
+    dt_s: float = 0.5,
+    *,
+    effects: EffectConfig | None = None,
+    state: bat.BatteryState | None = None,
+    max_s: float = DEFAULT_MAX_S,
+    record_trace: bool = True,
+) -> EnduranceResult:
+    """Step the pack at ``power_w`` (constant, array, or ``f(t_s, state) -> power``) until done.
+
+    Crossing times of the cutoff voltage and of the reserve are interpolated linearly inside the
+    step in which they happen (energy and charge too), so the result converges at O(dt).
+    """
+    if not dt_s > 0 or not math.isfinite(dt_s):
+        raise ValueError(f"dt_s must be a positive finite number, got {dt_s}")
+    st = bat.initial_state(params) if state is None else state
+    fn = power_w if callable(power_w) else None
+    p_const = None if fn is not None else np.asarray(power_w, dtype=float)
+
+    r0, r1, c1, rc_on = bat._circuit(params, effects)
+    cap = np.asarray(params.capacity_ah, dtype=float)
+    v_cut = np.asarray(params.cutoff_voltage_v, dtype=float)
+    reserve = np.asarray(params.reserve_ah, dtype=float)
+    r1 = np.asarray(r1, dtype=float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        decay = np.where(r1 > 0, np.exp(-dt_s / (r1 * np.asarray(c1, dtype=float))), 0.0) if rc_on else np.asarray(0.0)
+
+    shapes = [np.shape(st.soc), np.shape(cap), np.shape(r0), np.shape(v_cut), np.shape(reserve), np.shape(r1)]
+    if p_const is not None:
+        shapes.append(p_const.shape)
+    else:
+        shapes.append(np.shape(fn(0.0, st)))
+    shape = np.broadcast_shapes(*shapes)
+    # Work on at least 1-d arrays (boolean-mask assignment); results are reshaped at the end.
+    ishape = shape if shape else (1,)
+
+    def full(x):
+        return np.broadcast_to(np.asarray(x, dtype=float), ishape).copy()
+
+    soc, v_rc = full(st.soc), full(st.v_rc_v if rc_on else 0.0)
+    q, e = full(st.consumed_ah), full(st.consumed_wh)
+    cap, v_cut, reserve, r0 = full(cap), full(v_cut), full(reserve), full(r0)
+    time_s = np.full(ishape, np.nan)
+    reason = np.zeros(ishape, dtype=np.int8)
+    active = np.ones(ishape, dtype=bool)
+    v_prev = np.full(ishape, np.nan)
+    dq_prev = np.zeros(ishape)
+    de_prev = np.zeros(ishape)
+
+    # Already at or below the reserve at the start.
+    at_res = soc * cap <= reserve
+    reason[at_res] = _RESERVE
+    time_s[at_res] = 0.0
+    active &= ~at_res
+
+    tr_t, tr_v, tr_i, tr_soc, tr_p = [], [], [], [], []
+    n_steps = int(math.ceil(max_s / dt_s))
+    t = 0.0
+    for _k in range(n_steps):
+        if not active.any():
+            break
+        p = p_const if fn is None else np.asarray(fn(t, bat.BatteryState(soc, v_rc, q, e)), dtype=float)
+        p = np.broadcast_to(p, ishape)
+        current, voltage, feasible = bat.solve_current(bat.ocv_v(params, soc), v_rc, r0, p)
+
+        unknown = active & np.isnan(p)
+        brown = active & ~feasible
+        cut = active & ~brown & ~unknown & (voltage <= v_cut)
+        if unknown.any():
+            reason[unknown] = _UNKNOWN
+            active &= ~unknown
+        if brown.any():
+            reason[brown] = _BROWNOUT
+            time_s[brown] = t
+            active &= ~brown
+        if cut.any():
+            # Linear interpolation between the previous sample (above cutoff) and this one.
+            with np.errstate(divide="ignore", invalid="ignore"):
+                frac = np.where(np.isfinite(v_prev) & (v_prev > voltage), (v_prev - v_cut) / (v_prev - voltage), 1.0)
+            frac = np.clip(frac, 0.0, 1.0)
+            back = (1.0 - frac) * (t > 0)
+            time_s[cut] = (t - back * dt_s)[cut]
+            q[cut] = (q - back * dq_prev)[cut]
+            e[cut] = (e - back * de_prev)[cut]
+            reason[cut] = _CUTOFF
+            active &= ~cut
+        if record_trace:
+            tr_t.append(t)
+            tr_v.append(np.where(active, voltage, np.nan))
+            tr_i.append(np.where(active, current, np.nan))
+            tr_soc.append(np.where(active, soc, np.nan))
+            tr_p.append(np.where(active, p, np.nan))
+
+        dq = np.where(active, current * dt_s / S_PER_H, 0.0)
+        de = np.where(active, voltage * current * dt_s / S_PER_H, 0.0)
+        soc_new = soc - dq / cap
+        rem_old, rem_new = soc * cap, soc_new * cap
+        res = active & (rem_new <= reserve)
+        if res.any():
+            with np.errstate(divide="ignore", invalid="ignore"):
+                frac = np.clip(np.where(rem_old > rem_new, (rem_old - reserve) / (rem_old - rem_new), 1.0), 0.0, 1.0)
+            time_s[res] = (t + frac * dt_s)[res]
+            reason[res] = _RESERVE
+            dq = np.where(res, frac * dq, dq)
+            de = np.where(res, frac * de, de)
+            soc_new = np.where(res, soc - dq / cap, soc_new)
+            active &= ~res
+            moved = active | res
+        else:
+            moved = active
+        if rc_on:
+            v_rc = np.where(moved, v_rc * decay + r1 * current * (1.0 - decay), v_rc)
+        soc = np.where(moved, soc_new, soc)
+        q = q + dq
+        e = e + de
+        v_prev, dq_prev, de_prev = voltage, dq, de
+        t += dt_s
+
+    still = active
+    reason[still] = _MAX_TIME
+    time_s[still] = t
+
+    def out(x):
+        x = np.reshape(x, shape)
+        return x.item() if x.ndim == 0 else x
+
+    names = np.asarray(np.array(REASONS, dtype=object)[reason].reshape(shape), dtype=object)
+    final = bat.BatteryState(out(soc), out(v_rc), out(q), out(e))
+
+    return EnduranceResult(
+        time_s=out(time_s),
+        reason=str(names.item()) if names.ndim == 0 else names,
+        energy_wh=out(e),
+        charge_ah=out(q),
+        final_state=final,
+        trace_t_s=np.asarray(tr_t),
+        trace_voltage_v=np.asarray(tr_v).reshape((-1,) + shape),
+        trace_current_a=np.asarray(tr_i).reshape((-1,) + shape),
+        trace_soc=np.asarray(tr_soc).reshape((-1,) + shape),
+        trace_power_w=np.asarray(tr_p).reshape((-1,) + shape),
+    )
+
+
+def flight_time_to_cutoff_s(
+    battery: BatteryParams, power_w, *, effects: EffectConfig | None = None, dt_s: float = 0.5,
+    state: bat.BatteryState | None = None, max_s: float = DEFAULT_MAX_S,
+):
+    """Flight time [s] at ``power_w`` with the battery model (sag, cutoff, reserve)."""
+    return simulate_to_cutoff(battery, power_w, dt_s, effects=effects, state=state, max_s=max_s, record_trace=False).time_s
+
+
+@dataclass(frozen=True)
+class EnduranceSummary:
+    profile: str
+    model: str
+    speed_h_m_s: float
+    climb_m_s: float
+    power_w: float
+    usable_energy_wh: float
+    flight_time_ideal_s: float
+    flight_time_to_cutoff_s: float
+    reason: str
+    energy_to_cutoff_wh: float
+    charge_to_cutoff_ah: float
+
+
+def endurance(profile: Profile, model_id: str, speed_h_m_s: float = 0.0, climb_m_s: float = 0.0, *, dt_s: float = 0.5) -> EnduranceSummary:
+    """Both flight times of ``profile`` at the steady-flight power of model ``model_id``.
+
+    The power is the model's total power (the rotor model includes the profile's avionics load,
+    the closed-form models are propulsion only, as published).
+    """
+    from .literature import get_model
+
+    model = get_model(profile, model_id)
+    p = float(np.asarray(model.power(speed_h_m_s, climb_m_s)["total_power_w"]))
+    res = simulate_to_cutoff(profile.battery, p, dt_s, effects=profile.effects, record_trace=False)
+    return EnduranceSummary(
+        profile=profile.name,
+        model=model_id,
+        speed_h_m_s=float(speed_h_m_s),
+        climb_m_s=float(climb_m_s),
+        power_w=p,
+        usable_energy_wh=float(profile.battery.usable_energy_wh),
+        flight_time_ideal_s=flight_time_ideal_s(profile.battery, p),
+        flight_time_to_cutoff_s=res.time_s,
+        reason=res.reason,
+        energy_to_cutoff_wh=res.energy_wh,
+        charge_to_cutoff_ah=res.charge_ah,
+    )

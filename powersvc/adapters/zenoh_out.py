@@ -1,0 +1,459 @@
+"""Zenoh output: per-vehicle publishers, queryables and liveliness token (schemas in docs/schema.md).
+
+Key expressions, for vehicle ``<v>`` (MAVLink system id, or a log's name):
+
+* ``powersvc/<v>/prediction`` - the prediction record (``powersvc/prediction/v1``), advanced publisher
+  with a cache of the last sample so a late-joining ``AdvancedSubscriber`` with history gets it;
+* ``powersvc/<v>/power`` - measured and model power, per rotor (``powersvc/power/v1``), same;
+* ``powersvc/<v>/state`` - filter state and uncertainty (``powersvc/state/v1``), same, and a queryable
+  answering ``get`` with the latest state;
+* ``powersvc/<v>/profile`` - queryable answering with the vehicle profile (``powersvc/profile/v1``);
+* ``powersvc/<v>/alive`` - liveliness token, present while the service runs.
+
+Every payload is UTF-8 JSON with encoding ``application/json;<schema>`` (``Encoding.APPLICATION_JSON
+.with_schema(schema)``), and the record carries ``"schema"`` itself so a consumer that only sees bytes
+(a storage, a log) still knows the version.
+
+Compute is split from publish: the service computes a :class:`Prediction` and calls
+``VehiclePublisher.publish(prediction)``; this module knows nothing about the engine.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import threading
+from dataclasses import dataclass
+from typing import Any, Callable, Iterable, Mapping
+
+import numpy as np
+import zenoh
+import zenoh.ext
+
+from powersvc.config import ZenohOptions
+from powersvc.prediction.record import POWER_SCHEMA, PREDICTION_SCHEMA, STATE_SCHEMA, Prediction
+
+log = logging.getLogger(__name__)
+
+KEY_ROOT = "powersvc"
+PROFILE_SCHEMA = "powersvc/profile/v1"
+TOPICS = ("prediction", "power", "state")
+#: Samples each advanced publisher keeps for late joiners: the latest record is all a display needs.
+CACHE_SAMPLES = 1
+#: Characters Zenoh reserves in a key chunk (wildcards, separators, verbatim marker, selector syntax).
+_KEY_RESERVED = set("/*$?#@")
+
+
+class ZenohOutputError(RuntimeError):
+    """The Zenoh session could not be configured or opened (bad endpoint, port in use, bad config file)."""
+
+
+def vehicle_chunk(vehicle: str) -> str:
+    """A vehicle id as one key-expression chunk; refuses ids that would change the key's meaning."""
+    v = str(vehicle)
+    if not v or any(c in _KEY_RESERVED for c in v) or v != v.strip():
+        raise ValueError(f"vehicle id {vehicle!r} cannot be a Zenoh key chunk (no '/', '*', '$', '?', '#', '@')")
+    return v
+
+
+def key(vehicle: str, topic: str) -> str:
+    return f"{KEY_ROOT}/{vehicle_chunk(vehicle)}/{topic}"
+
+
+def json_encoding(schema: str) -> zenoh.Encoding:
+    return zenoh.Encoding.APPLICATION_JSON.with_schema(schema)
+
+
+# ------------------------------------------------------------------------------------------------
+def zenoh_config(opts: ZenohOptions, *, need_timestamps: bool = True) -> zenoh.Config:
+    """Build a ``zenoh.Config``: the -c file (or Zenoh defaults), then the flags on top, as z_pub does.
+
+    ``timestamping`` is forced on when ``need_timestamps``: zenoh-ext's AdvancedPublisher refuses to
+    start without it (checked with eclipse-zenoh 1.10.2: "the 'timestamping' setting must be enabled").
+    """
+    try:
+        conf = zenoh.Config.from_file(opts.config_file) if opts.config_file else zenoh.Config()
+        if opts.mode is not None:
+            conf.insert_json5("mode", json.dumps(opts.mode))
+        if opts.connect:
+            conf.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
+        if opts.listen:
+            conf.insert_json5("listen/endpoints", json.dumps(list(opts.listen)))
+        if opts.multicast_scouting is not None:
+            conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(opts.multicast_scouting)))
+        if need_timestamps:
+            conf.insert_json5("timestamping/enabled", "true")
+    except zenoh.ZError as exc:
+        raise ZenohOutputError(f"invalid Zenoh configuration: {exc}") from exc
+    return conf
+
+
+def open_session(opts: ZenohOptions, *, need_timestamps: bool = True) -> zenoh.Session:
+    conf = zenoh_config(opts, need_timestamps=need_timestamps)
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as exc:
+        raise ZenohOutputError(f"cannot open Zenoh session ({_describe(opts)}): {exc}") from exc
+
+
+def _describe(opts: ZenohOptions) -> str:
+    parts = [f"mode={opts.mode or 'peer'}"]
+    if opts.listen:
+        parts.append("listen=" + ",".join(opts.listen))
+    if opts.connect:
+        parts.append("connect=" + ",".join(opts.connect))
+    if opts.config_file:
+        parts.append(f"config={opts.config_file}")
+    return " ".join(parts)
+
+
+# ------------------------------------------------------------------------------------------------
+def to_jsonable(obj: Any) -> Any:
+    """Dataclasses, mappings, tuples and numpy values -> JSON types; NaN/inf -> None (unknown, not 0)."""
+    if obj is None or isinstance(obj, (bool, str)):
+        return obj
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        f = float(obj)
+        return f if math.isfinite(f) else None
+    if isinstance(obj, np.ndarray):
+        return to_jsonable(obj.tolist())
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: to_jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, Mapping):
+        return {str(k): to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple, set, frozenset)):
+        return [to_jsonable(v) for v in obj]
+    if hasattr(obj, "value") and hasattr(obj, "name"):  # enum
+        return to_jsonable(obj.value)
+    return str(obj)
+
+
+def profile_record(profile: Any) -> dict[str, Any]:
+    """The profile as the ``powersvc/profile/v1`` record: every field, plus derived battery figures."""
+    rec: dict[str, Any] = {"schema": PROFILE_SCHEMA}
+    rec["profile"] = to_jsonable(profile)
+    derived: dict[str, Any] = {}
+    for name in ("n_rotors", "total_mass_kg"):
+        if hasattr(profile, name):
+            derived[name] = to_jsonable(getattr(profile, name))
+    bat = getattr(profile, "battery", None)
+    for name in ("nominal_voltage_v", "nominal_energy_wh", "usable_energy_wh", "usable_capacity_ah",
+                 "full_voltage_v", "cutoff_voltage_v"):
+        if bat is not None and hasattr(bat, name):
+            derived[f"battery.{name}"] = to_jsonable(getattr(bat, name))
+    rec["derived"] = derived
+    return rec
+
+
+def envelope(schema: str, vehicle: str, record: Mapping[str, Any]) -> dict[str, Any]:
+    """A dict record made self-describing: ``schema`` and ``vehicle`` first, NaN -> None."""
+    body = to_jsonable(dict(record))
+    out = {"schema": schema, "vehicle": str(vehicle)}
+    body.pop("schema", None)
+    body.pop("vehicle", None)
+    out.update(body)
+    if "t_s" not in out:
+        out["t_s"] = None
+    return out
+
+
+def dumps(record: Mapping[str, Any]) -> str:
+    # allow_nan=False: a NaN that slipped through to_jsonable is a bug, not a JSON extension to emit.
+    return json.dumps(record, separators=(",", ":"), allow_nan=False)
+
+
+# ------------------------------------------------------------------------------------------------
+class VehiclePublisher:
+    """Everything one vehicle puts on Zenoh. Thread-safe: queryable callbacks run on Zenoh threads."""
+
+    def __init__(self, session: zenoh.Session, vehicle: str, *, profile: Any = None,
+                 cache_samples: int = CACHE_SAMPLES) -> None:
+        self.session = session
+        self.vehicle = vehicle_chunk(vehicle)
+        self._lock = threading.Lock()
+        self._latest_state: str | None = None
+        self._profile_json = dumps(profile_record(profile)) if profile is not None else None
+        self._closed = False
+        self.n_published = {t: 0 for t in TOPICS}
+        schemas = {"prediction": PREDICTION_SCHEMA, "power": POWER_SCHEMA, "state": STATE_SCHEMA}
+        self._pubs: dict[str, Any] = {}
+        self._queryables: list[Any] = []
+        self._token = None
+        try:
+            for topic in TOPICS:
+                self._pubs[topic] = zenoh.ext.declare_advanced_publisher(
+                    session, key(self.vehicle, topic), encoding=json_encoding(schemas[topic]),
+                    cache=zenoh.ext.CacheConfig(cache_samples),
+                    # Publisher detection lets a late AdvancedSubscriber (history with
+                    # detect_late_publishers) find this publisher's cache when it appears after the subscriber.
+                    publisher_detection=True)
+            self._queryables.append(session.declare_queryable(key(self.vehicle, "state"), self._on_state_query))
+            self._queryables.append(session.declare_queryable(key(self.vehicle, "profile"), self._on_profile_query))
+            self._token = session.liveliness().declare_token(key(self.vehicle, "alive"))
+        except zenoh.ZError as exc:
+            self.close()
+            raise ZenohOutputError(f"cannot declare Zenoh entities for vehicle {vehicle}: {exc}") from exc
+        log.info("zenoh: publishing powersvc/%s/{prediction,power,state}, queryables state/profile, token alive",
+                 self.vehicle)
+
+    # --- publish ----------------------------------------------------------------------------------
+    def publish(self, prediction: Prediction) -> dict[str, Any]:
+        rec = prediction.to_json()
+        self._put("prediction", rec)
+        return rec
+
+    def publish_power(self, power: Mapping[str, Any]) -> dict[str, Any]:
+        rec = envelope(POWER_SCHEMA, self.vehicle, power)
+        self._put("power", rec)
+        return rec
+
+    def publish_state(self, state: Mapping[str, Any]) -> dict[str, Any]:
+        rec = envelope(STATE_SCHEMA, self.vehicle, state)
+        text = dumps(rec)
+        with self._lock:
+            self._latest_state = text
+        self._put_text("state", text)
+        return rec
+
+    def _put(self, topic: str, rec: Mapping[str, Any]) -> None:
+        self._put_text(topic, dumps(rec))
+
+    def _put_text(self, topic: str, text: str) -> None:
+        if self._closed:
+            return
+        try:
+            self._pubs[topic].put(text)
+            self.n_published[topic] += 1
+        except zenoh.ZError as exc:  # a closed session or congestion: log, the next tick retries
+            log.warning("zenoh put on %s failed: %s", key(self.vehicle, topic), exc)
+
+    # --- queryables --------------------------------------------------------------------------------
+    def _on_state_query(self, query: zenoh.Query) -> None:
+        with self._lock:
+            text = self._latest_state
+        if text is None:
+            query.reply_err(json.dumps({"error": "no state yet", "vehicle": self.vehicle}),
+                            encoding=zenoh.Encoding.APPLICATION_JSON)
+            return
+        query.reply(key(self.vehicle, "state"), text, encoding=json_encoding(STATE_SCHEMA))
+
+    def _on_profile_query(self, query: zenoh.Query) -> None:
+        if self._profile_json is None:
+            query.reply_err(json.dumps({"error": "no profile", "vehicle": self.vehicle}),
+                            encoding=zenoh.Encoding.APPLICATION_JSON)
+            return
+        query.reply(key(self.vehicle, "profile"), self._profile_json, encoding=json_encoding(PROFILE_SCHEMA))
+
+    # --- lifecycle -----------------------------------------------------------------------------------
+    def close(self) -> None:
+        """Undeclare the liveliness token first (so watchers see the service go), then the rest."""
+        if self._closed:
+            return
+        self._closed = True
+        entities = ([self._token] if self._token is not None else []) + self._queryables + list(self._pubs.values())
+        for ent in entities:
+            try:
+                ent.undeclare()
+            except zenoh.ZError as exc:  # session already closed: nothing left to undeclare
+                log.debug("undeclare failed: %s", exc)
+        self._token = None
+
+
+class ZenohOutput:
+    """A Zenoh session plus one :class:`VehiclePublisher` per vehicle (created on first use)."""
+
+    def __init__(self, opts: ZenohOptions | None = None, *, session: zenoh.Session | None = None,
+                 profile_for: Callable[[str], Any] | None = None) -> None:
+        self._own_session = session is None
+        self.session = session if session is not None else open_session(opts or ZenohOptions())
+        self._profile_for = profile_for
+        self.vehicles: dict[str, VehiclePublisher] = {}
+        self._closed = False
+
+    def for_vehicle(self, vehicle: str, *, profile: Any = None) -> VehiclePublisher:
+        pub = self.vehicles.get(vehicle)
+        if pub is None:
+            if profile is None and self._profile_for is not None:
+                profile = self._profile_for(vehicle)
+            pub = self.vehicles[vehicle] = VehiclePublisher(self.session, vehicle, profile=profile)
+        return pub
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for pub in self.vehicles.values():
+            pub.close()
+        if self._own_session:
+            try:
+                self.session.close()
+            except zenoh.ZError as exc:
+                log.debug("session close failed: %s", exc)
+
+    def __enter__(self) -> "ZenohOutput":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# ------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Received:
+    """One decoded sample as a subscriber sees it."""
+
+    key: str
+    encoding: str
+    schema: str | None
+    record: Any
+    kind: str = "put"
+
+
+def schema_of_encoding(encoding: str) -> str | None:
+    """``application/json;powersvc/prediction/v1`` -> ``powersvc/prediction/v1``."""
+    _, sep, schema = str(encoding).partition(";")
+    return schema or None if sep else None
+
+
+def decode_sample(sample: zenoh.Sample) -> Received:
+    enc = str(sample.encoding)
+    kind = "delete" if sample.kind == zenoh.SampleKind.DELETE else "put"
+    record: Any = None
+    if kind == "put":
+        text = sample.payload.to_bytes().decode("utf-8", errors="replace")
+        try:
+            record = json.loads(text)
+        except json.JSONDecodeError:
+            record = text
+    return Received(key=str(sample.key_expr), encoding=enc, schema=schema_of_encoding(enc), record=record, kind=kind)
+
+
+def subscribe(session: zenoh.Session, key_expr: str, callback: Callable[[Received], None], *,
+              history: bool = True):
+    """An AdvancedSubscriber on ``key_expr`` that also receives the publishers' cached last samples
+    (late joiner), calling ``callback(Received)`` on a Zenoh thread. Returns the subscriber (undeclare it)."""
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        try:
+            callback(decode_sample(sample))
+        except Exception:  # noqa: BLE001 - a user callback must not kill Zenoh's thread; logged with traceback
+            log.exception("subscriber callback failed on %s", sample.key_expr)
+
+    hist = zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=CACHE_SAMPLES) if history else None
+    return zenoh.ext.declare_advanced_subscriber(session, key_expr, on_sample, history=hist)
+
+
+def watch_liveliness(session: zenoh.Session, key_expr: str, callback: Callable[[str, bool], None]):
+    """Liveliness subscriber with history: ``callback(key, alive)`` for present and future tokens."""
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        callback(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
+    return session.liveliness().declare_subscriber(key_expr, on_sample, history=True)
+
+
+def query(session: zenoh.Session, selector: str, *, timeout_s: float = 2.0) -> list[Received]:
+    """``session.get`` and decode the successful replies (errors are logged and skipped)."""
+    out: list[Received] = []
+    for reply in session.get(selector, timeout=timeout_s):
+        if reply.ok is not None:
+            out.append(decode_sample(reply.ok))
+        else:
+            log.info("query %s: error reply %s", selector, reply.err.payload.to_string())
+    return out
+
+
+def alive_vehicles(session: zenoh.Session, *, timeout_s: float = 2.0) -> list[str]:
+    """Vehicle ids with a live ``powersvc/<v>/alive`` token right now."""
+    out = []
+    for reply in session.liveliness().get(f"{KEY_ROOT}/*/alive", timeout=timeout_s):
+        if reply.ok is not None:
+            out.append(str(reply.ok.key_expr).split("/")[1])
+    return sorted(out)
+
+
+def iter_keys(vehicle: str) -> Iterable[str]:
+    return [key(vehicle, t) for t in (*TOPICS, "profile", "alive")]
+
+
+# ------------------------------------------------------------------------------------------------
+# A small JSON-Schema subset validator, enough for the schemas in docs/schema.md (type, const, enum,
+# required, properties, additionalProperties, items, minimum, maximum, minLength, $ref to #/$defs).
+# Written here rather than adding the jsonschema dependency for five keywords.
+_JSON_TYPES: dict[str, tuple[type, ...]] = {
+    "object": (dict,), "array": (list,), "string": (str,), "boolean": (bool,),
+    "number": (int, float), "integer": (int,), "null": (type(None),),
+}
+
+
+def _is_type(value: Any, name: str) -> bool:
+    if name in ("number", "integer") and isinstance(value, bool):
+        return False
+    if name == "number" and isinstance(value, float) and not math.isfinite(value):
+        return False  # JSON has no NaN/inf
+    return isinstance(value, _JSON_TYPES[name])
+
+
+def validate_json(instance: Any, schema: Mapping[str, Any], *, root: Mapping[str, Any] | None = None,
+                  path: str = "$") -> list[str]:
+    """Errors (empty list = valid) of ``instance`` against the supported JSON-Schema subset."""
+    root = schema if root is None else root
+    errors: list[str] = []
+    if "$ref" in schema:
+        ref = schema["$ref"]
+        if not ref.startswith("#/"):
+            return [f"{path}: unsupported $ref {ref!r}"]
+        target: Any = root
+        for part in ref[2:].split("/"):
+            target = target[part]
+        return validate_json(instance, target, root=root, path=path)
+    if "const" in schema and instance != schema["const"]:
+        errors.append(f"{path}: expected {schema['const']!r}, got {instance!r}")
+    if "enum" in schema and instance not in schema["enum"]:
+        errors.append(f"{path}: {instance!r} not in {schema['enum']!r}")
+    if "type" in schema:
+        types = schema["type"] if isinstance(schema["type"], list) else [schema["type"]]
+        if not any(_is_type(instance, t) for t in types):
+            return errors + [f"{path}: expected {'/'.join(types)}, got {type(instance).__name__} {instance!r:.60}"]
+    if isinstance(instance, (int, float)) and not isinstance(instance, bool):
+        if "minimum" in schema and instance < schema["minimum"]:
+            errors.append(f"{path}: {instance} < minimum {schema['minimum']}")
+        if "maximum" in schema and instance > schema["maximum"]:
+            errors.append(f"{path}: {instance} > maximum {schema['maximum']}")
+    if isinstance(instance, str) and "minLength" in schema and len(instance) < schema["minLength"]:
+        errors.append(f"{path}: string shorter than {schema['minLength']}")
+    if isinstance(instance, dict):
+        for req in schema.get("required", ()):
+            if req not in instance:
+                errors.append(f"{path}: missing required {req!r}")
+        props = schema.get("properties", {})
+        extra = schema.get("additionalProperties", True)
+        for k, v in instance.items():
+            if k in props:
+                errors += validate_json(v, props[k], root=root, path=f"{path}.{k}")
+            elif extra is False:
+                errors.append(f"{path}: unexpected property {k!r}")
+            elif isinstance(extra, Mapping):
+                errors += validate_json(v, extra, root=root, path=f"{path}.{k}")
+    if isinstance(instance, list) and "items" in schema:
+        for i, v in enumerate(instance):
+            errors += validate_json(v, schema["items"], root=root, path=f"{path}[{i}]")
+    return errors
+
+
+def schemas_from_markdown(text: str) -> dict[str, dict[str, Any]]:
+    """The JSON Schemas of docs/schema.md: every ```json block whose object has an ``$id``."""
+    import re
+
+    out: dict[str, dict[str, Any]] = {}
+    for block in re.findall(r"```json\n(.*?)```", text, flags=re.S):
+        try:
+            obj = json.loads(block)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(obj, dict) and "$id" in obj:
+            out[obj["$id"]] = obj
+    return out

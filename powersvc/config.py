@@ -1,0 +1,297 @@
+"""Service configuration: defaults < TOML file (``--service-config FILE``) < command-line flags.
+
+The TOML file uses the same names as the long flags, with ``-`` written as ``_``; the Zenoh
+options live in a ``[zenoh]`` table with the names of the Zenoh examples' flags::
+
+    mavlink = "udpin:0.0.0.0:14580"     # --mavlink
+    profile = "generic-1500"            # --profile
+    rate_hz = 2.0                       # --rate / --rate-hz
+    plan = "survey.plan"                # --plan
+    stale_after_s = 2.0                 # --stale-after-s
+    source_system = 255                 # --source-system
+    dialect = "ardupilotmega"           # --dialect
+    mavlink_out = true                  # --no-mavlink-out sets false
+    capacity_configured = true          # --capacity-unknown sets false
+    zenoh_enabled = true                # --no-zenoh sets false
+    log_level = "info"                  # --log-level
+
+    [zenoh]
+    mode = "peer"                       # -m/--mode {peer,client,router}
+    connect = ["tcp/192.0.2.1:7447"]    # -e/--connect (repeatable)
+    listen = ["tcp/0.0.0.0:7447"]       # -l/--listen (repeatable)
+    config = "zenoh.json5"              # -c/--config (Zenoh's own JSON5 file)
+    multicast_scouting = true           # --no-multicast-scouting sets false
+
+Why ``--service-config`` and not ``--config`` for our file: the Zenoh examples (z_pub, z_sub, ...)
+use ``-c/--config`` for the Zenoh JSON5 configuration, and every ``powersvc`` subcommand takes the
+Zenoh flags unchanged so commands copied from Zenoh documentation work. A ``.toml`` file given to
+``-c`` is rejected with a message pointing at ``--service-config``.
+
+Repeatable flags given on the command line replace (not extend) the list from the file.
+A relative path inside the file (``plan``, ``zenoh.config``, a profile path) is resolved against
+the file's directory, so a unit file can point at ``/etc/powersvc/powersvc.toml`` alone.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+#: Where the built-in simulator sends its companion-computer MAVLink stream (sim default), and
+#: PX4's convention of a second "onboard" UDP link on 14580 (PX4 mavlink start -o 14580 in px4-rc.mavlink).
+DEFAULT_MAVLINK_URL = "udpin:0.0.0.0:14580"
+#: Publish rate: 2 Hz is enough for a GCS display and about 1 kB/s per vehicle on Zenoh.
+DEFAULT_RATE_HZ = 2.0
+#: Upper bound on the publish rate: the engine's telemetry inputs are 10-50 Hz, publishing faster
+#: than the inputs change only repeats records.
+MAX_RATE_HZ = 50.0
+#: Telemetry silence after which a vehicle is flagged stale (s): MAVLink heartbeats are 1 Hz, two missed.
+DEFAULT_STALE_AFTER_S = 2.0
+#: MAVLink system id the service uses for its own requests (mission download): 255 = GCS convention.
+DEFAULT_SOURCE_SYSTEM = 255
+DEFAULT_DIALECT = "ardupilotmega"
+ZENOH_MODES = ("peer", "client", "router")
+LOG_LEVELS = ("debug", "info", "warning", "error")
+#: Zenoh endpoint protocols (zenoh 1.x link plugins shipped in eclipse-zenoh wheels).
+ZENOH_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "serial")
+
+
+class ConfigError(ValueError):
+    """A configuration value or file is invalid; the message names the key and the source."""
+
+
+@dataclass(frozen=True)
+class ZenohOptions:
+    """Zenoh session options, as the Zenoh examples' flags. ``None`` = leave Zenoh's/the file's value."""
+
+    mode: str | None = None
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    #: Zenoh JSON5 configuration file (-c/--config); flags override what it says.
+    config_file: str | None = None
+    #: ``False`` switches multicast scouting off; ``None`` leaves the Zenoh default (on for peers).
+    multicast_scouting: bool | None = None
+
+    def with_(self, **changes) -> "ZenohOptions":
+        return dataclasses.replace(self, **changes)
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    mavlink: str = DEFAULT_MAVLINK_URL
+    profile: str | None = None
+    rate_hz: float = DEFAULT_RATE_HZ
+    plan: str | None = None
+    stale_after_s: float = DEFAULT_STALE_AFTER_S
+    source_system: int = DEFAULT_SOURCE_SYSTEM
+    dialect: str = DEFAULT_DIALECT
+    #: Send NAMED_VALUE_FLOAT + companion HEARTBEAT back on the MAVLink link.
+    mavlink_out: bool = True
+    #: False when the pack capacity is not known (the engine then reports energy as unknown).
+    capacity_configured: bool = True
+    zenoh_enabled: bool = True
+    log_level: str = "info"
+    zenoh: ZenohOptions = field(default_factory=ZenohOptions)
+    #: Where the values came from (for error messages and ``--print-config``), key -> "default"/"file"/"flag".
+    origin: Mapping[str, str] = field(default_factory=dict, compare=False)
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.rate_hz
+
+    def to_toml_dict(self) -> dict[str, Any]:
+        """The effective configuration with the file's key names (None values left out)."""
+        out: dict[str, Any] = {}
+        for k in _TOP_KEYS:
+            v = getattr(self, k)
+            if v is not None:
+                out[k] = v
+        z: dict[str, Any] = {}
+        for k, attr in _ZENOH_KEYS.items():
+            v = getattr(self.zenoh, attr)
+            if v is not None and v != ():
+                z[k] = list(v) if isinstance(v, tuple) else v
+        if z:
+            out["zenoh"] = z
+        return out
+
+
+#: Top-level file keys -> expected Python type(s).
+_TOP_KEYS: dict[str, tuple[type, ...]] = {
+    "mavlink": (str,),
+    "profile": (str,),
+    "rate_hz": (int, float),
+    "plan": (str,),
+    "stale_after_s": (int, float),
+    "source_system": (int,),
+    "dialect": (str,),
+    "mavlink_out": (bool,),
+    "capacity_configured": (bool,),
+    "zenoh_enabled": (bool,),
+    "log_level": (str,),
+}
+#: [zenoh] file keys -> ZenohOptions attribute.
+_ZENOH_KEYS = {"mode": "mode", "connect": "connect", "listen": "listen", "config": "config_file",
+               "multicast_scouting": "multicast_scouting"}
+#: Keys whose value is a path resolved against the config file's directory.
+_PATH_KEYS = ("plan",)
+
+
+def _close_match(key: str, known) -> str:
+    import difflib
+
+    m = difflib.get_close_matches(key, list(known), n=1)
+    return f" (did you mean {m[0]!r}?)" if m else ""
+
+
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """Read and structurally check a service config file; returns the raw (validated-key) table."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"service config file not found: {p}")
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: invalid TOML: {exc}") from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{p}: not a UTF-8 text file ({exc.reason})") from exc
+    allowed = set(_TOP_KEYS) | {"zenoh"}
+    for k in data:
+        if k not in allowed:
+            raise ConfigError(f"{p}: unknown key {k!r}{_close_match(k, allowed)}")
+    z = data.get("zenoh", {})
+    if not isinstance(z, dict):
+        raise ConfigError(f"{p}: 'zenoh' must be a table ([zenoh])")
+    for k in z:
+        if k not in _ZENOH_KEYS:
+            raise ConfigError(f"{p}: unknown key 'zenoh.{k}'{_close_match(k, _ZENOH_KEYS)}")
+    base = p.resolve().parent
+    for k in _PATH_KEYS:
+        if isinstance(data.get(k), str) and not Path(data[k]).is_absolute():
+            data[k] = str(base / data[k])
+    if isinstance(z.get("config"), str) and not Path(z["config"]).is_absolute():
+        z["config"] = str(base / z["config"])
+    # A profile that looks like a path (not a shipped name) is resolved too.
+    prof = data.get("profile")
+    if isinstance(prof, str) and (prof.endswith(".toml") or "/" in prof) and not Path(prof).is_absolute():
+        data["profile"] = str(base / prof)
+    return data
+
+
+def _check_type(where: str, key: str, value: Any, types: tuple[type, ...]) -> Any:
+    # bool is an int in Python: a number key must not accept true/false silently.
+    if isinstance(value, bool) and bool not in types:
+        raise ConfigError(f"{where}: {key} must be {' or '.join(t.__name__ for t in types)}, got {value!r}")
+    if not isinstance(value, types):
+        raise ConfigError(f"{where}: {key} must be {' or '.join(t.__name__ for t in types)}, got {value!r}")
+    return value
+
+
+def _check_endpoint(where: str, key: str, ep: Any) -> str:
+    if not isinstance(ep, str) or "/" not in ep:
+        raise ConfigError(f"{where}: {key} endpoint {ep!r} must look like tcp/127.0.0.1:7447")
+    proto, _, addr = ep.partition("/")
+    if proto not in ZENOH_PROTOCOLS:
+        raise ConfigError(f"{where}: {key} endpoint {ep!r}: unknown protocol {proto!r} "
+                          f"(one of {', '.join(ZENOH_PROTOCOLS)})")
+    if not addr:
+        raise ConfigError(f"{where}: {key} endpoint {ep!r} has no address")
+    return ep
+
+
+def zenoh_options(values: Mapping[str, Any], where: str) -> ZenohOptions:
+    """Validate a ``[zenoh]``-shaped mapping (file key names) into ZenohOptions."""
+    mode = values.get("mode")
+    if mode is not None:
+        _check_type(where, "zenoh.mode", mode, (str,))
+        if mode not in ZENOH_MODES:
+            raise ConfigError(f"{where}: zenoh.mode must be one of {', '.join(ZENOH_MODES)}, got {mode!r}")
+    lists = {}
+    for k in ("connect", "listen"):
+        v = values.get(k, ())
+        if isinstance(v, str):
+            v = [v]
+        if not isinstance(v, (list, tuple)):
+            raise ConfigError(f"{where}: zenoh.{k} must be a list of endpoints, got {v!r}")
+        lists[k] = tuple(_check_endpoint(where, f"zenoh.{k}", e) for e in v)
+    cfg = values.get("config")
+    if cfg is not None:
+        _check_type(where, "zenoh.config", cfg, (str,))
+        if cfg.endswith(".toml"):
+            raise ConfigError(f"{where}: zenoh config {cfg!r} is a TOML file; -c/--config takes Zenoh's JSON5 "
+                              "config, the powersvc TOML file goes to --service-config")
+        if not Path(cfg).is_file():
+            raise ConfigError(f"{where}: zenoh config file not found: {cfg}")
+    ms = values.get("multicast_scouting")
+    if ms is not None:
+        _check_type(where, "zenoh.multicast_scouting", ms, (bool,))
+    return ZenohOptions(mode=mode, connect=lists["connect"], listen=lists["listen"], config_file=cfg,
+                        multicast_scouting=ms)
+
+
+def build_config(flags: Mapping[str, Any] | None = None, *, file: str | Path | None = None,
+                 defaults: ServiceConfig | None = None) -> ServiceConfig:
+    """Merge defaults < file < flags and validate.
+
+    ``flags`` uses the file's key names (``rate_hz``, ``zenoh`` -> mapping with the [zenoh] names);
+    a key absent from ``flags`` (or None) was not given on the command line.
+    """
+    base = defaults or ServiceConfig()
+    merged: dict[str, Any] = {k: getattr(base, k) for k in _TOP_KEYS}
+    origin = {k: "default" for k in _TOP_KEYS}
+    zmerged: dict[str, Any] = {k: getattr(base.zenoh, a) for k, a in _ZENOH_KEYS.items()}
+    zorigin = {k: "default" for k in _ZENOH_KEYS}
+
+    layers: list[tuple[str, str, Mapping[str, Any]]] = []
+    if file is not None:
+        layers.append(("file", str(file), read_toml(file)))
+    if flags:
+        layers.append(("flag", "command line", flags))
+    for kind, where, layer in layers:
+        for k, v in layer.items():
+            if k == "zenoh":
+                for zk, zv in (v or {}).items():
+                    if zk not in _ZENOH_KEYS:
+                        raise ConfigError(f"{where}: unknown zenoh option {zk!r}")
+                    if zv is None or (kind == "flag" and zv in ((), [])):
+                        continue
+                    zmerged[zk] = zv
+                    zorigin[zk] = kind
+                continue
+            if k not in _TOP_KEYS:
+                raise ConfigError(f"{where}: unknown key {k!r}{_close_match(k, _TOP_KEYS)}")
+            if v is None:
+                continue
+            merged[k] = _check_type(where, k, v, _TOP_KEYS[k])
+            origin[k] = kind
+
+    def where_of(k: str) -> str:
+        return {"file": str(file), "flag": "command line", "default": "default"}[origin[k]]
+
+    rate = float(merged["rate_hz"])
+    if not (math.isfinite(rate) and 0.0 < rate <= MAX_RATE_HZ):
+        raise ConfigError(f"{where_of('rate_hz')}: rate_hz must be in (0, {MAX_RATE_HZ:g}] Hz, got {rate!r}")
+    stale = float(merged["stale_after_s"])
+    if not (math.isfinite(stale) and stale > 0.0):
+        raise ConfigError(f"{where_of('stale_after_s')}: stale_after_s must be > 0 s, got {stale!r}")
+    ss = merged["source_system"]
+    if not 1 <= ss <= 255:
+        raise ConfigError(f"{where_of('source_system')}: source_system must be a MAVLink system id 1..255, got {ss}")
+    if not merged["mavlink"].strip():
+        raise ConfigError(f"{where_of('mavlink')}: mavlink URL is empty")
+    if merged["log_level"] not in LOG_LEVELS:
+        raise ConfigError(f"{where_of('log_level')}: log_level must be one of {', '.join(LOG_LEVELS)}")
+    if merged["plan"] is not None and not Path(merged["plan"]).is_file():
+        raise ConfigError(f"{where_of('plan')}: plan file not found: {merged['plan']}")
+    zwhere = ", ".join(sorted({str(file) if o == "file" else "command line" for o in zorigin.values()
+                               if o != "default"})) or "default"
+    zopts = zenoh_options(zmerged, zwhere)
+    all_origin = dict(origin) | {f"zenoh.{k}": o for k, o in zorigin.items()}
+    return ServiceConfig(mavlink=merged["mavlink"], profile=merged["profile"], rate_hz=rate, plan=merged["plan"],
+                         stale_after_s=stale, source_system=ss, dialect=merged["dialect"],
+                         mavlink_out=merged["mavlink_out"], capacity_configured=merged["capacity_configured"],
+                         zenoh_enabled=merged["zenoh_enabled"], log_level=merged["log_level"], zenoh=zopts,
+                         origin=all_origin)

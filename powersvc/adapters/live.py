@@ -61,7 +61,7 @@ class MissionItemRecord:
     @classmethod
     def from_message(cls, m) -> "MissionItemRecord":
         """From MISSION_ITEM_INT (x/y int: degE7 global, m*1e4 local) or MISSION_ITEM (float)."""
-        is_int = m.id == mavlink.MAVLINK_MSG_ID_MISSION_ITEM_INT
+        is_int = type(m).id == mavlink.MAVLINK_MSG_ID_MISSION_ITEM_INT
         glob = m.frame in _GLOBAL_FRAMES
         if glob:
             lat = float(units.degE7_to_deg(m.x)) if is_int else float(m.x)
@@ -213,7 +213,7 @@ class LiveSource:
             veh = str(msg.get_srcSystem())
         except (AttributeError, TypeError):
             return
-        if msg.id in md.USED_MSG_IDS and msg.get_srcComponent() == self.decoder.autopilot_component:
+        if type(msg).id in md.USED_MSG_IDS and msg.get_srcComponent() == self.decoder.autopilot_component:
             self._last_rx[veh] = now
         if s is not None and out is not None:
             out.append(s)

@@ -310,7 +310,7 @@ class TlogSource(LogSource):
                 continue
             if getattr(m, "mission_type", 0) != mavlink.MAV_MISSION_TYPE_MISSION:
                 continue
-            if m.id == mavlink.MAVLINK_MSG_ID_MISSION_COUNT:
+            if type(m).id == mavlink.MAVLINK_MSG_ID_MISSION_COUNT:
                 items = {k: v for k, v in items.items() if k < m.count}
                 continue
             items[m.seq] = MissionItemRecord.from_message(m)
@@ -496,7 +496,17 @@ class DataFlashSource(_ColumnarSource):
                 if head.startswith(DATAFLASH_TEXT_HEAD):
                     reader = DFReader.DFReader_text(self.path)
                 else:
-                    reader = DFReader.DFReader_binary(self.path)
+                    # The compiled fast indexer writes bad-header reports to the C-level stderr,
+                    # where they cannot be captured; the Python indexer is as fast on these sizes.
+                    saved = os.environ.get("PYMAVLINK_FAST_INDEX")
+                    os.environ["PYMAVLINK_FAST_INDEX"] = "0"
+                    try:
+                        reader = DFReader.DFReader_binary(self.path)
+                    finally:
+                        if saved is None:
+                            os.environ.pop("PYMAVLINK_FAST_INDEX", None)
+                        else:
+                            os.environ["PYMAVLINK_FAST_INDEX"] = saved
             except (struct.error, ValueError, IndexError, KeyError, TypeError, OSError, UnicodeDecodeError,
                     AttributeError) as e:
                 raise LogError(f"{self.path}: not a readable DataFlash log: {e!r}") from e
@@ -528,12 +538,21 @@ class DataFlashSource(_ColumnarSource):
                     rows[typ].append(tuple(getattr(m, c) for c in colnames[typ]))
                 except (AttributeError, TypeError, ValueError) as e:
                     self.errors.append(ReadError(f"bad {typ} record skipped: {e!r}", getattr(reader, "offset", None), n))
+        n_bad_hdr = 0
+        first_bad_hdr: int | None = None
         for line in captured.getvalue().splitlines():
             mm = _SKIP_RE.search(line)
             if mm:
                 self.errors.append(ReadError(f"skipped {mm.group(1)} bad bytes", int(mm.group(2)), None))
+            elif line.startswith(("bad header", "unknown msg type")):
+                n_bad_hdr += 1  # one line per bad byte while indexing: summarise
+                if first_bad_hdr is None:
+                    mo = re.search(r"at (\d+)", line)
+                    first_bad_hdr = int(mo.group(1)) if mo else None
             elif line.strip():
                 log.debug("DFReader: %s", line)
+        if n_bad_hdr:
+            self.errors.append(ReadError(f"indexer found {n_bad_hdr} bad header positions", first_bad_hdr, None))
         self.n_messages = n
         self._topics = {typ: self._to_topic(rows[typ], colnames.get(typ, [])) for typ in rows if rows[typ]}
         self._build()
@@ -737,6 +756,7 @@ class ULogSource(_ColumnarSource):
 
     def _parse(self):
         from pyulog import ULog
+        from pyulog.exceptions import ULogException
 
         with open(self.path, "rb") as f:
             data = f.read()
@@ -748,9 +768,11 @@ class ULogSource(_ColumnarSource):
         for attempt in range(12):
             try:
                 u = ULog(io.BytesIO(data[:end]), _ULOG_TOPICS, disable_str_exceptions=True)
-            except (struct.error, ValueError, IndexError, KeyError, TypeError, UnicodeDecodeError,
-                    OverflowError, AttributeError, EOFError) as e:
+            except (ULogException, struct.error, ValueError, IndexError, KeyError, TypeError,
+                    UnicodeDecodeError, OverflowError, AttributeError, EOFError) as e:
                 last_exc = e
+                if isinstance(e, ULogException) and "header" in str(e).lower():
+                    break  # no valid ULog header: a shorter prefix cannot help
                 if attempt == 0:
                     self.errors.append(ReadError(f"pyulog failed: {e!r}; salvaging a prefix", None, None))
                 # Shrink: halve the distance to the header each time until it parses.

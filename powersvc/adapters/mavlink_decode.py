@@ -235,7 +235,8 @@ class SampleAssembler:
     # ------------------------------------------------------------------ entry point
     def handle(self, msg, log_time_s: float | None = None) -> TelemetrySample | None:
         """Feed one decoded message; return a sample when the emit rule fires, else None."""
-        h = self._handlers.get(msg.id)
+        # type(msg).id: BATTERY_STATUS / HIGHRES_IMU / RAW_IMU have a field called "id" too.
+        h = self._handlers.get(type(msg).id)
         if h is None:
             return None
         t = self._time(msg, log_time_s)
@@ -427,10 +428,10 @@ class MavlinkDecoder:
         return sum(a.segment for a in self.assemblers.values())
 
     def decode(self, msg, log_time_s: float | None = None) -> TelemetrySample | None:
-        if msg.id < 0 or msg.get_type() == "BAD_DATA":
+        if msg.get_type() == "BAD_DATA":
             self.n_bad_data += 1
             return None
-        if msg.id not in USED_MSG_IDS:
+        if type(msg).id not in USED_MSG_IDS:
             return None
         hdr = msg.get_header()
         if hdr.srcComponent != self.autopilot_component:

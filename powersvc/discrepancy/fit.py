@@ -1,0 +1,529 @@
+"""Calibration and effect search: fit catalog coefficients to one flight.
+
+Every fit is ``scipy.optimize.least_squares`` on measured minus model electrical power (W),
+bounded by the catalog's ``ParamSpec`` lo/hi. Confidence intervals come from the Jacobian at
+the optimum, scaled by the residual variance and by n / n_eff, where
+n_eff = n (1 - rho1)/(1 + rho1) accounts for the lag-1 autocorrelation rho1 of the residual
+(a 10 Hz power residual is far from white; without this the intervals would be too narrow).
+
+Effect search (:func:`search_effects`): on a *fit* part of the flight (alternate blocks of
+``BLOCK_S``, so every regime lands in both parts) every candidate — each catalog effect the
+profile lacks, and the coefficients of each effect it has — is fitted (jointly with the
+effects found in earlier rounds); candidates are ranked by BIC = n_eff ln(RSS/n) + k ln(n_eff);
+the winner is kept only if it passes all three named thresholds (``MIN_DELTA_BIC``,
+``MIN_HELDOUT_GAIN`` on the held-out part, and a CI excluding the null value). Repeat until
+nothing passes.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from ..core import battery as bat
+from ..core import effects as fx
+from ..core import rotor_model as rm
+from ..core.profile import Profile
+from .flight import FlightData
+from .regimes import Regimes, classify, effective_n, lag1_autocorrelation
+
+log = logging.getLogger(__name__)
+
+#: 95 % two-sided normal quantile for the confidence intervals.
+CI_Z = 1.959964
+#: Kass & Raftery (1995): delta BIC > 10 is "very strong" evidence.
+MIN_DELTA_BIC = 10.0
+#: The winner must cut the held-out RMSE by at least this fraction (5 %: less is within the
+#: flight-to-flight scatter of a calibrated model and not worth a term).
+MIN_HELDOUT_GAIN = 0.05
+#: Alternating fit/held-out block length. 20 s holds several manoeuvres of a typical mission;
+#: shortened for short flights so each part has >= MIN_BLOCKS_PER_PART blocks.
+BLOCK_S = 20.0
+MIN_BLOCKS_PER_PART = 3
+#: Wind components are bounded here (catalog spec is unbounded): beyond 25 m/s a multirotor cannot hold position.
+WIND_BOUND_M_S = 25.0
+#: Rounds of the effect search (each adds one effect).
+MAX_ROUNDS = 4
+#: Parameters the search/calibration never fits: shapes of a term rather than its size, and
+#: switches. (advance_ratio_coeff and solidity change blade_profile's shape, not its size.)
+NOT_FITTED = {("blade_profile", "advance_ratio_coeff"), ("blade_profile", "solidity")}
+#: Effects that cannot be added as a candidate: alternatives to the induced/rotor-drag pair that
+#: ``build_effect_config`` requires exactly one of; battery_resistance acts on voltage, not power.
+NOT_CANDIDATES = {"induced", "rotor_drag_torque", "battery_resistance"}
+#: Typical size of each parameter (x_scale for the optimiser; also the start offset from the null).
+PARAM_SCALE = {
+    ("induced", "induced_power_factor"): 0.2,
+    ("blade_profile", "cd0"): 0.01,
+    ("parasite_drag", "drag_area_m2"): 0.03,
+    ("ground_effect", "coefficient"): 1.0,
+    ("wind", "wind_ned_m_s"): 3.0,
+    ("payload_mass", "payload_kg"): 0.3,
+    ("avionics_load", "power_w"): 10.0,
+    ("motor_copper_loss", "resistance_scale"): 0.5,
+    ("battery_resistance", "r0_scale"): 0.5,
+}
+#: Capacity is fitted from the voltage only when the flight drew at least this fraction of it
+#: (below, the OCV drop is within the OCV-table uncertainty and capacity is not identifiable).
+CAPACITY_FIT_MIN_FRACTION = 0.15
+
+
+@dataclass(frozen=True)
+class FreeParam:
+    effect_id: str
+    name: str
+    index: int | None  # component of a tuple parameter (wind north/east)
+    lo: float
+    hi: float
+    null: float        # value that means "no effect" (or the current value for a refit)
+    scale: float
+
+    @property
+    def key(self) -> str:
+        return f"{self.effect_id}.{self.name}" + ("" if self.index is None else f"[{self.index}]")
+
+
+def effect_params(profile: Profile, effect_id: str, *, refit: bool) -> list[FreeParam]:
+    """Free parameters of one effect. ``refit``: the null is the profile's current value."""
+    spec = fx.CATALOG[effect_id]
+    out = []
+    for pname, ps in spec.params.items():
+        if (effect_id, pname) in NOT_FITTED:
+            continue
+        cur = profile.effects.get(effect_id, pname)
+        scale = PARAM_SCALE.get((effect_id, pname), 1.0)
+        if isinstance(ps.default, tuple):
+            # wind: north and east only (a vertical wind is indistinguishable from a climb-rate bias)
+            for i in (0, 1):
+                null = float(cur[i]) if refit else 0.0
+                out.append(FreeParam(effect_id, pname, i, -WIND_BOUND_M_S, WIND_BOUND_M_S, null, scale))
+        else:
+            null = float(cur) if refit else _null_value(effect_id, pname, ps)
+            out.append(FreeParam(effect_id, pname, None, float(ps.lo), float(ps.hi), null, scale))
+    return out
+
+
+def _null_value(effect_id, pname, ps) -> float:
+    # Multiplicative coefficients whose "absent" value is 0 (ground-effect scale, copper-loss
+    # scale); additive ones too (payload, avionics, drag area, cd0).
+    return float(min(max(0.0, ps.lo), ps.hi))
+
+
+def apply_params(profile: Profile, params: list[FreeParam], x, enable=()) -> Profile:
+    """Profile with ``enable`` switched on and the free parameters set to ``x``."""
+    upd: dict[str, dict] = {}
+    for p, v in zip(params, x):
+        d = upd.setdefault(p.effect_id, {})
+        if p.index is None:
+            d[p.name] = float(v)
+        else:
+            cur = list(d.get(p.name, profile.effects.get(p.effect_id, p.name)))
+            cur[p.index] = float(v)
+            d[p.name] = tuple(cur)
+    enabled = list(profile.effects.enabled) + [e for e in enable if not profile.effects.is_on(e)]
+    return profile.with_effects(enabled=enabled, **upd)
+
+
+def model_power_w(profile: Profile, fd: FlightData, kin: rm.KinematicState | None = None) -> np.ndarray:
+    """Model electrical power on the flight's own trajectory; NaN where the kinematics are unknown."""
+    kin = fd.kinematic_state() if kin is None else kin
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        p = rm.maneuver_power(profile, kin).total_power_w
+    return np.where(fd.kinematics_valid, p, np.nan)
+
+
+def fit_mask_for(fd: FlightData, regimes: Regimes | None = None) -> np.ndarray:
+    """Samples used to fit power: valid, and not on the ground (the model has no ground-contact
+    state: on the ground the motors idle and do not carry the weight)."""
+    m = fd.valid.copy()
+    if regimes is not None:
+        m &= regimes.primary != "ground_idle"
+    return m
+
+
+def interleaved_blocks(fd: FlightData, block_s: float = BLOCK_S) -> tuple[np.ndarray, np.ndarray, float]:
+    """(fit part, held-out part, block length): alternate blocks of ``block_s`` (even -> fit)."""
+    dur = float(fd.t_s[-1] - fd.t_s[0]) if fd.n > 1 else 0.0
+    b = min(block_s, max(dur / (2 * MIN_BLOCKS_PER_PART), 2 * fd.dt_s if fd.n > 1 else 1.0))
+    k = np.floor((fd.t_s - fd.t_s[0]) / b).astype(int)
+    fit = (k % 2) == 0
+    return fit, ~fit, b
+
+
+# --------------------------------------------------------------------------------------------
+@dataclass
+class FitResult:
+    params: list[FreeParam]
+    x: np.ndarray
+    stderr: np.ndarray
+    ci_low: np.ndarray
+    ci_high: np.ndarray
+    profile: Profile
+    predicted_w: np.ndarray
+    rss_w2: float
+    n: int
+    n_eff: float
+    rho1: float
+    rmse_w: float
+    mape_pct: float
+    r2: float
+    success: bool
+    message: str
+    enable: tuple[str, ...] = ()
+
+    def table(self) -> list[dict]:
+        return [
+            {"param": p.key, "value": float(v), "stderr": float(s), "ci_low": float(lo), "ci_high": float(hi),
+             "bound_lo": p.lo, "bound_hi": p.hi, "at_bound": bool(np.isclose(v, p.lo) or np.isclose(v, p.hi))}
+            for p, v, s, lo, hi in zip(self.params, self.x, self.stderr, self.ci_low, self.ci_high)
+        ]
+
+
+def quality(measured, predicted, mask) -> dict:
+    """RMSE [W], MAPE [%], R^2 and bias [W] on ``mask``."""
+    m = mask & np.isfinite(measured) & np.isfinite(predicted)
+    if not m.any():
+        return {"n": 0, "rmse_w": math.nan, "mape_pct": math.nan, "r2": math.nan, "bias_w": math.nan}
+    r = measured[m] - predicted[m]
+    ss_tot = float(np.sum((measured[m] - measured[m].mean()) ** 2))
+    return {
+        "n": int(m.sum()),
+        "rmse_w": float(np.sqrt(np.mean(r * r))),
+        "mape_pct": float(np.mean(np.abs(r) / np.maximum(np.abs(measured[m]), 1e-9)) * 100.0),
+        "r2": float(1.0 - np.sum(r * r) / ss_tot) if ss_tot > 0 else math.nan,
+        "bias_w": float(r.mean()),
+    }
+
+
+def fit_params(profile: Profile, fd: FlightData, params: list[FreeParam], mask: np.ndarray, *, enable=(),
+               x0=None, kin=None, measured=None, starts: list | None = None) -> FitResult:
+    """Least-squares fit of ``params`` (with ``enable`` switched on) to measured power on ``mask``."""
+    kin = fd.kinematic_state() if kin is None else kin
+    meas = fd.power_w if measured is None else measured
+    m = mask & np.isfinite(meas) & fd.kinematics_valid
+    lo = np.array([p.lo for p in params])
+    hi = np.array([p.hi for p in params])
+    scale = np.array([p.scale for p in params])
+
+    def resid(x):
+        prof = apply_params(profile, params, x, enable)
+        return (meas - model_power_w(prof, fd, kin))[m]
+
+    if x0 is None:
+        x0 = np.array([p.null for p in params], dtype=float)
+        # start off the null (a null at a bound has a one-sided finite-difference Jacobian)
+        x0 = x0 + np.where(x0 - lo < 0.1 * scale, 0.1 * scale, 0.0)
+    x0 = np.clip(np.asarray(x0, dtype=float), lo + 1e-9 * scale, hi - 1e-9 * scale)
+    best = None
+    for start in [x0] + list(starts or []):
+        start = np.clip(np.asarray(start, dtype=float), lo + 1e-9 * scale, hi - 1e-9 * scale)
+        res = least_squares(resid, start, bounds=(lo, hi), x_scale=scale, method="trf", xtol=1e-8, ftol=1e-10, max_nfev=200)
+        if best is None or res.cost < best.cost:
+            best = res
+    res = best
+    r = res.fun
+    n = len(r)
+    k = len(params)
+    r_grid = np.full(fd.n, np.nan)
+    r_grid[m] = r
+    rho1 = lag1_autocorrelation(r_grid)
+    n_eff = effective_n(r_grid)
+    rss = float(r @ r)
+    s2 = rss / max(n - k, 1)
+    J = res.jac
+    cov = np.linalg.pinv(J.T @ J) * s2 * (n / n_eff)
+    se = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    prof = apply_params(profile, params, res.x, enable)
+    pred = model_power_w(prof, fd, kin)
+    q = quality(meas, pred, m)
+    return FitResult(params, res.x, se, res.x - CI_Z * se, res.x + CI_Z * se, prof, pred, rss, n, n_eff, rho1,
+                     q["rmse_w"], q["mape_pct"], q["r2"], bool(res.success), str(res.message), tuple(enable))
+
+
+# --------------------------------------------------------------------------------------------
+def calibratable_params(profile: Profile) -> list[FreeParam]:
+    """Coefficients of the power terms the profile already has on."""
+    out: list[FreeParam] = []
+    for eid in profile.effects.enabled:
+        if eid == "battery_resistance":
+            continue
+        out.extend(effect_params(profile, eid, refit=True))
+    return out
+
+
+@dataclass
+class CalibrationResult:
+    power: FitResult | None
+    battery: dict | None
+    profile: Profile
+    quality_before: dict
+    quality_after: dict
+    notes: list[str] = field(default_factory=list)
+
+
+def calibrate(profile: Profile, fd: FlightData, *, fit_battery: bool = True) -> CalibrationResult:
+    """Fit the coefficients of the terms the profile has on to one flight (power; then the
+    battery's R0 scale, and capacity when identifiable, from the voltage)."""
+    regimes = classify(fd, profile.rotor.radius_m)
+    mask = fit_mask_for(fd, regimes)
+    notes: list[str] = []
+    kin = fd.kinematic_state()
+    before = quality(fd.power_w, model_power_w(profile, fd, kin), mask)
+    params = calibratable_params(profile)
+    power_fit = None
+    prof = profile
+    if params and mask.sum() > 2 * len(params):
+        x0 = np.array([p.null for p in params])
+        power_fit = fit_params(profile, fd, params, mask, x0=x0, kin=kin)
+        prof = power_fit.profile
+        for row in power_fit.table():
+            if row["at_bound"]:
+                notes.append(f"{row['param']} ended at a bound ({row['value']:.4g}): the flight does not constrain it well")
+    else:
+        notes.append("no power coefficients to fit (no effect with coefficients on, or too few valid samples)")
+    after = quality(fd.power_w, model_power_w(prof, fd, kin), mask)
+    bfit = None
+    if fit_battery:
+        bfit, prof, bnotes = calibrate_battery(prof, fd)
+        notes.extend(bnotes)
+    return CalibrationResult(power_fit, bfit, prof, before, after, notes)
+
+
+def predict_voltage_v(profile: Profile, fd: FlightData, soc0: float | None = None) -> np.ndarray:
+    """Terminal voltage of the profile's battery driven by the *measured* current (NaN where the
+    current is unknown; the charge integral bridges such gaps by linear interpolation)."""
+    cur = np.asarray(fd.current_a, dtype=float)
+    ok = np.isfinite(cur)
+    if ok.sum() < 2:
+        return np.full(fd.n, np.nan)
+    cur_f = np.interp(fd.t_s, fd.t_s[ok], cur[ok])
+    b = profile.battery
+    if soc0 is None:
+        soc0 = initial_soc_from_voltage(profile, fd)
+    state = bat.initial_state(b, soc0)
+    out = np.empty(fd.n)
+    dts = np.diff(fd.t_s, append=fd.t_s[-1])
+    for i in range(fd.n):
+        state, v = bat.step_current(b, state, cur_f[i], float(dts[i]), effects=profile.effects)
+        out[i] = float(v)
+    return np.where(ok, out, np.nan)
+
+
+def initial_soc_from_voltage(profile: Profile, fd: FlightData) -> float:
+    """SoC whose OCV matches the first known voltage plus the R0 drop at its current."""
+    v = fd.voltage_v
+    ok = np.isfinite(v)
+    if not ok.any():
+        return float(profile.battery.initial_soc)
+    i = int(np.flatnonzero(ok)[0])
+    c = fd.current_a[i] if np.isfinite(fd.current_a[i]) else 0.0
+    ocv = v[i] + profile.battery.r0_ohm * c
+    soc_t, v_t = profile.battery.ocv_table
+    return float(np.clip(np.interp(ocv, v_t, soc_t), 0.0, 1.0))
+
+
+def calibrate_battery(profile: Profile, fd: FlightData):
+    """Fit initial SoC, R0 scale (if battery_resistance is on) and capacity (if identifiable)
+    to the measured voltage under the measured current. Returns (table or None, profile, notes)."""
+    notes: list[str] = []
+    v = fd.voltage_v
+    ok = np.isfinite(v) & np.isfinite(fd.current_a)
+    if ok.sum() < 20:
+        return None, profile, ["battery: too few samples with voltage and current; not fitted"]
+    drawn_ah = float(np.trapezoid(np.nan_to_num(fd.current_a), fd.t_s) / 3600.0)
+    fit_cap = drawn_ah > CAPACITY_FIT_MIN_FRACTION * profile.battery.capacity_ah
+    if not fit_cap:
+        notes.append(f"battery capacity not fitted: the flight drew {drawn_ah:.3f} Ah, < {CAPACITY_FIT_MIN_FRACTION:.0%} "
+                     f"of {profile.battery.capacity_ah} Ah")
+    r0_on = profile.effects.is_on("battery_resistance")
+    names = ["initial_soc"] + (["r0_scale"] if r0_on else []) + (["capacity_ah"] if fit_cap else [])
+    x0 = [initial_soc_from_voltage(profile, fd)] + ([profile.effects.get("battery_resistance", "r0_scale")] if r0_on else []) \
+        + ([profile.battery.capacity_ah] if fit_cap else [])
+    lo = [0.0] + ([0.0] if r0_on else []) + ([0.1 * profile.battery.capacity_ah] if fit_cap else [])
+    hi = [1.0] + ([20.0] if r0_on else []) + ([10.0 * profile.battery.capacity_ah] if fit_cap else [])
+
+    def build(x):
+        d = dict(zip(names, x))
+        p = profile
+        if r0_on:
+            p = p.with_effects(battery_resistance={"r0_scale": float(d["r0_scale"])})
+        if fit_cap:
+            p = p.replace("battery", capacity_ah=float(d["capacity_ah"]))
+        return p, float(d["initial_soc"])
+
+    def resid(x):
+        p, s0 = build(x)
+        return (v - predict_voltage_v(p, fd, s0))[ok]
+
+    x0 = np.clip(x0, np.array(lo) + 1e-6, np.array(hi) - 1e-6)
+    res = least_squares(resid, x0, bounds=(lo, hi), method="trf", max_nfev=60)
+    r = res.fun
+    r_grid = np.full(fd.n, np.nan)
+    r_grid[ok] = r
+    n, n_eff = len(r), effective_n(r_grid)
+    s2 = float(r @ r) / max(n - len(names), 1)
+    cov = np.linalg.pinv(res.jac.T @ res.jac) * s2 * n / n_eff
+    se = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    prof, _ = build(res.x)
+    v0 = predict_voltage_v(profile, fd)
+    table = {
+        "params": [{"param": nm, "value": float(x), "stderr": float(s), "ci_low": float(x - CI_Z * s), "ci_high": float(x + CI_Z * s)}
+                   for nm, x, s in zip(names, res.x, se)],
+        "voltage_rmse_before_v": float(np.sqrt(np.nanmean((v - v0)[ok] ** 2))),
+        "voltage_rmse_after_v": float(np.sqrt(np.mean(r * r))),
+        "n": n, "n_eff": n_eff, "drawn_ah": drawn_ah,
+    }
+    return table, prof, notes
+
+
+# --------------------------------------------------------------------------------------------
+@dataclass
+class Candidate:
+    id: str
+    kind: str                 # "missing" (effect switched on) or "refit" (coefficient of an effect it has)
+    params: list[FreeParam]   # the candidate's own parameters
+    fit: FitResult | None = None
+    delta_bic: float = math.nan
+    heldout_rmse_before_w: float = math.nan
+    heldout_rmse_after_w: float = math.nan
+    excludes_null: bool = False
+    significant: bool = False
+
+    def summary(self) -> dict:
+        k = len(self.params)
+        x = self.fit.x[-k:] if self.fit is not None else []
+        lo = self.fit.ci_low[-k:] if self.fit is not None else []
+        hi = self.fit.ci_high[-k:] if self.fit is not None else []
+        one = k == 1
+        return {
+            "id": self.id,
+            "kind": self.kind,
+            "params": [p.key for p in self.params],
+            "coefficient": float(x[0]) if one else [float(v) for v in x],
+            "ci_low": float(lo[0]) if one else [float(v) for v in lo],
+            "ci_high": float(hi[0]) if one else [float(v) for v in hi],
+            "null_value": self.params[0].null if one else [p.null for p in self.params],
+            "delta_bic": float(self.delta_bic),
+            "heldout_rmse_before_w": float(self.heldout_rmse_before_w),
+            "heldout_rmse_after_w": float(self.heldout_rmse_after_w),
+            "heldout_gain": float(1 - self.heldout_rmse_after_w / self.heldout_rmse_before_w) if self.heldout_rmse_before_w > 0 else math.nan,
+            "excludes_null": bool(self.excludes_null),
+            "significant": bool(self.significant),
+        }
+
+
+def candidates_for(profile: Profile, exclude=()) -> list[Candidate]:
+    out = []
+    for eid, spec in fx.CATALOG.items():
+        if eid in exclude or eid in NOT_CANDIDATES:
+            continue
+        if profile.effects.is_on(eid):
+            ps = effect_params(profile, eid, refit=True)
+            if ps:
+                out.append(Candidate(eid, "refit", ps))
+        else:
+            ps = effect_params(profile, eid, refit=False)
+            out.append(Candidate(eid, "missing", ps))
+    return out
+
+
+@dataclass
+class SearchResult:
+    profile_before: Profile
+    profile_after: Profile
+    found: list[dict]
+    rounds: list[dict]
+    fit_mask: np.ndarray
+    heldout_mask: np.ndarray
+    block_s: float
+    regimes: Regimes
+
+
+def search_effects(profile: Profile, fd: FlightData, *, block_s: float = BLOCK_S, max_rounds: int = MAX_ROUNDS,
+                   candidate_ids=None) -> SearchResult:
+    """Name the missing effects one at a time (see the module doc)."""
+    regimes = classify(fd, profile.rotor.radius_m)
+    use = fit_mask_for(fd, regimes)
+    fit_part, hold_part, b = interleaved_blocks(fd, block_s)
+    fit_m, hold_m = use & fit_part, use & hold_part
+    kin = fd.kinematic_state()
+    meas = fd.power_w
+    current = profile
+    found_params: list[FreeParam] = []
+    found_x = np.zeros(0)
+    enabled_extra: list[str] = []
+    found: list[dict] = []
+    rounds: list[dict] = []
+    done_ids: set[str] = set()
+    for rnd in range(max_rounds):
+        base_pred = model_power_w(current, fd, kin)
+        r0 = (meas - base_pred)[fit_m]
+        rss0 = float(r0 @ r0)
+        n = len(r0)
+        hold_before = quality(meas, base_pred, hold_m)["rmse_w"]
+        cands = [c for c in candidates_for(current, exclude=done_ids)
+                 if candidate_ids is None or c.id in candidate_ids]
+        for c in cands:
+            params = found_params + c.params
+            x0 = np.concatenate([found_x, [p.null for p in c.params]])
+            own0 = np.array([p.null for p in c.params])
+            lo = np.array([p.lo for p in c.params])
+            sc = np.array([p.scale for p in c.params])
+            own0 = own0 + np.where(own0 - lo < 0.1 * sc, 0.1 * sc, 0.0)
+            x0[len(found_x):] = own0
+            starts = []
+            if c.id == "wind":  # power is not convex in the wind direction: try the four quadrants
+                starts = [np.concatenate([found_x, [sn * 3.0, se * 3.0]]) for sn in (-1, 1) for se in (-1, 1)]
+            enable = tuple(enabled_extra) + ((c.id,) if c.kind == "missing" else ())
+            c.fit = fit_params(profile, fd, params, fit_m, enable=enable, x0=x0, kin=kin, starts=starts)
+            c.heldout_rmse_before_w = hold_before
+            c.heldout_rmse_after_w = quality(meas, c.fit.predicted_w, hold_m)["rmse_w"]
+            k = len(c.params)
+            lo_ci, hi_ci = c.fit.ci_low[-k:], c.fit.ci_high[-k:]
+            nulls = np.array([p.null for p in c.params])
+            c.excludes_null = bool(np.any((lo_ci > nulls) | (hi_ci < nulls)))
+        if not cands:
+            break
+        best = min(cands, key=lambda c: c.fit.rss_w2)
+        n_eff = best.fit.n_eff  # noise after the best explanation sets the effective sample size
+        bic0 = n_eff * math.log(max(rss0, 1e-300) / n)
+        for c in cands:
+            bic = n_eff * math.log(max(c.fit.rss_w2, 1e-300) / n) + len(c.params) * math.log(n_eff)
+            c.delta_bic = bic0 - bic
+            gain = 1 - c.heldout_rmse_after_w / c.heldout_rmse_before_w if c.heldout_rmse_before_w > 0 else 0.0
+            c.significant = bool(c.delta_bic > MIN_DELTA_BIC and gain > MIN_HELDOUT_GAIN and c.excludes_null)
+        cands.sort(key=lambda c: -c.delta_bic)
+        win = cands[0]
+        rounds.append({
+            "round": rnd + 1,
+            "n_fit": n, "n_eff": n_eff, "rho1": best.fit.rho1,
+            "winner": win.summary(),
+            "runner_up": cands[1].summary() if len(cands) > 1 else None,
+            "candidates": [c.summary() for c in cands],
+        })
+        log.info("round %d: winner %s dBIC %.1f held-out %.2f -> %.2f W significant=%s", rnd + 1, win.id, win.delta_bic,
+                 win.heldout_rmse_before_w, win.heldout_rmse_after_w, win.significant)
+        if not win.significant:
+            break
+        entry = win.summary()
+        entry["runner_up"] = cands[1].id if len(cands) > 1 else None
+        entry["runner_up_delta_bic"] = float(cands[1].delta_bic) if len(cands) > 1 else None
+        found.append(entry)
+        done_ids.add(win.id)
+        found_params = found_params + win.params
+        found_x = win.fit.x.copy()
+        if win.kind == "missing":
+            enabled_extra.append(win.id)
+        current = win.fit.profile
+        # coefficients found earlier were refitted jointly with the winner: update their entries
+        off = 0
+        for e in found:
+            k = len(e["params"])
+            xs, los, his = win.fit.x[off:off + k], win.fit.ci_low[off:off + k], win.fit.ci_high[off:off + k]
+            e["coefficient"] = float(xs[0]) if k == 1 else [float(v) for v in xs]
+            e["ci_low"] = float(los[0]) if k == 1 else [float(v) for v in los]
+            e["ci_high"] = float(his[0]) if k == 1 else [float(v) for v in his]
+            off += k
+    return SearchResult(profile, current, found, rounds, fit_m, hold_m, b, regimes)

@@ -1,0 +1,402 @@
+"""FlightData: one flight as uniform numpy arrays, reconstructed from the log's own telemetry.
+
+Built from any iterable of :class:`powersvc.samples.TelemetrySample` (a ``LogSource`` from
+``powersvc.adapters.logs.open_log``, the simulator, a synthetic list). The samples are merged
+snapshots at irregular times; we resample every channel onto one uniform grid by linear
+interpolation, but only where that channel has a real sample within ``max_gap_s`` of the grid
+point. Elsewhere the channel is NaN: gaps stay gaps, nothing is invented.
+
+Acceleration and angular acceleration are *derived*: ``scipy.signal.savgol_filter`` (local
+polynomial of order ``SAVGOL_POLYORDER`` over a ``SAVGOL_WINDOW_S`` window, ``deriv=1``) applied
+to the resampled velocity / body rates, separately on every contiguous finite run that is at
+least one window long. A run shorter than the window gives NaN derivatives. We do not use a
+log's own acceleration field: the model must see the same smoothing on every source (log,
+simulator, synthetic), and IMU specific force includes gravity and vibration.
+
+Time going backwards (reboots, merged logs) and duplicated time stamps: samples whose time is
+not strictly greater than the running maximum are dropped and counted in ``notes``.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field, replace
+from typing import Iterable
+
+import numpy as np
+from scipy.signal import savgol_filter
+
+from ..core.rotation import quat_to_dcm, rotate_to_body
+from ..core.rotor_model import KinematicState, attitude_for_thrust_direction
+from ..samples import TelemetrySample
+
+log = logging.getLogger(__name__)
+
+#: Default resampling rate. 10 Hz is the velocity/position rate of PX4 logs and of our
+#: simulator's LOCAL_POSITION_NED stream; faster would only interpolate.
+DEFAULT_RATE_HZ = 10.0
+#: A grid point further than this from a real sample of a channel is a gap (NaN). Two missed
+#: 10 Hz / 5 Hz messages are tolerated (battery_status is 5 Hz in PX4 logs).
+DEFAULT_MAX_GAP_S = 0.5
+#: Savitzky-Golay window for the velocity derivative. 1 s spans a multirotor's translational
+#: response (position-loop bandwidth ~1 Hz) while averaging 10 samples of velocity noise.
+SAVGOL_WINDOW_S = 1.0
+#: Quadratic local fit: unbiased derivative for smooth manoeuvres, low noise gain.
+SAVGOL_POLYORDER = 2
+
+
+@dataclass(frozen=True)
+class FlightData:
+    """Uniformly sampled flight; every array has the sample axis first, NaN = unknown."""
+
+    t_s: np.ndarray                 # (N,)
+    vel_ned_m_s: np.ndarray         # (N, 3)
+    acc_ned_m_s2: np.ndarray        # (N, 3) Savitzky-Golay derivative of vel_ned_m_s
+    r_world_from_body: np.ndarray   # (N, 3, 3)
+    rates_frd_rad_s: np.ndarray     # (N, 3)
+    ang_acc_frd_rad_s2: np.ndarray  # (N, 3) Savitzky-Golay derivative of rates
+    height_agl_m: np.ndarray        # (N,)
+    alt_amsl_m: np.ndarray          # (N,)
+    voltage_v: np.ndarray           # (N,)
+    current_a: np.ndarray           # (N,)
+    in_air: np.ndarray = None       # (N,) float 1/0/NaN (unknown)
+    notes: tuple[str, ...] = ()
+    source: str = ""
+
+    # ---------------------------------------------------------------------------------
+    @property
+    def n(self) -> int:
+        return len(self.t_s)
+
+    @property
+    def dt_s(self) -> float:
+        return float(np.median(np.diff(self.t_s))) if self.n > 1 else math.nan
+
+    @property
+    def power_w(self) -> np.ndarray:
+        """Measured electrical power V*I (NaN where either is unknown)."""
+        return self.voltage_v * self.current_a
+
+    @property
+    def kinematics_valid(self) -> np.ndarray:
+        """Samples where the model can be evaluated (all kinematic inputs known)."""
+        ok = np.all(np.isfinite(self.vel_ned_m_s), axis=1) & np.all(np.isfinite(self.acc_ned_m_s2), axis=1)
+        ok &= np.all(np.isfinite(self.r_world_from_body.reshape(self.n, 9)), axis=1)
+        ok &= np.all(np.isfinite(self.rates_frd_rad_s), axis=1) & np.all(np.isfinite(self.ang_acc_frd_rad_s2), axis=1)
+        return ok
+
+    @property
+    def valid(self) -> np.ndarray:
+        """Samples usable for the discrepancy: kinematics and measured power known."""
+        return self.kinematics_valid & np.isfinite(self.power_w)
+
+    @property
+    def speed_h_m_s(self) -> np.ndarray:
+        return np.hypot(self.vel_ned_m_s[:, 0], self.vel_ned_m_s[:, 1])
+
+    @property
+    def climb_m_s(self) -> np.ndarray:
+        """Vertical speed, up positive."""
+        return -self.vel_ned_m_s[:, 2]
+
+    @property
+    def vel_frd_m_s(self) -> np.ndarray:
+        return rotate_to_body(self.r_world_from_body, self.vel_ned_m_s)
+
+    def kinematic_state(self) -> KinematicState:
+        """The model input. Unknown samples are filled with a harmless hover state so the
+        vectorised model runs; callers mask them out with :attr:`valid` (never use them)."""
+        ok = self.kinematics_valid
+        eye = np.broadcast_to(np.eye(3), (self.n, 3, 3))
+
+        def fill(a, v=0.0):
+            a = np.array(a, dtype=float)
+            a[~ok] = v
+            return a
+
+        R = np.where(ok[:, None, None], np.nan_to_num(self.r_world_from_body), eye)
+        return KinematicState(
+            vel_ned_m_s=fill(self.vel_ned_m_s),
+            acc_ned_m_s2=fill(self.acc_ned_m_s2),
+            r_world_from_body=R,
+            rates_frd_rad_s=fill(self.rates_frd_rad_s),
+            ang_acc_frd_rad_s2=fill(self.ang_acc_frd_rad_s2),
+            height_agl_m=self.height_agl_m,
+            alt_amsl_m=np.where(np.isfinite(self.alt_amsl_m), self.alt_amsl_m, np.nan),
+            t_s=self.t_s,
+        )
+
+    def subset(self, mask: np.ndarray) -> "FlightData":
+        """Samples where ``mask`` is true (keeps the arrays; the grid is then not uniform)."""
+        m = np.asarray(mask, dtype=bool)
+        kw = {}
+        for f in ("t_s", "vel_ned_m_s", "acc_ned_m_s2", "r_world_from_body", "rates_frd_rad_s", "ang_acc_frd_rad_s2",
+                  "height_agl_m", "alt_amsl_m", "voltage_v", "current_a", "in_air"):
+            kw[f] = getattr(self, f)[m]
+        return replace(self, **kw)
+
+    # ---------------------------------------------------------------------------------
+    @classmethod
+    def from_samples(
+        cls,
+        samples: Iterable[TelemetrySample],
+        *,
+        rate_hz: float = DEFAULT_RATE_HZ,
+        max_gap_s: float = DEFAULT_MAX_GAP_S,
+        savgol_window_s: float = SAVGOL_WINDOW_S,
+        source: str = "",
+    ) -> "FlightData":
+        """Resample telemetry onto a uniform grid (see the module doc for gaps and derivatives)."""
+        rows = []
+        notes: list[str] = []
+        t_max = -math.inf
+        dropped = 0
+        for s in samples:
+            t = float(s.t_s)
+            if not math.isfinite(t) or t <= t_max:
+                dropped += 1
+                continue
+            t_max = t
+            rows.append((
+                t, *s.vel_ned_m_s, *s.q_wxyz, *s.rates_frd_rad_s, s.height_agl_m, s.alt_amsl_m,
+                s.voltage_v, s.current_a, math.nan if s.in_air is None else float(s.in_air), s.pos_ned_m[2],
+            ))
+        if dropped:
+            notes.append(f"dropped {dropped} samples whose time was not after the previous one (backwards or duplicated)")
+            log.warning(notes[-1])
+        if len(rows) < 2:
+            raise ValueError(f"need at least 2 time-ordered samples, got {len(rows)}")
+        a = np.array(rows, dtype=float)
+        t_raw = a[:, 0]
+        dt = 1.0 / rate_hz
+        grid = np.arange(t_raw[0], t_raw[-1] + 0.5 * dt, dt)
+
+        def channel(cols):
+            """Interpolate columns onto the grid; NaN where no finite sample is within max_gap_s."""
+            out = np.full((len(grid), len(cols)), np.nan)
+            for j, c in enumerate(cols):
+                y = a[:, c]
+                ok = np.isfinite(y)
+                if ok.sum() < 2:
+                    continue
+                tt, yy = t_raw[ok], y[ok]
+                v = np.interp(grid, tt, yy)
+                # distance from every grid point to the nearest real sample of this channel
+                idx = np.clip(np.searchsorted(tt, grid), 1, len(tt) - 1)
+                near = np.minimum(np.abs(grid - tt[idx - 1]), np.abs(tt[idx] - grid))
+                # and the bracketing samples must not straddle a gap
+                span = tt[idx] - tt[idx - 1]
+                bad = (near > max_gap_s) | ((span > 2 * max_gap_s) & (grid > tt[0]) & (grid < tt[-1]))
+                v[bad | (grid < tt[0] - max_gap_s) | (grid > tt[-1] + max_gap_s)] = np.nan
+                out[:, j] = v
+            return out
+
+        vel = channel([1, 2, 3])
+        # Quaternion sign continuity before interpolating components (q and -q are one attitude).
+        q = a[:, 4:8].copy()
+        qok = np.all(np.isfinite(q), axis=1)
+        if qok.any():
+            qq = q[qok]
+            flip = np.concatenate([[1.0], np.sign(np.einsum("ij,ij->i", qq[1:], qq[:-1]))])
+            flip[flip == 0] = 1.0
+            q[qok] = qq * np.cumprod(flip)[:, None]
+            a[:, 4:8] = q
+        qg = channel([4, 5, 6, 7])
+        qok_g = np.all(np.isfinite(qg), axis=1) & (np.linalg.norm(np.nan_to_num(qg), axis=1) > 0.5)
+        R = np.full((len(grid), 3, 3), np.nan)
+        if qok_g.any():
+            R[qok_g] = quat_to_dcm(qg[qok_g])
+        rates = channel([8, 9, 10])
+        height = channel([11])[:, 0]
+        alt = channel([12])[:, 0]
+        volt = channel([13])[:, 0]
+        curr = channel([14])[:, 0]
+        in_air = channel([15])[:, 0]
+        if np.all(~np.isfinite(height)):
+            # No height above ground: use the local-frame height above the first position (home),
+            # as PX4 does for landing detection without a rangefinder. Documented in notes.
+            z = channel([16])[:, 0]
+            if np.isfinite(z).any():
+                z0 = z[np.isfinite(z)][0]
+                height = -(z - z0)
+                notes.append("height_agl_m from local position relative to the first sample (no rangefinder/home height)")
+        win = max(SAVGOL_POLYORDER + 2, int(round(savgol_window_s * rate_hz)) | 1)
+        acc = _savgol_derivative(vel, win, dt)
+        ang_acc = _savgol_derivative(rates, win, dt)
+        fd = cls(grid, vel, acc, R, rates, ang_acc, height, alt, volt, curr, in_air, tuple(notes), source)
+        n_bad = int((~fd.valid).sum())
+        if n_bad:
+            fd = replace(fd, notes=fd.notes + (f"{n_bad} of {fd.n} grid samples lack a kinematic input or V*I (masked)",))
+        return fd
+
+    @classmethod
+    def from_arrays(cls, t_s, vel_ned_m_s, r_world_from_body, rates_frd_rad_s, height_agl_m, voltage_v, current_a,
+                    *, alt_amsl_m=None, savgol_window_s: float = SAVGOL_WINDOW_S, source: str = "arrays") -> "FlightData":
+        """From uniformly sampled arrays (synthetic data); derivatives as in :meth:`from_samples`."""
+        t = np.asarray(t_s, dtype=float)
+        dt = float(np.median(np.diff(t)))
+        win = max(SAVGOL_POLYORDER + 2, int(round(savgol_window_s / dt)) | 1)
+        vel = np.asarray(vel_ned_m_s, dtype=float)
+        rates = np.asarray(rates_frd_rad_s, dtype=float)
+        alt = np.zeros(len(t)) if alt_amsl_m is None else np.asarray(alt_amsl_m, dtype=float)
+        return cls(t, vel, _savgol_derivative(vel, win, dt), np.asarray(r_world_from_body, dtype=float), rates,
+                   _savgol_derivative(rates, win, dt), np.asarray(height_agl_m, dtype=float), alt,
+                   np.asarray(voltage_v, dtype=float), np.asarray(current_a, dtype=float),
+                   np.ones(len(t)), (), source)
+
+
+def _savgol_derivative(x: np.ndarray, window: int, dt: float) -> np.ndarray:
+    """d/dt of (N, k) columns, by Savitzky-Golay on each finite run >= window; NaN elsewhere."""
+    out = np.full_like(x, np.nan, dtype=float)
+    ok = np.all(np.isfinite(x), axis=1)
+    for start, stop in _runs(ok):
+        if stop - start >= window:
+            out[start:stop] = savgol_filter(x[start:stop], window, SAVGOL_POLYORDER, deriv=1, delta=dt, axis=0, mode="interp")
+    return out
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """[start, stop) index ranges where ``mask`` is true."""
+    m = np.concatenate([[False], np.asarray(mask, dtype=bool), [False]])
+    d = np.diff(m.astype(np.int8))
+    return list(zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1)))
+
+
+def runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    return _runs(mask)
+
+
+# ------------------------------------------------------------------------------------------
+# Synthetic flight for tests and demonstrations: an analytic trajectory flown by a "truth"
+# profile. Kept here (not in tests) so docs and benchmarks can build the same flight.
+@dataclass(frozen=True)
+class Leg:
+    """Move to (north, east, up) in ``duration_s`` (quintic, zero velocity/acceleration at
+    both ends), then hold for ``hold_s``; ``yaw_deg`` is the heading reached at the end."""
+
+    north_m: float
+    east_m: float
+    up_m: float
+    duration_s: float
+    hold_s: float = 0.0
+    yaw_deg: float | None = None
+
+
+def rich_legs() -> list[Leg]:
+    """Hovers at several heights (incl. < 1 m), climbs/descents, fast legs in 4 body
+    directions (the heading is kept north), accelerations and turns. ~330 s."""
+    return [
+        Leg(0, 0, 0.12, 3, 22),         # skim hover 12 cm (strong ground effect)
+        Leg(0, 0, 0.30, 2, 20),         # low hover 30 cm
+        Leg(0, 0, 0.7, 2, 12),
+        Leg(0, 0, 10, 5, 12),           # climb, hover at 10 m
+        Leg(0, 0, 30, 8, 8),            # fast climb
+        Leg(120, 0, 30, 12, 4),         # fast forward (north, heading north)
+        Leg(0, 0, 30, 12, 4),           # fast backward
+        Leg(0, 90, 30, 10, 4),          # fast right (east)
+        Leg(0, -20, 30, 10, 4),         # fast left
+        Leg(0, -20, 30, 6, 6, yaw_deg=180),   # turn in place
+        Leg(60, 30, 20, 12, 4, yaw_deg=90),   # diagonal, descending, turning
+        Leg(0, 0, 20, 10, 4, yaw_deg=0),
+        Leg(0, 0, 4, 6, 10),            # descent
+        Leg(0, 0, 0.12, 6, 18),         # back to skim
+        Leg(0, 0, 0.0, 3, 5),           # land
+    ]
+
+
+def _quintic(s):
+    return 10 * s**3 - 15 * s**4 + 6 * s**5, (30 * s**2 - 60 * s**3 + 30 * s**4), (60 * s - 180 * s**2 + 120 * s**3)
+
+
+def synthetic_trajectory(legs: list[Leg] | None = None, rate_hz: float = DEFAULT_RATE_HZ, start_up_m: float = 0.0):
+    """Analytic position/velocity/acceleration (NED) and yaw of the leg sequence."""
+    legs = rich_legs() if legs is None else legs
+    dt = 1.0 / rate_hz
+    segs = []
+    p0 = np.array([0.0, 0.0, -start_up_m])
+    yaw0 = 0.0
+    t0 = 0.0
+    for leg in legs:
+        p1 = np.array([leg.north_m, leg.east_m, -leg.up_m])
+        yaw1 = yaw0 if leg.yaw_deg is None else math.radians(leg.yaw_deg)
+        segs.append((t0, leg.duration_s, p0, p1, yaw0, yaw1))
+        t0 += leg.duration_s
+        segs.append((t0, leg.hold_s, p1, p1, yaw1, yaw1))
+        t0 += leg.hold_s
+        p0, yaw0 = p1, yaw1
+    t = np.arange(0.0, t0, dt)
+    pos = np.zeros((len(t), 3))
+    vel = np.zeros((len(t), 3))
+    acc = np.zeros((len(t), 3))
+    yaw = np.zeros(len(t))
+    for ts, d, pa, pb, ya, yb in segs:
+        m = (t >= ts) & (t < ts + d)
+        if not m.any() or d <= 0:
+            continue
+        s = (t[m] - ts) / d
+        f, fd, fdd = _quintic(s)
+        pos[m] = pa + np.outer(f, pb - pa)
+        vel[m] = np.outer(fd / d, pb - pa)
+        acc[m] = np.outer(fdd / d**2, pb - pa)
+        yaw[m] = ya + f * (yb - ya)
+    return t, pos, vel, acc, yaw
+
+
+def synthetic_flight(truth_profile, *, legs: list[Leg] | None = None, rate_hz: float = DEFAULT_RATE_HZ,
+                     seed: int = 0, power_noise_w: float = 2.0, vel_noise_m_s: float = 0.03,
+                     att_noise_rad: float = 0.003, rate_noise_rad_s: float = 0.01, voltage_v: float = 15.2):
+    """A flight of ``truth_profile`` along the legs, measured with seeded Gaussian noise.
+
+    The attitude is what the truth vehicle needs (thrust along mass*(acc - g) minus the truth's
+    drag against the truth's wind: differential flatness), so a model missing drag or wind sees
+    the right tilt but the wrong force. Truth power comes from ``maneuver_power(truth, ...)`` on
+    the noise-free trajectory; the noise is added afterwards to what is "measured".
+    Returns (FlightData, truth_power_w).
+    """
+    from ..core import effects as fx
+    from ..core import rotor_model as rm
+
+    rng = np.random.default_rng(seed)
+    t, pos, vel, acc, yaw = synthetic_trajectory(legs, rate_hz)
+    height = np.maximum(-pos[:, 2], 0.0)
+    eff = truth_profile.effects
+    g = truth_profile.airframe.g_m_s2
+    v_air = fx.air_velocity(vel, eff.get("wind", "wind_ned_m_s"), eff.is_on("wind"))
+    rho = rm.density_for(truth_profile, np.zeros(len(t)))
+    f_req = truth_profile.total_mass_kg * (acc - np.array([0.0, 0.0, g]))
+    if eff.is_on("parasite_drag"):
+        f_req = f_req - fx.parasite_drag_force_n(rho, eff.get("parasite_drag", "drag_area_m2"), v_air)
+    R = attitude_for_thrust_direction(f_req, yaw)
+    rates = body_rates_from_dcm(R, t)
+    truth = rm.maneuver_power(truth_profile, KinematicState(vel, acc, R, rates, None, height, np.zeros(len(t)), t))
+    p_true = truth.total_power_w
+    # measured
+    p_meas = p_true + rng.normal(0.0, power_noise_w, len(t))
+    v_meas = vel + rng.normal(0.0, vel_noise_m_s, vel.shape)
+    dR = _small_rotations(rng.normal(0.0, att_noise_rad, (len(t), 3)))
+    R_meas = R @ dR
+    rates_meas = rates + rng.normal(0.0, rate_noise_rad_s, rates.shape)
+    volt = np.full(len(t), voltage_v)
+    fd = FlightData.from_arrays(t, v_meas, R_meas, rates_meas, height, volt, p_meas / volt, source="synthetic")
+    return fd, p_true
+
+
+def body_rates_from_dcm(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Body rates from an attitude history: vee(R^T dR/dt), central differences."""
+    dR = np.gradient(R, t, axis=0)
+    W = np.einsum("nji,njk->nik", R, dR)
+    return np.stack([0.5 * (W[:, 2, 1] - W[:, 1, 2]), 0.5 * (W[:, 0, 2] - W[:, 2, 0]), 0.5 * (W[:, 1, 0] - W[:, 0, 1])], axis=1)
+
+
+def _small_rotations(rotvec: np.ndarray) -> np.ndarray:
+    """Rodrigues formula for rotation vectors (N, 3)."""
+    th = np.linalg.norm(rotvec, axis=1)[:, None, None]
+    k = rotvec / np.maximum(np.linalg.norm(rotvec, axis=1, keepdims=True), 1e-300)
+    K = np.zeros((len(rotvec), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
+    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * (K @ K)
+
+
+__all__ = ["FlightData", "Leg", "rich_legs", "synthetic_trajectory", "synthetic_flight", "body_rates_from_dcm", "runs",
+           "DEFAULT_RATE_HZ", "DEFAULT_MAX_GAP_S", "SAVGOL_WINDOW_S", "SAVGOL_POLYORDER"]

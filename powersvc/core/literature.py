@@ -299,7 +299,10 @@ class MomentumTheory:
             # FoM = ideal / actual hover shaft power of the profile's rotor model (its definition).
             fom = derived_rotor_coefficients(p).figure_of_merit
         if not 0 < fom <= 1:
-            raise ModelUnavailable(f"{p.name}: figure of merit must be in (0, 1], got {fom}")
+            raise ModelUnavailable(
+                f"{p.name}: figure of merit {fom:.4g} is not in (0, 1] (derived from the rotor parameters unless "
+                "[literature.momentum] figure_of_merit is given); the momentum model does not apply"
+            )
         cda = float(p.effects.get("parasite_drag", "drag_area_m2")) if p.effects.is_on("parasite_drag") else 0.0
         return cls(p.total_mass_kg, p.airframe.g_m_s2, p.n_rotors, p.rotor.disc_area_m2, rho, fom, cda)
 

@@ -456,6 +456,18 @@ class MavlinkFace:
                 if msg is None:
                     break
                 self._dispatch(link, msg)
+            self._drop_partial_datagram(link)
+
+    def _drop_partial_datagram(self, link: _Link) -> None:
+        """On UDP a MAVLink packet never spans datagrams: bytes left in the parser once the socket is empty are a
+        truncated packet, and keeping them would swallow the start of the next datagram."""
+        mav = link.conn.mav
+        if isinstance(link.conn, mavutil.mavudp) and mav.buf_len() > 0:
+            self.stats["bad_data"] += 1
+            log.debug("dropped %d bytes of a truncated packet on %s", mav.buf_len(), link.url)
+            mav.buf = bytearray()
+            mav.buf_index = 0
+            mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
 
     def _dispatch(self, link: _Link, msg) -> None:
         mtype = msg.get_type()

@@ -23,6 +23,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "endurance": ("powersvc.cli_power", "flight time: ideal energy bound and battery model to cutoff"),
     "profile": ("powersvc.cli_power", "vehicle profiles: new, show, list"),
     "effects": ("powersvc.cli_power", "the effect catalog with formulas and sources"),
+    "calibrate": ("powersvc.cli_discrepancy", "fit the coefficients of the profile's terms to one flight log"),
+    "discrepancy": ("powersvc.cli_discrepancy", "locate, name and add the missing effects of a profile from a flight log"),
 }
 
 EXIT_USAGE = 2

@@ -26,6 +26,9 @@ from .units import S_PER_H
 #: Below this pack resistance the quadratic is replaced by its R0 -> 0 limit I = P / E (the
 #: rationalised root used below is exact at R0 = 0 anyway; this only guards the max-power point).
 R0_MIN_OHM = 1e-12
+#: Charge comparisons (reserve) tolerate float rounding of SoC x capacity: 1 uAh is far below any
+#: coulomb counter's resolution (MAVLink reports mAh).
+CHARGE_TOLERANCE_AH = 1e-9
 
 
 @dataclass(frozen=True)
@@ -181,7 +184,7 @@ def remaining_charge_ah(params: BatteryParams, state: BatteryState):
 
 def reserve_reached(params: BatteryParams, state: BatteryState):
     """True where the charge left is at or below the reserve."""
-    return remaining_charge_ah(params, state) <= np.asarray(params.reserve_ah, dtype=float)
+    return remaining_charge_ah(params, state) <= np.asarray(params.reserve_ah, dtype=float) + CHARGE_TOLERANCE_AH
 
 
 def remaining_fraction(params: BatteryParams, state: BatteryState):

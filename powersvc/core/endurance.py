@@ -112,7 +112,7 @@ def simulate_to_cutoff(
     de_prev = np.zeros(ishape)
 
     # Already at or below the reserve at the start.
-    at_res = soc * cap <= reserve
+    at_res = soc * cap <= reserve + bat.CHARGE_TOLERANCE_AH
     reason[at_res] = _RESERVE
     time_s[at_res] = 0.0
     active &= ~at_res
@@ -159,7 +159,7 @@ def simulate_to_cutoff(
         de = np.where(active, voltage * current * dt_s / S_PER_H, 0.0)
         soc_new = soc - dq / cap
         rem_old, rem_new = soc * cap, soc_new * cap
-        res = active & (rem_new <= reserve)
+        res = active & (rem_new <= reserve + bat.CHARGE_TOLERANCE_AH)
         if res.any():
             with np.errstate(divide="ignore", invalid="ignore"):
                 frac = np.clip(np.where(rem_old > rem_new, (rem_old - reserve) / (rem_old - rem_new), 1.0), 0.0, 1.0)

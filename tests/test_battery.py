@@ -1,0 +1,230 @@
+"""Battery equivalent circuit and the endurance simulation."""
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from powersvc.core import battery as bat
+from powersvc.core import endurance as en
+from powersvc.core.profile import OCV_TABLES_V_PER_CELL, load_profile
+
+
+@pytest.fixture(scope="module")
+def f450():
+    return load_profile("f450")
+
+
+@pytest.fixture(scope="module")
+def pack(f450):
+    return f450.battery
+
+
+def test_ocv_endpoints_match_table(pack):
+    soc_t, v_cell = OCV_TABLES_V_PER_CELL["lipo"]
+    # 4S LiPo: 4 x 4.20 V full, 4 x 3.27 V empty (table ends), held beyond.
+    assert bat.ocv_v(pack, 1.0) == pytest.approx(4 * 4.20)
+    assert bat.ocv_v(pack, 0.0) == pytest.approx(4 * 3.27)
+    assert bat.ocv_v(pack, 1.2) == pytest.approx(16.8)
+    assert bat.ocv_v(pack, -0.1) == pytest.approx(13.08)
+    # Interior point halfway between the 0.5 (3.82) and 0.6 (3.87) breakpoints.
+    assert bat.ocv_v(pack, 0.55) == pytest.approx(4 * 3.845)
+    soc, v = pack.ocv_table
+    np.testing.assert_allclose(bat.ocv_v(pack, soc), v)
+
+
+def test_ocv_slope(pack):
+    # Segment 0.9..1.0 of the LiPo table: (4.20 - 4.08) / 0.1 V per cell.
+    assert bat.docv_dsoc_v(pack, 0.95) == pytest.approx(4 * 1.2)
+    assert bat.docv_dsoc_v(pack, 0.02) == pytest.approx(4 * (3.61 - 3.27) / 0.05)
+    # Away from breakpoints (where the one-sided slopes differ).
+    s = np.array([0.013, 0.07, 0.15, 0.26, 0.33, 0.47, 0.52, 0.68, 0.71, 0.85, 0.93, 0.99])
+    h = 1e-6
+    num = (bat.ocv_v(pack, s + h) - bat.ocv_v(pack, s - h)) / (2 * h)
+    np.testing.assert_allclose(bat.docv_dsoc_v(pack, s), num, rtol=1e-5)
+
+
+def test_solve_current_power_balance():
+    e = np.array([16.8, 15.0, 12.0])
+    vrc = np.array([0.0, 0.3, 0.1])
+    r0 = 0.03
+    p = np.array([137.46, 400.0, 50.0])
+    i, v, ok = bat.solve_current(e, vrc, r0, p)
+    assert ok.all()
+    np.testing.assert_allclose(v * i, p, rtol=1e-12)
+    np.testing.assert_allclose(v, e - vrc - r0 * i, rtol=1e-12)
+    # Hand value: E = 16.8, R0 = 0.03, P = 137.46: I = (16.8 - sqrt(16.8^2 - 4*0.03*137.46)) / 0.06
+    assert i[0] == pytest.approx((16.8 - math.sqrt(16.8**2 - 4 * 0.03 * 137.46)) / 0.06, rel=1e-12)
+    # Sag under load.
+    assert (v < e - vrc).all()
+
+
+def test_solve_current_r0_zero_limit():
+    i, v, ok = bat.solve_current(14.8, 0.0, 0.0, 100.0)
+    assert ok and i == pytest.approx(100.0 / 14.8) and v == pytest.approx(14.8)
+    i_small, _, _ = bat.solve_current(14.8, 0.0, 1e-9, 100.0)
+    assert i_small == pytest.approx(100.0 / 14.8, rel=1e-6)
+
+
+def test_solve_current_infeasible_flagged():
+    e, r0 = 16.8, 0.03
+    p_max = e * e / (4 * r0)  # 2352 W
+    i, v, ok = bat.solve_current(e, 0.0, r0, [0.99 * p_max, 1.01 * p_max, 10 * p_max])
+    assert ok.tolist() == [True, False, False]
+    # Max-power point for the infeasible ones.
+    np.testing.assert_allclose(i[1:], e / (2 * r0))
+    np.testing.assert_allclose(v[1:], e / 2)
+
+
+def test_solve_current_nan_is_unknown_not_infeasible():
+    i, v, ok = bat.solve_current(16.8, 0.0, 0.03, np.nan)
+    assert np.isnan(i) and np.isnan(v) and ok
+
+
+def test_rc_step_exact_vs_analytic(pack):
+    st = bat.initial_state(pack)
+    current, dt = 10.0, 7.0
+    tau = pack.rc_r1_ohm * pack.rc_c1_f
+    # One big step equals many small ones and the analytic exponential (I held constant).
+    one, _ = bat.step_current(pack, st, current, dt)
+    many = st
+    for _ in range(700):
+        many, _ = bat.step_current(pack, many, current, dt / 700)
+    analytic = pack.rc_r1_ohm * current * (1 - math.exp(-dt / tau))
+    assert one.v_rc_v == pytest.approx(analytic, rel=1e-12)
+    assert many.v_rc_v == pytest.approx(analytic, rel=1e-9)
+    # Relaxation with no current: V_rc decays by exp(-dt/tau).
+    rest, _ = bat.step_current(pack, one, 0.0, 20.0)
+    assert rest.v_rc_v == pytest.approx(analytic * math.exp(-20.0 / tau), rel=1e-12)
+
+
+def test_coulomb_and_energy_counting(pack, f450):
+    rng = np.random.default_rng(1)
+    st = bat.initial_state(pack)
+    dt = 0.2
+    powers = rng.uniform(50, 300, size=500)
+    q_int = e_int = 0.0
+    for p in powers:
+        st_new, i, v, ok = bat.step(pack, st, p, dt, effects=f450.effects)
+        assert ok
+        q_int += i * dt / 3600.0
+        e_int += v * i * dt / 3600.0
+        # Energy at terminals is the demanded power when feasible.
+        assert v * i == pytest.approx(p, rel=1e-10)
+        st = st_new
+    assert st.consumed_ah == pytest.approx(q_int, rel=1e-12)
+    assert st.consumed_wh == pytest.approx(e_int, rel=1e-12)
+    assert st.consumed_wh == pytest.approx(powers.sum() * dt / 3600.0, rel=1e-10)
+    assert st.soc == pytest.approx(1.0 - q_int / pack.capacity_ah, rel=1e-12)
+
+
+def test_sag_under_load(pack):
+    st = bat.initial_state(pack, soc=0.6)
+    ocv = bat.ocv_v(pack, 0.6)
+    v = bat.terminal_voltage_v(pack, st, 20.0)
+    assert v < ocv
+    assert v == pytest.approx(ocv - 20.0 * pack.r0_ohm)
+    st2, v_start = bat.step_current(pack, st, 20.0, 30.0)
+    # Polarisation builds up: lower voltage later at the same current.
+    assert bat.terminal_voltage_v(pack, st2, 20.0) < v_start
+
+
+def test_effects_switch_resistance(f450, pack):
+    st = bat.initial_state(pack, soc=0.5)
+    off = f450.with_effects(enabled=[e for e in f450.effects.enabled if e != "battery_resistance"]).effects
+    assert bat.terminal_voltage_v(pack, st, 30.0, effects=off) == pytest.approx(bat.ocv_v(pack, 0.5))
+    doubled = f450.with_effects(battery_resistance={"r0_scale": 2.0}).effects
+    assert bat.terminal_voltage_v(pack, st, 30.0, effects=doubled) == pytest.approx(bat.ocv_v(pack, 0.5) - 60.0 * pack.r0_ohm)
+    st2, _, _, _ = bat.step(pack, st, 200.0, 10.0, effects=off)
+    assert st2.v_rc_v == 0.0
+
+
+def test_cutoff_reserve_remaining(pack):
+    assert bat.cutoff_reached(pack, 13.9) and bat.cutoff_reached(pack, 14.0) and not bat.cutoff_reached(pack, 14.1)
+    assert not bat.cutoff_reached(pack, np.nan)
+    with_res = dataclasses.replace(pack, reserve_ah=0.3)
+    st = bat.initial_state(with_res, soc=0.2)   # 0.3 Ah left = reserve
+    assert bat.reserve_reached(with_res, st)
+    assert bat.remaining_fraction(with_res, st) == pytest.approx(0.0)
+    st = bat.initial_state(with_res, soc=0.6)   # 0.9 Ah left, 0.6 Ah above the reserve of 1.2 usable
+    assert not bat.reserve_reached(with_res, st)
+    assert bat.remaining_fraction(with_res, st) == pytest.approx(0.5)
+
+
+def test_vectorised_batch_equals_loop(pack, f450):
+    r0 = np.array([0.01, 0.03, 0.08])
+    soc = np.array([1.0, 0.7, 0.4])
+    p = np.array([100.0, 250.0, 600.0])
+    batch = dataclasses.replace(pack, r0_ohm=r0)
+    st = bat.initial_state(batch, soc=soc)
+    for _ in range(20):
+        st, i, v, ok = bat.step(batch, st, p, 1.0, effects=f450.effects)
+    for k in range(3):
+        pk = dataclasses.replace(pack, r0_ohm=float(r0[k]))
+        s = bat.initial_state(pk, soc=float(soc[k]))
+        for _ in range(20):
+            s, ik, vk, okk = bat.step(pk, s, float(p[k]), 1.0, effects=f450.effects)
+        assert st.soc[k] == pytest.approx(s.soc, rel=1e-13)
+        assert st.v_rc_v[k] == pytest.approx(s.v_rc_v, rel=1e-13)
+        assert v[k] == pytest.approx(vk, rel=1e-13)
+
+
+# --------------------------------------------------------------------------------------------
+def test_ideal_endurance_seed001(f450):
+    # models.md section 4: 22.2 Wh / 137.46 W = 9.69 min = 581 s.
+    assert f450.battery.usable_energy_wh == pytest.approx(22.2)
+    assert en.flight_time_ideal_s(f450.battery, 137.46) == pytest.approx(581.4, rel=0.005)
+    assert math.isnan(en.flight_time_ideal_s(f450.battery, 0.0))
+    assert math.isnan(en.flight_time_ideal_s(f450.battery, np.nan))
+
+
+def test_simulation_ideal_source_matches_coulomb_bound(f450):
+    # Ideal source (no resistance), reserve as the stop: time = reserve-limited charge / current
+    # integrated over the OCV curve; energy delivered = P t exactly.
+    off = f450.with_effects(enabled=[e for e in f450.effects.enabled if e != "battery_resistance"]).effects
+    pack = dataclasses.replace(f450.battery, reserve_ah=0.5, cutoff_v_per_cell=3.3)
+    r = en.simulate_to_cutoff(pack, 100.0, 0.5, effects=off)
+    assert r.reason == "reserve"
+    assert r.charge_ah == pytest.approx(1.0, rel=1e-9)
+    assert r.energy_wh == pytest.approx(100.0 * r.time_s / 3600.0, rel=1e-9)
+    # Charge from 1.0 to 0.333 SoC at 100 W: integral of P/OCV(soc); check with a fine quadrature.
+    soc = np.linspace(1.0, 1.0 - 1.0 / 1.5, 20001)
+    # dt = C dsoc * 3600 * OCV / P
+    t_ref = np.trapezoid(bat.ocv_v(pack, soc), -soc) * pack.capacity_ah * 3600.0 / 100.0
+    assert r.time_s == pytest.approx(t_ref, rel=2e-3)
+
+
+def test_simulation_reasons_and_batch(f450):
+    pack = f450.battery
+    p = np.array([137.46, 300.0, 5000.0, np.nan])
+    r = en.simulate_to_cutoff(pack, p, 0.5, effects=f450.effects)
+    assert r.reason.tolist() == ["cutoff_voltage", "cutoff_voltage", "brownout", "unknown_power"]
+    assert r.time_s[2] == 0.0 and math.isnan(r.time_s[3])
+    # Sag and cutoff shorten flight below the ideal bound, more at higher power.
+    ideal = en.flight_time_ideal_s(pack, p[:2])
+    assert (r.time_s[:2] < ideal).all() and r.time_s[0] > 0.8 * ideal[0]
+    assert (r.time_s[0] - ideal[0]) / ideal[0] > (r.time_s[1] - ideal[1]) / ideal[1]
+    # Terminal voltage at the end is the cutoff.
+    v_tr = r.trace_voltage_v[:, 0]
+    assert np.nanmin(v_tr) > pack.cutoff_voltage_v
+    # Per-member results equal separate scalar runs.
+    for k in range(2):
+        rk = en.simulate_to_cutoff(pack, float(p[k]), 0.5, effects=f450.effects)
+        assert rk.time_s == pytest.approx(r.time_s[k], rel=1e-12)
+        assert rk.reason == r.reason[k]
+    # max_time.
+    rm = en.simulate_to_cutoff(pack, 10.0, 1.0, effects=f450.effects, max_s=60.0)
+    assert rm.reason == "max_time" and rm.time_s == pytest.approx(60.0)
+
+
+def test_simulation_power_function_and_convergence(f450):
+    pack = f450.battery
+
+    def demand(t_s, state):
+        return np.where(t_s < 120.0, 300.0, 137.46)
+
+    r1 = en.simulate_to_cutoff(pack, demand, 1.0, effects=f450.effects)
+    r2 = en.simulate_to_cutoff(pack, demand, 0.1, effects=f450.effects)
+    assert r1.reason == r2.reason == "cutoff_voltage"
+    assert r1.time_s == pytest.approx(r2.time_s, rel=3e-3)
+    assert en.flight_time_to_cutoff_s(pack, 137.46, effects=f450.effects) > r2.time_s

@@ -104,13 +104,15 @@ class LiveSource:
         self._backoff_s = RECONNECT_BACKOFF_MIN_S
         self._next_attempt = 0.0
         self.conn = None
+        self._datagram = not _is_stream_url(url)
         self._open()
 
     # ------------------------------------------------------------------ connection
     def _open(self) -> None:
         self.conn = mavutil.mavlink_connection(
             self.url, source_system=self.source_system, source_component=self.source_component,
-            dialect=self.dialect, autoreconnect=False)
+            # retries=0: one connect attempt; our own backoff handles the rest without blocking poll().
+            dialect=self.dialect, autoreconnect=False, retries=0)
         self.conn.mav.robust_parsing = True
         self._backoff_s = RECONNECT_BACKOFF_MIN_S
 
@@ -183,11 +185,34 @@ class LiveSource:
                 return False
         return bool(r)
 
+    def _recv_datagram_msgs(self) -> list | None:
+        """UDP: parse one datagram on its own. A MAVLink packet never spans datagrams, so bytes left
+        over from a previous (garbage) datagram are dropped instead of eating the next real packet."""
+        s = self.conn.recv()
+        if not s:
+            return None
+        mav = self.conn.mav
+        if mav.buf_len() > 0:
+            self.n_bad_data += 1
+            mav.buf = bytearray()
+            mav.buf_index = 0
+            mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+        msgs = mav.parse_buffer(s) or []
+        for m in msgs:
+            self.conn.post_message(m)
+        return msgs
+
+    def _next_msgs(self) -> list | None:
+        if self._datagram:
+            return self._recv_datagram_msgs()
+        m = self.conn.recv_msg()
+        return None if m is None else [m]
+
     def _drain(self, out: list[TelemetrySample]) -> None:
         """Read every message currently buffered; decode; append samples."""
         while self.conn is not None:
             try:
-                msg = self.conn.recv_msg()
+                msgs = self._next_msgs()
             except mavlink.MAVError as e:  # bad CRC / framing with robust parsing off somewhere
                 self.n_bad_data += 1
                 log.debug("bad data: %s", e)
@@ -198,9 +223,10 @@ class LiveSource:
                 else:
                     log.debug("udp recv: %s", e)
                 return
-            if msg is None:
+            if msgs is None:
                 return
-            self._handle(msg, out)
+            for msg in msgs:
+                self._handle(msg, out)
 
     def _handle(self, msg, out: list[TelemetrySample] | None) -> None:
         if msg.get_type() == "BAD_DATA":
@@ -276,7 +302,7 @@ class LiveSource:
                     return None
             while self.conn is not None:
                 try:
-                    msg = self.conn.recv_msg()
+                    msgs = self._next_msgs()
                 except mavlink.MAVError:
                     self.n_bad_data += 1
                     continue
@@ -284,11 +310,15 @@ class LiveSource:
                     if _is_stream_url(self.url):
                         self._link_lost(str(e))
                     break
-                if msg is None:
+                if msgs is None:
                     break
-                self._handle(msg, self._pending)
-                if msg.get_type() != "BAD_DATA" and match(msg):
-                    return msg
+                found = None
+                for msg in msgs:
+                    self._handle(msg, self._pending)
+                    if found is None and msg.get_type() != "BAD_DATA" and match(msg):
+                        found = msg
+                if found is not None:
+                    return found
             rest = deadline - self.clock()
             if rest <= 0:
                 return None

@@ -72,16 +72,16 @@ def geodetic_to_ned(lat_deg, lon_deg, alt_amsl_m, home_lat_deg, home_lon_deg, ho
 
 # ---------------------------------------------------------------------------------------------------------------
 # Unit factors for MAVLink fields. Inverses of powersvc.core.units helpers (taken from there so the factor lives
-# in one place); m -> mm and m/s -> cm/s are SI prefixes with no helper in units.py yet.
+# in one place).
 # ---------------------------------------------------------------------------------------------------------------
 _MV_PER_V = 1.0 / float(units.mv_to_v(1.0))
 _CA_PER_A = 1.0 / float(units.ca_to_a(1.0))
 _DEGE7_PER_DEG = 1.0 / float(units.degE7_to_deg(1.0))
 _CDEG_PER_DEG = 1.0 / float(units.cdeg_to_deg(1.0))
 _MAH_PER_AH = float(units.ah_to_mah(1.0))
-_MM_PER_M = 1000.0    # SI prefix milli
-_CM_PER_M = 100.0     # SI prefix centi
-_CV_PER_V = 100.0     # SI prefix centi (ESC_TELEMETRY voltage in cV)
+_MM_PER_M = float(units.m_to_mm(1.0))
+_CM_PER_M = float(units.m_s_to_cm_s(1.0))
+_CV_PER_V = float(units.v_to_cv(1.0))  # ESC_TELEMETRY voltage in cV
 _US_PER_S = 1e6
 _MS_PER_S = 1e3
 _NS_PER_S = 1e9

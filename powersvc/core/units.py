@@ -81,3 +81,46 @@ def hj_to_wh(hj):
 
 def wh_to_hj(wh):
     return np.asarray(wh, dtype=float) * J_PER_WH / 100.0
+
+
+def v_to_mv(v):
+    return np.asarray(v, dtype=float) * 1000.0
+
+
+def a_to_ca(a):
+    """Amperes -> MAVLink centi-amperes (10 mA units)."""
+    return np.asarray(a, dtype=float) * 100.0
+
+
+def v_to_cv(v):
+    """Volts -> centi-volts (ESC_TELEMETRY voltage units)."""
+    return np.asarray(v, dtype=float) * 100.0
+
+
+def cv_to_v(cv):
+    return np.asarray(cv, dtype=float) / 100.0
+
+
+def deg_to_degE7(deg):
+    return np.asarray(deg, dtype=float) * 1e7
+
+
+def m_to_mm(m):
+    return np.asarray(m, dtype=float) * 1000.0
+
+
+def mm_to_m(mm):
+    return np.asarray(mm, dtype=float) / 1000.0
+
+
+def m_s_to_cm_s(v):
+    return np.asarray(v, dtype=float) * 100.0
+
+
+def cm_s_to_m_s(v):
+    return np.asarray(v, dtype=float) / 100.0
+
+
+def mg_to_m_s2(mg):
+    """Accelerometer milli-g -> m/s^2."""
+    return np.asarray(mg, dtype=float) * STANDARD_GRAVITY_M_S2 / 1000.0

@@ -1,0 +1,407 @@
+"""6-DOF rigid-body multirotor with first-order rotors, ground contact, wind, and the electrical
+power / battery loop.
+
+Every physical formula comes from ``powersvc.core`` (ONE SOURCE OF PHYSICS): rotor thrust
+(``rotor_model.thrust_from_omega``), rotor inflow (``rotor_model.rotor_inflow``), shaft and electrical
+power by term (``rotor_model.rotor_power``, which includes ground effect), drag
+(``effects.parasite_drag_force_n``), air velocity (``effects.air_velocity``), density
+(``rotor_model.density_for``), mass (``Profile.total_mass_kg``), the battery (``battery.step``). This
+module only integrates: Newton-Euler with a quaternion attitude, the rotor lag, contact.
+
+Frames: world NED with origin at home on the ground (ground plane at down = 0), body FRD,
+quaternion ``q_wxyz`` body -> world (Hamilton), as :mod:`powersvc.core.rotation`.
+
+Integration: semi-implicit Euler at ``physics_hz`` (default 400 Hz): velocity from the forces at the
+start of the step, then position with the new velocity; body rates likewise, attitude by the exact
+quaternion exponential of the new rate over the step.
+
+Rates (why two): the rigid body, rotor lag, thrust and drag are evaluated every physics step. The rotor
+power model (Glauert induced-velocity Newton iteration, blade profile, DC motor) costs ~140 us per call
+whatever the array size, which alone would cap a 400 Hz loop below 20x real time. So every physics step
+*records* its true per-rotor thrust, omega and omega_dot, the body air velocity, rates, height and
+altitude, and every ``power_every`` steps (default 4: 100 Hz) ``rotor_power`` is called once on that
+block of samples (vectorised over time). The electrical power is therefore evaluated at every physics
+step, exactly; the battery is stepped once per block with the block's mean power over the block's
+duration (energy-exact: consumed_wh equals the integral of the per-step power). What runs at the block
+rate is only the feedback into the mechanics: the terminal-voltage cap on rotor speed and the shaft
+(aerodynamic) torque used in the yaw reaction, held for <= 10 ms.
+"""
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+
+from powersvc.core import battery as bat
+from powersvc.core import effects as fx
+from powersvc.core import rotor_model as rm
+from powersvc.core.profile import Profile
+from powersvc.core.units import S_PER_H
+
+from .wind import Wind
+
+log = logging.getLogger(__name__)
+
+DEFAULT_PHYSICS_HZ = 400.0
+#: Physics steps per power/battery block (400 Hz / 4 = 100 Hz feedback rate, see module doc).
+DEFAULT_POWER_EVERY = 8
+#: Coulomb friction coefficient of landing gear on grass/asphalt (0.4-0.7, typical rubber/plastic
+#: skids); only its order matters here: a landed vehicle must not slide.
+GROUND_FRICTION_COEFF = 0.5
+#: Rotor speed below which a motor counts as stopped (rad/s): the ESC draws nothing (no PWM), and
+#: a decaying rotor is set to exactly 0 (no denormal speeds).
+MOTOR_STOPPED_RAD_S = 1e-3
+#: Time constant of the low-pass on the terminal voltage used for the cutoff decision [s]: PX4's
+#: battery library filters the voltage (AlphaFilter, ~1 s) so a takeoff current spike is not a cutoff.
+CUTOFF_FILTER_TAU_S = 1.0
+
+
+def _quat_to_rows(w, x, y, z):
+    """Rotation matrix world_from_body as nine floats (row-major), unit quaternion assumed."""
+    return (
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    )
+
+
+class Dynamics:
+    """State and integrator of one vehicle.
+
+    ``step(omega_cmd)`` advances one physics step with the commanded rotor speeds (rad/s, array (n,)).
+    """
+
+    def __init__(self, profile: Profile, *, wind: Wind | None = None, physics_hz: float = DEFAULT_PHYSICS_HZ,
+                 power_every: int = DEFAULT_POWER_EVERY, home_alt_amsl_m: float = 0.0, initial_soc: float | None = None):
+        if not (math.isfinite(physics_hz) and physics_hz >= 100.0):
+            raise ValueError(f"physics_hz must be >= 100, got {physics_hz!r}")
+        if int(power_every) < 1:
+            raise ValueError("power_every must be >= 1")
+        self.profile = profile
+        self.wind = wind if wind is not None else Wind()
+        self.dt_s = 1.0 / float(physics_hz)
+        self.power_every = int(power_every)
+        self.home_alt_amsl_m = float(home_alt_amsl_m)
+        eff = profile.effects
+        self._wind_on = eff.is_on("wind") or self.wind.active
+        self._drag_on = eff.is_on("parasite_drag")
+        self._cda = float(eff.get("parasite_drag", "drag_area_m2"))
+        self.mass_kg = float(profile.total_mass_kg)
+        self.g = float(profile.airframe.g_m_s2)
+        inertia = profile.airframe.inertia
+        self._I = inertia.tolist()
+        self._Iinv = np.linalg.inv(inertia).tolist()
+        n = profile.n_rotors
+        self.n = n
+        alloc = rm.allocation_for(profile)
+        # Roll and pitch rows of the allocation: the moment of thrusts along body -z at the rotor
+        # positions (r x F); yaw comes from the shaft torques, not from k_M/k_F (see _yaw_torque).
+        self._m_rp = np.ascontiguousarray(alloc.matrix[1:3])
+        self._spins = profile.rotor_spins
+        self._j_rot = float(profile.rotor.inertia_kg_m2)
+        self._tau = float(profile.rotor.time_constant_s)
+        self._lag = 1.0 - math.exp(-self.dt_s / self._tau)  # exact first-order step for a held command
+        self.omega_max_rad_s = float(profile.rotor.max_speed_rad_s)
+        self._ke = float(profile.motor.ke_v_s_rad)
+        self.p_avionics_w = float(rm.avionics_power_w(profile))
+        # --- state
+        self.t_s = 0.0
+        self.pos = [0.0, 0.0, 0.0]
+        self.vel = [0.0, 0.0, 0.0]
+        self.acc = [0.0, 0.0, 0.0]
+        self.q = [1.0, 0.0, 0.0, 0.0]
+        self.w = [0.0, 0.0, 0.0]
+        self.R = _quat_to_rows(1.0, 0.0, 0.0, 0.0)
+        self.specific_force_frd = (0.0, 0.0, -self.g)
+        self.omega = np.zeros(n)
+        self.omega_dot = np.zeros(n)
+        self.thrust = np.zeros(n)
+        self.on_ground = True
+        self.motors_on = False
+        self.wind_now = self.wind.mean
+        # --- power / battery
+        self.rho = float(rm.density_for(profile, self.home_alt_amsl_m))
+        self.battery_params = profile.battery
+        self.battery = bat.initial_state(profile.battery, initial_soc)
+        self.ocv_v = float(bat.ocv_v(profile.battery, self.battery.soc))
+        self.voltage_v = self.ocv_v
+        self.current_a = 0.0
+        self.feasible = True
+        self.cutoff_time_s: float | None = None
+        self.voltage_filtered_v = self.voltage_v
+        self.energy_integral_wh = 0.0          # integral of the per-step electrical power (bookkeeping check)
+        self.power_total_w = self.p_avionics_w  # mean of the last block
+        self._last_rp = None
+        self._last_on = None
+        self._derived = None
+        self.omega_cap = np.full(n, self.omega_max_rad_s)
+        self._shaft_torque = np.zeros(n)
+        k = self.power_every
+        self._blk_thrust = np.zeros((k, n))
+        self._blk_omega = np.zeros((k, n))
+        self._blk_omega_dot = np.zeros((k, n))
+        self._blk_vair = np.zeros((k, 3))
+        self._blk_rates = np.zeros((k, 3))
+        self._blk_height = np.zeros(k)
+        self._blk_alt = np.zeros(k)
+        self._blk_on = np.zeros(k, dtype=bool)
+        self._k = 0
+        self.steps = 0
+
+    # ----------------------------------------------------------------------------------------
+    def reset_battery(self, soc: float | None = None) -> None:
+        self.battery = bat.initial_state(self.profile.battery, soc)
+        self.ocv_v = float(bat.ocv_v(self.profile.battery, self.battery.soc))
+        self.voltage_v = self.ocv_v
+        self.voltage_filtered_v = self.voltage_v
+        self.cutoff_time_s = None
+
+    def place(self, pos_ned_m=(0.0, 0.0, 0.0), yaw_rad: float = 0.0) -> None:
+        """Put the vehicle at rest at a position and heading (tests, scenario start)."""
+        self.pos = [float(x) for x in pos_ned_m]
+        self.vel = [0.0, 0.0, 0.0]
+        self.w = [0.0, 0.0, 0.0]
+        self.q = [math.cos(yaw_rad / 2), 0.0, 0.0, math.sin(yaw_rad / 2)]
+        self.R = _quat_to_rows(*self.q)
+        self.on_ground = self.pos[2] >= 0.0
+
+    def set_hover_state(self) -> None:
+        """Rotors at the hover speed for the current position (tests start in the air, settled)."""
+        t_each = self.mass_kg * self.g / self.n
+        self.omega[:] = rm.omega_from_thrust(self.profile, np.full(self.n, t_each), self.rho)
+        self.thrust = rm.thrust_from_omega(self.profile, self.omega, self.rho)
+        self.motors_on = True
+        self.on_ground = False
+
+    # ----------------------------------------------------------------------------------------
+    def step(self, omega_cmd: np.ndarray, motors_on: bool = True) -> None:
+        """One physics step with the commanded rotor speeds."""
+        dt = self.dt_s
+        prof = self.profile
+        self.motors_on = motors_on
+        # Rotor speed: command capped by the motor limit and by what the battery voltage allows
+        # now (omega_cap), then the first-order lag of ESC + motor + propeller.
+        if motors_on:
+            cmd = np.minimum(np.clip(omega_cmd, 0.0, self.omega_max_rad_s), self.omega_cap)
+        else:
+            cmd = 0.0
+        old = self.omega
+        new = old + (cmd - old) * self._lag
+        if not motors_on and new.max() < MOTOR_STOPPED_RAD_S:
+            new = np.zeros(self.n)
+        self.omega_dot = (new - old) / dt
+        self.omega = new
+        thrust = rm.thrust_from_omega(prof, new, self.rho)
+        self.thrust = thrust
+        t_total = float(thrust.sum())
+        roll_m, pitch_m = self._m_rp.dot(thrust).tolist()
+        # Yaw: reaction of the shaft (aerodynamic) torque plus the rotor inertia's J omega_dot (a CCW
+        # rotor, spin +1, speeding up or loaded pushes the body clockwise seen from above: +z FRD).
+        yaw_m = float(self._spins.dot(self._shaft_torque + self._j_rot * self.omega_dot))
+        # Gyroscopic moment of the spinning rotors: h = sum(-spin J omega) along body z.
+        h_z = -self._j_rot * float(self._spins.dot(new))
+        p, q, r = self.w
+        tx = roll_m - q * h_z
+        ty = pitch_m + p * h_z
+        tz = yaw_m
+
+        # Wind, air velocity, drag (NED).
+        wind = self.wind.step(dt)
+        self.wind_now = wind
+        vx, vy, vz = self.vel
+        if self._wind_on:
+            v_air = fx.air_velocity((vx, vy, vz), wind, True)
+            ax_, ay_, az_ = v_air.tolist()
+        else:
+            ax_, ay_, az_ = vx, vy, vz
+        R = self.R
+        m = self.mass_kg
+        fx_ = -t_total * R[2]
+        fy_ = -t_total * R[5]
+        fz_ = -t_total * R[8]
+        if self._drag_on:
+            d = fx.parasite_drag_force_n(self.rho, self._cda, (ax_, ay_, az_)).tolist()
+            fx_ += d[0]
+            fy_ += d[1]
+            fz_ += d[2]
+        # Specific force (what an accelerometer measures) excludes gravity, includes the ground reaction.
+        sfx, sfy, sfz = fx_ / m, fy_ / m, fz_ / m
+        acc = [sfx, sfy, sfz + self.g]
+
+        # Rotational: I w' = tau - w x (I w)
+        I = self._I
+        iw0 = I[0][0] * p + I[0][1] * q + I[0][2] * r
+        iw1 = I[1][0] * p + I[1][1] * q + I[1][2] * r
+        iw2 = I[2][0] * p + I[2][1] * q + I[2][2] * r
+        ex = tx - (q * iw2 - r * iw1)
+        ey = ty - (r * iw0 - p * iw2)
+        ez = tz - (p * iw1 - q * iw0)
+        Ii = self._Iinv
+        p += (Ii[0][0] * ex + Ii[0][1] * ey + Ii[0][2] * ez) * dt
+        q += (Ii[1][0] * ex + Ii[1][1] * ey + Ii[1][2] * ez) * dt
+        r += (Ii[2][0] * ex + Ii[2][1] * ey + Ii[2][2] * ez) * dt
+
+        # Translational, semi-implicit.
+        nvx = vx + acc[0] * dt
+        nvy = vy + acc[1] * dt
+        nvz = vz + acc[2] * dt
+        px, py, pz = self.pos
+        px += nvx * dt
+        py += nvy * dt
+        pz += nvz * dt
+
+        # Ground contact: no penetration; when pressed onto the ground (net force down), Coulomb
+        # friction on the horizontal velocity and the gear levels the airframe (rates zero, yaw kept).
+        on_ground = False
+        if pz >= 0.0:
+            pz = 0.0
+            if nvz > 0.0:
+                nvz = 0.0
+            normal_n = m * (self.g + sfz)  # > 0 when thrust and drag do not carry the weight
+            if normal_n > 0.0:
+                on_ground = True
+                sfz -= normal_n / m  # the reaction is felt by the accelerometer
+                dv = GROUND_FRICTION_COEFF * normal_n / m * dt
+                sp = math.hypot(nvx, nvy)
+                if sp <= dv:
+                    nvx = nvy = 0.0
+                else:
+                    s = (sp - dv) / sp
+                    nvx *= s
+                    nvy *= s
+                w0, x0, y0, z0 = self.q
+                yaw = math.atan2(2 * (w0 * z0 + x0 * y0), 1 - 2 * (y0 * y0 + z0 * z0))
+                self.q = [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
+                p = q = r = 0.0
+        self.on_ground = on_ground
+        self.acc = [(nvx - vx) / dt, (nvy - vy) / dt, (nvz - vz) / dt]
+        self.vel = [nvx, nvy, nvz]
+        self.pos = [px, py, pz]
+        self.w = [p, q, r]
+
+        # Attitude: q <- q (x) exp(w dt / 2)
+        wn = math.sqrt(p * p + q * q + r * r)
+        qw, qx, qy, qz = self.q
+        if wn > 1e-12:
+            half = 0.5 * wn * dt
+            s = math.sin(half) / wn
+            dw, dx, dy, dz = math.cos(half), p * s, q * s, r * s
+            qw, qx, qy, qz = (
+                qw * dw - qx * dx - qy * dy - qz * dz,
+                qw * dx + qx * dw + qy * dz - qz * dy,
+                qw * dy - qx * dz + qy * dw + qz * dx,
+                qw * dz + qx * dy - qy * dx + qz * dw,
+            )
+            nrm = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+            qw, qx, qy, qz = qw * nrm, qx * nrm, qy * nrm, qz * nrm
+        self.q = [qw, qx, qy, qz]
+        self.R = R2 = _quat_to_rows(qw, qx, qy, qz)
+        # Specific force in body axes (R^T sf).
+        self.specific_force_frd = (
+            R[0] * sfx + R[3] * sfy + R[6] * sfz,
+            R[1] * sfx + R[4] * sfy + R[7] * sfz,
+            R[2] * sfx + R[5] * sfy + R[8] * sfz,
+        )
+        self.t_s += dt
+        self.steps += 1
+
+        # Record this step for the power block (air velocity in body axes: R^T v_air).
+        k = self._k
+        self._blk_thrust[k] = thrust
+        self._blk_omega[k] = new
+        self._blk_omega_dot[k] = self.omega_dot
+        self._blk_vair[k] = (
+            R2[0] * ax_ + R2[3] * ay_ + R2[6] * az_,
+            R2[1] * ax_ + R2[4] * ay_ + R2[7] * az_,
+            R2[2] * ax_ + R2[5] * ay_ + R2[8] * az_,
+        )
+        self._blk_rates[k] = (p, q, r)
+        self._blk_height[k] = -pz
+        self._blk_alt[k] = self.home_alt_amsl_m - pz
+        self._blk_on[k] = motors_on or bool(new.max() > MOTOR_STOPPED_RAD_S)
+        k += 1
+        if k == self.power_every:
+            self._power_block()
+            k = 0
+        self._k = k
+
+    # ----------------------------------------------------------------------------------------
+    def _power_block(self) -> None:
+        prof = self.profile
+        k = self.power_every
+        dt_blk = k * self.dt_s
+        rho = rm.density_for(prof, self._blk_alt)
+        v_par, v_perp = rm.rotor_inflow(prof, self._blk_vair, self._blk_rates)
+        rp = rm.rotor_power(prof, self._blk_thrust, self._blk_omega, rho, v_par, v_perp, self._blk_height,
+                            self._blk_omega_dot)
+        on = self._blk_on[:, None]
+        p_el = np.where(on, rp.electrical_power_w, 0.0)
+        p_step = p_el.sum(axis=1) + self.p_avionics_w
+        p_mean = float(p_step.mean())
+        self.energy_integral_wh += p_mean * dt_blk / S_PER_H
+        state, current, voltage, feasible = bat.step(prof.battery, self.battery, p_mean, dt_blk, effects=prof.effects)
+        self.battery = state
+        self.current_a = float(current)
+        self.voltage_v = float(voltage)
+        self.feasible = bool(feasible)
+        self.ocv_v = float(bat.ocv_v(prof.battery, state.soc))
+        self.power_total_w = p_mean
+        if math.isfinite(self.voltage_v):
+            a = dt_blk / (CUTOFF_FILTER_TAU_S + dt_blk)
+            self.voltage_filtered_v += a * (self.voltage_v - self.voltage_filtered_v)
+        if self.cutoff_time_s is None and bool(bat.cutoff_reached(prof.battery, self.voltage_filtered_v)):
+            self.cutoff_time_s = self.t_s
+            log.info("battery cutoff at t=%.2f s (V=%.2f V)", self.t_s, self.voltage_v)
+        # Held feedback for the mechanics until the next block.
+        self.rho = float(rho[-1])
+        w_last = self._blk_omega[-1]
+        self._shaft_torque = np.divide(rp.shaft_power_w[-1], w_last, out=np.zeros(self.n), where=w_last > MOTOR_STOPPED_RAD_S)
+        # Per-rotor and per-effect figures are derived only when asked for (snapshot/truth), from
+        # the last block's result.
+        self._last_rp = rp
+        self._last_on = self._blk_on.copy()
+        self._derived = None
+        if self.feasible and math.isfinite(self.voltage_v):
+            # Speed the ESC can reach at full duty: V_terminal = R_a I + Ke omega (the resistive part
+            # is what rotor_power's motor voltage adds to the back-EMF).
+            resistive = rp.voltage_v[-1] - self._ke * w_last
+            self.omega_cap = np.maximum((self.voltage_v - resistive) / self._ke, 0.0)
+        else:
+            # The pack cannot deliver the demanded power: the bus collapses to the max-power point.
+            v_bus = self.voltage_v if math.isfinite(self.voltage_v) else 0.0
+            self.omega_cap = np.full(self.n, max(v_bus, 0.0) / self._ke * 0.5)
+
+    def derived(self) -> dict:
+        """Per-rotor electrical figures of the last physics step and per-effect contributions (means
+        over the last power block, as rotor_model.maneuver_power defines them)."""
+        if self._derived is not None:
+            return self._derived
+        rp = self._last_rp
+        prof = self.profile
+        n = self.n
+        if rp is None:
+            z = np.zeros(n)
+            self._derived = {"motor_power_w": z, "motor_current_a": z, "motor_voltage_v": z,
+                             "effect_power_w": {"avionics_load": self.p_avionics_w}}
+            return self._derived
+        on = self._last_on[:, None]
+        on_last = bool(self._last_on[-1])
+        eff = {name: float(np.where(on, v, 0.0).sum(axis=1).mean()) for name, v in rp.shaft_terms_w.items()}
+        copper = float(np.where(on, rp.copper_loss_w, 0.0).sum(axis=1).mean()) / prof.motor.esc_efficiency
+        shaft = float(np.where(on, rp.shaft_power_w, 0.0).sum(axis=1).mean())
+        eff["motor_copper_loss"] = copper
+        eff["motor_other"] = self.power_total_w - self.p_avionics_w - shaft - copper
+        eff["avionics_load"] = self.p_avionics_w
+        z = np.zeros(n)
+        self._derived = {
+            "motor_power_w": rp.electrical_power_w[-1].copy() if on_last else z,
+            "motor_current_a": rp.current_a[-1].copy() if on_last else z,
+            "motor_voltage_v": rp.voltage_v[-1].copy() if on_last else z,
+            "effect_power_w": eff,
+        }
+        return self._derived
+
+    @property
+    def electrical_power_w(self) -> float:
+        return self.power_total_w

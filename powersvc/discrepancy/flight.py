@@ -13,8 +13,9 @@ least one window long. A run shorter than the window gives NaN derivatives. We d
 log's own acceleration field: the model must see the same smoothing on every source (log,
 simulator, synthetic), and IMU specific force includes gravity and vibration.
 
-Time going backwards (reboots, merged logs) and duplicated time stamps: samples whose time is
-not strictly greater than the running maximum are dropped and counted in ``notes``.
+Time going backwards (reboots, merged logs): samples whose time is below the running maximum
+are dropped and counted in ``notes``; of samples with the same time stamp the later (the more
+complete merged snapshot) is kept.
 """
 from __future__ import annotations
 
@@ -151,19 +152,27 @@ class FlightData:
         notes: list[str] = []
         t_max = -math.inf
         dropped = 0
+        replaced = 0
         for s in samples:
             t = float(s.t_s)
-            if not math.isfinite(t) or t <= t_max:
+            if not math.isfinite(t) or t < t_max:
                 dropped += 1
                 continue
+            if t == t_max and rows:
+                # Same time stamp twice (two emitting messages in one cycle): the later snapshot
+                # is the more complete merge; keep it.
+                rows.pop()
+                replaced += 1
             t_max = t
             rows.append((
                 t, *s.vel_ned_m_s, *s.q_wxyz, *s.rates_frd_rad_s, s.height_agl_m, s.alt_amsl_m,
                 s.voltage_v, s.current_a, math.nan if s.in_air is None else float(s.in_air), s.pos_ned_m[2],
             ))
         if dropped:
-            notes.append(f"dropped {dropped} samples whose time was not after the previous one (backwards or duplicated)")
+            notes.append(f"dropped {dropped} samples whose time went backwards or was not finite")
             log.warning(notes[-1])
+        if replaced:
+            notes.append(f"{replaced} samples repeated a time stamp: the later snapshot was kept")
         if len(rows) < 2:
             raise ValueError(f"need at least 2 time-ordered samples, got {len(rows)}")
         a = np.array(rows, dtype=float)
@@ -284,7 +293,7 @@ class Leg:
 
 def rich_legs() -> list[Leg]:
     """Hovers at several heights (incl. < 1 m), climbs/descents, fast legs in 4 body
-    directions (the heading is kept north), accelerations and turns. ~330 s."""
+    directions (the heading is kept north), accelerations and turns. ~245 s."""
     return [
         Leg(0, 0, 0.12, 3, 22),         # skim hover 12 cm (strong ground effect)
         Leg(0, 0, 0.30, 2, 20),         # low hover 30 cm

@@ -1,0 +1,469 @@
+"""Battery state estimator: an extended Kalman filter (filterpy) per vehicle.
+
+State ``x`` (column, shape (5, 1)), index constants below:
+
+=======  ==========================================  =========================
+index    quantity                                    process model
+=======  ==========================================  =========================
+SOC      state of charge of the full pack, 0..1      coulomb counting, input I
+VRC      RC polarisation voltage V_rc, V             first-order RC, input I
+R0       ohmic internal resistance, ohm              random walk
+Q        capacity (SoC 0..1 spans it), Ah            random walk
+KP       power-model correction k_p = P_el / P_model random walk
+=======  ==========================================  =========================
+
+Measurements, each a scalar update (sequential, in this order):
+
+* terminal voltage ``V = OCV(SoC) - V_rc - R0 I`` (Plett 2015, ch. 2; models.md section 5);
+* pseudo-measurement of the electrical power ``V I = k_p P_model`` when the rotor model has a power.
+
+Capacity is observable through the OCV slope: the coulomb count moves the SoC by ``dAh / Q`` and the
+voltage tells how far the OCV actually moved. So the filter works without a configured capacity,
+from a wide prior (see :func:`capacity_prior`).
+
+Robustness: NaN measurements are skipped (never treated as 0); innovations whose squared
+Mahalanobis distance exceeds ``CHI2_GATE_1DOF`` are rejected and counted; after
+``MAX_CONSECUTIVE_REJECTIONS`` in a row the filter is assumed to be wrong rather than the sensor
+and the covariance is inflated (then the measurement is used). Covariance update in Joseph form
+(filterpy's ``ExtendedKalmanFilter.update``), then symmetrised with eigenvalues floored in
+scaled coordinates so ``P`` stays symmetric positive definite.
+
+Convergence (``converged``): sigma_SoC < ``CONVERGED_SOC_SIGMA`` and at least
+``CONVERGED_MIN_LOADED_S`` of current-carrying data (|I| > ``LOADED_CURRENT_C`` C) and relative
+capacity sigma < ``CONVERGED_CAPACITY_REL_SIGMA``. The loaded-time condition exists because at rest
+R0, V_rc and k_p are unobservable and the SoC is only as good as the OCV table.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+
+from ..core import battery
+from ..core.profile import NOMINAL_V_PER_CELL, BatteryParams
+from ..core.units import S_PER_H
+
+log = logging.getLogger(__name__)
+
+SOC, VRC, R0, Q, KP = range(5)
+STATE_NAMES = ("soc", "v_rc_v", "r0_ohm", "capacity_ah", "k_p")
+DIM_X = 5
+
+#: Chi-square 99.9 % quantile for 1 degree of freedom (scipy.stats.chi2.ppf(0.999, 1) = 10.828):
+#: a healthy filter rejects 1 sample in 1000.
+CHI2_GATE_1DOF = 10.828
+#: Consecutive rejections after which the filter (not the sensor) is presumed wrong: 5 s at 10 Hz.
+MAX_CONSECUTIVE_REJECTIONS = 50
+#: Covariance inflation factor applied then.
+REJECTION_INFLATION = 10.0
+
+#: Terminal-voltage noise per series cell, V: ADC noise + OCV-table/hysteresis mismatch (LiPo
+#: hysteresis ~10 mV/cell, Plett 2015 ch. 2.7; PX4 BAT_V_DIV quantisation ~5 mV/cell).
+VOLTAGE_SIGMA_V_PER_CELL = 0.012
+#: Current-sensor noise, A (white part; power modules read ~0.1-0.3 A noise on 4S-6S packs).
+CURRENT_SIGMA_A = 0.2
+#: Relative scale uncertainty of the current sensor, modelled as white process noise on the
+#: coulomb count (a power module calibrated to ~3 %, PX4 BAT1_A_PER_V).
+CURRENT_SCALE_SIGMA = 0.03
+#: Power pseudo-measurement noise relative to the model power: the model is evaluated on
+#: filtered kinematics; single samples scatter ~10 % in maneuvers (models.md section 6, pitch back vs fwd).
+POWER_REL_SIGMA = 0.10
+#: Minimum model power for the k_p update, W (below: on the ground / idle, ratio meaningless).
+POWER_MIN_MODEL_W = 1.0
+
+# Random walks, per sqrt(s), relative to the prior where the unit is a parameter's own scale.
+#: SoC random-walk floor (accounts for unmodelled self-discharge/bias), 1/sqrt(s).
+SOC_RW_PER_SQRT_S = 2e-5
+#: Polarisation voltage random walk, V/sqrt(s), per cell.
+VRC_RW_V_PER_SQRT_S_PER_CELL = 5e-4
+#: R0 relative random walk. R0 rises ~30 % from full to empty over a flight, which this allows
+#: (0.2 %/sqrt(s) -> 5 % per 10 min as 1 sigma, more when the data pull). A looser walk shortens the
+#: filter's memory until the current variation inside it is mostly sensor noise, and the
+#: errors-in-variables attenuation then biases R0 (and through it the SoC) low: at 0.2 A current
+#: noise, 1 %/sqrt(s) gave -5 % on R0 and -0.016 on SoC on a step-load test, 0.2 %/sqrt(s) -1 % / -0.005.
+R0_REL_RW_PER_SQRT_S = 0.002
+#: Capacity relative random walk: effectively constant within a flight, nonzero so the filter never locks.
+Q_REL_RW_PER_SQRT_S = 1e-4
+#: k_p random walk: air density/wind/payload change the model error slowly.
+KP_RW_PER_SQRT_S = 2e-3
+
+#: Priors (1 sigma).
+CAPACITY_CONFIGURED_REL_SIGMA = 0.10   # an aged pack keeps >= 80 % of rated capacity (2 sigma)
+CAPACITY_UNCONFIGURED_REL_SIGMA = 0.5  # see capacity_prior
+R0_PRIOR_REL_SIGMA = 0.5
+VRC_PRIOR_SIGMA_V_PER_CELL = 0.02
+KP_PRIOR = 1.0
+KP_PRIOR_SIGMA = 0.25
+#: SoC prior sigma from a rest voltage (OCV table mismatch + incomplete relaxation), and from a loaded one.
+SOC_REST_SIGMA = 0.04
+SOC_LOADED_SIGMA = 0.12
+#: |I| below which the pack is considered at rest, in C (capacity per hour): 0.05 C (Plett: C/20 ~ OCV).
+REST_CURRENT_C = 0.05
+#: Loaded means |I| > 0.5 C: the IR drop is then >= 10x the voltage noise.
+LOADED_CURRENT_C = 0.5
+
+CONVERGED_SOC_SIGMA = 0.03
+CONVERGED_MIN_LOADED_S = 20.0
+CONVERGED_CAPACITY_REL_SIGMA = 0.15
+
+#: Longest time step integrated as one step, s. A longer gap is integrated with the held current
+#: and extra uncertainty (unknown load in between).
+MAX_DT_S = 5.0
+#: Typical LiPo pack specific energy, Wh/kg (hobby LiPo 130-180 Wh/kg), and the battery mass fraction
+#: of a multirotor's take-off mass (20-35 %; DJI Air 2: 0.18 kg of 0.57 kg = 0.32): used only for the
+#: capacity prior when none is configured.
+TYPICAL_PACK_WH_PER_KG = 150.0
+TYPICAL_BATTERY_MASS_FRACTION = 0.25
+#: Minimum capacity the state may take, relative to the prior (keeps 1/Q finite).
+Q_MIN_REL = 0.05
+#: Eigenvalue floor of the scaled covariance D^-1 P D^-1.
+EIG_FLOOR_SCALED = 1e-12
+
+
+def capacity_prior(params: BatteryParams, *, capacity_configured: bool, mass_kg: float | None = None,
+                      prior_ah: float | None = None) -> tuple[float, float]:
+    """Prior mean and 1-sigma of the capacity.
+
+    Configured: the configured value, 10 % sigma (ageing). Not configured: ``prior_ah`` if given,
+    else ``mass * fraction * specific energy / nominal voltage`` (wide: 50 % sigma).
+    """
+    if capacity_configured:
+        return params.capacity_ah, CAPACITY_CONFIGURED_REL_SIGMA * params.capacity_ah
+    if prior_ah is None or not math.isfinite(prior_ah) or prior_ah <= 0:
+        if mass_kg is None or not math.isfinite(mass_kg):
+            raise ValueError("capacity not configured: need prior_ah or mass_kg for a capacity prior")
+        v_nom = NOMINAL_V_PER_CELL[params.chemistry] * params.cells_series
+        prior_ah = mass_kg * TYPICAL_BATTERY_MASS_FRACTION * TYPICAL_PACK_WH_PER_KG / v_nom
+    return float(prior_ah), CAPACITY_UNCONFIGURED_REL_SIGMA * float(prior_ah)
+
+
+@dataclass
+class EKFStats:
+    updates_voltage: int = 0
+    updates_power: int = 0
+    rejected_voltage: int = 0
+    rejected_power: int = 0
+    skipped_nan: int = 0
+    inflations: int = 0
+    eig_floor_hits: int = 0
+    loaded_s: float = 0.0
+    last_nis_voltage: float = math.nan
+    extra: dict = field(default_factory=dict)
+
+
+class _EKF(ExtendedKalmanFilter):
+    """filterpy EKF with the coulomb-counting process model as ``predict_x``."""
+
+    def __init__(self, owner: "BatteryEKF"):
+        super().__init__(dim_x=DIM_X, dim_z=1)
+        self._owner = owner
+
+    def predict_x(self, u=0):
+        dt, current_a = u
+        x = self.x
+        q_ah = x[Q, 0]
+        x[SOC, 0] -= current_a * dt / (S_PER_H * q_ah)
+        a = math.exp(-dt / self._owner.tau_rc_s) if self._owner.tau_rc_s > 0 else 0.0
+        x[VRC, 0] = a * x[VRC, 0] + self._owner.r1_ohm * (1.0 - a) * current_a
+
+
+class BatteryEKF:
+    """One vehicle's battery filter.
+
+    ``step(t_s, voltage_v, current_a, power_model_w)`` predicts to ``t_s`` with the measured current
+    and applies the available measurements. The filter initialises itself on the first finite voltage.
+    """
+
+    def __init__(self, params: BatteryParams, *, capacity_configured: bool = True, capacity_prior_ah: float | None = None,
+                 mass_kg: float | None = None, r0_scale: float = 1.0):
+        self.params = params
+        self.capacity_configured = capacity_configured
+        self.q0_ah, self.q0_sigma_ah = capacity_prior(params, capacity_configured=capacity_configured,
+                                                          mass_kg=mass_kg, prior_ah=capacity_prior_ah)
+        self.r0_prior_ohm = max(params.r0_ohm * r0_scale, 1e-4)
+        self.r1_ohm = params.rc_r1_ohm
+        self.tau_rc_s = params.rc_r1_ohm * params.rc_c1_f
+        n = params.cells_series
+        self.voltage_sigma_v = VOLTAGE_SIGMA_V_PER_CELL * n
+        self._scale = np.array([1.0, 0.05 * n, self.r0_prior_ohm, self.q0_ah, 1.0])
+        # Inverse OCV on a fine grid of the same OCV function the measurement model uses.
+        self._soc_grid = np.linspace(0.0, 1.0, 2001)
+        self._ocv_grid = np.asarray(battery.ocv_v(params, self._soc_grid), dtype=float)
+        self.kf = _EKF(self)
+        self.stats = EKFStats()
+        self.initialized = False
+        self.t_s = math.nan
+        self._last_current_a = math.nan
+        self._consecutive_rej = 0
+
+    # ------------------------------------------------------------------ accessors
+    @property
+    def x(self) -> np.ndarray:
+        """State vector (5,) copy, order ``STATE_NAMES``."""
+        return self.kf.x[:, 0].copy()
+
+    @property
+    def P(self) -> np.ndarray:
+        return self.kf.P.copy()
+
+    @property
+    def soc(self) -> float:
+        return float(self.kf.x[SOC, 0]) if self.initialized else math.nan
+
+    @property
+    def v_rc_v(self) -> float:
+        return float(self.kf.x[VRC, 0]) if self.initialized else math.nan
+
+    @property
+    def r0_ohm(self) -> float:
+        return float(self.kf.x[R0, 0]) if self.initialized else math.nan
+
+    @property
+    def capacity_ah(self) -> float:
+        return float(self.kf.x[Q, 0]) if self.initialized else math.nan
+
+    @property
+    def k_p(self) -> float:
+        return float(self.kf.x[KP, 0]) if self.initialized else math.nan
+
+    def sigma(self, i: int) -> float:
+        return float(math.sqrt(max(self.kf.P[i, i], 0.0))) if self.initialized else math.nan
+
+    @property
+    def soc_sigma(self) -> float:
+        return self.sigma(SOC)
+
+    @property
+    def converged(self) -> bool:
+        if not self.initialized:
+            return False
+        return (
+            self.soc_sigma < CONVERGED_SOC_SIGMA
+            and self.stats.loaded_s >= CONVERGED_MIN_LOADED_S
+            and self.sigma(Q) / self.capacity_ah < CONVERGED_CAPACITY_REL_SIGMA
+        )
+
+    def ocv_v(self, soc=None) -> float:
+        return float(battery.ocv_v(self.params, self.soc if soc is None else soc))
+
+    def snapshot(self) -> dict:
+        """State, sigmas, covariance and counters as plain Python (JSON-ready apart from NaN)."""
+        out: dict = {"initialized": self.initialized, "t_s": self.t_s, "converged": self.converged}
+        for i, name in enumerate(STATE_NAMES):
+            out[name] = float(self.kf.x[i, 0]) if self.initialized else math.nan
+            out[name + "_sigma"] = self.sigma(i)
+        out["covariance"] = self.kf.P.tolist() if self.initialized else None
+        out["state_names"] = list(STATE_NAMES)
+        out["capacity_configured"] = self.capacity_configured
+        s = self.stats
+        out["stats"] = {
+            "updates_voltage": s.updates_voltage, "updates_power": s.updates_power,
+            "rejected_voltage": s.rejected_voltage, "rejected_power": s.rejected_power,
+            "skipped_nan": s.skipped_nan, "inflations": s.inflations, "eig_floor_hits": s.eig_floor_hits,
+            "loaded_s": s.loaded_s, "last_nis_voltage": s.last_nis_voltage,
+        }
+        return out
+
+    # ------------------------------------------------------------------ initialisation
+    def soc_from_voltage(self, voltage_v: float, current_a: float = 0.0, r0_ohm: float | None = None) -> float:
+        """Inverse OCV of the voltage corrected by the IR drop (rest voltage when I ~ 0)."""
+        r0 = self.r0_prior_ohm if r0_ohm is None else r0_ohm
+        v_ocv = voltage_v + r0 * (current_a if math.isfinite(current_a) else 0.0)
+        return float(np.interp(v_ocv, self._ocv_grid, self._soc_grid))
+
+    def initialize(self, t_s: float, voltage_v: float, current_a: float = math.nan) -> None:
+        at_rest = math.isfinite(current_a) and abs(current_a) < REST_CURRENT_C * self.q0_ah
+        soc0 = self.soc_from_voltage(voltage_v, current_a)
+        sig_soc = SOC_REST_SIGMA if at_rest else SOC_LOADED_SIGMA
+        # Where the OCV curve is flat the voltage pins the SoC poorly: sigma_v / slope.
+        slope = float(battery.docv_dsoc_v(self.params, soc0))
+        if slope > 0:
+            sig_soc = max(sig_soc, min(0.3, 2.0 * self.voltage_sigma_v / slope))
+        n = self.params.cells_series
+        self.kf.x = np.array([[soc0], [0.0], [self.r0_prior_ohm], [self.q0_ah], [KP_PRIOR]])
+        self.kf.P = np.diag([
+            sig_soc**2,
+            (VRC_PRIOR_SIGMA_V_PER_CELL * n) ** 2,
+            (R0_PRIOR_REL_SIGMA * self.r0_prior_ohm) ** 2,
+            self.q0_sigma_ah**2,
+            KP_PRIOR_SIGMA**2,
+        ])
+        self.kf.R = np.array([[self.voltage_sigma_v**2]])
+        self.initialized = True
+        self.t_s = float(t_s)
+        self._last_current_a = current_a
+        log.info("battery EKF init: V=%.3f I=%.2f -> SoC %.3f +- %.3f (%s), Q prior %.3f +- %.3f Ah",
+                 voltage_v, current_a, soc0, sig_soc, "rest" if at_rest else "loaded", self.q0_ah, self.q0_sigma_ah)
+
+    def reset(self) -> None:
+        self.initialized = False
+        self.t_s = math.nan
+        self.stats = EKFStats()
+        self._consecutive_rej = 0
+
+    # ------------------------------------------------------------------ filter steps
+    def predict(self, dt_s: float, current_a: float) -> None:
+        """Coulomb counting with the measured current (held last value if NaN, with extra noise)."""
+        if not (dt_s > 0):
+            return
+        if math.isfinite(current_a):
+            i_a = current_a
+            i_sigma = math.hypot(CURRENT_SIGMA_A, CURRENT_SCALE_SIGMA * current_a)
+        elif math.isfinite(self._last_current_a):
+            # Unknown load: hold the last current, uncertainty of half of it (+1 A).
+            i_a = self._last_current_a
+            i_sigma = 0.5 * abs(i_a) + 1.0
+        else:
+            i_a = 0.0
+            i_sigma = 1.0 + 0.5 * self.q0_ah  # 0.5 C: unknown load, generous
+        x = self.kf.x
+        q_ah = x[Q, 0]
+        F = np.eye(DIM_X)
+        F[SOC, Q] = i_a * dt_s / (S_PER_H * q_ah * q_ah)
+        a = math.exp(-dt_s / self.tau_rc_s) if self.tau_rc_s > 0 else 0.0
+        F[VRC, VRC] = a
+        # Process noise: current noise integrated over dt enters SoC and V_rc (correlated), plus random walks.
+        g = np.zeros(DIM_X)
+        g[SOC] = -dt_s / (S_PER_H * q_ah)
+        g[VRC] = self.r1_ohm * (1.0 - a)
+        Qn = np.outer(g, g) * i_sigma**2
+        n = self.params.cells_series
+        Qn[SOC, SOC] += SOC_RW_PER_SQRT_S**2 * dt_s
+        Qn[VRC, VRC] += (VRC_RW_V_PER_SQRT_S_PER_CELL * n) ** 2 * dt_s
+        Qn[R0, R0] += (R0_REL_RW_PER_SQRT_S * self.r0_prior_ohm) ** 2 * dt_s
+        Qn[Q, Q] += (Q_REL_RW_PER_SQRT_S * self.q0_ah) ** 2 * dt_s
+        Qn[KP, KP] += KP_RW_PER_SQRT_S**2 * dt_s
+        self.kf.F = F
+        self.kf.Q = Qn
+        self.kf.predict(u=(dt_s, i_a))
+        self._clamp()
+        if math.isfinite(current_a) and abs(current_a) > LOADED_CURRENT_C * self.q0_ah:
+            self.stats.loaded_s += dt_s
+
+    def _scalar_update(self, z: float, h: float, H: np.ndarray, r: float, kind: str) -> bool:
+        """Gated scalar update. Returns True when applied."""
+        P = self.kf.P
+        s = float(H @ P @ H) + r
+        y = z - h
+        nis = y * y / s
+        if kind == "voltage":
+            self.stats.last_nis_voltage = nis
+        if nis > CHI2_GATE_1DOF:
+            if kind == "voltage":
+                self.stats.rejected_voltage += 1
+                self._consecutive_rej += 1
+                if self._consecutive_rej < MAX_CONSECUTIVE_REJECTIONS:
+                    return False
+                # The filter is wrong, not the sensor: widen and accept.
+                log.warning("battery EKF: %d consecutive voltage rejections, inflating covariance", self._consecutive_rej)
+                self.kf.P = self.kf.P * REJECTION_INFLATION
+                self.stats.inflations += 1
+                self._consecutive_rej = 0
+            else:
+                self.stats.rejected_power += 1
+                return False
+        elif kind == "voltage":
+            self._consecutive_rej = 0
+        Hm = H[None, :]
+        # Column shapes (1, 1): filterpy adds K @ y to the (5, 1) state.
+        self.kf.update(np.array([[z]]), lambda _x: Hm, lambda _x: np.array([[h]]), R=np.array([[r]]))
+        self._clamp()
+        self._condition()
+        return True
+
+    def update_voltage(self, voltage_v: float, current_a: float) -> bool:
+        if not (math.isfinite(voltage_v) and math.isfinite(current_a)):
+            self.stats.skipped_nan += 1
+            return False
+        x = self.kf.x[:, 0]
+        soc = x[SOC]
+        h = float(battery.ocv_v(self.params, soc)) - x[VRC] - x[R0] * current_a
+        H = np.zeros(DIM_X)
+        H[SOC] = float(battery.docv_dsoc_v(self.params, soc))
+        H[VRC] = -1.0
+        H[R0] = -current_a
+        # Current-sensor noise enters the voltage prediction through R0 I.
+        r = self.voltage_sigma_v**2 + (x[R0] * CURRENT_SIGMA_A) ** 2
+        ok = self._scalar_update(voltage_v, h, H, r, "voltage")
+        self.stats.updates_voltage += ok
+        return ok
+
+    def update_power(self, power_measured_w: float, power_model_w: float) -> bool:
+        if not (math.isfinite(power_measured_w) and math.isfinite(power_model_w)) or power_model_w < POWER_MIN_MODEL_W:
+            self.stats.skipped_nan += 1
+            return False
+        H = np.zeros(DIM_X)
+        H[KP] = power_model_w
+        h = self.kf.x[KP, 0] * power_model_w
+        ok = self._scalar_update(power_measured_w, h, H, (POWER_REL_SIGMA * power_model_w) ** 2, "power")
+        self.stats.updates_power += ok
+        return ok
+
+    def step(self, t_s: float, voltage_v: float, current_a: float, power_model_w: float = math.nan) -> None:
+        """Predict to ``t_s`` and update with what is known. Time not advancing: updates only."""
+        if not self.initialized:
+            if math.isfinite(voltage_v):
+                self.initialize(t_s, voltage_v, current_a)
+            return
+        dt = float(t_s) - self.t_s
+        if dt > 0:
+            remaining = dt
+            # Long gaps are integrated in pieces so V_rc's exponential and the noise stay consistent.
+            # Zero-order hold of the previous current over (t_prev, t]: this is how the charge
+            # was drawn, and it keeps this sample's current noise out of the prediction (using
+            # the new current in both the prediction and the voltage update correlates their
+            # errors and biases R0 and the SoC low).
+            i_hold = self._last_current_a if math.isfinite(self._last_current_a) else current_a
+            while remaining > 1e-9:
+                h = min(remaining, MAX_DT_S)
+                self.predict(h, i_hold)
+                remaining -= h
+            self.t_s = float(t_s)
+        elif dt < 0:
+            # Time went backwards (caller decides about reboots): re-anchor, no prediction.
+            log.info("battery EKF: time went backwards by %.3f s; re-anchored", -dt)
+            self.t_s = float(t_s)
+        if math.isfinite(current_a):
+            self._last_current_a = current_a
+        self.update_voltage(voltage_v, current_a)
+        if math.isfinite(voltage_v) and math.isfinite(current_a):
+            self.update_power(voltage_v * current_a, power_model_w)
+
+    def innovation_v(self, voltage_v: float, current_a: float) -> float:
+        """Measured minus predicted terminal voltage (for continuity checks)."""
+        if not self.initialized:
+            return math.nan
+        x = self.kf.x[:, 0]
+        return float(voltage_v - (battery.ocv_v(self.params, x[SOC]) - x[VRC] - x[R0] * current_a))
+
+    def innovation_sigma_v(self, current_a: float) -> float:
+        H = np.zeros(DIM_X)
+        H[SOC] = float(battery.docv_dsoc_v(self.params, self.kf.x[SOC, 0]))
+        H[VRC] = -1.0
+        H[R0] = -current_a
+        return float(math.sqrt(H @ self.kf.P @ H + self.voltage_sigma_v**2))
+
+    # ------------------------------------------------------------------ numerics
+    def _clamp(self) -> None:
+        x = self.kf.x
+        x[Q, 0] = max(x[Q, 0], Q_MIN_REL * self.q0_ah)
+        x[R0, 0] = max(x[R0, 0], 0.0)
+        x[KP, 0] = max(x[KP, 0], 0.05)
+        # SoC may leave [0, 1] slightly (table ends), never wildly.
+        x[SOC, 0] = min(max(x[SOC, 0], -0.2), 1.2)
+
+    def _condition(self) -> None:
+        """Symmetrise and floor the eigenvalues of P in scaled coordinates."""
+        P = 0.5 * (self.kf.P + self.kf.P.T)
+        d = self._scale
+        Ps = P / np.outer(d, d)
+        w, V = np.linalg.eigh(Ps)
+        if w[0] < EIG_FLOOR_SCALED:
+            self.stats.eig_floor_hits += 1
+            w = np.maximum(w, EIG_FLOOR_SCALED)
+            Ps = (V * w) @ V.T
+            P = 0.5 * (Ps + Ps.T) * np.outer(d, d)
+        self.kf.P = P

@@ -1,0 +1,261 @@
+"""Battery EKF on synthetic telemetry (no simulator): a truth trajectory -> rotor model -> battery
+equivalent circuit with a truth pack -> noisy samples. Also hosts the synthetic-flight generator
+the predictor/engine tests import."""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from powersvc.core import battery
+from powersvc.core import rotor_model as rm
+from powersvc.core.profile import load_profile
+from powersvc.core.rotation import dcm_to_quat
+from powersvc.estimation.battery_ekf import (
+    CHI2_GATE_1DOF, CONVERGED_SOC_SIGMA, KP, Q, R0, SOC, BatteryEKF,
+)
+from powersvc.samples import TelemetrySample
+
+PROFILE = "f450"
+
+
+@dataclass
+class Flight:
+    t_s: np.ndarray
+    samples: list
+    soc: np.ndarray            # truth SoC at each sample
+    voltage_v: np.ndarray      # truth terminal voltage
+    current_a: np.ndarray
+    power_w: np.ndarray        # truth electrical power
+    model_power_w: np.ndarray  # estimator-profile model power of the truth trajectory
+    t_cutoff_s: float          # truth time the cutoff is reached (NaN if not within the duration)
+    truth_battery: object
+    pos_ned_m: np.ndarray
+
+
+def _speed_profile(t, pattern):
+    """North speed: hover, or cycles of (accelerate, cruise, decelerate, hover), alternating direction."""
+    if pattern == "hover":
+        return np.zeros_like(t), np.zeros_like(t)
+    cycle = 50.0          # s: 4 s ramp up, 22 s cruise, 4 s ramp down, 20 s hover
+    v_max = 8.0
+    tc = np.mod(t, cycle)
+    sign = np.where(np.mod(np.floor(t / cycle), 2) == 0, 1.0, -1.0)
+    ramp = 4.0
+    v = np.select(
+        [tc < ramp, tc < ramp + 22.0, tc < 2 * ramp + 22.0],
+        [0.5 * (1 - np.cos(np.pi * tc / ramp)), 1.0, 0.5 * (1 + np.cos(np.pi * (tc - ramp - 22.0) / ramp))],
+        0.0,
+    )
+    a = np.select(
+        [tc < ramp, tc < ramp + 22.0, tc < 2 * ramp + 22.0],
+        [0.5 * np.pi / ramp * np.sin(np.pi * tc / ramp), 0.0, -0.5 * np.pi / ramp * np.sin(np.pi * (tc - ramp - 22.0) / ramp)],
+        0.0,
+    )
+    return sign * v_max * v, sign * v_max * a
+
+
+def synth_flight(*, pattern="mixed", duration_s=700.0, dt_s=0.1, seed=1, kp_truth=1.0, capacity_ah=None, r0_ohm=None,
+                 start_soc=0.95, rest_s=5.0, v_noise=0.02, i_noise=0.1, vel_noise=0.05, stop_at_cutoff=True) -> Flight:
+    prof = load_profile(PROFILE)
+    tb = prof.battery
+    tb = dataclasses.replace(tb, capacity_ah=capacity_ah or tb.capacity_ah, r0_ohm=r0_ohm or tb.r0_ohm)
+    rng = np.random.default_rng(seed)
+    t = np.arange(0.0, duration_s, dt_s)
+    fl = t - rest_s
+    vn, an = _speed_profile(np.maximum(fl, 0.0), pattern)
+    vn[fl < 0] = 0.0
+    an[fl < 0] = 0.0
+    vel = np.stack([vn, np.zeros_like(t), np.zeros_like(t)], -1)
+    acc = np.stack([an, np.zeros_like(t), np.zeros_like(t)], -1)
+    pos = np.cumsum(vel, axis=0) * dt_s + np.array([0.0, 0.0, -20.0])
+    g = prof.airframe.g_m_s2
+    rho = prof.rotor.reference_density_kg_m3
+    cda = prof.effects.get("parasite_drag", "drag_area_m2")
+    drag = -0.5 * rho * cda * np.linalg.norm(vel, axis=-1, keepdims=True) * vel
+    f_req = prof.total_mass_kg * (acc - np.array([0.0, 0.0, g])) - drag
+    R = rm.attitude_for_thrust_direction(f_req, 0.0)
+    # Body rates from R: [w]x = R^T dR/dt.
+    dR = np.gradient(R, dt_s, axis=0)
+    W = np.einsum("nji,njk->nik", R, dR)
+    rates = np.stack([W[:, 2, 1], W[:, 0, 2], W[:, 1, 0]], -1)
+    kin = rm.KinematicState(vel, acc, R, rates, None, None, np.zeros(len(t)), t)
+    p_model = np.asarray(rm.maneuver_power(prof, kin).total_power_w)
+    in_air = fl >= 0
+    p_true = np.where(in_air, kp_truth * p_model, 0.0)
+
+    st = battery.initial_state(tb, soc=start_soc)
+    n = len(t)
+    soc = np.full(n, np.nan)
+    V = np.full(n, np.nan)
+    I = np.full(n, np.nan)
+    t_cut = math.nan
+    last = n
+    for k in range(n):
+        soc[k] = float(st.soc)
+        st, i_k, v_k, _ = battery.step(tb, st, p_true[k], dt_s)
+        V[k], I[k] = float(v_k), float(i_k)
+        if battery.cutoff_reached(tb, v_k) or battery.reserve_reached(tb, st):
+            t_cut = t[k]
+            last = k
+            if stop_at_cutoff:
+                break
+    q = dcm_to_quat(R)
+    samples = []
+    vm = V + rng.normal(0.0, v_noise, n)
+    im = I + rng.normal(0.0, i_noise, n)
+    velm = vel + rng.normal(0.0, vel_noise, vel.shape)
+    ratesm = rates + rng.normal(0.0, 0.01, rates.shape)
+    for k in range(min(last + 1, n) if stop_at_cutoff else n):
+        samples.append(TelemetrySample(
+            t_s=float(t[k]) + 1000.0, vehicle="1", voltage_v=float(vm[k]), current_a=float(im[k]),
+            pos_ned_m=tuple(pos[k]), vel_ned_m_s=tuple(velm[k]), q_wxyz=tuple(q[k]), rates_frd_rad_s=tuple(ratesm[k]),
+            alt_amsl_m=20.0, armed=bool(in_air[k]), in_air=bool(in_air[k]),
+        ))
+    m = len(samples)
+    return Flight(t[:m], samples, soc[:m], V[:m], I[:m], p_true[:m], p_model[:m], t_cut, tb, pos[:m])
+
+
+def run_ekf(flight: Flight, ekf: BatteryEKF, *, every=1):
+    hist = []
+    for k, s in enumerate(flight.samples):
+        pm = flight.model_power_w[k] if s.in_air else math.nan
+        ekf.step(s.t_s, s.voltage_v, s.current_a, pm)
+        if k % every == 0:
+            hist.append((flight.t_s[k], ekf.x, ekf.P))
+    return hist
+
+
+@pytest.fixture(scope="module")
+def aged_flight():
+    # Truth pack: 20 % less capacity and 50 % more resistance than the profile says; power 1.1x the model.
+    return synth_flight(pattern="mixed", kp_truth=1.1, capacity_ah=1.2, r0_ohm=0.045, seed=3)
+
+
+def _profile():
+    return load_profile(PROFILE)
+
+
+def test_ekf_recovers_state_with_configured_capacity(aged_flight):
+    f = aged_flight
+    assert math.isfinite(f.t_cutoff_s)  # the flight ends at the cutoff
+    ekf = BatteryEKF(_profile().battery, capacity_configured=True)
+    hist = run_ekf(f, ekf)
+    t = np.array([h[0] for h in hist])
+    x = np.array([h[1] for h in hist])
+    after = t > 60.0
+    assert np.max(np.abs(x[after, SOC] - f.soc[after])) < 0.04
+    assert abs(ekf.r0_ohm - 0.045) / 0.045 < 0.30
+    assert abs(ekf.k_p - 1.1) < 0.03
+    assert abs(ekf.capacity_ah - 1.2) / 1.2 < 0.15
+    assert ekf.converged
+
+
+@pytest.mark.parametrize("prior_factor", [0.6, 1.4])
+def test_capacity_learned_when_not_configured(aged_flight, prior_factor):
+    f = aged_flight
+    ekf = BatteryEKF(_profile().battery, capacity_configured=False, capacity_prior_ah=1.2 * prior_factor)
+    assert not ekf.converged
+    hist = run_ekf(f, ekf)
+    assert abs(ekf.capacity_ah - 1.2) / 1.2 < 0.15
+    t = np.array([h[0] for h in hist])
+    x = np.array([h[1] for h in hist])
+    late = t > 0.5 * t[-1]
+    assert np.max(np.abs(x[late, SOC] - f.soc[late])) < 0.05
+    assert abs(ekf.r0_ohm - 0.045) / 0.045 < 0.30
+    assert ekf.converged
+
+
+def test_not_converged_at_start():
+    ekf = BatteryEKF(_profile().battery, capacity_configured=False, capacity_prior_ah=1.0)
+    assert not ekf.converged  # not even initialised
+    ekf.step(0.0, 16.4, 0.1)
+    assert ekf.initialized and not ekf.converged
+    # Rest voltage -> SoC by inverse OCV: 16.4 V / 4 cells = 4.10 V/cell -> between 0.9 (4.08) and 1.0 (4.20).
+    assert 0.9 < ekf.soc < 0.95
+    assert ekf.soc_sigma > CONVERGED_SOC_SIGMA
+
+
+def test_rest_voltage_initialisation_of_half_charged_pack():
+    prof = _profile()
+    ekf = BatteryEKF(prof.battery)
+    v = float(battery.ocv_v(prof.battery, 0.55))
+    ekf.step(0.0, v, 0.0)
+    assert abs(ekf.soc - 0.55) < 1e-3
+
+
+def test_outliers_rejected_and_estimate_unaffected():
+    f = synth_flight(pattern="mixed", duration_s=200.0, kp_truth=1.1, seed=5)
+    clean = BatteryEKF(_profile().battery)
+    run_ekf(f, clean)
+    dirty_samples = list(f.samples)
+    rng = np.random.default_rng(11)
+    idx = rng.choice(np.arange(600, len(dirty_samples)), size=30, replace=False)
+    for k in idx:
+        s = dirty_samples[k]
+        dirty_samples[k] = dataclasses.replace(s, voltage_v=s.voltage_v + rng.choice([-1.0, 1.0]) * 3.0)
+    dirty = BatteryEKF(_profile().battery)
+    run_ekf(dataclasses.replace(f, samples=dirty_samples), dirty)
+    assert dirty.stats.rejected_voltage >= 30
+    assert clean.stats.rejected_voltage < 5
+    assert abs(dirty.soc - clean.soc) < 0.005
+    assert abs(dirty.r0_ohm - clean.r0_ohm) / clean.r0_ohm < 0.05
+
+
+def test_nan_measurement_only_predicts():
+    prof = _profile()
+    a = BatteryEKF(prof.battery)
+    b = BatteryEKF(prof.battery)
+    for e in (a, b):
+        e.step(0.0, 16.0, 0.0)
+        e.step(0.1, 15.6, 10.0, 150.0)
+    a.step(0.2, math.nan, 10.0, 150.0)   # voltage unknown: prediction only
+    b.predict(0.1, 10.0)                 # the same prediction by hand
+    b.t_s = 0.2
+    np.testing.assert_allclose(a.x, b.x, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(a.P, b.P, rtol=0, atol=1e-18)
+    assert a.stats.skipped_nan >= 1
+    # NaN is not zero: a zero voltage would have been a (rejected) huge innovation.
+    assert a.stats.rejected_voltage == 0
+    # Unknown current: the last current is held and the SoC uncertainty grows faster.
+    c = BatteryEKF(prof.battery)
+    c.step(0.0, 16.0, 0.0)
+    c.step(0.1, 15.6, 10.0, 150.0)
+    p0 = c.P[SOC, SOC]
+    c.step(1.1, math.nan, math.nan)
+    assert c.soc < 0.2 + a.soc  # it still counted charge out
+    assert c.P[SOC, SOC] > p0
+
+
+def test_covariance_stays_symmetric_positive_definite(aged_flight):
+    ekf = BatteryEKF(_profile().battery, capacity_configured=False, capacity_prior_ah=0.8)
+    hist = run_ekf(aged_flight, ekf, every=25)
+    for _, _, P in hist:
+        assert np.allclose(P, P.T, atol=0, rtol=1e-12)
+        assert np.linalg.eigvalsh(P).min() > 0
+    snap = ekf.snapshot()
+    assert snap["soc_sigma"] == pytest.approx(math.sqrt(ekf.P[SOC, SOC]))
+    assert snap["capacity_ah_sigma"] == pytest.approx(math.sqrt(ekf.P[Q, Q]))
+    assert len(snap["covariance"]) == 5
+
+
+def test_gate_constant_is_chi2_999():
+    from scipy.stats import chi2
+    assert CHI2_GATE_1DOF == pytest.approx(chi2.ppf(0.999, 1), rel=1e-4)
+
+
+def test_time_backwards_does_not_predict():
+    ekf = BatteryEKF(_profile().battery)
+    ekf.step(10.0, 16.0, 0.0)
+    ekf.step(10.1, 15.6, 10.0, 150.0)
+    soc = ekf.soc
+    ekf.step(5.0, math.nan, 10.0)   # clock jumped back, no voltage
+    assert ekf.soc == soc
+    assert ekf.t_s == 5.0
+
+
+def test_indices():
+    assert (SOC, R0, Q, KP) == (0, 2, 3, 4)

@@ -256,6 +256,10 @@ def test_truncated_real_logs(tmp_path, ulog_path, dataflash_path, frac):
         assert 0 < len(s) <= len(full)
         # The part before the cut survives unchanged (times and voltages).
         _same_prefix(full, s, int(len(s) * 0.8))
+        # Where reading stopped is reported, inside the kept bytes.
+        assert src.errors, src_path.name
+        assert any(e.offset is not None and 0 < e.offset <= len(data) * frac and "truncated" in e.reason
+                   for e in src.errors)
 
 
 def test_truncated_tlog_reports_where(tmp_path):

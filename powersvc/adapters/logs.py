@@ -553,9 +553,30 @@ class DataFlashSource(_ColumnarSource):
                 log.debug("DFReader: %s", line)
         if n_bad_hdr:
             self.errors.append(ReadError(f"indexer found {n_bad_hdr} bad header positions", first_bad_hdr, None))
+        self._check_tail(reader)
         self.n_messages = n
         self._topics = {typ: self._to_topic(rows[typ], colnames.get(typ, [])) for typ in rows if rows[typ]}
         self._build()
+
+    def _check_tail(self, reader) -> None:
+        """Binary logs: report bytes after the last complete record (a log cut mid-record)."""
+        offsets = getattr(reader, "offsets", None)
+        data_len = getattr(reader, "data_len", None)
+        if not offsets or data_len is None:
+            return
+        last_off, last_len = -1, 0
+        for mtype, offs in enumerate(offsets):
+            if len(offs) and mtype in reader.formats and int(offs[-1]) > last_off:
+                last_off, last_len = int(offs[-1]), reader.formats[mtype].len
+        if last_off < 0:
+            return
+        end = last_off + last_len
+        if end > data_len:
+            self.errors.append(ReadError(f"reading stopped at byte {last_off}: file ends inside a record "
+                                         f"({data_len - last_off} of {last_len} bytes, truncated)", last_off, None))
+        elif end < data_len:
+            self.errors.append(ReadError(f"reading stopped at byte {end}: {data_len - end} trailing bytes do not "
+                                         f"form a complete record (file truncated or padded)", end, None))
 
     @staticmethod
     def _to_topic(rows: list[tuple], names: list[str]) -> _Topic:
@@ -741,6 +762,9 @@ class DataFlashSource(_ColumnarSource):
 _ULOG_TOPICS = ["battery_status", "vehicle_local_position", "vehicle_attitude", "vehicle_angular_velocity",
                 "sensor_combined", "vehicle_acceleration", "actuator_motors", "vehicle_land_detected",
                 "vehicle_status", "vehicle_gps_position", "airspeed_validated"]
+#: ULog file header length and message type bytes (PX4 ULog file format specification).
+ULOG_HEADER_LEN = 16
+_ULOG_MSG_TYPES = frozenset(b"BFIMPQARDLCSO")
 #: PX4 vehicle_status.arming_state ARMING_STATE_ARMED (msg/VehicleStatus.msg, v1.14+).
 PX4_ARMING_STATE_ARMED = 2
 
@@ -762,6 +786,8 @@ class ULogSource(_ColumnarSource):
             data = f.read()
         if not data:
             raise LogError(f"{self.path}: empty file")
+        if data.startswith(ULOG_MAGIC):
+            self._scan_framing(data)
         # Parse from memory so a failure can be retried on a shorter prefix (salvage).
         end = len(data)
         last_exc: Exception | None = None
@@ -786,6 +812,28 @@ class ULogSource(_ColumnarSource):
                 self.errors.append(ReadError("pyulog detected file corruption (skipped to next sync)", None, None))
             return u
         raise LogError(f"{self.path}: not a readable ULog: {last_exc!r}")
+
+    def _scan_framing(self, data: bytes) -> None:
+        """Walk the ULog message framing (uint16 size, uint8 type) to find where the file stops
+        being well-formed: pyulog silently stops at a cut, and resyncs over corrupt headers."""
+        pos = ULOG_HEADER_LEN
+        n = len(data)
+        k = 0
+        while pos + 3 <= n:
+            size = data[pos] | (data[pos + 1] << 8)
+            typ = data[pos + 2]
+            if typ not in _ULOG_MSG_TYPES:
+                self.errors.append(ReadError(f"corrupt ULog message header (type byte {typ:#04x}); "
+                                             f"data after it depends on pyulog's resync", pos, k))
+                return
+            if pos + 3 + size > n:
+                self.errors.append(ReadError(f"reading stopped at byte {pos}: file ends inside a ULog message "
+                                             f"({n - pos} of {size + 3} bytes, truncated)", pos, k))
+                return
+            pos += 3 + size
+            k += 1
+        if pos < n:
+            self.errors.append(ReadError(f"reading stopped at byte {pos}: {n - pos} trailing bytes", pos, k))
 
     def _topic(self, name: str) -> _Topic | None:
         for d in self._ulog.data_list:

@@ -239,10 +239,14 @@ class ZengZhang:
         mass, g = p.total_mass_kg, p.airframe.g_m_s2
         if lit is not None:
             d0, s, a = (_coeff(lit, k, "zeng", p) for k in ("d0", "solidity", "disc_area_m2"))
+            # Pi = (1 + k) W^1.5 / sqrt(2 rho A) and v0 = sqrt(W / (2 rho A)) are defined at a weight
+            # (Zeng & Zhang's definitions of P_i and v_0): scale them from the coefficients' reference mass (default the
+            # airframe mass) to the flying mass (payload). P0 and U_tip belong to the fixed rotor speed.
+            w_ratio = mass / float(lit.get("mass_kg", p.airframe.mass_kg))
             return cls(
-                _coeff(lit, "p0_w", "zeng", p), _coeff(lit, "pi_w", "zeng", p), _coeff(lit, "u_tip_m_s", "zeng", p),
-                _coeff(lit, "v0_m_s", "zeng", p), d0 * s * a, float(lit.get("rho_kg_m3", p.rotor.reference_density_kg_m3)),
-                mass, g, float(lit.get("advance_ratio_coeff", 3.0)),
+                _coeff(lit, "p0_w", "zeng", p), _coeff(lit, "pi_w", "zeng", p) * w_ratio**1.5, _coeff(lit, "u_tip_m_s", "zeng", p),
+                _coeff(lit, "v0_m_s", "zeng", p) * w_ratio**0.5, d0 * s * a,
+                float(lit.get("rho_kg_m3", p.rotor.reference_density_kg_m3)), mass, g, float(lit.get("advance_ratio_coeff", 3.0)),
             )
         # Physics (Zeng & Zhang's own definitions): P0 = hover blade-profile power, Pi = hover
         # induced power, v0 = hover induced velocity sqrt(W / (2 rho A)), U_tip = Omega_h R,

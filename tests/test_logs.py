@@ -140,6 +140,8 @@ def test_tlog_roundtrip(tmp_path):
     items = src.mission_items()
     assert len(items) == 1 and items[0].lat_deg == pytest.approx(47.397742) and items[0].command == 16
     assert "voltage_v" in src.capabilities.has and "lat_deg" in src.capabilities.lacks
+    n_hb = sum(1 for _t, m in src.iter_messages({mavlink.MAVLINK_MSG_ID_HEARTBEAT}))
+    assert n_hb == 20 and sum(1 for _ in src.iter_messages()) == src.n_messages
 
 
 def test_battery_status_sentinels_become_nan():
@@ -176,6 +178,20 @@ def test_sys_status_is_fallback_only():
     unknown = mav.sys_status_encode(0, 0, 0, 500, 65535, -1, -1, 0, 0, 0, 0, 0, 0)
     s = md.MavlinkDecoder().decode(rx.decode(bytearray(unknown.pack(mav))), 1.0)
     assert math.isnan(s.voltage_v) and math.isnan(s.current_a) and math.isnan(s.autopilot_remaining)
+
+
+def test_time_base_switches_from_log_clock_to_boot_clock():
+    mav = _mav()
+    rx = md.new_mavlink()
+    dec = md.MavlinkDecoder()
+    ss = mav.sys_status_encode(0, 0, 0, 500, 11100, 720, 55, 0, 0, 0, 0, 0, 0)
+    s0 = dec.decode(rx.decode(bytearray(ss.pack(mav))), 1.7e9)  # no vehicle time yet: log clock
+    assert s0.t_s == 1.7e9
+    lp = mav.local_position_ned_encode(12_000, 0, 0, 0, 0, 0, 0)
+    s1 = dec.decode(rx.decode(bytearray(lp.pack(mav))), 1.7e9 + 0.5)
+    assert s1.t_s == pytest.approx(12.0)  # boot clock from now on, not clamped to the log clock
+    s2 = dec.decode(rx.decode(bytearray(ss.pack(mav))), 1.7e9 + 0.7)
+    assert s2.t_s == pytest.approx(12.2)  # untimed message: log time + (boot - log) offset
 
 
 def test_companion_and_gcs_ignored():

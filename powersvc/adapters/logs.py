@@ -148,20 +148,15 @@ class TlogSource(LogSource):
         self._scan()
         self._decoder_stats: dict[str, int] = {}
 
-    def _scan(self) -> None:
+    def _frames(self, errors: list[ReadError] | None) -> Iterator[tuple[int, int, int, int]]:
+        """Walk the records: yields (record offset, packet length, msgid, t_us); no decoding.
+
+        Unframed bytes are skipped by resynchronising on <plausible timestamp><magic>; each skip and
+        a cut at the end is appended to ``errors`` (when given)."""
         buf = self._buf
         n = len(buf)
-        used = md.USED_MSG_IDS
-        mission_ids = (mavlink.MAVLINK_MSG_ID_MISSION_ITEM_INT, mavlink.MAVLINK_MSG_ID_MISSION_ITEM,
-                       mavlink.MAVLINK_MSG_ID_MISSION_COUNT)
-        offs: list[int] = []  # offset of the packet (after the timestamp) of used messages
-        lens: list[int] = []
-        ts: list[int] = []
-        moffs: list[tuple[int, int, int]] = []
-        present: set[int] = set()
-        frames = 0
-        t_first = t_last = None
         pos = 0
+        k = 0
         from_bytes = int.from_bytes
         while pos + 9 <= n:
             magic = buf[pos + 8]
@@ -176,19 +171,39 @@ class TlogSource(LogSource):
             t_us = from_bytes(buf[pos:pos + 8], "big")
             if total < 0 or not (TLOG_TS_MIN_US <= t_us <= TLOG_TS_MAX_US):
                 if total < 0 and pos + 18 > n and magic in (0xFD, 0xFE):
-                    self.errors.append(ReadError("truncated record at end of file", pos, frames))
-                    break
+                    if errors is not None:
+                        errors.append(ReadError(f"reading stopped at byte {pos}: truncated record at end of file",
+                                                pos, k))
+                    return
                 nxt = self._resync(pos + 1)
-                self.errors.append(ReadError(
-                    f"unframed bytes: skipped {(nxt if nxt >= 0 else n) - pos} bytes", pos, frames))
+                if errors is not None:
+                    errors.append(ReadError(f"unframed bytes: skipped {(nxt if nxt >= 0 else n) - pos} bytes",
+                                            pos, k))
                 if nxt < 0:
-                    break
+                    return
                 pos = nxt
                 continue
             if pos + 8 + total > n:
-                self.errors.append(ReadError(f"truncated record at end of file ({n - pos} of "
-                                             f"{8 + total} bytes)", pos, frames))
-                break
+                if errors is not None:
+                    errors.append(ReadError(f"reading stopped at byte {pos}: truncated record at end of file "
+                                            f"({n - pos} of {8 + total} bytes)", pos, k))
+                return
+            yield pos, total, msgid, t_us
+            k += 1
+            pos += 8 + total
+
+    def _scan(self) -> None:
+        used = md.USED_MSG_IDS
+        mission_ids = (mavlink.MAVLINK_MSG_ID_MISSION_ITEM_INT, mavlink.MAVLINK_MSG_ID_MISSION_ITEM,
+                       mavlink.MAVLINK_MSG_ID_MISSION_COUNT)
+        offs: list[int] = []  # offset of the packet (after the timestamp) of used messages
+        lens: list[int] = []
+        ts: list[int] = []
+        moffs: list[tuple[int, int, int]] = []
+        present: set[int] = set()
+        frames = 0
+        t_first = t_last = None
+        for pos, total, msgid, t_us in self._frames(self.errors):
             frames += 1
             present.add(msgid)
             if t_first is None:
@@ -200,7 +215,6 @@ class TlogSource(LogSource):
                 ts.append(t_us)
             elif msgid in mission_ids:
                 moffs.append((pos + 8, total, msgid))
-            pos += 8 + total
         self.n_messages = frames
         self._offs = np.asarray(offs, dtype=np.int64)
         self._lens = np.asarray(lens, dtype=np.int32)
@@ -210,6 +224,20 @@ class TlogSource(LogSource):
         if frames == 0 or len(offs) == 0:
             raise LogError(f"{self.path}: no MAVLink telemetry records found ({frames} framed records)")
         self.duration_s = (t_last - t_first) / 1e6
+
+    def iter_messages(self, msg_ids: set[int] | frozenset[int] | None = None) -> Iterator[tuple[float, Any]]:
+        """(log time s, decoded pymavlink message) for every record with an id in ``msg_ids``
+        (all ids when None), in file order. Bad packets are skipped (not re-reported)."""
+        mav = md.new_mavlink()
+        decode = mav.decode
+        buf = self._buf
+        for pos, total, msgid, t_us in self._frames(None):
+            if msg_ids is not None and msgid not in msg_ids:
+                continue
+            try:
+                yield t_us * 1e-6, decode(bytearray(buf[pos + 8:pos + 8 + total]))
+            except mavlink.MAVError:
+                continue
 
     def _resync(self, start: int) -> int:
         """Next offset >= start where a plausible timestamp is followed by a MAVLink magic byte."""

@@ -208,6 +208,10 @@ class SampleAssembler:
             seg = self.segment + 1
             self._reset()
             self.segment = seg
+        if self._t_boot_max is None:
+            # First vehicle time: earlier emissions were on the log/receive clock; the time base
+            # changes here, so the monotonic clamp must not hold later samples at that clock.
+            self._t_emit_last = -math.inf
         if self._t_boot_max is None or t_boot > self._t_boot_max:
             self._t_boot_max = t_boot
         if log_t is not None:

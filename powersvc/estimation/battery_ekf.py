@@ -198,6 +198,9 @@ class BatteryEKF:
         self.t_s = math.nan
         self._last_current_a = math.nan
         self._consecutive_rej = 0
+        # step() applies two scalar updates; the eigen-decomposition runs once after both.
+        self._defer_condition = False
+        self._needs_condition = False
 
     # ------------------------------------------------------------------ accessors
     @property
@@ -371,7 +374,10 @@ class BatteryEKF:
         # Column shapes (1, 1): filterpy adds K @ y to the (5, 1) state.
         self.kf.update(np.array([[z]]), lambda _x: Hm, lambda _x: np.array([[h]]), R=np.array([[r]]))
         self._clamp()
-        self._condition()
+        if self._defer_condition:
+            self._needs_condition = True
+        else:
+            self._condition()
         return True
 
     def update_voltage(self, voltage_v: float, current_a: float) -> bool:
@@ -428,9 +434,16 @@ class BatteryEKF:
             self.t_s = float(t_s)
         if math.isfinite(current_a):
             self._last_current_a = current_a
-        self.update_voltage(voltage_v, current_a)
-        if math.isfinite(voltage_v) and math.isfinite(current_a):
-            self.update_power(voltage_v * current_a, power_model_w)
+        self._defer_condition = True
+        try:
+            self.update_voltage(voltage_v, current_a)
+            if math.isfinite(voltage_v) and math.isfinite(current_a):
+                self.update_power(voltage_v * current_a, power_model_w)
+        finally:
+            self._defer_condition = False
+        if self._needs_condition:
+            self._needs_condition = False
+            self._condition()
 
     def innovation_v(self, voltage_v: float, current_a: float) -> float:
         """Measured minus predicted terminal voltage (for continuity checks)."""

@@ -64,6 +64,16 @@ class Prediction:
     stale: bool = False
     #: Human-readable warnings (not converged, saturation, ...).
     flags: tuple[str, ...] = ()
+    # --- added by the estimator (all unknown by default) ------------------------------------
+    #: Model power corrected by the learned factor k_p (what the predictions assume now), W.
+    power_model_corrected_w: float = math.nan
+    #: Battery filter estimates: power-model correction, capacity, internal resistance.
+    k_p: float = math.nan
+    capacity_ah: float = math.nan
+    capacity_sigma_ah: float = math.nan
+    r0_ohm: float = math.nan
+    #: Mission: time left (p50) at the ``current`` power after the mission ends.
+    mission_after_end_s: float = math.nan
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -78,11 +88,15 @@ class Prediction:
             "power_w": {
                 "measured": _num(self.power_measured_w),
                 "model": _num(self.power_model_w),
+                "model_corrected": _num(self.power_model_corrected_w),
                 "rotors": [_num(x) for x in self.rotor_power_w],
             },
             "time_remaining_s": {k: self.time_remaining_s.get(k, UNKNOWN).to_json() for k in SCENARIOS},
             "return": {"margin_s": _num(self.return_margin_s), "margin_wh": _num(self.return_margin_wh)},
-            "mission": {"end_s": _num(self.mission_end_s), "energy_left_wh": _num(self.mission_energy_left_wh)},
+            "mission": {"end_s": _num(self.mission_end_s), "energy_left_wh": _num(self.mission_energy_left_wh),
+                        "after_end_s": _num(self.mission_after_end_s)},
+            "battery": {"k_p": _num(self.k_p), "capacity_ah": _num(self.capacity_ah),
+                        "capacity_sigma_ah": _num(self.capacity_sigma_ah), "r0_ohm": _num(self.r0_ohm)},
             "reasons": dict(self.reasons),
             "flags": list(self.flags),
         }

@@ -1,0 +1,385 @@
+"""Per-vehicle engine: typed samples in, predictions out. Pure numerics (no MAVLink, no Zenoh).
+
+``update(sample)`` runs the cheap part at the sample rate: kinematic filter -> maneuver-aware
+rotor model power -> battery EKF (voltage + power pseudo-measurement) -> power window.
+``prediction()`` runs the expensive part (sigma-point propagation of four scenarios through the
+battery model) at most ``rate_hz`` times per second of vehicle time and caches the record.
+
+Robustness:
+
+* NaN fields are unknown: each stage skips what it lacks (see the kinematic filter and the EKF).
+* A sample without a finite time is dropped (counted).
+* Time going backwards by more than ``REBOOT_BACKSTEP_S``: the autopilot rebooted. The kinematic
+  filter is reset; the battery filter is kept when the voltage is continuous with its prediction
+  (same pack: |innovation| < ``REBOOT_VOLTAGE_GATE_SIGMA`` sigma), else re-initialised (a pack swap).
+  The engine clock (``t_s`` of the records: seconds since the first sample) continues monotonically.
+* Stale: no sample for ``stale_after_s`` of wall-clock time marks the record ``stale``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .core import rotor_model as rm
+from .core.profile import Profile
+from .estimation.battery_ekf import BatteryEKF
+from .estimation.kinematics import KinematicFilter
+from .prediction import predictor as pred
+from .prediction.record import POWER_SCHEMA, STATE_SCHEMA, Band, Prediction
+from .samples import TelemetrySample
+
+log = logging.getLogger(__name__)
+
+#: A backwards step of the vehicle clock larger than this is a reboot; smaller ones (jitter between
+#: merged message streams) are ignored. 0.5 s: MAVLink streams are merged at >= 4 Hz.
+REBOOT_BACKSTEP_S = 0.5
+#: Voltage continuity gate across a reboot, in innovation sigmas (same pack: small innovation).
+REBOOT_VOLTAGE_GATE_SIGMA = 5.0
+
+
+@dataclass(frozen=True)
+class EngineConfig:
+    #: Maximum prediction recompute rate, Hz of vehicle time (the service publishes at 2 Hz).
+    rate_hz: float = 2.0
+    #: Wall-clock silence after which the record is stale, s.
+    stale_after_s: float = 2.0
+    #: Capacity prior when not configured, Ah (None: from the airframe mass, see battery_ekf.capacity_prior).
+    capacity_prior_ah: float | None = None
+    current_window_s: float = pred.CURRENT_WINDOW_S
+    cruise_speed_m_s: float = pred.DEFAULT_CRUISE_M_S
+    climb_speed_m_s: float = pred.DEFAULT_CLIMB_M_S
+    land_speed_m_s: float = pred.DEFAULT_LAND_M_S
+    return_alt_m: float = math.nan
+    home_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    #: Fixed prediction time step, s (None: adaptive, ~400 steps per run).
+    prediction_dt_s: float | None = None
+
+    @classmethod
+    def from_any(cls, config: Any) -> "EngineConfig":
+        """Accept an EngineConfig, None, or any object with matching attributes (ServiceConfig)."""
+        if config is None:
+            return cls()
+        if isinstance(config, cls):
+            return config
+        kw = {f.name: getattr(config, f.name) for f in dataclasses.fields(cls) if hasattr(config, f.name)}
+        return cls(**kw)
+
+
+def _tuple(x, n=None) -> np.ndarray:
+    a = np.asarray(x, dtype=float)
+    return a if n is None or a.shape == (n,) else np.full(n, np.nan)
+
+
+class VehicleEngine:
+    def __init__(self, profile: Profile, *, vehicle: str = "1", capacity_configured: bool = True, config: Any = None):
+        self.profile = profile
+        self.vehicle = str(vehicle)
+        self.capacity_configured = capacity_configured
+        self.config = EngineConfig.from_any(config)
+        eff = profile.effects
+        r0_scale = eff.get("battery_resistance", "r0_scale") if eff.is_on("battery_resistance") else 1.0
+        self.ekf = BatteryEKF(profile.battery, capacity_configured=capacity_configured,
+                              capacity_prior_ah=self.config.capacity_prior_ah, mass_kg=profile.total_mass_kg,
+                              r0_scale=r0_scale)
+        self.kin = KinematicFilter(g_m_s2=profile.airframe.g_m_s2)
+        self.model_window = pred.PowerWindow(self.config.current_window_s)
+        self.measured_window = pred.PowerWindow(self.config.current_window_s)
+        self.plan: pred.MissionPlan | None = None
+        self.counters = {"samples": 0, "dropped_no_time": 0, "reboots": 0, "battery_reinit": 0, "model_fallback": 0}
+        self._t0_vehicle = math.nan
+        self._t_offset = 0.0
+        self._t_last_vehicle = math.nan
+        self._t_engine = math.nan
+        self._wall_last = math.nan
+        self._last: TelemetrySample | None = None
+        self._last_kin_flags: frozenset[str] = frozenset()
+        self._model_w = math.nan
+        self._rotor_w = np.zeros(0)
+        self._rotor_current_a = np.zeros(0)
+        self._rotor_voltage_v = np.zeros(0)
+        self._rotor_omega = np.zeros(0)
+        self._saturated = False
+        self._model_source = "none"
+        self._cache: Prediction | None = None
+        self._cache_t = -math.inf
+        self._hover_w_cache: tuple[float, float] | None = None
+
+    # ------------------------------------------------------------------ input
+    @property
+    def t_s(self) -> float:
+        """Engine time: seconds since the first sample, monotonic across reboots."""
+        return self._t_engine
+
+    def set_mission(self, plan: pred.MissionPlan | None) -> None:
+        self.plan = plan
+        self._cache = None
+
+    def _engine_time(self, t_vehicle: float) -> tuple[float, bool]:
+        """Map the vehicle clock to engine time; detect reboots."""
+        if not math.isfinite(self._t0_vehicle):
+            self._t0_vehicle = t_vehicle
+            self._t_last_vehicle = t_vehicle
+            return 0.0, False
+        rebooted = t_vehicle < self._t_last_vehicle - REBOOT_BACKSTEP_S
+        if rebooted:
+            # Continue the engine clock from where it was (gap unknown: assume none).
+            self._t_offset = self._t_engine - (t_vehicle - self._t0_vehicle)
+        self._t_last_vehicle = max(t_vehicle, self._t_last_vehicle) if not rebooted else t_vehicle
+        t = (t_vehicle - self._t0_vehicle) + self._t_offset
+        # Small backward jitter: hold the clock.
+        return max(t, self._t_engine), rebooted
+
+    def update(self, sample: TelemetrySample) -> None:
+        """Consume one sample (compute only; no I/O)."""
+        t_v = float(sample.t_s)
+        if not math.isfinite(t_v):
+            self.counters["dropped_no_time"] += 1
+            return
+        self.counters["samples"] += 1
+        backstep = self._t_last_vehicle - t_v if math.isfinite(self._t_last_vehicle) else 0.0
+        t, rebooted = self._engine_time(t_v)
+        v = float(sample.voltage_v)
+        i = float(sample.current_a)
+        if rebooted:
+            self.counters["reboots"] += 1
+            self.kin.reset()
+            self.model_window.clear()
+            self.measured_window.clear()
+            keep = False
+            if self.ekf.initialized and math.isfinite(v) and math.isfinite(i):
+                innov = self.ekf.innovation_v(v, i)
+                keep = abs(innov) < REBOOT_VOLTAGE_GATE_SIGMA * self.ekf.innovation_sigma_v(i)
+            elif self.ekf.initialized:
+                keep = True  # nothing says the pack changed; the next voltage is gated anyway
+            log.warning("vehicle %s: clock went back %.1f s (reboot); battery filter %s", self.vehicle,
+                        backstep, "kept" if keep else "re-initialised")
+            if not keep:
+                self.ekf.reset()
+                self.counters["battery_reinit"] += 1
+            self._cache = None
+        self._t_engine = t
+        self._wall_last = time.monotonic()
+        self._last = sample
+
+        est = self.kin.update(t, sample.vel_ned_m_s, sample.rates_frd_rad_s, sample.q_wxyz,
+                              acc_ned_m_s2=sample.acc_ned_m_s2, height_agl_m=sample.height_agl_m,
+                              alt_amsl_m=sample.alt_amsl_m)
+        self._last_kin_flags = est.flags
+        on_ground = sample.armed is False or sample.in_air is False
+        if on_ground:
+            # Disarmed or landed: the rotor model's thrust = weight does not hold; no model power.
+            self._set_model_none("on_ground")
+        elif est.kin is not None:
+            mp = rm.maneuver_power(self.profile, est.kin)
+            self._model_w = float(mp.total_power_w[0])
+            r = mp.rotors
+            self._rotor_w = r.electrical_power_w[0]
+            self._rotor_current_a = r.current_a[0]
+            self._rotor_voltage_v = r.voltage_v[0]
+            self._rotor_omega = r.omega_rad_s[0]
+            self._saturated = bool(mp.saturated[0].any())
+            self._model_source = "maneuver"
+        else:
+            # No velocity: the acceleration is unknown; steady hover power, flagged.
+            self.counters["model_fallback"] += 1
+            self._model_w = self._hover_model_w(sample.alt_amsl_m)
+            n = self.profile.n_rotors
+            self._rotor_w = np.full(n, self._model_w / n)
+            self._rotor_current_a = self._rotor_voltage_v = self._rotor_omega = np.full(n, np.nan)
+            self._saturated = False
+            self._model_source = "steady_state_fallback"
+
+        self.ekf.step(t, v, i, self._model_w)
+        self.model_window.add(t, self._model_w)
+        self.measured_window.add(t, v * i)
+
+    def _set_model_none(self, why: str) -> None:
+        self._model_w = math.nan
+        n = self.profile.n_rotors
+        self._rotor_w = self._rotor_current_a = self._rotor_voltage_v = self._rotor_omega = np.full(n, np.nan)
+        self._saturated = False
+        self._model_source = why
+
+    def _hover_model_w(self, alt_amsl_m: float) -> float:
+        alt = float(alt_amsl_m) if math.isfinite(alt_amsl_m) else math.nan
+        key = round(alt, 0) if math.isfinite(alt) else math.nan
+        c = self._hover_w_cache
+        if c is not None and (c[0] == key or (math.isnan(c[0]) and math.isnan(key))):
+            return c[1]
+        w = pred.hover_model_power_w(self.profile, alt)
+        self._hover_w_cache = (key, w)
+        return w
+
+    # ------------------------------------------------------------------ output
+    def _stale(self) -> bool:
+        return math.isfinite(self._wall_last) and (time.monotonic() - self._wall_last) > self.config.stale_after_s
+
+    def prediction(self, *, force: bool = False) -> Prediction:
+        """The latest prediction; recomputed at most ``rate_hz`` per second of vehicle time."""
+        stale = self._stale()
+        if (not force and self._cache is not None and math.isfinite(self._t_engine)
+                and self._t_engine - self._cache_t < 1.0 / self.config.rate_hz):
+            return self._cache if self._cache.stale == stale else dataclasses.replace(self._cache, stale=stale)
+        p = self._compute_prediction(stale)
+        self._cache = p
+        self._cache_t = self._t_engine
+        return p
+
+    def _compute_prediction(self, stale: bool) -> Prediction:
+        s = self._last
+        t = self._t_engine if math.isfinite(self._t_engine) else math.nan
+        reasons: dict[str, str] = {}
+        flags: list[str] = []
+        p_meas = s.power_w if s is not None else math.nan
+        if not math.isfinite(p_meas):
+            reasons["power_w.measured"] = "no voltage or current reported"
+        if not math.isfinite(self._model_w):
+            reasons["power_w.model"] = self._model_source if self._model_source != "none" else "no sample yet"
+        if self._model_source == "steady_state_fallback":
+            flags.append("model_power_from_hover_no_velocity")
+        if self._saturated:
+            flags.append("rotor_saturation")
+        flags.extend(sorted(f"kinematics:{f}" for f in self._last_kin_flags))
+        ekf = self.ekf
+        common = dict(t_s=t, vehicle=self.vehicle, power_measured_w=p_meas, power_model_w=self._model_w,
+                      rotor_power_w=tuple(float(x) for x in self._rotor_w), stale=stale)
+        if not ekf.initialized:
+            reasons["time_remaining_s"] = "no battery voltage yet"
+            return Prediction(converged=False, soc=math.nan, soc_sigma=math.nan, energy_remaining_wh=math.nan,
+                              time_remaining_s={}, reasons=reasons, flags=tuple(flags + ["not_converged"]), **common)
+        converged = ekf.converged
+        if not converged:
+            flags.append("not_converged")
+        if not self.capacity_configured:
+            flags.append("capacity_estimated")
+        x = ekf.x
+        P = ekf.P
+        kp = float(x[4])
+        alt = s.alt_amsl_m if s is not None else math.nan
+        hover_w = self._hover_model_w(alt)
+
+        # current: window mean of the maneuver-aware model power; else measured power / k_p.
+        cur_w = self.model_window.mean_w
+        if not math.isfinite(cur_w):
+            m = self.measured_window.mean_w
+            if math.isfinite(m) and m > 0:
+                cur_w = m / kp
+                flags.append("current_from_measured_power")
+            else:
+                cur_w = hover_w
+                flags.append("current_from_hover_power")
+        scenarios = [pred.Scenario("hover", np.zeros(0), np.zeros(0), hover_w),
+                     pred.Scenario("current", np.zeros(0), np.zeros(0), cur_w)]
+
+        pos = np.asarray(s.pos_ned_m, dtype=float) if s is not None else np.full(3, np.nan)
+        cfg = self.config
+        plan = self.plan
+        if plan is None:
+            reasons["mission"] = "no mission"
+        elif not np.all(np.isfinite(pos)):
+            reasons["mission"] = "position unknown"
+        else:
+            legs = pred.mission_legs(plan, pos, s.mission_seq)
+            if len(legs.duration_s) == 0:
+                reasons["mission"] = "mission complete"
+            else:
+                pw = pred.legs_model_power_w(self.profile, legs, alt)
+                scenarios.append(pred.Scenario("mission", legs.duration_s, pw, cur_w))
+        if not np.all(np.isfinite(pos)):
+            reasons["return"] = "position unknown"
+        else:
+            src = plan if plan is not None else cfg
+            home = plan.home_ned_m if plan is not None else cfg.home_ned_m
+            ground = plan.ground_down_m if plan is not None else home[2]
+            ret_alt = plan.return_alt_m if plan is not None else cfg.return_alt_m
+            cruise = getattr(src, "cruise_speed_m_s")
+            legs = pred.return_legs(pos, home_ned_m=home, ground_down_m=ground, cruise_m_s=cruise,
+                                    climb_m_s=getattr(src, "climb_speed_m_s"), land_m_s=getattr(src, "land_speed_m_s"),
+                                    return_alt_m=ret_alt)
+            if len(legs.duration_s) == 0:
+                legs = pred.Legs(np.array([1e-3]), np.zeros(1), np.zeros(1), np.zeros(1))  # at home, on the ground
+            pw = pred.legs_model_power_w(self.profile, legs, alt)
+            scenarios.append(pred.Scenario("return", legs.duration_s, pw, hover_w))
+
+        results, _dt = pred.predict_scenarios(ekf.params, x, P, scenarios, dt_s=cfg.prediction_dt_s)
+        bands: dict[str, Band] = {}
+        for name in ("hover", "current", "mission"):
+            if name in results:
+                bands[name] = results[name].time_to_cutoff
+        ret_s = ret_wh = math.nan
+        if "return" in results:
+            r = results["return"]
+            bands["return"] = r.after_end_s
+            ret_s = r.after_end_s.p50
+            ret_wh = r.energy_left_at_end_wh.p50
+            if r.after_end_s.p05 < 0:
+                flags.append("return_at_risk" if ret_s >= 0 else "return_infeasible")
+        m_end = m_left = m_after = math.nan
+        if "mission" in results:
+            r = results["mission"]
+            m_end, m_left, m_after = r.end_s, r.energy_left_at_end_wh.p50, r.after_end_s.p50
+            if m_after < 0:
+                flags.append("mission_infeasible")
+        energy = results["current"].energy_to_cutoff_wh.p50
+        if not self.capacity_configured and not converged:
+            energy = math.nan
+            reasons["energy_remaining_wh"] = "capacity not configured and not yet estimated"
+        return Prediction(
+            converged=converged, soc=ekf.soc, soc_sigma=ekf.soc_sigma, energy_remaining_wh=energy,
+            time_remaining_s=bands, return_margin_s=ret_s, return_margin_wh=ret_wh,
+            mission_end_s=m_end, mission_energy_left_wh=m_left, reasons=reasons, flags=tuple(flags),
+            power_model_corrected_w=kp * self._model_w, k_p=kp, capacity_ah=ekf.capacity_ah,
+            capacity_sigma_ah=ekf.sigma(3), r0_ohm=ekf.r0_ohm, mission_after_end_s=m_after, **common)
+
+    def power(self) -> dict:
+        """Measured vs model power, per rotor, with ESC telemetry side by side where reported."""
+        s = self._last
+        n = self.profile.n_rotors
+        esc_i = _tuple(s.esc_current_a, n) if s is not None and len(s.esc_current_a) == n else np.full(n, np.nan)
+        esc_v = _tuple(s.esc_voltage_v, n) if s is not None and len(s.esc_voltage_v) == n else np.full(n, np.nan)
+        esc_rpm = _tuple(s.esc_rpm, n) if s is not None and len(s.esc_rpm) == n else np.full(n, np.nan)
+        kp = self.ekf.k_p
+        rotors = []
+        for k in range(n):
+            def at(a, k=k):
+                return float(a[k]) if k < len(a) else math.nan
+            rotors.append({
+                "index": k,
+                "model_w": at(self._rotor_w),
+                "model_current_a": at(self._rotor_current_a),
+                "model_voltage_v": at(self._rotor_voltage_v),
+                "model_omega_rad_s": at(self._rotor_omega),
+                "esc_current_a": float(esc_i[k]),
+                "esc_voltage_v": float(esc_v[k]),
+                "esc_power_w": float(esc_i[k] * esc_v[k]),
+                "esc_rpm": float(esc_rpm[k]),
+            })
+        return {
+            "schema": POWER_SCHEMA,
+            "t_s": self._t_engine,
+            "vehicle": self.vehicle,
+            "measured_w": s.power_w if s is not None else math.nan,
+            "model_w": self._model_w,
+            "model_corrected_w": kp * self._model_w,
+            "k_p": kp,
+            "model_source": self._model_source,
+            "window_model_w": self.model_window.mean_w,
+            "window_measured_w": self.measured_window.mean_w,
+            "rotors": rotors,
+        }
+
+    def state(self) -> dict:
+        """Filter state, covariance, sigmas and counters."""
+        out = {"schema": STATE_SCHEMA, "t_s": self._t_engine, "vehicle": self.vehicle,
+               "battery": self.ekf.snapshot(),
+               "kinematics": {"vel_ned_m_s": self.kin.vel_ned_m_s.tolist(), "acc_ned_m_s2": self.kin.acc_ned_m_s2.tolist(),
+                              "flags": sorted(self._last_kin_flags), "resets": self.kin.resets},
+               "counters": dict(self.counters),
+               "mission": None if self.plan is None else {"waypoints": len(self.plan.waypoints)}}
+        return out

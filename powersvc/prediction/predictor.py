@@ -1,0 +1,373 @@
+"""Remaining flight time for four scenarios, with an uncertainty band from the battery filter.
+
+Scenarios (the power demand each one assumes, all through the same maneuver-aware rotor model of
+the estimator's profile, times the learned correction ``k_p``):
+
+* ``hover``: ``rotor_model.steady_state(profile)`` at the current altitude.
+* ``current``: the present maneuver continued: the mean maneuver-aware model power of the last
+  ``CURRENT_WINDOW_S`` (the caller keeps that window, see :class:`PowerWindow`).
+* ``mission``: the remaining mission items (legs from the current position through the remaining
+  waypoints at their speed with climbs, holds and the landing), then ``current`` after it ends.
+* ``return``: fly home at cruise speed (climbing to the return altitude first if configured),
+  descend and land, then hover. Reported as a margin: the flight time left at landing if the
+  return started now (negative: the pack reaches the cutoff before).
+
+Every scenario is a piecewise-constant power profile; all of them, for every sigma point, run as
+ONE batch through :func:`powersvc.core.endurance.simulate_to_cutoff` (cutoff voltage under load,
+or the reserve).
+
+Band: "percentile sigma points". With P = L L^T (Cholesky of the EKF covariance of
+(SoC, V_rc, R0, Q, k_p)), the state is x = m + L u, u ~ N(0, I). Each axis i is evaluated at
+u_i = +-z (z = 1.645, the 5/95 % normal quantile): d_i+- = f(m +- z L_i) - f(m). Then
+p50 = f(m), p95 = f(m) + sqrt(sum_i max(d_i+, d_i-, 0)^2), p05 = f(m) - sqrt(sum_i min(d_i+, d_i-, 0)^2).
+Exact for f linear in x (then it is the normal 5/95 % quantile); for a monotone f it also keeps
+the skew per axis. 2n + 1 = 11 runs per scenario, deterministic (no random draws).
+p50 = f(mean) is the median of f(x) when f is monotone along the state, which the time to cutoff is.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+from collections import deque
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from ..core import battery as bat
+from ..core import endurance
+from ..core import rotor_model as rm
+from ..core.profile import BatteryParams, Profile
+from ..core.units import S_PER_H
+from .record import Band
+
+log = logging.getLogger(__name__)
+
+#: 5 % / 95 % quantile of the standard normal distribution.
+Z_05_95 = 1.6448536269514722
+#: Window of the ``current`` scenario, s. Long enough to average one maneuver cycle (an
+#: acceleration + deceleration between waypoints, a turn: 5-10 s at PX4's default jerk/acceleration
+#: limits), short enough to follow a change of flight phase within seconds, unlike PX4's ~50 s
+#: current filter that users complain adapts in minutes (models.md section 7).
+CURRENT_WINDOW_S = 15.0
+#: Default speeds when no mission plan gives them (PX4 defaults): MPC_XY_CRUISE 5 m/s,
+#: MPC_Z_VEL_MAX_UP 3 m/s, MPC_LAND_SPEED 0.7 m/s.
+DEFAULT_CRUISE_M_S = 5.0
+DEFAULT_CLIMB_M_S = 3.0
+DEFAULT_LAND_M_S = 0.7
+#: Time-step target: about this many battery steps per run (cutoff is interpolated inside a step).
+TARGET_STEPS = 400
+MIN_DT_S = 0.5
+MAX_DT_S = 10.0
+#: Simulation horizon: a bound, not a prediction (members still flying end as "max_time").
+MAX_HORIZON_S = 6.0 * 3600.0
+#: Legs shorter than this are dropped (already at the waypoint).
+MIN_LEG_M = 0.1
+
+
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Waypoint:
+    """A mission item in the local NED frame (origin at home)."""
+
+    pos_ned_m: tuple[float, float, float]
+    #: Speed towards this waypoint, m/s; NaN = the plan's cruise speed.
+    speed_m_s: float = math.nan
+    #: Hover time at the waypoint, s.
+    hold_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class MissionPlan:
+    waypoints: tuple[Waypoint, ...]
+    cruise_speed_m_s: float = DEFAULT_CRUISE_M_S
+    climb_speed_m_s: float = DEFAULT_CLIMB_M_S
+    land_speed_m_s: float = DEFAULT_LAND_M_S
+    #: Land after the last waypoint (descend to ``ground_down_m``).
+    land_at_end: bool = True
+    home_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    #: Down coordinate of the ground at home/landing (0 = home altitude).
+    ground_down_m: float = 0.0
+    #: Return altitude above home, m (PX4 RTL_RETURN_ALT); NaN = return at the current altitude.
+    return_alt_m: float = math.nan
+
+    def __post_init__(self):
+        for name in ("cruise_speed_m_s", "climb_speed_m_s", "land_speed_m_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"MissionPlan.{name} must be > 0, got {v}")
+
+    def remaining(self, seq: int) -> tuple[Waypoint, ...]:
+        """Items not yet reached; ``seq`` is the index being flown to (-1/unknown = all)."""
+        if seq is None or seq < 0:
+            return self.waypoints
+        return self.waypoints[seq:]
+
+
+@dataclass(frozen=True)
+class Legs:
+    """A piecewise-constant flight: per leg duration and steady-state (velocity, climb)."""
+
+    duration_s: np.ndarray
+    speed_h_m_s: np.ndarray
+    climb_m_s: np.ndarray
+    yaw_rad: np.ndarray
+
+    @property
+    def total_s(self) -> float:
+        return float(np.sum(self.duration_s))
+
+    @staticmethod
+    def empty() -> "Legs":
+        z = np.zeros(0)
+        return Legs(z, z, z, z)
+
+
+def _segment_legs(points: np.ndarray, speeds: np.ndarray, holds: np.ndarray, climb_max: float, descent_max: float) -> list:
+    """Straight segments between consecutive points (NED), at ``speeds[i]`` along the segment,
+    with the vertical speed limited; then a hover of ``holds[i]`` at the end point."""
+    out = []
+    for i in range(1, len(points)):
+        d = points[i] - points[i - 1]
+        dh = float(np.hypot(d[0], d[1]))
+        up = float(-d[2])
+        length = math.hypot(dh, up)
+        if length >= MIN_LEG_M:
+            v = float(speeds[i])
+            vz = v * up / length
+            lim = climb_max if up > 0 else descent_max
+            if abs(vz) > lim:
+                v *= lim / abs(vz)
+            dur = length / v
+            out.append((dur, dh / dur, up / dur, math.atan2(d[1], d[0]) if dh > 0 else 0.0))
+        if holds[i] > 0:
+            out.append((float(holds[i]), 0.0, 0.0, 0.0))
+    return out
+
+
+def _legs(rows: list) -> Legs:
+    if not rows:
+        return Legs.empty()
+    a = np.asarray(rows, dtype=float)
+    return Legs(a[:, 0], a[:, 1], a[:, 2], a[:, 3])
+
+
+def mission_legs(plan: MissionPlan, pos_ned_m, seq: int = -1) -> Legs:
+    """Legs from ``pos_ned_m`` through the remaining waypoints (and the landing)."""
+    wps = plan.remaining(seq)
+    pos = np.asarray(pos_ned_m, dtype=float)
+    pts = [pos] + [np.asarray(w.pos_ned_m, dtype=float) for w in wps]
+    speeds = [plan.cruise_speed_m_s] + [plan.cruise_speed_m_s if not math.isfinite(w.speed_m_s) else w.speed_m_s for w in wps]
+    holds = [0.0] + [max(w.hold_s, 0.0) for w in wps]
+    if plan.land_at_end:
+        last = pts[-1]
+        pts.append(np.array([last[0], last[1], plan.ground_down_m]))
+        speeds.append(plan.land_speed_m_s)
+        holds.append(0.0)
+    return _legs(_segment_legs(np.array(pts), np.array(speeds), np.array(holds), plan.climb_speed_m_s, plan.land_speed_m_s))
+
+
+def return_legs(pos_ned_m, *, home_ned_m=(0.0, 0.0, 0.0), ground_down_m: float = 0.0, cruise_m_s: float = DEFAULT_CRUISE_M_S,
+                climb_m_s: float = DEFAULT_CLIMB_M_S, land_m_s: float = DEFAULT_LAND_M_S, return_alt_m: float = math.nan) -> Legs:
+    """Climb to the return altitude (if set and above), fly home level, descend and land."""
+    pos = np.asarray(pos_ned_m, dtype=float)
+    home = np.asarray(home_ned_m, dtype=float)
+    pts = [pos]
+    down = pos[2]
+    if math.isfinite(return_alt_m) and -(down - home[2]) < return_alt_m:
+        down = home[2] - return_alt_m
+        pts.append(np.array([pos[0], pos[1], down]))
+    pts.append(np.array([home[0], home[1], down]))
+    pts.append(np.array([home[0], home[1], ground_down_m]))
+    speeds = [cruise_m_s] + [climb_m_s] * (len(pts) - 3) + [cruise_m_s, land_m_s]
+    # Vertical-only legs use their own limit; the horizontal leg flies level at cruise.
+    holds = [0.0] * len(pts)
+    return _legs(_segment_legs(np.array(pts), np.array(speeds, dtype=float), np.array(holds), climb_m_s, land_m_s))
+
+
+def legs_model_power_w(profile: Profile, legs: Legs, alt_amsl_m: float = math.nan) -> np.ndarray:
+    """Steady-state model power of every leg (one vectorised rotor-model call)."""
+    if len(legs.duration_s) == 0:
+        return np.zeros(0)
+    kin = rm.steady_state(profile, legs.speed_h_m_s, legs.climb_m_s, yaw_rad=legs.yaw_rad, alt_amsl_m=alt_amsl_m)
+    return np.asarray(rm.maneuver_power(profile, kin).total_power_w, dtype=float).reshape(-1)
+
+
+def hover_model_power_w(profile: Profile, alt_amsl_m: float = math.nan) -> float:
+    kin = rm.steady_state(profile, 0.0, 0.0, alt_amsl_m=alt_amsl_m)
+    return float(np.asarray(rm.maneuver_power(profile, kin).total_power_w))
+
+
+# --------------------------------------------------------------------------------------------
+class PowerWindow:
+    """Time-windowed mean of a power series (NaN entries ignored)."""
+
+    def __init__(self, window_s: float = CURRENT_WINDOW_S):
+        self.window_s = window_s
+        self._buf: deque[tuple[float, float]] = deque()
+        self._sum = 0.0
+
+    def add(self, t_s: float, power_w: float) -> None:
+        if not math.isfinite(power_w):
+            self._trim(t_s)
+            return
+        self._buf.append((t_s, power_w))
+        self._sum += power_w
+        self._trim(t_s)
+
+    def _trim(self, t_s: float) -> None:
+        while self._buf and self._buf[0][0] < t_s - self.window_s:
+            self._sum -= self._buf.popleft()[1]
+
+    def clear(self) -> None:
+        self._buf.clear()
+        self._sum = 0.0
+
+    @property
+    def mean_w(self) -> float:
+        return self._sum / len(self._buf) if self._buf else math.nan
+
+    def __len__(self) -> int:
+        return len(self._buf)
+
+
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Scenario:
+    """A power profile in model watts: leg durations and powers, then ``after_w`` forever."""
+
+    name: str
+    durations_s: np.ndarray
+    model_power_w: np.ndarray
+    after_w: float
+
+    @property
+    def end_s(self) -> float:
+        return float(np.sum(self.durations_s))
+
+    @property
+    def energy_model_wh(self) -> float:
+        return float(np.sum(self.durations_s * self.model_power_w)) / S_PER_H
+
+
+@dataclass(frozen=True)
+class ScenarioResult:
+    time_to_cutoff: Band
+    reason: str
+    #: Scenario end (mission/return) and, per band quantile, the energy left above cutoff at that end.
+    end_s: float = math.nan
+    energy_left_at_end_wh: Band = Band()
+    after_end_s: Band = Band()
+    #: Energy delivered at the terminals until the cutoff/reserve, Wh.
+    energy_to_cutoff_wh: Band = Band()
+
+
+def sigma_offsets(P: np.ndarray, z: float = Z_05_95) -> np.ndarray:
+    """(2n+1, n) offsets: 0, then +z L_i, -z L_i for each column of the Cholesky factor."""
+    n = P.shape[0]
+    Ps = 0.5 * (P + P.T)
+    try:
+        L = np.linalg.cholesky(Ps)
+    except np.linalg.LinAlgError:
+        w, V = np.linalg.eigh(Ps)
+        L = V * np.sqrt(np.maximum(w, 0.0))
+    out = np.zeros((2 * n + 1, n))
+    out[1:n + 1] = z * L.T
+    out[n + 1:] = -z * L.T
+    return out
+
+
+def band_from_runs(values: np.ndarray) -> Band:
+    """Combine f(m), f(m + z L_i), f(m - z L_i) into (p05, p50, p95). NaN members are ignored per axis."""
+    v = np.asarray(values, dtype=float)
+    f0 = v[0]
+    if not math.isfinite(f0):
+        return Band()
+    n = (len(v) - 1) // 2
+    dp = v[1:n + 1] - f0
+    dm = v[n + 1:] - f0
+    d = np.stack([dp, dm])
+    d = np.where(np.isfinite(d), d, 0.0)
+    up = np.sqrt(np.sum(np.max(np.maximum(d, 0.0), axis=0) ** 2))
+    lo = np.sqrt(np.sum(np.min(np.minimum(d, 0.0), axis=0) ** 2))
+    return Band(float(f0 - lo), float(f0), float(f0 + up))
+
+
+def _members(params: BatteryParams, x: np.ndarray, P: np.ndarray, z: float):
+    """Battery params + state + k_p per sigma point (physically clamped)."""
+    pts = x[None, :] + sigma_offsets(P, z)
+    soc = np.clip(pts[:, 0], 0.0, 1.0)
+    v_rc = pts[:, 1]
+    r0 = np.maximum(pts[:, 2], 0.0)
+    q = np.maximum(pts[:, 3], 0.05 * max(x[3], 1e-6))
+    kp = np.maximum(pts[:, 4], 0.05)
+    return soc, v_rc, r0, q, kp
+
+
+def predict_scenarios(
+    params: BatteryParams,
+    x: np.ndarray,
+    P: np.ndarray,
+    scenarios: Sequence[Scenario],
+    *,
+    z: float = Z_05_95,
+    dt_s: float | None = None,
+    max_s: float = MAX_HORIZON_S,
+) -> tuple[dict[str, ScenarioResult], float]:
+    """Push every scenario x every sigma point through ``simulate_to_cutoff`` as one batch.
+
+    ``x``/``P``: battery filter mean (5,) and covariance (5, 5), order (SoC, V_rc, R0, Q, k_p).
+    Returns per-scenario results and the time step used.
+    """
+    soc, v_rc, r0, q, kp = _members(params, np.asarray(x, dtype=float), np.asarray(P, dtype=float), z)
+    m = len(soc)
+    s = len(scenarios)
+    # Batch layout (scenario, member), flattened scenario-major.
+    tile = lambda a: np.tile(a, s)  # noqa: E731
+    soc_b, vrc_b, r0_b, q_b, kp_b = map(tile, (soc, v_rc, r0, q, kp))
+    # Breakpoints per scenario padded to a common length: power is piecewise constant.
+    n_leg = max((len(sc.durations_s) for sc in scenarios), default=0)
+    ends = np.full((s, n_leg + 1), np.inf)
+    pw = np.zeros((s, n_leg + 1))
+    for i, sc in enumerate(scenarios):
+        k = len(sc.durations_s)
+        ends[i, :k] = np.cumsum(sc.durations_s)
+        pw[i, :k] = sc.model_power_w
+        pw[i, k:] = sc.after_w
+    ends_b = np.repeat(ends, m, axis=0)
+    pw_b = np.repeat(pw, m, axis=0)
+    rows = np.arange(s * m)
+
+    if dt_s is None:
+        # Time step from the longest mean-member flight time by the ideal energy bound.
+        e_wh = float(np.clip(x[0], 0, 1) * x[3]) * params.nominal_voltage_v
+        p_min = max(float(np.nanmin(np.where(pw > 0, pw, np.nan))) * float(max(x[4], 0.05)), 1e-3) if np.any(pw > 0) else 1.0
+        t_est = e_wh * S_PER_H / p_min
+        dt_s = float(np.clip(t_est / TARGET_STEPS, MIN_DT_S, MAX_DT_S)) if math.isfinite(t_est) else MAX_DT_S
+
+    def power_fn(t_s, _state):
+        # Power of the leg that contains t (the step starting at t).
+        idx = (ends_b <= t_s).sum(axis=1)
+        return kp_b * pw_b[rows, idx]
+
+    bp = dataclasses.replace(params, capacity_ah=q_b, r0_ohm=r0_b)
+    state0 = bat.BatteryState(soc=soc_b, v_rc_v=vrc_b, consumed_ah=np.zeros(s * m), consumed_wh=np.zeros(s * m))
+    res = endurance.simulate_to_cutoff(bp, power_fn, dt_s, effects=None, state=state0, max_s=max_s, record_trace=False)
+    t = np.asarray(res.time_s, dtype=float).reshape(s, m)
+    e = np.asarray(res.energy_wh, dtype=float).reshape(s, m)
+    reasons = np.asarray(res.reason, dtype=object).reshape(s, m)
+    kp_m = kp
+    out: dict[str, ScenarioResult] = {}
+    for i, sc in enumerate(scenarios):
+        tb = band_from_runs(t[i])
+        eb = band_from_runs(e[i])
+        reason = str(reasons[i, 0])
+        if sc.end_s > 0 and len(sc.durations_s):
+            e_needed = kp_m * sc.energy_model_wh
+            left = band_from_runs(e[i] - e_needed)
+            after = band_from_runs(t[i] - sc.end_s)
+            out[sc.name] = ScenarioResult(tb, reason, sc.end_s, left, after, eb)
+        else:
+            out[sc.name] = ScenarioResult(tb, reason, energy_to_cutoff_wh=eb)
+    return out, dt_s

@@ -14,8 +14,8 @@ log's own acceleration field: the model must see the same smoothing on every sou
 simulator, synthetic), and IMU specific force includes gravity and vibration.
 
 Time going backwards (reboots, merged logs): samples whose time is below the running maximum
-are dropped and counted in ``notes``; of samples with the same time stamp the later (the more
-complete merged snapshot) is kept.
+are dropped and counted in ``notes``; of samples within ``SAME_TIME_S`` of each other the later
+(the more complete merged snapshot: two emitting messages in one cycle) is kept.
 """
 from __future__ import annotations
 
@@ -42,6 +42,9 @@ DEFAULT_MAX_GAP_S = 0.5
 #: Savitzky-Golay window for the velocity derivative. 1 s spans a multirotor's translational
 #: response (position-loop bandwidth ~1 Hz) while averaging 10 samples of velocity noise.
 SAVGOL_WINDOW_S = 1.0
+#: Two samples closer than this are one instant (MAVLink time_boot_ms has 1 ms resolution; a
+#: message without its own time gets the log time shifted by an offset, off by < 1 ms).
+SAME_TIME_S = 1e-3
 #: Quadratic local fit: unbiased derivative for smooth manoeuvres, low noise gain.
 SAVGOL_POLYORDER = 2
 
@@ -158,7 +161,7 @@ class FlightData:
             if not math.isfinite(t) or t < t_max:
                 dropped += 1
                 continue
-            if t == t_max and rows:
+            if t - t_max < SAME_TIME_S and rows:
                 # Same time stamp twice (two emitting messages in one cycle): the later snapshot
                 # is the more complete merge; keep it.
                 rows.pop()

@@ -72,7 +72,7 @@ def test_unknown_profile_and_bad_toml(tmp_path):
         load_profile("no-such-vehicle")
     bad = tmp_path / "bad.toml"
     bad.write_bytes(b"\xff\xfe[airframe\nmass_kg = ")
-    with pytest.raises((ProfileError, UnicodeDecodeError)):
+    with pytest.raises(ProfileError, match="not UTF-8"):
         load_profile(bad)
     bad.write_text("[airframe\nmass_kg = ", encoding="utf-8")
     with pytest.raises(ProfileError, match="invalid TOML"):

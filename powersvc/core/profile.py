@@ -479,7 +479,12 @@ def load_profile(name_or_path: str | Path) -> Profile:
     if s.endswith(".toml") or path.exists():
         if not path.is_file():
             raise ProfileError(f"profile file not found: {s}")
-        text = path.read_text(encoding="utf-8")
+        try:
+            text = path.read_text(encoding="utf-8")
+        except UnicodeDecodeError as exc:
+            raise ProfileError(f"{s}: not UTF-8 text ({exc.reason} at byte {exc.start})") from exc
+        except OSError as exc:
+            raise ProfileError(f"{s}: cannot read: {exc.strerror}") from exc
         src = str(path)
     else:
         res = resources.files(PROFILE_PACKAGE).joinpath(f"{s}.toml")

@@ -20,6 +20,7 @@ parameters so that every model reproduces the profile's own rotor model in hover
 """
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 from typing import Mapping, Protocol, runtime_checkable
@@ -37,6 +38,7 @@ from .profile import Profile, ProfileError
 ZENG_IDLE_POWER_FRACTION = 0.15
 
 MODEL_IDS = ("rotor", "liu", "zeng", "momentum")
+log = logging.getLogger(__name__)
 
 
 class ModelUnavailable(ProfileError):
@@ -375,4 +377,8 @@ def get_model(profile: Profile, model_id: str) -> LiteratureModel:
         cls = _MODELS[model_id]
     except KeyError:
         raise ModelUnavailable(f"unknown model {model_id!r}; known: {', '.join(MODEL_IDS)}") from None
-    return cls.from_profile(profile)
+    if model_id != "rotor" and model_id not in profile.literature:
+        log.debug("%s: no [literature.%s]; coefficients derived from the rotor parameters", profile.name, model_id)
+    model = cls.from_profile(profile)
+    log.debug("model %s for %s: %r", model_id, profile.name, model if model_id != "rotor" else "rotor_model")
+    return model

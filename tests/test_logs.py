@@ -313,6 +313,19 @@ def test_flipped_bytes_no_crash(tmp_path, ulog_path, dataflash_path):
             assert src.errors  # CRC failures / resyncs are reported
 
 
+def test_ulog_corrupt_definitions_reported(tmp_path, ulog_path, capsys):
+    data = bytearray(ulog_path.read_bytes())
+    rng = np.random.default_rng(3)
+    for q in rng.integers(16, 60_000, 10):  # the format/subscription section at the start
+        data[q] ^= int(rng.integers(1, 256))
+    p = tmp_path / "defs.ulg"
+    p.write_bytes(bytes(data))
+    src = open_log(p)
+    assert len(list(src)) > 0 and src.errors
+    assert "corruption" not in capsys.readouterr().out  # pyulog's prints go to the log, not stdout
+    assert all(e.reason for e in src.errors)
+
+
 def test_garbage_inside_tlog_resyncs(tmp_path):
     p = tmp_path / "a.tlog"
     _write_tlog(p)

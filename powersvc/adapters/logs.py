@@ -820,8 +820,11 @@ class ULogSource(_ColumnarSource):
         end = len(data)
         last_exc: Exception | None = None
         for attempt in range(12):
+            captured = io.StringIO()
             try:
-                u = ULog(io.BytesIO(data[:end]), _ULOG_TOPICS, disable_str_exceptions=True)
+                # pyulog reports corruption with print(): keep it off stdout, into the log.
+                with contextlib.redirect_stdout(captured):
+                    u = ULog(io.BytesIO(data[:end]), _ULOG_TOPICS, disable_str_exceptions=True)
             except (ULogException, struct.error, ValueError, IndexError, KeyError, TypeError,
                     UnicodeDecodeError, OverflowError, AttributeError, EOFError) as e:
                 last_exc = e
@@ -834,6 +837,8 @@ class ULogSource(_ColumnarSource):
                 if end < 1024:
                     break
                 continue
+            for line in captured.getvalue().splitlines()[:20]:
+                log.debug("pyulog: %s", line)
             if end < len(data):
                 self.errors.append(ReadError(f"salvaged the first {end} of {len(data)} bytes", end, None))
             if getattr(u, "file_corruption", False):

@@ -145,7 +145,6 @@ _SAMPLE_DEFAULTS: dict[str, Any] = {
     for fd in dc_fields(TelemetrySample)
     if fd.name not in ("t_s", "vehicle")
 }
-_NAN3 = (math.nan, math.nan, math.nan)
 _ESC_BANK_SIZE = 4
 
 

@@ -102,6 +102,15 @@ class Controller:
         self.k_att = min(self.k_rate / 3.0, MC_ROLL_P)
         self.k_att_yaw = min(self.k_att, MC_YAW_P)
         self.rho = rho_kg_m3
+        # Yaw actuator: the body feels spin (Q(omega) + J omega_dot). The allocation assumes the slow drag
+        # torque (k_M/k_F per newton); a speed step of d_omega through the rotor lag also gives an immediate
+        # J d_omega / tau. Against the 2 k_M omega d_omega of the drag torque that is J / (2 tau k_M omega):
+        # ~5x on a 450 quad, ~26x on the 1.4 m octocopter rotors, which makes a plain rate loop ring at the
+        # control rate. Scale the yaw moment so the high-frequency gain is the designed one; the rate
+        # integrator restores the DC gain.
+        w_hover = math.sqrt(self.mass_kg * self.g / n / profile.rotor.thrust_coeff_n_s2)
+        amp = profile.rotor.inertia_kg_m2 / (2.0 * tau * profile.rotor.torque_coeff_n_m_s2 * w_hover)
+        self.yaw_moment_scale = 1.0 / max(1.0, amp)
         self.reset()
 
     def reset(self) -> None:
@@ -247,6 +256,7 @@ class Controller:
             I[1][0] * alpha[0] + I[1][1] * alpha[1] + I[1][2] * alpha[2] + (r * iw[0] - p * iw[2]),
             I[2][0] * alpha[0] + I[2][1] * alpha[1] + I[2][2] * alpha[2] + (p * iw[1] - q_ * iw[0]),
         ]
+        mom[2] *= self.yaw_moment_scale
         thrusts = self.allocate(t_coll, mom)
         self.omega_cmd = np.maximum(rm.omega_from_thrust(self.profile, thrusts, self.rho), self.omega_idle)
         return self.omega_cmd

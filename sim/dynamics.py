@@ -55,6 +55,8 @@ MOTOR_STOPPED_RAD_S = 1e-3
 #: Time constant of the low-pass on the terminal voltage used for the cutoff decision [s]: PX4's
 #: battery library filters the voltage (AlphaFilter, ~1 s) so a takeoff current spike is not a cutoff.
 CUTOFF_FILTER_TAU_S = 1.0
+#: Time for the rotor-speed cap to recover from zero to full after the pack was power-limited [s].
+CAP_RECOVERY_S = 2.0
 
 
 def _quat_to_rows(w, x, y, z):
@@ -182,14 +184,17 @@ class Dynamics:
         self.motors_on = motors_on
         # Rotor speed: command capped by the motor limit and by what the battery voltage allows
         # now (omega_cap), then the first-order lag of ESC + motor + propeller.
-        if motors_on:
-            cmd = np.minimum(np.clip(omega_cmd, 0.0, self.omega_max_rad_s), self.omega_cap)
-        else:
-            cmd = 0.0
         old = self.omega
-        new = old + (cmd - old) * self._lag
-        if not motors_on and new.max() < MOTOR_STOPPED_RAD_S:
-            new = np.zeros(self.n)
+        if motors_on:
+            # omega_cap <= max speed always; commands are >= 0 (omega_from_thrust of clipped thrusts).
+            cmd = np.minimum(omega_cmd, self.omega_cap)
+            new = old + (cmd - old) * self._lag
+            spinning = True
+        else:
+            new = old * (1.0 - self._lag)
+            spinning = bool(new.max() >= MOTOR_STOPPED_RAD_S)
+            if not spinning:
+                new = np.zeros(self.n)
         self.omega_dot = (new - old) / dt
         self.omega = new
         thrust = rm.thrust_from_omega(prof, new, self.rho)
@@ -319,7 +324,7 @@ class Dynamics:
         self._blk_rates[k] = (p, q, r)
         self._blk_height[k] = -pz
         self._blk_alt[k] = self.home_alt_amsl_m - pz
-        self._blk_on[k] = motors_on or bool(new.max() > MOTOR_STOPPED_RAD_S)
+        self._blk_on[k] = spinning
         k += 1
         if k == self.power_every:
             self._power_block()
@@ -336,7 +341,9 @@ class Dynamics:
         rp = rm.rotor_power(prof, self._blk_thrust, self._blk_omega, rho, v_par, v_perp, self._blk_height,
                             self._blk_omega_dot)
         on = self._blk_on[:, None]
-        p_el = np.where(on, rp.electrical_power_w, 0.0)
+        # A standard ESC does not regenerate (rotor_model: "no regeneration"): a rotor braking faster than
+        # its drag would (J omega_dot < 0) dissipates in the ESC/motor, it does not charge the pack.
+        p_el = np.where(on, np.maximum(rp.electrical_power_w, 0.0), 0.0)
         p_step = p_el.sum(axis=1) + self.p_avionics_w
         p_mean = float(p_step.mean())
         self.energy_integral_wh += p_mean * dt_blk / S_PER_H
@@ -366,11 +373,18 @@ class Dynamics:
             # Speed the ESC can reach at full duty: V_terminal = R_a I + Ke omega (the resistive part
             # is what rotor_power's motor voltage adds to the back-EMF).
             resistive = rp.voltage_v[-1] - self._ke * w_last
-            self.omega_cap = np.maximum((self.voltage_v - resistive) / self._ke, 0.0)
+            v_cap = np.clip((self.voltage_v - resistive) / self._ke, 0.0, self.omega_max_rad_s)
+            # After a power-limited block the cap recovers gradually (an ESC's current limit releases
+            # over a fraction of a second), so the rotors do not chatter at the pack's power limit.
+            self.omega_cap = np.minimum(v_cap, self.omega_cap + self.omega_max_rad_s * dt_blk / CAP_RECOVERY_S)
         else:
-            # The pack cannot deliver the demanded power: the bus collapses to the max-power point.
-            v_bus = self.voltage_v if math.isfinite(self.voltage_v) else 0.0
-            self.omega_cap = np.full(self.n, max(v_bus, 0.0) / self._ke * 0.5)
+            # The pack cannot deliver the demanded power: it gives its maximum (the max-power point,
+            # battery.solve_current) and the rotors slow until the demand fits. Rotor power grows about
+            # as omega^3 (T ~ omega^2 times v_i ~ omega), so the speeds are scaled by the cube root of the
+            # power ratio; below that the vehicle cannot hold itself up.
+            p_avail = max(self.voltage_v * self.current_a, 0.0) if math.isfinite(self.voltage_v) else 0.0
+            ratio = (max(p_avail - self.p_avionics_w, 0.0) / max(p_mean - self.p_avionics_w, 1e-9)) ** (1.0 / 3.0)
+            self.omega_cap = np.minimum(w_last * min(ratio, 1.0), self.omega_max_rad_s)
 
     def derived(self) -> dict:
         """Per-rotor electrical figures of the last physics step and per-effect contributions (means
@@ -391,6 +405,7 @@ class Dynamics:
         copper = float(np.where(on, rp.copper_loss_w, 0.0).sum(axis=1).mean()) / prof.motor.esc_efficiency
         shaft = float(np.where(on, rp.shaft_power_w, 0.0).sum(axis=1).mean())
         eff["motor_copper_loss"] = copper
+        # Everything else the motors draw (friction, no-load, rotor inertia; floored at zero: no regeneration).
         eff["motor_other"] = self.power_total_w - self.p_avionics_w - shaft - copper
         eff["avionics_load"] = self.p_avionics_w
         z = np.zeros(n)

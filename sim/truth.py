@@ -57,6 +57,9 @@ class TruthRecorder:
     def record(self) -> None:
         v = self.vehicle
         s = v.snapshot()
+        ts = self._rows.get("t_s")
+        if ts and ts[-1] >= s.t_s:
+            return  # already recorded at this time (time never goes backwards in the simulator)
         d = v.dyn
         b = s.battery
         self._add("t_s", s.t_s)

@@ -30,9 +30,10 @@ log = logging.getLogger(__name__)
 #: Longest gap bridged by prediction; beyond it the state is stale and the filters restart.
 #: Telemetry streams at >= 4 Hz (MAVLink LOCAL_POSITION_NED / ATTITUDE defaults); 2 s is 8 lost samples.
 MAX_DT_S = 2.0
-#: White-jerk spectral density, (m/s^3)^2/Hz. A multirotor changes its acceleration by ~5 m/s^2 within
-#: ~1 s in a brisk maneuver (PX4 MPC_JERK_AUTO default 4 m/s^3): q = 4^2 lets the filter follow that.
-VEL_JERK_PSD = 16.0
+#: White-jerk spectral density, (m/s^3)^2/Hz. PX4 limits the jerk of auto flight to MPC_JERK_AUTO
+#: (4 m/s^3 default); q = 2^2 is the RMS-error optimum on a 4 s cosine ramp to 8 m/s at 0.05 m/s
+#: velocity noise (q = 16: 0.26, q = 4: 0.19, q = 1: 0.20, q = 0.25: 0.26 m/s^2 RMS).
+VEL_JERK_PSD = 4.0
 #: Velocity measurement noise, m/s: GNSS/EKF2 velocity noise, PX4 EKF2_GPS_V_NOISE default 0.3 m/s
 #: (the fused output is smoother; 0.15 is the typical LOCAL_POSITION_NED jitter).
 VEL_MEAS_SIGMA_M_S = 0.15

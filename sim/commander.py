@@ -281,6 +281,9 @@ class Commander:
                 speed = it.params[1] if math.isfinite(it.params[1]) and it.params[1] > 0 else it.speed_m_s
                 if math.isfinite(speed) and speed > 0:
                     self.cruise_speed = float(speed)
+                # PX4's navigator reports every item it completes, DO items included (they complete at
+                # once); MAVSDK's progress counts on it when its own DO_CHANGE_SPEED items come last.
+                self.events.append((MISSION_REACHED, str(it.seq)))
                 self.mission_current += 1
                 continue
             if it.command not in (CMD_WAYPOINT, CMD_TAKEOFF, CMD_LAND, CMD_RTL, CMD_LOITER_TIME, CMD_LOITER_UNLIM):

@@ -130,7 +130,7 @@ def test_mission_items_reached_in_order_with_speed_change_and_skip():
             vmax = max(vmax, math.hypot(*s.vel_ned_m_s[:2]))
         for sev, t in v.pop_events():
             (reached.append(int(t)) if sev == -1 else texts.append(t))
-    assert reached == [0, 1, 3, 5]
+    assert reached == [0, 1, 2, 3, 5]  # DO_CHANGE_SPEED completes at once; 4 is skipped
     assert v.snapshot().mode == FlightMode.HOLD
     assert vmax == pytest.approx(8.0, abs=0.8)   # the changed speed, not MPC_XY_CRUISE 5
     assert any("unsupported" in t for t in texts)

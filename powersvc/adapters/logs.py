@@ -736,7 +736,7 @@ class DataFlashSource(_ColumnarSource):
         self._events(t)
         cap_mah = self._params.get("BATT_CAPACITY", math.nan)
         if "current_a" in c:
-            self._check_current_plausibility(units.mah_to_ah(cap_mah).item())
+            self._check_current_plausibility(float(units.mah_to_ah(cap_mah)))
         if not any(k.startswith(("lat", "lon")) for k in c):
             self._notes.append("no GPS: position only from the EKF (local NED)")
 
@@ -999,7 +999,7 @@ class ULogSource(_ColumnarSource):
             self._lacks[k] = "no esc_status read"
         self._lacks["mission_seq"] = "not mapped from ULog"
         cap = float(u.initial_parameters.get("BAT1_CAPACITY", -1.0))
-        self._check_current_plausibility(units.mah_to_ah(cap).item() if cap > 0 else math.nan)
+        self._check_current_plausibility(float(units.mah_to_ah(cap)) if cap > 0 else math.nan)
 
 
 # ============================================================================================

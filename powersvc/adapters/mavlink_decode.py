@@ -54,8 +54,6 @@ REBOOT_BACKSTEP_S = 1.0
 #: MAV_COMP_ID_AUTOPILOT1.
 AUTOPILOT_COMPONENT = mavlink.MAV_COMP_ID_AUTOPILOT1
 #: PWM range used to normalise SERVO_OUTPUT_RAW / RCOU to 0..1 (standard RC PWM, 1000-2000 us).
-PWM_MIN_US = 1000.0
-PWM_MAX_US = 2000.0
 
 #: MAV_TYPEs that are not vehicles: their heartbeats never set ``armed`` (models.md section 8).
 _NON_VEHICLE_TYPE_NAMES = (
@@ -67,45 +65,9 @@ NON_VEHICLE_MAV_TYPES = frozenset(
     getattr(mavlink, "MAV_TYPE_" + n) for n in _NON_VEHICLE_TYPE_NAMES if hasattr(mavlink, "MAV_TYPE_" + n)
 )
 
-# --- unit helpers that units.py does not have yet ---------------------------------------------
-# units.py is not owned by this module; these are requested there (see docs/sources.md). Until they
-# exist we define the same one-line factors here, each with its unit in the name.
-try:  # pragma: no cover - depends on units.py growing these names
-    from powersvc.core.units import (  # type: ignore[attr-defined]
-        cm_to_m, cv_to_v, mg_to_m_s2, mm_to_m, mrad_to_rad, ms_to_s, percent_to_fraction, pwm_us_to_unit, us_to_s,
-    )
-except ImportError:
-    def cm_to_m(cm):
-        """centimetres (or cm/s) -> metres (m/s)."""
-        return cm / 100.0
-
-    def mm_to_m(mm):
-        return mm / 1000.0
-
-    def cv_to_v(cv):
-        """centivolts (ESC_TELEMETRY voltage, old DataFlash CURR.Volt) -> volts."""
-        return cv / 100.0
-
-    def mg_to_m_s2(mg):
-        """milli-g (SCALED_IMU / RAW_IMU accel) -> m/s^2."""
-        return mg * units.STANDARD_GRAVITY_M_S2 / 1000.0
-
-    def mrad_to_rad(mrad):
-        return mrad / 1000.0
-
-    def ms_to_s(ms):
-        return ms / 1000.0
-
-    def us_to_s(us):
-        return us / 1e6
-
-    def percent_to_fraction(pct):
-        return pct / 100.0
-
-    def pwm_us_to_unit(pwm_us, pwm_min_us=PWM_MIN_US, pwm_max_us=PWM_MAX_US):
-        """PWM pulse width -> normalised output 0..1 (clipped)."""
-        x = (pwm_us - pwm_min_us) / (pwm_max_us - pwm_min_us)
-        return min(1.0, max(0.0, x)) if isinstance(x, float) else x.clip(0.0, 1.0)
+from powersvc.core.units import (  # noqa: E402  (after the dialect environment is set)
+    cm_to_m, cv_to_v, mg_to_m_s2, mm_to_m, mrad_to_rad, ms_to_s, percent_to_fraction, pwm_us_to_unit, us_to_s,
+)
 
 
 def euler_zyx_to_quat_wxyz(roll_rad: float, pitch_rad: float, yaw_rad: float) -> tuple[float, float, float, float]:

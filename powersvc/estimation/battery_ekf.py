@@ -12,7 +12,7 @@ Q        capacity (SoC 0..1 spans it), Ah            random walk
 KP       power-model correction k_p = P_el / P_model random walk
 =======  ==========================================  =========================
 
-Measurements, each a scalar update (sequential, in this order):
+Measurements, each gated on its own and the accepted ones applied in one update:
 
 * terminal voltage ``V = OCV(SoC) - V_rc - R0 I`` (Plett 2015, ch. 2; models.md section 5);
 * pseudo-measurement of the electrical power ``V I = k_p P_model`` when the rotor model has a power.
@@ -198,9 +198,6 @@ class BatteryEKF:
         self.t_s = math.nan
         self._last_current_a = math.nan
         self._consecutive_rej = 0
-        # step() applies two scalar updates; the eigen-decomposition runs once after both.
-        self._defer_condition = False
-        self._needs_condition = False
 
     # ------------------------------------------------------------------ accessors
     @property
@@ -346,44 +343,47 @@ class BatteryEKF:
         if math.isfinite(current_a) and abs(current_a) > LOADED_CURRENT_C * self.q0_ah:
             self.stats.loaded_s += dt_s
 
-    def _scalar_update(self, z: float, h: float, H: np.ndarray, r: float, kind: str) -> bool:
-        """Gated scalar update. Returns True when applied."""
-        P = self.kf.P
-        s = float(H @ P @ H) + r
-        y = z - h
+    def _gate(self, kind: str, y: float, H: np.ndarray, r: float) -> bool:
+        """Mahalanobis gate of one scalar innovation (marginal). True = use it."""
+        s = float(H @ self.kf.P @ H) + r
         nis = y * y / s
         if kind == "voltage":
             self.stats.last_nis_voltage = nis
-        if nis > CHI2_GATE_1DOF:
+        if nis <= CHI2_GATE_1DOF:
             if kind == "voltage":
-                self.stats.rejected_voltage += 1
-                self._consecutive_rej += 1
-                if self._consecutive_rej < MAX_CONSECUTIVE_REJECTIONS:
-                    return False
-                # The filter is wrong, not the sensor: widen and accept.
-                log.warning("battery EKF: %d consecutive voltage rejections, inflating covariance", self._consecutive_rej)
-                self.kf.P = self.kf.P * REJECTION_INFLATION
-                self.stats.inflations += 1
                 self._consecutive_rej = 0
-            else:
-                self.stats.rejected_power += 1
-                return False
-        elif kind == "voltage":
-            self._consecutive_rej = 0
-        Hm = H[None, :]
-        # Column shapes (1, 1): filterpy adds K @ y to the (5, 1) state.
-        self.kf.update(np.array([[z]]), lambda _x: Hm, lambda _x: np.array([[h]]), R=np.array([[r]]))
-        self._clamp()
-        if self._defer_condition:
-            self._needs_condition = True
-        else:
-            self._condition()
+            return True
+        if kind != "voltage":
+            self.stats.rejected_power += 1
+            return False
+        self.stats.rejected_voltage += 1
+        self._consecutive_rej += 1
+        if self._consecutive_rej < MAX_CONSECUTIVE_REJECTIONS:
+            return False
+        # The filter is wrong, not the sensor: widen and accept.
+        log.warning("battery EKF: %d consecutive voltage rejections, inflating covariance", self._consecutive_rej)
+        self.kf.P = self.kf.P * REJECTION_INFLATION
+        self.stats.inflations += 1
+        self._consecutive_rej = 0
         return True
 
-    def update_voltage(self, voltage_v: float, current_a: float) -> bool:
+    def _apply(self, rows: list) -> None:
+        """One filterpy update (Joseph form) with the accepted rows (z, h, H, r), then clamp and condition."""
+        if not rows:
+            return
+        z = np.array([[row[0]] for row in rows])
+        hx = np.array([[row[1]] for row in rows])
+        Hm = np.array([row[2] for row in rows])
+        R = np.diag([row[3] for row in rows])
+        # Column shapes (m, 1): filterpy adds K @ y to the (5, 1) state.
+        self.kf.update(z, lambda _x: Hm, lambda _x: hx, R=R)
+        self._clamp()
+        self._condition()
+
+    def _voltage_row(self, voltage_v: float, current_a: float):
         if not (math.isfinite(voltage_v) and math.isfinite(current_a)):
             self.stats.skipped_nan += 1
-            return False
+            return None
         x = self.kf.x[:, 0]
         soc = x[SOC]
         h = float(battery.ocv_v(self.params, soc)) - x[VRC] - x[R0] * current_a
@@ -393,23 +393,43 @@ class BatteryEKF:
         H[R0] = -current_a
         # Current-sensor noise enters the voltage prediction through R0 I.
         r = self.voltage_sigma_v**2 + (x[R0] * CURRENT_SIGMA_A) ** 2
-        ok = self._scalar_update(voltage_v, h, H, r, "voltage")
-        self.stats.updates_voltage += ok
-        return ok
+        if not self._gate("voltage", voltage_v - h, H, r):
+            return None
+        self.stats.updates_voltage += 1
+        return (voltage_v, h, H, r)
 
-    def update_power(self, power_measured_w: float, power_model_w: float) -> bool:
+    def _power_row(self, power_measured_w: float, power_model_w: float):
         if not (math.isfinite(power_measured_w) and math.isfinite(power_model_w)) or power_model_w < POWER_MIN_MODEL_W:
             self.stats.skipped_nan += 1
-            return False
+            return None
         H = np.zeros(DIM_X)
         H[KP] = power_model_w
         h = self.kf.x[KP, 0] * power_model_w
-        ok = self._scalar_update(power_measured_w, h, H, (POWER_REL_SIGMA * power_model_w) ** 2, "power")
-        self.stats.updates_power += ok
-        return ok
+        r = (POWER_REL_SIGMA * power_model_w) ** 2
+        if not self._gate("power", power_measured_w - h, H, r):
+            return None
+        self.stats.updates_power += 1
+        return (power_measured_w, h, H, r)
+
+    def update_voltage(self, voltage_v: float, current_a: float) -> bool:
+        """Terminal-voltage update alone (gated). True when applied."""
+        row = self._voltage_row(voltage_v, current_a)
+        self._apply([row] if row else [])
+        return row is not None
+
+    def update_power(self, power_measured_w: float, power_model_w: float) -> bool:
+        """Power pseudo-measurement update alone (gated). True when applied."""
+        row = self._power_row(power_measured_w, power_model_w)
+        self._apply([row] if row else [])
+        return row is not None
 
     def step(self, t_s: float, voltage_v: float, current_a: float, power_model_w: float = math.nan) -> None:
-        """Predict to ``t_s`` and update with what is known. Time not advancing: updates only."""
+        """Predict to ``t_s`` and update with what is known. Time not advancing: updates only.
+
+        Both measurements are gated one by one against the predicted state and the accepted ones
+        are applied in one update (the same result as sequential scalar updates, since their
+        noises are independent, at half the cost).
+        """
         if not self.initialized:
             if math.isfinite(voltage_v):
                 self.initialize(t_s, voltage_v, current_a)
@@ -417,11 +437,9 @@ class BatteryEKF:
         dt = float(t_s) - self.t_s
         if dt > 0:
             remaining = dt
-            # Long gaps are integrated in pieces so V_rc's exponential and the noise stay consistent.
-            # Zero-order hold of the previous current over (t_prev, t]: this is how the charge
-            # was drawn, and it keeps this sample's current noise out of the prediction (using
-            # the new current in both the prediction and the voltage update correlates their
-            # errors and biases R0 and the SoC low).
+            # Zero-order hold of the previous current over (t_prev, t]: that is how the charge was
+            # drawn (a sample reports the current flowing from then on). Long gaps are integrated in
+            # pieces so V_rc's exponential and the noise stay consistent.
             i_hold = self._last_current_a if math.isfinite(self._last_current_a) else current_a
             while remaining > 1e-9:
                 h = min(remaining, MAX_DT_S)
@@ -434,16 +452,10 @@ class BatteryEKF:
             self.t_s = float(t_s)
         if math.isfinite(current_a):
             self._last_current_a = current_a
-        self._defer_condition = True
-        try:
-            self.update_voltage(voltage_v, current_a)
-            if math.isfinite(voltage_v) and math.isfinite(current_a):
-                self.update_power(voltage_v * current_a, power_model_w)
-        finally:
-            self._defer_condition = False
-        if self._needs_condition:
-            self._needs_condition = False
-            self._condition()
+        rows = [self._voltage_row(voltage_v, current_a)]
+        if math.isfinite(voltage_v) and math.isfinite(current_a):
+            rows.append(self._power_row(voltage_v * current_a, power_model_w))
+        self._apply([r for r in rows if r is not None])
 
     def innovation_v(self, voltage_v: float, current_a: float) -> float:
         """Measured minus predicted terminal voltage (for continuity checks)."""

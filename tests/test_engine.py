@@ -174,3 +174,13 @@ def test_garbage_values_do_not_crash():
                                  vel_ned_m_s=(float(vals), 0.0, 0.0), q_wxyz=(0.0, 0.0, 0.0, 0.0)))
         p = e.prediction()
     assert p.to_json()["vehicle"] == "7"
+
+
+def test_stale_flag_from_wall_clock(short_flight):
+    fresh = engine()
+    stale = engine(config=EngineConfig(stale_after_s=0.0))
+    for e in (fresh, stale):
+        for x in short_flight.samples[:50]:
+            e.update(x)
+    assert fresh.prediction(force=True).stale is False
+    assert stale.prediction(force=True).stale is True

@@ -74,6 +74,13 @@ def test_not_converged_at_start_then_converged(hover_run):
     assert preds[-1][1].converged is True
 
 
+def test_power_correction_learned_through_noisy_kinematics(hover_run):
+    _, preds = hover_run
+    # The truth draws 1.1x the model; the engine sees it through filtered noisy velocity/attitude.
+    assert preds[-1][1].k_p == pytest.approx(1.1, abs=0.03)
+    assert preds[-1][1].power_model_corrected_w == pytest.approx(preds[-1][1].k_p * preds[-1][1].power_model_w)
+
+
 def test_return_margin_decreases_and_goes_negative(hover_run):
     f, preds = hover_run
     m = np.array([p.return_margin_s for _, p in preds])

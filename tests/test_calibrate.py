@@ -15,7 +15,8 @@ import pytest
 from powersvc.cli import main
 from powersvc.core.profile import load_profile
 from powersvc.core.rotation import dcm_to_quat
-from powersvc.discrepancy.fit import calibrate, calibrate_battery, predict_voltage_v, search_effects
+from powersvc.discrepancy.fit import (calibrate, calibrate_battery, model_power_w, predict_voltage_v, quality,
+                                      search_effects)
 from powersvc.discrepancy.flight import FlightData, synthetic_flight
 
 BASE = load_profile("generic-1500")
@@ -57,21 +58,19 @@ def test_calibrate_first_then_discrepancy_names_the_hidden_effect():
     fd, _ = synthetic_flight(truth, seed=32)
     model = off_by_ten_percent(BASE)
     cal = calibrate(model, fd, fit_battery=False)
-    res = search_effects(cal.profile, fd)
+    # the calibration bent its coefficients to absorb the ground effect: re-fit them after it
+    res = search_effects(cal.profile, fd, recalibrate=True)
     assert res.found[0]["id"] == "ground_effect"
-    # further rounds may only re-fit coefficients the calibration had bent to absorb the
-    # missing effect; no other missing effect may be named
+    # later rounds may re-fit coefficients of terms the profile has; no other missing effect
     assert [f["id"] for f in res.found if f["kind"] == "missing"] == ["ground_effect"]
     # calibration already absorbed much of the gap, so compare the part above the 2 W power
     # noise (which no model can remove): it at least halves with ground effect + re-fits
     def excess(rmse):
         return math.sqrt(max(rmse**2 - 2.0**2, 0.0))
-    assert excess(res.found[-1]["heldout_rmse_after_w"]) <= 0.5 * excess(res.found[0]["heldout_rmse_before_w"])
-    for f in res.found[1:]:
-        # a re-fit moves towards the truth (the shipped profile's value)
-        base_val = BASE.effects.get(*f["params"][0].split("."))
-        cal_val = cal.profile.effects.get(*f["params"][0].split("."))
-        assert abs(f["coefficient"] - base_val) < abs(cal_val - base_val)
+    after = quality(fd.power_w, model_power_w(res.profile_after, fd), res.heldout_mask)["rmse_w"]
+    assert excess(after) <= 0.5 * excess(res.found[0]["heldout_rmse_before_w"])
+    # the ground-effect coefficient after the re-fit is the hidden one (1.0)
+    assert res.profile_after.effects.get("ground_effect", "coefficient") == pytest.approx(1.0, rel=0.2)
 
 
 def test_battery_r0_scale_from_the_voltage():
@@ -149,8 +148,16 @@ def test_cli_calibrate_writes_a_commented_valid_profile(drag_tlog, tmp_path, cap
     assert "calibrated: 95% CI" in text
     p = load_profile(out)
     assert p.effects.get("parasite_drag", "drag_area_m2") == pytest.approx(0.06, rel=0.1)
-    assert p.effects.get("avionics_load", "power_w") == pytest.approx(17.0, rel=0.2)
+    # avionics, cd0, kappa and copper are nearly collinear on one flight (each adds ~constant
+    # power in hover): what must be right is the power they add up to, e.g. in hover at 10 m
+    truth = BASE.with_effects(parasite_drag={"drag_area_m2": 0.06}, avionics_load={"power_w": 17.0})
+    from powersvc.core import rotor_model as rm
+    hover = [float(rm.maneuver_power(q, rm.steady_state(q, 0.0, 0.0, height_agl_m=10.0)).total_power_w) for q in (p, truth)]
+    assert hover[0] == pytest.approx(hover[1], rel=0.02)
+    # what was written is what was fitted
     d = json.loads(js.read_text())
+    rows = {r["param"]: r["value"] for r in d["params"]}
+    assert p.effects.get("avionics_load", "power_w") == pytest.approx(rows["avionics_load.power_w"], rel=1e-5)
     assert d["after"]["rmse_w"] < 0.5 * d["before"]["rmse_w"]
     assert "RMSE" in capsys.readouterr().out
 

@@ -10,6 +10,7 @@ Effect search (:func:`search_effects`): on a *fit* part of the flight (alternate
 ``BLOCK_S``, so every regime lands in both parts) every candidate — each catalog effect the
 profile lacks, and the coefficients of each effect it has — is fitted (jointly with the
 effects found in earlier rounds); candidates are ranked by BIC = n_eff ln(RSS/n) + k ln(n_eff);
+a re-fit of an existing coefficient also pays a prior penalty (``PRIOR_REL_SD``);
 the winner is kept only if it passes all three named thresholds (``MIN_DELTA_BIC``,
 ``MIN_HELDOUT_GAIN`` on the held-out part, and a CI excluding the null value). Repeat until
 nothing passes.
@@ -65,6 +66,13 @@ PARAM_SCALE = {
     ("motor_copper_loss", "resistance_scale"): 0.5,
     ("battery_resistance", "r0_scale"): 0.5,
 }
+#: A re-fit of a coefficient the profile already has is scored with a Gaussian prior centred
+#: on the profile's value, sd = PRIOR_REL_SD x max(|value|, typical scale): the profile's
+#: coefficients come from datasheets/literature/calibration, known to ~25 % (e.g. cd0 "typical
+#: 0.01-0.02", Leishman 2006). Without it a re-fit (cd0 doubling) can mimic a missing constant
+#: load as well as the load itself; with it, an implausible move of a known coefficient costs
+#: -2 ln prior = ((x - x0)/sd)^2 BIC units.
+PRIOR_REL_SD = 0.25
 #: Capacity is fitted from the voltage only when the flight drew at least this fraction of it
 #: (below, the OCV drop is within the OCV-table uncertainty and capacity is not identifiable).
 CAPACITY_FIT_MIN_FRACTION = 0.15
@@ -390,6 +398,7 @@ class Candidate:
     heldout_rmse_after_w: float = math.nan
     excludes_null: bool = False
     significant: bool = False
+    prior_penalty: float = 0.0
 
     def summary(self) -> dict:
         k = len(self.params)
@@ -410,6 +419,7 @@ class Candidate:
             "heldout_rmse_after_w": float(self.heldout_rmse_after_w),
             "heldout_gain": float(1 - self.heldout_rmse_after_w / self.heldout_rmse_before_w) if self.heldout_rmse_before_w > 0 else math.nan,
             "excludes_null": bool(self.excludes_null),
+            "prior_penalty": float(self.prior_penalty),
             "significant": bool(self.significant),
         }
 
@@ -442,8 +452,14 @@ class SearchResult:
 
 
 def search_effects(profile: Profile, fd: FlightData, *, block_s: float = BLOCK_S, max_rounds: int = MAX_ROUNDS,
-                   candidate_ids=None) -> SearchResult:
-    """Name the missing effects one at a time (see the module doc)."""
+                   candidate_ids=None, recalibrate: bool = False) -> SearchResult:
+    """Name the missing effects one at a time (see the module doc).
+
+    ``recalibrate``: after each accepted effect, re-fit every coefficient of the model (the
+    profile's own terms and the effects found) on the fit part before the next round. Use it
+    when the profile was calibrated on this same flight: the calibration bent its coefficients
+    to absorb the then-missing effect, and without a re-fit the next round would name whatever
+    undoes that bend (a 10 g "payload") instead of nothing."""
     regimes = classify(fd, profile.rotor.radius_m)
     use = fit_mask_for(fd, regimes)
     fit_part, hold_part, b = interleaved_blocks(fd, block_s)
@@ -477,7 +493,7 @@ def search_effects(profile: Profile, fd: FlightData, *, block_s: float = BLOCK_S
             if c.id == "wind":  # power is not convex in the wind direction: try the four quadrants
                 starts = [np.concatenate([found_x, [sn * 3.0, se * 3.0]]) for sn in (-1, 1) for se in (-1, 1)]
             enable = tuple(enabled_extra) + ((c.id,) if c.kind == "missing" else ())
-            c.fit = fit_params(profile, fd, params, fit_m, enable=enable, x0=x0, kin=kin, starts=starts)
+            c.fit = fit_params(current, fd, params, fit_m, enable=enable, x0=x0, kin=kin, starts=starts)
             c.heldout_rmse_before_w = hold_before
             c.heldout_rmse_after_w = quality(meas, c.fit.predicted_w, hold_m)["rmse_w"]
             k = len(c.params)
@@ -491,6 +507,12 @@ def search_effects(profile: Profile, fd: FlightData, *, block_s: float = BLOCK_S
         bic0 = n_eff * math.log(max(rss0, 1e-300) / n)
         for c in cands:
             bic = n_eff * math.log(max(c.fit.rss_w2, 1e-300) / n) + len(c.params) * math.log(n_eff)
+            if c.kind == "refit":
+                own = c.fit.x[-len(c.params):]
+                sd = np.array([PRIOR_REL_SD * max(abs(p.null), p.scale) for p in c.params])
+                x_prior = np.array([p.null for p in c.params])
+                c.prior_penalty = float(np.sum(((own - x_prior) / sd) ** 2))
+                bic += c.prior_penalty
             c.delta_bic = bic0 - bic
             gain = 1 - c.heldout_rmse_after_w / c.heldout_rmse_before_w if c.heldout_rmse_before_w > 0 else 0.0
             c.significant = bool(c.delta_bic > MIN_DELTA_BIC and gain > MIN_HELDOUT_GAIN and c.excludes_null)
@@ -517,11 +539,19 @@ def search_effects(profile: Profile, fd: FlightData, *, block_s: float = BLOCK_S
         if win.kind == "missing":
             enabled_extra.append(win.id)
         current = win.fit.profile
+        joint = win.fit
+        if recalibrate:
+            own = [p for p in calibratable_params(current) if p.key not in {q.key for q in found_params}]
+            allp = found_params + own
+            x0 = np.concatenate([found_x, [p.null for p in own]])
+            joint = fit_params(current, fd, allp, fit_m, x0=x0, kin=kin)
+            current = joint.profile
+            found_x = joint.x[:len(found_params)].copy()
         # coefficients found earlier were refitted jointly with the winner: update their entries
         off = 0
         for e in found:
             k = len(e["params"])
-            xs, los, his = win.fit.x[off:off + k], win.fit.ci_low[off:off + k], win.fit.ci_high[off:off + k]
+            xs, los, his = joint.x[off:off + k], joint.ci_low[off:off + k], joint.ci_high[off:off + k]
             e["coefficient"] = float(xs[0]) if k == 1 else [float(v) for v in xs]
             e["ci_low"] = float(los[0]) if k == 1 else [float(v) for v in los]
             e["ci_high"] = float(his[0]) if k == 1 else [float(v) for v in his]

@@ -1,0 +1,179 @@
+"""Discrepancy workflow on simulator flights: one short scenario per hidden effect, flown by
+``powersim --scenario`` (lockstep), its .tlog read back with ``open_log``.
+
+The simulator integrates rotor speeds, motor currents, the battery and a PX4-like controller,
+so the model never matches it exactly; a null flight must still report nothing.
+
+All flights are generated once per session, in parallel subprocesses (each ~100 s of sim time).
+"""
+from __future__ import annotations
+
+import math
+import os
+import struct
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from powersvc.adapters.logs import open_log
+from powersvc.core.profile import load_profile
+from powersvc.discrepancy.flight import FlightData
+from powersvc.discrepancy.report import analyse
+
+REPO = Path(__file__).resolve().parents[1]
+BASE = load_profile("generic-1500")
+
+#: The flight: low hover (the scenario format's minimum height is 0.5 m), climb, hover, fast
+#: legs north / east / back (heading follows the track in the simulator), hover, land.
+STEPS = """
+[[steps]]
+takeoff = { alt_m = 1.0 }
+[[steps]]
+goto = { north_m = 0, east_m = 0, alt_m = 0.5 }
+[[steps]]
+hover = { s = 12 }
+[[steps]]
+goto = { north_m = 0, east_m = 0, alt_m = 10 }
+[[steps]]
+hover = { s = 8 }
+[[steps]]
+goto = { north_m = 80, east_m = 0, alt_m = 10, speed_m_s = 12 }
+[[steps]]
+goto = { north_m = 80, east_m = 60, alt_m = 10, speed_m_s = 12 }
+[[steps]]
+goto = { north_m = 0, east_m = 0, alt_m = 20, speed_m_s = 12 }
+[[steps]]
+hover = { s = 6 }
+[[steps]]
+land = {}
+"""
+
+#: name -> ([vehicle] TOML lines of the truth, model profile (effects switched off), expected id,
+#: expected coefficient). Expected values are the ones we put into the truth.
+CASES = {
+    "null": ("", BASE, None, None),
+    "avionics_load": ("avionics_w = 20.0", BASE.with_effects(enabled=[e for e in BASE.effects.enabled if e != "avionics_load"]),
+                      "avionics_load", 20.0),
+    "payload_mass": ("payload_kg = 0.4", BASE, "payload_mass", 0.4),
+    "wind": ("wind_ned_m_s = [3.0, -2.0, 0.0]", BASE, "wind", (3.0, -2.0)),
+    "parasite_drag": ("[vehicle.effect_params.parasite_drag]\ndrag_area_m2 = 0.06",
+                      BASE.with_effects(enabled=[e for e in BASE.effects.enabled if e != "parasite_drag"]), "parasite_drag", 0.06),
+    "motor_copper_loss": ("", BASE.with_effects(enabled=[e for e in BASE.effects.enabled if e != "motor_copper_loss"]),
+                          "motor_copper_loss", 1.0),
+    # Cheeseman-Bennett at 0.5 m is 0.4 % of the induced velocity with c = 1: too small to see in
+    # 12 s; the truth uses c = 8 so the low hover shows it (the scenario format stops at 0.5 m).
+    "ground_effect": ('effects = ["ground_effect"]\n[vehicle.effect_params.ground_effect]\ncoefficient = 8.0', BASE,
+                      "ground_effect", 8.0),
+}
+
+#: powersim writes .tlog stamps in simulation time (from 0); the reader requires UNIX time (it
+#: rejects stamps before 2000-01-01 as garbage). Until the two agree, the test shifts the stamps.
+TLOG_EPOCH_SHIFT_US = 1_700_000_000 * 1_000_000
+
+
+def _scenario(extra: str) -> str:
+    # top-level vehicle keys first, then any [vehicle.effect_params.*] sub-tables
+    return f'[vehicle]\nprofile = "generic-1500"\nseed = 1\n{extra}\n{STEPS}'
+
+
+def shift_tlog_stamps(src: Path, dst: Path, offset_us: int = TLOG_EPOCH_SHIFT_US) -> None:
+    data = src.read_bytes()
+    out = bytearray()
+    pos, n = 0, len(data)
+    while pos + 9 <= n:
+        t = int.from_bytes(data[pos:pos + 8], "big")
+        magic = data[pos + 8]
+        if magic == 0xFD:
+            total = 12 + data[pos + 9] + (13 if data[pos + 10] & 1 else 0)
+        elif magic == 0xFE:
+            total = 8 + data[pos + 9]
+        else:
+            raise ValueError(f"{src}: not a record at byte {pos}")
+        out += struct.pack(">Q", t + offset_us) + data[pos + 8:pos + 8 + total]
+        pos += 8 + total
+    dst.write_bytes(bytes(out))
+
+
+@pytest.fixture(scope="session")
+def sim_flights(tmp_path_factory):
+    """name -> (raw tlog path, readable tlog path); flown in parallel, once per session."""
+    if not (REPO / "sim" / "scenario.py").exists():
+        pytest.skip("sim/scenario.py not present")
+    d = tmp_path_factory.mktemp("simflights")
+    procs = {}
+    try:
+        for name, (extra, *_rest) in CASES.items():
+            sc = d / f"{name}.toml"
+            sc.write_text(_scenario(extra), encoding="utf-8")
+            cmd = [sys.executable, "-m", "sim.cli", "--scenario", str(sc), "--tlog", str(d / f"{name}.tlog"),
+                   "--truth", str(d / f"{name}.npz"), "--seed", "1"]
+            procs[name] = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                           env={**os.environ, "PYTHONPATH": str(REPO)})
+        out = {}
+        for name, p in procs.items():
+            so, se = p.communicate(timeout=300)
+            if p.returncode != 0:
+                pytest.fail(f"powersim {name} failed ({p.returncode}): {se.decode()[-2000:]}")
+            raw = d / f"{name}.tlog"
+            fixed = d / f"{name}.shifted.tlog"
+            shift_tlog_stamps(raw, fixed)
+            out[name] = (raw, fixed)
+        return out
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+
+
+@pytest.fixture(scope="session")
+def sim_reports(sim_flights):
+    reps = {}
+    for name, (_, tlog) in sim_flights.items():
+        fd = FlightData.from_samples(open_log(tlog), source=tlog.name)
+        reps[name] = (analyse(CASES[name][1], fd), fd)
+    return reps
+
+
+@pytest.mark.xfail(reason="powersim .tlog stamps are simulation time; TlogSource requires UNIX-epoch stamps", strict=False)
+def test_sim_tlog_is_readable_as_written(sim_flights):
+    raw, _ = sim_flights["null"]
+    assert sum(1 for _ in open_log(raw)) > 100
+
+
+def test_sim_null_flight_finds_nothing(sim_reports):
+    rep, fd = sim_reports["null"]
+    assert fd.valid.sum() > 500
+    assert rep.data["effects_found"] == []
+    assert rep.data["conclusion"] == "no missing effect found"
+
+
+def _excess(rmse_w: float, floor_w: float) -> float:
+    """The part of an RMSE above the simulator/model floor (the null flight's held-out RMSE:
+    rotor spin-up and controller transients that no catalog effect describes)."""
+    return math.sqrt(max(rmse_w**2 - floor_w**2, 0.0))
+
+
+@pytest.mark.parametrize("name", [n for n in CASES if n != "null"])
+def test_sim_names_the_hidden_effect(sim_reports, name):
+    rep, _ = sim_reports[name]
+    _, _, eid, expected = CASES[name]
+    found = rep.data["effects_found"]
+    assert found and found[0]["id"] == eid, [f["id"] for f in found]
+    assert [f["id"] for f in found if f["kind"] == "missing"] == [eid]
+    f = found[0]
+    floor = sim_reports["null"][0].data["gap"]["before"]["rmse_w"]
+    before, after = _excess(f["heldout_rmse_before_w"], floor), _excess(f["heldout_rmse_after_w"], floor)
+    lo = np.atleast_1d(f["ci_low"])
+    if eid == "ground_effect":
+        # The scenario format's lowest hover is 0.5 m (flown at ~0.8 m): the ground-effect signal
+        # there is ~2 W against the ~9 W floor, so only a clear reduction and a coefficient
+        # CI excluding 0 are asserted, not the 50 % / 25 % of the other effects.
+        assert after < 0.8 * before
+        assert lo[0] > 1.0
+        return
+    assert after <= 0.5 * before
+    np.testing.assert_allclose(np.atleast_1d(f["coefficient"]), np.atleast_1d(expected), rtol=0.25)

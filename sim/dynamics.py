@@ -19,12 +19,12 @@ Rates (why two): the rigid body, rotor lag, thrust and drag are evaluated every 
 power model (Glauert induced-velocity Newton iteration, blade profile, DC motor) costs ~140 us per call
 whatever the array size, which alone would cap a 400 Hz loop below 20x real time. So every physics step
 *records* its true per-rotor thrust, omega and omega_dot, the body air velocity, rates, height and
-altitude, and every ``power_every`` steps (default 4: 100 Hz) ``rotor_power`` is called once on that
+altitude, and every ``power_every`` steps (default 8: 50 Hz) ``rotor_power`` is called once on that
 block of samples (vectorised over time). The electrical power is therefore evaluated at every physics
 step, exactly; the battery is stepped once per block with the block's mean power over the block's
 duration (energy-exact: consumed_wh equals the integral of the per-step power). What runs at the block
 rate is only the feedback into the mechanics: the terminal-voltage cap on rotor speed and the shaft
-(aerodynamic) torque used in the yaw reaction, held for <= 10 ms.
+(aerodynamic) torque used in the yaw reaction, held for <= 20 ms (inside the 10-30 ms rotor lag).
 """
 from __future__ import annotations
 
@@ -44,7 +44,8 @@ from .wind import Wind
 log = logging.getLogger(__name__)
 
 DEFAULT_PHYSICS_HZ = 400.0
-#: Physics steps per power/battery block (400 Hz / 4 = 100 Hz feedback rate, see module doc).
+#: Physics steps per power/battery block (400 Hz / 8 = 50 Hz battery and feedback rate, see module doc;
+#: 4 = 100 Hz costs ~40 % more wall time per simulated second).
 DEFAULT_POWER_EVERY = 8
 #: Coulomb friction coefficient of landing gear on grass/asphalt (0.4-0.7, typical rubber/plastic
 #: skids); only its order matters here: a landed vehicle must not slide.

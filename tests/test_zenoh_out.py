@@ -273,3 +273,104 @@ def test_config_file_then_flags(tmp_path):
     assert json.loads(conf.get_json("timestamping/enabled")) is True
     conf2 = zo.zenoh_config(ZenohOptions(config_file=str(f)))
     assert json.loads(conf2.get_json("mode")) == "client"
+
+
+def test_late_joiner_through_a_router_in_client_mode():
+    """The fleet layout: companion and ground tool are clients of a (Python) router."""
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    router = zo.open_session(ZenohOptions(mode="router", listen=(ep,), multicast_scouting=False))
+    comp = zo.open_session(ZenohOptions(mode="client", connect=(ep,), multicast_scouting=False))
+    ground = zo.open_session(ZenohOptions(mode="client", connect=(ep,), multicast_scouting=False))
+    pub = zo.VehiclePublisher(comp, "1")
+    try:
+        pub.publish(make_prediction(t_s=1.0))
+        pub.publish(make_prediction(t_s=2.0))
+        got: list[zo.Received] = []
+        sub = zo.subscribe(ground, "powersvc/**", got.append)
+        assert wait_for(lambda: any(r.key == "powersvc/1/prediction" for r in got))
+        assert [r.record["t_s"] for r in got if r.key == "powersvc/1/prediction"][0] == 2.0
+        sub.undeclare()
+    finally:
+        pub.close()
+        for s in (ground, comp, router):
+            s.close()
+
+
+def test_deploy_zenoh_configs_load():
+    for f in sorted((Path(__file__).resolve().parents[1] / "deploy" / "zenoh").glob("*.json5")):
+        zenoh.Config.from_file(str(f))  # raises on a key zenoh does not know
+
+
+def test_tls_mtls_and_access_control_in_a_python_router(tmp_path):
+    """deploy/zenoh/router-tls-acl.json5 + client-tls.json5 with certificates from deploy/tls/gen-certs.sh:
+    companion-1 publishes vehicle 1, the ground (gcs-1) receives it; companion-1 cannot publish vehicle 2,
+    the ground cannot spoof vehicle 1, and a client without a certificate is refused."""
+    import shutil
+    import subprocess
+
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl not available")
+    deploy = Path(__file__).resolve().parents[1] / "deploy"
+    certs = tmp_path / "certs"
+    subprocess.run(["sh", str(deploy / "tls" / "gen-certs.sh"), str(certs), "1"], check=True,
+                   capture_output=True, timeout=60)
+    port = free_tcp_port()
+
+    def conf(name: str, who: str) -> zenoh.Config:
+        c = zenoh.Config.from_file(str(deploy / "zenoh" / name))
+        c.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(certs / "ca.pem")))
+        if who == "router":
+            c.insert_json5("listen/endpoints", json.dumps([f"tls/127.0.0.1:{port}"]))
+            c.insert_json5("transport/link/tls/listen_certificate", json.dumps(str(certs / "router.pem")))
+            c.insert_json5("transport/link/tls/listen_private_key", json.dumps(str(certs / "router.key")))
+        else:
+            c.insert_json5("connect/endpoints", json.dumps([f"tls/localhost:{port}"]))
+            c.insert_json5("transport/link/tls/connect_certificate", json.dumps(str(certs / f"{who}.pem")))
+            c.insert_json5("transport/link/tls/connect_private_key", json.dumps(str(certs / f"{who}.key")))
+        c.insert_json5("timestamping/enabled", "true")
+        return c
+
+    opened = []
+    try:
+        router = zenoh.open(conf("router-tls-acl.json5", "router"))
+        opened.append(router)
+        comp = zenoh.open(conf("client-tls.json5", "companion"))
+        opened.append(comp)
+        ground = zenoh.open(conf("client-tls.json5", "gcs"))
+        opened.append(ground)
+        spoofer = zenoh.open(conf("client-tls.json5", "gcs"))
+        opened.append(spoofer)
+        got: list[zo.Received] = []
+        alive: list[tuple[str, bool]] = []
+        sub = zo.subscribe(ground, "powersvc/**", got.append)
+        ls = zo.watch_liveliness(ground, "powersvc/*/alive", lambda k, a: alive.append((k, a)))
+        pub1 = zo.VehiclePublisher(comp, "1")
+        pub2 = zo.VehiclePublisher(comp, "2")  # declared, but the router must drop what it sends
+        assert wait_for(lambda: ("powersvc/1/alive", True) in alive)
+        assert wait_for(lambda: (pub1.publish(make_prediction(t_s=5.0)), pub2.publish(make_prediction(vehicle="2")),
+                                 any(r.key == "powersvc/1/prediction" for r in got))[-1])
+        spoofer.put("powersvc/1/prediction", json.dumps({"fake": True}))
+        pub1.publish_state({"t_s": 6.0, "soc": 0.5})
+        assert wait_for(lambda: any(r.key == "powersvc/1/state" for r in got))
+        # the state query is answered through the router for the ground subject
+        assert [r.record["t_s"] for r in zo.query(ground, "powersvc/1/state")] == [6.0]
+        time.sleep(0.3)
+        assert not any(r.key.startswith("powersvc/2/") for r in got), "companion-1 published as vehicle 2"
+        assert ("powersvc/2/alive", True) not in alive
+        assert not any(isinstance(r.record, dict) and r.record.get("fake") for r in got), "spoofed record delivered"
+        pub1.close()
+        pub2.close()
+        assert wait_for(lambda: ("powersvc/1/alive", False) in alive)
+        sub.undeclare()
+        ls.undeclare()
+        # no client certificate: refused at the handshake
+        c = zenoh.Config()
+        c.insert_json5("mode", '"client"')
+        c.insert_json5("connect/endpoints", json.dumps([f"tls/localhost:{port}"]))
+        c.insert_json5("scouting/multicast/enabled", "false")
+        c.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(certs / "ca.pem")))
+        with pytest.raises(zenoh.ZError):
+            opened.append(zenoh.open(c))
+    finally:
+        for s in reversed(opened):
+            s.close()

@@ -187,8 +187,8 @@ class VehiclePublisher:
                 self._pubs[topic] = zenoh.ext.declare_advanced_publisher(
                     session, key(self.vehicle, topic), encoding=json_encoding(schemas[topic]),
                     cache=zenoh.ext.CacheConfig(cache_samples),
-                    # Publisher detection lets a late AdvancedSubscriber (history with
-                    # detect_late_publishers) find this publisher's cache when it appears after the subscriber.
+                    # Publisher detection: a liveliness token per publisher, so ground tools can list
+                    # publishers (AdvancedSubscriber.detect_publishers).
                     publisher_detection=True)
             self._queryables.append(session.declare_queryable(key(self.vehicle, "state"), self._on_state_query))
             self._queryables.append(session.declare_queryable(key(self.vehicle, "profile"), self._on_profile_query))
@@ -342,7 +342,10 @@ def subscribe(session: zenoh.Session, key_expr: str, callback: Callable[[Receive
         except Exception:  # noqa: BLE001 - a user callback must not kill Zenoh's thread; logged with traceback
             log.exception("subscriber callback failed on %s", sample.key_expr)
 
-    hist = zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=CACHE_SAMPLES) if history else None
+    # detect_late_publishers stays off: with eclipse-zenoh 1.10.2 and a wildcard key through a router
+    # it made the initial history query racy (the cached sample arrived in about half the runs; off:
+    # every run). A publisher that appears after the subscriber is received live anyway.
+    hist = zenoh.ext.HistoryConfig(detect_late_publishers=False, max_samples=CACHE_SAMPLES) if history else None
     return zenoh.ext.declare_advanced_subscriber(session, key_expr, on_sample, history=hist)
 
 

@@ -58,6 +58,8 @@ MOTOR_STOPPED_RAD_S = 1e-3
 CUTOFF_FILTER_TAU_S = 1.0
 #: Time for the rotor-speed cap to recover from zero to full after the pack was power-limited [s].
 CAP_RECOVERY_S = 2.0
+#: Power blocks between air-density updates (50 Hz / 5 = 10 Hz; see _power_block).
+DENSITY_EVERY = 5
 
 
 def _quat_to_rows(w, x, y, z):
@@ -100,7 +102,7 @@ class Dynamics:
         alloc = rm.allocation_for(profile)
         # Roll and pitch rows of the allocation: the moment of thrusts along body -z at the rotor
         # positions (r x F); yaw comes from the shaft torques, not from k_M/k_F (see _yaw_torque).
-        self._m_rp = np.ascontiguousarray(alloc.matrix[1:3])
+        self._m3 = np.ascontiguousarray(alloc.matrix[:3])
         self._spins = profile.rotor_spins
         self._j_rot = float(profile.rotor.inertia_kg_m2)
         self._tau = float(profile.rotor.time_constant_s)
@@ -118,7 +120,6 @@ class Dynamics:
         self.R = _quat_to_rows(1.0, 0.0, 0.0, 0.0)
         self.specific_force_frd = (0.0, 0.0, -self.g)
         self.omega = np.zeros(n)
-        self.omega_dot = np.zeros(n)
         self.thrust = np.zeros(n)
         self.on_ground = True
         self.motors_on = False
@@ -143,7 +144,10 @@ class Dynamics:
         k = self.power_every
         self._blk_thrust = np.zeros((k, n))
         self._blk_omega = np.zeros((k, n))
-        self._blk_omega_dot = np.zeros((k, n))
+        self._blk_omega_start = np.zeros(n)
+        self._omega_prev = np.zeros(n)
+        self._spin_omega_prev = 0.0
+        self._yaw_shaft = 0.0
         self._blk_vair = np.zeros((k, 3))
         self._blk_rates = np.zeros((k, 3))
         self._blk_height = np.zeros(k)
@@ -151,6 +155,8 @@ class Dynamics:
         self._blk_on = np.zeros(k, dtype=bool)
         self._k = 0
         self.steps = 0
+        self._density_countdown = 0
+        self._rho_blk = self.rho
 
     # ----------------------------------------------------------------------------------------
     def reset_battery(self, soc: float | None = None) -> None:
@@ -174,6 +180,9 @@ class Dynamics:
         t_each = self.mass_kg * self.g / self.n
         self.omega[:] = rm.omega_from_thrust(self.profile, np.full(self.n, t_each), self.rho)
         self.thrust = rm.thrust_from_omega(self.profile, self.omega, self.rho)
+        self._omega_prev = self.omega.copy()
+        self._blk_omega_start = self.omega.copy()
+        self._spin_omega_prev = float(self._spins.dot(self.omega))
         self.motors_on = True
         self.on_ground = False
 
@@ -196,17 +205,18 @@ class Dynamics:
             spinning = bool(new.max() >= MOTOR_STOPPED_RAD_S)
             if not spinning:
                 new = np.zeros(self.n)
-        self.omega_dot = (new - old) / dt
+        self._omega_prev = old
         self.omega = new
         thrust = rm.thrust_from_omega(prof, new, self.rho)
         self.thrust = thrust
-        t_total = float(thrust.sum())
-        roll_m, pitch_m = self._m_rp.dot(thrust).tolist()
+        t_total, roll_m, pitch_m = self._m3.dot(thrust).tolist()
         # Yaw: reaction of the shaft (aerodynamic) torque plus the rotor inertia's J omega_dot (a CCW
         # rotor, spin +1, speeding up or loaded pushes the body clockwise seen from above: +z FRD).
-        yaw_m = float(self._spins.dot(self._shaft_torque + self._j_rot * self.omega_dot))
+        sw = float(self._spins.dot(new))
+        yaw_m = self._yaw_shaft + self._j_rot * (sw - self._spin_omega_prev) / dt
+        self._spin_omega_prev = sw
         # Gyroscopic moment of the spinning rotors: h = sum(-spin J omega) along body z.
-        h_z = -self._j_rot * float(self._spins.dot(new))
+        h_z = -self._j_rot * sw
         p, q, r = self.w
         tx = roll_m - q * h_z
         ty = pitch_m + p * h_z
@@ -316,7 +326,6 @@ class Dynamics:
         k = self._k
         self._blk_thrust[k] = thrust
         self._blk_omega[k] = new
-        self._blk_omega_dot[k] = self.omega_dot
         self._blk_vair[k] = (
             R2[0] * ax_ + R2[3] * ay_ + R2[6] * az_,
             R2[1] * ax_ + R2[4] * ay_ + R2[7] * az_,
@@ -337,14 +346,25 @@ class Dynamics:
         prof = self.profile
         k = self.power_every
         dt_blk = k * self.dt_s
-        rho = rm.density_for(prof, self._blk_alt)
+        # Density from the block's last altitude, refreshed every DENSITY_EVERY blocks: ISA density changes
+        # ~0.01 %/m, so a 0.1 s old value is exact to 1e-5 at any multirotor climb rate.
+        if self._density_countdown <= 0:
+            self._rho_blk = float(rm.density_for(prof, self._blk_alt[-1]))
+            self._density_countdown = DENSITY_EVERY
+        self._density_countdown -= 1
+        rho = self._rho_blk
         v_par, v_perp = rm.rotor_inflow(prof, self._blk_vair, self._blk_rates)
-        rp = rm.rotor_power(prof, self._blk_thrust, self._blk_omega, rho, v_par, v_perp, self._blk_height,
-                            self._blk_omega_dot)
+        # omega_dot of every step (the same backward difference the rotor lag integrates).
+        omega_dot = np.diff(self._blk_omega, axis=0, prepend=self._blk_omega_start[None, :]) / self.dt_s
+        self._blk_omega_start = self._blk_omega[-1].copy()
+        rp = rm.rotor_power(prof, self._blk_thrust, self._blk_omega, rho, v_par, v_perp, self._blk_height, omega_dot)
         on = self._blk_on[:, None]
         # A standard ESC does not regenerate (rotor_model: "no regeneration"): a rotor braking faster than
         # its drag would (J omega_dot < 0) dissipates in the ESC/motor, it does not charge the pack.
-        p_el = np.where(on, np.maximum(rp.electrical_power_w, 0.0), 0.0)
+        if self._blk_on.all():
+            p_el = np.maximum(rp.electrical_power_w, 0.0)
+        else:
+            p_el = np.where(on, np.maximum(rp.electrical_power_w, 0.0), 0.0)
         p_step = p_el.sum(axis=1) + self.p_avionics_w
         p_mean = float(p_step.mean())
         self.energy_integral_wh += p_mean * dt_blk / S_PER_H
@@ -362,9 +382,10 @@ class Dynamics:
             self.cutoff_time_s = self.t_s
             log.info("battery cutoff at t=%.2f s (V=%.2f V)", self.t_s, self.voltage_v)
         # Held feedback for the mechanics until the next block.
-        self.rho = float(rho[-1])
+        self.rho = rho
         w_last = self._blk_omega[-1]
         self._shaft_torque = np.divide(rp.shaft_power_w[-1], w_last, out=np.zeros(self.n), where=w_last > MOTOR_STOPPED_RAD_S)
+        self._yaw_shaft = float(self._spins.dot(self._shaft_torque))
         # Per-rotor and per-effect figures are derived only when asked for (snapshot/truth), from
         # the last block's result.
         self._last_rp = rp
@@ -417,6 +438,11 @@ class Dynamics:
             "effect_power_w": eff,
         }
         return self._derived
+
+    @property
+    def omega_dot(self) -> np.ndarray:
+        """Rotor acceleration of the last step (rad/s^2)."""
+        return (self.omega - self._omega_prev) / self.dt_s
 
     @property
     def electrical_power_w(self) -> float:

@@ -42,6 +42,18 @@ def wait_for(cond, timeout_s: float = WAIT_S, step_s: float = 0.02) -> bool:
     return cond()
 
 
+def engine_records(vehicle: str = "7"):
+    """(power, state) dicts from a real VehicleEngine fed a steady hover (not hand-made dicts)."""
+    from powersvc.engine import VehicleEngine
+    from powersvc.samples import TelemetrySample
+
+    eng = VehicleEngine(load_profile("generic-1500"), vehicle=vehicle)
+    for i in range(30):
+        eng.update(TelemetrySample(t_s=0.1 * i, vehicle=vehicle, voltage_v=16.2, current_a=12.0, vel_ned_m_s=(0, 0, 0),
+                                   q_wxyz=(1.0, 0.0, 0.0, 0.0), armed=True, in_air=True))
+    return eng.power(), eng.state()
+
+
 def make_prediction(t_s: float = 12.5, vehicle: str = "1", **kw) -> Prediction:
     args = dict(
         t_s=t_s, vehicle=vehicle, converged=True, soc=0.8, soc_sigma=0.02, energy_remaining_wh=40.0,
@@ -101,8 +113,9 @@ def test_unknown_values_are_null_not_zero(schemas):
     # the power/state envelope maps NaN (and numpy NaN) to null too
     import numpy as np
 
-    env = zo.envelope("powersvc/power/v1", "3", {"t_s": 1.0, "measured_w": np.float64("nan"), "rotors_w": np.ones(4)})
-    assert env["measured_w"] is None and env["rotors_w"] == [1.0] * 4 and env["vehicle"] == "3"
+    env = zo.envelope("powersvc/power/v1", "3", {"t_s": 1.0, "measured_w": np.float64("nan"), "model_w": 3.0,
+                                                 "rotors": [{"index": 0, "model_w": np.float64("nan")}]})
+    assert env["measured_w"] is None and env["rotors"][0]["model_w"] is None and env["vehicle"] == "3"
     assert zo.validate_json(env, schemas["powersvc/power/v1"]) == []
     with pytest.raises(ValueError):
         zo.dumps({"x": math.nan})
@@ -129,8 +142,9 @@ def test_publish_subscribe_encoding_and_schema(sessions, schemas):
         # publish until the connecting peer sees it (the route may need a moment to establish)
         assert wait_for(lambda: (pub.publish(make_prediction(vehicle="7")), any(
             r.key == "powersvc/7/prediction" for r in got))[1])
-        pub.publish_power({"t_s": 12.5, "measured_w": 180.0, "model_w": 175.0, "rotors_w": [44.0] * 4})
-        pub.publish_state({"t_s": 12.5, "soc": 0.8, "soc_sigma": 0.02, "x": [0.8, 0.01]})
+        power, state = engine_records("7")
+        pub.publish_power(power)
+        pub.publish_state(state)
         assert wait_for(lambda: {r.key for r in got} >= {"powersvc/7/power", "powersvc/7/state"})
     finally:
         pub.close()
@@ -141,6 +155,8 @@ def test_publish_subscribe_encoding_and_schema(sessions, schemas):
     assert pred.record["schema"] == pred.schema == PREDICTION_SCHEMA
     assert zo.validate_json(pred.record, schemas[PREDICTION_SCHEMA]) == []
     assert pred.record["time_remaining_s"]["hover"]["p50"] == 760.0
+    assert len(by_key["powersvc/7/power"].record["rotors"]) == 4
+    assert by_key["powersvc/7/power"].record["measured_w"] == pytest.approx(16.2 * 12.0)
     for topic in ("power", "state"):
         r = by_key[f"powersvc/7/{topic}"]
         assert r.schema == f"powersvc/{topic}/v1" == r.record["schema"]
@@ -192,10 +208,12 @@ def test_queryables_profile_and_latest_state(sessions, schemas):
         assert rec["profile"]["airframe"]["mass_kg"] == pytest.approx(prof.airframe.mass_kg)
         assert rec["derived"]["battery.usable_energy_wh"] == pytest.approx(prof.battery.usable_energy_wh)
         for k in (1, 2):
-            pub.publish_state({"t_s": float(k), "soc": 0.9 - 0.1 * k, "soc_sigma": 0.01})
+            pub.publish_state({"t_s": float(k), "battery": {"initialized": True, "converged": False,
+                                                            "soc": 0.9 - 0.1 * k}})
         states = zo.query(b, "powersvc/2/state", timeout_s=2.0)
         assert [s.record["t_s"] for s in states] == [2.0]
-        assert states[0].record["soc"] == pytest.approx(0.7)
+        assert states[0].record["battery"]["soc"] == pytest.approx(0.7)
+        assert zo.validate_json(states[0].record, schemas["powersvc/state/v1"]) == []
         assert states[0].schema == "powersvc/state/v1"
     finally:
         pub.close()

@@ -32,6 +32,9 @@ def configure(name: str, parser: argparse.ArgumentParser) -> None:
         parser.add_argument("--apply", action="store_true",
                             help="also update the profile file in place (a .bak copy is kept); only for a profile path")
         parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+        parser.add_argument("--recalibrate", action="store_true",
+                            help="re-fit the profile's own coefficients after each effect found (use when the profile "
+                                 "was calibrated on this same flight)")
         parser.set_defaults(func=run_discrepancy)
 
 
@@ -58,10 +61,25 @@ def load_flight(path: str, rate_hz: float):
         raise UsageError(f"{path}: {exc}") from exc
     notes = [f"{path}: {e.reason}" for e in getattr(src, "errors", [])]
     if not fd.valid.any():
-        caps = getattr(src, "capabilities", None)
-        why = caps.summary() if caps is not None else ""
-        raise UsageError(f"{path}: no sample has the kinematics and V*I the model needs ({why})")
+        raise UsageError(f"{path}: no sample has all the kinematics and V*I the model needs; unknown in "
+                         f"{missing_summary(fd)}")
     return fd, notes
+
+
+def missing_summary(fd) -> str:
+    """How many grid samples lack each model input (why a flight cannot be used)."""
+    import numpy as np
+
+    chans = {
+        "horizontal velocity": ~np.all(np.isfinite(fd.vel_ned_m_s[:, :2]), axis=1),
+        "vertical velocity": ~np.isfinite(fd.vel_ned_m_s[:, 2]),
+        "acceleration (derived)": ~np.all(np.isfinite(fd.acc_ned_m_s2), axis=1),
+        "attitude": ~np.all(np.isfinite(fd.r_world_from_body.reshape(fd.n, 9)), axis=1),
+        "body rates": ~np.all(np.isfinite(fd.rates_frd_rad_s), axis=1),
+        "voltage": ~np.isfinite(fd.voltage_v),
+        "current": ~np.isfinite(fd.current_a),
+    }
+    return ", ".join(f"{k} {int(v.sum())}/{fd.n}" for k, v in chans.items() if v.any())
 
 
 def run_calibrate(args) -> int:
@@ -111,7 +129,7 @@ def run_discrepancy(args) -> int:
         raise UsageError(f"--apply refuses to modify the shipped profile {args.profile!r} "
                          f"(one of {', '.join(shipped_profile_names())}); copy it to a file and pass its path")
     fd, notes = load_flight(args.log, args.rate_hz)
-    rep = analyse(prof, fd)
+    rep = analyse(prof, fd, recalibrate=args.recalibrate)
     rep.data["notes"].extend(notes)
     out_dir = Path(args.out)
     paths = write_outputs(rep, fd, out_dir, plots=not args.no_plots)

@@ -142,6 +142,15 @@ def model_power_w(profile: Profile, fd: FlightData, kin: rm.KinematicState | Non
     return np.where(fd.kinematics_valid, p, np.nan)
 
 
+def hover_power_w(profile: Profile) -> float:
+    """Model power in steady hover out of ground effect at sea level."""
+    return float(rm.maneuver_power(profile, rm.steady_state(profile, 0.0, 0.0)).total_power_w)
+
+
+def regimes_for(profile: Profile, fd: FlightData) -> Regimes:
+    return classify(fd, profile.rotor.radius_m, hover_power_w(profile))
+
+
 def fit_mask_for(fd: FlightData, regimes: Regimes | None = None) -> np.ndarray:
     """Samples used to fit power: valid, and not on the ground (the model has no ground-contact
     state: on the ground the motors idle and do not carry the weight)."""
@@ -274,7 +283,7 @@ class CalibrationResult:
 def calibrate(profile: Profile, fd: FlightData, *, fit_battery: bool = True) -> CalibrationResult:
     """Fit the coefficients of the terms the profile has on to one flight (power; then the
     battery's R0 scale, and capacity when identifiable, from the voltage)."""
-    regimes = classify(fd, profile.rotor.radius_m)
+    regimes = regimes_for(profile, fd)
     mask = fit_mask_for(fd, regimes)
     notes: list[str] = []
     kin = fd.kinematic_state()
@@ -375,6 +384,9 @@ def calibrate_battery(profile: Profile, fd: FlightData):
     cov = np.linalg.pinv(res.jac.T @ res.jac) * s2 * n / n_eff
     se = np.sqrt(np.maximum(np.diag(cov), 0.0))
     prof, _ = build(res.x)
+    for nm, x, a, b in zip(names, res.x, lo, hi):
+        if np.isclose(x, a) or np.isclose(x, b):
+            notes.append(f"battery {nm} ended at a bound ({x:.4g}): the voltage does not constrain it")
     v0 = predict_voltage_v(profile, fd)
     table = {
         "params": [{"param": nm, "value": float(x), "stderr": float(s), "ci_low": float(x - CI_Z * s), "ci_high": float(x + CI_Z * s)}
@@ -460,7 +472,7 @@ def search_effects(profile: Profile, fd: FlightData, *, block_s: float = BLOCK_S
     when the profile was calibrated on this same flight: the calibration bent its coefficients
     to absorb the then-missing effect, and without a re-fit the next round would name whatever
     undoes that bend (a 10 g "payload") instead of nothing."""
-    regimes = classify(fd, profile.rotor.radius_m)
+    regimes = regimes_for(profile, fd)
     use = fit_mask_for(fd, regimes)
     fit_part, hold_part, b = interleaved_blocks(fd, block_s)
     fit_m, hold_m = use & fit_part, use & hold_part

@@ -7,7 +7,9 @@ constants; their reasons are in the comments.
 Primary regimes, in order of precedence:
 
 * ``ground_idle``   on the ground: height below ``GROUND_HEIGHT_M`` and speed below
-  ``HOVER_SPEED_M_S``, or the source says not in air.
+  ``HOVER_SPEED_M_S``, or the source says not in air, or (given the model's hover power) the
+  measured power is too low to carry the weight (``IDLE_POWER_FRACTION``,
+  ``SPOOL_POWER_FRACTION``). The model has no ground-contact state, so these are not fitted.
 * ``takeoff`` / ``landing``  climbing / descending while below ``TAKEOFF_HEIGHT_M``.
 * ``climb`` / ``descent``  vertical speed beyond ``VERTICAL_SPEED_M_S``, horizontal speed below
   the cruise band.
@@ -32,6 +34,16 @@ from .flight import FlightData, runs
 
 #: Below this height and still: on the ground (landing gear + estimator height noise ~0.1 m).
 GROUND_HEIGHT_M = 0.08
+#: Measured power below this fraction of the model's hover power: the motors are not carrying
+#: the weight (on the ground, spooling up, or stopped after landing while the land detector
+#: still says airborne). In the air a multirotor draws >= ~90 % of hover power even descending
+#: (seed 000: descend 3 m/s 136.8 W vs hover 145.3 W), so 30 % is far from any flight state.
+IDLE_POWER_FRACTION = 0.3
+#: Low (below TAKEOFF_HEIGHT_M), not climbing or descending, and below this fraction of hover
+#: power: the weight is partly on the landing gear (spool-up before lift-off, settling after
+#: touch-down). Ground effect lowers hover power by < 20 % even at z = R/2 (Cheeseman-Bennett
+#: with c = 1: induced velocity x 0.75, induced power ~75 % of the total), so 70 % is below it.
+SPOOL_POWER_FRACTION = 0.7
 #: Horizontal speed below which the vehicle hovers (position-hold jitter is < 0.5 m/s).
 HOVER_SPEED_M_S = 1.0
 #: Vertical speed that counts as climbing/descending (PX4 MPC_Z_VEL_MAX_UP default 3 m/s; hold jitter < 0.3).
@@ -68,7 +80,9 @@ class Regimes:
         return out
 
 
-def classify(fd: FlightData, rotor_radius_m: float) -> Regimes:
+def classify(fd: FlightData, rotor_radius_m: float, hover_power_w: float | None = None) -> Regimes:
+    """Primary regime and flags of every sample. ``hover_power_w`` (the model's hover power)
+    enables the idle-power rule for ``ground_idle`` (``IDLE_POWER_FRACTION``)."""
     vh = fd.speed_h_m_s
     vz = fd.climb_m_s
     h = fd.height_agl_m
@@ -78,8 +92,13 @@ def classify(fd: FlightData, rotor_radius_m: float) -> Regimes:
     known = np.isfinite(vh) & np.isfinite(vz)
     with np.errstate(invalid="ignore"):
         grounded = known & (np.nan_to_num(h, nan=np.inf) < GROUND_HEIGHT_M) & (vh < HOVER_SPEED_M_S) & (np.abs(vz) < VERTICAL_SPEED_M_S)
+        low = np.nan_to_num(h, nan=np.inf) < TAKEOFF_HEIGHT_M
         if fd.in_air is not None:
             grounded |= fd.in_air == 0.0
+        if hover_power_w is not None and math.isfinite(hover_power_w):
+            grounded |= fd.power_w < IDLE_POWER_FRACTION * hover_power_w
+            grounded |= (known & low & (np.abs(vz) < VERTICAL_SPEED_M_S) & (vh < HOVER_SPEED_M_S)
+                         & (fd.power_w < SPOOL_POWER_FRACTION * hover_power_w))
         low = np.nan_to_num(h, nan=np.inf) < TAKEOFF_HEIGHT_M
         climbing = vz > VERTICAL_SPEED_M_S
         descending = vz < -VERTICAL_SPEED_M_S

@@ -20,9 +20,9 @@ import numpy as np
 
 from ..core.profile import Profile, ProfileError, profile_from_dict
 from .fit import (MIN_DELTA_BIC, MIN_HELDOUT_GAIN, SearchResult, fit_mask_for, model_power_w, predict_voltage_v, quality,
-                  search_effects)
+                  regimes_for, search_effects)
 from .flight import FlightData
-from .regimes import SIGNIFICANCE_FRACTION, SIGNIFICANCE_SE, classify, regime_stats
+from .regimes import SIGNIFICANCE_FRACTION, SIGNIFICANCE_SE, regime_stats
 
 log = logging.getLogger(__name__)
 
@@ -172,15 +172,16 @@ class DiscrepancyReport:
     predicted_after_w: np.ndarray
 
 
-def analyse(profile: Profile, fd: FlightData, *, block_s: float | None = None, candidate_ids=None) -> DiscrepancyReport:
+def analyse(profile: Profile, fd: FlightData, *, block_s: float | None = None, candidate_ids=None,
+            recalibrate: bool = False) -> DiscrepancyReport:
     """Steps 1-3 and 5 (no files): the report dictionary and the updated profile."""
     kin = fd.kinematic_state()
     measured = fd.power_w
     pred0 = model_power_w(profile, fd, kin)
-    regimes = classify(fd, profile.rotor.radius_m)
+    regimes = regimes_for(profile, fd)
     use = fit_mask_for(fd, regimes)
     kw = {} if block_s is None else {"block_s": block_s}
-    search = search_effects(profile, fd, candidate_ids=candidate_ids, **kw)
+    search = search_effects(profile, fd, candidate_ids=candidate_ids, recalibrate=recalibrate, **kw)
     after = search.profile_after
     pred1 = model_power_w(after, fd, kin)
     hold = search.heldout_mask
@@ -207,7 +208,7 @@ def analyse(profile: Profile, fd: FlightData, *, block_s: float | None = None, c
         "thresholds": {
             "min_delta_bic": MIN_DELTA_BIC, "min_heldout_gain": MIN_HELDOUT_GAIN, "ci": 0.95,
             "regime_significance_se": SIGNIFICANCE_SE, "regime_significance_fraction": SIGNIFICANCE_FRACTION,
-            "block_s": search.block_s,
+            "block_s": search.block_s, "recalibrate_between_rounds": recalibrate,
         },
         "align": {
             "whole_flight": quality(measured, pred0, use),

@@ -46,6 +46,9 @@ BLOCK_S = 20.0
 MIN_BLOCKS_PER_PART = 3
 #: Wind components are bounded here (catalog spec is unbounded): beyond 25 m/s a multirotor cannot hold position.
 WIND_BOUND_M_S = 25.0
+#: A winner whose delta BIC beats the runner-up's by less than this is reported as ambiguous
+#: with it (Kass & Raftery 1995: a BIC difference < 2 is "not worth more than a bare mention").
+AMBIGUOUS_DELTA_BIC = 2.0
 #: Rounds of the effect search (each adds one effect).
 MAX_ROUNDS = 4
 #: Parameters the search/calibration never fits: shapes of a term rather than its size, and
@@ -544,6 +547,8 @@ def search_effects(profile: Profile, fd: FlightData, *, block_s: float = BLOCK_S
         entry = win.summary()
         entry["runner_up"] = cands[1].id if len(cands) > 1 else None
         entry["runner_up_delta_bic"] = float(cands[1].delta_bic) if len(cands) > 1 else None
+        entry["ambiguous_with"] = (cands[1].id if len(cands) > 1 and win.delta_bic - cands[1].delta_bic < AMBIGUOUS_DELTA_BIC
+                                   else None)
         found.append(entry)
         done_ids.add(win.id)
         found_params = found_params + win.params

@@ -218,7 +218,7 @@ def analyse(profile: Profile, fd: FlightData, *, block_s: float | None = None, c
         },
         "effects_found": [{k: e[k] for k in ("id", "kind", "params", "coefficient", "ci_low", "ci_high", "delta_bic",
                                              "heldout_rmse_before_w", "heldout_rmse_after_w", "runner_up",
-                                             "runner_up_delta_bic")} for e in search.found],
+                                             "runner_up_delta_bic", "ambiguous_with")} for e in search.found],
         "conclusion": ("no missing effect found" if not search.found
                        else "found: " + ", ".join(e["id"] for e in search.found)),
         "rounds": search.rounds,
@@ -302,6 +302,11 @@ def markdown(d: dict, pngs: dict[str, str] | None = None) -> str:
                  f" — {'significant' if w['significant'] else 'not significant'}"
                  + (f"; runner-up `{ru['id']}` delta BIC {ru['delta_bic']:.1f}" if ru else ""))
     L += ["", f"**Conclusion: {d['conclusion']}.**", ""]
+    for e in d["effects_found"]:
+        if e.get("ambiguous_with"):
+            L += [f"Ambiguous: `{e['id']}` (delta BIC {e['delta_bic']:.1f}) and `{e['ambiguous_with']}` "
+                  f"(delta BIC {e['runner_up_delta_bic']:.1f}) explain the gap about equally well on this flight; "
+                  "a flight with other operating points (speeds, climbs, loads) is needed to tell them apart.", ""]
     if d["effects_found"]:
         L += ["| effect | coefficient | CI low | CI high | delta BIC | held-out RMSE before W | after W |", "|---|---|---|---|---|---|---|"]
         for e in d["effects_found"]:

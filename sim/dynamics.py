@@ -157,6 +157,11 @@ class Dynamics:
         self.steps = 0
         self._density_countdown = 0
         self._rho_blk = self.rho
+        #: Leave full blocks for process_blocks (a swarm evaluates all its vehicles in one call).
+        self.defer_power = False
+        self._pending = False
+        #: Vehicles with equal swarm_key share one profile (set by the runner from profile equality).
+        self.swarm_key = id(profile)
 
     # ----------------------------------------------------------------------------------------
     def reset_battery(self, soc: float | None = None) -> None:
@@ -189,6 +194,8 @@ class Dynamics:
     # ----------------------------------------------------------------------------------------
     def step(self, omega_cmd: np.ndarray, motors_on: bool = True) -> None:
         """One physics step with the commanded rotor speeds."""
+        if self._pending:
+            self._power_block()  # a deferred block nobody processed: do it now, alone
         dt = self.dt_s
         prof = self.profile
         self.motors_on = motors_on
@@ -337,43 +344,61 @@ class Dynamics:
         self._blk_on[k] = spinning
         k += 1
         if k == self.power_every:
-            self._power_block()
+            if self.defer_power:
+                self._pending = True   # the swarm evaluates it (process_blocks) before the next step
+            else:
+                self._power_block()
             k = 0
         self._k = k
 
     # ----------------------------------------------------------------------------------------
-    def _power_block(self) -> None:
+    def _block_inputs(self):
+        """The recorded block as rotor_power inputs (and the bookkeeping that goes with taking it)."""
         prof = self.profile
-        k = self.power_every
-        dt_blk = k * self.dt_s
         # Density from the block's last altitude, refreshed every DENSITY_EVERY blocks: ISA density changes
         # ~0.01 %/m, so a 0.1 s old value is exact to 1e-5 at any multirotor climb rate.
         if self._density_countdown <= 0:
             self._rho_blk = float(rm.density_for(prof, self._blk_alt[-1]))
             self._density_countdown = DENSITY_EVERY
         self._density_countdown -= 1
-        rho = self._rho_blk
-        v_par, v_perp = rm.rotor_inflow(prof, self._blk_vair, self._blk_rates)
         # omega_dot of every step (the same backward difference the rotor lag integrates).
         omega_dot = np.diff(self._blk_omega, axis=0, prepend=self._blk_omega_start[None, :]) / self.dt_s
         self._blk_omega_start = self._blk_omega[-1].copy()
-        rp = rm.rotor_power(prof, self._blk_thrust, self._blk_omega, rho, v_par, v_perp, self._blk_height, omega_dot)
-        on = self._blk_on[:, None]
+        return self._rho_blk, omega_dot
+
+    def _block_power_w(self, rp) -> float:
+        """Mean electrical power of the block (motors + avionics)."""
         # A standard ESC does not regenerate (rotor_model: "no regeneration"): a rotor braking faster than
         # its drag would (J omega_dot < 0) dissipates in the ESC/motor, it does not charge the pack.
         if self._blk_on.all():
             p_el = np.maximum(rp.electrical_power_w, 0.0)
         else:
-            p_el = np.where(on, np.maximum(rp.electrical_power_w, 0.0), 0.0)
-        p_step = p_el.sum(axis=1) + self.p_avionics_w
-        p_mean = float(p_step.mean())
-        self.energy_integral_wh += p_mean * dt_blk / S_PER_H
+            p_el = np.where(self._blk_on[:, None], np.maximum(rp.electrical_power_w, 0.0), 0.0)
+        return float(p_el.sum()) / self.power_every + self.p_avionics_w
+
+    def _power_block(self) -> None:
+        """Evaluate the recorded block on its own (one vehicle); see :func:`process_blocks` for a swarm."""
+        prof = self.profile
+        self._pending = False
+        rho, omega_dot = self._block_inputs()
+        v_par, v_perp = rm.rotor_inflow(prof, self._blk_vair, self._blk_rates)
+        rp = rm.rotor_power(prof, self._blk_thrust, self._blk_omega, rho, v_par, v_perp, self._blk_height, omega_dot)
+        p_mean = self._block_power_w(rp)
+        dt_blk = self.power_every * self.dt_s
         state, current, voltage, feasible = bat.step(prof.battery, self.battery, p_mean, dt_blk, effects=prof.effects)
+        self._finish_block(rp, rho, p_mean, state, float(current), float(voltage), bool(feasible),
+                           float(bat.ocv_v(prof.battery, state.soc)))
+
+    def _finish_block(self, rp, rho: float, p_mean: float, state, current: float, voltage: float, feasible: bool,
+                      ocv: float) -> None:
+        prof = self.profile
+        dt_blk = self.power_every * self.dt_s
+        self.energy_integral_wh += p_mean * dt_blk / S_PER_H
         self.battery = state
-        self.current_a = float(current)
-        self.voltage_v = float(voltage)
-        self.feasible = bool(feasible)
-        self.ocv_v = float(bat.ocv_v(prof.battery, state.soc))
+        self.current_a = current
+        self.voltage_v = voltage
+        self.feasible = feasible
+        self.ocv_v = ocv
         self.power_total_w = p_mean
         if math.isfinite(self.voltage_v):
             a = dt_blk / (CUTOFF_FILTER_TAU_S + dt_blk)
@@ -447,3 +472,50 @@ class Dynamics:
     @property
     def electrical_power_w(self) -> float:
         return self.power_total_w
+
+
+def process_blocks(dyns) -> int:
+    """Evaluate the pending power blocks of several vehicles with one ``rotor_power`` and one ``battery.step``
+    call per profile (vectorised across the swarm; the per-call cost of the core functions dominates).
+    Results are identical to each vehicle's own :meth:`Dynamics._power_block`. Returns blocks processed."""
+    groups: dict[tuple, list[Dynamics]] = {}
+    for d in dyns:
+        if d._pending:
+            groups.setdefault((d.swarm_key, d.power_every), []).append(d)
+    done = 0
+    for group in groups.values():
+        if len(group) == 1:
+            group[0]._power_block()
+            done += 1
+            continue
+        prof = group[0].profile
+        k, n, m = group[0].power_every, group[0].n, len(group)
+        rhos, odots = zip(*(d._block_inputs() for d in group))
+        rho = np.repeat(np.array(rhos), k)
+        vair = np.concatenate([d._blk_vair for d in group])
+        rates = np.concatenate([d._blk_rates for d in group])
+        v_par, v_perp = rm.rotor_inflow(prof, vair, rates)
+        rp = rm.rotor_power(prof, np.concatenate([d._blk_thrust for d in group]),
+                            np.concatenate([d._blk_omega for d in group]), rho, v_par, v_perp,
+                            np.concatenate([d._blk_height for d in group]), np.concatenate(odots))
+        parts = [_slice_power(rp, slice(i * k, (i + 1) * k)) for i in range(m)]
+        p_means = np.array([d._block_power_w(part) for d, part in zip(group, parts)])
+        st = bat.BatteryState(*(np.array([float(getattr(d.battery, f)) for d in group])
+                                for f in ("soc", "v_rc_v", "consumed_ah", "consumed_wh")))
+        new, cur, volt, feas = bat.step(prof.battery, st, p_means, k * group[0].dt_s, effects=prof.effects)
+        ocv = bat.ocv_v(prof.battery, new.soc)
+        for i, d in enumerate(group):
+            d._pending = False
+            si = bat.BatteryState(new.soc[i], new.v_rc_v[i], new.consumed_ah[i], new.consumed_wh[i])
+            d._finish_block(parts[i], rhos[i], float(p_means[i]), si, float(cur[i]), float(volt[i]), bool(feas[i]),
+                            float(ocv[i]))
+        done += m
+    return done
+
+
+def _slice_power(rp, sl):
+    return rm.RotorPower(
+        thrust_n=rp.thrust_n[sl], omega_rad_s=rp.omega_rad_s[sl], shaft_power_w=rp.shaft_power_w[sl],
+        shaft_terms_w={k: v[sl] for k, v in rp.shaft_terms_w.items()}, current_a=rp.current_a[sl],
+        voltage_v=rp.voltage_v[sl], electrical_power_w=rp.electrical_power_w[sl], copper_loss_w=rp.copper_loss_w[sl],
+        idle_floor=rp.idle_floor[sl])

@@ -25,6 +25,8 @@ import threading
 import time
 from typing import Sequence
 
+from .dynamics import Dynamics, process_blocks
+
 log = logging.getLogger(__name__)
 
 MODES = ("realtime", "speedup", "lockstep")
@@ -61,6 +63,25 @@ class Runner:
         self._thread: threading.Thread | None = None
         self.wall_s = 0.0
         self.error: BaseException | None = None
+        # A swarm of simulated vehicles evaluates its power blocks in one vectorised call per tick (same
+        # results, sim.dynamics.process_blocks); a tick of whole blocks keeps the feedback timing unchanged.
+        self._swarm = []
+        dyns = [getattr(v, "dyn", None) for v in self.vehicles]
+        if len(dyns) > 1 and all(isinstance(d, Dynamics) for d in dyns):
+            steps = self.tick_s / dyns[0].dt_s
+            if all(abs(self.tick_s / d.dt_s / d.power_every - round(steps / d.power_every)) < 1e-6
+                   and round(steps / d.power_every) >= 1 for d in dyns):
+                reps: list = []
+                for d in dyns:
+                    d.defer_power = True
+                    # Group equal profiles (each SimVehicle loads its own copy): one core call per group.
+                    for key, prof in reps:
+                        if prof == d.profile:
+                            d.swarm_key = key
+                            break
+                    else:
+                        reps.append((d.swarm_key, d.profile))
+                self._swarm = dyns
 
     def sim_clock(self) -> float:
         """Simulation time, for faces that need a clock in lockstep."""
@@ -79,6 +100,8 @@ class Runner:
         dt = self.tick_s
         for v in self.vehicles:
             v.step(dt)
+        if self._swarm:
+            process_blocks(self._swarm)
         self.ticks += 1
         self.t_s = self.ticks * dt
         t = self.t_s

@@ -212,3 +212,29 @@ def test_step_rejects_bad_time():
     for bad in (math.nan, -0.1, math.inf):
         with pytest.raises(ValueError):
             v.step(bad)
+
+
+def test_swarm_batched_power_equals_per_vehicle():
+    from sim.runner import Runner
+
+    def make():
+        vs = [SimVehicle("generic-1500", sysid=i + 1, seed=i, wind=(2.0, 0.0, 0.0), turbulence=0.5) for i in range(3)]
+        for v in vs:
+            v.arm()
+            v.takeoff(3.0 + v.sysid)
+        return vs
+
+    swarm = make()
+    r = Runner(swarm, mode="lockstep", duration_s=8.0)
+    assert r._swarm, "batched path not active"
+    assert len({v.dyn.swarm_key for v in swarm}) == 1  # one rotor_power call for the three
+    r.run()
+    alone = make()
+    for v in alone:
+        Runner([v], mode="lockstep", duration_s=8.0).run()
+    for a, b in zip(swarm, alone):
+        sa, sb = a.snapshot(), b.snapshot()
+        assert sa.battery.consumed_wh == pytest.approx(sb.battery.consumed_wh, rel=1e-9)
+        np.testing.assert_allclose(sa.pos_ned_m, sb.pos_ned_m, atol=1e-9)
+        assert sa.effect_power_w == pytest.approx(sb.effect_power_w, rel=1e-9)
+    assert swarm[0].snapshot().battery.consumed_wh != swarm[2].snapshot().battery.consumed_wh

@@ -198,3 +198,24 @@ def test_cli_garbage_log_is_a_usage_error(tmp_path, capsys):
     assert main(["calibrate", str(bad), "--profile", "generic-1500"]) == 2
     err = capsys.readouterr().err
     assert "error" in err and "Traceback" not in err
+
+
+def test_real_px4_log_is_refused_with_the_missing_inputs(ulog_path, capsys):
+    """The real PX4 log has v_xy_valid = 0 throughout (no GPS/flow): horizontal velocity is
+    unknown, so no sample can be modelled; the CLI must say exactly that, not invent a hover."""
+    assert main(["discrepancy", str(ulog_path), "--profile", "generic-1500", "--no-plots"]) == 2
+    err = capsys.readouterr().err
+    assert "horizontal velocity 925/925" in err and "Traceback" not in err
+
+
+def test_real_px4_log_flight_data_keeps_what_it_has(ulog_path):
+    from powersvc.adapters.logs import open_log
+
+    fd = FlightData.from_samples(open_log(ulog_path))
+    assert fd.n == 925
+    assert np.all(np.isnan(fd.vel_ned_m_s[:, :2]))          # unknown stays unknown
+    assert np.isfinite(fd.vel_ned_m_s[:, 2]).mean() > 0.95  # vertical velocity is valid
+    airborne = fd.power_w > 400
+    # the log's README: 28.5-31.0 V, up to 22.4 A
+    assert 28.0 < np.nanmin(fd.voltage_v) and np.nanmax(fd.voltage_v) < 31.5
+    assert np.nanmax(fd.current_a) < 23.0 and airborne.sum() > 500

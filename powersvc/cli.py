@@ -25,6 +25,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "effects": ("powersvc.cli_power", "the effect catalog with formulas and sources"),
     "calibrate": ("powersvc.cli_discrepancy", "fit the coefficients of the profile's terms to one flight log"),
     "discrepancy": ("powersvc.cli_discrepancy", "locate, name and add the missing effects of a profile from a flight log"),
+    "run": ("powersvc.cli_service", "the online service: MAVLink link in, predictions out on Zenoh and MAVLink"),
+    "replay": ("powersvc.cli_service", "replay a flight log (.ulg, .bin, .tlog) through the engine, faster than real time"),
+    "demo": ("powersvc.cli_service", "simulator on a mission + the service + a live Zenoh subscriber, all on loopback"),
+    "listen": ("powersvc.cli_service", "print the records published on Zenoh (powersvc/**)"),
 }
 
 EXIT_USAGE = 2

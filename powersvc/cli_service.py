@@ -1,0 +1,455 @@
+"""``powersvc run | replay | demo | listen``: the service, log replay, the all-in-one demo, a listener.
+
+Zenoh flags are the Zenoh examples' (z_pub/z_sub): ``-m/--mode``, ``-e/--connect`` (repeatable),
+``-l/--listen`` (repeatable), ``-c/--config`` (Zenoh JSON5 file), ``--no-multicast-scouting``.
+Our own TOML file is ``--service-config FILE`` (``-c`` stays Zenoh's, see powersvc/config.py).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import signal
+import socket
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from powersvc.cli import UsageError
+
+log = logging.getLogger(__name__)
+
+#: Demo defaults: 10x real time shows a ~8 min survey flight in well under a minute of wall time.
+DEMO_SPEEDUP = 10.0
+DEMO_RATE_HZ = 2.0
+DEMO_PROFILE = "generic-1500"
+#: Demo mission: a lawnmower survey at 20 m, legs LEG_M long, SPACING_M apart, at SPEED_M_S.
+DEMO_ALT_M = 20.0
+DEMO_LEG_M = 250.0
+DEMO_SPACING_M = 40.0
+DEMO_LEGS = 5
+DEMO_SPEED_M_S = 6.0
+
+
+# ------------------------------------------------------------------------------------------------
+# shared argument helpers
+def _pos_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
+    return v
+
+
+def add_zenoh_flags(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("Zenoh (as the Zenoh examples)")
+    g.add_argument("-m", "--mode", choices=("peer", "client", "router"), default=None,
+                   help="session mode (default: peer, or the -c file's)")
+    g.add_argument("-e", "--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to connect to, e.g. tcp/192.0.2.10:7447 (repeatable)")
+    g.add_argument("-l", "--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
+    g.add_argument("-c", "--config", dest="zenoh_config", default=None, metavar="FILE",
+                   help="Zenoh JSON5 configuration file (flags override it). Not the powersvc TOML: see --service-config")
+    g.add_argument("--no-multicast-scouting", dest="multicast_scouting", action="store_const", const=False,
+                   default=None, help="disable multicast scouting (then give -e/-l endpoints)")
+
+
+def zenoh_flags(args) -> dict[str, Any]:
+    return {"mode": args.mode, "connect": list(args.connect), "listen": list(args.listen),
+            "config": args.zenoh_config, "multicast_scouting": args.multicast_scouting}
+
+
+def zenoh_options_from_args(args):
+    from powersvc.config import ConfigError, zenoh_options
+
+    z = {k: v for k, v in zenoh_flags(args).items() if v not in (None, [])}
+    try:
+        return zenoh_options(z, "command line")
+    except ConfigError as exc:
+        raise UsageError(str(exc)) from exc
+
+
+def format_prediction(rec: dict) -> str:
+    """One line: t, soc, hover/current/mission p50 with the p05-p95 band."""
+    def num(x, fmt):
+        return "  --" if x is None else fmt.format(x)
+
+    tr = rec.get("time_remaining_s", {})
+
+    def band(k: str) -> str:
+        b = tr.get(k) or {}
+        return (f"{k} {num(b.get('p50'), '{:5.0f}')} s [{num(b.get('p05'), '{:.0f}')}-"
+                f"{num(b.get('p95'), '{:.0f}')}]")
+
+    soc = rec.get("soc")
+    flags = []
+    if rec.get("stale"):
+        flags.append("STALE")
+    if not rec.get("converged"):
+        flags.append("not converged")
+    pw = (rec.get("power_w") or {}).get("measured")
+    return (f"[{rec.get('vehicle')}] t={num(rec.get('t_s'), '{:7.1f}')} s  soc={num(soc, '{:5.3f}')}  "
+            f"P={num(pw, '{:5.0f}')} W  {band('hover')}  {band('current')}  {band('mission')}"
+            + (f"  ({', '.join(flags)})" if flags else ""))
+
+
+# ------------------------------------------------------------------------------------------------
+# run
+def _service_flags(args) -> dict[str, Any]:
+    flags = {
+        "mavlink": args.mavlink, "profile": args.profile, "rate_hz": args.rate_hz, "plan": args.plan,
+        "stale_after_s": args.stale_after_s, "source_system": args.source_system,
+        "mavlink_out": args.mavlink_out, "capacity_configured": args.capacity_configured,
+        "zenoh_enabled": args.zenoh_enabled, "zenoh": zenoh_flags(args),
+    }
+    if args.zenoh_config is not None and args.zenoh_config.endswith(".toml"):
+        raise UsageError(f"-c/--config takes the Zenoh JSON5 config; {args.zenoh_config} looks like the powersvc "
+                         "TOML file: use --service-config")
+    return flags
+
+
+def build_service_config(args):
+    from powersvc.config import ConfigError, build_config
+
+    try:
+        return build_config(_service_flags(args), file=args.service_config)
+    except ConfigError as exc:
+        raise UsageError(str(exc)) from exc
+
+
+def cmd_run(args) -> int:
+    from powersvc.service import PlanError, Service, ServiceError
+
+    cfg = build_service_config(args)
+    if args.print_config:
+        print(json.dumps(cfg.to_toml_dict(), indent=2))
+        return 0
+    if cfg.profile is None:
+        raise UsageError("--profile NAME is required (or 'profile' in the --service-config file)")
+    if cfg.origin.get("log_level") == "file" and args.log_level is None and not args.verbose:
+        logging.getLogger().setLevel(cfg.log_level.upper())
+    try:
+        svc = Service(cfg)
+    except (ServiceError, PlanError) as exc:
+        raise UsageError(str(exc)) from exc
+    return svc.run(max_s=args.duration)
+
+
+def _configure_run(p: argparse.ArgumentParser) -> None:
+    from powersvc.config import DEFAULT_MAVLINK_URL, DEFAULT_RATE_HZ, DEFAULT_STALE_AFTER_S
+
+    p.add_argument("--mavlink", default=None, metavar="URL",
+                   help=f"pymavlink URL of the autopilot link (default {DEFAULT_MAVLINK_URL}, where powersim's "
+                        "companion output goes; serial: /dev/ttyAMA0,921600)")
+    p.add_argument("--profile", default=None, metavar="NAME", help="vehicle profile name or TOML path (required)")
+    p.add_argument("--service-config", default=None, metavar="FILE",
+                   help="powersvc TOML file with the same keys as these flags (flags win over it)")
+    p.add_argument("--rate", "--rate-hz", dest="rate_hz", type=_pos_float, default=None, metavar="HZ",
+                   help=f"publish rate (default {DEFAULT_RATE_HZ:g} Hz)")
+    p.add_argument("--plan", default=None, metavar="FILE",
+                   help="QGroundControl .plan mission (default: downloaded from the vehicle)")
+    p.add_argument("--stale-after-s", type=_pos_float, default=None, metavar="S",
+                   help=f"telemetry silence before records say stale (default {DEFAULT_STALE_AFTER_S:g} s)")
+    p.add_argument("--source-system", type=int, default=None, metavar="ID",
+                   help="our MAVLink system id for mission requests (default 255)")
+    p.add_argument("--no-mavlink-out", dest="mavlink_out", action="store_const", const=False, default=None,
+                   help="do not send NAMED_VALUE_FLOAT/HEARTBEAT as component 191")
+    p.add_argument("--capacity-unknown", dest="capacity_configured", action="store_const", const=False,
+                   default=None, help="the pack capacity in the profile is not trusted (estimated online)")
+    p.add_argument("--no-zenoh", dest="zenoh_enabled", action="store_const", const=False, default=None,
+                   help="MAVLink output only")
+    p.add_argument("--duration", type=_pos_float, default=None, metavar="S", help="stop after S seconds")
+    p.add_argument("--print-config", action="store_true", help="print the effective configuration and exit")
+    add_zenoh_flags(p)
+    p.set_defaults(func=cmd_run)
+
+
+# ------------------------------------------------------------------------------------------------
+# replay
+def cmd_replay(args) -> int:
+    from powersvc.adapters.logs import LogError
+    from powersvc.core.profile import load_profile
+    from powersvc.service import JsonlWriter, PlanError, load_qgc_plan, replay_log
+
+    if not Path(args.log).is_file():
+        raise UsageError(f"log file not found: {args.log}")
+    profile = load_profile(args.profile)
+    plan = None
+    if args.plan:
+        try:
+            plan, _ = load_qgc_plan(args.plan)
+        except PlanError as exc:
+            raise UsageError(str(exc)) from exc
+    outputs = []
+    zout = None
+    try:
+        if args.out:
+            try:
+                outputs.append(JsonlWriter(args.out))
+            except OSError as exc:
+                raise UsageError(f"cannot write {args.out}: {exc}") from exc
+        if args.zenoh:
+            from powersvc.adapters.zenoh_out import ZenohOutput, ZenohOutputError
+
+            try:
+                zout = ZenohOutput(zenoh_options_from_args(args))
+            except ZenohOutputError as exc:
+                raise UsageError(str(exc)) from exc
+        try:
+            summary = replay_log(args.log, profile, rate_hz=args.rate_hz, outputs=outputs, zenoh_output=zout,
+                                 speed=args.speed, capacity_configured=not args.capacity_unknown, plan=plan,
+                                 progress=not args.no_progress)
+        except LogError as exc:
+            print(f"powersvc replay: nothing usable in {args.log}: {exc}", file=sys.stderr)
+            return 1
+    finally:
+        for o in outputs:
+            o.close()
+        if zout is not None:
+            zout.close()
+    if args.json:
+        print(json.dumps(summary.to_json(), indent=2))
+    else:
+        print("\n".join(summary.lines()))
+        if args.out:
+            print(f"wrote {summary.n_predictions} records to {args.out}")
+    if not summary.usable:
+        print(f"powersvc replay: nothing usable in {args.log} (no samples / predictions)", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _configure_replay(p: argparse.ArgumentParser) -> None:
+    p.add_argument("log", metavar="LOG", help="flight log: PX4 .ulg, ArduPilot DataFlash .bin, MAVLink .tlog")
+    p.add_argument("--profile", required=True, metavar="NAME", help="vehicle profile name or TOML path")
+    p.add_argument("--out", default=None, metavar="FILE", help="write prediction records as JSON lines")
+    p.add_argument("--zenoh", action="store_true", help="also publish on Zenoh (keys powersvc/<log name>/...)")
+    p.add_argument("--speed", type=_pos_float, default=None, metavar="N",
+                   help="N x real time (default: as fast as possible)")
+    p.add_argument("--rate", "--rate-hz", dest="rate_hz", type=_pos_float, default=2.0, metavar="HZ",
+                   help="predictions per second of log time (default 2)")
+    p.add_argument("--plan", default=None, metavar="FILE", help="QGroundControl .plan flown in the log")
+    p.add_argument("--capacity-unknown", action="store_true", help="estimate the pack capacity online")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_zenoh_flags(p)
+    p.set_defaults(func=cmd_replay)
+
+
+# ------------------------------------------------------------------------------------------------
+# listen
+def cmd_listen(args) -> int:
+    import zenoh
+
+    from powersvc.adapters import zenoh_out as zo
+
+    opts = zenoh_options_from_args(args)
+    try:
+        key = zenoh.KeyExpr(args.key)
+    except zenoh.ZError as exc:
+        raise UsageError(f"invalid key expression {args.key!r}: {exc}") from exc
+    try:
+        session = zo.open_session(opts)
+    except zo.ZenohOutputError as exc:
+        raise UsageError(str(exc)) from exc
+    stop = threading.Event()
+    out_lock = threading.Lock()
+    count = [0]
+
+    def emit(line: str) -> None:
+        with out_lock:
+            try:
+                print(line, flush=True)
+            except BrokenPipeError:
+                stop.set()
+        count[0] += 1
+        if args.count and count[0] >= args.count:
+            stop.set()
+
+    def on_record(r: zo.Received) -> None:
+        if args.brief and isinstance(r.record, dict) and r.schema == "powersvc/prediction/v1":
+            emit(format_prediction(r.record))
+        else:
+            emit(json.dumps({"key": r.key, "schema": r.schema, "record": r.record}, separators=(",", ":")))
+
+    def on_alive(k: str, alive: bool) -> None:
+        emit(json.dumps({"key": k, "alive": alive}))
+
+    subs = []
+    alive_key = zenoh.KeyExpr("powersvc/*/alive")
+    try:
+        subs.append(zo.subscribe(session, str(key), on_record))
+        if key.intersects(alive_key):
+            subs.append(zo.watch_liveliness(session, str(alive_key), on_alive))
+        old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            t_end = None if args.duration is None else time.monotonic() + args.duration
+            while not stop.is_set() and (t_end is None or time.monotonic() < t_end):
+                stop.wait(0.1)
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
+    finally:
+        for s in subs:
+            s.undeclare()
+        session.close()
+    return 0
+
+
+def _configure_listen(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--key", default="powersvc/**", metavar="KEYEXPR",
+                   help="key expression to subscribe to (default powersvc/**; liveliness shown when it "
+                        "matches powersvc/*/alive)")
+    p.add_argument("--brief", action="store_true", help="predictions as one human-readable line")
+    p.add_argument("--count", type=int, default=0, metavar="N", help="exit after N records")
+    p.add_argument("--duration", type=_pos_float, default=None, metavar="S", help="exit after S seconds")
+    add_zenoh_flags(p)
+    p.set_defaults(func=cmd_listen)
+
+
+# ------------------------------------------------------------------------------------------------
+# demo
+def _free_port(kind: int) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def demo_mission(alt_m: float = DEMO_ALT_M, legs: int = DEMO_LEGS, leg_m: float = DEMO_LEG_M,
+                 spacing_m: float = DEMO_SPACING_M, speed_m_s: float = DEMO_SPEED_M_S):
+    """A lawnmower survey in the simulator's local frame: takeoff, legs, RTL."""
+    from sim.api import MissionItem
+
+    items = [MissionItem(0, 22, 0.0, 0.0, alt_m)]
+    for k in range(legs):
+        east = k * spacing_m
+        north_a, north_b = (0.0, leg_m) if k % 2 == 0 else (leg_m, 0.0)
+        items.append(MissionItem(len(items), 16, north_a, east, alt_m, speed_m_s=speed_m_s, acceptance_radius_m=2.0))
+        items.append(MissionItem(len(items), 16, north_b, east, alt_m, speed_m_s=speed_m_s, acceptance_radius_m=2.0))
+    items.append(MissionItem(len(items), 20, 0.0, 0.0, alt_m))
+    return items
+
+
+class DemoPilot:
+    """Arms, starts the mission once, and is done when the vehicle has landed (or disarmed) after flying."""
+
+    def __init__(self, vehicle, start_at_s: float = 2.0) -> None:
+        self.v = vehicle
+        self.start_at_s = start_at_s
+        self.started = False
+        self.flew = False
+        self.done = False
+
+    def update(self, t_s: float) -> None:
+        if self.done:
+            return
+        if not self.started and t_s >= self.start_at_s:
+            self.started = True
+            self.v.arm()
+            self.v.start_mission(0)
+            return
+        if not self.started:
+            return
+        snap = self.v.snapshot()
+        if snap.landed_state in (2, 3, 4):  # IN_AIR, TAKEOFF, LANDING
+            self.flew = True
+        elif self.flew and (snap.landed_state == 1 or not snap.armed):
+            self.done = True
+
+
+def cmd_demo(args) -> int:
+    from powersvc.adapters import zenoh_out as zo
+    from powersvc.adapters.mavlink_out import follow_predictions
+    from powersvc.config import ServiceConfig, ZenohOptions
+    from powersvc.core.profile import load_profile
+    from powersvc.service import Service
+    from sim.mavlink_face import MavlinkFace
+    from sim.runner import Runner
+    from sim.vehicle import SimVehicle
+
+    profile = load_profile(args.profile)
+    udp = _free_port(socket.SOCK_DGRAM)
+    ztcp = _free_port(socket.SOCK_STREAM)
+    endpoint = f"tcp/127.0.0.1:{ztcp}"
+    vehicle = SimVehicle(profile, sysid=1, seed=args.seed)
+    vehicle.set_mission(demo_mission())
+    face = MavlinkFace(vehicle, [f"udpout:127.0.0.1:{udp}"], sysid=1)
+    pilot = DemoPilot(vehicle)
+    runner = Runner([vehicle], [face], mode="speedup", speedup=args.speedup, pilots=[pilot],
+                    duration_s=args.duration * args.speedup if args.duration else None)
+    cfg = ServiceConfig(mavlink=f"udpin:127.0.0.1:{udp}", profile=args.profile, rate_hz=args.rate_hz,
+                        zenoh=ZenohOptions(mode="peer", listen=(endpoint,), multicast_scouting=False))
+    svc = Service(cfg, profile=profile)
+    sub_session = zo.open_session(ZenohOptions(mode="peer", connect=(endpoint,), multicast_scouting=False),
+                                  need_timestamps=False)
+    lock = threading.Lock()
+
+    def on_record(r: zo.Received) -> None:
+        if isinstance(r.record, dict):
+            with lock:
+                print(format_prediction(r.record), flush=True)
+
+    sub = zo.subscribe(sub_session, "powersvc/*/prediction", on_record)
+    # the simulator's own BATTERY_STATUS.time_remaining follows the service (closed loop)
+    feed = follow_predictions(1, face.set_time_remaining_s, session=sub_session)
+    print(f"demo: simulator at {args.speedup:g}x real time -> MAVLink udp 127.0.0.1:{udp} -> powersvc -> "
+          f"Zenoh {endpoint} (peer, no multicast) -> this subscriber. Ctrl-C stops.", flush=True)
+    stop = threading.Event()
+    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    runner.start()
+    try:
+        while not stop.is_set():
+            svc.step(0.05)
+            if runner.finished or (runner._thread is not None and not runner._thread.is_alive()):
+                break
+        svc.publish_all()  # the last state after landing
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        runner.stop()
+        try:
+            runner.join(5.0)
+        except Exception as exc:  # noqa: BLE001 - the runner's own failure, reported once, then cleanup
+            log.error("simulator failed: %s", exc)
+        feed.close()
+        sub.undeclare()
+        svc.close()
+        sub_session.close()
+        face.close()
+    s = vehicle.snapshot()
+    print(f"demo: simulated {runner.t_s:.0f} s; vehicle {'landed' if pilot.done else s.landed_state.name.lower()}, "
+          f"SoC {s.battery.soc:.3f}, used {s.battery.consumed_wh:.1f} Wh", flush=True)
+    return 0
+
+
+def _configure_demo(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--profile", default=DEMO_PROFILE, metavar="NAME", help=f"profile (default {DEMO_PROFILE})")
+    p.add_argument("--speedup", type=_pos_float, default=DEMO_SPEEDUP, metavar="N",
+                   help=f"simulation speed, x real time (default {DEMO_SPEEDUP:g})")
+    p.add_argument("--duration", type=_pos_float, default=None, metavar="S",
+                   help="stop after S seconds of wall time (default: when the vehicle has landed)")
+    p.add_argument("--rate", "--rate-hz", dest="rate_hz", type=_pos_float, default=DEMO_RATE_HZ, metavar="HZ",
+                   help=f"publish rate, wall clock (default {DEMO_RATE_HZ:g} Hz)")
+    p.add_argument("--seed", type=int, default=0, help="simulator seed")
+    p.set_defaults(func=cmd_demo)
+
+
+_CONFIGURE = {"run": _configure_run, "replay": _configure_replay, "listen": _configure_listen,
+              "demo": _configure_demo}
+
+
+def configure(name: str, parser: argparse.ArgumentParser) -> None:
+    """powersvc.cli entry point: add the arguments of subcommand ``name``."""
+    _CONFIGURE[name](parser)
+
+    def one_line_error(message: str):  # bad usage: one clear line on stderr, exit 2 (no usage dump)
+        sys.stderr.write(f"{parser.prog}: error: {message} (see {parser.prog} --help)\n")
+        sys.exit(2)
+
+    parser.error = one_line_error

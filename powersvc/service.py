@@ -1,0 +1,659 @@
+"""The online service and the log replay: sources -> one engine per vehicle -> publishers.
+
+``Service(config)`` owns the MAVLink source (``LiveSource``), one ``VehicleEngine`` per vehicle id
+(several vehicles on one link, by system id), and the outputs (Zenoh, MAVLink companion). Its loop::
+
+    while running:
+        samples = source.poll(timeout)            # reconnecting is the source's job
+        for s in samples: engine[s.vehicle].update(s)
+        every 1/rate_hz s (wall clock): for each vehicle
+            prediction = engine.prediction()      # compute ...
+            publisher.publish(prediction)         # ... then publish (Zenoh, MAVLink), power and state too
+
+Stale: a vehicle whose telemetry stopped for ``stale_after_s`` keeps being published with
+``stale = true`` (the last numbers, flagged), so a display can show "no data" instead of freezing.
+Shutdown: SIGINT/SIGTERM set a flag; the loop exits, undeclares the liveliness tokens and closes
+the Zenoh session and the link.
+
+Mission: from ``--plan FILE`` (QGroundControl ``.plan``) for every vehicle, or downloaded from each
+vehicle over the MAVLink mission protocol when it first appears and whenever its MISSION_CURRENT
+``total`` (the item count) changes.
+
+``replay_log(...)`` drives the same engine from a flight log, faster than real time.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Sequence
+
+import numpy as np
+
+from powersvc.config import ServiceConfig
+from powersvc.core import units
+from powersvc.prediction import predictor as pred
+from powersvc.prediction.record import Prediction
+
+log = logging.getLogger(__name__)
+
+#: WGS-84 equatorial radius, m (NIMA TR8350.2): flat-earth conversion of mission items near home,
+#: the same approximation PX4's map_projection uses for local frames (error < 0.1 % within 10 km).
+EARTH_RADIUS_M = 6378137.0
+#: MAV_CMD ids (common.xml) the mission conversion understands.
+CMD_WAYPOINT, CMD_LOITER_UNLIM, CMD_LOITER_TURNS, CMD_LOITER_TIME = 16, 17, 18, 19
+CMD_RTL, CMD_LAND, CMD_TAKEOFF, CMD_DO_CHANGE_SPEED = 20, 21, 22, 178
+#: MAV_FRAME ids: relative-altitude and AMSL frames (common.xml).
+FRAMES_REL_ALT = frozenset({3, 6})        # GLOBAL_RELATIVE_ALT, GLOBAL_RELATIVE_ALT_INT
+FRAMES_AMSL = frozenset({0, 5})           # GLOBAL, GLOBAL_INT
+FRAMES_LOCAL = frozenset({1})             # LOCAL_NED
+#: Mission download: how long one attempt may take, and the wait before retrying a failed one (s).
+MISSION_TIMEOUT_S = 5.0
+MISSION_RETRY_S = 10.0
+#: Largest gap between two samples the replay energy integral bridges (s); longer gaps are reported.
+ENERGY_MAX_GAP_S = 2.0
+
+
+class ServiceError(RuntimeError):
+    """The service cannot start (link or Zenoh cannot be opened, profile or plan invalid)."""
+
+
+class PlanError(ValueError):
+    """A mission plan file is not a usable QGroundControl plan."""
+
+
+# ================================================================================================
+# Mission conversion
+@dataclass(frozen=True)
+class GeoOrigin:
+    """Geodetic position of the local NED origin (home)."""
+
+    lat_deg: float
+    lon_deg: float
+    alt_amsl_m: float = math.nan
+
+    def to_ned(self, lat_deg: float, lon_deg: float) -> tuple[float, float]:
+        lat0 = float(units.deg_to_rad(self.lat_deg))
+        north = float(units.deg_to_rad(lat_deg - self.lat_deg)) * EARTH_RADIUS_M
+        east = float(units.deg_to_rad(lon_deg - self.lon_deg)) * EARTH_RADIUS_M * math.cos(lat0)
+        return north, east
+
+    @classmethod
+    def from_sample(cls, s) -> "GeoOrigin | None":
+        """Origin of the sample's local frame from its simultaneous local and global position."""
+        lat, lon = s.lat_deg, s.lon_deg
+        n, e, d = s.pos_ned_m
+        if not all(math.isfinite(x) for x in (lat, lon, n, e)):
+            return None
+        lat0 = lat - float(units.rad_to_deg(n / EARTH_RADIUS_M))
+        lon0 = lon - float(units.rad_to_deg(e / (EARTH_RADIUS_M * math.cos(float(units.deg_to_rad(lat))))))
+        alt0 = s.alt_amsl_m + d if math.isfinite(s.alt_amsl_m) and math.isfinite(d) else math.nan
+        return cls(lat0, lon0, alt0)
+
+
+@dataclass(frozen=True)
+class RawItem:
+    """One mission item, source-neutral (a MISSION_ITEM_INT or a QGC SimpleItem)."""
+
+    seq: int
+    command: int
+    frame: int
+    params: tuple[float, float, float, float]
+    lat_deg: float
+    lon_deg: float
+    alt_m: float
+    x_m: float = math.nan
+    y_m: float = math.nan
+
+
+def items_from_records(records: Iterable[Any]) -> list[RawItem]:
+    """LiveSource/LogSource MissionItemRecord -> RawItem."""
+    out = []
+    for r in records:
+        out.append(RawItem(seq=int(r.seq), command=int(r.command), frame=int(r.frame),
+                           params=tuple(float(p) for p in r.params), lat_deg=float(r.lat_deg),
+                           lon_deg=float(r.lon_deg), alt_m=float(r.alt_m),
+                           x_m=float(getattr(r, "x_m", math.nan)), y_m=float(getattr(r, "y_m", math.nan))))
+    return out
+
+
+def mission_plan_from_items(items: Sequence[RawItem], origin: GeoOrigin | None, *,
+                            cruise_speed_m_s: float = pred.DEFAULT_CRUISE_M_S) -> tuple[pred.MissionPlan | None, list[str]]:
+    """Mission items -> the engine's MissionPlan (local NED, origin = home). Returns (plan, notes).
+
+    ``None`` when nothing flyable is left (empty mission, or global items without a known origin).
+    Items the predictor does not model (DO_* other than change speed, conditions) are skipped and noted.
+    """
+    notes: list[str] = []
+    wps: list[pred.Waypoint] = []
+    speed = math.nan
+    land_at_end = False
+    last_ne = (0.0, 0.0)
+    for it in sorted(items, key=lambda i: i.seq):
+        cmd = it.command
+        if cmd == CMD_DO_CHANGE_SPEED:
+            # param2 = speed (m/s), -1 = no change (common.xml MAV_CMD_DO_CHANGE_SPEED)
+            if math.isfinite(it.params[1]) and it.params[1] > 0:
+                speed = it.params[1]
+            continue
+        if cmd not in (CMD_WAYPOINT, CMD_LOITER_UNLIM, CMD_LOITER_TURNS, CMD_LOITER_TIME, CMD_RTL, CMD_LAND,
+                       CMD_TAKEOFF):
+            notes.append(f"item {it.seq}: MAV_CMD {cmd} not modelled, skipped")
+            continue
+        if cmd == CMD_RTL:
+            wps.append(pred.Waypoint((0.0, 0.0, wps[-1].pos_ned_m[2] if wps else 0.0), speed, 0.0))
+            land_at_end = True
+            break
+        # position: lat/lon 0/0 or NaN on takeoff/land means "here" (PX4 semantics)
+        if it.frame in FRAMES_LOCAL:
+            ne = (it.x_m, it.y_m)
+        elif math.isfinite(it.lat_deg) and math.isfinite(it.lon_deg) and not (it.lat_deg == 0 and it.lon_deg == 0):
+            if origin is None:
+                return None, notes + ["global mission items but the home position is unknown"]
+            ne = origin.to_ned(it.lat_deg, it.lon_deg)
+        elif cmd in (CMD_TAKEOFF, CMD_LAND):
+            ne = last_ne
+        else:
+            notes.append(f"item {it.seq}: no position, skipped")
+            continue
+        if it.frame in FRAMES_AMSL:
+            if origin is None or not math.isfinite(origin.alt_amsl_m):
+                notes.append(f"item {it.seq}: AMSL altitude without a home altitude; taken as relative")
+                down = -it.alt_m
+            else:
+                down = -(it.alt_m - origin.alt_amsl_m)
+        elif it.frame in FRAMES_LOCAL:
+            down = it.alt_m  # LOCAL_NED z is down
+        else:
+            down = -it.alt_m
+        if cmd == CMD_LAND:
+            wps.append(pred.Waypoint((ne[0], ne[1], wps[-1].pos_ned_m[2] if wps else down), speed, 0.0))
+            land_at_end = True
+            break
+        hold = it.params[0] if cmd in (CMD_WAYPOINT, CMD_LOITER_TIME) and math.isfinite(it.params[0]) else 0.0
+        wps.append(pred.Waypoint((float(ne[0]), float(ne[1]), float(down)), speed, max(0.0, hold)))
+        last_ne = ne
+        if cmd == CMD_LOITER_UNLIM:
+            notes.append(f"item {it.seq}: loiter unlimited; the plan ends there")
+            break
+    if not wps:
+        return None, notes + ["no flyable items"]
+    return pred.MissionPlan(waypoints=tuple(wps), cruise_speed_m_s=cruise_speed_m_s, land_at_end=land_at_end), notes
+
+
+def _flatten_qgc_items(items: list) -> Iterable[dict]:
+    for it in items:
+        if not isinstance(it, dict):
+            continue
+        if it.get("type") == "SimpleItem":
+            yield it
+            continue
+        # ComplexItem (survey, corridor, structure scan): their generated SimpleItems are nested.
+        for k, v in it.items():
+            if isinstance(v, dict) and isinstance(v.get("Items"), list):
+                yield from _flatten_qgc_items(v["Items"])
+            elif k == "Items" and isinstance(v, list):
+                yield from _flatten_qgc_items(v)
+
+
+def load_qgc_plan(path: str | Path) -> tuple[pred.MissionPlan | None, list[str]]:
+    """A QGroundControl ``.plan`` file (JSON, fileType "Plan") -> MissionPlan relative to its planned home."""
+    p = Path(path)
+    try:
+        data = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise PlanError(f"{p}: not a readable JSON plan ({exc})") from exc
+    if not isinstance(data, dict) or data.get("fileType") != "Plan" or not isinstance(data.get("mission"), dict):
+        raise PlanError(f"{p}: not a QGroundControl plan (fileType 'Plan' with a 'mission')")
+    m = data["mission"]
+    home = m.get("plannedHomePosition")
+    origin = None
+    if isinstance(home, list) and len(home) >= 2 and all(isinstance(x, (int, float)) for x in home[:3]):
+        origin = GeoOrigin(float(home[0]), float(home[1]), float(home[2]) if len(home) > 2 else math.nan)
+    raw: list[RawItem] = []
+    for i, it in enumerate(_flatten_qgc_items(m.get("items", []))):
+        params = it.get("params", [])
+        if not isinstance(params, list) or len(params) != 7:
+            raise PlanError(f"{p}: item {i} has no 7 params")
+        par = [math.nan if v is None else float(v) for v in params]
+        raw.append(RawItem(seq=i, command=int(it.get("command", -1)), frame=int(it.get("frame", 3)),
+                           params=(par[0], par[1], par[2], par[3]), lat_deg=par[4], lon_deg=par[5], alt_m=par[6]))
+    cruise = m.get("hoverSpeed") or pred.DEFAULT_CRUISE_M_S  # multirotor: QGC's hoverSpeed is the cruise
+    return mission_plan_from_items(raw, origin, cruise_speed_m_s=float(cruise))
+
+
+# ================================================================================================
+# Outputs
+class JsonlWriter:
+    """Prediction records, one JSON object per line (the replay ``--out`` file)."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self._f = open(self.path, "w", encoding="utf-8")
+        self.n_written = 0
+
+    def publish(self, prediction: Prediction) -> None:
+        self._f.write(json.dumps(prediction.to_json(), separators=(",", ":"), allow_nan=False) + "\n")
+        self.n_written += 1
+
+    def close(self) -> None:
+        if not self._f.closed:
+            self._f.close()
+
+
+@dataclass
+class _Vehicle:
+    vehicle: str
+    engine: Any
+    outputs: list = field(default_factory=list)     # objects with .publish(prediction)
+    zenoh: Any = None                               # VehiclePublisher (also power/state)
+    mission_total: int | None = None                # MISSION_CURRENT.total last seen
+    mission_loaded_total: int | None = None
+    next_mission_try: float = 0.0
+    origin: GeoOrigin | None = None
+    n_published: int = 0
+
+
+class Service:
+    """The online service (see module docstring). ``run()`` blocks until ``stop()`` or a signal."""
+
+    def __init__(self, config: ServiceConfig, *, source: Any = None, zenoh_output: Any = None,
+                 profile: Any = None, engine_factory: Callable[..., Any] | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        from powersvc.core.profile import load_profile
+
+        if config.profile is None and profile is None:
+            raise ServiceError("no profile: give --profile NAME (or 'profile' in the --service-config file)")
+        self.config = config
+        self.profile = profile if profile is not None else load_profile(config.profile)
+        self._clock = clock
+        self._stop = threading.Event()
+        self.vehicles: dict[str, _Vehicle] = {}
+        self.plan: pred.MissionPlan | None = None
+        if config.plan:
+            plan, notes = load_qgc_plan(config.plan)
+            for n in notes:
+                log.info("plan %s: %s", config.plan, n)
+            if plan is None:
+                raise ServiceError(f"plan {config.plan}: nothing flyable ({'; '.join(notes)})")
+            self.plan = plan
+        if engine_factory is None:
+            from powersvc.engine import VehicleEngine
+
+            engine_factory = VehicleEngine
+        self._engine_factory = engine_factory
+        self._own_source = source is None
+        if source is None:
+            from powersvc.adapters.live import LiveSource
+
+            try:
+                source = LiveSource(config.mavlink, source_system=config.source_system, dialect=config.dialect,
+                                    stale_after_s=config.stale_after_s, reconnect=True)
+            except (OSError, ValueError) as exc:
+                raise ServiceError(f"cannot open MAVLink link {config.mavlink!r}: {exc}") from exc
+        self.source = source
+        self._own_zenoh = zenoh_output is None and config.zenoh_enabled
+        if zenoh_output is None and config.zenoh_enabled:
+            from powersvc.adapters.zenoh_out import ZenohOutput, ZenohOutputError
+
+            try:
+                zenoh_output = ZenohOutput(config.zenoh)
+            except ZenohOutputError as exc:
+                self._close_source()
+                raise ServiceError(str(exc)) from exc
+        self.zenoh = zenoh_output
+        self.companion = None
+        if config.mavlink_out and hasattr(source, "conn"):
+            from powersvc.adapters.mavlink_out import CompanionOutputs
+
+            self.companion = CompanionOutputs(self._write_link, clock=clock)
+        self._hooked_conn = None
+        self._mission_totals: dict[str, int] = {}
+        self._next_publish = clock()
+        self.n_samples = 0
+        self.n_ticks = 0
+
+    # ------------------------------------------------------------------ link helpers
+    def _write_link(self, buf: bytes) -> None:
+        conn = getattr(self.source, "conn", None)
+        if conn is None:
+            raise ConnectionError("link down")
+        conn.write(buf)
+
+    def _install_mission_hook(self) -> None:
+        """Watch MISSION_CURRENT.total on the live connection (re-installed after a reconnect)."""
+        conn = getattr(self.source, "conn", None)
+        if conn is None or conn is self._hooked_conn or not hasattr(conn, "message_hooks"):
+            return
+
+        def hook(_conn, msg) -> None:
+            if msg.get_type() == "MISSION_CURRENT" and msg.get_srcComponent() == 1:
+                total = getattr(msg, "total", None)
+                if total is not None and total != 0xFFFF:  # UINT16_MAX = not supported (common.xml)
+                    self._mission_totals[str(msg.get_srcSystem())] = int(total)
+
+        conn.message_hooks.append(hook)
+        self._hooked_conn = conn
+
+    def _close_source(self) -> None:
+        if self._own_source and hasattr(self.source, "close"):
+            self.source.close()
+
+    # ------------------------------------------------------------------ vehicles
+    def vehicle(self, vehicle: str) -> _Vehicle:
+        v = self.vehicles.get(vehicle)
+        if v is None:
+            eng = self._engine_factory(self.profile, vehicle=vehicle,
+                                       capacity_configured=self.config.capacity_configured, config=self.config)
+            if self.plan is not None:
+                eng.set_mission(self.plan)
+            v = self.vehicles[vehicle] = _Vehicle(vehicle, eng)
+            if self.zenoh is not None:
+                v.zenoh = self.zenoh.for_vehicle(vehicle, profile=self.profile)
+                v.outputs.append(v.zenoh)
+            if self.companion is not None:
+                comp = self.companion.for_vehicle(vehicle)
+                if comp is not None:
+                    v.outputs.append(comp)
+            log.info("vehicle %s: engine started (profile %s)", vehicle, self.profile.name)
+        return v
+
+    def _maybe_download_mission(self, v: _Vehicle, now: float) -> None:
+        if self.plan is not None or not hasattr(self.source, "download_mission"):
+            return
+        total = self._mission_totals.get(v.vehicle)
+        first = v.mission_loaded_total is None
+        changed = total is not None and total != v.mission_loaded_total
+        if not (first or changed) or now < v.next_mission_try:
+            return
+        try:
+            sysid = int(v.vehicle)
+        except ValueError:
+            return
+        from powersvc.adapters.live import MissionDownloadError
+
+        try:
+            records = self.source.download_mission(sysid, timeout_s=MISSION_TIMEOUT_S)
+        except (MissionDownloadError, ConnectionError, OSError) as exc:
+            log.warning("vehicle %s: mission download failed (%s); retry in %.0f s", v.vehicle, exc, MISSION_RETRY_S)
+            v.next_mission_try = now + MISSION_RETRY_S
+            if first:
+                v.mission_loaded_total = None
+            return
+        plan, notes = mission_plan_from_items(items_from_records(records), v.origin,
+                                              cruise_speed_m_s=self.config_cruise())
+        if plan is None and records and v.origin is None:
+            # global items before the first position fix: try again once the origin is known
+            v.next_mission_try = now + 1.0
+            return
+        v.mission_loaded_total = len(records)
+        v.engine.set_mission(plan)
+        log.info("vehicle %s: mission of %d items downloaded -> %s%s", v.vehicle, len(records),
+                 f"{len(plan.waypoints)} waypoints" if plan else "no plan",
+                 f" ({'; '.join(notes)})" if notes else "")
+
+    def config_cruise(self) -> float:
+        return pred.DEFAULT_CRUISE_M_S
+
+    # ------------------------------------------------------------------ loop
+    def step(self, timeout_s: float = 0.05) -> int:
+        """One loop iteration: poll, update engines, publish when due. Returns samples consumed."""
+        self._install_mission_hook()
+        samples = self.source.poll(timeout_s)
+        for s in samples:
+            v = self.vehicle(s.vehicle)
+            if v.origin is None:
+                v.origin = GeoOrigin.from_sample(s)
+            v.engine.update(s)
+        self.n_samples += len(samples)
+        now = self._clock()
+        for v in list(self.vehicles.values()):
+            self._maybe_download_mission(v, now)
+        if now >= self._next_publish:
+            # Schedule from the previous deadline (no drift); after a long stall restart from now.
+            self._next_publish = max(self._next_publish + self.config.period_s, now)
+            self.publish_all()
+        elif self.companion is not None:
+            self.companion.tick()
+        return len(samples)
+
+    def publish_all(self) -> None:
+        self.n_ticks += 1
+        for v in self.vehicles.values():
+            p = v.engine.prediction()
+            if not p.stale and hasattr(self.source, "stale") and self.source.stale(v.vehicle):
+                p = dataclasses.replace(p, stale=True, flags=tuple(p.flags) + ("stale",))
+            for out in v.outputs:
+                out.publish(p)
+            if v.zenoh is not None:
+                v.zenoh.publish_power(v.engine.power())
+                v.zenoh.publish_state(v.engine.state())
+            v.n_published += 1
+
+    def run(self, *, install_signals: bool = True, max_s: float | None = None) -> int:
+        """Run until stop(), SIGINT/SIGTERM, or ``max_s`` seconds. Returns 0."""
+        old = {}
+        if install_signals and threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                old[sig] = signal.signal(sig, lambda *_: self.stop())
+        t_end = None if max_s is None else self._clock() + max_s
+        log.info("service running: link %s, %.3g Hz, zenoh %s", self.config.mavlink, self.config.rate_hz,
+                 "on" if self.zenoh is not None else "off")
+        try:
+            while not self._stop.is_set():
+                self.step(min(0.05, self.config.period_s))
+                if t_end is not None and self._clock() >= t_end:
+                    break
+        finally:
+            for sig, h in old.items():
+                signal.signal(sig, h)
+            self.close()
+        return 0
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def close(self) -> None:
+        """Undeclare liveliness tokens and publishers, close Zenoh (if ours) and the link."""
+        if self.zenoh is not None:
+            if self._own_zenoh:
+                self.zenoh.close()
+            else:
+                for v in self.vehicles.values():
+                    if v.zenoh is not None:
+                        v.zenoh.close()
+        self._close_source()
+        log.info("service stopped: %d samples, %d publish ticks", self.n_samples, self.n_ticks)
+
+
+# ================================================================================================
+# Replay
+@dataclass
+class ReplaySummary:
+    path: str
+    fmt: str
+    n_samples: int = 0
+    n_predictions: int = 0
+    vehicles: list[str] = field(default_factory=list)
+    duration_s: float = math.nan
+    #: Energy drawn according to the log's own voltage x current (trapezoid), Wh; NaN when unusable.
+    energy_used_wh: float = math.nan
+    energy_note: str = ""
+    #: The autopilot's own charge counter at the end, Ah (NaN if the log has none).
+    consumed_ah_log: float = math.nan
+    final: dict[str, Any] = field(default_factory=dict)    # vehicle -> last prediction record
+    lacks: dict[str, str] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+    n_errors: int = 0
+    wall_s: float = math.nan
+
+    @property
+    def usable(self) -> bool:
+        return self.n_samples > 0 and self.n_predictions > 0
+
+    def lines(self) -> list[str]:
+        def f(x, fmt="{:.1f}"):
+            return "unknown" if x is None or (isinstance(x, float) and not math.isfinite(x)) else fmt.format(x)
+
+        out = [f"log: {self.path} ({self.fmt}), {self.n_samples} samples, {self.n_errors} read errors",
+               f"duration: {f(self.duration_s)} s (replayed in {f(self.wall_s)} s wall)",
+               f"energy used (log V*I): {f(self.energy_used_wh, '{:.2f}')} Wh"
+               + (f"  [{self.energy_note}]" if self.energy_note else "")]
+        if math.isfinite(self.consumed_ah_log):
+            out.append(f"charge used (autopilot counter): {self.consumed_ah_log * 1000.0:.0f} mAh")
+        out.append(f"predictions: {self.n_predictions}")
+        for veh, rec in self.final.items():
+            tr = rec.get("time_remaining_s", {})
+
+            def band(k):
+                b = tr.get(k, {})
+                return f"{f(b.get('p50'), '{:.0f}')} s [{f(b.get('p05'), '{:.0f}')}, {f(b.get('p95'), '{:.0f}')}]"
+
+            out.append(f"final {veh}: t={f(rec.get('t_s'))} s soc={f(rec.get('soc'), '{:.3f}')} "
+                       f"hover {band('hover')} current {band('current')} mission {band('mission')}"
+                       f"{' flags: ' + ', '.join(rec.get('flags', [])) if rec.get('flags') else ''}")
+        if self.lacks:
+            out.append("the log lacked:")
+            out += [f"  {k}: {v}" for k, v in sorted(self.lacks.items())]
+        out += [f"note: {n}" for n in self.notes]
+        return out
+
+    def to_json(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["usable"] = self.usable
+        from powersvc.adapters.zenoh_out import to_jsonable
+
+        return to_jsonable(d)
+
+
+def energy_integral_wh(t_s: np.ndarray, power_w: np.ndarray, *, max_gap_s: float = ENERGY_MAX_GAP_S
+                       ) -> tuple[float, float]:
+    """Trapezoid integral of power over time, Wh, over finite samples; gaps > max_gap_s are not bridged.
+
+    Returns (energy_wh, seconds of gaps skipped)."""
+    t = np.asarray(t_s, dtype=float)
+    p = np.asarray(power_w, dtype=float)
+    ok = np.isfinite(t) & np.isfinite(p)
+    t, p = t[ok], p[ok]
+    if t.size < 2:
+        return math.nan, 0.0
+    order = np.argsort(t, kind="stable")
+    t, p = t[order], p[order]
+    dt = np.diff(t)
+    bridge = dt <= max_gap_s
+    e_j = float(np.sum(0.5 * (p[1:] + p[:-1]) * dt * bridge))
+    return float(units.j_to_wh(e_j)), float(np.sum(dt[~bridge]))
+
+
+def replay_log(path: str | Path, profile: Any, *, rate_hz: float = 2.0, outputs: Sequence[Any] = (),
+               zenoh_output: Any = None, speed: float | None = None, capacity_configured: bool = True,
+               plan: pred.MissionPlan | None = None, progress: bool = False,
+               sleep: Callable[[float], None] = time.sleep) -> ReplaySummary:
+    """Replay a log through one engine per vehicle; predictions at ``rate_hz`` of log time.
+
+    ``speed`` None = as fast as possible, N = N x real time. ``outputs``: objects with
+    ``publish(prediction)`` (e.g. JsonlWriter). Raises ``LogError`` when the file cannot be read at all.
+    """
+    from powersvc.adapters.logs import open_log
+    from powersvc.engine import VehicleEngine
+
+    wall0 = time.monotonic()
+    src = open_log(str(path))
+    summary = ReplaySummary(path=str(path), fmt=type(src).__name__)
+    period = 1.0 / rate_hz
+    engines: dict[str, Any] = {}
+    zpubs: dict[str, Any] = {}
+    next_pub: dict[str, float] = {}
+    last_t: dict[str, float] = {}
+    t_list: list[float] = []
+    p_list: list[float] = []
+    consumed = math.nan
+    t_first = math.nan
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        total = len(src) if hasattr(src, "__len__") else None
+        bar = tqdm(total=total, unit="sample", desc=Path(path).name, leave=False, dynamic_ncols=True)
+    cfg = dataclasses.replace(_EngineCfg(), rate_hz=rate_hz)
+    try:
+        for s in src:
+            summary.n_samples += 1
+            if bar is not None:
+                bar.update(1)
+            eng = engines.get(s.vehicle)
+            if eng is None:
+                eng = engines[s.vehicle] = VehicleEngine(profile, vehicle=s.vehicle,
+                                                         capacity_configured=capacity_configured, config=cfg)
+                if plan is not None:
+                    eng.set_mission(plan)
+                if zenoh_output is not None:
+                    zpubs[s.vehicle] = zenoh_output.for_vehicle(s.vehicle, profile=profile)
+                summary.vehicles.append(s.vehicle)
+            if speed is not None and math.isfinite(s.t_s):
+                if not math.isfinite(t_first):
+                    t_first = s.t_s
+                ahead = wall0 + (s.t_s - t_first) / speed - time.monotonic()
+                if ahead > 0:
+                    sleep(ahead)
+            eng.update(s)
+            if math.isfinite(s.voltage_v) and math.isfinite(s.current_a) and math.isfinite(s.t_s):
+                t_list.append(s.t_s)
+                p_list.append(s.voltage_v * s.current_a)
+            if math.isfinite(s.consumed_ah):
+                consumed = s.consumed_ah
+            if math.isfinite(s.t_s):
+                last_t[s.vehicle] = s.t_s
+                due = next_pub.get(s.vehicle, s.t_s)
+                if s.t_s >= due:
+                    next_pub[s.vehicle] = due + period if s.t_s - due < period else s.t_s + period
+                    p = eng.prediction()
+                    rec = p.to_json()
+                    for out in outputs:
+                        out.publish(p)
+                    if s.vehicle in zpubs:
+                        zpubs[s.vehicle].publish(p)
+                        zpubs[s.vehicle].publish_power(eng.power())
+                        zpubs[s.vehicle].publish_state(eng.state())
+                    summary.final[s.vehicle] = rec
+                    summary.n_predictions += 1
+    finally:
+        if bar is not None:
+            bar.close()
+    # the last state of the log gets a final record (the summary's "final predictions")
+    for veh, eng in engines.items():
+        p = eng.prediction(force=True)
+        summary.final[veh] = p.to_json()
+    caps = src.capabilities
+    summary.lacks = dict(caps.lacks)
+    summary.notes = list(caps.notes)
+    summary.n_errors = len(src.errors)
+    summary.duration_s = float(src.duration_s)
+    summary.consumed_ah_log = consumed
+    if "current_a" in caps.lacks:
+        summary.energy_note = f"current unusable: {caps.lacks['current_a']}"
+    elif "voltage_v" in caps.lacks:
+        summary.energy_note = f"voltage unusable: {caps.lacks['voltage_v']}"
+    else:
+        e_wh, gaps = energy_integral_wh(np.array(t_list), np.array(p_list))
+        summary.energy_used_wh = e_wh
+        if not math.isfinite(e_wh):
+            summary.energy_note = "fewer than two samples with both voltage and current"
+        elif gaps > 0:
+            summary.energy_note = f"{gaps:.1f} s of gaps > {ENERGY_MAX_GAP_S:g} s without V*I not integrated"
+    summary.wall_s = time.monotonic() - wall0
+    if hasattr(src, "close"):
+        src.close()
+    return summary
+
+
+def _EngineCfg():
+    from powersvc.engine import EngineConfig
+
+    return EngineConfig()

@@ -33,11 +33,12 @@ STEPS = _check_steps([
 ], "benchmark")
 
 
-def one_run(n_vehicles: int, sim_s: float, faces_on: bool = True) -> tuple[float, float]:
+def one_run(n_vehicles: int, sim_s: float, faces_on: bool = True, power_every: int | None = None) -> tuple[float, float]:
     from sim.mavlink_face import MavlinkFace
 
     sinks, faces = [], []
-    vehicles = [SimVehicle("generic-1500", sysid=i + 1, seed=i) for i in range(n_vehicles)]
+    kw = {} if power_every is None else {"power_every": power_every}
+    vehicles = [SimVehicle("generic-1500", sysid=i + 1, seed=i, **kw) for i in range(n_vehicles)]
     try:
         if faces_on:
             for v in vehicles:
@@ -67,13 +68,15 @@ def main(argv=None) -> int:
     ap.add_argument("--sim-s", type=float, default=40.0)
     ap.add_argument("--vehicles", type=int, nargs="+", default=[1, 10])
     ap.add_argument("--no-faces", action="store_true", help="physics + control only")
+    ap.add_argument("--power-every", type=int, default=None,
+                    help="physics steps per power/battery block (default sim.dynamics.DEFAULT_POWER_EVERY = 8)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     warnings.simplefilter("ignore", RuntimeWarning)
     print(f"powersim lockstep, generic-1500, {args.sim_s:.0f} s simulated, median of {args.runs} runs, "
-          f"faces {'off' if args.no_faces else 'on (default streams)'}")
+          f"faces {'off' if args.no_faces else 'on (default streams)'}, power_every {args.power_every or 'default (8)'}")
     for n in args.vehicles:
-        rtfs = [one_run(n, args.sim_s, not args.no_faces)[0] for _ in range(args.runs)]
+        rtfs = [one_run(n, args.sim_s, not args.no_faces, args.power_every)[0] for _ in range(args.runs)]
         med = statistics.median(rtfs)
         print(f"  {n:3d} vehicle(s): RTF {med:7.1f} x real time  ({med * n:7.1f} vehicle-s per s; "
               f"runs {', '.join(f'{r:.1f}' for r in rtfs)})")

@@ -44,6 +44,8 @@ from .wind import Wind
 log = logging.getLogger(__name__)
 
 DEFAULT_PHYSICS_HZ = 400.0
+#: Slowest rigid-body rate accepted: 400 Hz resolves a 10 ms rotor lag (dragonfly-octo) with 4 steps.
+MIN_PHYSICS_HZ = 400.0
 #: Physics steps per power/battery block (400 Hz / 8 = 50 Hz battery and feedback rate, see module doc;
 #: 4 = 100 Hz costs ~40 % more wall time per simulated second).
 DEFAULT_POWER_EVERY = 8
@@ -79,8 +81,8 @@ class Dynamics:
 
     def __init__(self, profile: Profile, *, wind: Wind | None = None, physics_hz: float = DEFAULT_PHYSICS_HZ,
                  power_every: int = DEFAULT_POWER_EVERY, home_alt_amsl_m: float = 0.0, initial_soc: float | None = None):
-        if not (math.isfinite(physics_hz) and physics_hz >= 100.0):
-            raise ValueError(f"physics_hz must be >= 100, got {physics_hz!r}")
+        if not (math.isfinite(physics_hz) and physics_hz >= MIN_PHYSICS_HZ):
+            raise ValueError(f"physics_hz must be >= {MIN_PHYSICS_HZ:g}, got {physics_hz!r}")
         if int(power_every) < 1:
             raise ValueError("power_every must be >= 1")
         self.profile = profile

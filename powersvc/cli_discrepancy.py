@@ -19,7 +19,8 @@ log = logging.getLogger(__name__)
 
 
 def configure(name: str, parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("log", help="flight log (.tlog, .ulg, .bin) read with powersvc.adapters.logs.open_log")
+    parser.add_argument("log", help="flight log (.tlog, .ulg, .bin) read with powersvc.adapters.logs.open_log, "
+                                    "or a steady-state table .csv (docs/discrepancy.md)")
     parser.add_argument("--profile", required=True, help="shipped profile name or path to a profile TOML")
     parser.add_argument("--rate-hz", type=float, default=10.0, help="resampling rate (default 10 Hz)")
     if name == "calibrate":
@@ -47,10 +48,17 @@ def profile_text_and_path(arg: str) -> tuple[Profile, str, Path | None]:
     return prof, resources.files(PROFILE_PACKAGE).joinpath(f"{arg}.toml").read_text(encoding="utf-8"), None
 
 
-def load_flight(path: str, rate_hz: float):
+def load_flight(path: str, rate_hz: float, profile: Profile | None = None):
     from powersvc.adapters.logs import LogError, open_log
-    from powersvc.discrepancy.flight import FlightData
+    from powersvc.discrepancy.flight import FlightData, steady_table_flight
 
+    if path.lower().endswith(".csv"):
+        # a steady-state table (models.md section 6 format, docs/discrepancy.md)
+        try:
+            text = Path(path).read_text(encoding="utf-8")
+            return steady_table_flight(text, profile, source=Path(path).name), []
+        except (OSError, UnicodeDecodeError, ValueError) as exc:
+            raise UsageError(f"{path}: {exc}") from exc
     try:
         src = open_log(path)
     except LogError as exc:
@@ -87,7 +95,7 @@ def run_calibrate(args) -> int:
     from powersvc.discrepancy.report import profile_text_with, write_profile
 
     prof, text, _ = profile_text_and_path(args.profile)
-    fd, notes = load_flight(args.log, args.rate_hz)
+    fd, notes = load_flight(args.log, args.rate_hz, prof)
     res = calibrate(prof, fd, fit_battery=not args.no_battery)
     b, a = res.quality_before, res.quality_after
     print(f"calibrate {args.log} with {prof.name}: {a['n']} airborne samples")
@@ -128,7 +136,7 @@ def run_discrepancy(args) -> int:
     if args.apply and path is None:
         raise UsageError(f"--apply refuses to modify the shipped profile {args.profile!r} "
                          f"(one of {', '.join(shipped_profile_names())}); copy it to a file and pass its path")
-    fd, notes = load_flight(args.log, args.rate_hz)
+    fd, notes = load_flight(args.log, args.rate_hz, prof)
     rep = analyse(prof, fd, recalibrate=args.recalibrate)
     rep.data["notes"].extend(notes)
     out_dir = Path(args.out)

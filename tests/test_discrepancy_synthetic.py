@@ -232,3 +232,54 @@ def test_set_toml_value_keeps_comments():
     import tomllib
     d = tomllib.loads(out)
     assert d == {"a": {"x": 1.5, "y": 2, "w": 7.0}, "b": {"z": 3}, "c": {"d": {"v": [1.0, 2.0]}}}
+
+
+# ------------------------------------------------------------------------------------------
+# Steady-state table input: the DJI Air 2 field tests of models.md section 6 (measured totals,
+# (horizontal, vertical) speeds). The shipped dji-air2 profile uses the static rotor-drag
+# torque and has no parasite drag, so its forward-flight power is flat while the measured power
+# rises to ~300 W at 16 m/s: the workflow must name parasite_drag.
+AIR2_TABLE = """maneuver,speed_h_m_s,climb_m_s,direction,total_w
+hover,0,0,none,145.34
+pitch fwd,11.9,0,fore,186.2
+pitch back,11.98,0,aft,154.88
+roll left,12.01,0,left,171
+roll right,11.1,0,right,181.73
+ascend,0,4.14,none,190.5
+descend,0,-3.02,none,136.79
+ascend + pitch back,8.61,3.99,aft,218.13
+descend + pitch fwd,11.1,-4.9,fore,121.5
+pitch fwd,16.38,0,fore,297.44
+pitch back,16.82,0,aft,230.9
+roll right,18.4,0,right,262.96
+roll left,18.94,0,left,244.67
+ascend + pitch back,15.14,4.02,aft,275.64
+descend + pitch fwd,17.95,-5,fore,187.37
+"""
+
+
+def test_steady_table_names_parasite_drag_for_the_air2():
+    from powersvc.discrepancy.flight import steady_table_flight
+
+    prof = load_profile("dji-air2")
+    assert not prof.effects.is_on("parasite_drag")
+    fd = steady_table_flight(AIR2_TABLE, prof)
+    assert fd.n == 15 and fd.valid.all()
+    rep = analyse(prof, fd)
+    found = rep.data["effects_found"]
+    assert [f["id"] for f in found] == ["parasite_drag"]
+    f = found[0]
+    # CdA of a 0.57 kg foldable quad: well below a 450-class quad's ~0.04 m^2, above 0
+    assert 0.005 < f["ci_low"] < f["coefficient"] < f["ci_high"] < 0.04
+    assert rep.data["gap"]["after"]["rmse_w"] <= 0.5 * rep.data["gap"]["before"]["rmse_w"]
+
+
+def test_steady_table_bad_input():
+    from powersvc.discrepancy.flight import steady_table_flight
+
+    with pytest.raises(ValueError, match="missing column"):
+        steady_table_flight("maneuver,speed\nhover,0\n", BASE)
+    with pytest.raises(ValueError, match="empty"):
+        steady_table_flight("", BASE)
+    fd = steady_table_flight(AIR2_TABLE + "broken,abc,0,fore,100\nnan,1,0,sideways,100\n", BASE)
+    assert fd.n == 15 and any("skipped 2" in n for n in fd.notes)

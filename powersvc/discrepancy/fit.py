@@ -140,6 +140,8 @@ def apply_params(profile: Profile, params: list[FreeParam], x, enable=()) -> Pro
 def model_power_w(profile: Profile, fd: FlightData, kin: rm.KinematicState | None = None) -> np.ndarray:
     """Model electrical power on the flight's own trajectory; NaN where the kinematics are unknown."""
     kin = fd.kinematic_state() if kin is None else kin
+    if fd.trim_yaw_rad is not None:
+        kin = fd.trimmed_state(profile)
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         p = rm.maneuver_power(profile, kin).total_power_w
     return np.where(fd.kinematics_valid, p, np.nan)
@@ -417,9 +419,10 @@ class Candidate:
 
     def summary(self) -> dict:
         k = len(self.params)
-        x = self.fit.x[-k:] if self.fit is not None else []
-        lo = self.fit.ci_low[-k:] if self.fit is not None else []
-        hi = self.fit.ci_high[-k:] if self.fit is not None else []
+        have = self.fit is not None and k > 0  # a switch-only effect (climb_power, air_density) has no coefficient
+        x = self.fit.x[len(self.fit.x) - k:] if have else []
+        lo = self.fit.ci_low[len(self.fit.x) - k:] if have else []
+        hi = self.fit.ci_high[len(self.fit.x) - k:] if have else []
         one = k == 1
         return {
             "id": self.id,

@@ -66,6 +66,9 @@ class FlightData:
     in_air: np.ndarray = None       # (N,) float 1/0/NaN (unknown)
     notes: tuple[str, ...] = ()
     source: str = ""
+    #: Steady-state tables only: the heading of each row. The attitude is then not measured but
+    #: the trim of whatever profile is evaluated (``trimmed_state``), so drag/wind change the tilt.
+    trim_yaw_rad: np.ndarray | None = None
 
     # ---------------------------------------------------------------------------------
     @property
@@ -130,10 +133,24 @@ class FlightData:
             t_s=self.t_s,
         )
 
+    def trimmed_state(self, profile) -> KinematicState:
+        """Kinematic state with the attitude trimmed for ``profile`` (steady tables)."""
+        from ..core import effects as fx
+        from ..core import rotor_model as rm
+
+        kin = self.kinematic_state()
+        eff = profile.effects
+        rho = rm.density_for(profile, np.zeros(self.n))
+        f_req = profile.total_mass_kg * (self.acc_ned_m_s2 - np.array([0.0, 0.0, profile.airframe.g_m_s2]))
+        if eff.is_on("parasite_drag"):
+            v_air = fx.air_velocity(self.vel_ned_m_s, eff.get("wind", "wind_ned_m_s"), eff.is_on("wind"))
+            f_req = f_req - fx.parasite_drag_force_n(rho, eff.get("parasite_drag", "drag_area_m2"), v_air)
+        return replace(kin, r_world_from_body=attitude_for_thrust_direction(f_req, self.trim_yaw_rad), t_s=None)
+
     def subset(self, mask: np.ndarray) -> "FlightData":
         """Samples where ``mask`` is true (keeps the arrays; the grid is then not uniform)."""
         m = np.asarray(mask, dtype=bool)
-        kw = {}
+        kw = {} if self.trim_yaw_rad is None else {"trim_yaw_rad": self.trim_yaw_rad[m]}
         for f in ("t_s", "vel_ned_m_s", "acc_ned_m_s2", "r_world_from_body", "rates_frd_rad_s", "ang_acc_frd_rad_s2",
                   "height_agl_m", "alt_amsl_m", "voltage_v", "current_a", "in_air"):
             kw[f] = getattr(self, f)[m]
@@ -410,5 +427,67 @@ def _small_rotations(rotvec: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * (K @ K)
 
 
-__all__ = ["FlightData", "Leg", "rich_legs", "synthetic_trajectory", "synthetic_flight", "body_rates_from_dcm", "runs",
+__all__ = ["FlightData", "steady_table_flight", "Leg", "rich_legs", "synthetic_trajectory", "synthetic_flight", "body_rates_from_dcm", "runs",
            "DEFAULT_RATE_HZ", "DEFAULT_MAX_GAP_S", "SAVGOL_WINDOW_S", "SAVGOL_POLYORDER"]
+
+
+# ------------------------------------------------------------------------------------------
+# Steady-state table input (models.md section 6 format): one row per steady manoeuvre.
+#: Body direction of travel -> heading relative to the velocity (north): flying "aft" means the
+#: nose points south while moving north.
+_DIRECTION_YAW_RAD = {"fore": 0.0, "aft": math.pi, "right": -math.pi / 2, "left": math.pi / 2, "none": 0.0}
+STEADY_COLUMNS = ("maneuver", "speed_h_m_s", "climb_m_s", "direction", "total_w")
+
+
+def steady_table_flight(text: str, profile, *, source: str = "steady table") -> FlightData:
+    """A FlightData from a CSV table of steady manoeuvres.
+
+    Columns (header required): ``maneuver, speed_h_m_s, climb_m_s, direction, total_w`` and
+    optionally ``yaw_rate_deg_s`` and ``height_agl_m``. ``direction`` is the body direction of
+    travel (fore/aft/left/right, or none in hover/vertical flight). Each row becomes one sample
+    at t = row index (s), so alternate rows are fit / held out. The attitude is the trim of the
+    profile being evaluated (the table has no attitude; see ``trimmed_state``), acceleration is zero (steady), the power is
+    ``total_w`` (voltage and current are not in the table: V = 1, I = P, flagged in notes).
+    Rows with a non-numeric or missing value are skipped and counted in ``notes``.
+    """
+    import csv
+    import io
+
+    rows = list(csv.DictReader(io.StringIO(text)))
+    if not rows:
+        raise ValueError(f"{source}: empty table")
+    missing = [c for c in STEADY_COLUMNS if c not in rows[0]]
+    if missing:
+        raise ValueError(f"{source}: missing column(s) {', '.join(missing)}; need {', '.join(STEADY_COLUMNS)}")
+    good = []
+    skipped = 0
+    for r in rows:
+        try:
+            vals = (float(r["speed_h_m_s"]), float(r["climb_m_s"]), float(r["total_w"]),
+                    math.radians(float(r.get("yaw_rate_deg_s") or 0.0)), float(r.get("height_agl_m") or "nan"))
+            d = (r["direction"] or "none").strip().lower()
+            if d not in _DIRECTION_YAW_RAD or not all(math.isfinite(v) for v in vals[:4]):
+                raise ValueError(d)
+        except (TypeError, ValueError):
+            skipped += 1
+            continue
+        good.append((r["maneuver"], *vals, d))
+    if len(good) < 2:
+        raise ValueError(f"{source}: fewer than 2 usable rows")
+    n = len(good)
+    speed = np.array([g[1] for g in good])
+    climb = np.array([g[2] for g in good])
+    power = np.array([g[3] for g in good])
+    yaw_rate = np.array([g[4] for g in good])
+    height = np.array([g[5] for g in good])
+    yaw = np.array([_DIRECTION_YAW_RAD[g[6]] for g in good])
+    # steady_state flies north with heading yaw; rotate so the velocity stays north and the body
+    # sees it from the stated direction
+    vel = np.stack([speed, np.zeros(n), -climb], axis=1)
+    R = attitude_for_thrust_direction(np.broadcast_to(np.array([0.0, 0.0, -1.0]), (n, 3)), yaw)  # replaced by the trim
+    rates = np.stack([np.zeros(n), np.zeros(n), yaw_rate], axis=1)
+    notes = ["steady table: attitude is the profile's trim, acceleration 0; voltage/current not given (V = 1, I = P)"]
+    if skipped:
+        notes.append(f"skipped {skipped} row(s) with missing or non-numeric values")
+    return FlightData(np.arange(n, dtype=float), vel, np.zeros((n, 3)), R, rates, np.zeros((n, 3)), height,
+                      np.zeros(n), np.ones(n), power, np.ones(n), tuple(notes), source, trim_yaw_rad=yaw)

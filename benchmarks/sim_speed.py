@@ -39,18 +39,17 @@ def one_run(n_vehicles: int, sim_s: float, faces_on: bool = True, power_every: i
     sinks, faces = [], []
     kw = {} if power_every is None else {"power_every": power_every}
     vehicles = [SimVehicle("generic-1500", sysid=i + 1, seed=i, **kw) for i in range(n_vehicles)]
+    pilots = [ScenarioPilot(v, STEPS) for v in vehicles]
+    runner = Runner(vehicles, mode="lockstep", pilots=pilots, duration_s=sim_s)
     try:
         if faces_on:
             for v in vehicles:
                 s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
                 s.bind(("127.0.0.1", 0))
                 sinks.append(s)
-                faces.append(MavlinkFace(v, [f"udpout:127.0.0.1:{s.getsockname()[1]}"], rng=np.random.default_rng(v.sysid)))
-        pilots = [ScenarioPilot(v, STEPS) for v in vehicles]
-        runner = Runner(vehicles, faces, mode="lockstep", pilots=pilots, duration_s=sim_s)
-        if faces:
-            for f in faces:
-                f._clock = runner.sim_clock
+                faces.append(MavlinkFace(v, [f"udpout:127.0.0.1:{s.getsockname()[1]}"],
+                                         rng=np.random.default_rng(v.sysid), clock=runner.sim_clock))
+            runner.faces.extend(faces)
         t0 = time.perf_counter()
         runner.run()
         wall = time.perf_counter() - t0

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import math
 import struct
-import tomllib
 from importlib import resources
 from pathlib import Path
 

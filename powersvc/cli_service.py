@@ -84,6 +84,8 @@ def format_prediction(rec: dict) -> str:
 
     def band(k: str) -> str:
         b = tr.get(k) or {}
+        if b.get("p50") is None:
+            return f"{k} unknown"
         return (f"{k} {num(b.get('p50'), '{:5.0f}')} s [{num(b.get('p05'), '{:.0f}')}-"
                 f"{num(b.get('p95'), '{:.0f}')}]")
 

@@ -1,0 +1,617 @@
+"""Accuracy benchmark: remaining flight time of powersvc vs the autopilot baselines on simulated flights
+flown to the battery cutoff, and on the real PX4 log.
+
+Pipeline (one flight):
+
+1. **Generate** (once, cached): the simulator flies the suite scenario in lockstep (as fast as possible) with the
+   MAVLink face writing a ``.tlog`` and the truth recorder a ``.npz``; the scenario pilot's step log is kept so the
+   benchmark can say which mission item was being flown (see *mission* below).
+2. **Replay**: the SAME telemetry, read back from the tlog with :func:`powersvc.adapters.logs.open_log` (what a
+   real service would see: sensor noise, 5 Hz battery, MAVLink quantisation), is fed to :class:`VehicleEngine`
+   and to the three baselines of :mod:`powersvc.estimation.baselines`.
+3. **Score**: once per second of vehicle time, every predictor's remaining time is compared with the truth
+   ``cutoff_time_s - t``. Window: from takeoff + ``SKIP_START_S`` to cutoff - ``SKIP_END_S``, the same for every
+   predictor. Error ``|pred - true| / true``.
+
+What the service is told (its profile): the scenario's airframe with the *known* configuration (payload,
+avionics load, effects) but not the environment (wind) and not the pack's ageing (capacity_factor / r0_factor);
+the configured capacity is the nameplate one times ``[bench] told_capacity_factor`` (1 unless the scenario
+models a misconfiguration). The baselines get the same capacity.
+
+Mission (``[bench] mission_known = true``): the scenario's steps after the takeoff, with the repeat loop unrolled,
+become the engine's :class:`MissionPlan` (hover = a hold at the previous waypoint), as if the whole flight had been
+uploaded as one mission. The scenario pilot flies every goto as its own one-item mission, so the tlog's
+MISSION_CURRENT is 0/1; the benchmark replaces ``mission_seq`` by the index of the step the pilot was flying at
+that time (what MISSION_CURRENT would say for the uploaded mission).
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import math
+import multiprocessing as mp
+import os
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+ROOT = Path(__file__).resolve().parent.parent
+SUITE_DIR = Path(__file__).resolve().parent / "suite"
+REAL_ULOG = Path("/work/shared/flightdata/px4_quadrotor_local.ulg")
+
+#: Scoring window: skip the first 60 s after takeoff (every estimator needs load to converge; the brief's rule)
+#: and the last 30 s before the cutoff (there the relative error of any estimate is dominated by 1-2 s of timing;
+#: a pilot has landed by then anyway).
+SKIP_START_S = 60.0
+SKIP_END_S = 30.0
+#: Scoring instants: one per second of vehicle time.
+SCORE_PERIOD_S = 1.0
+#: The sim writes tlog record times as simulation seconds since 0; a real GCS writes UNIX time (us), which the
+#: tlog reader checks (year 2000..2100). Records are shifted by this epoch (2024-01-01T00:00:00Z) before reading.
+TLOG_EPOCH_US = 1_704_067_200 * 1_000_000
+#: Unrolled mission length: laps are added until the plan holds this much nominal flight time (longer than any
+#: suite flight), so the mission never "ends" before the cutoff.
+MISSION_UNROLL_S = 4000.0
+#: Quick mode: start every flight at most this charged (shorter flights for a smoke run).
+QUICK_MAX_SOC = 0.3
+QUICK_FLIGHTS = ("01_hover_new", "04_cruise_fast", "09_mixed_aged_half", "10_misconf_cap_high")
+#: Version tag of the generator/evaluator; part of the cache key.
+BENCH_VERSION = "1"
+#: Files whose content determines the generated flights (the simulator, the core physics and profiles).
+_CODE_GLOBS = ("sim/*.py", "powersvc/core/*.py", "powersvc/core/profiles/*.toml", "powersvc/adapters/*.py")
+
+PREDICTORS = ("ours_current", "ours_hover", "ours_mission", "px4", "ardupilot", "linear_soc")
+LABELS = {"ours_current": "powersvc current", "ours_hover": "powersvc hover", "ours_mission": "powersvc mission",
+          "px4": "PX4 baseline", "ardupilot": "ArduPilot-style", "linear_soc": "linear SoC extrapolation"}
+
+
+# ================================================================================================ suite
+@dataclass(frozen=True)
+class BenchFlight:
+    name: str
+    path: Path
+    description: str
+    tags: tuple[str, ...]
+    mission_known: bool
+    told_capacity_factor: float
+    power_set: str            # "calibrate", "test" or "" (not used by the power-model benchmark)
+    initial_soc: float | None  # override (quick mode / smoke test); None = the scenario's
+    text: str
+
+    @property
+    def key(self) -> str:
+        h = hashlib.sha256()
+        h.update(self.text.encode())
+        h.update(repr(self.initial_soc).encode())
+        h.update(code_version().encode())
+        return f"{self.name}-{h.hexdigest()[:16]}"
+
+
+_CODE_VERSION: str | None = None
+
+
+def code_version() -> str:
+    """Hash of the code that generates a flight (cache key), plus BENCH_VERSION."""
+    global _CODE_VERSION
+    if _CODE_VERSION is None:
+        h = hashlib.sha256(BENCH_VERSION.encode())
+        for pat in _CODE_GLOBS:
+            for p in sorted(ROOT.glob(pat)):
+                h.update(p.name.encode())
+                h.update(p.read_bytes())
+        _CODE_VERSION = h.hexdigest()[:16]
+    return _CODE_VERSION
+
+
+def load_suite(names: list[str] | None = None, *, quick: bool = False, initial_soc: float | None = None,
+               suite_dir: Path = SUITE_DIR) -> list[BenchFlight]:
+    import tomllib
+
+    out = []
+    for p in sorted(Path(suite_dir).glob("*.toml")):
+        name = p.stem
+        if names and name not in names:
+            continue
+        if not names and quick and name not in QUICK_FLIGHTS:
+            continue
+        text = p.read_text(encoding="utf-8")
+        data = tomllib.loads(text)
+        b = data.get("bench", {})
+        soc = initial_soc
+        if soc is None and quick:
+            soc = min(float(data.get("vehicle", {}).get("initial_soc", 1.0)), QUICK_MAX_SOC)
+        out.append(BenchFlight(name, p, str(b.get("description", name)), tuple(b.get("tags", ())),
+                               bool(b.get("mission_known", False)), float(b.get("told_capacity_factor", 1.0)),
+                               str(b.get("power_set", "")), soc, text))
+    if names:
+        missing = set(names) - {f.name for f in out}
+        if missing:
+            raise ValueError(f"unknown suite flight(s): {', '.join(sorted(missing))}")
+    return out
+
+
+def scenario_of(flight: BenchFlight):
+    from sim.scenario import load_scenario
+
+    sc = load_scenario(flight.path)
+    if flight.initial_soc is not None:
+        sc = dataclasses.replace(sc, vehicle=dataclasses.replace(sc.vehicle, initial_soc=flight.initial_soc))
+    return sc
+
+
+# ============================================================================================ generate
+def _epoch_tlog(src: Path, dst: Path, epoch_us: int = TLOG_EPOCH_US) -> int:
+    """Copy a tlog shifting every record time by ``epoch_us`` (see TLOG_EPOCH_US). Returns records copied."""
+    data = src.read_bytes()
+    out = bytearray()
+    pos, n, k = 0, len(data), 0
+    while pos + 9 <= n:
+        magic = data[pos + 8]
+        if magic == 0xFD and pos + 11 <= n:
+            total = 12 + data[pos + 9] + (13 if data[pos + 10] & 1 else 0)
+        elif magic == 0xFE:
+            total = 8 + data[pos + 9]
+        else:
+            raise ValueError(f"{src}: unframed record at byte {pos}")
+        if pos + 8 + total > n:
+            break  # truncated last record (the face was closed mid-write): drop it
+        t = int.from_bytes(data[pos:pos + 8], "big")
+        out += (t + epoch_us).to_bytes(8, "big")
+        out += data[pos + 8:pos + 8 + total]
+        pos += 8 + total
+        k += 1
+    dst.write_bytes(bytes(out))
+    return k
+
+
+@dataclass(frozen=True)
+class FlightFiles:
+    name: str
+    tlog: Path
+    truth: Path
+    legs: Path
+    gen_wall_s: float = math.nan
+    sim_s: float = math.nan
+
+
+def _fly(flight: BenchFlight, out_dir: Path) -> FlightFiles:
+    """Fly one scenario in lockstep, write tlog (epoch-shifted), truth and the pilot's step log."""
+    from sim.cli import SCENARIO_MAX_S
+    from sim.mavlink_face import MavlinkFace
+    from sim.runner import Runner
+    from sim.scenario import ScenarioPilot, build_profile
+    from sim.truth import TruthRecorder
+    from sim.vehicle import SimVehicle
+
+    sc = scenario_of(flight)
+    cfg = sc.vehicle
+    profile = build_profile(cfg)
+    v = SimVehicle(profile, sysid=1, seed=cfg.seed, wind=cfg.wind_ned_m_s, turbulence=cfg.turbulence,
+                   initial_soc=cfg.initial_soc, params=cfg.params)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    raw = out_dir / "raw.tlog"
+    holder: list[Runner] = []
+    face = MavlinkFace(v, [], sysid=1, tlog_path=str(raw), rng=np.random.default_rng(cfg.seed + 1000),
+                       clock=lambda: holder[0].t_s)
+    truth = TruthRecorder(v)
+    pilot = ScenarioPilot(v, sc.steps, name=flight.name)
+    runner = Runner([v], [face], mode="lockstep", pilots=[pilot], truths=[truth], duration_s=SCENARIO_MAX_S)
+    holder.append(runner)
+    t0 = time.perf_counter()
+    try:
+        runner.run()
+    finally:
+        face.close()
+        truth.record()
+    wall = time.perf_counter() - t0
+    truth_path = truth.save(out_dir / "truth.npz")
+    tlog = out_dir / "flight.tlog"
+    _epoch_tlog(raw, tlog)
+    raw.unlink()
+    legs = out_dir / "legs.json"
+    legs.write_text(json.dumps({"leg_log": pilot.leg_log, "log": pilot.log, "gen_wall_s": wall, "sim_s": runner.t_s}))
+    if v.cutoff_time_s is None:
+        log.warning("%s: the flight ended without reaching the cutoff", flight.name)
+    return FlightFiles(flight.name, tlog, truth_path, legs, wall, runner.t_s)
+
+
+def _files_in(d: Path, name: str) -> FlightFiles | None:
+    tl, tr, lg = d / "flight.tlog", d / "truth.npz", d / "legs.json"
+    if tl.is_file() and tr.is_file() and lg.is_file():
+        meta = json.loads(lg.read_text())
+        return FlightFiles(name, tl, tr, lg, meta.get("gen_wall_s", math.nan), meta.get("sim_s", math.nan))
+    return None
+
+
+def _gen_worker(args) -> tuple[str, FlightFiles | None, str]:
+    flight, cache_dir = args
+    logging.basicConfig(level=logging.WARNING)
+    warnings.simplefilter("ignore", RuntimeWarning)
+    d = Path(cache_dir) / flight.key
+    try:
+        return flight.name, _fly(flight, d), ""
+    except Exception as exc:  # reported in the benchmark output, the other flights go on
+        log.exception("generating %s failed", flight.name)
+        return flight.name, None, f"{type(exc).__name__}: {exc}"
+
+
+def generate(flights: list[BenchFlight], cache_dir: Path, workers: int = 2) -> tuple[dict[str, FlightFiles], dict]:
+    """Generated files per flight (cached by scenario + code hash); info: which were cached, errors, wall."""
+    cache_dir = Path(cache_dir)
+    have: dict[str, FlightFiles] = {}
+    todo = []
+    for f in flights:
+        ff = _files_in(cache_dir / f.key, f.name)
+        if ff is not None:
+            have[f.name] = ff
+        else:
+            todo.append(f)
+    info = {"cached": sorted(have), "generated": [], "errors": {}, "wall_s": 0.0}
+    t0 = time.perf_counter()
+    if todo:
+        log.info("generating %d flight(s) with %d worker(s)", len(todo), workers)
+        ctx = mp.get_context("fork" if hasattr(os, "fork") else "spawn")
+        with ctx.Pool(min(workers, len(todo))) as pool:
+            for name, ff, err in pool.imap_unordered(_gen_worker, [(f, str(cache_dir)) for f in todo]):
+                if ff is None:
+                    info["errors"][name] = err
+                else:
+                    have[name] = ff
+                    info["generated"].append(name)
+                    log.info("generated %s: %.0f s simulated in %.1f s wall", name, ff.sim_s, ff.gen_wall_s)
+    info["wall_s"] = time.perf_counter() - t0
+    return have, info
+
+
+# ============================================================================================ service side
+def service_profile(flight: BenchFlight):
+    """The profile the service and baselines are told (module docstring)."""
+    from sim.scenario import build_profile
+
+    cfg = scenario_of(flight).vehicle
+    known = dataclasses.replace(cfg, wind_ned_m_s=(0.0, 0.0, 0.0), turbulence=0.0, capacity_factor=1.0, r0_factor=1.0)
+    prof = build_profile(known)
+    if flight.told_capacity_factor != 1.0:
+        b = prof.battery
+        prof = prof.replace("battery", capacity_ah=b.capacity_ah * flight.told_capacity_factor,
+                            reserve_ah=b.reserve_ah * flight.told_capacity_factor)
+    return prof
+
+
+def mission_plan(flight: BenchFlight):
+    """(MissionPlan, number of items per unrolled lap, items before the loop) from the scenario steps."""
+    from powersvc.prediction.predictor import MissionPlan, Waypoint
+
+    sc = scenario_of(flight)
+    wps: list[Waypoint] = []
+    pos = (0.0, 0.0, 0.0)
+    est_s = 0.0
+
+    def add(st):
+        nonlocal pos, est_s
+        (kind, a), = st.items()
+        if kind == "takeoff":
+            pos = (pos[0], pos[1], -a["alt_m"])
+            return False
+        if kind == "goto":
+            new = (a["north_m"], a["east_m"], -a["alt_m"])
+            spd = a["speed_m_s"]
+            d = math.dist(pos, new)
+            est_s += d / (spd if math.isfinite(spd) else 5.0) + 5.0
+            wps.append(Waypoint(new, spd))
+            pos = new
+            return True
+        if kind in ("hover", "wait"):
+            wps.append(Waypoint(pos, math.nan, a["s"]))
+            est_s += a["s"]
+            return True
+        return False  # land / rtl: the flight ends at the cutoff, not in the plan
+
+    for st in sc.steps:
+        (kind, a), = st.items()
+        if kind == "repeat":
+            laps = 0
+            while est_s < MISSION_UNROLL_S and (a["count"] is None or laps < a["count"]):
+                before = est_s
+                for inner in a["steps"]:
+                    add(inner)
+                laps += 1
+                if est_s <= before:
+                    break
+        else:
+            add(st)
+    return MissionPlan(tuple(wps), land_at_end=False)
+
+
+def _mission_seq_fn(legs_json: Path):
+    """t -> index of the plan item being flown (pilot step log; the takeoff step maps to item 0)."""
+    d = json.loads(legs_json.read_text())
+    starts = np.array([row[0] for row in d["leg_log"]], dtype=float)
+    if len(starts) == 0:
+        return lambda t: -1
+
+    def seq(t: float) -> int:
+        j = int(np.searchsorted(starts, t, side="right")) - 1
+        return max(j - 1, 0)  # leg_log[0] is the takeoff
+    return seq
+
+
+# ============================================================================================ evaluate
+@dataclass
+class FlightResult:
+    name: str
+    description: str
+    tags: tuple[str, ...]
+    cutoff_s: float
+    takeoff_s: float
+    t: np.ndarray
+    true_s: np.ndarray
+    pred: dict[str, np.ndarray]
+    band_current: tuple[np.ndarray, np.ndarray]
+    band_hover: tuple[np.ndarray, np.ndarray]
+    band_mission: tuple[np.ndarray, np.ndarray]
+    in_window: np.ndarray
+    eval_wall_s: float
+    n_samples: int
+    n_messages: int
+    notes: list[str] = field(default_factory=list)
+    error: str = ""
+
+
+def evaluate(flight: BenchFlight, files: FlightFiles) -> FlightResult:
+    from powersvc.adapters.logs import open_log
+    from powersvc.engine import VehicleEngine
+    from powersvc.estimation.baselines import ArduPilotBaseline, LinearSoCBaseline, PX4Baseline
+    from sim.truth import load_truth
+
+    t_start = time.perf_counter()
+    _arr, meta = load_truth(files.truth)
+    cutoff = meta.get("cutoff_time_s")
+    takeoff = meta.get("takeoff_time_s") or 0.0
+    notes = []
+    prof = service_profile(flight)
+    eng = VehicleEngine(prof, vehicle=flight.name)
+    plan = mission_plan(flight) if flight.mission_known else None
+    seq_of = _mission_seq_fn(files.legs) if plan is not None else None
+    if plan is not None:
+        eng.set_mission(plan)
+    baselines = {"px4": PX4Baseline(prof.battery), "ardupilot": ArduPilotBaseline(prof.battery),
+                 "linear_soc": LinearSoCBaseline(prof.battery)}
+    src = open_log(files.tlog)
+    rows = []
+    n = 0
+    next_t = -math.inf
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", RuntimeWarning)
+        for s in src:
+            n += 1
+            if seq_of is not None:
+                s = dataclasses.replace(s, mission_seq=seq_of(s.t_s))
+            eng.update(s)
+            for b in baselines.values():
+                b.update(s)
+            if s.t_s >= next_t:
+                next_t = s.t_s + SCORE_PERIOD_S
+                p = eng.prediction()
+                tr = p.time_remaining_s
+
+                def band(k):
+                    b = tr.get(k)
+                    return (b.p05, b.p50, b.p95) if b is not None else (math.nan,) * 3
+                rows.append((s.t_s, *band("current"), *band("hover"), *band("mission"),
+                             *(b.time_remaining_s() for b in baselines.values())))
+        n_warn = sum(1 for w in caught if issubclass(w.category, RuntimeWarning))
+    if n_warn:
+        notes.append(f"{n_warn} numpy RuntimeWarnings (overflow/invalid) during replay, from: "
+                     + ", ".join(sorted({os.path.basename(w.filename) for w in caught})))
+    a = np.array(rows, dtype=float).reshape(-1, 13)
+    t = a[:, 0]
+    if cutoff is None:
+        notes.append("no cutoff reached: flight not scored")
+        cutoff = math.nan
+    true_s = cutoff - t
+    win = (t >= takeoff + SKIP_START_S) & (t <= cutoff - SKIP_END_S)
+    pred = {"ours_current": a[:, 2], "ours_hover": a[:, 5], "ours_mission": a[:, 8],
+            "px4": a[:, 10], "ardupilot": a[:, 11], "linear_soc": a[:, 12]}
+    if plan is None:
+        pred["ours_mission"] = np.full(len(t), np.nan)
+    res = FlightResult(flight.name, flight.description, flight.tags, float(cutoff), float(takeoff), t, true_s, pred,
+                       (a[:, 1], a[:, 3]), (a[:, 4], a[:, 6]), (a[:, 7], a[:, 9]), win,
+                       time.perf_counter() - t_start, n, src.n_messages, notes)
+    return res
+
+
+def _eval_worker(args):
+    flight, files = args
+    logging.basicConfig(level=logging.WARNING)
+    try:
+        return evaluate(flight, files)
+    except Exception as exc:  # reported per flight in the output
+        log.exception("evaluating %s failed", flight.name)
+        return FlightResult(flight.name, flight.description, flight.tags, math.nan, math.nan, np.zeros(0),
+                            np.zeros(0), {k: np.zeros(0) for k in PREDICTORS}, (np.zeros(0),) * 2, (np.zeros(0),) * 2,
+                            (np.zeros(0),) * 2, np.zeros(0, bool), 0.0, 0, 0, [], f"{type(exc).__name__}: {exc}")
+
+
+def evaluate_all(flights: list[BenchFlight], files: dict[str, FlightFiles], workers: int = 2) -> list[FlightResult]:
+    jobs = [(f, files[f.name]) for f in flights if f.name in files]
+    if not jobs:
+        return []
+    ctx = mp.get_context("fork" if hasattr(os, "fork") else "spawn")
+    with ctx.Pool(min(workers, len(jobs))) as pool:
+        out = pool.map(_eval_worker, jobs)
+    return out
+
+
+# ============================================================================================ metrics
+def rel_errors(res: FlightResult, key: str) -> np.ndarray:
+    """|pred - true| / true at the scored instants where the predictor has an estimate."""
+    p = res.pred[key]
+    m = res.in_window & np.isfinite(p) & (res.true_s > 0)
+    return np.abs(p[m] - res.true_s[m]) / res.true_s[m]
+
+
+def availability(res: FlightResult, key: str) -> float:
+    n = int(res.in_window.sum())
+    return float(np.isfinite(res.pred[key][res.in_window]).sum() / n) if n else math.nan
+
+
+def coverage(res: FlightResult, band: tuple[np.ndarray, np.ndarray]) -> float:
+    lo, hi = band
+    m = res.in_window & np.isfinite(lo) & np.isfinite(hi)
+    if not m.any():
+        return math.nan
+    tr = res.true_s[m]
+    return float(np.mean((tr >= lo[m]) & (tr <= hi[m])))
+
+
+def _stats(e: np.ndarray) -> tuple[float, float]:
+    return (float(np.median(e)), float(np.percentile(e, 95))) if len(e) else (math.nan, math.nan)
+
+
+def applicable(res: FlightResult, key: str) -> bool:
+    if key == "ours_hover":
+        return "hover" in res.tags
+    if key == "ours_mission":
+        return bool(np.isfinite(res.pred[key]).any())
+    return True
+
+
+def summarize(results: list[FlightResult]) -> dict[str, Any]:
+    per_flight = []
+    pooled: dict[str, list[np.ndarray]] = {k: [] for k in PREDICTORS}
+    for r in results:
+        if r.error or not math.isfinite(r.cutoff_s):
+            per_flight.append({"name": r.name, "error": r.error or "; ".join(r.notes)})
+            continue
+        row = {"name": r.name, "description": r.description, "tags": list(r.tags), "cutoff_s": r.cutoff_s,
+               "scored_instants": int(r.in_window.sum()), "eval_wall_s": r.eval_wall_s, "notes": r.notes,
+               "coverage_current": coverage(r, r.band_current),
+               "coverage_hover": coverage(r, r.band_hover) if "hover" in r.tags else math.nan,
+               "coverage_mission": coverage(r, r.band_mission), "pred": {}}
+        for k in PREDICTORS:
+            if not applicable(r, k):
+                continue
+            e = rel_errors(r, k)
+            med, p95 = _stats(e)
+            row["pred"][k] = {"median": med, "p95": p95, "availability": availability(r, k)}
+            pooled[k].append(e)
+        per_flight.append(row)
+    overall = {}
+    for k, es in pooled.items():
+        e = np.concatenate(es) if es else np.zeros(0)
+        med, p95 = _stats(e)
+        overall[k] = {"median": med, "p95": p95, "n": int(len(e)), "flights": len(es)}
+    ours = overall["ours_current"]["median"]
+    for k in ("px4", "ardupilot", "linear_soc"):
+        overall[k]["ratio_to_ours"] = overall[k]["median"] / ours if ours > 0 else math.nan
+        overall[k]["ratio_p95_to_ours"] = overall[k]["p95"] / overall["ours_current"]["p95"] \
+            if overall["ours_current"]["p95"] > 0 else math.nan
+    cov = [c for r in per_flight for c in [r.get("coverage_current", math.nan)] if math.isfinite(c)]
+    # pooled band coverage
+    hits = tot = 0
+    for r in results:
+        if r.error or not math.isfinite(r.cutoff_s):
+            continue
+        lo, hi = r.band_current
+        m = r.in_window & np.isfinite(lo) & np.isfinite(hi)
+        hits += int(((r.true_s[m] >= lo[m]) & (r.true_s[m] <= hi[m])).sum())
+        tot += int(m.sum())
+    return {"per_flight": per_flight, "overall": overall,
+            "coverage_current_pooled": hits / tot if tot else math.nan,
+            "coverage_current_flights": cov}
+
+
+# ============================================================================================ real log
+def real_log(cache_dir: Path) -> dict[str, Any]:
+    """The real PX4 ULog: PX4's logged time_remaining_s beside ours; energy forecast error over 10 s / 30 s."""
+    import subprocess
+    import sys
+
+    from powersvc.adapters.logs import open_log
+    from powersvc.core.profile import load_profile
+    from powersvc.engine import VehicleEngine
+
+    out: dict[str, Any] = {"path": str(REAL_ULOG)}
+    if not REAL_ULOG.is_file():
+        out["error"] = "log not found"
+        return out
+    # Vehicle assumptions (the log has BAT1_N_CELLS 8 and a hover draw of ~580 W at 29 V): 8S, ~5.5 kg, 15" props.
+    # Momentum theory: (m g)^1.5 / sqrt(2 rho A) / FoM with A = 4 pi 0.19^2, FoM 0.65 gives ~580 W at 5.5 kg.
+    args = dict(mass_kg=5.5, rotors=4, rotor_radius_m=0.19, arm_m=0.35, cells=8, capacity_ah=10.0)
+    out["profile_args"] = args
+    cmd = [sys.executable, "-m", "powersvc", "profile", "new", "--name", "px4-8s-assumed"] + \
+        [x for k, v in args.items() for x in (f"--{k.replace('_', '-')}", str(v))]
+    out["profile_command"] = "powersvc profile new --name px4-8s-assumed " + " ".join(
+        f"--{k.replace('_', '-')} {v}" for k, v in args.items())
+    prof_path = Path(cache_dir) / "px4-8s-assumed.toml"
+    prof_path.parent.mkdir(parents=True, exist_ok=True)
+    r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=120)
+    if r.returncode != 0:
+        out["error"] = f"powersvc profile new failed: {r.stderr.strip()[:300]}"
+        return out
+    prof_path.write_text(r.stdout)
+    prof = load_profile(str(prof_path))
+    src = open_log(REAL_ULOG)
+    samples = list(src)
+    out["samples"] = len(samples)
+    out["capabilities_lacks"] = dict(src.capabilities.lacks)
+    # BAT1_CAPACITY is -1 in this log: the capacity is not configured; ours estimates it (capacity_configured=False).
+    eng = VehicleEngine(prof, vehicle="px4-log", capacity_configured=False)
+    rows = []
+    for s in samples:
+        eng.update(s)
+        p = eng.prediction()
+        cur = p.time_remaining_s.get("current")
+        kp = p.k_p if math.isfinite(p.k_p) else math.nan
+        win_w = eng.model_window.mean_w
+        meas_win_w = eng.measured_window.mean_w
+        rows.append((s.t_s, s.voltage_v * s.current_a, s.autopilot_time_remaining_s,
+                     cur.p50 if cur is not None else math.nan, kp * win_w, meas_win_w,
+                     1.0 if (s.in_air is True) else 0.0, float(p.converged)))
+    a = np.array(rows, dtype=float)
+    t, pw, px4_tr, ours_tr, model_w, meas_w, in_air, conv = a.T
+    out["px4_time_remaining_finite"] = int(np.isfinite(px4_tr).sum())
+    out["px4_time_remaining_note"] = ("NaN throughout: PX4 reports no time_remaining_s when BAT1_CAPACITY is not "
+                                      "configured (-1 in this log)") if not np.isfinite(px4_tr).any() else ""
+    air = in_air > 0
+    out["in_air_s"] = float(np.sum(np.diff(t)[air[:-1]])) if len(t) > 1 else 0.0
+    tr_air = ours_tr[air & np.isfinite(ours_tr)]
+    out["ours_time_remaining_s"] = {
+        "first_in_air": float(tr_air[0]) if len(tr_air) else math.nan,
+        "median_in_air": float(np.median(tr_air)) if len(tr_air) else math.nan,
+        "last_in_air": float(tr_air[-1]) if len(tr_air) else math.nan,
+        "converged_fraction_in_air": float(np.mean(conv[air])) if air.any() else math.nan,
+    }
+    out["ours_capacity_estimate_ah"] = float(eng.ekf.capacity_ah)
+    out["ours_k_p_final"] = float(eng.ekf.k_p)
+    # Energy forecast: predicted E(H) = (k_p x mean model power of the last 15 s) x H, vs the log's V*I integral.
+    ok = np.isfinite(pw)
+    tt, pp = t[ok], pw[ok]
+    e_cum = np.concatenate([[0.0], np.cumsum(0.5 * (pp[1:] + pp[:-1]) * np.diff(tt))])
+    horizons = {}
+    for h in (10.0, 30.0):
+        errs_ours, errs_pers = [], []
+        for i in range(len(t)):
+            if not (air[i] and math.isfinite(model_w[i]) and t[i] + h <= tt[-1]):
+                continue
+            e_meas = np.interp(t[i] + h, tt, e_cum) - np.interp(t[i], tt, e_cum)
+            if not e_meas > 0:
+                continue
+            errs_ours.append(abs(model_w[i] * h - e_meas) / e_meas)
+            if math.isfinite(meas_w[i]):
+                errs_pers.append(abs(meas_w[i] * h - e_meas) / e_meas)
+        eo, ep = np.array(errs_ours), np.array(errs_pers)
+        horizons[f"{h:.0f}"] = {"n": int(len(eo)), "ours_median": _stats(eo)[0], "ours_p95": _stats(eo)[1],
+                                "persistence_median": _stats(ep)[0], "persistence_p95": _stats(ep)[1]}
+    out["energy_forecast"] = horizons
+    out["series"] = {"t": t.tolist(), "ours": ours_tr.tolist(), "px4": px4_tr.tolist()}
+    return out

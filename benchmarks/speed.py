@@ -1,0 +1,346 @@
+"""Speed benchmarks (all measured in one run, on this machine; medians of repeats where stated).
+
+* replay throughput: open_log + VehicleEngine (update every sample, prediction() as the service calls it) over a
+  suite tlog, vs pymavlink's raw ``recv_match`` parse of every message of the same tlog (ratio of messages/s);
+* live latency: a pymavlink sender on loopback UDP -> LiveSource.poll -> engine.update -> prediction() ->
+  VehiclePublisher.publish (Zenoh, peer on loopback, a subscriber in a second session); message-to-publish
+  measured with perf_counter in one process (the sender records the send time of every emitting message by its
+  time_boot_ms), message-to-subscriber from the subscriber's callback;
+* vehicles at 10 Hz per core: N engines each fed 10 samples and asked for prediction() 10 times per simulated
+  second (the engine recomputes at its 2 Hz); N = the largest count whose work per simulated second < 1 s wall;
+* simulator real-time factor for 1 and 10 vehicles: benchmarks/sim_speed.py (the simulator engineer's);
+* cost of one battery-EKF step and one prediction (median of many calls).
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import socket
+import statistics
+import threading
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+def _samples(tlog: Path, max_n: int | None = None):
+    from powersvc.adapters.logs import open_log
+
+    out = []
+    for s in open_log(tlog):
+        out.append(s)
+        if max_n is not None and len(out) >= max_n:
+            break
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ replay
+def replay_throughput(tlog: Path, profile, repeats: int = 3) -> dict[str, Any]:
+    from pymavlink import mavutil
+
+    from powersvc.adapters.logs import open_log
+    from powersvc.engine import VehicleEngine
+
+    ours, raw = [], []
+    n_samples = n_msgs = n_raw = 0
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        src = open_log(tlog)
+        eng = VehicleEngine(profile)
+        k = 0
+        for s in src:
+            eng.update(s)
+            eng.prediction()
+            k += 1
+        ours.append(time.perf_counter() - t0)
+        n_samples, n_msgs = k, src.n_messages
+        t0 = time.perf_counter()
+        conn = mavutil.mavlink_connection(str(tlog), dialect="ardupilotmega")
+        c = 0
+        while True:
+            m = conn.recv_match(blocking=False)
+            if m is None:
+                break
+            c += 1
+        conn.close()
+        raw.append(time.perf_counter() - t0)
+        n_raw = c
+    w_ours, w_raw = statistics.median(ours), statistics.median(raw)
+    return {"tlog_messages": n_msgs, "samples": n_samples, "raw_messages_parsed": n_raw,
+            "ours_wall_s": w_ours, "raw_wall_s": w_raw,
+            "ours_samples_per_s": n_samples / w_ours, "ours_messages_per_s": n_msgs / w_ours,
+            "raw_messages_per_s": n_raw / w_raw, "ratio": (n_msgs / w_ours) / (n_raw / w_raw), "repeats": repeats}
+
+
+def replay_decode_only(tlog: Path) -> dict[str, Any]:
+    """open_log alone (no engine): where the replay time goes."""
+    from powersvc.adapters.logs import open_log
+
+    t0 = time.perf_counter()
+    src = open_log(tlog)
+    n = sum(1 for _ in src)
+    w = time.perf_counter() - t0
+    return {"samples": n, "wall_s": w, "messages_per_s": src.n_messages / w}
+
+
+# ------------------------------------------------------------------------------------------------ live
+def _free_port(kind=socket.SOCK_DGRAM) -> int:
+    s = socket.socket(socket.AF_INET, kind)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def live_latency(profile, duration_s: float = 8.0, rate_hz: float = 20.0) -> dict[str, Any]:
+    os_env = __import__("os").environ
+    os_env.setdefault("MAVLINK20", "1")
+    from pymavlink import mavutil
+
+    from powersvc.adapters import zenoh_out as zo
+    from powersvc.adapters.live import LiveSource
+    from powersvc.config import ZenohOptions
+    from powersvc.engine import VehicleEngine
+
+    port = _free_port()
+    zport = _free_port(socket.SOCK_STREAM)
+    ep = f"tcp/127.0.0.1:{zport}"
+    src = LiveSource(f"udpin:127.0.0.1:{port}")
+    out = zo.ZenohOutput(ZenohOptions(mode="peer", listen=(ep,), multicast_scouting=False))
+    sub_sess = zo.open_session(ZenohOptions(mode="peer", connect=(ep,), multicast_scouting=False))
+    sent: dict[int, float] = {}
+    sub_lat: list[float] = []
+    seen_t: set[float] = set()
+    timed: set[int] = set()
+    pub_send: dict[float, float] = {}
+    lock = threading.Lock()
+
+    def on_rec(rec):
+        now = time.perf_counter()
+        try:
+            t_s = rec.record["t_s"]
+        except (KeyError, TypeError):
+            return
+        # Between recomputes (2 Hz) the cached record is re-published: time only the first copy of each.
+        if t_s is None or t_s in seen_t:
+            return
+        seen_t.add(t_s)
+        t_send = pub_send.get(t_s)
+        if t_send is not None:
+            sub_lat.append(now - t_send)
+
+    sub = None
+    try:
+        sub = zo.subscribe(sub_sess, "powersvc/*/prediction", on_rec)
+    except (AttributeError, TypeError) as exc:  # subscribe API differs: publish latency only
+        log.warning("zenoh subscriber not available: %s", exc)
+    pub = out.for_vehicle("1", profile=profile)
+    time.sleep(0.5)  # let the sessions connect
+    eng = VehicleEngine(profile, vehicle="1")
+    stop = threading.Event()
+    sender = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=1, source_component=1,
+                                        dialect="ardupilotmega")
+
+    def send_loop():
+        t0 = time.perf_counter()
+        k = 0
+        mav = sender.mav
+        while not stop.is_set():
+            tb_ms = 10_000 + int(k * 1000 / rate_hz)
+            if k % int(rate_hz) == 0:
+                mav.heartbeat_send(2, 12, 128 | 1, 0, 4)
+            # The sequence number rides in LOCAL_POSITION_NED.x (it emits a sample); BATTERY_STATUS follows and
+            # emits a second sample with the same x, which is not timed (first occurrence of each x only).
+            mav.attitude_send(tb_ms, 0.01, 0.02, 0.0, 0.0, 0.0, 0.0)
+            mav.extended_sys_state_send(0, 2)
+            with lock:
+                sent[k] = time.perf_counter()
+            mav.local_position_ned_send(tb_ms, float(k), 0.0, -10.0, 0.5, 0.0, 0.0)
+            mav.battery_status_send(0, 0, 1, 32767, [3900, 3900, 3900, 3900] + [65535] * 6, 2000, 100, 100, 80, 0, 0)
+            k += 1
+            nxt = t0 + k / rate_hz
+            time.sleep(max(0.0, nxt - time.perf_counter()))
+
+    th = threading.Thread(target=send_loop, daemon=True)
+    lat = []
+    compute = []
+    n_pub = 0
+    th.start()
+    t_end = time.perf_counter() + duration_s
+    try:
+        while time.perf_counter() < t_end:
+            for s in src.poll(0.05):
+                a = time.perf_counter()
+                eng.update(s)
+                p = eng.prediction()
+                pub.publish(p)
+                n_pub += 1
+                done = time.perf_counter()
+                compute.append(done - a)
+                key = int(round(s.pos_ned_m[0])) if math.isfinite(s.pos_ned_m[0]) else -1
+                if key in timed:
+                    continue
+                timed.add(key)
+                with lock:
+                    t_send = sent.get(key)
+                if t_send is not None:
+                    lat.append(done - t_send)
+                    if p.t_s not in pub_send:
+                        pub_send[p.t_s] = t_send   # this sample produced a new record: the subscriber times it
+    finally:
+        stop.set()
+        th.join(2.0)
+        sender.close()
+        src.close()
+        time.sleep(0.2)
+        if sub is not None:
+            try:
+                sub.undeclare()
+            except Exception as exc:  # noqa: BLE001 - closing path, report and go on
+                log.debug("undeclare: %s", exc)
+        out.close()
+        sub_sess.close()
+    res = {"rate_hz": rate_hz, "duration_s": duration_s, "published": n_pub, "matched": len(lat)}
+    if lat:
+        # The first messages include session warm-up and the first prediction (JIT-like caches): drop 1 s.
+        skip = int(rate_hz)
+        arr = np.array(lat[skip:] if len(lat) > 2 * skip else lat) * 1e3
+        res.update({"p50_ms": float(np.percentile(arr, 50)), "p99_ms": float(np.percentile(arr, 99)),
+                    "max_ms": float(arr.max())})
+        c = np.array(compute) * 1e3
+        res.update({"compute_p50_ms": float(np.percentile(c, 50)), "compute_p99_ms": float(np.percentile(c, 99))})
+    if sub_lat:
+        arr = np.array(sub_lat) * 1e3
+        res.update({"subscriber_received": len(sub_lat), "subscriber_p50_ms": float(np.percentile(arr, 50)),
+                    "subscriber_p99_ms": float(np.percentile(arr, 99))})
+    return res
+
+
+# ------------------------------------------------------------------------------------------------ fleet
+def vehicles_per_core(tlog: Path, profile, sim_s: float = 20.0, max_n: int = 400) -> dict[str, Any]:
+    """Largest N with (N engines at 10 Hz for sim_s simulated s) taking < sim_s wall."""
+    from powersvc.engine import VehicleEngine
+
+    samples = _samples(tlog)
+    # 10 Hz stream: the first sample of each 0.1 s slot, from the in-air part (after 30 s).
+    t = np.array([s.t_s for s in samples])
+    start = t[0] + 30.0
+    picked, nxt = [], start
+    for s in samples:
+        if s.t_s >= nxt:
+            picked.append(s)
+            nxt = s.t_s + 0.1
+        if s.t_s > start + sim_s + 5:
+            break
+    stream = picked[: int(sim_s * 10)]
+    sim_len = len(stream) / 10.0
+
+    def run(n: int) -> float:
+        engines = [VehicleEngine(profile, vehicle=str(i)) for i in range(n)]
+        # warm-up: every engine through the first 30 s (filters initialised, as in flight)
+        for e in engines:
+            for s in samples[:50]:
+                e.update(s)
+        t0 = time.perf_counter()
+        for s in stream:
+            for e in engines:
+                e.update(s)
+                e.prediction()
+        return time.perf_counter() - t0
+
+    probe = 5
+    w = run(probe)
+    per_vehicle_s = w / probe / sim_len          # wall per vehicle per simulated second
+    est = int(1.0 / per_vehicle_s) if per_vehicle_s > 0 else max_n
+    est = max(1, min(est, max_n))
+    # verify around the estimate
+    n = est
+    wall = run(n) / sim_len
+    while wall >= 1.0 and n > 1:
+        n = max(1, int(n * 0.9))
+        wall = run(n) / sim_len
+    return {"per_vehicle_wall_ms_per_sim_s": per_vehicle_s * 1e3, "n_at_10hz": n,
+            "verified_wall_per_sim_s": wall, "sim_s": sim_len, "estimate_from_probe": est}
+
+
+# ------------------------------------------------------------------------------------------------ micro
+def micro_costs(tlog: Path, profile, n_ekf: int = 2000, n_pred: int = 60) -> dict[str, Any]:
+    from powersvc.engine import VehicleEngine
+
+    samples = _samples(tlog)
+    samples = samples[: len(samples) // 2]   # mid-flight state (in the air, filter converged)
+    eng = VehicleEngine(profile)
+    for s in samples[:-200]:
+        eng.update(s)
+    ekf = eng.ekf
+    last = samples[-200]
+    t0 = float(eng.t_s)
+    v, i = float(last.voltage_v), float(last.current_a)
+    pw = float(eng._model_w) if math.isfinite(eng._model_w) else v * i
+    if not (math.isfinite(v) and math.isfinite(i)):
+        v, i = 15.5, 15.0
+    costs = []
+    for k in range(n_ekf):
+        a = time.perf_counter()
+        ekf.step(t0 + 0.1 * (k + 1), v, i, pw)
+        costs.append(time.perf_counter() - a)
+    upd = []
+    for s in samples[-200:]:
+        a = time.perf_counter()
+        eng.update(s)
+        upd.append(time.perf_counter() - a)
+    preds = []
+    for _ in range(n_pred):
+        a = time.perf_counter()
+        eng.prediction(force=True)
+        preds.append(time.perf_counter() - a)
+    return {"ekf_step_us": float(np.median(costs) * 1e6), "engine_update_us": float(np.median(upd) * 1e6),
+            "prediction_ms": float(np.median(preds) * 1e3), "n_ekf": n_ekf, "n_pred": n_pred,
+            "mission_in_prediction": eng.plan is not None}
+
+
+def sim_rtf(runs: int = 3, sim_s: float = 40.0, vehicles=(1, 10)) -> dict[str, Any]:
+    from benchmarks import sim_speed
+
+    out = {}
+    for n in vehicles:
+        rtfs = [sim_speed.one_run(n, sim_s)[0] for _ in range(runs)]
+        out[str(n)] = {"rtf_median": statistics.median(rtfs), "runs": rtfs, "sim_s": sim_s}
+    return out
+
+
+def run(tlog: Path, profile, *, quick: bool = False) -> dict[str, Any]:
+    warnings.simplefilter("ignore", RuntimeWarning)
+    res: dict[str, Any] = {"tlog": str(tlog)}
+    steps = [
+        ("micro", lambda: micro_costs(tlog, profile, n_ekf=500 if quick else 2000, n_pred=20 if quick else 60)),
+        ("replay", lambda: replay_throughput(tlog, profile, repeats=1 if quick else 3)),
+        ("replay_decode_only", lambda: replay_decode_only(tlog)),
+        ("live", lambda: live_latency(profile, duration_s=3.0 if quick else 10.0)),
+        ("fleet", lambda: vehicles_per_core(tlog, profile, sim_s=5.0 if quick else 20.0)),
+        ("sim", lambda: sim_rtf(runs=1 if quick else 3, sim_s=10.0 if quick else 40.0)),
+    ]
+    for name, fn in steps:
+        t0 = time.perf_counter()
+        try:
+            res[name] = fn()
+        except Exception as exc:  # one failing measurement must not lose the others; reported in the doc
+            log.exception("speed benchmark %s failed", name)
+            res[name] = {"error": f"{type(exc).__name__}: {exc}"}
+        log.info("speed %s: %.1f s", name, time.perf_counter() - t0)
+    return res
+
+
+if __name__ == "__main__":  # pragma: no cover - manual use
+    import sys
+
+    logging.basicConfig(level=logging.INFO)
+    from powersvc.core.profile import load_profile
+
+    print(json.dumps(run(Path(sys.argv[1]), load_profile("generic-1500"), quick=True), indent=1, default=str))

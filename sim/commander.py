@@ -275,7 +275,9 @@ class Commander:
                 self._event(SEV_INFO, "Mission finished, loitering")
                 self.mode = FlightMode.HOLD
                 self._phase = "hold"
-                self._hold_here()
+                # PX4 loiters at the last waypoint, not where the acceptance radius was entered.
+                if self._target is None:
+                    self._hold_here()
                 return
             if it.command == CMD_CHANGE_SPEED:
                 speed = it.params[1] if math.isfinite(it.params[1]) and it.params[1] > 0 else it.speed_m_s

@@ -308,6 +308,7 @@ class MavlinkFace:
     def __init__(self, vehicle: VehicleLike, outputs: Sequence[str] | None = None, *, sysid: int | None = None,
                  compid: int = mavlink2.MAV_COMP_ID_AUTOPILOT1, rates_hz: dict[str, float] | None = None,
                  signing_key: bytes | None = None, tlog_path: str | None = None,
+                 tlog_epoch_s: float | None = None,
                  rng: np.random.Generator | None = None, noise: NoiseConfig | None = None,
                  clock: Callable[[], float] = time.monotonic):
         self.vehicle = vehicle
@@ -343,6 +344,9 @@ class MavlinkFace:
                 conn.setup_signing(signing_key, sign_outgoing=True, allow_unsigned_callback=lambda *a: False)
             self._links.append(_Link(url, conn))
         self._tlog = open(tlog_path, "wb") if tlog_path else None
+        # .tlog records carry UNIX time (mavutil's convention; readers reject anything else):
+        # simulation time offset by the wall clock at start, unless a fixed epoch is given.
+        self._tlog_epoch_us = int(round((time.time() if tlog_epoch_s is None else tlog_epoch_s) * _US_PER_S))
 
         self.params = ParamServer(vehicle, self._mav, self._send)
         self.mission = MissionServer(vehicle, self._mav, self._send, clock, geodetic_to_ned, ned_to_geodetic,
@@ -429,7 +433,7 @@ class MavlinkFace:
     # ---- sending --------------------------------------------------------------------------------------------
     def _log_tlog(self, buf: bytes) -> None:
         if self._tlog is not None:
-            usec = max(0, int(round(self._now * _US_PER_S)))
+            usec = self._tlog_epoch_us + max(0, int(round(self._now * _US_PER_S)))
             self._tlog.write(struct.pack(">Q", usec) + bytes(buf))
 
     def _send(self, link: _Link | None, msg) -> None:

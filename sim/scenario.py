@@ -50,6 +50,8 @@ from sim.api import CommandResult, FlightMode, MissionItem
 
 log = logging.getLogger(__name__)
 
+#: Lowest altitude a step may command, m: low enough for ground-effect hovers (z ~ R of a 10" prop).
+MIN_STEP_ALT_M = 0.1
 STEP_KINDS = ("takeoff", "goto", "hover", "land", "rtl", "repeat", "wait")
 #: Acceptance radius of scenario gotos (m): tight enough for speed legs, loose enough not to circle.
 GOTO_ACCEPTANCE_M = 1.5
@@ -145,10 +147,10 @@ def _check_steps(steps, where: str) -> tuple[dict, ...]:
             raise ScenarioError(f"{w}.{kind}: expected a table of arguments")
         w = f"{w}.{kind}"
         if kind == "takeoff":
-            args = {"alt_m": _num(args, "alt_m", w, 2.5, 0.5, 1000)}
+            args = {"alt_m": _num(args, "alt_m", w, 2.5, MIN_STEP_ALT_M, 1000)}
         elif kind == "goto":
             args = {"north_m": _num(args, "north_m", w, lo=-1e5, hi=1e5), "east_m": _num(args, "east_m", w, lo=-1e5, hi=1e5),
-                    "alt_m": _num(args, "alt_m", w, lo=0.5, hi=1000),
+                    "alt_m": _num(args, "alt_m", w, lo=MIN_STEP_ALT_M, hi=1000),
                     "speed_m_s": _num(args, "speed_m_s", w, math.nan, 0.1, 50) if "speed_m_s" in args else math.nan}
         elif kind in ("hover", "wait"):
             args = {"s": _num(args, "s", w, lo=0, hi=1e6)}
@@ -292,7 +294,9 @@ class ScenarioPilot:
                                        acceptance_radius_m=GOTO_ACCEPTANCE_M, speed_m_s=args["speed_m_s"])])
             v.start_mission(0)
         elif kind == "hover":
-            v.hold()
+            # Already loitering at the last target (after takeoff or a goto): keep that point.
+            if v.snapshot().mode != FlightMode.HOLD:
+                v.hold()
         elif kind == "land":
             v.land()
         elif kind == "rtl":

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import math
 import os
-import struct
 import subprocess
 import sys
 from pathlib import Path
@@ -26,13 +25,13 @@ from powersvc.discrepancy.report import analyse
 REPO = Path(__file__).resolve().parents[1]
 BASE = load_profile("generic-1500")
 
-#: The flight: low hover (the scenario format's minimum height is 0.5 m), climb, hover, fast
+#: The flight: low hover at 0.2 m (ground effect), climb, hover, fast
 #: legs north / east / back (heading follows the track in the simulator), hover, land.
 STEPS = """
 [[steps]]
 takeoff = { alt_m = 1.0 }
 [[steps]]
-goto = { north_m = 0, east_m = 0, alt_m = 0.5 }
+goto = { north_m = 0, east_m = 0, alt_m = 0.2 }
 [[steps]]
 hover = { s = 12 }
 [[steps]]
@@ -63,15 +62,16 @@ CASES = {
                       BASE.with_effects(enabled=[e for e in BASE.effects.enabled if e != "parasite_drag"]), "parasite_drag", 0.06),
     "motor_copper_loss": ("", BASE.with_effects(enabled=[e for e in BASE.effects.enabled if e != "motor_copper_loss"]),
                           "motor_copper_loss", 1.0),
-    # Cheeseman-Bennett at 0.5 m is 0.4 % of the induced velocity with c = 1: too small to see in
-    # 12 s; the truth uses c = 8 so the low hover shows it (the scenario format stops at 0.5 m).
-    "ground_effect": ('effects = ["ground_effect"]\n[vehicle.effect_params.ground_effect]\ncoefficient = 8.0', BASE,
-                      "ground_effect", 8.0),
+    # The low hover is at 0.2 m (z/R = 1.6). Cheeseman-Bennett with c = 1 is then 2.5 % of the induced
+    # power (~3 W, under the ~9 W noise floor of a 12 s hover); the truth uses c = 3, in the range
+    # measured for whole quadrotors, whose rotors interact near the ground (Sanchez-Cuevas et al.,
+    # ICUAS 2017: 2-3x the single-rotor gain below z/R = 2).
+    "ground_effect": ('effects = ["ground_effect"]\n[vehicle.effect_params.ground_effect]\ncoefficient = 3.0', BASE,
+                      "ground_effect", 3.0),
 }
 
 #: powersim writes .tlog stamps in simulation time (from 0); the reader requires UNIX time (it
 #: rejects stamps before 2000-01-01 as garbage). Until the two agree, the test shifts the stamps.
-TLOG_EPOCH_SHIFT_US = 1_700_000_000 * 1_000_000
 
 
 def _scenario(extra: str) -> str:
@@ -79,27 +79,9 @@ def _scenario(extra: str) -> str:
     return f'[vehicle]\nprofile = "generic-1500"\nseed = 1\n{extra}\n{STEPS}'
 
 
-def shift_tlog_stamps(src: Path, dst: Path, offset_us: int = TLOG_EPOCH_SHIFT_US) -> None:
-    data = src.read_bytes()
-    out = bytearray()
-    pos, n = 0, len(data)
-    while pos + 9 <= n:
-        t = int.from_bytes(data[pos:pos + 8], "big")
-        magic = data[pos + 8]
-        if magic == 0xFD:
-            total = 12 + data[pos + 9] + (13 if data[pos + 10] & 1 else 0)
-        elif magic == 0xFE:
-            total = 8 + data[pos + 9]
-        else:
-            raise ValueError(f"{src}: not a record at byte {pos}")
-        out += struct.pack(">Q", t + offset_us) + data[pos + 8:pos + 8 + total]
-        pos += 8 + total
-    dst.write_bytes(bytes(out))
-
-
 @pytest.fixture(scope="session")
 def sim_flights(tmp_path_factory):
-    """name -> (raw tlog path, readable tlog path); flown in parallel, once per session."""
+    """name -> tlog path as powersim wrote it; flown in parallel, once per session."""
     if not (REPO / "sim" / "scenario.py").exists():
         pytest.skip("sim/scenario.py not present")
     d = tmp_path_factory.mktemp("simflights")
@@ -117,10 +99,7 @@ def sim_flights(tmp_path_factory):
             so, se = p.communicate(timeout=300)
             if p.returncode != 0:
                 pytest.fail(f"powersim {name} failed ({p.returncode}): {se.decode()[-2000:]}")
-            raw = d / f"{name}.tlog"
-            fixed = d / f"{name}.shifted.tlog"
-            shift_tlog_stamps(raw, fixed)
-            out[name] = (raw, fixed)
+            out[name] = d / f"{name}.tlog"
         return out
     finally:
         for p in procs.values():
@@ -132,15 +111,14 @@ def sim_flights(tmp_path_factory):
 @pytest.fixture(scope="session")
 def sim_reports(sim_flights):
     reps = {}
-    for name, (_, tlog) in sim_flights.items():
+    for name, tlog in sim_flights.items():
         fd = FlightData.from_samples(open_log(tlog), source=tlog.name)
         reps[name] = (analyse(CASES[name][1], fd), fd)
     return reps
 
 
-@pytest.mark.xfail(reason="powersim .tlog stamps are simulation time; TlogSource requires UNIX-epoch stamps", strict=False)
 def test_sim_tlog_is_readable_as_written(sim_flights):
-    raw, _ = sim_flights["null"]
+    raw = sim_flights["null"]
     assert sum(1 for _ in open_log(raw)) > 100
 
 

@@ -222,21 +222,21 @@ def induced_velocity_m_s(thrust_n, rho, disc_area_m2, v_par_m_s, v_perp_m_s):
     inflow ``v_perp`` (positive when the air flows down through the disc, i.e. climbing).
 
     Solved by Newton's method on f(v) = v^2 (V_par^2 + (V_perp + v)^2) - v_h^4 from the
-    hover value; the branch is the physical one for climb, forward flight and moderate
-    descent (|V_perp| < 2 v_h, where multirotors operate).
+    hover value plus the descent rate; the branch is the physical one for climb, forward
+    flight and moderate descent (|V_perp| < 2 v_h, where multirotors operate).
     """
     vh = hover_induced_velocity_m_s(thrust_n, rho, disc_area_m2)
-    vpar = np.asarray(v_par_m_s, dtype=float)
+    vpar2 = np.square(v_par_m_s, dtype=float)
     vperp = np.asarray(v_perp_m_s, dtype=float)
-    vh4 = vh**4
-    v = np.broadcast_to(vh + np.maximum(-vperp, 0.0), np.broadcast_shapes(vh.shape, vpar.shape, vperp.shape)).copy()
-    for _ in range(INDUCED_NEWTON_ITERATIONS):
-        s = vperp + v
-        f = v * v * (vpar * vpar + s * s) - vh4
-        df = 2.0 * v * (vpar * vpar + s * s) + 2.0 * v * v * s
-        with np.errstate(divide="ignore", invalid="ignore"):
-            step = np.where(df > 0, f / df, 0.0)
-        v = np.maximum(v - step, 0.0)
+    vh4 = np.square(np.square(vh))
+    v = vh + np.maximum(-vperp, 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for _ in range(INDUCED_NEWTON_ITERATIONS):
+            s = vperp + v
+            q = vpar2 + s * s
+            f = v * v * q - vh4
+            df = 2.0 * v * (q + v * s)
+            v = np.maximum(v - np.where(df > 0, f / df, 0.0), 0.0)
     return np.where(vh > 0, v, 0.0)
 
 

@@ -12,6 +12,7 @@ metres. A rotor's ``direction`` is its spin seen from above: ``ccw`` or ``cw``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -205,13 +206,18 @@ class Profile:
     def n_rotors(self) -> int:
         return len(self.rotors)
 
-    @property
+    # Cached (read-only arrays): hot paths in the simulator and the rotor model ask for these each step.
+    @functools.cached_property
     def rotor_positions_frd_m(self) -> np.ndarray:
-        return np.array([r.position_frd_m for r in self.rotors])
+        a = np.array([r.position_frd_m for r in self.rotors])
+        a.flags.writeable = False
+        return a
 
-    @property
+    @functools.cached_property
     def rotor_spins(self) -> np.ndarray:
-        return np.array([r.spin for r in self.rotors], dtype=float)
+        a = np.array([r.spin for r in self.rotors], dtype=float)
+        a.flags.writeable = False
+        return a
 
     @property
     def total_mass_kg(self) -> float:

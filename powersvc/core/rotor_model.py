@@ -182,12 +182,21 @@ def rotor_inflow(profile: Profile, v_air_frd_m_s, rates_frd_rad_s=None):
 
     Returns (v_par (..., n), v_perp (..., n)); v_perp > 0 when air flows down through the disc.
     """
-    v = np.asarray(v_air_frd_m_s, dtype=float)[..., None, :]
+    v = np.asarray(v_air_frd_m_s, dtype=float)
+    vx, vy, vz = v[..., 0, None], v[..., 1, None], v[..., 2, None]
     if rates_frd_rad_s is not None:
-        v = v + np.cross(np.asarray(rates_frd_rad_s, dtype=float)[..., None, :], profile.rotor_positions_frd_m)
-    v_par = np.hypot(v[..., 0], v[..., 1])
-    v_perp = -v[..., 2]
-    return v_par, v_perp
+        # Hub velocity adds omega x r_i (written out: np.cross costs more than the rest here).
+        w = np.asarray(rates_frd_rad_s, dtype=float)
+        wx, wy, wz = w[..., 0, None], w[..., 1, None], w[..., 2, None]
+        pos = profile.rotor_positions_frd_m
+        rx, ry, rz = pos[:, 0], pos[:, 1], pos[:, 2]
+        vx = vx + (wy * rz - wz * ry)
+        vy = vy + (wz * rx - wx * rz)
+        vz = vz + (wx * ry - wy * rx)
+    v_par = np.sqrt(vx * vx + vy * vy)
+    v_perp = -vz
+    return np.broadcast_to(v_par, np.broadcast_shapes(v_par.shape, v_perp.shape)), np.broadcast_to(
+        v_perp, np.broadcast_shapes(v_par.shape, v_perp.shape))
 
 
 def avionics_power_w(profile: Profile) -> float:

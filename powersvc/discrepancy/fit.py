@@ -12,7 +12,7 @@ profile lacks, and the coefficients of each effect it has — is fitted (jointly
 effects found in earlier rounds); candidates are ranked by BIC = n_eff ln(RSS/n) + k ln(n_eff);
 a re-fit of an existing coefficient also pays a prior penalty (``PRIOR_REL_SD``);
 the winner is kept only if it passes all three named thresholds (``MIN_DELTA_BIC``,
-``MIN_HELDOUT_GAIN`` on the held-out part, and a CI excluding the null value). Repeat until
+``MIN_HELDOUT_GAIN`` and ``MIN_HELDOUT_LR`` on the held-out part, and a CI excluding the null value). Repeat until
 nothing passes.
 """
 from __future__ import annotations
@@ -37,9 +37,15 @@ log = logging.getLogger(__name__)
 CI_Z = 1.959964
 #: Kass & Raftery (1995): delta BIC > 10 is "very strong" evidence.
 MIN_DELTA_BIC = 10.0
-#: The winner must cut the held-out RMSE by at least this fraction (5 %: less is within the
-#: flight-to-flight scatter of a calibrated model and not worth a term).
-MIN_HELDOUT_GAIN = 0.05
+#: The winner must cut the held-out RMSE by at least this fraction: below 1 % a term is not
+#: worth carrying even when it is real.
+MIN_HELDOUT_GAIN = 0.01
+#: ...and the held-out evidence must be as strong as the fit's: the Gaussian log-likelihood ratio
+#: on the held-out part, n_eff ln(SSE_before / SSE_after) (n_eff of the held-out residuals), above
+#: the same "very strong" 10 (nothing is fitted there, so no penalty). A relative-RMSE threshold
+#: alone misses effects confined to one regime (ground effect in a low hover: a few % of the
+#: flight's RMSE) and passes diffuse noise-fitting on long flights; the likelihood ratio does neither.
+MIN_HELDOUT_LR = 10.0
 #: Alternating fit/held-out block length. 20 s holds several manoeuvres of a typical mission;
 #: shortened for short flights so each part has >= MIN_BLOCKS_PER_PART blocks.
 BLOCK_S = 20.0
@@ -416,6 +422,7 @@ class Candidate:
     excludes_null: bool = False
     significant: bool = False
     prior_penalty: float = 0.0
+    heldout_lr: float = 0.0
 
     def summary(self) -> dict:
         k = len(self.params)
@@ -436,6 +443,7 @@ class Candidate:
             "heldout_rmse_before_w": float(self.heldout_rmse_before_w),
             "heldout_rmse_after_w": float(self.heldout_rmse_after_w),
             "heldout_gain": float(1 - self.heldout_rmse_after_w / self.heldout_rmse_before_w) if self.heldout_rmse_before_w > 0 else math.nan,
+            "heldout_lr": float(self.heldout_lr),
             "excludes_null": bool(self.excludes_null),
             "prior_penalty": float(self.prior_penalty),
             "significant": bool(self.significant),
@@ -455,6 +463,16 @@ def candidates_for(profile: Profile, exclude=()) -> list[Candidate]:
             ps = effect_params(profile, eid, refit=False)
             out.append(Candidate(eid, "missing", ps))
     return out
+
+
+def heldout_likelihood_ratio(meas, pred_before, pred_after, mask) -> float:
+    """Held-out evidence for the new prediction (see ``MIN_HELDOUT_LR``)."""
+    m = mask & np.isfinite(meas) & np.isfinite(pred_before) & np.isfinite(pred_after)
+    rb, ra = meas[m] - pred_before[m], meas[m] - pred_after[m]
+    sse_b, sse_a = float(rb @ rb), float(ra @ ra)
+    if ra.size < 3 or sse_a <= 0 or sse_b <= 0:
+        return 0.0
+    return float(effective_n(ra) * math.log(sse_b / sse_a))
 
 
 @dataclass
@@ -514,6 +532,7 @@ def search_effects(profile: Profile, fd: FlightData, *, block_s: float = BLOCK_S
             c.fit = fit_params(current, fd, params, fit_m, enable=enable, x0=x0, kin=kin, starts=starts)
             c.heldout_rmse_before_w = hold_before
             c.heldout_rmse_after_w = quality(meas, c.fit.predicted_w, hold_m)["rmse_w"]
+            c.heldout_lr = heldout_likelihood_ratio(meas, base_pred, c.fit.predicted_w, hold_m)
             k = len(c.params)
             lo_ci, hi_ci = c.fit.ci_low[-k:], c.fit.ci_high[-k:]
             nulls = np.array([p.null for p in c.params])
@@ -533,7 +552,8 @@ def search_effects(profile: Profile, fd: FlightData, *, block_s: float = BLOCK_S
                 bic += c.prior_penalty
             c.delta_bic = bic0 - bic
             gain = 1 - c.heldout_rmse_after_w / c.heldout_rmse_before_w if c.heldout_rmse_before_w > 0 else 0.0
-            c.significant = bool(c.delta_bic > MIN_DELTA_BIC and gain > MIN_HELDOUT_GAIN and c.excludes_null)
+            c.significant = bool(c.delta_bic > MIN_DELTA_BIC and gain > MIN_HELDOUT_GAIN
+                                 and c.heldout_lr > MIN_HELDOUT_LR and c.excludes_null)
         cands.sort(key=lambda c: -c.delta_bic)
         win = cands[0]
         rounds.append({

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from ..core.profile import Profile, ProfileError, profile_from_dict
-from .fit import (MIN_DELTA_BIC, MIN_HELDOUT_GAIN, SearchResult, fit_mask_for, model_power_w, predict_voltage_v, quality,
+from .fit import (MIN_DELTA_BIC, MIN_HELDOUT_GAIN, MIN_HELDOUT_LR, SearchResult, fit_mask_for, model_power_w, predict_voltage_v, quality,
                   regimes_for, search_effects)
 from .flight import FlightData
 from .regimes import SIGNIFICANCE_FRACTION, SIGNIFICANCE_SE, regime_stats
@@ -206,7 +206,7 @@ def analyse(profile: Profile, fd: FlightData, *, block_s: float | None = None, c
         "rate_hz": 1.0 / fd.dt_s,
         "notes": list(fd.notes),
         "thresholds": {
-            "min_delta_bic": MIN_DELTA_BIC, "min_heldout_gain": MIN_HELDOUT_GAIN, "ci": 0.95,
+            "min_delta_bic": MIN_DELTA_BIC, "min_heldout_gain": MIN_HELDOUT_GAIN, "min_heldout_lr": MIN_HELDOUT_LR, "ci": 0.95,
             "regime_significance_se": SIGNIFICANCE_SE, "regime_significance_fraction": SIGNIFICANCE_FRACTION,
             "block_s": search.block_s, "recalibrate_between_rounds": recalibrate,
         },

@@ -38,14 +38,12 @@ import numpy as np
 
 from powersvc.config import ServiceConfig
 from powersvc.core import units
+from powersvc.core.geo import geodetic_to_ned, ned_to_geodetic
 from powersvc.prediction import predictor as pred
 from powersvc.prediction.record import Prediction
 
 log = logging.getLogger(__name__)
 
-#: WGS-84 equatorial radius, m (NIMA TR8350.2): flat-earth conversion of mission items near home,
-#: the same approximation PX4's map_projection uses for local frames (error < 0.1 % within 10 km).
-EARTH_RADIUS_M = 6378137.0
 #: MAV_CMD ids (common.xml) the mission conversion understands.
 CMD_WAYPOINT, CMD_LOITER_UNLIM, CMD_LOITER_TURNS, CMD_LOITER_TIME = 16, 17, 18, 19
 CMD_RTL, CMD_LAND, CMD_TAKEOFF, CMD_DO_CHANGE_SPEED = 20, 21, 22, 178
@@ -79,10 +77,8 @@ class GeoOrigin:
     alt_amsl_m: float = math.nan
 
     def to_ned(self, lat_deg: float, lon_deg: float) -> tuple[float, float]:
-        lat0 = float(units.deg_to_rad(self.lat_deg))
-        north = float(units.deg_to_rad(lat_deg - self.lat_deg)) * EARTH_RADIUS_M
-        east = float(units.deg_to_rad(lon_deg - self.lon_deg)) * EARTH_RADIUS_M * math.cos(lat0)
-        return north, east
+        north, east, _ = geodetic_to_ned(lat_deg, lon_deg, 0.0, self.lat_deg, self.lon_deg, 0.0)
+        return float(north), float(east)
 
     @classmethod
     def from_sample(cls, s) -> "GeoOrigin | None":
@@ -91,8 +87,10 @@ class GeoOrigin:
         n, e, d = s.pos_ned_m
         if not all(math.isfinite(x) for x in (lat, lon, n, e)):
             return None
-        lat0 = lat - float(units.rad_to_deg(n / EARTH_RADIUS_M))
-        lon0 = lon - float(units.rad_to_deg(e / (EARTH_RADIUS_M * math.cos(float(units.deg_to_rad(lat))))))
+        # The origin is the point whose NED offset to (lat, lon) is (n, e): invert around the sample
+        # itself (flat earth: the cosine of the sample's latitude instead of the origin's, < 1 mm apart).
+        lat0, lon0, _ = ned_to_geodetic(-n, -e, 0.0, lat, lon, 0.0)
+        lat0, lon0 = float(lat0), float(lon0)
         alt0 = s.alt_amsl_m + d if math.isfinite(s.alt_amsl_m) and math.isfinite(d) else math.nan
         return cls(lat0, lon0, alt0)
 

@@ -22,7 +22,7 @@ from .vehicle import SimVehicle
 
 log = logging.getLogger("powersim")
 
-DEFAULT_OUT = ("udpout:127.0.0.1:14550", "udpout:127.0.0.1:14540")
+DEFAULT_OUT = ("udpout:127.0.0.1:14550", "udpout:127.0.0.1:14540", "udpout:127.0.0.1:14580")
 #: Safety bound for a scenario that never finishes (simulated seconds).
 SCENARIO_MAX_S = 6 * 3600.0
 

@@ -41,33 +41,13 @@ log = logging.getLogger(__name__)
 # ---------------------------------------------------------------------------------------------------------------
 # Geodesy: the one flat-earth conversion
 # ---------------------------------------------------------------------------------------------------------------
-#: PX4 src/lib/geo/geo.h CONSTANTS_RADIUS_OF_EARTH (m), the sphere PX4's map projection uses.
-EARTH_RADIUS_M = 6371000.0
 #: PX4 SITL default home (PX4_HOME_LAT / PX4_HOME_LON / PX4_HOME_ALT in Tools/simulation).
 DEFAULT_HOME_LAT_DEG = 47.397742
 DEFAULT_HOME_LON_DEG = 8.545594
 DEFAULT_HOME_ALT_AMSL_M = 488.0
 
-
-def ned_to_geodetic(north_m, east_m, down_m, home_lat_deg, home_lon_deg, home_alt_amsl_m):
-    """Local NED (m, origin at home) -> (lat_deg, lon_deg, alt_amsl_m), flat-earth around home.
-
-    Accurate to a few cm within a few km of home, which is the simulator's working area. Vectorised (numpy
-    broadcasting)."""
-    north_m, east_m, down_m = (np.asarray(v, dtype=float) for v in (north_m, east_m, down_m))
-    cos_lat0 = np.cos(units.deg_to_rad(home_lat_deg))
-    lat = home_lat_deg + units.rad_to_deg(north_m / EARTH_RADIUS_M)
-    lon = home_lon_deg + units.rad_to_deg(east_m / (EARTH_RADIUS_M * cos_lat0))
-    return lat, lon, home_alt_amsl_m - down_m
-
-
-def geodetic_to_ned(lat_deg, lon_deg, alt_amsl_m, home_lat_deg, home_lon_deg, home_alt_amsl_m):
-    """Inverse of :func:`ned_to_geodetic`: (lat_deg, lon_deg, alt_amsl_m) -> (north_m, east_m, down_m)."""
-    lat_deg, lon_deg, alt_amsl_m = (np.asarray(v, dtype=float) for v in (lat_deg, lon_deg, alt_amsl_m))
-    cos_lat0 = np.cos(units.deg_to_rad(home_lat_deg))
-    north = units.deg_to_rad(lat_deg - home_lat_deg) * EARTH_RADIUS_M
-    east = units.deg_to_rad(lon_deg - home_lon_deg) * EARTH_RADIUS_M * cos_lat0
-    return north, east, home_alt_amsl_m - alt_amsl_m
+# The flat-earth conversion lives in the core (one copy); re-exported for the face and its tests.
+from powersvc.core.geo import EARTH_RADIUS_M, geodetic_to_ned, ned_to_geodetic  # noqa: E402,F401
 
 
 # ---------------------------------------------------------------------------------------------------------------

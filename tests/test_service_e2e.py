@@ -25,8 +25,8 @@ from powersvc.config import ServiceConfig, ZenohOptions  # noqa: E402
 
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "schema.md"
 WAIT_S = 30.0
-#: 0.001 deg of latitude in m on the WGS-84 sphere of radius 6378137 m (pi/180 * R * 1e-3).
-M_PER_MILLIDEG_LAT = math.pi / 180.0 * 6378137.0 * 1e-3
+#: 0.001 deg of latitude in m on PX4's sphere of radius 6371 km (pi/180 * R * 1e-3).
+M_PER_MILLIDEG_LAT = math.pi / 180.0 * 6371000.0 * 1e-3
 
 
 def free_port(kind) -> int:

@@ -31,7 +31,7 @@ class Rig:
     """A face + fake vehicle + one pymavlink client (GCS 255/190) on a loopback port chosen by the kernel."""
 
     def __init__(self, signing_key=None, client_key=None, tlog_path=None, rates_hz=None, clock=time.monotonic,
-                 noise=None, n_motors=4):
+                 noise=None, n_motors=4, tlog_epoch_s=None):
         self.client = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=255, source_component=190,
                                                  dialect="ardupilotmega")
         if client_key is not None:
@@ -43,7 +43,8 @@ class Rig:
                 return self.t
         self.face = MavlinkFace(self.vehicle, [f"udpout:127.0.0.1:{port}"], rng=np.random.default_rng(7),
                                 noise=noise if noise is not None else NoiseConfig.zero(),
-                                signing_key=signing_key, tlog_path=tlog_path, rates_hz=rates_hz, clock=clock)
+                                signing_key=signing_key, tlog_path=tlog_path, rates_hz=rates_hz, clock=clock,
+                                tlog_epoch_s=tlog_epoch_s)
         self.t = 0.0
         self.rx: list[tuple[float, object]] = []
         self.run(0.1)  # first heartbeat lets the udpin client learn the face's address
@@ -535,7 +536,8 @@ def test_signing_rejects_unsigned_arm():
 
 def test_tlog_uses_simulation_time(tmp_path):
     path = tmp_path / "sim.tlog"
-    r = Rig(tlog_path=str(path))
+    epoch_s = 1.7e9  # .tlog stamps are UNIX time: the epoch the run started at plus simulation time
+    r = Rig(tlog_path=str(path), tlog_epoch_s=epoch_s)
     try:
         r.command(400, 1)
         r.run(3.0)
@@ -544,7 +546,7 @@ def test_tlog_uses_simulation_time(tmp_path):
     log = mavutil.mavlink_connection(str(path), dialect="ardupilotmega")
     stamps, types = [], set()
     while (m := log.recv_msg()) is not None:
-        stamps.append(m._timestamp)
+        stamps.append(m._timestamp - epoch_s)
         types.add(m.get_type())
     assert {"HEARTBEAT", "COMMAND_LONG", "COMMAND_ACK", "BATTERY_STATUS"} <= types  # both directions
     assert stamps == sorted(stamps) and stamps[0] == pytest.approx(DT) and stamps[-1] <= r.t + 1e-9

@@ -23,8 +23,9 @@ ISA_LAPSE_K_M = 0.0065
 ISA_DENSITY_EXPONENT = 4.2558797
 # Cheeseman & Bennett (1955) ground-effect model is fitted for z/R >= 0.5; below that we hold it.
 GROUND_EFFECT_MIN_HEIGHT_RADII = 0.5
-# Newton iterations for Glauert's induced-velocity equation; converges to < 1e-9 relative in 6.
-INDUCED_NEWTON_ITERATIONS = 8
+# Newton iterations for Glauert's induced-velocity equation from the starting point below:
+# 5 give |residual| < 3e-9 v_h^2 over T, V_par <= 30 m/s, V_perp/v_h in (-1.5, +inf) (checked on 4e5 draws).
+INDUCED_NEWTON_ITERATIONS = 5
 
 
 @dataclass(frozen=True)
@@ -228,9 +229,17 @@ def induced_velocity_m_s(thrust_n, rho, disc_area_m2, v_par_m_s, v_perp_m_s):
     vh = hover_induced_velocity_m_s(thrust_n, rho, disc_area_m2)
     vpar2 = np.square(v_par_m_s, dtype=float)
     vperp = np.asarray(v_perp_m_s, dtype=float)
-    vh4 = np.square(np.square(vh))
-    v = vh + np.maximum(-vperp, 0.0)
+    vh2 = np.square(vh)
+    vh4 = np.square(vh2)
     with np.errstate(divide="ignore", invalid="ignore"):
+        # Start: in climb, one fixed-point step from the exact axial-climb solution; in descent, the
+        # forward-flight value plus the descent rate weighted by how much the in-plane flow dominates.
+        v_axial = np.sqrt(0.25 * vperp * vperp + vh2) - 0.5 * vperp
+        v = np.where(
+            vperp >= 0.0,
+            vh2 / np.sqrt(vpar2 + np.square(vperp + v_axial)),
+            vh2 / np.sqrt(vpar2 + vh2) - vperp * vh2 / (vh2 + vpar2),
+        )
         for _ in range(INDUCED_NEWTON_ITERATIONS):
             s = vperp + v
             q = vpar2 + s * s

@@ -312,6 +312,8 @@ class VehicleEngine:
         for name in ("hover", "current", "mission"):
             if name in results:
                 bands[name] = results[name].time_to_cutoff
+                if not bands[name].known and results[name].reason == "max_time":
+                    reasons[name] = f"beyond the prediction horizon ({pred.MAX_HORIZON_S / 3600:.0f} h)"
         ret_s = ret_wh = math.nan
         if "return" in results:
             r = results["return"]

@@ -140,6 +140,23 @@ def test_predict_scenarios_constant_power_matches_direct_simulation():
     assert res["hover"].reason == "cutoff_voltage"
 
 
+def test_beyond_the_horizon_is_unknown_not_the_horizon():
+    """A pack that outlasts the simulated horizon (ground idle) must not report the horizon as its time."""
+    prof = load_profile("f450")
+    x = np.array([0.8, 0.1, 0.03, 1.5, 1.0])
+    P = np.diag([1e-4, 1e-4, 1e-6, 1e-3, 1e-3])
+    idle = [pred.Scenario("current", np.zeros(0), np.zeros(0), 0.5)]  # 0.5 W: ~30 h on 17 Wh
+    res, _ = pred.predict_scenarios(prof.battery, x, P, idle, dt_s=10.0, max_s=3600.0)
+    band = res["current"].time_to_cutoff
+    assert res["current"].reason == "max_time"
+    assert not band.known and math.isnan(band.p95) and math.isnan(band.p05)
+    # Only the optimistic side beyond the horizon: p50 known, p95 unknown.
+    edge = [pred.Scenario("current", np.zeros(0), np.zeros(0), 18.0)]  # ~3500 s mean, members either side of 1 h
+    res, _ = pred.predict_scenarios(prof.battery, x, np.diag([4e-3, 1e-4, 1e-6, 1e-2, 1e-3]), edge, dt_s=5.0, max_s=3600.0)
+    b = res["current"].time_to_cutoff
+    assert b.known and b.p50 < 3600.0 and math.isnan(b.p95)
+
+
 def test_mission_and_return_scenarios_in_engine():
     f = synth_flight(pattern="mixed", duration_s=400.0, kp_truth=1.0, seed=9)
     eng = VehicleEngine(load_profile("f450"), config=EngineConfig(rate_hz=2.0))

@@ -288,10 +288,12 @@ def band_from_runs(values: np.ndarray) -> Band:
     dp = v[1:n + 1] - f0
     dm = v[n + 1:] - f0
     d = np.stack([dp, dm])
+    # A member beyond the horizon (+inf) makes its side of the band unknown, not narrow.
+    beyond = np.isposinf(d)
     d = np.where(np.isfinite(d), d, 0.0)
-    up = np.sqrt(np.sum(np.max(np.maximum(d, 0.0), axis=0) ** 2))
+    up = math.inf if beyond.any() else np.sqrt(np.sum(np.max(np.maximum(d, 0.0), axis=0) ** 2))
     lo = np.sqrt(np.sum(np.min(np.minimum(d, 0.0), axis=0) ** 2))
-    return Band(float(f0 - lo), float(f0), float(f0 + up))
+    return Band(float(f0 - lo), float(f0), float(f0 + up) if math.isfinite(up) else math.nan)
 
 
 def _members(params: BatteryParams, x: np.ndarray, P: np.ndarray, z: float):
@@ -355,6 +357,8 @@ def predict_scenarios(
     state0 = bat.BatteryState(soc=soc_b, v_rc_v=vrc_b, consumed_ah=np.zeros(s * m), consumed_wh=np.zeros(s * m))
     res = endurance.simulate_to_cutoff(bp, power_fn, dt_s, effects=None, state=state0, max_s=max_s, record_trace=False)
     t = np.asarray(res.time_s, dtype=float).reshape(s, m)
+    # A member still flying at the horizon has no cutoff time we know: +inf (the band says unknown).
+    t = np.where(np.asarray(res.reason, dtype=object).reshape(s, m) == "max_time", np.inf, t)
     e = np.asarray(res.energy_wh, dtype=float).reshape(s, m)
     reasons = np.asarray(res.reason, dtype=object).reshape(s, m)
     kp_m = kp

@@ -41,6 +41,11 @@ log = logging.getLogger(__name__)
 REBOOT_BACKSTEP_S = 0.5
 #: Voltage continuity gate across a reboot, in innovation sigmas (same pack: small innovation).
 REBOOT_VOLTAGE_GATE_SIGMA = 5.0
+#: Terminal voltages a pack of the profile's cell count can show: from 2.5 V/cell (below any
+#: cutoff, deep sag under load; LiPo/Li-ion datasheet absolute minimum) to 3 % above full charge
+#: (sensor tolerance). Outside, the profile does not describe this pack (wrong cell count).
+PACK_MIN_V_PER_CELL = 2.5
+PACK_FULL_MARGIN = 1.03
 
 
 @dataclass(frozen=True)
@@ -91,7 +96,11 @@ class VehicleEngine:
         self.model_window = pred.PowerWindow(self.config.current_window_s)
         self.measured_window = pred.PowerWindow(self.config.current_window_s)
         self.plan: pred.MissionPlan | None = None
-        self.counters = {"samples": 0, "dropped_no_time": 0, "reboots": 0, "battery_reinit": 0, "model_fallback": 0}
+        self.counters = {"samples": 0, "dropped_no_time": 0, "reboots": 0, "battery_reinit": 0, "model_fallback": 0,
+                         "voltage_implausible": 0}
+        bp = profile.battery
+        self._pack_v_range = (PACK_MIN_V_PER_CELL * bp.cells_series, PACK_FULL_MARGIN * bp.full_voltage_v)
+        self._implausible_v = math.nan
         self._t0_vehicle = math.nan
         self._t_offset = 0.0
         self._t_last_vehicle = math.nan
@@ -195,9 +204,18 @@ class VehicleEngine:
             self._saturated = False
             self._model_source = "steady_state_fallback"
 
+        if math.isfinite(v) and not self._pack_v_range[0] <= v <= self._pack_v_range[1]:
+            # Not a voltage this pack can have: keep it out of the filter (unknown, not wrong), say why.
+            if self.counters["voltage_implausible"] == 0:
+                log.warning("vehicle %s: %.2f V outside %.1f-%.1f V of the profile's %dS %s pack: wrong profile?",
+                            self.vehicle, v, *self._pack_v_range, self.profile.battery.cells_series,
+                            self.profile.battery.chemistry)
+            self.counters["voltage_implausible"] += 1
+            self._implausible_v = v
+            v = math.nan
         self.ekf.step(t, v, i, self._model_w)
         self.model_window.add(t, self._model_w)
-        self.measured_window.add(t, v * i)
+        self.measured_window.add(t, float(sample.voltage_v) * i)  # measured V*I holds whatever the profile
 
     def _set_model_none(self, why: str) -> None:
         self._model_w = math.nan
@@ -251,6 +269,13 @@ class VehicleEngine:
                       rotor_power_w=tuple(float(x) for x in self._rotor_w), stale=stale)
         if not ekf.initialized:
             reasons["time_remaining_s"] = "no battery voltage yet"
+            if math.isfinite(self._implausible_v):
+                lo, hi = self._pack_v_range
+                b = self.profile.battery
+                reasons["time_remaining_s"] = (f"voltage {self._implausible_v:.1f} V does not fit the profile's "
+                                               f"{b.cells_series}S {b.chemistry} pack ({lo:.1f}-{hi:.1f} V): "
+                                               "wrong profile or cell count")
+                flags.append("pack_voltage_mismatch")
             return Prediction(converged=False, soc=math.nan, soc_sigma=math.nan, energy_remaining_wh=math.nan,
                               time_remaining_s={}, reasons=reasons, flags=tuple(flags + ["not_converged"]), **common)
         converged = ekf.converged

@@ -184,3 +184,16 @@ def test_stale_flag_from_wall_clock(short_flight):
             e.update(x)
     assert fresh.prediction(force=True).stale is False
     assert stale.prediction(force=True).stale is True
+
+
+def test_pack_voltage_of_another_cell_count_is_reported_not_filtered():
+    """An 8S log (30 V) against a 4S profile: no SoC or time from a pack the profile does not describe."""
+    eng = VehicleEngine(load_profile("generic-1500"), vehicle="1")
+    for k in range(50):
+        eng.update(TelemetrySample(t_s=0.2 * k, voltage_v=30.5 - 0.01 * k, current_a=18.0))
+    p = eng.prediction(force=True)
+    assert "pack_voltage_mismatch" in p.flags
+    assert "4S" in p.reasons["time_remaining_s"] and "30." in p.reasons["time_remaining_s"]
+    assert math.isnan(p.soc)
+    assert all(not b.known for b in p.time_remaining_s.values())
+    assert p.power_measured_w == pytest.approx(30.01 * 18.0, rel=0.02)  # measured power is still measured

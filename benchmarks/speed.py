@@ -278,8 +278,14 @@ def micro_costs(tlog: Path, profile, n_ekf: int = 2000, n_pred: int = 60) -> dic
     eng = VehicleEngine(profile)
     for s in samples[:-200]:
         eng.update(s)
+    # engine updates first (the EKF micro-benchmark below moves the filter's clock ahead of the samples)
+    upd = []
+    for s in samples[-200:]:
+        a = time.perf_counter()
+        eng.update(s)
+        upd.append(time.perf_counter() - a)
     ekf = eng.ekf
-    last = samples[-200]
+    last = samples[-1]
     t0 = float(eng.t_s)
     v, i = float(last.voltage_v), float(last.current_a)
     pw = float(eng._model_w) if math.isfinite(eng._model_w) else v * i
@@ -290,11 +296,6 @@ def micro_costs(tlog: Path, profile, n_ekf: int = 2000, n_pred: int = 60) -> dic
         a = time.perf_counter()
         ekf.step(t0 + 0.1 * (k + 1), v, i, pw)
         costs.append(time.perf_counter() - a)
-    upd = []
-    for s in samples[-200:]:
-        a = time.perf_counter()
-        eng.update(s)
-        upd.append(time.perf_counter() - a)
     preds = []
     for _ in range(n_pred):
         a = time.perf_counter()

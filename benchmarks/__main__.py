@@ -27,6 +27,9 @@ from benchmarks import accuracy as acc  # noqa: E402
 
 log = logging.getLogger("benchmarks")
 SECTIONS = ("accuracy", "reallog", "power", "speed")
+#: One colour per predictor in every panel.
+COLORS = {"ours_current": "tab:blue", "ours_hover": "tab:orange", "ours_mission": "tab:cyan", "px4": "tab:green",
+          "ardupilot": "tab:red", "linear_soc": "tab:purple"}
 
 #: Targets of issue 6.
 TARGET_RATIO_PX4 = 1.0 / 3.0      # our median error <= 1/3 of PX4's
@@ -95,13 +98,15 @@ def plots(results, summary, out_dir: Path) -> dict[str, str]:
                 p = r.pred[k]
                 m = r.in_window & np.isfinite(p)
                 if m.any():
-                    ax.plot(r.t[m], 100 * np.abs(p[m] - r.true_s[m]) / r.true_s[m], label=acc.LABELS[k], lw=1)
+                    ax.plot(r.t[m], 100 * np.abs(p[m] - r.true_s[m]) / r.true_s[m], label=acc.LABELS[k], lw=1,
+                            color=COLORS[k])
             ax.set_title(f"{r.name}: {r.description}", fontsize=9)
             ax.set_ylabel("|error| / true, %")
             ax.set_yscale("log")
             ax.grid(True, which="both", alpha=0.3)
         axes[-1, 0].set_xlabel("flight time, s")
-        axes[0, 0].legend(fontsize=7, ncol=3)
+        for ax in axes[:, 0]:
+            ax.legend(fontsize=7, ncol=3)
         fig.tight_layout()
         p = out_dir / "error_over_time.png"
         fig.savefig(p, dpi=90)

@@ -555,6 +555,12 @@ def search_effects(profile: Profile, fd: FlightData, *, block_s: float = BLOCK_S
             c.significant = bool(c.delta_bic > MIN_DELTA_BIC and gain > MIN_HELDOUT_GAIN
                                  and c.heldout_lr > MIN_HELDOUT_LR and c.excludes_null)
         cands.sort(key=lambda c: -c.delta_bic)
+        # Candidates the fit part cannot tell apart (within MIN_DELTA_BIC, i.e. not "very strong"
+        # evidence against them) compete on the held-out evidence, which saw none of the fitting.
+        close = [c for c in cands if cands[0].delta_bic - c.delta_bic < MIN_DELTA_BIC]
+        best_held = max(close, key=lambda c: c.heldout_lr)
+        cands.remove(best_held)
+        cands.insert(0, best_held)
         win = cands[0]
         rounds.append({
             "round": rnd + 1,

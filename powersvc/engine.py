@@ -45,6 +45,13 @@ REBOOT_VOLTAGE_GATE_SIGMA = 5.0
 #: cutoff, deep sag under load; LiPo/Li-ion datasheet absolute minimum) to 3 % above full charge
 #: (sensor tolerance). Outside, the profile does not describe this pack (wrong cell count).
 PACK_MIN_V_PER_CELL = 2.5
+#: The power correction k_p learns only from a vehicle carrying its weight: airborne for this long
+#: (PX4 spools up ~1 s and ramps the takeoff thrust over ~1-3 s; during both the thrust is not m g
+#: and the rotor model, which assumes it is, would teach k_p a spool-up ratio).
+KP_AIRBORNE_SETTLE_S = 5.0
+#: Without a landed state (some logs), hover-like measured power marks a vehicle carrying itself:
+#: at least this fraction of the model's hover power.
+KP_MIN_HOVER_POWER_FRACTION = 0.6
 PACK_FULL_MARGIN = 1.03
 
 
@@ -101,6 +108,7 @@ class VehicleEngine:
         bp = profile.battery
         self._pack_v_range = (PACK_MIN_V_PER_CELL * bp.cells_series, PACK_FULL_MARGIN * bp.full_voltage_v)
         self._implausible_v = math.nan
+        self._airborne_since = math.nan
         self._t0_vehicle = math.nan
         self._t_offset = 0.0
         self._t_last_vehicle = math.nan
@@ -213,7 +221,17 @@ class VehicleEngine:
             self.counters["voltage_implausible"] += 1
             self._implausible_v = v
             v = math.nan
-        self.ekf.step(t, v, i, self._model_w)
+        if sample.in_air is True:
+            if not math.isfinite(self._airborne_since):
+                self._airborne_since = t
+        else:
+            self._airborne_since = math.nan
+        if sample.in_air is None:
+            p_meas = v * i
+            carrying = math.isfinite(p_meas) and p_meas >= KP_MIN_HOVER_POWER_FRACTION * self._hover_model_w(sample.alt_amsl_m)
+        else:
+            carrying = sample.in_air is True and t - self._airborne_since >= KP_AIRBORNE_SETTLE_S
+        self.ekf.step(t, v, i, self._model_w if carrying else math.nan)
         self.model_window.add(t, self._model_w)
         self.measured_window.add(t, float(sample.voltage_v) * i)  # measured V*I holds whatever the profile
 

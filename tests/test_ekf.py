@@ -259,3 +259,17 @@ def test_time_backwards_does_not_predict():
 
 def test_indices():
     assert (SOC, R0, Q, KP) == (0, 2, 3, 4)
+
+
+def test_power_rejection_streak_widens_k_p_and_recovers():
+    """A k_p pinned at a wrong value with a tight variance must not stay stuck once power agrees again."""
+    ekf = BatteryEKF(load_profile(PROFILE).battery)
+    ekf.step(0.0, 16.0, 0.5)
+    ekf.kf.x[4, 0] = 1.6            # wrong, as learned during a spool-up
+    ekf.kf.P[4, 4] = 1e-6           # and (over)confident
+    t = 0.0
+    for _ in range(600):            # 60 s of hover where measured power = model power
+        t += 0.1
+        ekf.step(t, 16.0 - 0.0005 * t, 10.0, (16.0 - 0.0005 * t) * 10.0)  # model power = V I
+    assert ekf.stats.inflations >= 1
+    assert ekf.k_p == pytest.approx(1.0, abs=0.05)

@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from powersvc.core import rotor_model as rm
 from powersvc.core.profile import load_profile
 from powersvc.engine import EngineConfig, VehicleEngine
 from powersvc.estimation.kinematics import MAX_DT_S, KinematicFilter
@@ -197,3 +198,28 @@ def test_pack_voltage_of_another_cell_count_is_reported_not_filtered():
     assert math.isnan(p.soc)
     assert all(not b.known for b in p.time_remaining_s.values())
     assert p.power_measured_w == pytest.approx(30.01 * 18.0, rel=0.02)  # measured power is still measured
+
+
+def test_k_p_not_learned_from_the_takeoff_spool_up():
+    """In the air but still spooling up (thrust < weight), measured power is far from the hover
+    model's; k_p must come from the flight after it, not from those seconds."""
+    prof = load_profile("generic-1500")
+    eng = VehicleEngine(prof, vehicle="1")
+    hover_w = float(rm.maneuver_power(prof, rm.steady_state(prof)).total_power_w)
+    q = (1.0, 0.0, 0.0, 0.0)
+    t = 0.0
+    for k in range(70):  # 4 s of spool-up at a third of hover power, then 3 s of hover
+        t = 0.1 * k
+        p = hover_w / 3.0 if t < 4.0 else hover_w
+        v = 16.0 - 0.002 * t
+        eng.update(TelemetrySample(t_s=t, voltage_v=v, current_a=p / v, vel_ned_m_s=(0.0, 0.0, 0.0),
+                                   q_wxyz=q, rates_frd_rad_s=(0.0, 0.0, 0.0), armed=True, in_air=True))
+    assert eng.ekf.k_p == pytest.approx(1.0, abs=0.05)
+
+
+def test_kinematic_filter_fuses_samples_of_one_instant_without_reset():
+    kf = KinematicFilter()
+    for k in range(20):
+        t = 0.2 * (k // 2)  # two samples per instant, as a logger cycle emits them
+        kf.update(t, (1.0 + 0.1 * t, 0.0, 0.0), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0))
+    assert kf.resets == 0

@@ -198,6 +198,7 @@ class BatteryEKF:
         self.t_s = math.nan
         self._last_current_a = math.nan
         self._consecutive_rej = 0
+        self._consecutive_rej_power = 0
 
     # ------------------------------------------------------------------ accessors
     @property
@@ -303,6 +304,7 @@ class BatteryEKF:
         self.t_s = math.nan
         self.stats = EKFStats()
         self._consecutive_rej = 0
+        self._consecutive_rej_power = 0
 
     # ------------------------------------------------------------------ filter steps
     def predict(self, dt_s: float, current_a: float) -> None:
@@ -352,10 +354,22 @@ class BatteryEKF:
         if nis <= CHI2_GATE_1DOF:
             if kind == "voltage":
                 self._consecutive_rej = 0
+            else:
+                self._consecutive_rej_power = 0
             return True
         if kind != "voltage":
             self.stats.rejected_power += 1
-            return False
+            self._consecutive_rej_power += 1
+            if self._consecutive_rej_power < MAX_CONSECUTIVE_REJECTIONS:
+                return False
+            # k_p is wrong, not the power: widen its variance alone (SoC etc. are not in question) and accept.
+            log.warning("battery EKF: %d consecutive power rejections, inflating the k_p variance",
+                        self._consecutive_rej_power)
+            self.kf.P[KP, :] *= math.sqrt(REJECTION_INFLATION)
+            self.kf.P[:, KP] *= math.sqrt(REJECTION_INFLATION)
+            self.stats.inflations += 1
+            self._consecutive_rej_power = 0
+            return True
         self.stats.rejected_voltage += 1
         self._consecutive_rej += 1
         if self._consecutive_rej < MAX_CONSECUTIVE_REJECTIONS:

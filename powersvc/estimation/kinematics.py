@@ -10,7 +10,7 @@ angular acceleration with a bounded bandwidth.
 Missing data stays missing: without a velocity the acceleration is unknown (``kin`` is None and
 the caller falls back to steady-state power, flagged); without rates the moment terms use zero
 rate (flagged); without a quaternion the attitude comes from differential flatness (the body
--z axis along the required force, flagged). Time jumps (dt <= 0 or > ``MAX_DT_S``) reset both
+-z axis along the required force, flagged). Time jumps (dt < 0 or > ``MAX_DT_S``) reset both
 filters and are flagged.
 """
 from __future__ import annotations
@@ -123,7 +123,9 @@ class KinematicFilter:
         t_s = float(t_s)
         if math.isfinite(self._t_last):
             dt = t_s - self._t_last
-            if not (0.0 < dt <= MAX_DT_S):
+            # dt == 0: two messages of one instant (a logger cycle emits BATTERY_STATUS and
+            # LOCAL_POSITION_NED together) — fuse without predicting; backwards or a long gap resets.
+            if not (0.0 <= dt <= MAX_DT_S):
                 log.info("kinematic filter reset: dt = %.3f s", dt)
                 self.reset()
                 flags.add("reset")
@@ -137,7 +139,7 @@ class KinematicFilter:
         acc_meas = np.asarray(acc_ned_m_s2 if acc_ned_m_s2 is not None else (math.nan,) * 3, dtype=float)
 
         # --- translational -----------------------------------------------------------------
-        if self._vel_init and math.isfinite(dt):
+        if self._vel_init and math.isfinite(dt) and dt > 0.0:
             self._predict(self._vel, dt, VEL_JERK_PSD)
         if np.all(np.isfinite(vel)):
             if not self._vel_init:
@@ -153,7 +155,7 @@ class KinematicFilter:
             self._vel.update(acc_meas, R=np.eye(3) * ACC_MEAS_SIGMA_M_S2**2, H=H)
 
         # --- rotational --------------------------------------------------------------------
-        if self._rate_init and math.isfinite(dt):
+        if self._rate_init and math.isfinite(dt) and dt > 0.0:
             self._predict(self._rate, dt, RATE_JERK_PSD)
         if np.all(np.isfinite(rates)):
             if not self._rate_init:

@@ -54,9 +54,9 @@ SKIP_START_S = 60.0
 SKIP_END_S = 30.0
 #: Scoring instants: one per second of vehicle time.
 SCORE_PERIOD_S = 1.0
-#: The sim writes tlog record times as simulation seconds since 0; a real GCS writes UNIX time (us), which the
-#: tlog reader checks (year 2000..2100). Records are shifted by this epoch (2024-01-01T00:00:00Z) before reading.
-TLOG_EPOCH_US = 1_704_067_200 * 1_000_000
+#: The face writes tlog records at UNIX time = this epoch + simulation time: a fixed epoch
+#: (2024-01-01T00:00:00Z) keeps the cached flights byte-identical from run to run.
+TLOG_EPOCH_S = 1_704_067_200.0
 #: Unrolled mission length: laps are added until the plan holds this much nominal flight time (longer than any
 #: suite flight), so the mission never "ends" before the cutoff.
 MISSION_UNROLL_S = 4000.0
@@ -148,30 +148,6 @@ def scenario_of(flight: BenchFlight):
 
 
 # ============================================================================================ generate
-def _epoch_tlog(src: Path, dst: Path, epoch_us: int = TLOG_EPOCH_US) -> int:
-    """Copy a tlog shifting every record time by ``epoch_us`` (see TLOG_EPOCH_US). Returns records copied."""
-    data = src.read_bytes()
-    out = bytearray()
-    pos, n, k = 0, len(data), 0
-    while pos + 9 <= n:
-        magic = data[pos + 8]
-        if magic == 0xFD and pos + 11 <= n:
-            total = 12 + data[pos + 9] + (13 if data[pos + 10] & 1 else 0)
-        elif magic == 0xFE:
-            total = 8 + data[pos + 9]
-        else:
-            raise ValueError(f"{src}: unframed record at byte {pos}")
-        if pos + 8 + total > n:
-            break  # truncated last record (the face was closed mid-write): drop it
-        t = int.from_bytes(data[pos:pos + 8], "big")
-        out += (t + epoch_us).to_bytes(8, "big")
-        out += data[pos + 8:pos + 8 + total]
-        pos += 8 + total
-        k += 1
-    dst.write_bytes(bytes(out))
-    return k
-
-
 @dataclass(frozen=True)
 class FlightFiles:
     name: str
@@ -183,7 +159,7 @@ class FlightFiles:
 
 
 def _fly(flight: BenchFlight, out_dir: Path) -> FlightFiles:
-    """Fly one scenario in lockstep, write tlog (epoch-shifted), truth and the pilot's step log."""
+    """Fly one scenario in lockstep, write tlog, truth and the pilot's step log."""
     from sim.cli import SCENARIO_MAX_S
     from sim.mavlink_face import MavlinkFace
     from sim.runner import Runner
@@ -197,10 +173,10 @@ def _fly(flight: BenchFlight, out_dir: Path) -> FlightFiles:
     v = SimVehicle(profile, sysid=1, seed=cfg.seed, wind=cfg.wind_ned_m_s, turbulence=cfg.turbulence,
                    initial_soc=cfg.initial_soc, params=cfg.params)
     out_dir.mkdir(parents=True, exist_ok=True)
-    raw = out_dir / "raw.tlog"
+    tlog = out_dir / "flight.tlog"
     holder: list[Runner] = []
-    face = MavlinkFace(v, [], sysid=1, tlog_path=str(raw), rng=np.random.default_rng(cfg.seed + 1000),
-                       clock=lambda: holder[0].t_s)
+    face = MavlinkFace(v, [], sysid=1, tlog_path=str(tlog), tlog_epoch_s=TLOG_EPOCH_S,
+                       rng=np.random.default_rng(cfg.seed + 1000), clock=lambda: holder[0].t_s)
     truth = TruthRecorder(v)
     pilot = ScenarioPilot(v, sc.steps, name=flight.name)
     runner = Runner([v], [face], mode="lockstep", pilots=[pilot], truths=[truth], duration_s=SCENARIO_MAX_S)
@@ -213,9 +189,6 @@ def _fly(flight: BenchFlight, out_dir: Path) -> FlightFiles:
         truth.record()
     wall = time.perf_counter() - t0
     truth_path = truth.save(out_dir / "truth.npz")
-    tlog = out_dir / "flight.tlog"
-    _epoch_tlog(raw, tlog)
-    raw.unlink()
     legs = out_dir / "legs.json"
     legs.write_text(json.dumps({"leg_log": pilot.leg_log, "log": pilot.log, "gen_wall_s": wall, "sim_s": runner.t_s}))
     if v.cutoff_time_s is None:

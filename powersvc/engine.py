@@ -28,7 +28,7 @@ import numpy as np
 
 from .core import rotor_model as rm
 from .core.profile import Profile
-from .estimation.battery_ekf import BatteryEKF
+from .estimation.battery_ekf import KP, BatteryEKF
 from .estimation.kinematics import KinematicFilter
 from .prediction import predictor as pred
 from .prediction.record import POWER_SCHEMA, STATE_SCHEMA, Band, Prediction
@@ -52,6 +52,12 @@ KP_AIRBORNE_SETTLE_S = 5.0
 #: Without a landed state (some logs), hover-like measured power marks a vehicle carrying itself:
 #: at least this fraction of the model's hover power.
 KP_MIN_HOVER_POWER_FRACTION = 0.6
+#: Relative error of the power model that k_p's variance does not hold: k_p is learned from
+#: samples whose model errors are correlated (one regime at a time), so its sigma shrinks far below
+#: the regime-to-regime error of the model. 6 %: the discrepancy workflow's held-out floor on a
+#: simulator flight with no missing effect (9.3 W RMS at ~160 W, docs/discrepancy.md). Added to the
+#: k_p variance for the prediction bands only (the filter keeps its own).
+POWER_MODEL_REL_SIGMA = 0.06
 PACK_FULL_MARGIN = 1.03
 
 
@@ -350,6 +356,8 @@ class VehicleEngine:
             pw = pred.legs_model_power_w(self.profile, legs, alt)
             scenarios.append(pred.Scenario("return", legs.duration_s, pw, hover_w))
 
+        P = P.copy()
+        P[KP, KP] += (POWER_MODEL_REL_SIGMA * kp) ** 2
         results, _dt = pred.predict_scenarios(ekf.params, x, P, scenarios, dt_s=cfg.prediction_dt_s)
         bands: dict[str, Band] = {}
         for name in ("hover", "current", "mission"):

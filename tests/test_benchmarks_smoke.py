@@ -12,23 +12,6 @@ from benchmarks import __main__ as bench
 from benchmarks import accuracy as acc
 
 
-def test_epoch_tlog_shifts_every_record(tmp_path):
-    # Two MAVLink 2 records (HEARTBEAT, 9-byte payload, unsigned) at 0 s and 1.5 s of simulation time.
-    from pymavlink.dialects.v20 import ardupilotmega as m
-
-    mav = m.MAVLink(None, srcSystem=1, srcComponent=1)
-    pkt = mav.heartbeat_encode(2, 12, 0, 0, 4).pack(mav)
-    src = tmp_path / "raw.tlog"
-    src.write_bytes((0).to_bytes(8, "big") + pkt + (1_500_000).to_bytes(8, "big") + pkt + b"\x00\x00")
-    dst = tmp_path / "out.tlog"
-    assert acc._epoch_tlog(src, dst) == 2          # the 2 trailing bytes are a truncated record: dropped
-    data = dst.read_bytes()
-    n = 8 + len(pkt)
-    assert int.from_bytes(data[:8], "big") == acc.TLOG_EPOCH_US
-    assert int.from_bytes(data[n:n + 8], "big") == acc.TLOG_EPOCH_US + 1_500_000
-    assert data[8:n] == pkt and len(data) == 2 * n
-
-
 def test_suite_has_the_required_variety():
     flights = acc.load_suite()
     assert len(flights) >= 12

@@ -113,6 +113,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=_pos_float, default=None, metavar="S",
                    help="stop after S simulated seconds (default: until Ctrl-C, or the scenario's end)")
     p.add_argument("--initial-soc", type=_soc, default=None, metavar="X", help="initial state of charge 0..1")
+    p.add_argument("--signing-key-file", type=Path, default=None, metavar="PATH",
+                   help="MAVLink 2 signing: a file with the 32-byte secret key (raw, or 64 hex digits); "
+                        "outgoing messages are signed and unsigned commands are rejected (default: unsigned)")
+    p.add_argument("--no-noise", action="store_true",
+                   help="report true values (default: small realistic sensor noise, seeded by --seed)")
+    p.add_argument("--current-bias-a", type=float, default=0.0, metavar="A",
+                   help="fixed bias added to the reported current, A (an uncalibrated power module)")
     p.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
     return p
 
@@ -121,6 +128,25 @@ def _path_for(base: Path, i: int, n: int, suffix: str) -> Path:
     if n == 1:
         return base
     return base.with_name(f"{base.stem}_{i + 1}{base.suffix or suffix}")
+
+
+#: MAVLink 2 signing keys are 32 bytes (mavlink.io/en/guide/message_signing.html).
+SIGNING_KEY_BYTES = 32
+
+
+def read_signing_key(path: Path) -> bytes:
+    """32 raw bytes, or 64 hex digits (whitespace ignored)."""
+    data = path.read_bytes()
+    if len(data) == SIGNING_KEY_BYTES:
+        return data
+    text = data.decode("ascii", errors="replace").strip()
+    try:
+        key = bytes.fromhex(text)
+    except ValueError:
+        key = b""
+    if len(key) != SIGNING_KEY_BYTES:
+        raise ValueError(f"{path}: a signing key is {SIGNING_KEY_BYTES} raw bytes or {2 * SIGNING_KEY_BYTES} hex digits")
+    return key
 
 
 def main(argv=None) -> int:
@@ -145,10 +171,11 @@ def main(argv=None) -> int:
             params=cfg.params, effect_params=cfg.effect_params,
         )
         profile = build_profile(cfg)
+        signing_key = read_signing_key(args.signing_key_file) if args.signing_key_file else None
         vehicles = [SimVehicle(profile, sysid=i + 1, seed=cfg.seed + i, wind=cfg.wind_ned_m_s,
                                turbulence=cfg.turbulence, initial_soc=cfg.initial_soc, params=cfg.params)
                     for i in range(args.vehicles)]
-    except (ProfileError, ScenarioError, ValueError) as exc:
+    except (ProfileError, ScenarioError, ValueError, OSError) as exc:
         sys.stderr.write(f"powersim: error: {exc}\n")
         return 2
 
@@ -163,14 +190,21 @@ def main(argv=None) -> int:
     faces = []
     try:
         if outs or args.tlog:
-            from .mavlink_face import MavlinkFace
+            import dataclasses
+
             import numpy as np
+
+            from .mavlink_face import MavlinkFace, NoiseConfig
+            noise = NoiseConfig.zero() if args.no_noise else NoiseConfig()
+            if args.current_bias_a:
+                noise = dataclasses.replace(noise, current_bias_a=args.current_bias_a)
             clock = (lambda: runner_holder[0].t_s) if mode == "lockstep" else None
             for i, v in enumerate(vehicles):
                 kw = {} if clock is None else {"clock": clock}
                 faces.append(MavlinkFace(v, [offset_url(u, i) for u in outs], sysid=v.sysid,
                                          tlog_path=str(_path_for(args.tlog, i, len(vehicles), ".tlog")) if args.tlog else None,
-                                         rng=np.random.default_rng(cfg.seed + 1000 + i), **kw))
+                                         rng=np.random.default_rng(cfg.seed + 1000 + i), noise=noise,
+                                         signing_key=signing_key, **kw))
     except (OSError, ValueError) as exc:
         sys.stderr.write(f"powersim: error: cannot open MAVLink output: {exc}\n")
         for f in faces:

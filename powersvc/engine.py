@@ -107,6 +107,7 @@ class VehicleEngine:
                               r0_scale=r0_scale)
         self.kin = KinematicFilter(g_m_s2=profile.airframe.g_m_s2)
         self.model_window = pred.PowerWindow(self.config.current_window_s)
+        self.peak_window = pred.PowerWindow(pred.PEAK_WINDOW_S)
         self.measured_window = pred.PowerWindow(self.config.current_window_s)
         self.plan: pred.MissionPlan | None = None
         self.counters = {"samples": 0, "dropped_no_time": 0, "reboots": 0, "battery_reinit": 0, "model_fallback": 0,
@@ -173,6 +174,7 @@ class VehicleEngine:
             self.counters["reboots"] += 1
             self.kin.reset()
             self.model_window.clear()
+            self.peak_window.clear()
             self.measured_window.clear()
             keep = False
             if self.ekf.initialized and math.isfinite(v) and math.isfinite(i):
@@ -239,6 +241,9 @@ class VehicleEngine:
             carrying = sample.in_air is True and t - self._airborne_since >= KP_AIRBORNE_SETTLE_S
         self.ekf.step(t, v, i, self._model_w if carrying else math.nan)
         self.model_window.add(t, self._model_w)
+        # Peaks from the measured power (what pulls the voltage down; the model's derived accelerations
+        # are noisier), once the vehicle carries itself (no spool-up transients), in model watts.
+        self.peak_window.add(t, float(sample.voltage_v) * i if carrying else math.nan)
         self.measured_window.add(t, float(sample.voltage_v) * i)  # measured V*I holds whatever the profile
 
     def _set_model_none(self, why: str) -> None:
@@ -323,8 +328,9 @@ class VehicleEngine:
             else:
                 cur_w = hover_w
                 flags.append("current_from_hover_power")
+        cur_peak_w = self.peak_window.sustained_peak_w() / kp if len(self.peak_window) else math.nan
         scenarios = [pred.Scenario("hover", np.zeros(0), np.zeros(0), hover_w),
-                     pred.Scenario("current", np.zeros(0), np.zeros(0), cur_w)]
+                     pred.Scenario("current", np.zeros(0), np.zeros(0), cur_w, cur_peak_w)]
 
         pos = np.asarray(s.pos_ned_m, dtype=float) if s is not None else np.full(3, np.nan)
         cfg = self.config

@@ -228,3 +228,20 @@ def test_simulation_power_function_and_convergence(f450):
     assert r1.reason == r2.reason == "cutoff_voltage"
     assert r1.time_s == pytest.approx(r2.time_s, rel=3e-3)
     assert en.flight_time_to_cutoff_s(pack, 137.46, effects=f450.effects) > r2.time_s
+
+
+def test_cutoff_is_checked_at_the_sustained_peak():
+    """A flight averaging P but climbing at P_peak reaches the cutoff when the voltage under the
+    peak's current does: earlier than at steady P, never later; P_peak = P changes nothing."""
+    from powersvc.core import endurance
+
+    b = load_profile("generic-1500").battery
+    steady = endurance.simulate_to_cutoff(b, 160.0, 1.0, record_trace=False)
+    same = endurance.simulate_to_cutoff(b, 160.0, 1.0, record_trace=False, peak_power_w=160.0)
+    peaky = endurance.simulate_to_cutoff(b, 160.0, 1.0, record_trace=False, peak_power_w=400.0)
+    assert same.time_s == steady.time_s
+    assert peaky.time_s < steady.time_s and peaky.reason == "cutoff_voltage"
+    # At the peaky cutoff, the terminal voltage under 400 W is the cutoff voltage (interpolated in the step).
+    soc = 1.0 - peaky.charge_ah / b.capacity_ah
+    i, v, ok = bat.solve_current(bat.ocv_v(b, soc), peaky.final_state.v_rc_v, b.r0_ohm, 400.0)
+    assert ok and v == pytest.approx(b.cutoff_voltage_v, abs=0.05)

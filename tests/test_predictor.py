@@ -191,3 +191,25 @@ def test_unknown_position_gives_nan_with_reason():
     assert "position" in p.reasons["return"] and "position" in p.reasons["mission"]
     assert p.to_json()["return"]["margin_s"] is None
     assert p.time_remaining_s["hover"].known
+
+
+def test_peak_floor_brings_the_cutoff_forward_only_through_the_voltage():
+    prof = load_profile("generic-1500")
+    x = np.array([0.8, 0.05, 0.025, 4.0, 1.0])
+    P = np.diag([1e-4, 1e-4, 1e-6, 1e-3, 1e-3])
+    steady = pred.Scenario("current", np.zeros(0), np.zeros(0), 160.0)
+    peaky = pred.Scenario("current", np.zeros(0), np.zeros(0), 160.0, peak_floor_w=450.0)
+    below = pred.Scenario("current", np.zeros(0), np.zeros(0), 160.0, peak_floor_w=100.0)  # a "peak" under the mean
+    (a, _), (b, _), (c, _) = (pred.predict_scenarios(prof.battery, x, P, [s], dt_s=1.0) for s in (steady, peaky, below))
+    assert b["current"].time_to_cutoff.p50 < 0.95 * a["current"].time_to_cutoff.p50
+    assert c["current"].time_to_cutoff.p50 == pytest.approx(a["current"].time_to_cutoff.p50)
+
+
+def test_power_window_sustained_peak_ignores_single_spikes():
+    w = pred.PowerWindow(120.0)
+    for k in range(600):  # 60 s at 10 Hz: 150 W with one 0.1 s spike to 900 W and a 5 s climb at 260 W
+        t = 0.1 * k
+        p = 900.0 if k == 100 else 260.0 if 300 <= k < 350 else 150.0
+        w.add(t, p)
+    peak = w.sustained_peak_w(smooth_s=1.0, percentile=95.0)
+    assert 240.0 < peak <= 260.0

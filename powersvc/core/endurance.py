@@ -69,8 +69,15 @@ def simulate_to_cutoff(
     state: bat.BatteryState | None = None,
     max_s: float = DEFAULT_MAX_S,
     record_trace: bool = True,
+    peak_power_w: float | np.ndarray | Callable[[float, bat.BatteryState], Any] | None = None,
 ) -> EnduranceResult:
     """Step the pack at ``power_w`` (constant, array, or ``f(t_s, state) -> power``) until done.
+
+    ``peak_power_w`` (same forms; default: ``power_w``): the sustained peaks of a manoeuvre that
+    averages ``power_w`` (a climb inside a survey). Charge and energy follow the mean; the cutoff
+    and brownout are checked at the peak — the voltage under the peak's current, with the RC state
+    of the mean (peaks of seconds are short against the RC time constant) — as an autopilot's
+    filtered voltage crosses the cutoff in the first climb that pulls it there.
 
     Crossing times of the cutoff voltage and of the reserve are interpolated linearly inside the
     step in which they happen (energy and charge too), so the result converges at O(dt).
@@ -80,6 +87,8 @@ def simulate_to_cutoff(
     st = bat.initial_state(params) if state is None else state
     fn = power_w if callable(power_w) else None
     p_const = None if fn is not None else np.asarray(power_w, dtype=float)
+    peak_fn = peak_power_w if callable(peak_power_w) else None
+    peak_const = None if (peak_fn is not None or peak_power_w is None) else np.asarray(peak_power_w, dtype=float)
 
     r0, r1, c1, rc_on = bat._circuit(params, effects)
     cap = np.asarray(params.capacity_ah, dtype=float)
@@ -125,11 +134,19 @@ def simulate_to_cutoff(
             break
         p = p_const if fn is None else np.asarray(fn(t, bat.BatteryState(soc, v_rc, q, e)), dtype=float)
         p = np.broadcast_to(p, ishape)
-        current, voltage, feasible = bat.solve_current(bat.ocv_v(params, soc), v_rc, r0, p)
+        ocv = bat.ocv_v(params, soc)
+        current, voltage, feasible = bat.solve_current(ocv, v_rc, r0, p)
+        if peak_power_w is None:
+            v_check, feasible_check = voltage, feasible
+        else:
+            pk = peak_const if peak_fn is None else np.asarray(peak_fn(t, bat.BatteryState(soc, v_rc, q, e)), dtype=float)
+            pk = np.maximum(np.broadcast_to(pk, ishape), p)  # a peak is never below the mean
+            _, v_check, feasible_check = bat.solve_current(ocv, v_rc, r0, pk)
+            feasible_check = feasible_check & feasible
 
         unknown = active & np.isnan(p)
-        brown = active & ~feasible
-        cut = active & ~brown & ~unknown & (voltage <= v_cut)
+        brown = active & ~feasible_check
+        cut = active & ~brown & ~unknown & (v_check <= v_cut)
         if unknown.any():
             reason[unknown] = _UNKNOWN
             active &= ~unknown
@@ -140,7 +157,7 @@ def simulate_to_cutoff(
         if cut.any():
             # Linear interpolation between the previous sample (above cutoff) and this one.
             with np.errstate(divide="ignore", invalid="ignore"):
-                frac = np.where(np.isfinite(v_prev) & (v_prev > voltage), (v_prev - v_cut) / (v_prev - voltage), 1.0)
+                frac = np.where(np.isfinite(v_prev) & (v_prev > v_check), (v_prev - v_cut) / (v_prev - v_check), 1.0)
             frac = np.clip(frac, 0.0, 1.0)
             back = (1.0 - frac) * (t > 0)
             time_s[cut] = (t - back * dt_s)[cut]
@@ -177,7 +194,7 @@ def simulate_to_cutoff(
         soc = np.where(moved, soc_new, soc)
         q = q + dq
         e = e + de
-        v_prev, dq_prev, de_prev = voltage, dq, de
+        v_prev, dq_prev, de_prev = v_check, dq, de
         t += dt_s
 
     still = active

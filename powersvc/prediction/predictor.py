@@ -60,6 +60,13 @@ DEFAULT_LAND_M_S = 0.7
 TARGET_STEPS = 400
 MIN_DT_S = 0.5
 MAX_DT_S = 10.0
+#: Sustained peak power of the flight, for the cutoff check of ``current``: the 95th
+#: percentile of the measured power averaged over 1 s, over the last 120 s in the air. PX4 and the simulator judge
+#: the cutoff on a voltage low-passed over about a second (PX4 battery.cpp voltage filter), so shorter
+#: spikes do not count; 120 s holds a typical mission cycle, so the next climb's demand is in it.
+PEAK_SMOOTH_S = 1.0
+PEAK_PERCENTILE = 95.0
+PEAK_WINDOW_S = 120.0
 #: Simulation horizon: a bound, not a prediction (members still flying end as "max_time").
 MAX_HORIZON_S = 6.0 * 3600.0
 #: Legs shorter than this are dropped (already at the waypoint).
@@ -228,6 +235,18 @@ class PowerWindow:
     def mean_w(self) -> float:
         return self._sum / len(self._buf) if self._buf else math.nan
 
+    def sustained_peak_w(self, smooth_s: float = PEAK_SMOOTH_S, percentile: float = PEAK_PERCENTILE) -> float:
+        """The window's sustained peak: ``percentile`` of the power averaged over ``smooth_s``."""
+        if len(self._buf) < 2:
+            return self.mean_w
+        t, p = np.array(self._buf).T
+        dt = float(np.median(np.diff(t)))
+        n = max(1, int(round(smooth_s / dt))) if dt > 0 else 1
+        if n > 1 and len(p) >= n:
+            c = np.cumsum(np.insert(p, 0, 0.0))
+            p = (c[n:] - c[:-n]) / n
+        return float(np.percentile(p, percentile))
+
     def __len__(self) -> int:
         return len(self._buf)
 
@@ -235,12 +254,18 @@ class PowerWindow:
 # --------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Scenario:
-    """A power profile in model watts: leg durations and powers, then ``after_w`` forever."""
+    """A power profile in model watts: leg durations and powers, then ``after_w`` forever.
+
+    ``peak_floor_w``: sustained peak power the flight keeps demanding (its climbs and accelerations,
+    from the recent history); the cutoff is checked at max(leg power, this) on every leg and after
+    (see endurance.simulate_to_cutoff). NaN: steady power, checked at the mean.
+    """
 
     name: str
     durations_s: np.ndarray
     model_power_w: np.ndarray
     after_w: float
+    peak_floor_w: float = math.nan
 
     @property
     def end_s(self) -> float:
@@ -332,13 +357,17 @@ def predict_scenarios(
     n_leg = max((len(sc.durations_s) for sc in scenarios), default=0)
     ends = np.full((s, n_leg + 1), np.inf)
     pw = np.zeros((s, n_leg + 1))
+    pk = np.zeros((s, n_leg + 1))
     for i, sc in enumerate(scenarios):
         k = len(sc.durations_s)
         ends[i, :k] = np.cumsum(sc.durations_s)
         pw[i, :k] = sc.model_power_w
         pw[i, k:] = sc.after_w
+        pk[i] = np.maximum(pw[i], sc.peak_floor_w) if math.isfinite(sc.peak_floor_w) else pw[i]
     ends_b = np.repeat(ends, m, axis=0)
     pw_b = np.repeat(pw, m, axis=0)
+    pk_b = np.repeat(pk, m, axis=0)
+    has_peaks = bool(np.any(pk > pw))
     rows = np.arange(s * m)
 
     if dt_s is None:
@@ -353,9 +382,14 @@ def predict_scenarios(
         idx = (ends_b <= t_s).sum(axis=1)
         return kp_b * pw_b[rows, idx]
 
+    def peak_fn(t_s, _state):
+        idx = (ends_b <= t_s).sum(axis=1)
+        return kp_b * pk_b[rows, idx]
+
     bp = dataclasses.replace(params, capacity_ah=q_b, r0_ohm=r0_b)
     state0 = bat.BatteryState(soc=soc_b, v_rc_v=vrc_b, consumed_ah=np.zeros(s * m), consumed_wh=np.zeros(s * m))
-    res = endurance.simulate_to_cutoff(bp, power_fn, dt_s, effects=None, state=state0, max_s=max_s, record_trace=False)
+    res = endurance.simulate_to_cutoff(bp, power_fn, dt_s, effects=None, state=state0, max_s=max_s, record_trace=False,
+                                       peak_power_w=peak_fn if has_peaks else None)
     t = np.asarray(res.time_s, dtype=float).reshape(s, m)
     # A member still flying at the horizon has no cutoff time we know: +inf (the band says unknown).
     t = np.where(np.asarray(res.reason, dtype=object).reshape(s, m) == "max_time", np.inf, t)

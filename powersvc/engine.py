@@ -116,6 +116,8 @@ class VehicleEngine:
         self._pack_v_range = (PACK_MIN_V_PER_CELL * bp.cells_series, PACK_FULL_MARGIN * bp.full_voltage_v)
         self._implausible_v = math.nan
         self._airborne_since = math.nan
+        self._last_kin_key = None
+        self._last_on_ground = None
         self._t0_vehicle = math.nan
         self._t_offset = 0.0
         self._t_last_vehicle = math.nan
@@ -192,11 +194,22 @@ class VehicleEngine:
         self._wall_last = time.monotonic()
         self._last = sample
 
+        # A sample emitted by a battery message carries the kinematics of the last position message
+        # unchanged: fusing them again would count one measurement twice, and the model power of the
+        # same state is the one already computed. Only new kinematics go through the filter and model.
+        kin_key = (sample.vel_ned_m_s, sample.rates_frd_rad_s, sample.q_wxyz, sample.acc_ned_m_s2)
+        on_ground = sample.armed is False or sample.in_air is False
+        repeated = kin_key == self._last_kin_key and not rebooted and on_ground == self._last_on_ground
+        self._last_kin_key, self._last_on_ground = kin_key, on_ground
+        if not repeated:
+            self._update_model(t, sample, on_ground)
+        self._after_model(t, sample, v, i)
+
+    def _update_model(self, t: float, sample: TelemetrySample, on_ground: bool) -> None:
         est = self.kin.update(t, sample.vel_ned_m_s, sample.rates_frd_rad_s, sample.q_wxyz,
                               acc_ned_m_s2=sample.acc_ned_m_s2, height_agl_m=sample.height_agl_m,
                               alt_amsl_m=sample.alt_amsl_m)
         self._last_kin_flags = est.flags
-        on_ground = sample.armed is False or sample.in_air is False
         if on_ground:
             # Disarmed or landed: the rotor model's thrust = weight does not hold; no model power.
             self._set_model_none("on_ground")
@@ -220,6 +233,7 @@ class VehicleEngine:
             self._saturated = False
             self._model_source = "steady_state_fallback"
 
+    def _after_model(self, t: float, sample: TelemetrySample, v: float, i: float) -> None:
         if math.isfinite(v) and not self._pack_v_range[0] <= v <= self._pack_v_range[1]:
             # Not a voltage this pack can have: keep it out of the filter (unknown, not wrong), say why.
             if self.counters["voltage_implausible"] == 0:

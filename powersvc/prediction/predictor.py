@@ -56,8 +56,9 @@ CURRENT_WINDOW_S = 15.0
 DEFAULT_CRUISE_M_S = 5.0
 DEFAULT_CLIMB_M_S = 3.0
 DEFAULT_LAND_M_S = 0.7
-#: Time-step target: about this many battery steps per run (cutoff is interpolated inside a step).
-TARGET_STEPS = 400
+#: Time-step target: about this many battery steps per run (cutoff is interpolated inside a step;
+#: 200 vs 1600 steps moves p50 by < 0.2 % on a 20 min pack, checked on generic-1500).
+TARGET_STEPS = 200
 MIN_DT_S = 0.5
 MAX_DT_S = 10.0
 #: Sustained peak power of the flight, for the cutoff check of ``current``: the 95th

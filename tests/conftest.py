@@ -7,6 +7,8 @@ from pathlib import Path
 
 import pytest
 
+import netutil
+
 _REPO = Path(__file__).resolve().parents[1]
 # CI clones the repo next to a copy of shared/; developers have /work/shared.
 _FLIGHTDATA_DIRS = [_REPO.parent / "shared" / "flightdata", Path("/work/shared/flightdata")]
@@ -36,13 +38,9 @@ def dataflash_path() -> Path:
 @pytest.fixture
 def free_udp_port() -> int:
     """A UDP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return netutil.free_port(socket.SOCK_DGRAM)
 
 
 @pytest.fixture
 def free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return netutil.free_port(socket.SOCK_STREAM)

@@ -112,8 +112,6 @@ def _scenario(extra: str, steps: str = STEPS) -> str:
 @pytest.fixture(scope="session")
 def sim_flights(tmp_path_factory):
     """name -> tlog path as powersim wrote it; flown in parallel, once per session."""
-    if not (REPO / "sim" / "scenario.py").exists():
-        pytest.skip("sim/scenario.py not present")
     d = tmp_path_factory.mktemp("simflights")
     procs = {}
     try:

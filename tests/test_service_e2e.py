@@ -18,7 +18,9 @@ from pathlib import Path
 
 import pytest
 
-zenoh = pytest.importorskip("zenoh")
+import netutil
+
+import zenoh  # noqa: E402  (a declared dependency: missing must fail, not skip)
 
 from powersvc.adapters import zenoh_out as zo  # noqa: E402
 from powersvc.config import ServiceConfig, ZenohOptions  # noqa: E402
@@ -29,19 +31,8 @@ WAIT_S = 30.0
 M_PER_MILLIDEG_LAT = math.pi / 180.0 * 6371000.0 * 1e-3
 
 
-def free_port(kind) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def wait_for(cond, timeout_s: float = WAIT_S, step_s: float = 0.05) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(step_s)
-    return cond()
+    return netutil.wait_for(cond, timeout_s, step_s)
 
 
 def _stop(proc: subprocess.Popen, sig=signal.SIGTERM, timeout_s: float = 10.0) -> int:
@@ -58,8 +49,8 @@ def _stop(proc: subprocess.Popen, sig=signal.SIGTERM, timeout_s: float = 10.0) -
 @pytest.fixture()
 def sim_and_service(tmp_path):
     """powersim (speed-up 2, idle on the ground) -> udp -> powersvc run (4 Hz) listening on Zenoh tcp."""
-    udp = free_port(socket.SOCK_DGRAM)
-    ztcp = free_port(socket.SOCK_STREAM)
+    udp = netutil.free_port(socket.SOCK_DGRAM)
+    ztcp = netutil.free_port(socket.SOCK_STREAM)
     ep = f"tcp/127.0.0.1:{ztcp}"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     procs = []
@@ -151,7 +142,7 @@ def test_mission_downloaded_into_the_engine():
     from sim.runner import Runner
     from sim.vehicle import SimVehicle
 
-    udp = free_port(socket.SOCK_DGRAM)
+    udp = netutil.free_port(socket.SOCK_DGRAM)
     veh = SimVehicle("generic-1500", sysid=1, seed=1)
     items = demo_mission(alt_m=20.0, legs=2, leg_m=100.0, spacing_m=30.0)
     veh.set_mission(items)

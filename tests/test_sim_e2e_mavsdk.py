@@ -12,6 +12,8 @@ import socket
 import numpy as np
 import pytest
 
+import netutil
+
 from sim.api import FlightMode
 from sim.runner import Runner
 from sim.vehicle import SimVehicle
@@ -22,20 +24,14 @@ pytestmark = pytest.mark.filterwarnings("ignore::RuntimeWarning")
 SPEEDUP = 8.0
 
 
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def test_mavsdk_flies_a_mission_and_rtl_on_the_physics_simulator():
-    mavsdk_asyncio = pytest.importorskip("mavsdk.asyncio")
-    face_mod = pytest.importorskip("sim.mavlink_face")
+    import mavsdk.asyncio as mavsdk_asyncio  # a declared dependency: missing must fail, not skip
+    import sim.mavlink_face as face_mod
     from mavsdk.asyncio.plugins.action import ActionAsync
     from mavsdk.asyncio.plugins.mission import MissionAsync, MissionItem, MissionPlan
     from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
-    port = _free_udp_port()
+    port = netutil.free_port(socket.SOCK_DGRAM)
     vehicle = SimVehicle("generic-1500", seed=11, params={"RTL_RETURN_ALT": 8.0})
     face = face_mod.MavlinkFace(vehicle, [f"udpout:127.0.0.1:{port}"], rng=np.random.default_rng(2),
                                 noise=face_mod.NoiseConfig.zero())
@@ -43,12 +39,7 @@ def test_mavsdk_flies_a_mission_and_rtl_on_the_physics_simulator():
     runner.start()
     reached = []
 
-    async def first(agen, cond, timeout_s):
-        async def run():
-            async for v in agen:
-                if cond(v):
-                    return v
-        return await asyncio.wait_for(run(), timeout_s)
+    first = netutil.first
 
     async def fly():
         cfg = mavsdk_asyncio.Configuration.create_with_component_type(mavsdk_asyncio.ComponentType.GROUND_STATION)

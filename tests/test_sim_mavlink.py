@@ -14,6 +14,8 @@ import time
 import numpy as np
 import pytest
 
+import netutil
+
 from sim.api import FlightMode, LandedState
 from sim.mavlink_face import (DEFAULT_RATES_HZ, EARTH_RADIUS_M, MavlinkFace, NoiseConfig, battery_cell_fields,
                               decode_custom_mode, encode_custom_mode, geodetic_to_ned, ned_to_geodetic)
@@ -554,7 +556,7 @@ def test_tlog_uses_simulation_time(tmp_path):
 
 # ---- MAVSDK 4.1.0 -----------------------------------------------------------------------------------------
 def test_mavsdk_smoke():
-    mavsdk_asyncio = pytest.importorskip("mavsdk.asyncio")
+    import mavsdk.asyncio as mavsdk_asyncio  # a declared dependency: missing must fail, not skip
     from mavsdk.asyncio.plugins.action import ActionAsync
     from mavsdk.asyncio.plugins.mission import MissionAsync, MissionItem, MissionPlan
     from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
@@ -583,12 +585,7 @@ def test_mavsdk_smoke():
     thread = threading.Thread(target=sim, daemon=True)
     thread.start()
 
-    async def first(agen, cond, timeout_s):
-        async def run():
-            async for v in agen:
-                if cond(v):
-                    return v
-        return await asyncio.wait_for(run(), timeout_s)
+    first = netutil.first
 
     async def scenario():
         cfg = mavsdk_asyncio.Configuration.create_with_component_type(mavsdk_asyncio.ComponentType.GROUND_STATION)

@@ -15,7 +15,9 @@ from pathlib import Path
 
 import pytest
 
-zenoh = pytest.importorskip("zenoh")
+import netutil
+
+import zenoh  # noqa: E402  (a declared dependency: missing must fail, not skip)
 
 from powersvc.adapters import zenoh_out as zo  # noqa: E402
 from powersvc.config import ZenohOptions  # noqa: E402
@@ -28,18 +30,11 @@ WAIT_S = 10.0
 
 
 def free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return netutil.free_port(socket.SOCK_STREAM)
 
 
 def wait_for(cond, timeout_s: float = WAIT_S, step_s: float = 0.02) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(step_s)
-    return cond()
+    return netutil.wait_for(cond, timeout_s, step_s)
 
 
 def engine_records(vehicle: str = "7"):

@@ -65,13 +65,26 @@ def _allocation_cached(key) -> Allocation:
 
 
 def allocation_for(profile: Profile) -> Allocation:
-    """The profile's allocation, built once per geometry."""
+    """The profile's allocation, built once per geometry (and remembered on the profile object)."""
+    cached = profile.__dict__.get("_allocation")
+    if cached is not None:
+        return cached
     key = (
         tuple(map(tuple, profile.rotor_positions_frd_m.round(12))),
         tuple(profile.rotor_spins),
         profile.rotor.torque_coeff_n_m_s2 / profile.rotor.thrust_coeff_n_s2,
     )
-    return _allocation_cached(key)
+    alloc = _allocation_cached(key)
+    # Profiles are frozen; this is the cached_property pattern (the value depends only on fields).
+    object.__setattr__(profile, "_allocation", alloc)
+    return alloc
+
+
+def _cross(a, b):
+    """a x b over the last axis (np.cross costs more than the arithmetic for a few vectors)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
 
 # --------------------------------------------------------------------------------------------
@@ -265,7 +278,7 @@ def maneuver_power(profile: Profile, kin: KinematicState) -> ManeuverPower:
         _time_derivative(rates, kin.t_s, axis=-2) if kin.ang_acc_frd_rad_s2 is None else np.asarray(kin.ang_acc_frd_rad_s2, dtype=float)
     )
     i_w = np.einsum("ij,...j->...i", inertia, rates)
-    moments = np.einsum("ij,...j->...i", inertia, ang_acc) + np.cross(rates, i_w)
+    moments = np.einsum("ij,...j->...i", inertia, ang_acc) + _cross(rates, i_w)
     wrench = np.concatenate([collective[..., None], moments], axis=-1)
 
     alloc = allocation_for(profile)

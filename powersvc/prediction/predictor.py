@@ -57,10 +57,11 @@ DEFAULT_CRUISE_M_S = 5.0
 DEFAULT_CLIMB_M_S = 3.0
 DEFAULT_LAND_M_S = 0.7
 #: Time-step target: about this many battery steps per run (cutoff is interpolated inside a step;
-#: 200 vs 1600 steps moves p50 by < 0.2 % on a 20 min pack, checked on generic-1500).
-TARGET_STEPS = 200
+#: 100 vs 1600 steps moves p50 by < 3 s (0.2 %) on a 23 min generic-1500 pack; the RC pair is
+#: discretised exactly, so steps of 20 s keep V_rc right).
+TARGET_STEPS = 100
 MIN_DT_S = 0.5
-MAX_DT_S = 10.0
+MAX_DT_S = 20.0
 #: Sustained peak power of the flight, for the cutoff check of ``current``: the 95th
 #: percentile of the measured power averaged over 1 s, over the last 120 s in the air. PX4 and the simulator judge
 #: the cutoff on a voltage low-passed over about a second (PX4 battery.cpp voltage filter), so shorter

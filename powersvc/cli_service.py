@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import math
 import signal
 import socket
 import sys
@@ -18,6 +17,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from powersvc.argtypes import pos_float
 from powersvc.cli import UsageError
 
 log = logging.getLogger(__name__)
@@ -36,16 +36,6 @@ DEMO_SPEED_M_S = 6.0
 
 # ------------------------------------------------------------------------------------------------
 # shared argument helpers
-def _pos_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
-    return v
-
-
 def add_zenoh_flags(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("Zenoh (as the Zenoh examples)")
     g.add_argument("-m", "--mode", choices=("peer", "client", "router"), default=None,
@@ -152,11 +142,11 @@ def _configure_run(p: argparse.ArgumentParser) -> None:
     p.add_argument("--profile", default=None, metavar="NAME", help="vehicle profile name or TOML path (required)")
     p.add_argument("--service-config", default=None, metavar="FILE",
                    help="powersvc TOML file with the same keys as these flags (flags win over it)")
-    p.add_argument("--rate", "--rate-hz", dest="rate_hz", type=_pos_float, default=None, metavar="HZ",
+    p.add_argument("--rate", "--rate-hz", dest="rate_hz", type=pos_float, default=None, metavar="HZ",
                    help=f"publish rate (default {DEFAULT_RATE_HZ:g} Hz)")
     p.add_argument("--plan", default=None, metavar="FILE",
                    help="QGroundControl .plan mission (default: downloaded from the vehicle)")
-    p.add_argument("--stale-after-s", type=_pos_float, default=None, metavar="S",
+    p.add_argument("--stale-after-s", type=pos_float, default=None, metavar="S",
                    help=f"telemetry silence before records say stale (default {DEFAULT_STALE_AFTER_S:g} s)")
     p.add_argument("--source-system", type=int, default=None, metavar="ID",
                    help="our MAVLink system id for mission requests (default 255)")
@@ -166,7 +156,7 @@ def _configure_run(p: argparse.ArgumentParser) -> None:
                    default=None, help="the pack capacity in the profile is not trusted (estimated online)")
     p.add_argument("--no-zenoh", dest="zenoh_enabled", action="store_const", const=False, default=None,
                    help="MAVLink output only")
-    p.add_argument("--duration", type=_pos_float, default=None, metavar="S", help="stop after S seconds")
+    p.add_argument("--duration", type=pos_float, default=None, metavar="S", help="stop after S seconds")
     p.add_argument("--print-config", action="store_true", help="print the effective configuration and exit")
     add_zenoh_flags(p)
     p.set_defaults(func=cmd_run)
@@ -232,9 +222,9 @@ def _configure_replay(p: argparse.ArgumentParser) -> None:
     p.add_argument("--profile", required=True, metavar="NAME", help="vehicle profile name or TOML path")
     p.add_argument("--out", default=None, metavar="FILE", help="write prediction records as JSON lines")
     p.add_argument("--zenoh", action="store_true", help="also publish on Zenoh (keys powersvc/<log name>/...)")
-    p.add_argument("--speed", type=_pos_float, default=None, metavar="N",
+    p.add_argument("--speed", type=pos_float, default=None, metavar="N",
                    help="N x real time (default: as fast as possible)")
-    p.add_argument("--rate", "--rate-hz", dest="rate_hz", type=_pos_float, default=2.0, metavar="HZ",
+    p.add_argument("--rate", "--rate-hz", dest="rate_hz", type=pos_float, default=2.0, metavar="HZ",
                    help="predictions per second of log time (default 2)")
     p.add_argument("--plan", default=None, metavar="FILE", help="QGroundControl .plan flown in the log")
     p.add_argument("--capacity-unknown", action="store_true", help="estimate the pack capacity online")
@@ -310,7 +300,7 @@ def _configure_listen(p: argparse.ArgumentParser) -> None:
                         "matches powersvc/*/alive)")
     p.add_argument("--brief", action="store_true", help="predictions as one human-readable line")
     p.add_argument("--count", type=int, default=0, metavar="N", help="exit after N records")
-    p.add_argument("--duration", type=_pos_float, default=None, metavar="S", help="exit after S seconds")
+    p.add_argument("--duration", type=pos_float, default=None, metavar="S", help="exit after S seconds")
     add_zenoh_flags(p)
     p.set_defaults(func=cmd_listen)
 
@@ -432,11 +422,11 @@ def cmd_demo(args) -> int:
 
 def _configure_demo(p: argparse.ArgumentParser) -> None:
     p.add_argument("--profile", default=DEMO_PROFILE, metavar="NAME", help=f"profile (default {DEMO_PROFILE})")
-    p.add_argument("--speedup", type=_pos_float, default=DEMO_SPEEDUP, metavar="N",
+    p.add_argument("--speedup", type=pos_float, default=DEMO_SPEEDUP, metavar="N",
                    help=f"simulation speed, x real time (default {DEMO_SPEEDUP:g})")
-    p.add_argument("--duration", type=_pos_float, default=None, metavar="S",
+    p.add_argument("--duration", type=pos_float, default=None, metavar="S",
                    help="stop after S seconds of wall time (default: when the vehicle has landed)")
-    p.add_argument("--rate", "--rate-hz", dest="rate_hz", type=_pos_float, default=DEMO_RATE_HZ, metavar="HZ",
+    p.add_argument("--rate", "--rate-hz", dest="rate_hz", type=pos_float, default=DEMO_RATE_HZ, metavar="HZ",
                    help=f"publish rate, wall clock (default {DEMO_RATE_HZ:g} Hz)")
     p.add_argument("--seed", type=int, default=0, help="simulator seed")
     p.set_defaults(func=cmd_demo)

@@ -12,6 +12,7 @@ import math
 import sys
 from pathlib import Path
 
+from powersvc.argtypes import nonneg_float, pos_float
 from powersvc.core import effects as fx
 from powersvc.core.profile import ProfileError, shipped_profile_names
 
@@ -44,28 +45,8 @@ def _triple(text: str):
     return vals
 
 
-def _pos_float(text: str):
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
-    return v
-
-
-def _nonneg_float(text: str):
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(v) and v >= 0):
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
-    return v
-
-
 def _soc(text: str):
-    v = _pos_float(text)
+    v = pos_float(text)
     if v > 1:
         raise argparse.ArgumentTypeError(f"initial SoC must be in (0, 1], got {text!r}")
     return v
@@ -95,22 +76,22 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"MAVLink output (pymavlink URL), repeatable; default {' '.join(DEFAULT_OUT)} "
                         "(with --scenario: none); vehicle i uses port + i except 14550")
     pace = p.add_mutually_exclusive_group()
-    pace.add_argument("--speedup", type=_pos_float, default=None, metavar="N",
+    pace.add_argument("--speedup", type=pos_float, default=None, metavar="N",
                       help="run N x faster than real time (default: 1 without --scenario)")
     pace.add_argument("--lockstep", action="store_true",
                       help="as fast as possible, all timestamps simulation time (default with --scenario)")
     p.add_argument("--vehicles", type=_vehicles, default=1, metavar="N", help="vehicles with sysids 1..N")
     p.add_argument("--wind", type=_triple, default=(0.0, 0.0, 0.0), metavar="N,E,D", help="mean wind NED, m/s")
-    p.add_argument("--turbulence", type=_nonneg_float, default=0.0, metavar="SIGMA", help="gust sigma, m/s")
+    p.add_argument("--turbulence", type=nonneg_float, default=0.0, metavar="SIGMA", help="gust sigma, m/s")
     p.add_argument("--effect", type=_effect, action="append", default=[], metavar="ID",
                    help="switch an effect on (repeatable)")
-    p.add_argument("--payload-kg", type=_nonneg_float, default=None, help="payload mass (payload_mass effect)")
-    p.add_argument("--avionics-w", type=_nonneg_float, default=None, help="avionics load (avionics_load effect)")
+    p.add_argument("--payload-kg", type=nonneg_float, default=None, help="payload mass (payload_mass effect)")
+    p.add_argument("--avionics-w", type=nonneg_float, default=None, help="avionics load (avionics_load effect)")
     p.add_argument("--scenario", type=Path, default=None, metavar="FILE", help="fly a scenario TOML and exit")
     p.add_argument("--tlog", type=Path, default=None, metavar="PATH", help="telemetry log of what the face sends")
     p.add_argument("--truth", type=Path, default=None, metavar="PATH", help="ground-truth .npz")
     p.add_argument("--seed", type=int, default=0, help="random seed (vehicle i uses seed + i)")
-    p.add_argument("--duration", type=_pos_float, default=None, metavar="S",
+    p.add_argument("--duration", type=pos_float, default=None, metavar="S",
                    help="stop after S simulated seconds (default: until Ctrl-C, or the scenario's end)")
     p.add_argument("--initial-soc", type=_soc, default=None, metavar="X", help="initial state of charge 0..1")
     p.add_argument("--signing-key-file", type=Path, default=None, metavar="PATH",

@@ -93,7 +93,7 @@ class Controller:
         self._pinv_cols = [self.pinv[:, k].tolist() for k in range(4)]
         n = profile.n_rotors
         self.n = n
-        self.t_max_each = profile.rotor.thrust_coeff_n_s2 * profile.rotor.max_speed_rad_s**2
+        self.t_max_each = profile.rotor.max_thrust_n
         self.collective_max = COLLECTIVE_MAX_FRACTION * n * self.t_max_each
         self.omega_idle = IDLE_SPEED_FRACTION * profile.rotor.max_speed_rad_s
         tau = profile.rotor.time_constant_s

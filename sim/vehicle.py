@@ -19,7 +19,7 @@ import numpy as np
 from powersvc.core import battery as bat
 from powersvc.core.profile import Profile, load_profile
 from powersvc.core.units import ah_to_mah
-from sim.api import BatteryTruth, CommandResult, FlightMode, LandedState, MissionItem, VehicleSnapshot
+from sim.api import BatteryTruth, CommandResult, FlightMode, MissionItem, VehicleSnapshot
 
 from .commander import DEFAULT_PARAMS, Commander
 from .control import Controller

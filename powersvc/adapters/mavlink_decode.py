@@ -66,7 +66,7 @@ NON_VEHICLE_MAV_TYPES = frozenset(
 )
 
 from powersvc.core.units import (  # noqa: E402  (after the dialect environment is set)
-    cm_to_m, cv_to_v, mg_to_m_s2, mm_to_m, mrad_to_rad, ms_to_s, percent_to_fraction, pwm_us_to_unit, us_to_s,
+    cm_to_m, cv_to_v, mg_to_m_s2, mm_to_m, ms_to_s, percent_to_fraction, pwm_us_to_unit, us_to_s,
 )
 
 

@@ -105,6 +105,11 @@ class RotorParams:
         return math.pi * self.radius_m**2
 
     @property
+    def max_thrust_n(self) -> float:
+        """Static thrust of one rotor at its maximum speed and the reference density."""
+        return self.thrust_coeff_n_s2 * self.max_speed_rad_s**2
+
+    @property
     def solidity(self) -> float:
         """Blade solidity sigma = N c / (pi R)."""
         return self.blades * self.chord_m / (math.pi * self.radius_m)
@@ -468,7 +473,7 @@ def _validate(p: Profile) -> None:
     if np.linalg.matrix_rank(np.vstack([np.ones(p.n_rotors), -pos[:, 1], pos[:, 0], p.rotor_spins])) < 4:
         raise ProfileError(f"{where}.geometry: rotor layout cannot control roll, pitch, yaw and thrust independently")
     # The vehicle must be able to hover: max static thrust above weight.
-    t_max = p.rotor.thrust_coeff_n_s2 * p.rotor.max_speed_rad_s**2 * p.n_rotors
+    t_max = p.rotor.max_thrust_n * p.n_rotors
     if t_max <= p.airframe.mass_kg * p.airframe.g_m_s2:
         raise ProfileError(f"{where}.rotor.max_speed_rad_s: maximum thrust {t_max:.1f} N cannot lift the airframe")
 

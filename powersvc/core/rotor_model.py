@@ -195,21 +195,12 @@ def rotor_inflow(profile: Profile, v_air_frd_m_s, rates_frd_rad_s=None):
 
     Returns (v_par (..., n), v_perp (..., n)); v_perp > 0 when air flows down through the disc.
     """
-    v = np.asarray(v_air_frd_m_s, dtype=float)
-    vx, vy, vz = v[..., 0, None], v[..., 1, None], v[..., 2, None]
+    v = np.asarray(v_air_frd_m_s, dtype=float)[..., None, :]
     if rates_frd_rad_s is not None:
-        # Hub velocity adds omega x r_i (written out: np.cross costs more than the rest here).
-        w = np.asarray(rates_frd_rad_s, dtype=float)
-        wx, wy, wz = w[..., 0, None], w[..., 1, None], w[..., 2, None]
-        pos = profile.rotor_positions_frd_m
-        rx, ry, rz = pos[:, 0], pos[:, 1], pos[:, 2]
-        vx = vx + (wy * rz - wz * ry)
-        vy = vy + (wz * rx - wx * rz)
-        vz = vz + (wx * ry - wy * rx)
-    v_par = np.sqrt(vx * vx + vy * vy)
-    v_perp = -vz
-    return np.broadcast_to(v_par, np.broadcast_shapes(v_par.shape, v_perp.shape)), np.broadcast_to(
-        v_perp, np.broadcast_shapes(v_par.shape, v_perp.shape))
+        # Hub velocity adds omega x r_i.
+        v = v + _cross(np.asarray(rates_frd_rad_s, dtype=float)[..., None, :], profile.rotor_positions_frd_m)
+    vx, vy, vz = v[..., 0], v[..., 1], v[..., 2]
+    return np.sqrt(vx * vx + vy * vy), -vz
 
 
 def avionics_power_w(profile: Profile) -> float:
@@ -283,7 +274,7 @@ def maneuver_power(profile: Profile, kin: KinematicState) -> ManeuverPower:
 
     alloc = allocation_for(profile)
     thrust = alloc.thrusts(wrench)
-    t_max = profile.rotor.thrust_coeff_n_s2 * profile.rotor.max_speed_rad_s**2
+    t_max = profile.rotor.max_thrust_n
     saturated = (thrust < 0) | (thrust > t_max)
 
     v_air_b = rotate_to_body(R, v_air)

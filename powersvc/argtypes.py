@@ -1,0 +1,30 @@
+"""argparse value types shared by the ``powersvc`` and ``powersim`` command lines (one clear
+message per bad value; the parsers turn it into one line and exit code 2)."""
+from __future__ import annotations
+
+import argparse
+import math
+
+
+def _finite(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return v
+
+
+def pos_float(text: str) -> float:
+    v = _finite(text)
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
+    return v
+
+
+def nonneg_float(text: str) -> float:
+    v = _finite(text)
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
+    return v

@@ -117,6 +117,7 @@ class VehicleEngine:
         self._implausible_v = math.nan
         self._airborne_since = math.nan
         self._last_kin_key = None
+        self._last_battery_t = math.nan
         self._last_on_ground = None
         self._t0_vehicle = math.nan
         self._t_offset = 0.0
@@ -253,7 +254,12 @@ class VehicleEngine:
             carrying = math.isfinite(p_meas) and p_meas >= KP_MIN_HOVER_POWER_FRACTION * self._hover_model_w(sample.alt_amsl_m)
         else:
             carrying = sample.in_air is True and t - self._airborne_since >= KP_AIRBORNE_SETTLE_S
-        self.ekf.step(t, v, i, self._model_w if carrying else math.nan)
+        # A battery measurement repeated by a sample of another message is fused once (the filter
+        # would otherwise count it as several independent measurements and grow overconfident).
+        bt = float(sample.battery_t_s)
+        if not (math.isfinite(bt) and bt == self._last_battery_t):
+            self.ekf.step(t, v, i, self._model_w if carrying else math.nan)
+        self._last_battery_t = bt
         self.model_window.add(t, self._model_w)
         # Peaks from the measured power (what pulls the voltage down; the model's derived accelerations
         # are noisier), once the vehicle carries itself (no spool-up transients), in model watts.

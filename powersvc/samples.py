@@ -34,6 +34,10 @@ class TelemetrySample:
     #: Charge drawn since boot as the autopilot counts it (mAh -> Ah), NaN if not reported.
     consumed_ah: float = NAN
     consumed_wh: float = NAN
+    #: Vehicle time of the battery measurement (voltage, current) this sample carries. A sample
+    #: emitted by another message repeats the last one: a filter must not fuse it twice. NaN: the
+    #: source does not say (every sample is then a new measurement).
+    battery_t_s: float = NAN
     #: Autopilot's own remaining fraction 0..1 (NaN if not reported / -1 sentinel).
     autopilot_remaining: float = NAN
     #: Autopilot's own time-remaining estimate in s (NaN when 0 = unknown).

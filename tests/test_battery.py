@@ -245,3 +245,58 @@ def test_cutoff_is_checked_at_the_sustained_peak():
     soc = 1.0 - peaky.charge_ah / b.capacity_ah
     i, v, ok = bat.solve_current(bat.ocv_v(b, soc), peaky.final_state.v_rc_v, b.r0_ohm, 400.0)
     assert ok and v == pytest.approx(b.cutoff_voltage_v, abs=0.05)
+
+
+def _piecewise_case(seed: int, n: int = 40):
+    """A batch of packs (aged, part-charged) on random piecewise-constant demands with peaks."""
+    import dataclasses
+
+    rng = np.random.default_rng(seed)
+    b0 = load_profile("generic-1500").battery
+    breaks = np.sort(rng.uniform(0.0, 900.0, (n, 3)), axis=1)
+    breaks[:4] = np.inf  # constant demand
+    pw = rng.uniform(80.0, 400.0, (n, 4))
+    pk = pw * rng.uniform(1.0, 1.6, (n, 4))
+    # A 20 % reserve: light members reach it before the cutoff voltage.
+    bp = dataclasses.replace(b0, capacity_ah=rng.uniform(0.6, 1.1, n) * b0.capacity_ah,
+                             r0_ohm=rng.uniform(0.5, 2.5, n) * b0.r0_ohm, reserve_ah=0.2 * b0.capacity_ah)
+    st = bat.BatteryState(soc=rng.uniform(0.05, 1.0, n), v_rc_v=rng.uniform(0.0, 0.5, n),
+                          consumed_ah=np.zeros(n), consumed_wh=np.zeros(n))
+    return bp, st, breaks, pw, pk
+
+
+def _stepwise(bp, st, breaks, pw, pk, dt, max_s):
+    rows = np.arange(len(pw))
+    return en.simulate_to_cutoff(bp, lambda t, _s: pw[rows, (breaks <= t).sum(1)], dt, state=st, record_trace=False,
+                                 max_s=max_s, peak_power_w=None if pk is None else (lambda t, _s: pk[rows, (breaks <= t).sum(1)]))
+
+
+@pytest.mark.parametrize("seed,dt,max_s,peaks", [(1, 12.0, 6 * 3600.0, True), (2, 3.0, 6 * 3600.0, False),
+                                                   (3, 9.0, 600.0, True)])
+def test_block_solver_equals_the_step_by_step_simulation(seed, dt, max_s, peaks):
+    """The block solver is the same discrete model: same reasons, times, energies and final states.
+    dt = 3 s spans several blocks (cutoffs beyond BLOCK_STEPS steps); max_s = 600 s leaves members flying."""
+    bp, st, breaks, pw, pk = _piecewise_case(seed)
+    breaks[5], pw[5, 1] = (30.0, 60.0, 90.0), np.nan  # unknown demand on the second leg
+    pw[6, :] = 5000.0  # beyond the pack's maximum power: brownout
+    st = dataclasses.replace(st, soc=np.where(np.arange(len(pw)) == 7, 0.1, st.soc))  # below the reserve
+    ref = _stepwise(bp, st, breaks, pw, pk if peaks else None, dt, max_s)
+    got = en.simulate_piecewise_to_cutoff(bp, breaks, pw, dt, peak_power_w=pk if peaks else None, state=st, max_s=max_s)
+    assert list(got.reason) == list(ref.reason)
+    expected = {"cutoff_voltage", "brownout", "reserve"} | ({"max_time"} if max_s < 3600 else {"unknown_power"})
+    assert expected <= set(ref.reason)
+    np.testing.assert_array_equal(np.isnan(got.time_s), np.isnan(ref.time_s))
+    # Fixed-point tolerance 1e-5 of the current: times agree far below a second.
+    np.testing.assert_allclose(got.time_s, ref.time_s, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(got.energy_wh, ref.energy_wh, rtol=1e-5, atol=1e-9)
+    np.testing.assert_allclose(got.charge_ah, ref.charge_ah, rtol=1e-5, atol=1e-9)
+    np.testing.assert_allclose(got.final_state.soc, ref.final_state.soc, rtol=1e-5, atol=1e-9)
+    np.testing.assert_allclose(got.final_state.v_rc_v, ref.final_state.v_rc_v, rtol=1e-4, atol=1e-7)
+
+
+def test_block_solver_rejects_bad_shapes():
+    b = load_profile("generic-1500").battery
+    with pytest.raises(ValueError, match="breaks_s"):
+        en.simulate_piecewise_to_cutoff(b, np.zeros((2, 1)), np.zeros((2, 1)), 1.0)
+    with pytest.raises(ValueError, match="dt_s"):
+        en.simulate_piecewise_to_cutoff(b, np.zeros((2, 0)), np.zeros((2, 1)), 0.0)

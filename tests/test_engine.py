@@ -223,3 +223,22 @@ def test_kinematic_filter_fuses_samples_of_one_instant_without_reset():
         t = 0.2 * (k // 2)  # two samples per instant, as a logger cycle emits them
         kf.update(t, (1.0 + 0.1 * t, 0.0, 0.0), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0))
     assert kf.resets == 0
+
+
+def test_a_repeated_battery_measurement_is_fused_once(short_flight):
+    """Samples emitted by other messages carry the last battery measurement (same battery_t_s):
+    fusing it again would shrink the filter's covariance as if it were new information."""
+    once, thrice = engine(), engine()
+    for s in short_flight.samples[:200]:
+        s = dataclasses.replace(s, battery_t_s=s.t_s)
+        once.update(s)
+        thrice.update(s)
+        for _ in range(2):
+            thrice.update(dataclasses.replace(s, t_s=s.t_s + 0.01))  # a position message 10 ms later
+    np.testing.assert_allclose(thrice.ekf.P, once.ekf.P, rtol=1e-6, atol=1e-15)
+    # Without battery_t_s (a source that does not say), every sample counts: the covariance shrinks more.
+    blind = engine()
+    for s in short_flight.samples[:200]:
+        for dt in (0.0, 0.01, 0.01):
+            blind.update(dataclasses.replace(s, t_s=s.t_s + dt, battery_t_s=math.nan))
+    assert blind.ekf.P[0, 0] < once.ekf.P[0, 0]

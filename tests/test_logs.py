@@ -180,6 +180,19 @@ def test_sys_status_is_fallback_only():
     assert math.isnan(s.voltage_v) and math.isnan(s.current_a) and math.isnan(s.autopilot_remaining)
 
 
+def test_battery_measurement_time_is_carried_by_later_samples():
+    """A LOCAL_POSITION_NED sample repeats the last battery values: battery_t_s says they are old."""
+    mav = _mav()
+    dec = md.MavlinkDecoder()
+    rx = md.new_mavlink()
+    bs = mav.battery_status_encode(0, 0, 0, 2500, [16000] + [65535] * 9, 900, 1, 1, 50, 0)
+    s1 = dec.decode(rx.decode(bytearray(bs.pack(mav))), 2.0)
+    lpn = mav.local_position_ned_encode(2100, 0.0, 0.0, -5.0, 1.0, 0.0, 0.0)
+    s2 = dec.decode(rx.decode(bytearray(lpn.pack(mav))), 2.1)
+    assert s1.battery_t_s == s1.t_s == pytest.approx(2.0)
+    assert s2.t_s == pytest.approx(2.1) and s2.battery_t_s == s1.battery_t_s and s2.voltage_v == s1.voltage_v
+
+
 def test_time_base_switches_from_log_clock_to_boot_clock():
     mav = _mav()
     rx = md.new_mavlink()

@@ -413,8 +413,9 @@ class _ColumnarSource(LogSource):
                 lists[k] = a.tolist()
         t = self.t_s.tolist()
         veh = self.vehicle
+        # One row per battery record: every sample carries a new battery measurement.
         for i in range(n):
-            yield TelemetrySample(t_s=t[i], vehicle=veh, **{k: lists[k][i] for k in names})
+            yield TelemetrySample(t_s=t[i], vehicle=veh, battery_t_s=t[i], **{k: lists[k][i] for k in names})
 
     def _compute_capabilities(self) -> SourceCapabilities:
         caps = SourceCapabilities(name=f"{self.kind} {os.path.basename(self.path)}")

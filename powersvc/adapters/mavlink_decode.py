@@ -149,6 +149,7 @@ class SampleAssembler:
         self._offset_s: float | None = None  # boot time - log time, from the last timed message
         self._t_last: float | None = None
         self._t_emit_last: float = -math.inf
+        self._t_msg = math.nan  # time of the message being handled
         self._battery_status_seen = False
         self._imu_rank = 0  # 3 HIGHRES, 2 SCALED, 1 RAW: a better IMU message wins for good
         self._gpi_seen = False
@@ -205,6 +206,7 @@ class SampleAssembler:
         if h is None:
             return None
         t = self._time(msg, log_time_s)
+        self._t_msg = t
         self.n_used += 1
         if not h(msg):
             return None
@@ -231,6 +233,7 @@ class SampleAssembler:
         v["voltage_v"] = math.nan if m.voltage_battery == UINT16_MAX else _f(units.mv_to_v(m.voltage_battery))
         v["current_a"] = math.nan if m.current_battery < 0 else _f(units.ca_to_a(m.current_battery))
         v["autopilot_remaining"] = math.nan if m.battery_remaining < 0 else percent_to_fraction(m.battery_remaining)
+        v["battery_t_s"] = self._t_msg
         return True
 
     def _battery_status(self, m) -> bool:
@@ -252,6 +255,7 @@ class SampleAssembler:
         v["autopilot_remaining"] = math.nan if m.battery_remaining < 0 else percent_to_fraction(m.battery_remaining)
         tr = getattr(m, "time_remaining", 0)
         v["autopilot_time_remaining_s"] = math.nan if tr <= 0 else float(tr)
+        v["battery_t_s"] = self._t_msg
         return True
 
     def _attitude(self, m) -> bool:

@@ -80,6 +80,20 @@ def docv_dsoc_v(params: BatteryParams, soc):
 
 
 # --------------------------------------------------------------------------------------------
+def _root_current(e, disc, p):
+    """The physical root I = 2 P / (E + sqrt(E^2 - 4 R0 P)) where ``disc`` = E^2 - 4 R0 P >= 0."""
+    return 2.0 * p / (e + np.sqrt(np.maximum(disc, 0.0)))
+
+
+def solve_current_feasible(ocv_v, v_rc_v, r0_ohm, power_w):
+    """:func:`solve_current`'s current where the power is feasible (elsewhere not meaningful), without
+    the checks: for iterations over many points of one trajectory (``endurance``) whose infeasible
+    points are found afterwards with :func:`solve_current`."""
+    e = ocv_v - v_rc_v
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return _root_current(e, e * e - 4.0 * r0_ohm * power_w, power_w)
+
+
 def solve_current(ocv_v, v_rc_v, r0_ohm, power_w):
     """Current that delivers ``power_w`` at the terminals: P = V I with V = OCV - V_rc - R0 I.
 
@@ -93,9 +107,8 @@ def solve_current(ocv_v, v_rc_v, r0_ohm, power_w):
     p = np.asarray(power_w, dtype=float)
     disc = e * e - 4.0 * r0 * p
     feasible = (disc >= 0.0) & (e > 0.0)
-    root = np.sqrt(np.where(feasible, disc, 0.0))
     with np.errstate(divide="ignore", invalid="ignore"):
-        i_ok = np.where(feasible, 2.0 * p / (e + root), 0.0)
+        i_ok = np.where(feasible, _root_current(e, disc, p), 0.0)
         # Max-power point; with R0 = 0 and E <= 0 there is no current that helps: none flows.
         i_max = np.where(r0 > R0_MIN_OHM, np.maximum(e, 0.0) / (2.0 * r0), 0.0)
     current = np.where(feasible, i_ok, i_max)
@@ -122,6 +135,16 @@ def _circuit(params: BatteryParams, effects: EffectConfig | None):
     return np.asarray(params.r0_ohm, dtype=float) * scale, params.rc_r1_ohm, params.rc_c1_f, True
 
 
+def rc_decay(r1_ohm, c1_f, dt_s: float):
+    """Zero-order-hold factor of the RC pair over ``dt_s``: V_rc' = V_rc d + R1 I (1 - d), d = exp(-dt / (R1 C1)).
+
+    Exact for a current held constant over the step; d = 0 without the pair (R1 = 0: V_rc = R1 I = 0).
+    """
+    r1 = np.asarray(r1_ohm, dtype=float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(r1 > 0, np.exp(-dt_s / (r1 * np.asarray(c1_f, dtype=float))), 0.0)
+
+
 def _advance(params: BatteryParams, soc, v_rc, consumed_ah, consumed_wh, current, voltage, dt_s, r1, c1, rc_on):
     """Exact zero-order-hold update for one step of length ``dt_s`` at constant ``current``."""
     cap_ah = np.asarray(params.capacity_ah, dtype=float)
@@ -129,8 +152,7 @@ def _advance(params: BatteryParams, soc, v_rc, consumed_ah, consumed_wh, current
     soc_new = soc - dq_ah / cap_ah
     if rc_on:
         r1 = np.asarray(r1, dtype=float)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            decay = np.where(r1 > 0, np.exp(-dt_s / (r1 * np.asarray(c1, dtype=float))), 0.0)
+        decay = rc_decay(r1, c1, dt_s)
         v_rc_new = v_rc * decay + r1 * current * (1.0 - decay)
     else:
         v_rc_new = np.zeros_like(v_rc)

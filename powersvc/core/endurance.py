@@ -95,8 +95,7 @@ def simulate_to_cutoff(
     v_cut = np.asarray(params.cutoff_voltage_v, dtype=float)
     reserve = np.asarray(params.reserve_ah, dtype=float)
     r1 = np.asarray(r1, dtype=float)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        decay = np.where(r1 > 0, np.exp(-dt_s / (r1 * np.asarray(c1, dtype=float))), 0.0) if rc_on else np.asarray(0.0)
+    decay = bat.rc_decay(r1, c1, dt_s) if rc_on else np.asarray(0.0)
 
     shapes = [np.shape(st.soc), np.shape(cap), np.shape(r0), np.shape(v_cut), np.shape(reserve), np.shape(r1)]
     if p_const is not None:
@@ -220,6 +219,199 @@ def simulate_to_cutoff(
         trace_soc=np.asarray(tr_soc).reshape((-1,) + shape),
         trace_power_w=np.asarray(tr_p).reshape((-1,) + shape),
     )
+
+
+#: Steps solved together by :func:`simulate_piecewise_to_cutoff` (one block of the time grid; members
+#: still flying at its end continue in the next). The predictor aims at ~100 steps per run, so one
+#: block usually holds every member's cutoff.
+BLOCK_STEPS = 128
+#: Fixed-point iteration of a block stops when no current moves by more than this fraction of itself
+#: (plus ``BLOCK_CURRENT_ATOL_A``): the time to cutoff then carries a relative error of the same order,
+#: 0.02 s in a 30 min flight, far below anything reported (and below MAVLink's 10 mA current resolution).
+BLOCK_CURRENT_RTOL = 1e-5
+BLOCK_CURRENT_ATOL_A = 1e-9
+#: Bound on the iterations of one block. Iteration m is exact for the first m steps (the system is
+#: causal), so BLOCK_STEPS iterations always converge; in practice 10-20 do (see the docstring).
+BLOCK_MAX_ITERS = BLOCK_STEPS + 1
+
+
+def _cumsum_before(a: np.ndarray) -> np.ndarray:
+    """Sum of the steps before each step, along axis 1 (a step's own NaN does not reach its start)."""
+    out = np.zeros_like(a)
+    np.cumsum(a[:, :-1], axis=1, out=out[:, 1:])
+    return out
+
+
+def simulate_piecewise_to_cutoff(
+    params: BatteryParams,
+    breaks_s: np.ndarray,
+    power_w: np.ndarray,
+    dt_s: float,
+    *,
+    peak_power_w: np.ndarray | None = None,
+    state: bat.BatteryState | None = None,
+    effects: EffectConfig | None = None,
+    max_s: float = DEFAULT_MAX_S,
+) -> EnduranceResult:
+    """:func:`simulate_to_cutoff` for a batch of piecewise-constant demands, solved a block of steps at once.
+
+    Member ``b`` draws ``power_w[b, j]`` while ``t < breaks_s[b, j]`` (the first such ``j``; pad
+    ``breaks_s`` with ``inf``) and ``power_w[b, -1]`` after the last break; ``peak_power_w`` (same
+    shape) is the sustained peak checked for the cutoff. ``breaks_s``: (B, L); ``power_w``: (B, L + 1).
+    The battery fields of ``params`` and of ``state`` may be scalars or (B,) arrays; the RC pair
+    (R1, C1) must be one scalar pair.
+
+    Same discrete model, same step rule, same crossing interpolation and the same results (to
+    ``BLOCK_CURRENT_RTOL``) as :func:`simulate_to_cutoff` with the equivalent power function, but
+    instead of one numpy step per time step it solves ``BLOCK_STEPS`` steps together: the currents
+    of the block are iterated to their fixed point (state along the block from the currents by a
+    cumulative sum for the charge and a first-order linear filter for the RC pair, then the
+    currents from the state by :func:`battery.solve_current`). Each iteration makes one more step
+    exact and shrinks the error of the later ones by the factor
+    (fraction of the charge drawn in the block) x (dOCV/dSoC) / (terminal voltage), ~0.2 for a whole
+    discharge, so 6-10 iterations reach ``BLOCK_CURRENT_RTOL``.
+    """
+    from scipy.signal import lfilter  # scipy: the linear recurrence of the RC pair in C along the grid
+
+    if not dt_s > 0 or not math.isfinite(dt_s):
+        raise ValueError(f"dt_s must be a positive finite number, got {dt_s}")
+    breaks = np.asarray(breaks_s, dtype=float)
+    pw = np.asarray(power_w, dtype=float)
+    if breaks.ndim != 2 or pw.shape != (breaks.shape[0], breaks.shape[1] + 1):
+        raise ValueError(f"breaks_s must be (B, L) and power_w (B, L + 1), got {breaks.shape} and {pw.shape}")
+    pk = pw if peak_power_w is None else np.maximum(np.asarray(peak_power_w, dtype=float), pw)  # a peak >= the mean
+    if pk.shape != pw.shape:
+        raise ValueError(f"peak_power_w must have the shape of power_w {pw.shape}, got {pk.shape}")
+    nb = pw.shape[0]
+    st = bat.initial_state(params) if state is None else state
+    r0, r1, c1, rc_on = bat._circuit(params, effects)
+    decay = bat.rc_decay(r1, c1, dt_s) if rc_on else np.asarray(0.0)
+    if np.ndim(decay) or np.ndim(r1):
+        raise ValueError("simulate_piecewise_to_cutoff needs one scalar RC pair (R1, C1) for the batch")
+    decay, r1 = float(decay), float(r1) if rc_on else 0.0
+    gain = r1 * (1.0 - decay)
+
+    def full(x):
+        return np.broadcast_to(np.asarray(x, dtype=float), (nb,)).copy()
+
+    soc, v_rc = full(st.soc), full(st.v_rc_v if rc_on else 0.0)
+    q, e = full(st.consumed_ah), full(st.consumed_wh)
+    cap, v_cut, reserve, r0 = (full(x) for x in (params.capacity_ah, params.cutoff_voltage_v, params.reserve_ah, r0))
+    time_s = np.full(nb, np.nan)
+    reason = np.zeros(nb, dtype=np.int8)
+    v_prev = np.full(nb, np.nan)
+    dq_prev = np.zeros(nb)
+    de_prev = np.zeros(nb)
+
+    at_res = soc * cap <= reserve + bat.CHARGE_TOLERANCE_AH
+    reason[at_res] = _RESERVE
+    time_s[at_res] = 0.0
+    live = np.flatnonzero(~at_res)
+    n_steps = int(math.ceil(max_s / dt_s))
+    k0 = 0
+    while live.size and k0 < n_steps:
+        kb = min(BLOCK_STEPS, n_steps - k0)
+        t_k = (k0 + np.arange(kb)) * dt_s
+        # Leg of every step: the number of breaks at or before its start (as the step function sees it).
+        leg = (breaks[live][:, None, :] <= t_k[None, :, None]).sum(axis=2)
+        p = np.take_along_axis(pw[live], leg, axis=1)
+        p_chk = np.take_along_axis(pk[live], leg, axis=1)
+        soc0, vrc0, r0l, capl = soc[live, None], v_rc[live, None], r0[live, None], cap[live, None]
+        zi = decay * vrc0
+
+        def state_along(i_a):
+            # Steps after a member's cutoff (a demand it cannot meet: infinite or NaN currents) feed only
+            # later steps, which are discarded; their floating-point warnings mean nothing.
+            with np.errstate(invalid="ignore", over="ignore"):
+                return _state_along(i_a)
+
+        def _state_along(i_a):
+            dq = i_a * (dt_s / S_PER_H)
+            soc_k = soc0 - _cumsum_before(dq) / capl
+            after = lfilter([gain], [1.0, -decay], i_a, axis=1, zi=zi)[0] if rc_on else np.zeros_like(i_a)
+            vrc_k = np.concatenate([vrc0, after[:, :-1]], axis=1)
+            return dq, soc_k, vrc_k, after
+
+        cur = bat.solve_current(bat.ocv_v(params, soc0), vrc0, r0l, p)[0]
+        for _it in range(BLOCK_MAX_ITERS):
+            _, soc_k, vrc_k, _ = state_along(cur)
+            new = bat.solve_current_feasible(bat.ocv_v(params, soc_k), vrc_k, r0l, p)
+            # NaN demand is unknown from its step on; those steps never converge and never matter.
+            moved = np.abs(new - cur) > BLOCK_CURRENT_RTOL * np.abs(new) + BLOCK_CURRENT_ATOL_A
+            cur = new
+            if not moved.any():
+                break
+        dq, soc_k, vrc_k, vrc_after = state_along(cur)
+        ocv = bat.ocv_v(params, soc_k)
+        cur, volt, feas = bat.solve_current(ocv, vrc_k, r0l, p)
+        if peak_power_w is None:
+            v_chk, feas_chk = volt, feas
+        else:
+            _, v_chk, feas_pk = bat.solve_current(ocv, vrc_k, r0l, p_chk)
+            feas_chk = feas_pk & feas
+        de = volt * cur * (dt_s / S_PER_H)
+        q_k = q[live, None] + _cumsum_before(dq)
+        e_k = e[live, None] + _cumsum_before(de)
+
+        unknown = np.isnan(p)
+        brown = ~feas_chk & ~unknown
+        cut = ~brown & ~unknown & (v_chk <= v_cut[live, None])
+        soc_after = soc_k - dq / capl
+        rem_old, rem_new = soc_k * capl, soc_after * capl
+        res = rem_new <= reserve[live, None] + bat.CHARGE_TOLERANCE_AH
+        volt_ev = unknown | brown | cut
+        kv = np.where(volt_ev.any(axis=1), volt_ev.argmax(axis=1), kb)
+        kr = np.where(res.any(axis=1), res.argmax(axis=1), kb)
+        rows = np.arange(live.size)
+
+        # Voltage events at step kv (checked at its start, before the step is taken).
+        ev = kv < kb
+        ev &= kv <= kr
+        if ev.any():
+            r, k = rows[ev], kv[ev]
+            g = live[ev]
+            vp = np.where(k > 0, v_chk[r, np.maximum(k - 1, 0)], v_prev[g])
+            dqp = np.where(k > 0, dq[r, np.maximum(k - 1, 0)], dq_prev[g])
+            dep = np.where(k > 0, de[r, np.maximum(k - 1, 0)], de_prev[g])
+            vc, vcut, tk = v_chk[r, k], v_cut[g], t_k[k]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                frac = np.where(np.isfinite(vp) & (vp > vc), (vp - vcut) / (vp - vc), 1.0)
+            back = (1.0 - np.clip(frac, 0.0, 1.0)) * (tk > 0)
+            is_cut, is_brown, is_unknown = cut[r, k], brown[r, k], unknown[r, k]
+            time_s[g] = np.where(is_cut, tk - back * dt_s, np.where(is_brown, tk, np.nan))
+            q[g] = q_k[r, k] - np.where(is_cut, back * dqp, 0.0)
+            e[g] = e_k[r, k] - np.where(is_cut, back * dep, 0.0)
+            reason[g] = np.where(is_unknown, _UNKNOWN, np.where(is_brown, _BROWNOUT, _CUTOFF))
+            soc[g], v_rc[g] = soc_k[r, k], vrc_k[r, k]
+        # Reserve reached inside step kr (interpolated within it).
+        er = (kr < kb) & (kr < kv)
+        if er.any():
+            r, k = rows[er], kr[er]
+            g = live[er]
+            ro, rn = rem_old[r, k], rem_new[r, k]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                frac = np.clip(np.where(ro > rn, (ro - reserve[g]) / (ro - rn), 1.0), 0.0, 1.0)
+            time_s[g] = t_k[k] + frac * dt_s
+            q[g] = q_k[r, k] + frac * dq[r, k]
+            e[g] = e_k[r, k] + frac * de[r, k]
+            soc[g] = soc_k[r, k] - frac * dq[r, k] / cap[g]
+            v_rc[g] = vrc_after[r, k]
+            reason[g] = _RESERVE
+        # Members still flying carry the block's end state into the next block.
+        go = ~(ev | er)
+        g = live[go]
+        soc[g] = soc_after[go, -1]
+        v_rc[g] = vrc_after[go, -1]
+        q[g] = q_k[go, -1] + dq[go, -1]
+        e[g] = e_k[go, -1] + de[go, -1]
+        v_prev[g], dq_prev[g], de_prev[g] = v_chk[go, -1], dq[go, -1], de[go, -1]
+        live = g
+        k0 += kb
+    reason[live] = _MAX_TIME
+    time_s[live] = n_steps * dt_s
+    names = np.array(REASONS, dtype=object)[reason]
+    return EnduranceResult(time_s=time_s, reason=names, energy_wh=e, charge_ah=q,
+                           final_state=bat.BatteryState(soc, v_rc, q.copy(), e.copy()))
 
 
 def flight_time_to_cutoff_s(

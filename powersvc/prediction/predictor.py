@@ -13,8 +13,8 @@ the estimator's profile, times the learned correction ``k_p``):
   return started now (negative: the pack reaches the cutoff before).
 
 Every scenario is a piecewise-constant power profile; all of them, for every sigma point, run as
-ONE batch through :func:`powersvc.core.endurance.simulate_to_cutoff` (cutoff voltage under load,
-or the reserve).
+ONE batch through :func:`powersvc.core.endurance.simulate_piecewise_to_cutoff` (cutoff voltage
+under load, or the reserve).
 
 Band: "percentile sigma points". With P = L L^T (Cholesky of the EKF covariance of
 (SoC, V_rc, R0, Q, k_p)), the state is x = m + L u, u ~ N(0, I). Each axis i is evaluated at
@@ -344,7 +344,7 @@ def predict_scenarios(
     dt_s: float | None = None,
     max_s: float = MAX_HORIZON_S,
 ) -> tuple[dict[str, ScenarioResult], float]:
-    """Push every scenario x every sigma point through ``simulate_to_cutoff`` as one batch.
+    """Push every scenario x every sigma point through ``simulate_piecewise_to_cutoff`` as one batch.
 
     ``x``/``P``: battery filter mean (5,) and covariance (5, 5), order (SoC, V_rc, R0, Q, k_p).
     Returns per-scenario results and the time step used.
@@ -370,7 +370,6 @@ def predict_scenarios(
     pw_b = np.repeat(pw, m, axis=0)
     pk_b = np.repeat(pk, m, axis=0)
     has_peaks = bool(np.any(pk > pw))
-    rows = np.arange(s * m)
 
     if dt_s is None:
         # Time step from the longest mean-member flight time by the ideal energy bound.
@@ -379,19 +378,11 @@ def predict_scenarios(
         t_est = e_wh * S_PER_H / p_min
         dt_s = float(np.clip(t_est / TARGET_STEPS, MIN_DT_S, MAX_DT_S)) if math.isfinite(t_est) else MAX_DT_S
 
-    def power_fn(t_s, _state):
-        # Power of the leg that contains t (the step starting at t).
-        idx = (ends_b <= t_s).sum(axis=1)
-        return kp_b * pw_b[rows, idx]
-
-    def peak_fn(t_s, _state):
-        idx = (ends_b <= t_s).sum(axis=1)
-        return kp_b * pk_b[rows, idx]
-
     bp = dataclasses.replace(params, capacity_ah=q_b, r0_ohm=r0_b)
     state0 = bat.BatteryState(soc=soc_b, v_rc_v=vrc_b, consumed_ah=np.zeros(s * m), consumed_wh=np.zeros(s * m))
-    res = endurance.simulate_to_cutoff(bp, power_fn, dt_s, effects=None, state=state0, max_s=max_s, record_trace=False,
-                                       peak_power_w=peak_fn if has_peaks else None)
+    # The last column of ``ends`` is the open end (inf): breaks are the leg ends before it.
+    res = endurance.simulate_piecewise_to_cutoff(bp, ends_b[:, :n_leg], kp_b[:, None] * pw_b, dt_s, state=state0,
+                                                 max_s=max_s, peak_power_w=kp_b[:, None] * pk_b if has_peaks else None)
     t = np.asarray(res.time_s, dtype=float).reshape(s, m)
     # A member still flying at the horizon has no cutoff time we know: +inf (the band says unknown).
     t = np.where(np.asarray(res.reason, dtype=object).reshape(s, m) == "max_time", np.inf, t)

@@ -10,6 +10,7 @@ index last.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Any, Mapping
@@ -197,7 +198,10 @@ def air_density_kg_m3(alt_amsl_m, rho_ref_kg_m3: float = ISA_RHO0_KG_M3, on: boo
     alt = np.asarray(alt_amsl_m, dtype=float)
     if not on:
         return np.full(alt.shape, rho_ref_kg_m3)
-    ratio = np.clip(1.0 - ISA_LAPSE_K_M * np.nan_to_num(alt, nan=0.0) / ISA_T0_K, 0.1, None)
+    # NaN -> 0 m (np.where, not np.nan_to_num: the same numbers, a few us less per call; +-inf give the
+    # same clipped/overflowed density either way).
+    alt = np.where(np.isnan(alt), 0.0, alt)
+    ratio = np.maximum(1.0 - ISA_LAPSE_K_M * alt / ISA_T0_K, 0.1)
     return rho_ref_kg_m3 * ratio**ISA_DENSITY_EXPONENT
 
 
@@ -207,11 +211,28 @@ def air_velocity(vel_ned_m_s, wind_ned_m_s, on: bool = True):
     return v - np.asarray(wind_ned_m_s, dtype=float) if on else v
 
 
+def _drag_coefficient(rho, drag_area_m2, speed):
+    """-1/2 rho CdA |v|: the parasite drag force is this times v_air (floats or arrays)."""
+    return -0.5 * rho * drag_area_m2 * speed
+
+
 def parasite_drag_force_n(rho, drag_area_m2, v_air_m_s):
-    """``parasite_drag``: body drag force (same frame as ``v_air``)."""
+    """``parasite_drag``: body drag force (same frame as ``v_air``).
+
+    A tuple of three floats with a float ``rho`` (the simulator's 400 Hz loop) is evaluated on floats
+    and gives a tuple: the same formula and the same rounding, without numpy's per-call cost."""
+    if type(v_air_m_s) is tuple and type(rho) is float:
+        vx, vy, vz = v_air_m_s
+        k = _drag_coefficient(rho, drag_area_m2, math.sqrt(vx * vx + vy * vy + vz * vz))
+        return (k * vx, k * vy, k * vz)
+    return parasite_drag_force_and_speed(rho, drag_area_m2, v_air_m_s)[0]
+
+
+def parasite_drag_force_and_speed(rho, drag_area_m2, v_air_m_s):
+    """:func:`parasite_drag_force_n` and the airspeed |v_air| (..., ) it used."""
     v = np.asarray(v_air_m_s, dtype=float)
-    speed = np.linalg.norm(v, axis=-1, keepdims=True)
-    return -0.5 * np.asarray(rho)[..., None] * drag_area_m2 * speed * v
+    speed = np.sqrt(np.add.reduce(v * v, axis=-1))  # = np.linalg.norm(v, axis=-1), fewer calls
+    return _drag_coefficient(np.asarray(rho)[..., None], drag_area_m2, speed[..., None]) * v, speed
 
 
 def hover_induced_velocity_m_s(thrust_n, rho, disc_area_m2):
@@ -240,12 +261,15 @@ def induced_velocity_m_s(thrust_n, rho, disc_area_m2, v_par_m_s, v_perp_m_s):
             vh2 / np.sqrt(vpar2 + np.square(vperp + v_axial)),
             vh2 / np.sqrt(vpar2 + vh2) - vperp * vh2 / (vh2 + vpar2),
         )
+        # The iteration runs on tiny arrays for one sample, where numpy's per-call cost dominates: array
+        # operands (zero) instead of Python scalars and v + v for 2 v (exact) give the same numbers cheaper.
+        zero = np.zeros(np.shape(v))
         for _ in range(INDUCED_NEWTON_ITERATIONS):
             s = vperp + v
             q = vpar2 + s * s
             f = v * v * q - vh4
-            df = 2.0 * v * (q + v * s)
-            v = np.maximum(v - np.where(df > 0, f / df, 0.0), 0.0)
+            df = (v + v) * (q + v * s)
+            v = np.maximum(v - np.where(df > zero, f / df, zero), zero)
     return np.where(vh > 0, v, 0.0)
 
 

@@ -88,6 +88,66 @@ def _cross(a, b):
 
 
 # --------------------------------------------------------------------------------------------
+class _Constants:
+    """What :func:`rotor_power` and :func:`maneuver_power` read from a profile, as plain floats and
+    small arrays, built once per profile (profiles are immutable). For one telemetry sample the
+    effect-table look-ups and the RotorParams/MotorParams properties cost more than the arithmetic."""
+
+    def __init__(self, profile: Profile):
+        eff = profile.effects
+        on = eff.is_on
+        rp = profile.rotor
+        mp = profile.motor
+        self.rho_ref = float(rp.reference_density_kg_m3)
+        self.density_on = on("air_density")
+        self.k_f = rp.thrust_coeff_n_s2
+        self.k_m = rp.torque_coeff_n_m_s2
+        self.area = rp.disc_area_m2
+        self.radius = rp.radius_m
+        self.j_rot = rp.inertia_kg_m2
+        self.t_max = rp.max_thrust_n
+        self.drag_torque_on = on("rotor_drag_torque")
+        self.induced_on = on("induced")
+        self.kappa = eff.get("induced", "induced_power_factor")
+        self.ground_on = on("ground_effect")
+        self.ground_coeff = eff.get("ground_effect", "coefficient")
+        self.climb_on = on("climb_power")
+        self.blade_on = on("blade_profile")
+        self.solidity = eff.get("blade_profile", "solidity") or rp.solidity
+        self.cd0 = eff.get("blade_profile", "cd0")
+        self.k_mu = eff.get("blade_profile", "advance_ratio_coeff")
+        copper = on("motor_copper_loss")
+        self.r_a = mp.resistance_ohm * eff.get("motor_copper_loss", "resistance_scale") if copper else 0.0
+        self.l_a = mp.inductance_h if copper else 0.0
+        self.inductive = copper and mp.inductance_h > 0
+        self.viscous = mp.viscous_friction_n_m_s
+        self.kt = mp.kt_n_m_a
+        self.i0 = mp.no_load_current_a
+        self.ke = mp.ke_v_s_rad
+        self.esc_eff = mp.esc_efficiency
+        self.avionics_w = avionics_power_w(profile)
+        self.wind_on = on("wind")
+        self.wind = np.asarray(eff.get("wind", "wind_ned_m_s"), dtype=float)
+        self.drag_on = on("parasite_drag")
+        self.cda = eff.get("parasite_drag", "drag_area_m2")
+        self.mass = profile.total_mass_kg
+        self.gravity = np.array([0.0, 0.0, profile.airframe.g_m_s2])
+        self.inertia = profile.airframe.inertia
+        pos = profile.rotor_positions_frd_m
+        # Hub positions by component (n,), for omega x r_i without building (..., n, 3) arrays.
+        self.pos_x, self.pos_y, self.pos_z = (np.ascontiguousarray(pos[:, i]) for i in range(3))
+        self.pinv = allocation_for(profile).pinv
+
+
+def _constants(profile: Profile) -> _Constants:
+    c = profile.__dict__.get("_rotor_model_constants")
+    if c is None:
+        c = _Constants(profile)
+        # Frozen profile: the cached_property pattern, as allocation_for (the values depend only on fields).
+        object.__setattr__(profile, "_rotor_model_constants", c)
+    return c
+
+
 @dataclass(frozen=True)
 class RotorPower:
     """Per-rotor results, arrays (..., n_rotors)."""
@@ -106,15 +166,26 @@ class RotorPower:
 
 
 def density_for(profile: Profile, alt_amsl_m) -> np.ndarray:
-    return fx.air_density_kg_m3(alt_amsl_m, profile.rotor.reference_density_kg_m3, profile.effects.is_on("air_density"))
+    c = _constants(profile)
+    return fx.air_density_kg_m3(alt_amsl_m, c.rho_ref, c.density_on)
 
 
 def thrust_from_omega(profile: Profile, omega_rad_s, rho):
-    return profile.rotor.thrust_coeff_n_s2 * (np.asarray(rho)[..., None] / profile.rotor.reference_density_kg_m3) * np.square(omega_rad_s)
+    """T = k_F (rho/rho_ref) w^2 per rotor. ``rho`` has the sample shape (the rotor axis is added).
+
+    With a plain float ``rho`` and a list/tuple of rotor speeds (the simulator's 400 Hz loop) the same
+    formula is evaluated on floats and a list is returned: numpy's per-call cost on four numbers is
+    larger than the arithmetic. Every other input gives an array."""
+    c = _constants(profile)
+    if type(rho) is float and type(omega_rad_s) in (list, tuple):
+        k = c.k_f * (rho / c.rho_ref)
+        return [k * (w * w) for w in omega_rad_s]
+    return c.k_f * (np.asarray(rho)[..., None] / c.rho_ref) * np.square(omega_rad_s)
 
 
 def omega_from_thrust(profile: Profile, thrust_n, rho):
-    k = profile.rotor.thrust_coeff_n_s2 * (np.asarray(rho)[..., None] / profile.rotor.reference_density_kg_m3)
+    c = _constants(profile)
+    k = c.k_f * (np.asarray(rho)[..., None] / c.rho_ref)
     return np.sqrt(np.maximum(thrust_n, 0.0) / k)
 
 
@@ -134,49 +205,49 @@ def rotor_power(
     ``rho`` and ``height_m`` have the sample shape (...); the rotor arrays (..., n).
     ``omega_dot`` is the rotor acceleration (J w' term), ``current_dot`` dI/dt (L term).
     """
-    eff = profile.effects
-    rp = profile.rotor
-    mp = profile.motor
     T = np.asarray(thrust_n, dtype=float)
-    w = np.abs(np.asarray(omega_rad_s, dtype=float))
-    rho_r = np.asarray(rho, dtype=float)[..., None]
-    vpar = np.asarray(v_par_m_s, dtype=float)
-    vperp = np.asarray(v_perp_m_s, dtype=float)
-    area = rp.disc_area_m2
-    terms: dict[str, np.ndarray] = {}
+    return _rotor_power(
+        _constants(profile), T, np.maximum(T, 0.0), np.abs(np.asarray(omega_rad_s, dtype=float)),
+        np.asarray(rho, dtype=float)[..., None], np.asarray(v_par_m_s, dtype=float),
+        np.asarray(v_perp_m_s, dtype=float), height_m, omega_dot_rad_s2, current_dot_a_s,
+    )
 
-    if eff.is_on("rotor_drag_torque"):
-        terms["rotor_drag_torque"] = rp.torque_coeff_n_m_s2 * (rho_r / rp.reference_density_kg_m3) * w**3
-    if eff.is_on("induced"):
-        vi = fx.induced_velocity_m_s(T, rho_r, area, vpar, vperp)
-        if eff.is_on("ground_effect"):
+
+def _rotor_power(c: _Constants, T, t_pos, w, rho_r, vpar, vperp, height_m, omega_dot, current_dot) -> RotorPower:
+    """rotor_power on arrays already converted: ``t_pos`` = max(T, 0), ``w`` = |omega|, ``rho_r`` (..., 1)."""
+    terms: dict[str, np.ndarray] = {}
+    if c.drag_torque_on:
+        terms["rotor_drag_torque"] = c.k_m * (rho_r / c.rho_ref) * w**3
+    if c.induced_on:
+        vi = fx.induced_velocity_m_s(T, rho_r, c.area, vpar, vperp)
+        if c.ground_on:
             speed = np.sqrt(vpar**2 + vperp**2)
             vi = vi * fx.ground_effect_factor(
-                np.asarray(height_m, dtype=float)[..., None], rp.radius_m, speed, vi, eff.get("ground_effect", "coefficient")
+                np.asarray(height_m, dtype=float)[..., None], c.radius, speed, vi, c.ground_coeff
             )
-        terms["induced"] = eff.get("induced", "induced_power_factor") * np.maximum(T, 0.0) * vi
-    if eff.is_on("climb_power"):
-        terms["climb_power"] = np.maximum(T, 0.0) * vperp
-    if eff.is_on("blade_profile"):
-        sol = eff.get("blade_profile", "solidity") or rp.solidity
-        terms["blade_profile"] = fx.blade_profile_power_w(
-            rho_r, area, rp.radius_m, sol, eff.get("blade_profile", "cd0"),
-            eff.get("blade_profile", "advance_ratio_coeff"), w, vpar,
-        )
-    raw = sum(terms.values()) if terms else np.zeros(np.broadcast_shapes(T.shape, w.shape))
-    raw = np.broadcast_to(raw, np.broadcast_shapes(np.shape(raw), T.shape, w.shape))
+        terms["induced"] = c.kappa * t_pos * vi
+    if c.climb_on:
+        terms["climb_power"] = t_pos * vperp
+    if c.blade_on:
+        terms["blade_profile"] = fx.blade_profile_power_w(rho_r, c.area, c.radius, c.solidity, c.cd0, c.k_mu, w, vpar)
+    if terms:
+        it = iter(terms.values())
+        raw = next(it)
+        for v in it:  # the order of sum(terms.values()), the same rounding
+            raw = raw + v
+    else:
+        raw = np.zeros(np.broadcast_shapes(T.shape, w.shape))
+    if not (raw.shape == T.shape == w.shape):
+        raw = np.broadcast_to(raw, np.broadcast_shapes(raw.shape, T.shape, w.shape))
     idle = raw < MIN_SHAFT_POWER_W
     shaft = np.maximum(raw, MIN_SHAFT_POWER_W)
 
     # DC motor: Kt I = Q + B w + J w' (+ no-load current), V = R I + L I' + Ke w.
-    with np.errstate(divide="ignore", invalid="ignore"):
-        torque = np.where(w > 0, shaft / w, 0.0)
-    current = (torque + mp.viscous_friction_n_m_s * w + rp.inertia_kg_m2 * np.asarray(omega_dot_rad_s2)) / mp.kt_n_m_a
-    current = current + mp.no_load_current_a
-    r_a = mp.resistance_ohm * eff.get("motor_copper_loss", "resistance_scale") if eff.is_on("motor_copper_loss") else 0.0
-    l_a = mp.inductance_h if eff.is_on("motor_copper_loss") else 0.0
-    voltage = r_a * current + l_a * np.asarray(current_dot_a_s) + mp.ke_v_s_rad * w
-    p_el = voltage * current / mp.esc_efficiency
+    # Q = P / w where the rotor turns (divide only there: no 0/0 to silence).
+    torque = np.divide(shaft, w, out=np.zeros(shaft.shape), where=w > 0)
+    current = (torque + c.viscous * w + c.j_rot * np.asarray(omega_dot)) / c.kt + c.i0
+    voltage = c.r_a * current + c.l_a * np.asarray(current_dot) + c.ke * w
+    p_el = voltage * current / c.esc_eff
     return RotorPower(
         thrust_n=T,
         omega_rad_s=w,
@@ -185,7 +256,7 @@ def rotor_power(
         current_a=current,
         voltage_v=voltage,
         electrical_power_w=p_el,
-        copper_loss_w=r_a * current**2,
+        copper_loss_w=c.r_a * current**2,
         idle_floor=idle,
     )
 
@@ -195,11 +266,18 @@ def rotor_inflow(profile: Profile, v_air_frd_m_s, rates_frd_rad_s=None):
 
     Returns (v_par (..., n), v_perp (..., n)); v_perp > 0 when air flows down through the disc.
     """
-    v = np.asarray(v_air_frd_m_s, dtype=float)[..., None, :]
+    v = np.asarray(v_air_frd_m_s, dtype=float)
+    # (..., 1) components: broadcast against the rotors' (n,) when the rates add omega x r_i.
+    vx, vy, vz = v[..., 0:1], v[..., 1:2], v[..., 2:3]
     if rates_frd_rad_s is not None:
-        # Hub velocity adds omega x r_i.
-        v = v + _cross(np.asarray(rates_frd_rad_s, dtype=float)[..., None, :], profile.rotor_positions_frd_m)
-    vx, vy, vz = v[..., 0], v[..., 1], v[..., 2]
+        # Hub velocity adds omega x r_i, by component: (..., 1) x (n,) -> (..., n).
+        c = _constants(profile)
+        w = np.asarray(rates_frd_rad_s, dtype=float)
+        w0, w1, w2 = w[..., 0:1], w[..., 1:2], w[..., 2:3]
+        rx, ry, rz = c.pos_x, c.pos_y, c.pos_z
+        vx = vx + (w1 * rz - w2 * ry)
+        vy = vy + (w2 * rx - w0 * rz)
+        vz = vz + (w0 * ry - w1 * rx)
     return np.sqrt(vx * vx + vy * vy), -vz
 
 
@@ -241,64 +319,83 @@ def _time_derivative(x, t_s, axis):
 
 
 def maneuver_power(profile: Profile, kin: KinematicState) -> ManeuverPower:
-    """Electrical power of every rotor and in total for a kinematic time series."""
-    eff = profile.effects
-    g = profile.airframe.g_m_s2
-    mass = profile.total_mass_kg
+    """Electrical power of every rotor and in total for a kinematic time series.
+
+    Per-call cost matters (the service calls this once per telemetry sample): profile constants are
+    cached (:class:`_Constants`), and the steps are arranged for few numpy calls with the same
+    arithmetic (and so the same rounding) as the formulas they implement."""
+    c = _constants(profile)
     vel = np.asarray(kin.vel_ned_m_s, dtype=float)
     acc = np.asarray(kin.acc_ned_m_s2, dtype=float)
     R = np.asarray(kin.r_world_from_body, dtype=float)
     rates = np.asarray(kin.rates_frd_rad_s, dtype=float)
     sample_shape = vel.shape[:-1]
-    alt = np.zeros(sample_shape) if kin.alt_amsl_m is None else np.asarray(kin.alt_amsl_m, dtype=float)
+    if kin.alt_amsl_m is None:
+        # density_for(0 m) is the reference density exactly (ISA ratio 1).
+        rho = np.full(sample_shape, c.rho_ref)
+    else:
+        rho = fx.air_density_kg_m3(np.asarray(kin.alt_amsl_m, dtype=float), c.rho_ref, c.density_on)
+        if rho.shape != sample_shape:
+            rho = rho * np.ones(sample_shape)
     height = np.full(sample_shape, np.nan) if kin.height_agl_m is None else np.asarray(kin.height_agl_m, dtype=float)
-    rho = density_for(profile, alt) * np.ones(sample_shape)
 
-    v_air = fx.air_velocity(vel, eff.get("wind", "wind_ned_m_s"), eff.is_on("wind"))
-    gravity = np.array([0.0, 0.0, g])
-    f_required = mass * (acc - gravity)  # force the rotors (+ drag) must supply, NED
-    drag = np.zeros_like(v_air)
-    if eff.is_on("parasite_drag"):
-        drag = fx.parasite_drag_force_n(rho, eff.get("parasite_drag", "drag_area_m2"), v_air)
+    v_air = vel - c.wind if c.wind_on else vel
+    f_required = c.mass * (acc - c.gravity)  # force the rotors (+ drag) must supply, NED
+    if c.drag_on:
+        drag, speed = fx.parasite_drag_force_and_speed(rho, c.cda, v_air)
         f_required = f_required - drag
-    f_body = rotate_to_body(R, f_required)
+    else:
+        drag = np.zeros_like(v_air)
+        speed = None
+    # Both vectors to body axes in one call: R^T [f, v_air].
+    both_b = rotate_to_body(R[..., None, :, :], np.concatenate([f_required[..., None, :], v_air[..., None, :]], axis=-2))
+    f_body = both_b[..., 0, :]
+    v_air_b = both_b[..., 1, :]
     collective = -f_body[..., 2]  # thrust acts along body -z
 
-    inertia = profile.airframe.inertia
-    ang_acc = (
-        _time_derivative(rates, kin.t_s, axis=-2) if kin.ang_acc_frd_rad_s2 is None else np.asarray(kin.ang_acc_frd_rad_s2, dtype=float)
-    )
-    i_w = np.einsum("ij,...j->...i", inertia, rates)
-    moments = np.einsum("ij,...j->...i", inertia, ang_acc) + _cross(rates, i_w)
+    inertia = c.inertia
+    if kin.ang_acc_frd_rad_s2 is None and kin.t_s is None:
+        # Steady rates: I * 0 adds nothing.
+        i_w = np.einsum("ij,...j->...i", inertia, rates)
+        gyro = _cross(rates, i_w)
+        moments = gyro
+    else:
+        ang_acc = (
+            _time_derivative(rates, kin.t_s, axis=-2) if kin.ang_acc_frd_rad_s2 is None else np.asarray(kin.ang_acc_frd_rad_s2, dtype=float)
+        )
+        # I rates and I ang_acc in one call.
+        i_both = np.einsum("ij,...kj->...ki", inertia, np.concatenate([rates[..., None, :], ang_acc[..., None, :]], axis=-2))
+        moments = i_both[..., 1, :] + _cross(rates, i_both[..., 0, :])
     wrench = np.concatenate([collective[..., None], moments], axis=-1)
 
-    alloc = allocation_for(profile)
-    thrust = alloc.thrusts(wrench)
-    t_max = profile.rotor.max_thrust_n
-    saturated = (thrust < 0) | (thrust > t_max)
+    thrust = np.einsum("ij,...j->...i", c.pinv, wrench)
+    saturated = (thrust < 0) | (thrust > c.t_max)
 
-    v_air_b = rotate_to_body(R, v_air)
     v_par, v_perp = rotor_inflow(profile, v_air_b, rates)
-    omega = omega_from_thrust(profile, thrust, rho)
-    omega_dot = _time_derivative(omega, kin.t_s, axis=-2)
-    first = rotor_power(profile, thrust, omega, rho, v_par, v_perp, height, omega_dot, 0.0)
-    if kin.t_s is not None and eff.is_on("motor_copper_loss") and profile.motor.inductance_h > 0:
+    rho_r = rho[..., None]
+    t_pos = np.maximum(thrust, 0.0)
+    omega = np.sqrt(t_pos / (c.k_f * (rho_r / c.rho_ref)))  # omega_from_thrust
+    omega_dot = 0.0 if kin.t_s is None else _time_derivative(omega, kin.t_s, axis=-2)
+    first = _rotor_power(c, thrust, t_pos, omega, rho_r, v_par, v_perp, height, omega_dot, 0.0)
+    if kin.t_s is not None and c.inductive:
         i_dot = _time_derivative(first.current_a, kin.t_s, axis=-2)
-        rotors = rotor_power(profile, thrust, omega, rho, v_par, v_perp, height, omega_dot, i_dot)
+        rotors = _rotor_power(c, thrust, t_pos, omega, rho_r, v_par, v_perp, height, omega_dot, i_dot)
     else:
         rotors = first
 
-    p_av = avionics_power_w(profile)
-    total = rotors.electrical_power_w.sum(axis=-1) + p_av
-    terms = {k: v.sum(axis=-1) for k, v in rotors.shaft_terms_w.items()}
-    terms["motor_copper_loss"] = rotors.copper_loss_w.sum(axis=-1) / profile.motor.esc_efficiency
+    p_av = c.avionics_w
+    add = np.add.reduce
+    total = add(rotors.electrical_power_w, axis=-1) + p_av
+    terms = {k: add(v, axis=-1) for k, v in rotors.shaft_terms_w.items()}
+    terms["motor_copper_loss"] = add(rotors.copper_loss_w, axis=-1) / c.esc_eff
     # Everything the motor adds besides shaft power and copper: friction, no-load, inertia, back-EMF of L I'.
-    motor_other = total - p_av - rotors.shaft_power_w.sum(axis=-1) - terms["motor_copper_loss"]
+    motor_other = total - p_av - add(rotors.shaft_power_w, axis=-1) - terms["motor_copper_loss"]
     terms["motor_other"] = motor_other
     terms["avionics_load"] = np.full(sample_shape, p_av)
     # Informational: the drag power contained in climb_power (not added again).
-    speed = np.linalg.norm(v_air, axis=-1)
-    extra = {"parasite_power_w": -np.einsum("...i,...i->...", drag, v_air), "airspeed_m_s": speed, "mass_kg": mass}
+    if speed is None:
+        speed = np.sqrt(add(v_air * v_air, axis=-1))  # = np.linalg.norm(v_air, axis=-1)
+    extra = {"parasite_power_w": -np.einsum("...i,...i->...", drag, v_air), "airspeed_m_s": speed, "mass_kg": c.mass}
     return ManeuverPower(wrench, rotors, total, terms, saturated, rho, extra)
 
 

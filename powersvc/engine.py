@@ -136,6 +136,7 @@ class VehicleEngine:
         self._cache: Prediction | None = None
         self._cache_t = -math.inf
         self._hover_w_cache: tuple[float, float] | None = None
+        self._leg_power = pred.LegPowerCache(profile)
 
     # ------------------------------------------------------------------ input
     @property
@@ -364,7 +365,7 @@ class VehicleEngine:
             if len(legs.duration_s) == 0:
                 reasons["mission"] = "mission complete"
             else:
-                pw = pred.legs_model_power_w(self.profile, legs, alt)
+                pw = self._leg_power.power_w(legs, alt)
                 scenarios.append(pred.Scenario("mission", legs.duration_s, pw, cur_w))
         if not np.all(np.isfinite(pos)):
             reasons["return"] = "position unknown"
@@ -379,7 +380,7 @@ class VehicleEngine:
                                     return_alt_m=ret_alt)
             if len(legs.duration_s) == 0:
                 legs = pred.Legs(np.array([1e-3]), np.zeros(1), np.zeros(1), np.zeros(1))  # at home, on the ground
-            pw = pred.legs_model_power_w(self.profile, legs, alt)
+            pw = self._leg_power.power_w(legs, alt)
             scenarios.append(pred.Scenario("return", legs.duration_s, pw, hover_w))
 
         P = P.copy()

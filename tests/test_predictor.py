@@ -213,3 +213,19 @@ def test_power_window_sustained_peak_ignores_single_spikes():
         w.add(t, p)
     peak = w.sustained_peak_w(smooth_s=1.0, percentile=95.0)
     assert 240.0 < peak <= 260.0
+
+
+def test_leg_power_cache_is_the_model_at_quantised_legs():
+    prof = load_profile("generic-1500")
+    legs = pred.Legs(np.array([10.0, 5.0, 3.0]), np.array([7.996, 0.0, 0.0]), np.array([0.0, 2.5, -0.7]),
+                     np.array([0.7, 0.0, 0.0]))
+    cache = pred.LegPowerCache(prof)
+    got = cache.power_w(legs, 488.4)
+    direct = pred.legs_model_power_w(prof, legs, 488.4)
+    np.testing.assert_allclose(got, direct, rtol=1e-3)  # quantisation: 0.004 m/s, 0.3 deg, 0.4 m
+    q = pred.Legs(legs.duration_s, np.array([8.0, 0.0, 0.0]), legs.climb_m_s, np.array([math.radians(40.0), 0.0, 0.0]))
+    np.testing.assert_allclose(got, pred.legs_model_power_w(prof, q, 488.0), rtol=1e-12)
+    # Remembered: the same legs again (and a cleared cache) give the same values.
+    np.testing.assert_array_equal(cache.power_w(legs, 488.4), got)
+    np.testing.assert_array_equal(pred.LegPowerCache(prof, size=1).power_w(legs, 488.4), got)
+    assert cache.power_w(pred.Legs.empty()).shape == (0,)

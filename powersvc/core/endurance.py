@@ -309,104 +309,101 @@ def simulate_piecewise_to_cutoff(
     live = np.flatnonzero(~at_res)
     n_steps = int(math.ceil(max_s / dt_s))
     k0 = 0
-    while live.size and k0 < n_steps:
-        kb = min(BLOCK_STEPS, n_steps - k0)
-        t_k = (k0 + np.arange(kb)) * dt_s
-        # Leg of every step: the number of breaks at or before its start (as the step function sees it).
-        leg = (breaks[live][:, None, :] <= t_k[None, :, None]).sum(axis=2)
-        p = np.take_along_axis(pw[live], leg, axis=1)
-        p_chk = np.take_along_axis(pk[live], leg, axis=1)
-        soc0, vrc0, r0l, capl = soc[live, None], v_rc[live, None], r0[live, None], cap[live, None]
-        zi = decay * vrc0
+    # Steps after a member's end (a demand it cannot meet: infinite or NaN currents) feed only later
+    # steps of that member, which are discarded: their floating-point warnings mean nothing.
+    with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+        while live.size and k0 < n_steps:
+            kb = min(BLOCK_STEPS, n_steps - k0)
+            t_k = (k0 + np.arange(kb)) * dt_s
+            # Leg of every step: the number of breaks at or before its start (as the step function sees it).
+            leg = (breaks[live][:, None, :] <= t_k[None, :, None]).sum(axis=2)
+            p = np.take_along_axis(pw[live], leg, axis=1)
+            p_chk = np.take_along_axis(pk[live], leg, axis=1)
+            soc0, vrc0, r0l, capl = soc[live, None], v_rc[live, None], r0[live, None], cap[live, None]
+            zi = decay * vrc0
 
-        def state_along(i_a):
-            # Steps after a member's cutoff (a demand it cannot meet: infinite or NaN currents) feed only
-            # later steps, which are discarded; their floating-point warnings mean nothing.
-            with np.errstate(invalid="ignore", over="ignore"):
-                return _state_along(i_a)
+            def state_along(i_a):
+                dq = i_a * (dt_s / S_PER_H)
+                soc_k = soc0 - _cumsum_before(dq) / capl
+                after = lfilter([gain], [1.0, -decay], i_a, axis=1, zi=zi)[0] if rc_on else np.zeros_like(i_a)
+                vrc_k = np.concatenate([vrc0, after[:, :-1]], axis=1)
+                return dq, soc_k, vrc_k, after
 
-        def _state_along(i_a):
-            dq = i_a * (dt_s / S_PER_H)
-            soc_k = soc0 - _cumsum_before(dq) / capl
-            after = lfilter([gain], [1.0, -decay], i_a, axis=1, zi=zi)[0] if rc_on else np.zeros_like(i_a)
-            vrc_k = np.concatenate([vrc0, after[:, :-1]], axis=1)
-            return dq, soc_k, vrc_k, after
+            cur = bat.solve_current(bat.ocv_v(params, soc0), vrc0, r0l, p)[0]
+            for _it in range(BLOCK_MAX_ITERS):
+                _, soc_k, vrc_k, _ = state_along(cur)
+                new = bat.solve_current_feasible(bat.ocv_v(params, soc_k), vrc_k, r0l, p)
+                # NaN demand is unknown from its step on; those steps never converge and never matter.
+                moved = np.abs(new - cur) > BLOCK_CURRENT_RTOL * np.abs(new) + BLOCK_CURRENT_ATOL_A
+                cur = new
+                if not moved.any():
+                    break
+            dq, soc_k, vrc_k, vrc_after = state_along(cur)
+            ocv = bat.ocv_v(params, soc_k)
+            cur, volt, feas = bat.solve_current(ocv, vrc_k, r0l, p)
+            if peak_power_w is None:
+                v_chk, feas_chk = volt, feas
+            else:
+                _, v_chk, feas_pk = bat.solve_current(ocv, vrc_k, r0l, p_chk)
+                feas_chk = feas_pk & feas
+            de = volt * cur * (dt_s / S_PER_H)
+            q_k = q[live, None] + _cumsum_before(dq)
+            e_k = e[live, None] + _cumsum_before(de)
 
-        cur = bat.solve_current(bat.ocv_v(params, soc0), vrc0, r0l, p)[0]
-        for _it in range(BLOCK_MAX_ITERS):
-            _, soc_k, vrc_k, _ = state_along(cur)
-            new = bat.solve_current_feasible(bat.ocv_v(params, soc_k), vrc_k, r0l, p)
-            # NaN demand is unknown from its step on; those steps never converge and never matter.
-            moved = np.abs(new - cur) > BLOCK_CURRENT_RTOL * np.abs(new) + BLOCK_CURRENT_ATOL_A
-            cur = new
-            if not moved.any():
-                break
-        dq, soc_k, vrc_k, vrc_after = state_along(cur)
-        ocv = bat.ocv_v(params, soc_k)
-        cur, volt, feas = bat.solve_current(ocv, vrc_k, r0l, p)
-        if peak_power_w is None:
-            v_chk, feas_chk = volt, feas
-        else:
-            _, v_chk, feas_pk = bat.solve_current(ocv, vrc_k, r0l, p_chk)
-            feas_chk = feas_pk & feas
-        de = volt * cur * (dt_s / S_PER_H)
-        q_k = q[live, None] + _cumsum_before(dq)
-        e_k = e[live, None] + _cumsum_before(de)
+            unknown = np.isnan(p)
+            brown = ~feas_chk & ~unknown
+            cut = ~brown & ~unknown & (v_chk <= v_cut[live, None])
+            soc_after = soc_k - dq / capl
+            rem_old, rem_new = soc_k * capl, soc_after * capl
+            res = rem_new <= reserve[live, None] + bat.CHARGE_TOLERANCE_AH
+            volt_ev = unknown | brown | cut
+            kv = np.where(volt_ev.any(axis=1), volt_ev.argmax(axis=1), kb)
+            kr = np.where(res.any(axis=1), res.argmax(axis=1), kb)
+            rows = np.arange(live.size)
 
-        unknown = np.isnan(p)
-        brown = ~feas_chk & ~unknown
-        cut = ~brown & ~unknown & (v_chk <= v_cut[live, None])
-        soc_after = soc_k - dq / capl
-        rem_old, rem_new = soc_k * capl, soc_after * capl
-        res = rem_new <= reserve[live, None] + bat.CHARGE_TOLERANCE_AH
-        volt_ev = unknown | brown | cut
-        kv = np.where(volt_ev.any(axis=1), volt_ev.argmax(axis=1), kb)
-        kr = np.where(res.any(axis=1), res.argmax(axis=1), kb)
-        rows = np.arange(live.size)
-
-        # Voltage events at step kv (checked at its start, before the step is taken).
-        ev = kv < kb
-        ev &= kv <= kr
-        if ev.any():
-            r, k = rows[ev], kv[ev]
-            g = live[ev]
-            vp = np.where(k > 0, v_chk[r, np.maximum(k - 1, 0)], v_prev[g])
-            dqp = np.where(k > 0, dq[r, np.maximum(k - 1, 0)], dq_prev[g])
-            dep = np.where(k > 0, de[r, np.maximum(k - 1, 0)], de_prev[g])
-            vc, vcut, tk = v_chk[r, k], v_cut[g], t_k[k]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                frac = np.where(np.isfinite(vp) & (vp > vc), (vp - vcut) / (vp - vc), 1.0)
-            back = (1.0 - np.clip(frac, 0.0, 1.0)) * (tk > 0)
-            is_cut, is_brown, is_unknown = cut[r, k], brown[r, k], unknown[r, k]
-            time_s[g] = np.where(is_cut, tk - back * dt_s, np.where(is_brown, tk, np.nan))
-            q[g] = q_k[r, k] - np.where(is_cut, back * dqp, 0.0)
-            e[g] = e_k[r, k] - np.where(is_cut, back * dep, 0.0)
-            reason[g] = np.where(is_unknown, _UNKNOWN, np.where(is_brown, _BROWNOUT, _CUTOFF))
-            soc[g], v_rc[g] = soc_k[r, k], vrc_k[r, k]
-        # Reserve reached inside step kr (interpolated within it).
-        er = (kr < kb) & (kr < kv)
-        if er.any():
-            r, k = rows[er], kr[er]
-            g = live[er]
-            ro, rn = rem_old[r, k], rem_new[r, k]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                frac = np.clip(np.where(ro > rn, (ro - reserve[g]) / (ro - rn), 1.0), 0.0, 1.0)
-            time_s[g] = t_k[k] + frac * dt_s
-            q[g] = q_k[r, k] + frac * dq[r, k]
-            e[g] = e_k[r, k] + frac * de[r, k]
-            soc[g] = soc_k[r, k] - frac * dq[r, k] / cap[g]
-            v_rc[g] = vrc_after[r, k]
-            reason[g] = _RESERVE
-        # Members still flying carry the block's end state into the next block.
-        go = ~(ev | er)
-        g = live[go]
-        soc[g] = soc_after[go, -1]
-        v_rc[g] = vrc_after[go, -1]
-        q[g] = q_k[go, -1] + dq[go, -1]
-        e[g] = e_k[go, -1] + de[go, -1]
-        v_prev[g], dq_prev[g], de_prev[g] = v_chk[go, -1], dq[go, -1], de[go, -1]
-        live = g
-        k0 += kb
+            # Voltage events at step kv (checked at its start, before the step is taken).
+            ev = kv < kb
+            ev &= kv <= kr
+            if ev.any():
+                r, k = rows[ev], kv[ev]
+                g = live[ev]
+                vp = np.where(k > 0, v_chk[r, np.maximum(k - 1, 0)], v_prev[g])
+                dqp = np.where(k > 0, dq[r, np.maximum(k - 1, 0)], dq_prev[g])
+                dep = np.where(k > 0, de[r, np.maximum(k - 1, 0)], de_prev[g])
+                vc, vcut, tk = v_chk[r, k], v_cut[g], t_k[k]
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    frac = np.where(np.isfinite(vp) & (vp > vc), (vp - vcut) / (vp - vc), 1.0)
+                back = (1.0 - np.clip(frac, 0.0, 1.0)) * (tk > 0)
+                is_cut, is_brown, is_unknown = cut[r, k], brown[r, k], unknown[r, k]
+                time_s[g] = np.where(is_cut, tk - back * dt_s, np.where(is_brown, tk, np.nan))
+                q[g] = q_k[r, k] - np.where(is_cut, back * dqp, 0.0)
+                e[g] = e_k[r, k] - np.where(is_cut, back * dep, 0.0)
+                reason[g] = np.where(is_unknown, _UNKNOWN, np.where(is_brown, _BROWNOUT, _CUTOFF))
+                soc[g], v_rc[g] = soc_k[r, k], vrc_k[r, k]
+            # Reserve reached inside step kr (interpolated within it).
+            er = (kr < kb) & (kr < kv)
+            if er.any():
+                r, k = rows[er], kr[er]
+                g = live[er]
+                ro, rn = rem_old[r, k], rem_new[r, k]
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    frac = np.clip(np.where(ro > rn, (ro - reserve[g]) / (ro - rn), 1.0), 0.0, 1.0)
+                time_s[g] = t_k[k] + frac * dt_s
+                q[g] = q_k[r, k] + frac * dq[r, k]
+                e[g] = e_k[r, k] + frac * de[r, k]
+                soc[g] = soc_k[r, k] - frac * dq[r, k] / cap[g]
+                v_rc[g] = vrc_after[r, k]
+                reason[g] = _RESERVE
+            # Members still flying carry the block's end state into the next block.
+            go = ~(ev | er)
+            g = live[go]
+            soc[g] = soc_after[go, -1]
+            v_rc[g] = vrc_after[go, -1]
+            q[g] = q_k[go, -1] + dq[go, -1]
+            e[g] = e_k[go, -1] + de[go, -1]
+            v_prev[g], dq_prev[g], de_prev[g] = v_chk[go, -1], dq[go, -1], de[go, -1]
+            live = g
+            k0 += kb
     reason[live] = _MAX_TIME
     time_s[live] = n_steps * dt_s
     names = np.array(REASONS, dtype=object)[reason]

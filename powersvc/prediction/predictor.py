@@ -203,6 +203,45 @@ def legs_model_power_w(profile: Profile, legs: Legs, alt_amsl_m: float = math.na
     return np.asarray(rm.maneuver_power(profile, kin).total_power_w, dtype=float).reshape(-1)
 
 
+#: Resolution of the steady legs a :class:`LegPowerCache` tells apart: 0.01 m/s of speed or climb
+#: (below any autopilot's speed setpoint resolution), 1 degree of heading (the rotor model's yaw
+#: dependence is the airframe's small asymmetry) and 1 m of altitude (air density: 0.01 % per m).
+LEG_SPEED_QUANTUM_M_S = 0.01
+LEG_YAW_QUANTUM_RAD = math.radians(1.0)
+LEG_ALT_QUANTUM_M = 1.0
+LEG_CACHE_SIZE = 512
+
+
+class LegPowerCache:
+    """:func:`legs_model_power_w` of the legs quantised as above, remembered: a return or mission
+    plan asks for the same few steady legs at every prediction. The power is a function of the
+    quantised leg only (computed at the quantised values), so it does not depend on the cache's history."""
+
+    def __init__(self, profile: Profile, size: int = LEG_CACHE_SIZE):
+        self.profile = profile
+        self.size = size
+        self._w: dict[tuple[int, int, int, int], float] = {}
+
+    def power_w(self, legs: Legs, alt_amsl_m: float = math.nan) -> np.ndarray:
+        n = len(legs.duration_s)
+        if n == 0:
+            return np.zeros(0)
+        alt_q = round(alt_amsl_m / LEG_ALT_QUANTUM_M) if math.isfinite(alt_amsl_m) else None
+        keys = [(round(v / LEG_SPEED_QUANTUM_M_S), round(c / LEG_SPEED_QUANTUM_M_S), round(y / LEG_YAW_QUANTUM_RAD), alt_q)
+                for v, c, y in zip(legs.speed_h_m_s.tolist(), legs.climb_m_s.tolist(), legs.yaw_rad.tolist())]
+        missing = sorted({k for k in keys if k not in self._w})
+        if missing:
+            if len(self._w) + len(missing) > self.size:
+                self._w.clear()
+            q = np.array([k[:3] for k in missing], dtype=float)
+            alt = alt_q * LEG_ALT_QUANTUM_M if alt_q is not None else math.nan
+            z = np.zeros(len(missing))
+            w = legs_model_power_w(self.profile, Legs(z, q[:, 0] * LEG_SPEED_QUANTUM_M_S, q[:, 1] * LEG_SPEED_QUANTUM_M_S,
+                                                      q[:, 2] * LEG_YAW_QUANTUM_RAD), alt)
+            self._w.update(zip(missing, w.tolist()))
+        return np.array([self._w[k] for k in keys])
+
+
 def hover_model_power_w(profile: Profile, alt_amsl_m: float = math.nan) -> float:
     kin = rm.steady_state(profile, 0.0, 0.0, alt_amsl_m=alt_amsl_m)
     return float(np.asarray(rm.maneuver_power(profile, kin).total_power_w))
@@ -210,39 +249,52 @@ def hover_model_power_w(profile: Profile, alt_amsl_m: float = math.nan) -> float
 
 # --------------------------------------------------------------------------------------------
 class PowerWindow:
-    """Time-windowed mean of a power series (NaN entries ignored)."""
+    """Time-windowed mean of a power series (NaN entries ignored).
+
+    Kept as two lists of floats with a moving start (amortised O(1) add and trim; the window of the
+    peak check holds ~1200 samples, which numpy reads from a float list in microseconds).
+    """
 
     def __init__(self, window_s: float = CURRENT_WINDOW_S):
         self.window_s = window_s
-        self._buf: deque[tuple[float, float]] = deque()
-        self._sum = 0.0
+        self.clear()
 
     def add(self, t_s: float, power_w: float) -> None:
-        if not math.isfinite(power_w):
-            self._trim(t_s)
-            return
-        self._buf.append((t_s, power_w))
-        self._sum += power_w
+        if math.isfinite(power_w):
+            self._t.append(t_s)
+            self._p.append(power_w)
+            self._sum += power_w
         self._trim(t_s)
 
     def _trim(self, t_s: float) -> None:
-        while self._buf and self._buf[0][0] < t_s - self.window_s:
-            self._sum -= self._buf.popleft()[1]
+        t, p, i = self._t, self._p, self._i
+        lo = t_s - self.window_s
+        while i < len(t) and t[i] < lo:
+            self._sum -= p[i]
+            i += 1
+        if i > 256 and 2 * i > len(t):
+            del t[:i], p[:i]
+            i = 0
+            self._sum = math.fsum(p)  # re-summed on compaction: no drift of the running sum
+        self._i = i
 
     def clear(self) -> None:
-        self._buf.clear()
+        self._t: list[float] = []
+        self._p: list[float] = []
+        self._i = 0
         self._sum = 0.0
 
     @property
     def mean_w(self) -> float:
-        return self._sum / len(self._buf) if self._buf else math.nan
+        n = len(self._t) - self._i
+        return self._sum / n if n else math.nan
 
     def sustained_peak_w(self, smooth_s: float = PEAK_SMOOTH_S, percentile: float = PEAK_PERCENTILE) -> float:
         """The window's sustained peak: ``percentile`` of the power averaged over ``smooth_s``."""
-        if len(self._buf) < 2:
+        if len(self) < 2:
             return self.mean_w
-        t, p = np.array(self._buf).T
-        dt = float(np.median(np.diff(t)))
+        p = np.asarray(self._p[self._i:])
+        dt = (self._t[-1] - self._t[self._i]) / (len(p) - 1)  # mean sample spacing
         n = max(1, int(round(smooth_s / dt))) if dt > 0 else 1
         if n > 1 and len(p) >= n:
             c = np.cumsum(np.insert(p, 0, 0.0))
@@ -250,7 +302,7 @@ class PowerWindow:
         return float(np.percentile(p, percentile))
 
     def __len__(self) -> int:
-        return len(self._buf)
+        return len(self._t) - self._i
 
 
 # --------------------------------------------------------------------------------------------
@@ -305,22 +357,27 @@ def sigma_offsets(P: np.ndarray, z: float = Z_05_95) -> np.ndarray:
     return out
 
 
+def bands_from_runs(values: np.ndarray) -> list[Band]:
+    """:func:`band_from_runs` for every row of ``values`` (S, 2n + 1) at once."""
+    v = np.asarray(values, dtype=float)
+    f0 = v[:, 0]
+    n = (v.shape[1] - 1) // 2
+    with np.errstate(invalid="ignore"):  # rows with f(m) beyond the horizon (inf - inf) are unknown anyway
+        d = np.stack([v[:, 1:n + 1], v[:, n + 1:]]) - f0[None, :, None]  # (2, S, n)
+    # A member beyond the horizon (+inf) makes its side of the band unknown, not narrow.
+    beyond = np.isposinf(d).any(axis=(0, 2))
+    d = np.where(np.isfinite(d), d, 0.0)
+    up = np.sqrt(np.sum(np.max(np.maximum(d, 0.0), axis=0) ** 2, axis=1))
+    lo = np.sqrt(np.sum(np.min(np.minimum(d, 0.0), axis=0) ** 2, axis=1))
+    out = []
+    for c, u, l, b in zip(f0.tolist(), up.tolist(), lo.tolist(), beyond.tolist()):
+        out.append(Band(c - l, c, math.nan if b else c + u) if math.isfinite(c) else Band())
+    return out
+
+
 def band_from_runs(values: np.ndarray) -> Band:
     """Combine f(m), f(m + z L_i), f(m - z L_i) into (p05, p50, p95). NaN members are ignored per axis."""
-    v = np.asarray(values, dtype=float)
-    f0 = v[0]
-    if not math.isfinite(f0):
-        return Band()
-    n = (len(v) - 1) // 2
-    dp = v[1:n + 1] - f0
-    dm = v[n + 1:] - f0
-    d = np.stack([dp, dm])
-    # A member beyond the horizon (+inf) makes its side of the band unknown, not narrow.
-    beyond = np.isposinf(d)
-    d = np.where(np.isfinite(d), d, 0.0)
-    up = math.inf if beyond.any() else np.sqrt(np.sum(np.max(np.maximum(d, 0.0), axis=0) ** 2))
-    lo = np.sqrt(np.sum(np.min(np.minimum(d, 0.0), axis=0) ** 2))
-    return Band(float(f0 - lo), float(f0), float(f0 + up) if math.isfinite(up) else math.nan)
+    return bands_from_runs(np.asarray(values, dtype=float)[None, :])[0]
 
 
 def _members(params: BatteryParams, x: np.ndarray, P: np.ndarray, z: float):
@@ -388,17 +445,16 @@ def predict_scenarios(
     t = np.where(np.asarray(res.reason, dtype=object).reshape(s, m) == "max_time", np.inf, t)
     e = np.asarray(res.energy_wh, dtype=float).reshape(s, m)
     reasons = np.asarray(res.reason, dtype=object).reshape(s, m)
-    kp_m = kp
+    has_end = np.array([sc.end_s > 0 and len(sc.durations_s) > 0 for sc in scenarios])
+    ends_s = np.array([sc.end_s for sc in scenarios])
+    e_needed = kp[None, :] * np.array([sc.energy_model_wh for sc in scenarios])[:, None]
+    # One vectorised band computation for every quantity of every scenario.
+    tb, eb, left, after = (bands_from_runs(a) for a in (t, e, e - e_needed, t - ends_s[:, None]))
     out: dict[str, ScenarioResult] = {}
     for i, sc in enumerate(scenarios):
-        tb = band_from_runs(t[i])
-        eb = band_from_runs(e[i])
         reason = str(reasons[i, 0])
-        if sc.end_s > 0 and len(sc.durations_s):
-            e_needed = kp_m * sc.energy_model_wh
-            left = band_from_runs(e[i] - e_needed)
-            after = band_from_runs(t[i] - sc.end_s)
-            out[sc.name] = ScenarioResult(tb, reason, sc.end_s, left, after, eb)
+        if has_end[i]:
+            out[sc.name] = ScenarioResult(tb[i], reason, sc.end_s, left[i], after[i], eb[i])
         else:
-            out[sc.name] = ScenarioResult(tb, reason, energy_to_cutoff_wh=eb)
+            out[sc.name] = ScenarioResult(tb[i], reason, energy_to_cutoff_wh=eb[i])
     return out, dt_s

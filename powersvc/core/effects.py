@@ -252,25 +252,68 @@ def induced_velocity_m_s(thrust_n, rho, disc_area_m2, v_par_m_s, v_perp_m_s):
     vperp = np.asarray(v_perp_m_s, dtype=float)
     vh2 = np.square(vh)
     vh4 = np.square(vh2)
+    if vh.size <= INDUCED_FLOAT_MAX_ELEMENTS and vh.shape == vpar2.shape == vperp.shape:
+        try:
+            out = list(map(_induced_float, vh.ravel().tolist(), vh2.ravel().tolist(), vh4.ravel().tolist(),
+                           vpar2.ravel().tolist(), vperp.ravel().tolist()))
+            return np.array(out, dtype=float).reshape(vh.shape)
+        except (ZeroDivisionError, ValueError, OverflowError):
+            pass  # an underflowed v_h^2 or the like: numpy's inf/NaN semantics below decide
     with np.errstate(divide="ignore", invalid="ignore"):
-        # Start: in climb, one fixed-point step from the exact axial-climb solution; in descent, the
-        # forward-flight value plus the descent rate weighted by how much the in-plane flow dominates.
-        v_axial = np.sqrt(0.25 * vperp * vperp + vh2) - 0.5 * vperp
-        v = np.where(
-            vperp >= 0.0,
-            vh2 / np.sqrt(vpar2 + np.square(vperp + v_axial)),
-            vh2 / np.sqrt(vpar2 + vh2) - vperp * vh2 / (vh2 + vpar2),
-        )
-        # The iteration runs on tiny arrays for one sample, where numpy's per-call cost dominates: array
-        # operands (zero) instead of Python scalars and v + v for 2 v (exact) give the same numbers cheaper.
+        v = np.where(vperp >= 0.0, _glauert_start_climb(vperp, vpar2, vh2, np.sqrt),
+                     _glauert_start_descent(vperp, vpar2, vh2, np.sqrt))
+        # Array operands (zero) instead of Python scalars: the same numbers, less per-call cost.
         zero = np.zeros(np.shape(v))
         for _ in range(INDUCED_NEWTON_ITERATIONS):
-            s = vperp + v
-            q = vpar2 + s * s
-            f = v * v * q - vh4
-            df = (v + v) * (q + v * s)
+            f, df = _glauert_residual(v, vperp, vpar2, vh4)
             v = np.maximum(v - np.where(df > zero, f / df, zero), zero)
     return np.where(vh > 0, v, 0.0)
+
+
+# Glauert's equation, written once and evaluated either on arrays (any batch) or, for a handful of rotor
+# samples, element by element on Python floats (one telemetry sample has n_rotors elements, where numpy's
+# ~0.3 us per call is most of the cost). Both are IEEE double with the same operations in the same order,
+# so they give the same numbers (tests/test_rotor_model_speed.py checks them bit for bit).
+#: Largest element count evaluated on floats: ~1.5 us per element against ~35 us per array evaluation,
+#: so up to one sample of a 12-rotor airframe (the simulator's 8-step blocks go to numpy).
+INDUCED_FLOAT_MAX_ELEMENTS = 12
+
+
+def _glauert_start_climb(vperp, vpar2, vh2, sqrt):
+    """Start for V_perp >= 0: one fixed-point step from the exact axial-climb solution."""
+    v_axial = sqrt(0.25 * vperp * vperp + vh2) - 0.5 * vperp
+    s = vperp + v_axial
+    return vh2 / sqrt(vpar2 + s * s)
+
+
+def _glauert_start_descent(vperp, vpar2, vh2, sqrt):
+    """Start in descent: the forward-flight value plus the descent rate weighted by how much the
+    in-plane flow dominates."""
+    return vh2 / sqrt(vpar2 + vh2) - vperp * vh2 / (vh2 + vpar2)
+
+
+def _glauert_residual(v, vperp, vpar2, vh4):
+    """f(v) = v^2 (V_par^2 + (V_perp + v)^2) - v_h^4 and f'(v) = 2 v (q + v s) (2 v as v + v: exact)."""
+    s = vperp + v
+    q = vpar2 + s * s
+    return v * v * q - vh4, (v + v) * (q + v * s)
+
+
+def _induced_float(vh, vh2, vh4, vpar2, vperp):
+    """One element of :func:`induced_velocity_m_s` on floats (raises where numpy would give inf/NaN)."""
+    if not vh > 0.0:
+        return 0.0
+    if vperp >= 0.0:
+        v = _glauert_start_climb(vperp, vpar2, vh2, math.sqrt)
+    else:
+        v = _glauert_start_descent(vperp, vpar2, vh2, math.sqrt)
+    for _ in range(INDUCED_NEWTON_ITERATIONS):
+        f, df = _glauert_residual(v, vperp, vpar2, vh4)
+        if df > 0.0:  # as np.where(df > 0, f / df, 0)
+            v = v - f / df
+        if v < 0.0:  # as np.maximum(v, 0): NaN stays NaN
+            v = 0.0
+    return v
 
 
 def ground_effect_factor(height_m, rotor_radius_m, v_air_speed_m_s, v_induced_m_s, coefficient: float = 1.0):
@@ -289,8 +332,13 @@ def ground_effect_factor(height_m, rotor_radius_m, v_air_speed_m_s, v_induced_m_
 def blade_profile_power_w(rho, disc_area_m2, rotor_radius_m, solidity, cd0, advance_ratio_coeff, omega_rad_s, v_par_m_s):
     """``blade_profile``: profile power of one rotor at speed ``omega``."""
     tip = np.abs(omega_rad_s) * rotor_radius_m
-    with np.errstate(divide="ignore", invalid="ignore"):
-        mu = np.where(tip > 0, np.asarray(v_par_m_s) / tip, 0.0)
+    v_par = np.asarray(v_par_m_s)
+    if v_par.shape == tip.shape:
+        # Divide only where the rotor turns (no 0/0 to silence; cheaper than errstate + where).
+        mu = np.divide(v_par, tip, out=np.zeros(tip.shape), where=tip > 0)
+    else:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            mu = np.where(tip > 0, v_par / tip, 0.0)
     return solidity * cd0 / 8.0 * rho * disc_area_m2 * tip**3 * (1.0 + advance_ratio_coeff * mu * mu)
 
 

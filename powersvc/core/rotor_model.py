@@ -80,8 +80,18 @@ def allocation_for(profile: Profile) -> Allocation:
     return alloc
 
 
+_CROSS_I1 = np.array([1, 2, 0])
+_CROSS_I2 = np.array([2, 0, 1])
+#: Below this many vectors the gather form of _cross is cheaper (per-call cost); above it the stacked one.
+_CROSS_TAKE_MAX_VECTORS = 64
+
+
 def _cross(a, b):
-    """a x b over the last axis (np.cross costs more than the arithmetic for a few vectors)."""
+    """a x b over the last axis (np.cross costs more than the arithmetic for a few vectors).
+
+    Both forms compute a1 b2 - a2 b1, a2 b0 - a0 b2, a0 b1 - a1 b0 (the same numbers)."""
+    if a.size <= 3 * _CROSS_TAKE_MAX_VECTORS and b.size <= 3 * _CROSS_TAKE_MAX_VECTORS:
+        return a.take(_CROSS_I1, -1) * b.take(_CROSS_I2, -1) - a.take(_CROSS_I2, -1) * b.take(_CROSS_I1, -1)
     a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
     b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
     return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
@@ -134,7 +144,9 @@ class _Constants:
         self.gravity = np.array([0.0, 0.0, profile.airframe.g_m_s2])
         self.inertia = profile.airframe.inertia
         pos = profile.rotor_positions_frd_m
-        # Hub positions by component (n,), for omega x r_i without building (..., n, 3) arrays.
+        # Hub positions gathered for omega x r_i (see _cross): columns [2, 0, 1] and [1, 2, 0].
+        self.pos_i2 = pos.take(_CROSS_I2, -1)
+        self.pos_i1 = pos.take(_CROSS_I1, -1)
         self.pos_x, self.pos_y, self.pos_z = (np.ascontiguousarray(pos[:, i]) for i in range(3))
         self.pinv = allocation_for(profile).pinv
 
@@ -267,17 +279,25 @@ def rotor_inflow(profile: Profile, v_air_frd_m_s, rates_frd_rad_s=None):
     Returns (v_par (..., n), v_perp (..., n)); v_perp > 0 when air flows down through the disc.
     """
     v = np.asarray(v_air_frd_m_s, dtype=float)
-    # (..., 1) components: broadcast against the rotors' (n,) when the rates add omega x r_i.
-    vx, vy, vz = v[..., 0:1], v[..., 1:2], v[..., 2:3]
-    if rates_frd_rad_s is not None:
-        # Hub velocity adds omega x r_i, by component: (..., 1) x (n,) -> (..., n).
+    if rates_frd_rad_s is None:
+        v = v[..., None, :]
+        vx, vy, vz = v[..., 0], v[..., 1], v[..., 2]
+    else:
+        # Hub velocity adds omega x r_i = (w1 z - w2 y, w2 x - w0 z, w0 y - w1 x) at each hub.
         c = _constants(profile)
         w = np.asarray(rates_frd_rad_s, dtype=float)
-        w0, w1, w2 = w[..., 0:1], w[..., 1:2], w[..., 2:3]
-        rx, ry, rz = c.pos_x, c.pos_y, c.pos_z
-        vx = vx + (w1 * rz - w2 * ry)
-        vy = vy + (w2 * rx - w0 * rz)
-        vz = vz + (w0 * ry - w1 * rx)
+        if w.size <= 3 * _CROSS_TAKE_MAX_VECTORS:
+            # Few samples: gathered components against the gathered positions (fewest numpy calls).
+            w = w[..., None, :]
+            v = v[..., None, :] + (w.take(_CROSS_I1, -1) * c.pos_i2 - w.take(_CROSS_I2, -1) * c.pos_i1)
+            vx, vy, vz = v[..., 0], v[..., 1], v[..., 2]
+        else:
+            # Many samples: (..., 1) components against the (n,) positions (contiguous results).
+            w0, w1, w2 = w[..., 0:1], w[..., 1:2], w[..., 2:3]
+            rx, ry, rz = c.pos_x, c.pos_y, c.pos_z
+            vx = v[..., 0:1] + (w1 * rz - w2 * ry)
+            vy = v[..., 1:2] + (w2 * rx - w0 * rz)
+            vz = v[..., 2:3] + (w0 * ry - w1 * rx)
     return np.sqrt(vx * vx + vy * vy), -vz
 
 

@@ -331,6 +331,12 @@ def ground_effect_factor(height_m, rotor_radius_m, v_air_speed_m_s, v_induced_m_
 
 def blade_profile_power_w(rho, disc_area_m2, rotor_radius_m, solidity, cd0, advance_ratio_coeff, omega_rad_s, v_par_m_s):
     """``blade_profile``: profile power of one rotor at speed ``omega``."""
+    return blade_profile_power_from_coeff_w(rho, disc_area_m2, rotor_radius_m, solidity * cd0 / 8.0, advance_ratio_coeff,
+                                            omega_rad_s, v_par_m_s)
+
+
+def blade_profile_power_from_coeff_w(rho, disc_area_m2, rotor_radius_m, coeff, advance_ratio_coeff, omega_rad_s, v_par_m_s):
+    """:func:`blade_profile_power_w` with its leading factor ``coeff`` = sigma c_d0 / 8 computed once."""
     tip = np.abs(omega_rad_s) * rotor_radius_m
     v_par = np.asarray(v_par_m_s)
     if v_par.shape == tip.shape:
@@ -339,7 +345,7 @@ def blade_profile_power_w(rho, disc_area_m2, rotor_radius_m, solidity, cd0, adva
     else:
         with np.errstate(divide="ignore", invalid="ignore"):
             mu = np.where(tip > 0, v_par / tip, 0.0)
-    return solidity * cd0 / 8.0 * rho * disc_area_m2 * tip**3 * (1.0 + advance_ratio_coeff * mu * mu)
+    return coeff * rho * disc_area_m2 * tip**3 * (1.0 + advance_ratio_coeff * mu * mu)
 
 
 def payload_mass_kg(base_mass_kg, payload_kg, on: bool = True):

@@ -28,6 +28,7 @@ from .rotation import rotate_to_body
 # A rotor cannot regenerate through a standard ESC: shaft power is bounded below by zero
 # (seed 002: "descent bounded below, motors idle").
 MIN_SHAFT_POWER_W = 0.0
+_MIN_SHAFT_POWER_0D = np.array(MIN_SHAFT_POWER_W)  # 0-d operand: cheaper per call (see _Constants)
 
 
 # --------------------------------------------------------------------------------------------
@@ -149,6 +150,18 @@ class _Constants:
         self.pos_i1 = pos.take(_CROSS_I1, -1)
         self.pos_x, self.pos_y, self.pos_z = (np.ascontiguousarray(pos[:, i]) for i in range(3))
         self.pinv = allocation_for(profile).pinv
+        # Python floats for the float paths and for values handed out as floats.
+        self.k_f_float = float(self.k_f)
+        self.rho_ref_float = float(self.rho_ref)
+        self.mass_float = float(self.mass)
+        # Scalar coefficients as 0-d float64 arrays: numpy treats a Python float operand as a "weak" scalar
+        # and converts it on every call (~0.15 us of a ~0.4 us operation on a few elements); a 0-d array
+        # operand is cheaper and gives the same float64 numbers.
+        for name, val in list(vars(self).items()):
+            if type(val) in (int, float) and not name.endswith("_float"):
+                setattr(self, name, np.array(float(val)))
+        # Blade profile power coefficient sigma c_d0 / 8 (the first factors of blade_profile_power_w).
+        self.blade_coeff = np.array(float(self.solidity) * float(self.cd0) / 8.0)
 
 
 def _constants(profile: Profile) -> _Constants:
@@ -190,7 +203,7 @@ def thrust_from_omega(profile: Profile, omega_rad_s, rho):
     larger than the arithmetic. Every other input gives an array."""
     c = _constants(profile)
     if type(rho) is float and type(omega_rad_s) in (list, tuple):
-        k = c.k_f * (rho / c.rho_ref)
+        k = c.k_f_float * (rho / c.rho_ref_float)
         return [k * (w * w) for w in omega_rad_s]
     return c.k_f * (np.asarray(rho)[..., None] / c.rho_ref) * np.square(omega_rad_s)
 
@@ -241,7 +254,7 @@ def _rotor_power(c: _Constants, T, t_pos, w, rho_r, vpar, vperp, height_m, omega
     if c.climb_on:
         terms["climb_power"] = t_pos * vperp
     if c.blade_on:
-        terms["blade_profile"] = fx.blade_profile_power_w(rho_r, c.area, c.radius, c.solidity, c.cd0, c.k_mu, w, vpar)
+        terms["blade_profile"] = fx.blade_profile_power_from_coeff_w(rho_r, c.area, c.radius, c.blade_coeff, c.k_mu, w, vpar)
     if terms:
         it = iter(terms.values())
         raw = next(it)
@@ -251,8 +264,8 @@ def _rotor_power(c: _Constants, T, t_pos, w, rho_r, vpar, vperp, height_m, omega
         raw = np.zeros(np.broadcast_shapes(T.shape, w.shape))
     if not (raw.shape == T.shape == w.shape):
         raw = np.broadcast_to(raw, np.broadcast_shapes(raw.shape, T.shape, w.shape))
-    idle = raw < MIN_SHAFT_POWER_W
-    shaft = np.maximum(raw, MIN_SHAFT_POWER_W)
+    idle = raw < _MIN_SHAFT_POWER_0D
+    shaft = np.maximum(raw, _MIN_SHAFT_POWER_0D)
 
     # DC motor: Kt I = Q + B w + J w' (+ no-load current), V = R I + L I' + Ke w.
     # Q = P / w where the rotor turns (divide only there: no 0/0 to silence).
@@ -415,7 +428,7 @@ def maneuver_power(profile: Profile, kin: KinematicState) -> ManeuverPower:
     # Informational: the drag power contained in climb_power (not added again).
     if speed is None:
         speed = np.sqrt(add(v_air * v_air, axis=-1))  # = np.linalg.norm(v_air, axis=-1)
-    extra = {"parasite_power_w": -np.einsum("...i,...i->...", drag, v_air), "airspeed_m_s": speed, "mass_kg": c.mass}
+    extra = {"parasite_power_w": -np.einsum("...i,...i->...", drag, v_air), "airspeed_m_s": speed, "mass_kg": c.mass_float}
     return ManeuverPower(wrench, rotors, total, terms, saturated, rho, extra)
 
 

@@ -22,14 +22,14 @@ import logging
 import math
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
 from .core import rotor_model as rm
 from .core.profile import Profile
 from .estimation.battery_ekf import KP, BatteryEKF
-from .estimation.kinematics import KinematicFilter
+from .estimation.kinematics import KinematicFilter, concat_states
 from .prediction import predictor as pred
 from .prediction.record import POWER_SCHEMA, STATE_SCHEMA, Band, Prediction
 from .samples import TelemetrySample
@@ -165,16 +165,37 @@ class VehicleEngine:
 
     def update(self, sample: TelemetrySample) -> None:
         """Consume one sample (compute only; no I/O)."""
-        t_v = float(sample.t_s)
-        if not math.isfinite(t_v):
-            self.counters["dropped_no_time"] += 1
-            return
+        self.update_many((sample,))
+
+    def update_many(self, samples: Sequence[TelemetrySample]) -> None:
+        """Consume samples in order; the same result as ``update`` on each, but the rotor model
+        runs once for the whole block (vectorised over samples). Replay and a service that polls
+        several samples at once use it."""
+        block: list[tuple[float, TelemetrySample, Any, bool]] = []
+        for sample in samples:
+            t_v = float(sample.t_s)
+            if not math.isfinite(t_v):
+                self.counters["dropped_no_time"] += 1
+                continue
+            if block and self._is_reboot(t_v):
+                # The reboot decision reads the battery filter: bring it up to this sample first.
+                self._finish_block(block)
+                block = []
+            block.append(self._update_kinematics(sample, t_v))
+        if block:
+            self._finish_block(block)
+
+    def _is_reboot(self, t_vehicle: float) -> bool:
+        return math.isfinite(self._t0_vehicle) and t_vehicle < self._t_last_vehicle - REBOOT_BACKSTEP_S
+
+    def _update_kinematics(self, sample: TelemetrySample, t_v: float) -> tuple[float, TelemetrySample, Any, bool]:
+        """Clock, reboot handling and the kinematic filter of one sample; the model comes after."""
         self.counters["samples"] += 1
         backstep = self._t_last_vehicle - t_v if math.isfinite(self._t_last_vehicle) else 0.0
         t, rebooted = self._engine_time(t_v)
-        v = float(sample.voltage_v)
-        i = float(sample.current_a)
         if rebooted:
+            v = float(sample.voltage_v)
+            i = float(sample.current_a)
             self.counters["reboots"] += 1
             self.kin.reset()
             self.model_window.clear()
@@ -203,37 +224,47 @@ class VehicleEngine:
         on_ground = sample.armed is False or sample.in_air is False
         repeated = kin_key == self._last_kin_key and not rebooted and on_ground == self._last_on_ground
         self._last_kin_key, self._last_on_ground = kin_key, on_ground
+        est = None
         if not repeated:
-            self._update_model(t, sample, on_ground)
-        self._after_model(t, sample, v, i)
+            est = self.kin.update(t, sample.vel_ned_m_s, sample.rates_frd_rad_s, sample.q_wxyz,
+                                  acc_ned_m_s2=sample.acc_ned_m_s2, height_agl_m=sample.height_agl_m,
+                                  alt_amsl_m=sample.alt_amsl_m)
+        return t, sample, est, on_ground
 
-    def _update_model(self, t: float, sample: TelemetrySample, on_ground: bool) -> None:
-        est = self.kin.update(t, sample.vel_ned_m_s, sample.rates_frd_rad_s, sample.q_wxyz,
-                              acc_ned_m_s2=sample.acc_ned_m_s2, height_agl_m=sample.height_agl_m,
-                              alt_amsl_m=sample.alt_amsl_m)
-        self._last_kin_flags = est.flags
-        if on_ground:
-            # Disarmed or landed: the rotor model's thrust = weight does not hold; no model power.
-            self._set_model_none("on_ground")
-        elif est.kin is not None:
-            mp = rm.maneuver_power(self.profile, est.kin)
-            self._model_w = float(mp.total_power_w[0])
-            r = mp.rotors
-            self._rotor_w = r.electrical_power_w[0]
-            self._rotor_current_a = r.current_a[0]
-            self._rotor_voltage_v = r.voltage_v[0]
-            self._rotor_omega = r.omega_rad_s[0]
-            self._saturated = bool(mp.saturated[0].any())
-            self._model_source = "maneuver"
-        else:
-            # No velocity: the acceleration is unknown; steady hover power, flagged.
-            self.counters["model_fallback"] += 1
-            self._model_w = self._hover_model_w(sample.alt_amsl_m)
-            n = self.profile.n_rotors
-            self._rotor_w = np.full(n, self._model_w / n)
-            self._rotor_current_a = self._rotor_voltage_v = self._rotor_omega = np.full(n, np.nan)
-            self._saturated = False
-            self._model_source = "steady_state_fallback"
+    def _finish_block(self, block: list[tuple[float, TelemetrySample, Any, bool]]) -> None:
+        """Rotor model of every new kinematic state of the block in one call, then the battery
+        filter and the windows sample by sample."""
+        kins = [est.kin for _t, _s, est, on_ground in block if est is not None and not on_ground and est.kin is not None]
+        mp = None
+        if kins:
+            mp = rm.maneuver_power(self.profile, kins[0] if len(kins) == 1 else concat_states(kins))
+        j = 0
+        for t, sample, est, on_ground in block:
+            if est is not None:
+                self._last_kin_flags = est.flags
+                if on_ground:
+                    # Disarmed or landed: the rotor model's thrust = weight does not hold; no model power.
+                    self._set_model_none("on_ground")
+                elif est.kin is not None:
+                    r = mp.rotors
+                    self._model_w = float(mp.total_power_w[j])
+                    self._rotor_w = r.electrical_power_w[j]
+                    self._rotor_current_a = r.current_a[j]
+                    self._rotor_voltage_v = r.voltage_v[j]
+                    self._rotor_omega = r.omega_rad_s[j]
+                    self._saturated = bool(mp.saturated[j].any())
+                    self._model_source = "maneuver"
+                    j += 1
+                else:
+                    # No velocity: the acceleration is unknown; steady hover power, flagged.
+                    self.counters["model_fallback"] += 1
+                    self._model_w = self._hover_model_w(sample.alt_amsl_m)
+                    n = self.profile.n_rotors
+                    self._rotor_w = np.full(n, self._model_w / n)
+                    self._rotor_current_a = self._rotor_voltage_v = self._rotor_omega = np.full(n, np.nan)
+                    self._saturated = False
+                    self._model_source = "steady_state_fallback"
+            self._after_model(t, sample, float(sample.voltage_v), float(sample.current_a))
 
     def _after_model(self, t: float, sample: TelemetrySample, v: float, i: float) -> None:
         if math.isfinite(v) and not self._pack_v_range[0] <= v <= self._pack_v_range[1]:

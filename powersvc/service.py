@@ -5,7 +5,7 @@
 
     while running:
         samples = source.poll(timeout)            # reconnecting is the source's job
-        for s in samples: engine[s.vehicle].update(s)
+        engine[vehicle].update_many(its samples)  # per vehicle, in order (rotor model vectorised)
         every 1/rate_hz s (wall clock): for each vehicle
             prediction = engine.prediction()      # compute ...
             publisher.publish(prediction)         # ... then publish (Zenoh, MAVLink), power and state too
@@ -404,11 +404,14 @@ class Service:
         """One loop iteration: poll, update engines, publish when due. Returns samples consumed."""
         self._install_mission_hook()
         samples = self.source.poll(timeout_s)
+        by_vehicle: dict[str, list] = {}
         for s in samples:
-            v = self.vehicle(s.vehicle)
+            by_vehicle.setdefault(s.vehicle, []).append(s)
+        for vid, block in by_vehicle.items():
+            v = self.vehicle(vid)
             if v.origin is None:
-                v.origin = GeoOrigin.from_sample(s)
-            v.engine.update(s)
+                v.origin = GeoOrigin.from_sample(block[0])
+            v.engine.update_many(block)  # one vectorised model call for what arrived since the last poll
         self.n_samples += len(samples)
         now = self._clock()
         for v in list(self.vehicles.values()):
@@ -569,6 +572,7 @@ def replay_log(path: str | Path, profile: Any, *, rate_hz: float = 2.0, outputs:
     zpubs: dict[str, Any] = {}
     next_pub: dict[str, float] = {}
     last_t: dict[str, float] = {}
+    pending: dict[str, list] = {}
     t_list: list[float] = []
     p_list: list[float] = []
     consumed = math.nan
@@ -600,7 +604,13 @@ def replay_log(path: str | Path, profile: Any, *, rate_hz: float = 2.0, outputs:
                 ahead = wall0 + (s.t_s - t_first) / speed - time.monotonic()
                 if ahead > 0:
                     sleep(ahead)
-            eng.update(s)
+            # Samples wait until the vehicle's next record is due, then go through the engine as one
+            # block (same result as one by one, the rotor model vectorised over the block).
+            block = pending.setdefault(s.vehicle, [])
+            block.append(s)
+            if speed is not None:
+                eng.update_many(block)
+                block.clear()
             if math.isfinite(s.voltage_v) and math.isfinite(s.current_a) and math.isfinite(s.t_s):
                 t_list.append(s.t_s)
                 p_list.append(s.voltage_v * s.current_a)
@@ -611,6 +621,8 @@ def replay_log(path: str | Path, profile: Any, *, rate_hz: float = 2.0, outputs:
                 due = next_pub.get(s.vehicle, s.t_s)
                 if s.t_s >= due:
                     next_pub[s.vehicle] = due + period if s.t_s - due < period else s.t_s + period
+                    eng.update_many(block)
+                    block.clear()
                     p = eng.prediction()
                     rec = p.to_json()
                     for out in outputs:
@@ -626,6 +638,7 @@ def replay_log(path: str | Path, profile: Any, *, rate_hz: float = 2.0, outputs:
             bar.close()
     # the last state of the log gets a final record (the summary's "final predictions")
     for veh, eng in engines.items():
+        eng.update_many(pending.get(veh, ()))
         p = eng.prediction(force=True)
         summary.final[veh] = p.to_json()
     caps = src.capabilities

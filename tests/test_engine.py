@@ -242,3 +242,25 @@ def test_a_repeated_battery_measurement_is_fused_once(short_flight):
         for dt in (0.0, 0.01, 0.01):
             blind.update(dataclasses.replace(s, t_s=s.t_s + dt, battery_t_s=math.nan))
     assert blind.ekf.P[0, 0] < once.ekf.P[0, 0]
+
+
+def test_update_many_equals_update_one_by_one(short_flight):
+    """A block through the vectorised rotor model gives what the samples give one at a time,
+    including across a reboot inside the block and samples without time."""
+    samples = list(short_flight.samples[:400])
+    samples.insert(150, TelemetrySample(t_s=math.nan, voltage_v=16.0))
+    rebooted = [dataclasses.replace(s, t_s=s.t_s - 30.0) for s in samples[300:]]
+    samples = samples[:300] + rebooted
+    one, many = engine(), engine()
+    for s in samples:
+        one.update(s)
+    for k in range(0, len(samples), 37):
+        many.update_many(samples[k:k + 37])
+    assert one.counters == many.counters and one.counters["reboots"] == 1
+    np.testing.assert_allclose(one.ekf.P, many.ekf.P, rtol=1e-10, atol=1e-18)
+    # Batched and single-sample numpy paths may differ in the last bit (summation order): 1e-12.
+    np.testing.assert_allclose([r["model_w"] for r in one.power()["rotors"]],
+                               [r["model_w"] for r in many.power()["rotors"]], rtol=1e-12)
+    np.testing.assert_allclose(one.ekf.x, many.ekf.x, rtol=1e-12)
+    a, b = one.prediction(force=True).to_json(), many.prediction(force=True).to_json()
+    assert json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)

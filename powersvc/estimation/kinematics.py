@@ -79,6 +79,22 @@ class KinematicEstimate:
     acc_sigma_m_s2: float = math.nan
 
 
+def concat_states(states: list[KinematicState]) -> KinematicState:
+    """One KinematicState of N per-sample states (each of length 1), for one vectorised model call.
+
+    ``t_s`` stays None: every state is its own steady instant (the filter has already estimated
+    the accelerations), the model must not differentiate across them.
+    """
+    def cat(name):
+        parts = [getattr(k, name) for k in states]
+        return None if any(p is None for p in parts) else np.concatenate(parts)
+
+    return KinematicState(vel_ned_m_s=cat("vel_ned_m_s"), acc_ned_m_s2=cat("acc_ned_m_s2"),
+                          r_world_from_body=cat("r_world_from_body"), rates_frd_rad_s=cat("rates_frd_rad_s"),
+                          ang_acc_frd_rad_s2=cat("ang_acc_frd_rad_s2"), height_agl_m=cat("height_agl_m"),
+                          alt_amsl_m=cat("alt_amsl_m"), t_s=None)
+
+
 class KinematicFilter:
     """Constant-acceleration KF for velocity (NED) and body rates (FRD)."""
 

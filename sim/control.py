@@ -122,7 +122,7 @@ class Controller:
         self.thrust_sp_n = 0.0
         self.rate_sp = [0.0, 0.0, 0.0]
         self.yaw_hold = None
-        self.omega_cmd = np.zeros(self.n)
+        self.omega_cmd = [0.0] * self.n
         self.saturated = False
 
     # ----------------------------------------------------------------------------------------
@@ -214,8 +214,9 @@ class Controller:
         self.thrust_vec = (an * self.mass_kg, ae * self.mass_kg, tz * self.mass_kg)
 
     # ----------------------------------------------------------------------------------------
-    def update_attitude_rate(self, dt: float, q, w_body, R) -> np.ndarray:
-        """Inner loops and allocation; returns commanded rotor speeds (rad/s)."""
+    def update_attitude_rate(self, dt: float, q, w_body, R) -> list[float]:
+        """Inner loops and allocation; returns commanded rotor speeds (rad/s), a list (Dynamics.step
+        takes lists or arrays)."""
         if self.q_sp is None:
             return self.omega_cmd
         # Collective: the thrust vector projected on the current body -z axis (PX4 does the same:
@@ -257,14 +258,21 @@ class Controller:
             I[2][0] * alpha[0] + I[2][1] * alpha[1] + I[2][2] * alpha[2] + (p * iw[1] - q_ * iw[0]),
         ]
         mom[2] *= self.yaw_moment_scale
-        thrusts = self.allocate(t_coll, mom)
-        self.omega_cmd = np.maximum(rm.omega_from_thrust(self.profile, thrusts, self.rho), self.omega_idle)
+        thrusts = self._allocate(t_coll, mom)
+        idle = self.omega_idle
+        # max(omega, idle) with np.maximum's NaN rule; plain floats (see allocate).
+        self.omega_cmd = [w if (w >= idle or w != w) else idle
+                          for w in rm.omega_from_thrust_floats(self.profile, thrusts, self.rho)]
         return self.omega_cmd
 
     def allocate(self, collective_n: float, moments) -> np.ndarray:
         """Per-rotor thrusts in [0, T_max] for the wrench; on saturation roll/pitch and then yaw are
-        scaled down (collective first, PX4's mixer prioritises roll/pitch over yaw likewise).
-        Plain floats: n <= 8 rotors, cheaper than numpy temporaries in the hot loop."""
+        scaled down (collective first, PX4's mixer prioritises roll/pitch over yaw likewise)."""
+        return np.array(self._allocate(collective_n, moments))
+
+    def _allocate(self, collective_n: float, moments) -> list[float]:
+        """:meth:`allocate` as a list. Plain floats: n <= 12 rotors, cheaper than numpy temporaries in the
+        hot loop."""
         t_max = self.t_max_each
         c0, c1, c2, c3 = self._pinv_cols
         base = [_clamp(a * collective_n, 0.0, t_max) for a in c0]
@@ -275,7 +283,7 @@ class Controller:
         d_y = [a * m2 for a in c3]
         s_y = _max_scale(t, d_y, t_max)
         self.saturated = s_rp < 1.0 or s_y < 1.0
-        return np.array([_clamp(b + s_y * d, 0.0, t_max) for b, d in zip(t, d_y)])
+        return [_clamp(b + s_y * d, 0.0, t_max) for b, d in zip(t, d_y)]
 
 
 def _max_scale(base, delta, t_max: float) -> float:

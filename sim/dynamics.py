@@ -105,7 +105,12 @@ class Dynamics:
         # Roll and pitch rows of the allocation: the moment of thrusts along body -z at the rotor
         # positions (r x F); yaw comes from the shaft torques, not from k_M/k_F (see _yaw_torque).
         self._m3 = np.ascontiguousarray(alloc.matrix[:3])
+        # The same rows as plain floats for the per-step arithmetic (n <= 12 numbers: numpy's per-call cost
+        # would exceed the arithmetic).
+        self._roll_row = self._m3[1].tolist()
+        self._pitch_row = self._m3[2].tolist()
         self._spins = profile.rotor_spins
+        self._spin_list = self._spins.tolist()
         self._j_rot = float(profile.rotor.inertia_kg_m2)
         self._tau = float(profile.rotor.time_constant_s)
         self._lag = 1.0 - math.exp(-self.dt_s / self._tau)  # exact first-order step for a held command
@@ -121,8 +126,9 @@ class Dynamics:
         self.w = [0.0, 0.0, 0.0]
         self.R = _quat_to_rows(1.0, 0.0, 0.0, 0.0)
         self.specific_force_frd = (0.0, 0.0, -self.g)
-        self.omega = np.zeros(n)
-        self.thrust = np.zeros(n)
+        # Rotor speeds and thrusts as lists of floats (see the properties omega / thrust for arrays).
+        self._om = [0.0] * n
+        self._th = [0.0] * n
         self.on_ground = True
         self.motors_on = False
         self.wind_now = self.wind.mean
@@ -141,21 +147,20 @@ class Dynamics:
         self._last_rp = None
         self._last_on = None
         self._derived = None
-        self.omega_cap = np.full(n, self.omega_max_rad_s)
+        self._cap = [self.omega_max_rad_s] * n  # rotor-speed cap from the battery (see _finish_block)
         self._shaft_torque = np.zeros(n)
-        k = self.power_every
-        self._blk_thrust = np.zeros((k, n))
-        self._blk_omega = np.zeros((k, n))
         self._blk_omega_start = np.zeros(n)
-        self._omega_prev = np.zeros(n)
+        self._omega_prev = [0.0] * n
         self._spin_omega_prev = 0.0
         self._yaw_shaft = 0.0
-        self._blk_vair = np.zeros((k, 3))
-        self._blk_rates = np.zeros((k, 3))
-        self._blk_height = np.zeros(k)
-        self._blk_alt = np.zeros(k)
-        self._blk_on = np.zeros(k, dtype=bool)
-        self._k = 0
+        # Per-step records of the current power block (lists of floats; arrays once per block).
+        self._rec_thrust: list = []
+        self._rec_omega: list = []
+        self._rec_vair: list = []
+        self._rec_rates: list = []
+        self._rec_height: list = []
+        self._rec_on: list = []
+        self._blk_alt_last = self.home_alt_amsl_m
         self.steps = 0
         self._density_countdown = 0
         self._rho_blk = self.rho
@@ -166,6 +171,18 @@ class Dynamics:
         self.swarm_key = id(profile)
 
     # ----------------------------------------------------------------------------------------
+    @property
+    def battery(self):
+        """Battery state (powersvc.core.battery.BatteryState); assigning it refreshes remaining_fraction."""
+        return self._battery
+
+    @battery.setter
+    def battery(self, state) -> None:
+        self._battery = state
+        #: bat.remaining_fraction of the state, as a float (asked at 50 Hz by the commander and the faces;
+        #: the state changes once per power block).
+        self.remaining_fraction = float(bat.remaining_fraction(self.battery_params, state))
+
     def reset_battery(self, soc: float | None = None) -> None:
         self.battery = bat.initial_state(self.profile.battery, soc)
         self.ocv_v = float(bat.ocv_v(self.profile.battery, self.battery.soc))
@@ -185,17 +202,36 @@ class Dynamics:
     def set_hover_state(self) -> None:
         """Rotors at the hover speed for the current position (tests start in the air, settled)."""
         t_each = self.mass_kg * self.g / self.n
-        self.omega[:] = rm.omega_from_thrust(self.profile, np.full(self.n, t_each), self.rho)
-        self.thrust = rm.thrust_from_omega(self.profile, self.omega, self.rho)
-        self._omega_prev = self.omega.copy()
-        self._blk_omega_start = self.omega.copy()
-        self._spin_omega_prev = float(self._spins.dot(self.omega))
+        omega = rm.omega_from_thrust(self.profile, np.full(self.n, t_each), self.rho)
+        self._om = omega.tolist()
+        self._th = rm.thrust_from_omega_floats(self.profile, self._om, self.rho)
+        self._omega_prev = list(self._om)
+        self._blk_omega_start = omega.copy()
+        self._spin_omega_prev = float(self._spins.dot(omega))
         self.motors_on = True
         self.on_ground = False
 
     # ----------------------------------------------------------------------------------------
-    def step(self, omega_cmd: np.ndarray, motors_on: bool = True) -> None:
-        """One physics step with the commanded rotor speeds."""
+    @property
+    def omega(self) -> np.ndarray:
+        """Rotor speeds of the last step (rad/s), a new array."""
+        return np.array(self._om)
+
+    @property
+    def thrust(self) -> np.ndarray:
+        """Rotor thrusts of the last step (N), a new array."""
+        return np.array(self._th)
+
+    @property
+    def omega_cap(self) -> np.ndarray:
+        """Rotor-speed limit the battery allows now (rad/s), a new array."""
+        return np.array(self._cap)
+
+    def step(self, omega_cmd, motors_on: bool = True) -> None:
+        """One physics step with the commanded rotor speeds (array or list, rad/s).
+
+        The per-step state is plain floats: with 3-vectors and n <= 12 rotors numpy's per-call cost is
+        larger than the arithmetic. The physics still comes from powersvc.core (its float forms)."""
         if self._pending:
             self._power_block()  # a deferred block nobody processed: do it now, alone
         dt = self.dt_s
@@ -203,25 +239,31 @@ class Dynamics:
         self.motors_on = motors_on
         # Rotor speed: command capped by the motor limit and by what the battery voltage allows
         # now (omega_cap), then the first-order lag of ESC + motor + propeller.
-        old = self.omega
+        old = self._om
+        lag = self._lag
         if motors_on:
             # omega_cap <= max speed always; commands are >= 0 (omega_from_thrust of clipped thrusts).
-            cmd = np.minimum(omega_cmd, self.omega_cap)
-            new = old + (cmd - old) * self._lag
+            if type(omega_cmd) is not list:
+                omega_cmd = omega_cmd.tolist()
+            # min(command, cap) with np.minimum's NaN rule (a NaN on either side gives NaN).
+            new = [o + ((c if (c <= k or c != c) else k) - o) * lag for o, c, k in zip(old, omega_cmd, self._cap)]
             spinning = True
         else:
-            new = old * (1.0 - self._lag)
-            spinning = bool(new.max() >= MOTOR_STOPPED_RAD_S)
+            decay = 1.0 - lag
+            new = [o * decay for o in old]
+            spinning = max(new) >= MOTOR_STOPPED_RAD_S
             if not spinning:
-                new = np.zeros(self.n)
+                new = [0.0] * self.n
         self._omega_prev = old
-        self.omega = new
-        thrust = rm.thrust_from_omega(prof, new, self.rho)
-        self.thrust = thrust
-        t_total, roll_m, pitch_m = self._m3.dot(thrust).tolist()
+        self._om = new
+        thrust = rm.thrust_from_omega_floats(prof, new, self.rho)
+        self._th = thrust
+        t_total = sum(thrust)
+        roll_m = sum([a * t for a, t in zip(self._roll_row, thrust)])
+        pitch_m = sum([a * t for a, t in zip(self._pitch_row, thrust)])
         # Yaw: reaction of the shaft (aerodynamic) torque plus the rotor inertia's J omega_dot (a CCW
         # rotor, spin +1, speeding up or loaded pushes the body clockwise seen from above: +z FRD).
-        sw = float(self._spins.dot(new))
+        sw = sum([a * w for a, w in zip(self._spin_list, new)])
         yaw_m = self._yaw_shaft + self._j_rot * (sw - self._spin_omega_prev) / dt
         self._spin_omega_prev = sw
         # Gyroscopic moment of the spinning rotors: h = sum(-spin J omega) along body z.
@@ -236,8 +278,7 @@ class Dynamics:
         self.wind_now = wind
         vx, vy, vz = self.vel
         if self._wind_on:
-            v_air = fx.air_velocity((vx, vy, vz), wind, True)
-            ax_, ay_, az_ = v_air.tolist()
+            ax_, ay_, az_ = fx.air_velocity_xyz(vx, vy, vz, wind)
         else:
             ax_, ay_, az_ = vx, vy, vz
         R = self.R
@@ -246,10 +287,10 @@ class Dynamics:
         fy_ = -t_total * R[5]
         fz_ = -t_total * R[8]
         if self._drag_on:
-            d = fx.parasite_drag_force_n(self.rho, self._cda, (ax_, ay_, az_)).tolist()
-            fx_ += d[0]
-            fy_ += d[1]
-            fz_ += d[2]
+            d0, d1, d2 = fx.parasite_drag_force_xyz_n(self.rho, self._cda, ax_, ay_, az_)
+            fx_ += d0
+            fy_ += d1
+            fz_ += d2
         # Specific force (what an accelerometer measures) excludes gravity, includes the ground reaction.
         sfx, sfy, sfz = fx_ / m, fy_ / m, fz_ / m
         acc = [sfx, sfy, sfz + self.g]
@@ -332,26 +373,35 @@ class Dynamics:
         self.steps += 1
 
         # Record this step for the power block (air velocity in body axes: R^T v_air).
-        k = self._k
-        self._blk_thrust[k] = thrust
-        self._blk_omega[k] = new
-        self._blk_vair[k] = (
+        self._rec_thrust.append(thrust)
+        self._rec_omega.append(new)
+        self._rec_vair.append((
             R2[0] * ax_ + R2[3] * ay_ + R2[6] * az_,
             R2[1] * ax_ + R2[4] * ay_ + R2[7] * az_,
             R2[2] * ax_ + R2[5] * ay_ + R2[8] * az_,
-        )
-        self._blk_rates[k] = (p, q, r)
-        self._blk_height[k] = -pz
-        self._blk_alt[k] = self.home_alt_amsl_m - pz
-        self._blk_on[k] = spinning
-        k += 1
-        if k == self.power_every:
+        ))
+        self._rec_rates.append((p, q, r))
+        self._rec_height.append(-pz)
+        self._rec_on.append(spinning)
+        if len(self._rec_on) == self.power_every:
+            self._blk_alt_last = self.home_alt_amsl_m - pz
+            self._take_block()
             if self.defer_power:
                 self._pending = True   # the swarm evaluates it (process_blocks) before the next step
             else:
                 self._power_block()
-            k = 0
-        self._k = k
+
+    def _take_block(self) -> None:
+        """The recorded steps as the block arrays rotor_power takes (once per block)."""
+        self._blk_thrust = np.array(self._rec_thrust)
+        self._blk_omega = np.array(self._rec_omega)
+        self._blk_vair = np.array(self._rec_vair)
+        self._blk_rates = np.array(self._rec_rates)
+        self._blk_height = np.array(self._rec_height)
+        self._blk_on = np.array(self._rec_on)
+        self._blk_all_on = all(self._rec_on)
+        self._rec_thrust, self._rec_omega, self._rec_vair = [], [], []
+        self._rec_rates, self._rec_height, self._rec_on = [], [], []
 
     # ----------------------------------------------------------------------------------------
     def _block_inputs(self):
@@ -360,23 +410,27 @@ class Dynamics:
         # Density from the block's last altitude, refreshed every DENSITY_EVERY blocks: ISA density changes
         # ~0.01 %/m, so a 0.1 s old value is exact to 1e-5 at any multirotor climb rate.
         if self._density_countdown <= 0:
-            self._rho_blk = float(rm.density_for(prof, self._blk_alt[-1]))
+            self._rho_blk = float(rm.density_for(prof, self._blk_alt_last))
             self._density_countdown = DENSITY_EVERY
         self._density_countdown -= 1
         # omega_dot of every step (the same backward difference the rotor lag integrates).
-        omega_dot = np.diff(self._blk_omega, axis=0, prepend=self._blk_omega_start[None, :]) / self.dt_s
-        self._blk_omega_start = self._blk_omega[-1].copy()
+        om = self._blk_omega
+        omega_dot = np.empty_like(om)
+        omega_dot[0] = om[0] - self._blk_omega_start
+        np.subtract(om[1:], om[:-1], out=omega_dot[1:])
+        omega_dot /= self.dt_s
+        self._blk_omega_start = om[-1]
         return self._rho_blk, omega_dot
 
     def _block_power_w(self, rp) -> float:
         """Mean electrical power of the block (motors + avionics)."""
         # A standard ESC does not regenerate (rotor_model: "no regeneration"): a rotor braking faster than
         # its drag would (J omega_dot < 0) dissipates in the ESC/motor, it does not charge the pack.
-        if self._blk_on.all():
+        if self._blk_all_on:
             p_el = np.maximum(rp.electrical_power_w, 0.0)
         else:
             p_el = np.where(self._blk_on[:, None], np.maximum(rp.electrical_power_w, 0.0), 0.0)
-        return float(p_el.sum()) / self.power_every + self.p_avionics_w
+        return float(np.add.reduce(p_el, axis=None)) / self.power_every + self.p_avionics_w
 
     def _power_block(self) -> None:
         """Evaluate the recorded block on its own (one vehicle); see :func:`process_blocks` for a swarm."""
@@ -416,16 +470,17 @@ class Dynamics:
         # Per-rotor and per-effect figures are derived only when asked for (snapshot/truth), from
         # the last block's result.
         self._last_rp = rp
-        self._last_on = self._blk_on.copy()
+        self._last_on = self._blk_on
+        self._last_all_on = self._blk_all_on
         self._derived = None
         if self.feasible and math.isfinite(self.voltage_v):
             # Speed the ESC can reach at full duty: V_terminal = R_a I + Ke omega (the resistive part
             # is what rotor_power's motor voltage adds to the back-EMF).
             resistive = rp.voltage_v[-1] - self._ke * w_last
-            v_cap = np.clip((self.voltage_v - resistive) / self._ke, 0.0, self.omega_max_rad_s)
+            v_cap = np.minimum(np.maximum((self.voltage_v - resistive) / self._ke, 0.0), self.omega_max_rad_s)
             # After a power-limited block the cap recovers gradually (an ESC's current limit releases
             # over a fraction of a second), so the rotors do not chatter at the pack's power limit.
-            self.omega_cap = np.minimum(v_cap, self.omega_cap + self.omega_max_rad_s * dt_blk / CAP_RECOVERY_S)
+            self._cap = np.minimum(v_cap, np.array(self._cap) + self.omega_max_rad_s * dt_blk / CAP_RECOVERY_S).tolist()
         else:
             # The pack cannot deliver the demanded power: it gives its maximum (the max-power point,
             # battery.solve_current) and the rotors slow until the demand fits. Rotor power grows about
@@ -433,7 +488,7 @@ class Dynamics:
             # power ratio; below that the vehicle cannot hold itself up.
             p_avail = max(self.voltage_v * self.current_a, 0.0) if math.isfinite(self.voltage_v) else 0.0
             ratio = (max(p_avail - self.p_avionics_w, 0.0) / max(p_mean - self.p_avionics_w, 1e-9)) ** (1.0 / 3.0)
-            self.omega_cap = np.minimum(w_last * min(ratio, 1.0), self.omega_max_rad_s)
+            self._cap = np.minimum(w_last * min(ratio, 1.0), self.omega_max_rad_s).tolist()
 
     def derived(self) -> dict:
         """Per-rotor electrical figures of the last physics step and per-effect contributions (means
@@ -450,9 +505,17 @@ class Dynamics:
             return self._derived
         on = self._last_on[:, None]
         on_last = bool(self._last_on[-1])
-        eff = {name: float(np.where(on, v, 0.0).sum(axis=1).mean()) for name, v in rp.shaft_terms_w.items()}
-        copper = float(np.where(on, rp.copper_loss_w, 0.0).sum(axis=1).mean()) / prof.motor.esc_efficiency
-        shaft = float(np.where(on, rp.shaft_power_w, 0.0).sum(axis=1).mean())
+        k = len(self._last_on)
+        add = np.add.reduce
+        if self._last_all_on:
+            def block_mean(v):  # mean over the block of the sum over rotors (= .sum(axis=1).mean())
+                return float(add(add(v, axis=1))) / k
+        else:
+            def block_mean(v):
+                return float(add(add(np.where(on, v, 0.0), axis=1))) / k
+        eff = {name: block_mean(v) for name, v in rp.shaft_terms_w.items()}
+        copper = block_mean(rp.copper_loss_w) / prof.motor.esc_efficiency
+        shaft = block_mean(rp.shaft_power_w)
         eff["motor_copper_loss"] = copper
         # Everything else the motors draw (friction, no-load, rotor inertia; floored at zero: no regeneration).
         eff["motor_other"] = self.power_total_w - self.p_avionics_w - shaft - copper
@@ -469,7 +532,7 @@ class Dynamics:
     @property
     def omega_dot(self) -> np.ndarray:
         """Rotor acceleration of the last step (rad/s^2)."""
-        return (self.omega - self._omega_prev) / self.dt_s
+        return (np.array(self._om) - np.array(self._omega_prev)) / self.dt_s
 
     @property
     def electrical_power_w(self) -> float:

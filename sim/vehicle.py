@@ -80,8 +80,8 @@ class SimVehicle:
         phys = 1.0 / self.dyn.dt_s
         self._att_div = 2
         self._pos_div = max(1, int(round(phys / POSITION_LOOP_HZ)))
-        self._idle = np.full(profile.n_rotors, self.ctrl.omega_idle)
-        self._omega_cmd = np.zeros(profile.n_rotors)
+        self._idle = [self.ctrl.omega_idle] * profile.n_rotors
+        self._omega_cmd = [0.0] * profile.n_rotors
         self._carry_s = 0.0
         self._snap: VehicleSnapshot | None = None
         self._sp = None
@@ -119,7 +119,8 @@ class SimVehicle:
             if armed:
                 ramp = self._ramp_limit()
                 if ramp is not None:
-                    self._omega_cmd = np.minimum(self._omega_cmd, ramp)
+                    # min(command, ramp) with np.minimum's NaN rule, on floats.
+                    self._omega_cmd = [c if (c <= ramp or c != c) else ramp for c in self._omega_cmd]
             dyn.step(self._omega_cmd, armed)
 
     def _ramp_limit(self):
@@ -140,7 +141,7 @@ class SimVehicle:
 
     def _update_commander(self, dt: float) -> None:
         dyn, cmd, ctrl = self.dyn, self.cmd, self.ctrl
-        remaining = float(bat.remaining_fraction(dyn.battery_params, dyn.battery))
+        remaining = dyn.remaining_fraction
         sp = cmd.update(dyn.t_s, dyn.pos, dyn.vel, dyn.on_ground, remaining, dyn.cutoff_time_s is not None)
         if cmd.reset_controller or not cmd.armed or cmd.idle:
             ctrl.reset()
@@ -164,7 +165,7 @@ class SimVehicle:
             v_rc_v=float(st.v_rc_v),
             consumed_ah=float(st.consumed_ah),
             consumed_wh=float(st.consumed_wh),
-            remaining=float(bat.remaining_fraction(d.battery_params, st)),
+            remaining=d.remaining_fraction,
             cutoff_reached=d.cutoff_time_s is not None,
         )
         w_max = d.omega_max_rad_s
@@ -202,7 +203,7 @@ class SimVehicle:
         d = self.dyn
         if d.cutoff_time_s is not None or bool(bat.cutoff_reached(d.battery_params, d.voltage_v)):
             return True
-        return float(bat.remaining_fraction(d.battery_params, d.battery)) <= self._params["BAT_EMERGEN_THR"]
+        return d.remaining_fraction <= self._params["BAT_EMERGEN_THR"]
 
     def _done(self, r: CommandResult) -> CommandResult:
         self._snap = None

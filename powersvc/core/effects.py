@@ -211,21 +211,28 @@ def air_velocity(vel_ned_m_s, wind_ned_m_s, on: bool = True):
     return v - np.asarray(wind_ned_m_s, dtype=float) if on else v
 
 
+def air_velocity_xyz(vx: float, vy: float, vz: float, wind_ned_m_s) -> tuple[float, float, float]:
+    """:func:`air_velocity` (on) of one vector given as floats (the simulator's 400 Hz loop, where numpy's
+    per-call cost on three numbers exceeds the arithmetic). Same arithmetic, same numbers."""
+    wx, wy, wz = wind_ned_m_s
+    return (vx - wx, vy - wy, vz - wz)
+
+
 def _drag_coefficient(rho, drag_area_m2, speed):
     """-1/2 rho CdA |v|: the parasite drag force is this times v_air (floats or arrays)."""
     return -0.5 * rho * drag_area_m2 * speed
 
 
 def parasite_drag_force_n(rho, drag_area_m2, v_air_m_s):
-    """``parasite_drag``: body drag force (same frame as ``v_air``).
-
-    A tuple of three floats with a float ``rho`` (the simulator's 400 Hz loop) is evaluated on floats
-    and gives a tuple: the same formula and the same rounding, without numpy's per-call cost."""
-    if type(v_air_m_s) is tuple and type(rho) is float:
-        vx, vy, vz = v_air_m_s
-        k = _drag_coefficient(rho, drag_area_m2, math.sqrt(vx * vx + vy * vy + vz * vz))
-        return (k * vx, k * vy, k * vz)
+    """``parasite_drag``: body drag force (same frame as ``v_air``)."""
     return parasite_drag_force_and_speed(rho, drag_area_m2, v_air_m_s)[0]
+
+
+def parasite_drag_force_xyz_n(rho: float, drag_area_m2: float, vx: float, vy: float, vz: float) -> tuple[float, float, float]:
+    """:func:`parasite_drag_force_n` of one air velocity given as floats (the simulator's 400 Hz loop);
+    the same formula (:func:`_drag_coefficient`) and the same rounding, without numpy's per-call cost."""
+    k = _drag_coefficient(rho, drag_area_m2, math.sqrt(vx * vx + vy * vy + vz * vz))
+    return (k * vx, k * vy, k * vz)
 
 
 def parasite_drag_force_and_speed(rho, drag_area_m2, v_air_m_s):

@@ -16,6 +16,7 @@ non-vector axis otherwise; any leading batch dimensions broadcast (a batch of ve
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from functools import lru_cache
 
@@ -196,22 +197,31 @@ def density_for(profile: Profile, alt_amsl_m) -> np.ndarray:
 
 
 def thrust_from_omega(profile: Profile, omega_rad_s, rho):
-    """T = k_F (rho/rho_ref) w^2 per rotor. ``rho`` has the sample shape (the rotor axis is added).
-
-    With a plain float ``rho`` and a list/tuple of rotor speeds (the simulator's 400 Hz loop) the same
-    formula is evaluated on floats and a list is returned: numpy's per-call cost on four numbers is
-    larger than the arithmetic. Every other input gives an array."""
+    """T = k_F (rho/rho_ref) w^2 per rotor. ``rho`` has the sample shape (the rotor axis is added)."""
     c = _constants(profile)
-    if type(rho) is float and type(omega_rad_s) in (list, tuple):
-        k = c.k_f_float * (rho / c.rho_ref_float)
-        return [k * (w * w) for w in omega_rad_s]
     return c.k_f * (np.asarray(rho)[..., None] / c.rho_ref) * np.square(omega_rad_s)
+
+
+def thrust_from_omega_floats(profile: Profile, omega_rad_s, rho: float) -> list[float]:
+    """:func:`thrust_from_omega` for one sample given as floats (the simulator's 400 Hz loop, where numpy's
+    per-call cost on a few rotors exceeds the arithmetic): the same operations, the same numbers, a list."""
+    c = _constants(profile)
+    k = c.k_f_float * (rho / c.rho_ref_float)
+    return [k * (w * w) for w in omega_rad_s]
 
 
 def omega_from_thrust(profile: Profile, thrust_n, rho):
     c = _constants(profile)
     k = c.k_f * (np.asarray(rho)[..., None] / c.rho_ref)
     return np.sqrt(np.maximum(thrust_n, 0.0) / k)
+
+
+def omega_from_thrust_floats(profile: Profile, thrust_n, rho: float) -> list[float]:
+    """:func:`omega_from_thrust` for one sample given as floats (the simulator's allocation at 200 Hz):
+    the same operations (np.maximum's NaN rule included), the same numbers, a list."""
+    c = _constants(profile)
+    k = c.k_f_float * (rho / c.rho_ref_float)
+    return [math.sqrt((t if (t >= 0.0 or t != t) else 0.0) / k) for t in thrust_n]
 
 
 def rotor_power(

@@ -18,6 +18,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import select
 import struct
 import time
 from dataclasses import dataclass
@@ -229,13 +230,15 @@ def _euler_to_quat(e) -> np.ndarray:
                      cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy])
 
 
-def _dcm_body_to_ned(q) -> np.ndarray:
+def _dcm_body_to_ned_rows(q) -> tuple:
+    """Rotation matrix body FRD -> NED of a unit quaternion (w, x, y, z) as nine floats, row-major."""
     w, x, y, z = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    return (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
+
+
+_MAG_FIELD_NED_TUPLE = tuple(float(x) for x in MAG_FIELD_NED_GAUSS)
 
 
 def battery_cell_fields(voltage_v: float) -> list[int]:
@@ -274,6 +277,8 @@ class _Estimate:
     current_a: float
     rpm: np.ndarray
     esc_current_a: np.ndarray
+    #: (lat_deg, lon_deg, alt_amsl_m) of pos, filled on first use.
+    geodetic: tuple[float, float, float] | None = None
 
 
 class MavlinkFace:
@@ -310,6 +315,8 @@ class MavlinkFace:
             self._default_rates[name] = float(hz)
         self._rates = dict(self._default_rates)
         self._next_due: dict[str, float] = {}
+        #: Smallest next-due time over the streams (-inf: rescan; reset whenever a rate or the clock changes).
+        self._earliest_due = -math.inf
         self._id_to_name = {cls.id: cls.msgname for cls in mavlink2.mavlink_map.values()}
         self._name_to_id = {v: k for k, v in self._id_to_name.items()}
 
@@ -335,7 +342,8 @@ class MavlinkFace:
         self._last_service_s: float | None = None
         self._snap: VehicleSnapshot | None = None
         self._est: _Estimate | None = None
-        self._esc_mah: np.ndarray = np.zeros(0)
+        self._esc_mah: list[float] = []
+        self._sigma: dict[int, np.ndarray] = {}
         self._esc_count = 0
         self._last_setpoint_s = -math.inf
         self._offboard_lost_reported = False
@@ -363,6 +371,7 @@ class MavlinkFace:
             raise ValueError(f"unknown stream {name!r}")
         self._rates[name] = self._default_rates[name] if hz is None else float(hz)
         self._next_due.pop(name, None)
+        self._earliest_due = -math.inf
 
     def rate_hz(self, name: str) -> float:
         return self._rates.get(name, 0.0)
@@ -378,6 +387,7 @@ class MavlinkFace:
             log.warning("simulation time went backwards (%.3f -> %.3f s): stream schedule reset",
                         self._last_service_s, now)
             self._next_due.clear()
+            self._earliest_due = -math.inf
             self._last_setpoint_s = min(self._last_setpoint_s, now)
         dt = 0.0 if self._last_service_s is None else max(0.0, now - self._last_service_s)
         self._now = now
@@ -418,8 +428,10 @@ class MavlinkFace:
 
     def _send(self, link: _Link | None, msg) -> None:
         """Send on one link (a reply) or on every link (link None: streams, events)."""
-        # The tlog gets one copy packed by the face's own encoder (its own sequence numbers, unsigned).
-        self._log_tlog(msg.pack(self._mav))
+        # The tlog gets one copy packed by the face's own encoder (its own sequence numbers, unsigned);
+        # without a tlog that packing would be thrown away, so it is skipped (the sequence still advances).
+        if self._tlog is not None:
+            self._log_tlog(msg.pack(self._mav))
         self._mav.seq = (self._mav.seq + 1) % 256
         for lk in (self._links if link is None else (link,)):
             try:
@@ -431,6 +443,16 @@ class MavlinkFace:
     # ---- receiving ------------------------------------------------------------------------------------------
     def _receive_all(self) -> None:
         for link in self._links:
+            conn = link.conn
+            # Nothing buffered and nothing readable on a UDP link: skip the parser (a poll is ~1 us, an empty
+            # recv_msg ~15 us, at the runner's tick rate). A pending socket error also reads as "readable".
+            if isinstance(conn, mavutil.mavudp) and conn.mav.buf_len() == 0:
+                try:
+                    readable = bool(select.select((conn.port,), (), (), 0.0)[0])
+                except (OSError, ValueError):
+                    readable = True  # closed or odd socket: let recv_msg report it as before
+                if not readable:
+                    continue
             for _ in range(MAX_MSGS_PER_LINK):
                 try:
                     msg = link.conn.recv_msg()
@@ -731,10 +753,11 @@ class MavlinkFace:
             self._send(None, self.mission.mission_current_msg(snap))
 
     def _integrate_esc(self, snap: VehicleSnapshot, dt: float) -> None:
-        cur = np.nan_to_num(np.asarray(snap.motor_current_a, dtype=float), nan=0.0)
-        if self._esc_mah.shape != cur.shape:
-            self._esc_mah = np.zeros_like(cur)
-        self._esc_mah += cur * dt * _MAH_PER_AH / units.S_PER_H
+        # Plain floats (a handful of motors, every tick); unknown current (NaN) adds nothing (np.nan_to_num).
+        cur = [c if math.isfinite(c) else float(np.nan_to_num(c, nan=0.0)) for c in map(float, snap.motor_current_a)]
+        if len(self._esc_mah) != len(cur):
+            self._esc_mah = [0.0] * len(cur)
+        self._esc_mah = [m + c * dt * _MAH_PER_AH / units.S_PER_H for m, c in zip(self._esc_mah, cur)]
 
     # ---- state / estimate -----------------------------------------------------------------------------------
     def _snapshot(self) -> VehicleSnapshot:
@@ -751,11 +774,13 @@ class MavlinkFace:
             return self._est
         n = self.noise
         n_motors = len(snap.rotor_speed_rad_s)
-        sig = np.concatenate([
-            np.full(3, n.position_sigma_m), np.full(3, n.velocity_sigma_m_s),
-            np.full(3, float(units.deg_to_rad(n.attitude_sigma_deg))), np.full(3, n.gyro_sigma_rad_s),
-            np.full(3, n.accel_sigma_m_s2), [n.voltage_sigma_v, n.current_sigma_a],
-            np.full(n_motors, n.rpm_sigma_rpm), np.full(n_motors, n.esc_current_sigma_a)])
+        sig = self._sigma.get(n_motors)
+        if sig is None:  # the noise vector's layout depends only on the motor count
+            sig = self._sigma[n_motors] = np.concatenate([
+                np.full(3, n.position_sigma_m), np.full(3, n.velocity_sigma_m_s),
+                np.full(3, float(units.deg_to_rad(n.attitude_sigma_deg))), np.full(3, n.gyro_sigma_rad_s),
+                np.full(3, n.accel_sigma_m_s2), [n.voltage_sigma_v, n.current_sigma_a],
+                np.full(n_motors, n.rpm_sigma_rpm), np.full(n_motors, n.esc_current_sigma_a)])
         e = sig * self._rng.standard_normal(sig.size)
         euler = _quat_to_euler(snap.q_wxyz) + e[6:9]
         euler[2] = (euler[2] + math.pi) % (2 * math.pi) - math.pi
@@ -781,18 +806,24 @@ class MavlinkFace:
     # ---- streams --------------------------------------------------------------------------------------------
     def _send_due_streams(self, snap: VehicleSnapshot) -> None:
         now = self._now
+        if now < self._earliest_due:
+            return  # no stream is due (the scan below is ~10 us at the runner's tick rate)
+        earliest = math.inf
         for name, hz in self._rates.items():
             if hz <= 0:
                 continue
             due = self._next_due.get(name)
             if due is not None and now < due:
+                earliest = min(earliest, due)
                 continue
             period = 1.0 / hz
             # Keep the grid (no drift) but never burst to catch up after a long gap.
             nxt = now + period if due is None else due + period
-            self._next_due[name] = nxt if nxt > now else now + period
+            nxt = self._next_due[name] = nxt if nxt > now else now + period
+            earliest = min(earliest, nxt)
             for m in self._build(name, snap):
                 self._send(None, m)
+        self._earliest_due = earliest
 
     def _build(self, name: str, snap: VehicleSnapshot) -> list:
         builder = getattr(self, "_msg_" + name.lower(), None)
@@ -834,9 +865,12 @@ class MavlinkFace:
         return [self._mav.local_position_ned_encode(self._t_ms(), *map(float, e.pos), *map(float, e.vel))]
 
     def _geodetic(self, e: _Estimate, snap):
-        lat, lon, alt = ned_to_geodetic(e.pos[0], e.pos[1], e.pos[2], snap.home_lat_deg, snap.home_lon_deg,
-                                        snap.home_alt_amsl_m)
-        return float(lat), float(lon), float(alt)
+        # Once per estimate (several streams of one tick share it).
+        if e.geodetic is None:
+            lat, lon, alt = ned_to_geodetic(e.pos[0], e.pos[1], e.pos[2], snap.home_lat_deg, snap.home_lon_deg,
+                                            snap.home_alt_amsl_m)
+            e.geodetic = (float(lat), float(lon), float(alt))
+        return e.geodetic
 
     def _msg_global_position_int(self, snap):
         e = self._estimate(snap)
@@ -916,7 +950,11 @@ class MavlinkFace:
     def _msg_highres_imu(self, snap):
         e = self._estimate(snap)
         _, _, alt = self._geodetic(e, snap)
-        mag_body = _dcm_body_to_ned(snap.q_wxyz).T @ MAG_FIELD_NED_GAUSS
+        # R^T m with R = _dcm_body_to_ned_rows(q), on floats (three numbers at 20 Hz).
+        r = _dcm_body_to_ned_rows(snap.q_wxyz)
+        mx, my, mz = _MAG_FIELD_NED_TUPLE
+        mag_body = (r[0] * mx + r[3] * my + r[6] * mz, r[1] * mx + r[4] * my + r[7] * mz,
+                    r[2] * mx + r[5] * my + r[8] * mz)
         temp_k = ISA_T0_K - ISA_LAPSE_K_M * alt
         p_hpa = ISA_P0_HPA * (temp_k / ISA_T0_K) ** ISA_EXP
         return [self._mav.highres_imu_encode(self._t_us(), *map(float, e.accel), *map(float, e.rates),
@@ -943,7 +981,8 @@ class MavlinkFace:
         return [encode([0, 0, 0, 0], volt, cur, mah, rpm, count)]
 
     def _msg_servo_output_raw(self, snap):
-        out = np.clip(np.nan_to_num(np.asarray(snap.motor_output, dtype=float), nan=0.0), 0.0, 1.0)
+        # Output clipped to 0..1, unknown (NaN) as 0 (plain floats: a handful of motors).
+        out = [min(max(o, 0.0), 1.0) if o == o else 0.0 for o in map(float, snap.motor_output)]
         # PWM 1000..2000 us for output 0..1 (PX4 PWM_MAIN_MIN/MAX defaults); unused channels 0.
         pwm = [int(round(1000 + 1000 * o)) for o in out[:16]] + [0] * max(0, 16 - len(out))
         return [self._mav.servo_output_raw_encode(self._t_us() & UINT32_MASK, 0, *pwm)]
@@ -953,8 +992,9 @@ class MavlinkFace:
         _, _, alt = self._geodetic(e, snap)
         ground = math.hypot(e.vel[0], e.vel[1])
         hdg = int(float(units.rad_to_deg(e.euler[2])) % 360.0) % 360
-        out = np.asarray(snap.motor_output, dtype=float)
-        throttle = _clip_int(float(np.nanmean(out)) * 100.0 if out.size else math.nan, 0, 100, 0)
+        known = [o for o in map(float, snap.motor_output) if o == o]
+        # Mean of the known outputs (np.nanmean); none known: unknown (0 after _clip_int).
+        throttle = _clip_int(sum(known) / len(known) * 100.0 if known else math.nan, 0, 100, 0)
         # No wind is reported by the face: airspeed = ground speed.
         return [self._mav.vfr_hud_encode(ground, ground, hdg, throttle, alt, float(-e.vel[2]))]
 

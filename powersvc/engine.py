@@ -137,6 +137,7 @@ class VehicleEngine:
         self._cache_t = -math.inf
         self._hover_w_cache: tuple[float, float] | None = None
         self._leg_power = pred.LegPowerCache(profile)
+        self._warm = pred.WarmStart()
 
     # ------------------------------------------------------------------ input
     @property
@@ -416,7 +417,8 @@ class VehicleEngine:
 
         P = P.copy()
         P[KP, KP] += (POWER_MODEL_REL_SIGMA * kp) ** 2
-        results, _dt = pred.predict_scenarios(ekf.params, x, P, scenarios, dt_s=cfg.prediction_dt_s)
+        results, _dt = pred.predict_scenarios(ekf.params, x, P, scenarios, dt_s=cfg.prediction_dt_s,
+                                              warm=self._warm, t_s=t)
         bands: dict[str, Band] = {}
         for name in ("hover", "current", "mission"):
             if name in results:

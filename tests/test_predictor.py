@@ -135,7 +135,8 @@ def test_predict_scenarios_constant_power_matches_direct_simulation():
     st = battery.BatteryState(0.8, 0.1, 0.0, 0.0)
     from powersvc.core import endurance
     direct = endurance.simulate_to_cutoff(b, 150.0, 0.5, state=st, record_trace=False).time_s
-    assert res["hover"].time_to_cutoff.p50 == pytest.approx(direct, rel=1e-9)
+    # The block solver iterates the currents to 1e-5 of themselves: the same time to ~1e-8.
+    assert res["hover"].time_to_cutoff.p50 == pytest.approx(direct, rel=1e-7)
     assert res["double"].time_to_cutoff.p50 < 0.5 * res["hover"].time_to_cutoff.p50  # more sag at higher power
     assert res["hover"].reason == "cutoff_voltage"
 

@@ -147,6 +147,8 @@ class TlogSource(LogSource):
             self._buf = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
         self._scan()
         self._decoder_stats: dict[str, int] = {}
+        #: (samples, fields present, vehicles) of the last complete iteration.
+        self._content: tuple[int, set[str], set[str]] | None = None
 
     def _frames(self, errors: list[ReadError] | None) -> Iterator[tuple[int, int, int, int]]:
         """Walk the records: yields (record offset, packet length, msgid, t_us); no decoding.
@@ -261,6 +263,12 @@ class TlogSource(LogSource):
         decode = mav.decode
         handle = dec.decode
         n_crc = 0
+        # What the samples carry, noted on the way (a field leaves the list once seen), so the
+        # capabilities after a full iteration need no second pass over the file.
+        unseen = list(_SAMPLE_FIELDS)
+        seen: set[str] = set()
+        vehicles: set[str] = set()
+        n = 0
         for i, (o, ln, t_us) in enumerate(zip(self._offs.tolist(), self._lens.tolist(), self._ts_us.tolist())):
             try:
                 msg = decode(bytearray(buf[o:o + ln]))
@@ -271,22 +279,24 @@ class TlogSource(LogSource):
                 continue
             s = handle(msg, t_us * 1e-6)
             if s is not None:
+                n += 1
+                vehicles.add(s.vehicle)
+                new = [k for k in unseen if _field_present(getattr(s, k))]
+                if new:
+                    seen.update(new)
+                    unseen = [k for k in unseen if k not in seen]
                 yield s
         self._decoder_stats = {"bad_packets": n_crc, "segments_started": dec.segments_started,
                                "ignored_component": dec.n_ignored_component}
+        self._content = (n, seen, vehicles)
 
     def _compute_capabilities(self) -> SourceCapabilities:
         caps = SourceCapabilities(name=f"tlog {os.path.basename(self.path)}")
-        seen: set[str] = set()
-        n = 0
-        vehicles: set[str] = set()
-        for s in self:
-            n += 1
-            vehicles.add(s.vehicle)
-            for k in _SAMPLE_FIELDS:
-                if k not in seen and _field_present(getattr(s, k)):
-                    seen.add(k)
-        caps.has = seen
+        if self._content is None:  # not iterated to the end yet: one pass now
+            for _ in self:
+                pass
+        n, seen, vehicles = self._content
+        caps.has = set(seen)
         ids = self._present_ids
         why = {
             "voltage_v": ((147, 1), "no BATTERY_STATUS/SYS_STATUS"),

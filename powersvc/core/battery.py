@@ -85,13 +85,12 @@ def _root_current(e, disc, p):
     return 2.0 * p / (e + np.sqrt(np.maximum(disc, 0.0)))
 
 
-def solve_current_feasible(ocv_v, v_rc_v, r0_ohm, power_w):
-    """:func:`solve_current`'s current where the power is feasible (elsewhere not meaningful), without
-    the checks: for iterations over many points of one trajectory (``endurance``) whose infeasible
-    points are found afterwards with :func:`solve_current`."""
-    e = ocv_v - v_rc_v
+def solve_current_feasible(emf_v, r0_ohm, power_w):
+    """:func:`solve_current`'s current for E = OCV - V_rc = ``emf_v`` where the power is feasible
+    (elsewhere not meaningful), without the checks: for iterations over many points of one
+    trajectory (``endurance``) whose infeasible points are found afterwards with :func:`solve_current`."""
     with np.errstate(divide="ignore", invalid="ignore"):
-        return _root_current(e, e * e - 4.0 * r0_ohm * power_w, power_w)
+        return _root_current(emf_v, emf_v * emf_v - 4.0 * r0_ohm * power_w, power_w)
 
 
 def solve_current(ocv_v, v_rc_v, r0_ohm, power_w):

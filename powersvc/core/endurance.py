@@ -46,6 +46,9 @@ class EnduranceResult:
     trace_current_a: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
     trace_soc: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
     trace_power_w: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
+    #: :func:`simulate_piecewise_to_cutoff`: terminal voltage at the first block's steps (B, steps),
+    #: NaN for members done before it; a warm start for a similar problem.
+    block_voltage_v: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
 
 
 def flight_time_ideal_s(battery: BatteryParams, power_w):
@@ -252,8 +255,15 @@ def simulate_piecewise_to_cutoff(
     state: bat.BatteryState | None = None,
     effects: EffectConfig | None = None,
     max_s: float = DEFAULT_MAX_S,
+    voltage_guess_v: np.ndarray | None = None,
 ) -> EnduranceResult:
     """:func:`simulate_to_cutoff` for a batch of piecewise-constant demands, solved a block of steps at once.
+
+    ``voltage_guess_v`` (B, k): a first guess of the terminal voltage at the first block's steps
+    (e.g. the solution of a similar problem, ``block_voltage_v`` of its result), from which the
+    first currents are demand / voltage: only the number of iterations depends on it, not the
+    result. Missing or non-finite entries start from the current of the initial state. (A voltage,
+    not a current: it changes little when the demand of the similar problem differs.)
 
     Member ``b`` draws ``power_w[b, j]`` while ``t < breaks_s[b, j]`` (the first such ``j``; pad
     ``breaks_s`` with ``inf``) and ``power_w[b, -1]`` after the last break; ``peak_power_w`` (same
@@ -307,6 +317,7 @@ def simulate_piecewise_to_cutoff(
     reason[at_res] = _RESERVE
     time_s[at_res] = 0.0
     live = np.flatnonzero(~at_res)
+    first_block = np.zeros((nb, 0))
     n_steps = int(math.ceil(max_s / dt_s))
     k0 = 0
     # Steps after a member's end (a demand it cannot meet: infinite or NaN currents) feed only later
@@ -320,6 +331,7 @@ def simulate_piecewise_to_cutoff(
             p = np.take_along_axis(pw[live], leg, axis=1)
             p_chk = np.take_along_axis(pk[live], leg, axis=1)
             soc0, vrc0, r0l, capl = soc[live, None], v_rc[live, None], r0[live, None], cap[live, None]
+            vcut_l = v_cut[live, None]
             zi = decay * vrc0
 
             def state_along(i_a):
@@ -330,13 +342,27 @@ def simulate_piecewise_to_cutoff(
                 return dq, soc_k, vrc_k, after
 
             cur = bat.solve_current(bat.ocv_v(params, soc0), vrc0, r0l, p)[0]
+            if k0 == 0 and voltage_guess_v is not None:
+                g = np.asarray(voltage_guess_v, dtype=float)
+                if g.ndim == 2 and g.shape[0] == nb:
+                    g = g[live, :kb]
+                    w = g.shape[1]
+                    ok = np.isfinite(g) & (g > 0)
+                    cur[:, :w] = np.where(ok, p[:, :w] / np.where(ok, g, 1.0), cur[:, :w])
+            if k0 == 0:
+                first_block = np.full((nb, kb), np.nan)
             for _it in range(BLOCK_MAX_ITERS):
                 _, soc_k, vrc_k, _ = state_along(cur)
-                new = bat.solve_current_feasible(bat.ocv_v(params, soc_k), vrc_k, r0l, p)
-                # NaN demand is unknown from its step on; those steps never converge and never matter.
+                emf = bat.ocv_v(params, soc_k) - vrc_k
+                new = bat.solve_current_feasible(emf, r0l, p)
                 moved = np.abs(new - cur) > BLOCK_CURRENT_RTOL * np.abs(new) + BLOCK_CURRENT_ATOL_A
+                # Only steps before a member's end matter: those before its terminal voltage at the
+                # mean demand first falls to the cutoff (the peak check ends it there or earlier; a
+                # NaN demand ends it too). Their state depends only on earlier steps, so once those
+                # are converged the end is found exactly; what comes after never feeds back.
+                before_end = np.logical_and.accumulate(emf - r0l * new > vcut_l, axis=1)
                 cur = new
-                if not moved.any():
+                if not (moved & before_end).any():
                     break
             dq, soc_k, vrc_k, vrc_after = state_along(cur)
             ocv = bat.ocv_v(params, soc_k)
@@ -346,6 +372,8 @@ def simulate_piecewise_to_cutoff(
             else:
                 _, v_chk, feas_pk = bat.solve_current(ocv, vrc_k, r0l, p_chk)
                 feas_chk = feas_pk & feas
+            if k0 == 0:
+                first_block[live] = volt
             de = volt * cur * (dt_s / S_PER_H)
             q_k = q[live, None] + _cumsum_before(dq)
             e_k = e[live, None] + _cumsum_before(de)
@@ -408,7 +436,8 @@ def simulate_piecewise_to_cutoff(
     time_s[live] = n_steps * dt_s
     names = np.array(REASONS, dtype=object)[reason]
     return EnduranceResult(time_s=time_s, reason=names, energy_wh=e, charge_ah=q,
-                           final_state=bat.BatteryState(soc, v_rc, q.copy(), e.copy()))
+                           final_state=bat.BatteryState(soc, v_rc, q.copy(), e.copy()),
+                           block_voltage_v=first_block)
 
 
 def flight_time_to_cutoff_s(

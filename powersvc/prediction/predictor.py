@@ -391,6 +391,34 @@ def _members(params: BatteryParams, x: np.ndarray, P: np.ndarray, z: float):
     return soc, v_rc, r0, q, kp
 
 
+class WarmStart:
+    """The previous run's terminal voltages, to start the next run of the same scenarios near its solution.
+
+    Consecutive predictions of one vehicle differ by a fraction of a second of flight: the
+    voltages of the new grid are the old ones read at the shifted times (linear interpolation),
+    and the block solver starts from demand / voltage. It changes the iteration count only, never
+    the result (the solver iterates to the same fixed point)."""
+
+    def __init__(self) -> None:
+        self.key: tuple | None = None
+        self.t_s = math.nan
+        self.dt_s = math.nan
+        self.voltage_v = np.zeros((0, 0))
+
+    def guess(self, key: tuple, t_s: float, dt_s: float) -> np.ndarray | None:
+        c = self.voltage_v
+        if key != self.key or not math.isfinite(t_s) or not t_s >= self.t_s or c.shape[1] < 2:
+            return None
+        # New step j starts at t + j dt; in the old grid that is fractional index x.
+        x = (t_s - self.t_s + np.arange(c.shape[1]) * dt_s) / self.dt_s
+        i0 = np.clip(np.floor(x).astype(int), 0, c.shape[1] - 2)
+        f = np.clip(x - i0, 0.0, 1.0)
+        return c[:, i0] * (1.0 - f) + c[:, i0 + 1] * f
+
+    def remember(self, key: tuple, t_s: float, dt_s: float, voltage_v: np.ndarray) -> None:
+        self.key, self.t_s, self.dt_s, self.voltage_v = key, t_s, dt_s, voltage_v
+
+
 def predict_scenarios(
     params: BatteryParams,
     x: np.ndarray,
@@ -400,8 +428,13 @@ def predict_scenarios(
     z: float = Z_05_95,
     dt_s: float | None = None,
     max_s: float = MAX_HORIZON_S,
+    warm: WarmStart | None = None,
+    t_s: float = math.nan,
 ) -> tuple[dict[str, ScenarioResult], float]:
     """Push every scenario x every sigma point through ``simulate_piecewise_to_cutoff`` as one batch.
+
+    ``warm`` / ``t_s``: a :class:`WarmStart` kept between calls and the time of this call (s, any
+    clock that does not jump), to start from the previous solution.
 
     ``x``/``P``: battery filter mean (5,) and covariance (5, 5), order (SoC, V_rc, R0, Q, k_p).
     Returns per-scenario results and the time step used.
@@ -438,8 +471,13 @@ def predict_scenarios(
     bp = dataclasses.replace(params, capacity_ah=q_b, r0_ohm=r0_b)
     state0 = bat.BatteryState(soc=soc_b, v_rc_v=vrc_b, consumed_ah=np.zeros(s * m), consumed_wh=np.zeros(s * m))
     # The last column of ``ends`` is the open end (inf): breaks are the leg ends before it.
+    key = (tuple(sc.name for sc in scenarios), m)
+    guess = warm.guess(key, t_s, dt_s) if warm is not None else None
     res = endurance.simulate_piecewise_to_cutoff(bp, ends_b[:, :n_leg], kp_b[:, None] * pw_b, dt_s, state=state0,
-                                                 max_s=max_s, peak_power_w=kp_b[:, None] * pk_b if has_peaks else None)
+                                                 max_s=max_s, peak_power_w=kp_b[:, None] * pk_b if has_peaks else None,
+                                                 voltage_guess_v=guess)
+    if warm is not None:
+        warm.remember(key, t_s, dt_s, res.block_voltage_v)
     t = np.asarray(res.time_s, dtype=float).reshape(s, m)
     # A member still flying at the horizon has no cutoff time we know: +inf (the band says unknown).
     t = np.where(np.asarray(res.reason, dtype=object).reshape(s, m) == "max_time", np.inf, t)

@@ -503,19 +503,19 @@ class Dynamics:
             self._derived = {"motor_power_w": z, "motor_current_a": z, "motor_voltage_v": z,
                              "effect_power_w": {"avionics_load": self.p_avionics_w}}
             return self._derived
-        on = self._last_on[:, None]
         on_last = bool(self._last_on[-1])
         k = len(self._last_on)
         add = np.add.reduce
-        if self._last_all_on:
-            def block_mean(v):  # mean over the block of the sum over rotors (= .sum(axis=1).mean())
-                return float(add(add(v, axis=1))) / k
-        else:
-            def block_mean(v):
-                return float(add(add(np.where(on, v, 0.0), axis=1))) / k
-        eff = {name: block_mean(v) for name, v in rp.shaft_terms_w.items()}
-        copper = block_mean(rp.copper_loss_w) / prof.motor.esc_efficiency
-        shaft = block_mean(rp.shaft_power_w)
+        # Block means of the per-rotor sums (= v.sum(axis=1).mean() of each, the same numbers), all in one
+        # reduction: terms, copper loss, shaft power.
+        names = list(rp.shaft_terms_w)
+        stacked = np.stack([*rp.shaft_terms_w.values(), rp.copper_loss_w, rp.shaft_power_w])
+        if not self._last_all_on:
+            stacked = np.where(self._last_on[None, :, None], stacked, 0.0)
+        means = (add(add(stacked, axis=2), axis=1) / k).tolist()
+        eff = dict(zip(names, means))
+        copper = means[-2] / prof.motor.esc_efficiency
+        shaft = means[-1]
         eff["motor_copper_loss"] = copper
         # Everything else the motors draw (friction, no-load, rotor inertia; floored at zero: no regeneration).
         eff["motor_other"] = self.power_total_w - self.p_avionics_w - shaft - copper

@@ -214,20 +214,20 @@ def _clip_int(v: float, lo: int, hi: int, unknown: int) -> int:
     return int(min(max(round(v), lo), hi))
 
 
-def _quat_to_euler(q) -> np.ndarray:
+def _quat_to_euler(q) -> tuple[float, float, float]:
     w, x, y, z = q
     roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
     pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
     yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return np.array([roll, pitch, yaw])
+    return (roll, pitch, yaw)
 
 
-def _euler_to_quat(e) -> np.ndarray:
+def _euler_to_quat(e) -> tuple[float, float, float, float]:
     cr, sr = math.cos(e[0] / 2), math.sin(e[0] / 2)
     cp, sp = math.cos(e[1] / 2), math.sin(e[1] / 2)
     cy, sy = math.cos(e[2] / 2), math.sin(e[2] / 2)
-    return np.array([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
-                     cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy])
+    return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy)
 
 
 def _dcm_body_to_ned_rows(q) -> tuple:
@@ -267,16 +267,16 @@ class _Link:
 class _Estimate:
     """The noisy "estimated" state of one service tick, shared by every message sent in that tick."""
 
-    pos: np.ndarray
-    vel: np.ndarray
-    euler: np.ndarray
-    q: np.ndarray
-    rates: np.ndarray
-    accel: np.ndarray
+    pos: tuple[float, float, float]
+    vel: tuple[float, float, float]
+    euler: tuple[float, float, float]
+    q: tuple[float, float, float, float]
+    rates: tuple[float, float, float]
+    accel: tuple[float, float, float]
     voltage_v: float
     current_a: float
-    rpm: np.ndarray
-    esc_current_a: np.ndarray
+    rpm: list[float]
+    esc_current_a: list[float]
     #: (lat_deg, lon_deg, alt_amsl_m) of pos, filled on first use.
     geodetic: tuple[float, float, float] | None = None
 
@@ -781,20 +781,22 @@ class MavlinkFace:
                 np.full(3, float(units.deg_to_rad(n.attitude_sigma_deg))), np.full(3, n.gyro_sigma_rad_s),
                 np.full(3, n.accel_sigma_m_s2), [n.voltage_sigma_v, n.current_sigma_a],
                 np.full(n_motors, n.rpm_sigma_rpm), np.full(n_motors, n.esc_current_sigma_a)])
-        e = sig * self._rng.standard_normal(sig.size)
-        euler = _quat_to_euler(snap.q_wxyz) + e[6:9]
-        euler[2] = (euler[2] + math.pi) % (2 * math.pi) - math.pi
+        e = (sig * self._rng.standard_normal(sig.size)).tolist()
+        # Plain floats from here (a few dozen numbers per tick; the same sums numpy would form).
+        roll, pitch, yaw = _quat_to_euler(snap.q_wxyz)
+        euler = (roll + e[6], pitch + e[7], (yaw + e[8] + math.pi) % (2 * math.pi) - math.pi)
         k = 17
+        rpm = units.rad_s_to_rpm(np.asarray(snap.rotor_speed_rad_s, dtype=float)).tolist()
         self._est = _Estimate(
-            pos=np.asarray(snap.pos_ned_m, dtype=float) + e[0:3],
-            vel=np.asarray(snap.vel_ned_m_s, dtype=float) + e[3:6],
-            euler=euler, q=_euler_to_quat(euler),
-            rates=np.asarray(snap.rates_frd_rad_s, dtype=float) + e[9:12],
-            accel=np.asarray(snap.specific_force_frd_m_s2, dtype=float) + e[12:15],
+            pos=tuple(a + b for a, b in zip(snap.pos_ned_m, e[0:3])),
+            vel=tuple(a + b for a, b in zip(snap.vel_ned_m_s, e[3:6])),
+            euler=euler, q=tuple(_euler_to_quat(euler)),
+            rates=tuple(a + b for a, b in zip(snap.rates_frd_rad_s, e[9:12])),
+            accel=tuple(a + b for a, b in zip(snap.specific_force_frd_m_s2, e[12:15])),
             voltage_v=snap.battery.voltage_v + n.voltage_bias_v + e[15],
             current_a=snap.battery.current_a + n.current_bias_a + e[16],
-            rpm=units.rad_s_to_rpm(np.asarray(snap.rotor_speed_rad_s, dtype=float)) + e[k:k + n_motors],
-            esc_current_a=np.asarray(snap.motor_current_a, dtype=float) + e[k + n_motors:k + 2 * n_motors])
+            rpm=[a + b for a, b in zip(rpm, e[k:k + n_motors])],
+            esc_current_a=[float(a) + b for a, b in zip(snap.motor_current_a, e[k + n_motors:k + 2 * n_motors])])
         return self._est
 
     def _time_remaining_s(self, snap: VehicleSnapshot) -> float:
@@ -876,7 +878,7 @@ class MavlinkFace:
         e = self._estimate(snap)
         lat, lon, alt = self._geodetic(e, snap)
         hdg = float(units.rad_to_deg(e.euler[2])) % 360.0
-        v = e.vel * _CM_PER_M
+        v = [c * _CM_PER_M for c in e.vel]
         return [self._mav.global_position_int_encode(
             self._t_ms(), int(round(lat * _DEGE7_PER_DEG)), int(round(lon * _DEGE7_PER_DEG)),
             int(round(alt * _MM_PER_M)), int(round(-e.pos[2] * _MM_PER_M)),

@@ -29,7 +29,7 @@ import numpy as np
 from .core import rotor_model as rm
 from .core.profile import Profile
 from .estimation.battery_ekf import KP, BatteryEKF
-from .estimation.kinematics import KinematicFilter, concat_states
+from .estimation.kinematics import KinematicFilter, states_from_rows
 from .prediction import predictor as pred
 from .prediction.record import POWER_SCHEMA, STATE_SCHEMA, Band, Prediction
 from .samples import TelemetrySample
@@ -235,10 +235,8 @@ class VehicleEngine:
     def _finish_block(self, block: list[tuple[float, TelemetrySample, Any, bool]]) -> None:
         """Rotor model of every new kinematic state of the block in one call, then the battery
         filter and the windows sample by sample."""
-        kins = [est.kin for _t, _s, est, on_ground in block if est is not None and not on_ground and est.kin is not None]
-        mp = None
-        if kins:
-            mp = rm.maneuver_power(self.profile, kins[0] if len(kins) == 1 else concat_states(kins))
+        rows = [est.row for _t, _s, est, on_ground in block if est is not None and not on_ground and est.row is not None]
+        mp = rm.maneuver_power(self.profile, states_from_rows(rows)) if rows else None
         j = 0
         for t, sample, est, on_ground in block:
             if est is not None:
@@ -246,7 +244,7 @@ class VehicleEngine:
                 if on_ground:
                     # Disarmed or landed: the rotor model's thrust = weight does not hold; no model power.
                     self._set_model_none("on_ground")
-                elif est.kin is not None:
+                elif est.row is not None:
                     r = mp.rotors
                     self._model_w = float(mp.total_power_w[j])
                     self._rotor_w = r.electrical_power_w[j]

@@ -3,9 +3,11 @@ maneuver-aware rotor model.
 
 The rotor model needs the acceleration (translational and angular) that produced the thrust and
 moments. Telemetry gives velocity (NED) and body rates; differentiating them sample by sample
-would amplify noise into the power estimate. Two small linear Kalman filters (filterpy) with a
-constant-acceleration model per axis (white jerk) give velocity + acceleration and rate +
-angular acceleration with a bounded bandwidth.
+would amplify noise into the power estimate. One linear Kalman filter (filterpy, 12 states: two
+decoupled groups) with a constant-acceleration model per axis (white jerk) gives velocity +
+acceleration and rate + angular acceleration with a bounded bandwidth. Its output per sample is a
+:class:`KinematicRow`; :func:`states_from_rows` turns a block of rows into the rotor model's input
+with one vectorised attitude computation.
 
 Missing data stays missing: without a velocity the acceleration is unknown (``kin`` is None and
 the caller falls back to steady-state power, flagged); without rates the moment terms use zero
@@ -15,12 +17,14 @@ filters and are flagged.
 """
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from dataclasses import dataclass
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
+from filterpy.kalman import update as kf_update
 
 from ..core.rotation import quat_to_dcm
 from ..core.rotor_model import KinematicState, attitude_for_thrust_direction
@@ -48,22 +52,70 @@ ACC_INIT_SIGMA = 3.0
 ANG_ACC_INIT_SIGMA = 10.0
 
 
-def _ca_matrices(dt: float, q_psd: float) -> tuple[np.ndarray, np.ndarray]:
-    """F and Q of three independent [x, x_dot] white-jerk axes, state order (x0..x2, a0..a2)."""
+def _ca_matrices(dt: float, q_vel: float, q_rate: float) -> tuple[np.ndarray, np.ndarray]:
+    """F and Q of the 12-state filter: two groups (velocity, rates) of three independent
+    [x, x_dot] white-jerk axes each; state order (v0..v2, a0..a2, w0..w2, wd0..wd2)."""
     eye = np.eye(3)
-    F = np.block([[eye, dt * eye], [np.zeros((3, 3)), eye]])
+    F1 = np.block([[eye, dt * eye], [np.zeros((3, 3)), eye]])
     q11 = dt**3 / 3.0
     q12 = dt**2 / 2.0
-    Q = q_psd * np.block([[q11 * eye, q12 * eye], [q12 * eye, dt * eye]])
-    return F, Q
+    Q1 = np.block([[q11 * eye, q12 * eye], [q12 * eye, dt * eye]])
+    z = np.zeros((6, 6))
+    return np.block([[F1, z], [z, F1]]), np.block([[q_vel * Q1, z], [z, q_rate * Q1]])
 
 
-def _make_kf(meas_sigma: float, init_deriv_sigma: float) -> KalmanFilter:
-    kf = KalmanFilter(dim_x=6, dim_z=3)
-    kf.H = np.hstack([np.eye(3), np.zeros((3, 3))])
-    kf.R = np.eye(3) * meas_sigma**2
-    kf.P = np.diag([meas_sigma**2] * 3 + [init_deriv_sigma**2] * 3)
-    return kf
+#: State slices of the 12-state filter.
+VEL, ACC, RATE, ANG_ACC = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12)
+_GROUP_SIGMA = {"vel": (VEL_MEAS_SIGMA_M_S, ACC_INIT_SIGMA), "rate": (RATE_MEAS_SIGMA_RAD_S, ANG_ACC_INIT_SIGMA)}
+_H_ROWS = {"vel": np.hstack([np.eye(3), np.zeros((3, 9))]),
+           "rate": np.hstack([np.zeros((3, 6)), np.eye(3), np.zeros((3, 3))]),
+           "acc": np.hstack([np.zeros((3, 3)), np.eye(3), np.zeros((3, 6))])}
+_H_BOTH = np.vstack([_H_ROWS["vel"], _H_ROWS["rate"]])
+_R = {"vel": np.eye(3) * VEL_MEAS_SIGMA_M_S**2, "rate": np.eye(3) * RATE_MEAS_SIGMA_RAD_S**2,
+      "acc": np.eye(3) * ACC_MEAS_SIGMA_M_S2**2}
+_R_BOTH = np.diag([VEL_MEAS_SIGMA_M_S**2] * 3 + [RATE_MEAS_SIGMA_RAD_S**2] * 3)
+
+
+def _finite(v) -> bool:
+    return v is not None and all(map(math.isfinite, v))
+
+
+@dataclass(frozen=True)
+class KinematicRow:
+    """Filter output of one sample, before it becomes a KinematicState (see :func:`states_from_rows`)."""
+
+    vel_ned_m_s: tuple
+    acc_ned_m_s2: tuple
+    rates_frd_rad_s: tuple
+    ang_acc_frd_rad_s2: tuple
+    #: Attitude quaternion (w, x, y, z) or None: the attitude then comes from differential flatness.
+    q_wxyz: tuple | None
+    height_agl_m: float
+    alt_amsl_m: float
+    g_m_s2: float
+
+
+def states_from_rows(rows: list[KinematicRow]) -> KinematicState:
+    """One KinematicState of N samples (the rotor model's input), built with one vectorised
+    attitude computation. ``t_s`` stays None: every row is its own steady instant (the filter has
+    already estimated the accelerations), the model must not differentiate across them."""
+    n = len(rows)
+    vel = np.array([r.vel_ned_m_s for r in rows], dtype=float).reshape(n, 3)
+    acc = np.array([r.acc_ned_m_s2 for r in rows], dtype=float).reshape(n, 3)
+    has_q = np.array([r.q_wxyz is not None for r in rows])
+    R = np.empty((n, 3, 3))
+    if has_q.any():
+        R[has_q] = quat_to_dcm(np.array([r.q_wxyz for r in rows if r.q_wxyz is not None], dtype=float))
+    if not has_q.all():
+        # Differential flatness: thrust axis along the required force, heading north.
+        g = np.array([[0.0, 0.0, r.g_m_s2] for r in rows])[~has_q]
+        R[~has_q] = attitude_for_thrust_direction(acc[~has_q] - g, 0.0)
+    return KinematicState(
+        vel_ned_m_s=vel, acc_ned_m_s2=acc, r_world_from_body=R,
+        rates_frd_rad_s=np.array([r.rates_frd_rad_s for r in rows], dtype=float).reshape(n, 3),
+        ang_acc_frd_rad_s2=np.array([r.ang_acc_frd_rad_s2 for r in rows], dtype=float).reshape(n, 3),
+        height_agl_m=np.array([r.height_agl_m for r in rows], dtype=float),
+        alt_amsl_m=np.array([r.alt_amsl_m for r in rows], dtype=float), t_s=None)
 
 
 @dataclass(frozen=True)
@@ -71,32 +123,21 @@ class KinematicEstimate:
     """Result of one filter step."""
 
     t_s: float
-    #: Kinematic state of this sample, shapes (1, 3) / (1, 3, 3); None when the velocity is unknown.
-    kin: KinematicState | None
+    #: The filter's output of this sample; None when the velocity is unknown.
+    row: KinematicRow | None
     #: Why something is approximated or unknown (e.g. ``no_velocity``, ``attitude_from_flatness``, ``reset``).
     flags: frozenset[str]
     #: 1-sigma of the acceleration estimate, m/s^2 (NaN when unknown).
     acc_sigma_m_s2: float = math.nan
 
-
-def concat_states(states: list[KinematicState]) -> KinematicState:
-    """One KinematicState of N per-sample states (each of length 1), for one vectorised model call.
-
-    ``t_s`` stays None: every state is its own steady instant (the filter has already estimated
-    the accelerations), the model must not differentiate across them.
-    """
-    def cat(name):
-        parts = [getattr(k, name) for k in states]
-        return None if any(p is None for p in parts) else np.concatenate(parts)
-
-    return KinematicState(vel_ned_m_s=cat("vel_ned_m_s"), acc_ned_m_s2=cat("acc_ned_m_s2"),
-                          r_world_from_body=cat("r_world_from_body"), rates_frd_rad_s=cat("rates_frd_rad_s"),
-                          ang_acc_frd_rad_s2=cat("ang_acc_frd_rad_s2"), height_agl_m=cat("height_agl_m"),
-                          alt_amsl_m=cat("alt_amsl_m"), t_s=None)
+    @functools.cached_property
+    def kin(self) -> KinematicState | None:
+        """This sample as a KinematicState, shapes (1, 3) / (1, 3, 3); None when the velocity is unknown."""
+        return None if self.row is None else states_from_rows([self.row])
 
 
 class KinematicFilter:
-    """Constant-acceleration KF for velocity (NED) and body rates (FRD)."""
+    """Constant-acceleration KF (filterpy, 12 states) for velocity (NED) and body rates (FRD)."""
 
     def __init__(self, *, g_m_s2: float = 9.80665):
         self.g_m_s2 = g_m_s2
@@ -104,34 +145,55 @@ class KinematicFilter:
         self._reset()
 
     def _reset(self) -> None:
-        self._vel = _make_kf(VEL_MEAS_SIGMA_M_S, ACC_INIT_SIGMA)
-        self._rate = _make_kf(RATE_MEAS_SIGMA_RAD_S, ANG_ACC_INIT_SIGMA)
-        self._vel_init = False
-        self._rate_init = False
+        self._kf = KalmanFilter(dim_x=12, dim_z=6)
+        self._kf.H = _H_BOTH
+        self._kf.R = _R_BOTH
+        self._kf.P = np.diag([VEL_MEAS_SIGMA_M_S**2] * 3 + [ACC_INIT_SIGMA**2] * 3
+                             + [RATE_MEAS_SIGMA_RAD_S**2] * 3 + [ANG_ACC_INIT_SIGMA**2] * 3)
+        self._init = {"vel": False, "rate": False}
         self._t_last = math.nan
-        self._mats: dict[tuple[float, float], tuple[np.ndarray, np.ndarray]] = {}
+        self._mats: dict[float, tuple[np.ndarray, np.ndarray]] = {}
 
     def reset(self) -> None:
         self.resets += 1
         self._reset()
 
-    def _predict(self, kf: KalmanFilter, dt: float, q_psd: float) -> None:
-        # Telemetry arrives at a few fixed rates: caching F/Q by (dt, q) avoids rebuilding them.
-        key = (round(dt, 4), q_psd)
+    def _predict(self, dt: float) -> None:
+        # Telemetry arrives at a few fixed rates: caching F/Q by dt avoids rebuilding them.
+        key = round(dt, 4)
         mats = self._mats.get(key)
         if mats is None:
             if len(self._mats) > 64:
                 self._mats.clear()
-            mats = self._mats[key] = _ca_matrices(dt, q_psd)
-        kf.predict(F=mats[0], Q=mats[1])
+            mats = self._mats[key] = _ca_matrices(dt, VEL_JERK_PSD, RATE_JERK_PSD)
+        self._kf.predict(F=mats[0], Q=mats[1])
+
+    def _start(self, group: str, value) -> None:
+        """First measurement of a group: its state from it, its covariance from the priors, no cross terms."""
+        sl = VEL if group == "vel" else RATE
+        i0 = sl.start
+        x = self._kf.x
+        x[i0:i0 + 6, 0] = list(value) + [0.0] * 3
+        meas, deriv = _GROUP_SIGMA[group]
+        P = self._kf.P
+        P[i0:i0 + 6, :] = 0.0
+        P[:, i0:i0 + 6] = 0.0
+        P[i0:i0 + 6, i0:i0 + 6] = np.diag([meas**2] * 3 + [deriv**2] * 3)
+        self._init[group] = True
+
+    def _update_part(self, part: str, z) -> None:
+        # A three-row measurement of the 12 states: filterpy's functional update (Joseph form), since
+        # the filter object's update expects its full six-row measurement.
+        kf = self._kf
+        kf.x, kf.P = kf_update(kf.x, kf.P, np.asarray(z, dtype=float)[:, None], _R[part], _H_ROWS[part])
 
     @property
     def vel_ned_m_s(self) -> np.ndarray:
-        return self._vel.x[:3, 0].copy() if self._vel_init else np.full(3, np.nan)
+        return self._kf.x[VEL, 0].copy() if self._init["vel"] else np.full(3, np.nan)
 
     @property
     def acc_ned_m_s2(self) -> np.ndarray:
-        return self._vel.x[3:, 0].copy() if self._vel_init else np.full(3, np.nan)
+        return self._kf.x[ACC, 0].copy() if self._init["vel"] else np.full(3, np.nan)
 
     def update(self, t_s: float, vel_ned_m_s, rates_frd_rad_s=None, q_wxyz=None, *, acc_ned_m_s2=None,
                height_agl_m: float = math.nan, alt_amsl_m: float = math.nan) -> KinematicEstimate:
@@ -149,68 +211,45 @@ class KinematicFilter:
         else:
             dt = math.nan
         self._t_last = t_s
+        init = self._init
+        kf = self._kf
+        if (init["vel"] or init["rate"]) and dt > 0.0:
+            self._predict(dt)
 
-        vel = np.asarray(vel_ned_m_s if vel_ned_m_s is not None else (math.nan,) * 3, dtype=float)
-        rates = np.asarray(rates_frd_rad_s if rates_frd_rad_s is not None else (math.nan,) * 3, dtype=float)
-        acc_meas = np.asarray(acc_ned_m_s2 if acc_ned_m_s2 is not None else (math.nan,) * 3, dtype=float)
-
-        # --- translational -----------------------------------------------------------------
-        if self._vel_init and math.isfinite(dt) and dt > 0.0:
-            self._predict(self._vel, dt, VEL_JERK_PSD)
-        if np.all(np.isfinite(vel)):
-            if not self._vel_init:
-                self._vel.x = np.concatenate([vel, np.zeros(3)])[:, None]
-                self._vel.P = np.diag([VEL_MEAS_SIGMA_M_S**2] * 3 + [ACC_INIT_SIGMA**2] * 3)
-                self._vel_init = True
-            else:
-                self._vel.update(vel)
-        elif self._vel_init:
+        vel_ok, rates_ok = _finite(vel_ned_m_s), _finite(rates_frd_rad_s)
+        new_vel = vel_ok and not init["vel"]
+        new_rate = rates_ok and not init["rate"]
+        if new_vel:
+            self._start("vel", vel_ned_m_s)
+        if new_rate:
+            self._start("rate", rates_frd_rad_s)
+        fuse_vel = vel_ok and not new_vel
+        fuse_rate = rates_ok and not new_rate
+        if fuse_vel and fuse_rate:
+            kf.update(np.concatenate([np.asarray(vel_ned_m_s, dtype=float), np.asarray(rates_frd_rad_s, dtype=float)]))
+        elif fuse_vel:
+            self._update_part("vel", vel_ned_m_s)
+        elif fuse_rate:
+            self._update_part("rate", rates_frd_rad_s)
+        if not vel_ok and init["vel"]:
             flags.add("velocity_missing_predicted")
-        if self._vel_init and np.all(np.isfinite(acc_meas)):
-            H = np.hstack([np.zeros((3, 3)), np.eye(3)])
-            self._vel.update(acc_meas, R=np.eye(3) * ACC_MEAS_SIGMA_M_S2**2, H=H)
+        if init["vel"] and _finite(acc_ned_m_s2):
+            self._update_part("acc", acc_ned_m_s2)
 
-        # --- rotational --------------------------------------------------------------------
-        if self._rate_init and math.isfinite(dt) and dt > 0.0:
-            self._predict(self._rate, dt, RATE_JERK_PSD)
-        if np.all(np.isfinite(rates)):
-            if not self._rate_init:
-                self._rate.x = np.concatenate([rates, np.zeros(3)])[:, None]
-                self._rate.P = np.diag([RATE_MEAS_SIGMA_RAD_S**2] * 3 + [ANG_ACC_INIT_SIGMA**2] * 3)
-                self._rate_init = True
-            else:
-                self._rate.update(rates)
-
-        if not self._vel_init:
+        if not init["vel"]:
             flags.add("no_velocity")
             return KinematicEstimate(t_s, None, frozenset(flags))
 
-        v = self._vel.x[:3, 0]
-        a = self._vel.x[3:, 0]
-        acc_sigma = float(math.sqrt(max(np.trace(self._vel.P[3:, 3:]) / 3.0, 0.0)))
-        if self._rate_init:
-            w = self._rate.x[:3, 0]
-            wd = self._rate.x[3:, 0]
+        x = kf.x[:, 0].tolist()
+        P = kf.P
+        acc_sigma = math.sqrt(max((P[3, 3] + P[4, 4] + P[5, 5]) / 3.0, 0.0))
+        if init["rate"]:
+            w, wd = tuple(x[6:9]), tuple(x[9:12])
         else:
             flags.add("no_rates")
-            w = np.zeros(3)
-            wd = np.zeros(3)
-
-        q = np.asarray(q_wxyz if q_wxyz is not None else (math.nan,) * 4, dtype=float)
-        if np.all(np.isfinite(q)) and np.linalg.norm(q) > 0.5:
-            R = quat_to_dcm(q)
-        else:
-            # Differential flatness: thrust axis along the required force, heading north.
+            w = wd = (0.0, 0.0, 0.0)
+        q = tuple(q_wxyz) if _finite(q_wxyz) and math.fsum(c * c for c in q_wxyz) > 0.25 else None
+        if q is None:
             flags.add("attitude_from_flatness")
-            R = attitude_for_thrust_direction(a - np.array([0.0, 0.0, self.g_m_s2]), 0.0)
-        kin = KinematicState(
-            vel_ned_m_s=v[None, :].copy(),
-            acc_ned_m_s2=a[None, :].copy(),
-            r_world_from_body=np.asarray(R)[None, :, :],
-            rates_frd_rad_s=w[None, :].copy(),
-            ang_acc_frd_rad_s2=wd[None, :].copy(),
-            height_agl_m=np.array([float(height_agl_m)]),
-            alt_amsl_m=np.array([float(alt_amsl_m)]),
-            t_s=None,
-        )
-        return KinematicEstimate(t_s, kin, frozenset(flags), acc_sigma)
+        row = KinematicRow(tuple(x[0:3]), tuple(x[3:6]), w, wd, q, float(height_agl_m), float(alt_amsl_m), self.g_m_s2)
+        return KinematicEstimate(t_s, row, frozenset(flags), acc_sigma)

@@ -275,7 +275,8 @@ class Controller:
         hot loop."""
         t_max = self.t_max_each
         c0, c1, c2, c3 = self._pinv_cols
-        base = [_clamp(a * collective_n, 0.0, t_max) for a in c0]
+        # _clamp(x, 0, t_max) written out (this runs at 200 Hz per rotor).
+        base = [0.0 if x < 0.0 else t_max if x > t_max else x for x in [a * collective_n for a in c0]]
         m0, m1, m2 = moments
         d_rp = [a * m0 + b * m1 for a, b in zip(c1, c2)]
         s_rp = _max_scale(base, d_rp, t_max)
@@ -283,7 +284,7 @@ class Controller:
         d_y = [a * m2 for a in c3]
         s_y = _max_scale(t, d_y, t_max)
         self.saturated = s_rp < 1.0 or s_y < 1.0
-        return [_clamp(b + s_y * d, 0.0, t_max) for b, d in zip(t, d_y)]
+        return [0.0 if x < 0.0 else t_max if x > t_max else x for x in [b + s_y * d for b, d in zip(t, d_y)]]
 
 
 def _max_scale(base, delta, t_max: float) -> float:

@@ -153,12 +153,9 @@ class Dynamics:
         self._omega_prev = [0.0] * n
         self._spin_omega_prev = 0.0
         self._yaw_shaft = 0.0
-        # Per-step records of the current power block (lists of floats; arrays once per block).
-        self._rec_thrust: list = []
-        self._rec_omega: list = []
-        self._rec_vair: list = []
-        self._rec_rates: list = []
-        self._rec_height: list = []
+        # Per-step records of the current power block: one row of floats per step [thrust (n), omega (n),
+        # body air velocity (3), body rates (3), height], one array per block (see _take_block).
+        self._rec_rows: list = []
         self._rec_on: list = []
         self._blk_alt_last = self.home_alt_amsl_m
         self.steps = 0
@@ -218,6 +215,11 @@ class Dynamics:
         return np.array(self._om)
 
     @property
+    def omega_tuple(self) -> tuple:
+        """Rotor speeds of the last step (rad/s) as a tuple of floats."""
+        return tuple(self._om)
+
+    @property
     def thrust(self) -> np.ndarray:
         """Rotor thrusts of the last step (N), a new array."""
         return np.array(self._th)
@@ -258,12 +260,16 @@ class Dynamics:
         self._om = new
         thrust = rm.thrust_from_omega_floats(prof, new, self.rho)
         self._th = thrust
-        t_total = sum(thrust)
-        roll_m = sum([a * t for a, t in zip(self._roll_row, thrust)])
-        pitch_m = sum([a * t for a, t in zip(self._pitch_row, thrust)])
+        # Collective, roll and pitch moments (the allocation's first three rows) and the spin-weighted
+        # rotor speed, in one pass (sums from 0.0 in rotor order, as sum() would).
+        t_total = roll_m = pitch_m = sw = 0.0
+        for a, b, c, t, w in zip(self._roll_row, self._pitch_row, self._spin_list, thrust, new):
+            t_total += t
+            roll_m += a * t
+            pitch_m += b * t
+            sw += c * w
         # Yaw: reaction of the shaft (aerodynamic) torque plus the rotor inertia's J omega_dot (a CCW
         # rotor, spin +1, speeding up or loaded pushes the body clockwise seen from above: +z FRD).
-        sw = sum([a * w for a, w in zip(self._spin_list, new)])
         yaw_m = self._yaw_shaft + self._j_rot * (sw - self._spin_omega_prev) / dt
         self._spin_omega_prev = sw
         # Gyroscopic moment of the spinning rotors: h = sum(-spin J omega) along body z.
@@ -373,15 +379,12 @@ class Dynamics:
         self.steps += 1
 
         # Record this step for the power block (air velocity in body axes: R^T v_air).
-        self._rec_thrust.append(thrust)
-        self._rec_omega.append(new)
-        self._rec_vair.append((
+        self._rec_rows.append(thrust + new + [
             R2[0] * ax_ + R2[3] * ay_ + R2[6] * az_,
             R2[1] * ax_ + R2[4] * ay_ + R2[7] * az_,
             R2[2] * ax_ + R2[5] * ay_ + R2[8] * az_,
-        ))
-        self._rec_rates.append((p, q, r))
-        self._rec_height.append(-pz)
+            p, q, r, -pz,
+        ])
         self._rec_on.append(spinning)
         if len(self._rec_on) == self.power_every:
             self._blk_alt_last = self.home_alt_amsl_m - pz
@@ -392,16 +395,18 @@ class Dynamics:
                 self._power_block()
 
     def _take_block(self) -> None:
-        """The recorded steps as the block arrays rotor_power takes (once per block)."""
-        self._blk_thrust = np.array(self._rec_thrust)
-        self._blk_omega = np.array(self._rec_omega)
-        self._blk_vair = np.array(self._rec_vair)
-        self._blk_rates = np.array(self._rec_rates)
-        self._blk_height = np.array(self._rec_height)
-        self._blk_on = np.array(self._rec_on)
+        """The recorded steps as the block arrays rotor_power takes (one array per block, column views)."""
+        n = self.n
+        a = np.array(self._rec_rows)
+        self._blk_thrust = a[:, :n]
+        self._blk_omega = a[:, n:2 * n]
+        self._blk_vair = a[:, 2 * n:2 * n + 3]
+        self._blk_rates = a[:, 2 * n + 3:2 * n + 6]
+        self._blk_height = a[:, 2 * n + 6]
         self._blk_all_on = all(self._rec_on)
-        self._rec_thrust, self._rec_omega, self._rec_vair = [], [], []
-        self._rec_rates, self._rec_height, self._rec_on = [], [], []
+        self._blk_on = np.array(self._rec_on)
+        self._rec_rows = []
+        self._rec_on = []
 
     # ----------------------------------------------------------------------------------------
     def _block_inputs(self):
@@ -419,7 +424,7 @@ class Dynamics:
         omega_dot[0] = om[0] - self._blk_omega_start
         np.subtract(om[1:], om[:-1], out=omega_dot[1:])
         omega_dot /= self.dt_s
-        self._blk_omega_start = om[-1]
+        self._blk_omega_start = om[-1].copy()
         return self._rho_blk, omega_dot
 
     def _block_power_w(self, rp) -> float:

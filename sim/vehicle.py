@@ -84,6 +84,7 @@ class SimVehicle:
         self._omega_cmd = [0.0] * profile.n_rotors
         self._carry_s = 0.0
         self._snap: VehicleSnapshot | None = None
+        self._snap_parts = None  # (battery state, inputs, derived, BatteryTruth, motor tuples) of the last snapshot
         self._sp = None
 
     # ---------------------------------------------------------------------------------------- physics
@@ -157,19 +158,27 @@ class SimVehicle:
         c = self.cmd
         der = d.derived()
         st = d.battery
-        b = BatteryTruth(
-            voltage_v=d.voltage_v,
-            current_a=d.current_a,
-            ocv_v=d.ocv_v,
-            soc=float(st.soc),
-            v_rc_v=float(st.v_rc_v),
-            consumed_ah=float(st.consumed_ah),
-            consumed_wh=float(st.consumed_wh),
-            remaining=d.remaining_fraction,
-            cutoff_reached=d.cutoff_time_s is not None,
-        )
+        # Battery and per-motor figures change once per power block: rebuilt only when their inputs change.
+        key = (d.voltage_v, d.current_a, d.ocv_v, d.remaining_fraction, d.cutoff_time_s)
+        cached = self._snap_parts
+        if cached is None or cached[0] is not st or cached[1] != key or cached[2] is not der:
+            b = BatteryTruth(
+                voltage_v=d.voltage_v,
+                current_a=d.current_a,
+                ocv_v=d.ocv_v,
+                soc=float(st.soc),
+                v_rc_v=float(st.v_rc_v),
+                consumed_ah=float(st.consumed_ah),
+                consumed_wh=float(st.consumed_wh),
+                remaining=d.remaining_fraction,
+                cutoff_reached=d.cutoff_time_s is not None,
+            )
+            motors = (tuple(der["motor_current_a"].tolist()), tuple(der["motor_voltage_v"].tolist()),
+                      tuple(der["motor_power_w"].tolist()))
+            cached = self._snap_parts = (st, key, der, b, motors)
+        b, (motor_current, motor_voltage, motor_power) = cached[3], cached[4]
         w_max = d.omega_max_rad_s
-        omega = d.omega.tolist()
+        omega = d.omega_tuple
         snap = VehicleSnapshot(
             t_s=d.t_s,
             sysid=self.sysid,
@@ -182,10 +191,10 @@ class SimVehicle:
             q_wxyz=tuple(d.q),
             rates_frd_rad_s=tuple(d.w),
             specific_force_frd_m_s2=tuple(d.specific_force_frd),
-            rotor_speed_rad_s=tuple(omega),
-            motor_current_a=tuple(der["motor_current_a"].tolist()),
-            motor_voltage_v=tuple(der["motor_voltage_v"].tolist()),
-            rotor_power_w=tuple(der["motor_power_w"].tolist()),
+            rotor_speed_rad_s=omega,
+            motor_current_a=motor_current,
+            motor_voltage_v=motor_voltage,
+            rotor_power_w=motor_power,
             motor_output=tuple(min(max(w / w_max, 0.0), 1.0) if math.isfinite(w_max) else float("nan") for w in omega),
             battery=b,
             home_lat_deg=self.home[0],

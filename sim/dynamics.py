@@ -64,6 +64,16 @@ CAP_RECOVERY_S = 2.0
 DENSITY_EVERY = 5
 
 
+def _nan_min(a: float, b: float) -> float:
+    """np.minimum on two floats (NaN if either is NaN)."""
+    return a if (a <= b or a != a) else b
+
+
+def _nan_max(a: float, b: float) -> float:
+    """np.maximum on two floats (NaN if either is NaN)."""
+    return a if (a >= b or a != a) else b
+
+
 def _quat_to_rows(w, x, y, z):
     """Rotation matrix world_from_body as nine floats (row-major), unit quaternion assumed."""
     return (
@@ -148,7 +158,7 @@ class Dynamics:
         self._last_on = None
         self._derived = None
         self._cap = [self.omega_max_rad_s] * n  # rotor-speed cap from the battery (see _finish_block)
-        self._shaft_torque = np.zeros(n)
+        self._shaft_torque = [0.0] * n
         self._blk_omega_start = np.zeros(n)
         self._omega_prev = [0.0] * n
         self._spin_omega_prev = 0.0
@@ -470,8 +480,13 @@ class Dynamics:
         # Held feedback for the mechanics until the next block.
         self.rho = rho
         w_last = self._blk_omega[-1]
-        self._shaft_torque = np.divide(rp.shaft_power_w[-1], w_last, out=np.zeros(self.n), where=w_last > MOTOR_STOPPED_RAD_S)
-        self._yaw_shaft = float(self._spins.dot(self._shaft_torque))
+        w_list = w_last.tolist()
+        # Shaft (aerodynamic) torque P / omega of each turning rotor and its spin-weighted sum (floats).
+        self._shaft_torque = [p / w if w > MOTOR_STOPPED_RAD_S else 0.0 for p, w in zip(rp.shaft_power_w[-1].tolist(), w_list)]
+        yaw = 0.0
+        for sgn, q in zip(self._spin_list, self._shaft_torque):
+            yaw += sgn * q
+        self._yaw_shaft = yaw
         # Per-rotor and per-effect figures are derived only when asked for (snapshot/truth), from
         # the last block's result.
         self._last_rp = rp
@@ -481,11 +496,15 @@ class Dynamics:
         if self.feasible and math.isfinite(self.voltage_v):
             # Speed the ESC can reach at full duty: V_terminal = R_a I + Ke omega (the resistive part
             # is what rotor_power's motor voltage adds to the back-EMF).
-            resistive = rp.voltage_v[-1] - self._ke * w_last
-            v_cap = np.minimum(np.maximum((self.voltage_v - resistive) / self._ke, 0.0), self.omega_max_rad_s)
             # After a power-limited block the cap recovers gradually (an ESC's current limit releases
             # over a fraction of a second), so the rotors do not chatter at the pack's power limit.
-            self._cap = np.minimum(v_cap, np.array(self._cap) + self.omega_max_rad_s * dt_blk / CAP_RECOVERY_S).tolist()
+            # Floats, with np.minimum/np.maximum's NaN rule (_nan_min/_nan_max).
+            ke, v_term, w_max = self._ke, self.voltage_v, self.omega_max_rad_s
+            recover = w_max * dt_blk / CAP_RECOVERY_S
+            self._cap = [
+                _nan_min(_nan_min(_nan_max((v_term - (v - ke * w)) / ke, 0.0), w_max), cap + recover)
+                for v, w, cap in zip(rp.voltage_v[-1].tolist(), w_list, self._cap)
+            ]
         else:
             # The pack cannot deliver the demanded power: it gives its maximum (the max-power point,
             # battery.solve_current) and the rotors slow until the demand fits. Rotor power grows about

@@ -281,9 +281,10 @@ def induced_velocity_m_s(thrust_n, rho, disc_area_m2, v_par_m_s, v_perp_m_s):
 # samples, element by element on Python floats (one telemetry sample has n_rotors elements, where numpy's
 # ~0.3 us per call is most of the cost). Both are IEEE double with the same operations in the same order,
 # so they give the same numbers (tests/test_rotor_model_speed.py checks them bit for bit).
-#: Largest element count evaluated on floats: ~1.5 us per element against ~35 us per array evaluation,
-#: so up to one sample of a 12-rotor airframe (the simulator's 8-step blocks go to numpy).
-INDUCED_FLOAT_MAX_ELEMENTS = 12
+#: Largest element count evaluated on floats: ~0.7 us per element against ~40 us per array evaluation
+#: (measured on the 2-core CI machine), so one telemetry sample of any airframe and the simulator's
+#: 8-step blocks of up to 6 rotors.
+INDUCED_FLOAT_MAX_ELEMENTS = 48
 
 
 def _glauert_start_climb(vperp, vpar2, vh2, sqrt):
@@ -315,9 +316,13 @@ def _induced_float(vh, vh2, vh4, vpar2, vperp):
     else:
         v = _glauert_start_descent(vperp, vpar2, vh2, math.sqrt)
     for _ in range(INDUCED_NEWTON_ITERATIONS):
-        f, df = _glauert_residual(v, vperp, vpar2, vh4)
+        # _glauert_residual written out: a call per iteration would be half of this loop's cost. The test
+        # tests/test_rotor_model_speed.py holds both paths to the same bits.
+        s = vperp + v
+        q = vpar2 + s * s
+        df = (v + v) * (q + v * s)
         if df > 0.0:  # as np.where(df > 0, f / df, 0)
-            v = v - f / df
+            v = v - (v * v * q - vh4) / df
         if v < 0.0:  # as np.maximum(v, 0): NaN stays NaN
             v = 0.0
     return v

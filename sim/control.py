@@ -223,7 +223,9 @@ class Controller:
         # less thrust while the attitude is still far off).
         fx_, fy_, fz_ = self.thrust_vec
         t_coll = -(fx_ * R[2] + fy_ * R[5] + fz_ * R[8])
-        t_coll = _clamp(t_coll, COLLECTIVE_MIN_FRACTION * self.mass_kg * self.g, self.collective_max)
+        lo = COLLECTIVE_MIN_FRACTION * self.mass_kg * self.g
+        # _clamp written out in this 200 Hz loop (here and below).
+        t_coll = lo if t_coll < lo else self.collective_max if t_coll > self.collective_max else t_coll
         # Attitude error q_e = q^-1 (x) q_sp, shortest way.
         w0, x0, y0, z0 = q
         w1, x1, y1, z1 = self.q_sp
@@ -234,10 +236,12 @@ class Controller:
         if ew < 0:
             ex, ey, ez = -ex, -ey, -ez
         ka, ky = self.k_att, self.k_att_yaw
+        rmax, ymax = MC_ROLLRATE_MAX_RAD_S, MC_YAWRATE_MAX_RAD_S
+        r0, r1, r2 = 2.0 * ka * ex, 2.0 * ka * ey, 2.0 * ky * ez
         rs = (
-            _clamp(2.0 * ka * ex, -MC_ROLLRATE_MAX_RAD_S, MC_ROLLRATE_MAX_RAD_S),
-            _clamp(2.0 * ka * ey, -MC_ROLLRATE_MAX_RAD_S, MC_ROLLRATE_MAX_RAD_S),
-            _clamp(2.0 * ky * ez, -MC_YAWRATE_MAX_RAD_S, MC_YAWRATE_MAX_RAD_S),
+            -rmax if r0 < -rmax else rmax if r0 > rmax else r0,
+            -rmax if r1 < -rmax else rmax if r1 > rmax else r1,
+            -ymax if r2 < -ymax else ymax if r2 > ymax else r2,
         )
         self.rate_sp = rs
         # Rate PI -> angular acceleration -> moments (I alpha + w x I w).
@@ -245,19 +249,22 @@ class Controller:
         ri = self.ri
         p, q_, r = w_body
         e0, e1, e2 = rs[0] - p, rs[1] - q_, rs[2] - r
-        alpha = [kr * e0 + ri[0], kr * e1 + ri[1], kr * e2 + ri[2]]
+        a0, a1, a2 = kr * e0 + ri[0], kr * e1 + ri[1], kr * e2 + ri[2]
         if not self.saturated:
-            ri[0] = _clamp(ri[0] + ki * e0 * dt, -RATE_INT_LIMIT, RATE_INT_LIMIT)
-            ri[1] = _clamp(ri[1] + ki * e1 * dt, -RATE_INT_LIMIT, RATE_INT_LIMIT)
-            ri[2] = _clamp(ri[2] + ki * e2 * dt, -RATE_INT_LIMIT, RATE_INT_LIMIT)
-        I = self.inertia
-        iw = [I[i][0] * p + I[i][1] * q_ + I[i][2] * r for i in range(3)]
+            lim = RATE_INT_LIMIT
+            i0, i1, i2 = ri[0] + ki * e0 * dt, ri[1] + ki * e1 * dt, ri[2] + ki * e2 * dt
+            ri[0] = -lim if i0 < -lim else lim if i0 > lim else i0
+            ri[1] = -lim if i1 < -lim else lim if i1 > lim else i1
+            ri[2] = -lim if i2 < -lim else lim if i2 > lim else i2
+        (I00, I01, I02), (I10, I11, I12), (I20, I21, I22) = self.inertia
+        iw0 = I00 * p + I01 * q_ + I02 * r
+        iw1 = I10 * p + I11 * q_ + I12 * r
+        iw2 = I20 * p + I21 * q_ + I22 * r
         mom = [
-            I[0][0] * alpha[0] + I[0][1] * alpha[1] + I[0][2] * alpha[2] + (q_ * iw[2] - r * iw[1]),
-            I[1][0] * alpha[0] + I[1][1] * alpha[1] + I[1][2] * alpha[2] + (r * iw[0] - p * iw[2]),
-            I[2][0] * alpha[0] + I[2][1] * alpha[1] + I[2][2] * alpha[2] + (p * iw[1] - q_ * iw[0]),
+            I00 * a0 + I01 * a1 + I02 * a2 + (q_ * iw2 - r * iw1),
+            I10 * a0 + I11 * a1 + I12 * a2 + (r * iw0 - p * iw2),
+            (I20 * a0 + I21 * a1 + I22 * a2 + (p * iw1 - q_ * iw0)) * self.yaw_moment_scale,
         ]
-        mom[2] *= self.yaw_moment_scale
         thrusts = self._allocate(t_coll, mom)
         idle = self.omega_idle
         # max(omega, idle) with np.maximum's NaN rule; plain floats (see allocate).

@@ -266,6 +266,11 @@ def induced_velocity_m_s(thrust_n, rho, disc_area_m2, v_par_m_s, v_perp_m_s):
             return np.array(out, dtype=float).reshape(vh.shape)
         except (ZeroDivisionError, ValueError, OverflowError):
             pass  # an underflowed v_h^2 or the like: numpy's inf/NaN semantics below decide
+    return _induced_array(vh, vh2, vh4, vpar2, vperp)
+
+
+def _induced_array(vh, vh2, vh4, vpar2, vperp):
+    """:func:`induced_velocity_m_s` on arrays (any shape that broadcasts)."""
     with np.errstate(divide="ignore", invalid="ignore"):
         v = np.where(vperp >= 0.0, _glauert_start_climb(vperp, vpar2, vh2, np.sqrt),
                      _glauert_start_descent(vperp, vpar2, vh2, np.sqrt))

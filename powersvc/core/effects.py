@@ -28,6 +28,12 @@ GROUND_EFFECT_MIN_HEIGHT_RADII = 0.5
 # 5 give |residual| < 3e-9 v_h^2 over T, V_par <= 30 m/s, V_perp/v_h in (-1.5, +inf) (checked on 4e5 draws).
 INDUCED_NEWTON_ITERATIONS = 5
 
+# 0-d float64 operands for the array paths: numpy converts a Python float operand on every call, which is a
+# third of an operation's cost on a few elements; a 0-d array gives the same float64 numbers cheaper.
+_ZERO, _ONE, _TWO, _THREE, _MINUS_HALF = (np.array(x) for x in (0.0, 1.0, 2.0, 3.0, -0.5))
+_ISA_LAPSE_0D, _ISA_T0_0D, _ISA_EXPONENT_0D = (np.array(x) for x in (ISA_LAPSE_K_M, ISA_T0_K, ISA_DENSITY_EXPONENT))
+_RATIO_MIN_0D = np.array(0.1)  # lowest density ratio kept (the clip of air_density_kg_m3)
+
 
 @dataclass(frozen=True)
 class ParamSpec:
@@ -200,9 +206,9 @@ def air_density_kg_m3(alt_amsl_m, rho_ref_kg_m3: float = ISA_RHO0_KG_M3, on: boo
         return np.full(alt.shape, rho_ref_kg_m3)
     # NaN -> 0 m (np.where, not np.nan_to_num: the same numbers, a few us less per call; +-inf give the
     # same clipped/overflowed density either way).
-    alt = np.where(np.isnan(alt), 0.0, alt)
-    ratio = np.maximum(1.0 - ISA_LAPSE_K_M * alt / ISA_T0_K, 0.1)
-    return rho_ref_kg_m3 * ratio**ISA_DENSITY_EXPONENT
+    alt = np.where(np.isnan(alt), _ZERO, alt)
+    ratio = np.maximum(_ONE - _ISA_LAPSE_0D * alt / _ISA_T0_0D, _RATIO_MIN_0D)
+    return rho_ref_kg_m3 * ratio**_ISA_EXPONENT_0D
 
 
 def air_velocity(vel_ned_m_s, wind_ned_m_s, on: bool = True):
@@ -218,9 +224,10 @@ def air_velocity_xyz(vx: float, vy: float, vz: float, wind_ned_m_s) -> tuple[flo
     return (vx - wx, vy - wy, vz - wz)
 
 
-def _drag_coefficient(rho, drag_area_m2, speed):
-    """-1/2 rho CdA |v|: the parasite drag force is this times v_air (floats or arrays)."""
-    return -0.5 * rho * drag_area_m2 * speed
+def _drag_coefficient(rho, drag_area_m2, speed, minus_half=-0.5):
+    """-1/2 rho CdA |v|: the parasite drag force is this times v_air (floats or arrays; the array path
+    passes -1/2 as a 0-d array, the same number)."""
+    return minus_half * rho * drag_area_m2 * speed
 
 
 def parasite_drag_force_n(rho, drag_area_m2, v_air_m_s):
@@ -239,11 +246,11 @@ def parasite_drag_force_and_speed(rho, drag_area_m2, v_air_m_s):
     """:func:`parasite_drag_force_n` and the airspeed |v_air| (..., ) it used."""
     v = np.asarray(v_air_m_s, dtype=float)
     speed = np.sqrt(np.add.reduce(v * v, axis=-1))  # = np.linalg.norm(v, axis=-1), fewer calls
-    return _drag_coefficient(np.asarray(rho)[..., None], drag_area_m2, speed[..., None]) * v, speed
+    return _drag_coefficient(np.asarray(rho)[..., None], drag_area_m2, speed[..., None], _MINUS_HALF) * v, speed
 
 
 def hover_induced_velocity_m_s(thrust_n, rho, disc_area_m2):
-    return np.sqrt(np.maximum(thrust_n, 0.0) / (2.0 * rho * disc_area_m2))
+    return np.sqrt(np.maximum(thrust_n, _ZERO) / (_TWO * rho * disc_area_m2))
 
 
 def induced_velocity_m_s(thrust_n, rho, disc_area_m2, v_par_m_s, v_perp_m_s):
@@ -358,11 +365,11 @@ def blade_profile_power_from_coeff_w(rho, disc_area_m2, rotor_radius_m, coeff, a
     v_par = np.asarray(v_par_m_s)
     if v_par.shape == tip.shape:
         # Divide only where the rotor turns (no 0/0 to silence; cheaper than errstate + where).
-        mu = np.divide(v_par, tip, out=np.zeros(tip.shape), where=tip > 0)
+        mu = np.divide(v_par, tip, out=np.zeros(tip.shape), where=tip > _ZERO)
     else:
         with np.errstate(divide="ignore", invalid="ignore"):
             mu = np.where(tip > 0, v_par / tip, 0.0)
-    return coeff * rho * disc_area_m2 * tip**3 * (1.0 + advance_ratio_coeff * mu * mu)
+    return coeff * rho * disc_area_m2 * tip**_THREE * (_ONE + advance_ratio_coeff * mu * mu)
 
 
 def payload_mass_kg(base_mass_kg, payload_kg, on: bool = True):

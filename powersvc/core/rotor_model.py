@@ -30,6 +30,7 @@ from .rotation import rotate_to_body
 # (seed 002: "descent bounded below, motors idle").
 MIN_SHAFT_POWER_W = 0.0
 _MIN_SHAFT_POWER_0D = np.array(MIN_SHAFT_POWER_W)  # 0-d operand: cheaper per call (see _Constants)
+_ZERO = np.array(0.0)
 
 
 # --------------------------------------------------------------------------------------------
@@ -242,7 +243,7 @@ def rotor_power(
     """
     T = np.asarray(thrust_n, dtype=float)
     return _rotor_power(
-        _constants(profile), T, np.maximum(T, 0.0), np.abs(np.asarray(omega_rad_s, dtype=float)),
+        _constants(profile), T, np.maximum(T, _ZERO), np.abs(np.asarray(omega_rad_s, dtype=float)),
         np.asarray(rho, dtype=float)[..., None], np.asarray(v_par_m_s, dtype=float),
         np.asarray(v_perp_m_s, dtype=float), height_m, omega_dot_rad_s2, current_dot_a_s,
     )
@@ -279,7 +280,7 @@ def _rotor_power(c: _Constants, T, t_pos, w, rho_r, vpar, vperp, height_m, omega
 
     # DC motor: Kt I = Q + B w + J w' (+ no-load current), V = R I + L I' + Ke w.
     # Q = P / w where the rotor turns (divide only there: no 0/0 to silence).
-    torque = np.divide(shaft, w, out=np.zeros(shaft.shape), where=w > 0)
+    torque = np.divide(shaft, w, out=np.zeros(shaft.shape), where=w > _ZERO)
     current = (torque + c.viscous * w + c.j_rot * np.asarray(omega_dot)) / c.kt + c.i0
     voltage = c.r_a * current + c.l_a * np.asarray(current_dot) + c.ke * w
     p_el = voltage * current / c.esc_eff
@@ -412,11 +413,11 @@ def maneuver_power(profile: Profile, kin: KinematicState) -> ManeuverPower:
     wrench = np.concatenate([collective[..., None], moments], axis=-1)
 
     thrust = np.einsum("ij,...j->...i", c.pinv, wrench)
-    saturated = (thrust < 0) | (thrust > c.t_max)
+    saturated = (thrust < _ZERO) | (thrust > c.t_max)
 
     v_par, v_perp = rotor_inflow(profile, v_air_b, rates)
     rho_r = rho[..., None]
-    t_pos = np.maximum(thrust, 0.0)
+    t_pos = np.maximum(thrust, _ZERO)
     omega = np.sqrt(t_pos / (c.k_f * (rho_r / c.rho_ref)))  # omega_from_thrust
     omega_dot = 0.0 if kin.t_s is None else _time_derivative(omega, kin.t_s, axis=-2)
     first = _rotor_power(c, thrust, t_pos, omega, rho_r, v_par, v_perp, height, omega_dot, 0.0)

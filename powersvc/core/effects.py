@@ -268,8 +268,8 @@ def induced_velocity_m_s(thrust_n, rho, disc_area_m2, v_par_m_s, v_perp_m_s):
     vh4 = np.square(vh2)
     if vh.size <= INDUCED_FLOAT_MAX_ELEMENTS and vh.shape == vpar2.shape == vperp.shape:
         try:
-            out = list(map(_induced_float, vh.ravel().tolist(), vh2.ravel().tolist(), vh4.ravel().tolist(),
-                           vpar2.ravel().tolist(), vperp.ravel().tolist()))
+            out = _induced_floats(vh.ravel().tolist(), vh2.ravel().tolist(), vh4.ravel().tolist(),
+                                  vpar2.ravel().tolist(), vperp.ravel().tolist())
             return np.array(out, dtype=float).reshape(vh.shape)
         except (ZeroDivisionError, ValueError, OverflowError):
             pass  # an underflowed v_h^2 or the like: numpy's inf/NaN semantics below decide
@@ -319,25 +319,33 @@ def _glauert_residual(v, vperp, vpar2, vh4):
     return v * v * q - vh4, (v + v) * (q + v * s)
 
 
-def _induced_float(vh, vh2, vh4, vpar2, vperp):
-    """One element of :func:`induced_velocity_m_s` on floats (raises where numpy would give inf/NaN)."""
-    if not vh > 0.0:
-        return 0.0
-    if vperp >= 0.0:
-        v = _glauert_start_climb(vperp, vpar2, vh2, math.sqrt)
-    else:
-        v = _glauert_start_descent(vperp, vpar2, vh2, math.sqrt)
-    for _ in range(INDUCED_NEWTON_ITERATIONS):
-        # _glauert_residual written out: a call per iteration would be half of this loop's cost. The test
-        # tests/test_rotor_model_speed.py holds both paths to the same bits.
-        s = vperp + v
-        q = vpar2 + s * s
-        df = (v + v) * (q + v * s)
-        if df > 0.0:  # as np.where(df > 0, f / df, 0)
-            v = v - (v * v * q - vh4) / df
-        if v < 0.0:  # as np.maximum(v, 0): NaN stays NaN
-            v = 0.0
-    return v
+def _induced_floats(vh_s, vh2_s, vh4_s, vpar2_s, vperp_s) -> list[float]:
+    """:func:`induced_velocity_m_s` element by element on floats (raises where numpy would give inf/NaN).
+
+    _glauert_start_climb / _glauert_start_descent / _glauert_residual are written out here: a function call
+    per element and iteration would be half of this loop's cost. tests/test_rotor_model_speed.py holds this
+    path and the array path to the same bits."""
+    sqrt = math.sqrt
+    out = []
+    for vh, vh2, vh4, vpar2, vperp in zip(vh_s, vh2_s, vh4_s, vpar2_s, vperp_s):
+        if not vh > 0.0:
+            out.append(0.0)
+            continue
+        if vperp >= 0.0:
+            s = vperp + (sqrt(0.25 * vperp * vperp + vh2) - 0.5 * vperp)
+            v = vh2 / sqrt(vpar2 + s * s)
+        else:
+            v = vh2 / sqrt(vpar2 + vh2) - vperp * vh2 / (vh2 + vpar2)
+        for _ in range(INDUCED_NEWTON_ITERATIONS):
+            s = vperp + v
+            q = vpar2 + s * s
+            df = (v + v) * (q + v * s)
+            if df > 0.0:  # as np.where(df > 0, f / df, 0)
+                v = v - (v * v * q - vh4) / df
+            if v < 0.0:  # as np.maximum(v, 0): NaN stays NaN
+                v = 0.0
+        out.append(v)
+    return out
 
 
 def ground_effect_factor(height_m, rotor_radius_m, v_air_speed_m_s, v_induced_m_s, coefficient: float = 1.0):

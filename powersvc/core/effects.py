@@ -289,10 +289,11 @@ def _induced_array(vh, vh2, vh4, vpar2, vperp):
     return np.where(vh > 0, v, 0.0)
 
 
-# Glauert's equation, written once and evaluated either on arrays (any batch) or, for a handful of rotor
-# samples, element by element on Python floats (one telemetry sample has n_rotors elements, where numpy's
-# ~0.3 us per call is most of the cost). Both are IEEE double with the same operations in the same order,
-# so they give the same numbers (tests/test_rotor_model_speed.py checks them bit for bit).
+# Glauert's equation is evaluated either on arrays (any batch; the helpers below) or, for a handful of rotor
+# samples, element by element on Python floats (_induced_floats; one telemetry sample has n_rotors
+# elements, where numpy's ~0.3 us per call is most of the cost). Both are IEEE double with the same
+# operations in the same order, so they give the same numbers (tests/test_rotor_model_speed.py checks them
+# bit for bit).
 #: Largest element count evaluated on floats: ~0.7 us per element against ~40 us per array evaluation
 #: (measured on the 2-core CI machine), so one telemetry sample of any airframe and the simulator's
 #: 8-step blocks of up to 6 rotors.

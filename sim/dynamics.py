@@ -2,11 +2,13 @@
 power / battery loop.
 
 Every physical formula comes from ``powersvc.core`` (ONE SOURCE OF PHYSICS): rotor thrust
-(``rotor_model.thrust_from_omega``), rotor inflow (``rotor_model.rotor_inflow``), shaft and electrical
+(``rotor_model.thrust_from_omega_floats``), rotor inflow (``rotor_model.rotor_inflow``), shaft and electrical
 power by term (``rotor_model.rotor_power``, which includes ground effect), drag
-(``effects.parasite_drag_force_n``), air velocity (``effects.air_velocity``), density
+(``effects.parasite_drag_force_xyz_n``), air velocity (``effects.air_velocity_xyz``), density
 (``rotor_model.density_for``), mass (``Profile.total_mass_kg``), the battery (``battery.step``). This
-module only integrates: Newton-Euler with a quaternion attitude, the rotor lag, contact.
+module only integrates: Newton-Euler with a quaternion attitude, the rotor lag, contact. The per-step
+state is plain floats (3-vectors and a few rotors: numpy's per-call cost would exceed the arithmetic), and
+the core's ``*_floats`` / ``*_xyz_n`` forms are the same formulas as its array forms, on floats.
 
 Frames: world NED with origin at home on the ground (ground plane at down = 0), body FRD,
 quaternion ``q_wxyz`` body -> world (Hamilton), as :mod:`powersvc.core.rotation`.
@@ -16,8 +18,9 @@ start of the step, then position with the new velocity; body rates likewise, att
 quaternion exponential of the new rate over the step.
 
 Rates (why two): the rigid body, rotor lag, thrust and drag are evaluated every physics step. The rotor
-power model (Glauert induced-velocity Newton iteration, blade profile, DC motor) costs ~140 us per call
-whatever the array size, which alone would cap a 400 Hz loop below 20x real time. So every physics step
+power model (Glauert induced-velocity Newton iteration, blade profile, DC motor) costs ~60 us per call
+on a block of 8 steps (about the same on one step), which at 400 Hz alone would cap the loop near 40x
+real time. So every physics step
 *records* its true per-rotor thrust, omega and omega_dot, the body air velocity, rates, height and
 altitude, and every ``power_every`` steps (default 8: 50 Hz) ``rotor_power`` is called once on that
 block of samples (vectorised over time). The electrical power is therefore evaluated at every physics

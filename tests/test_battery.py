@@ -300,3 +300,29 @@ def test_block_solver_rejects_bad_shapes():
         en.simulate_piecewise_to_cutoff(b, np.zeros((2, 1)), np.zeros((2, 1)), 1.0)
     with pytest.raises(ValueError, match="dt_s"):
         en.simulate_piecewise_to_cutoff(b, np.zeros((2, 0)), np.zeros((2, 1)), 0.0)
+
+
+def test_block_solver_trapezoid_converges_to_the_fine_step_solution():
+    """The second-order scheme at a few tens of steps gives what the zero-order hold gives at
+    0.05 s steps (the continuous solution): members flying more than 10 steps agree to 0.5 % (a
+    cutoff right after a leg change, placed from a state interpolated across the change), median
+    0.02 %; the zero-order hold at the same coarse step is several times worse."""
+    bp, st, breaks, pw, pk = _piecewise_case(4)
+    bp = dataclasses.replace(bp, reserve_ah=0.0)
+    pk = pw.copy()  # peaks equal to the mean: a short high leg cannot hide inside a step (docs/estimation.md)
+    ref = _stepwise(bp, st, breaks, pw, pk, 0.05, 6 * 3600.0)
+    dt = 20.0
+    trap = en.simulate_piecewise_to_cutoff(bp, breaks, pw, dt, peak_power_w=pk, state=st, scheme="trapezoid")
+    zoh = en.simulate_piecewise_to_cutoff(bp, breaks, pw, dt, peak_power_w=pk, state=st)
+    assert list(trap.reason) == list(ref.reason)
+    long = ref.time_s > 10 * dt
+    assert long.sum() >= 12
+    err = np.abs(trap.time_s - ref.time_s)[long] / ref.time_s[long]
+    err_zoh = np.abs(zoh.time_s - ref.time_s)[long] / ref.time_s[long]
+    assert err.max() < 5e-3 and np.median(err) < 2e-4
+    assert np.median(err_zoh) > 5 * np.median(err)
+    # Energy at the terminals is the demand's integral (exact per step), so it follows the time:
+    # within the time error times the demand (0.5 % of a 10 min flight ~ the 0.6 % here at 380 W).
+    np.testing.assert_allclose(trap.energy_wh[long], ref.energy_wh[long], rtol=1e-2)
+    with pytest.raises(ValueError, match="scheme"):
+        en.simulate_piecewise_to_cutoff(bp, breaks, pw, dt, scheme="rk4")

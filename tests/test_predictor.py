@@ -131,12 +131,14 @@ def test_predict_scenarios_constant_power_matches_direct_simulation():
     P = np.diag([1e-4, 1e-4, 1e-6, 1e-3, 1e-3])
     scen = [pred.Scenario("hover", np.zeros(0), np.zeros(0), 150.0),
             pred.Scenario("double", np.zeros(0), np.zeros(0), 300.0)]
-    res, dt = pred.predict_scenarios(b, x, P, scen, dt_s=0.5)
+    res, dt = pred.predict_scenarios(b, x, P, scen)
     st = battery.BatteryState(0.8, 0.1, 0.0, 0.0)
     from powersvc.core import endurance
-    direct = endurance.simulate_to_cutoff(b, 150.0, 0.5, state=st, record_trace=False).time_s
-    # The block solver iterates the currents to 1e-5 of themselves: the same time to ~1e-8.
-    assert res["hover"].time_to_cutoff.p50 == pytest.approx(direct, rel=1e-7)
+    # The reference: the step-by-step zero-order hold at 0.1 s (converged to well under 0.1 s);
+    # the predictor's second-order steps of ~TARGET_STEPS per run agree to 0.05 %.
+    direct = endurance.simulate_to_cutoff(b, 150.0, 0.1, state=st, record_trace=False).time_s
+    assert dt > 10.0
+    assert res["hover"].time_to_cutoff.p50 == pytest.approx(direct, rel=5e-4)
     assert res["double"].time_to_cutoff.p50 < 0.5 * res["hover"].time_to_cutoff.p50  # more sag at higher power
     assert res["hover"].reason == "cutoff_voltage"
 

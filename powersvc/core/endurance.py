@@ -234,7 +234,7 @@ BLOCK_STEPS = 128
 BLOCK_CURRENT_RTOL = 1e-5
 BLOCK_CURRENT_ATOL_A = 1e-9
 #: Bound on the iterations of one block. Iteration m is exact for the first m steps (the system is
-#: causal), so BLOCK_STEPS iterations always converge; in practice 10-20 do (see the docstring).
+#: causal), so a block's step count of iterations always converges; in practice 3-6 do.
 BLOCK_MAX_ITERS = BLOCK_STEPS + 1
 
 
@@ -243,6 +243,70 @@ def _cumsum_before(a: np.ndarray) -> np.ndarray:
     out = np.zeros_like(a)
     np.cumsum(a[:, :-1], axis=1, out=out[:, 1:])
     return out
+
+
+#: Regula-falsi (Illinois) iterations that place the cutoff inside its step: the voltage along a
+#: step is nearly linear (one or two OCV table segments), so 3 bring the crossing to ~1e-4 of a
+#: step (5 ms of a 60 s step).
+CROSSING_ITERS = 3
+
+
+def _crossing_in_step(params: BatteryParams, soc_a, soc_b, vrc_a, vrc_b, r0, power_w, v_cut, v_a, v_b) -> np.ndarray:
+    """Fraction of a step at which the terminal voltage under ``power_w`` reaches ``v_cut``, with the
+    state moving linearly from (``soc_a``, ``vrc_a``) to (``soc_b``, ``vrc_b``) over the step.
+
+    The OCV table is piecewise linear in SoC, so near the end of the discharge the voltage bends at
+    every breakpoint: an interpolation in time between grid points misplaces the crossing by an
+    error of the order of the step, whatever the scheme's order; here the voltage is the model's at
+    every trial point. Where the voltage is still above the cutoff at the step's end (the demand
+    changes there), the crossing is the step's end (1); where it is already below at the start, the
+    start (0). ``v_a``/``v_b``: the voltage at the step's
+    start and end under ``power_w`` (already known to the caller; NaN where infeasible)."""
+    def f(tau):
+        _, v, ok = bat.solve_current(bat.ocv_v(params, soc_a + tau * (soc_b - soc_a)), vrc_a + tau * (vrc_b - vrc_a),
+                                     r0, power_w)
+        return np.where(ok, v - v_cut, -1.0)  # an infeasible demand is below the cutoff too
+
+    lo, hi = np.zeros_like(soc_a), np.ones_like(soc_a)
+    f_lo = np.where(np.isfinite(v_a), v_a - v_cut, -1.0)
+    f_hi = np.where(np.isfinite(v_b), v_b - v_cut, -1.0)
+    done = f_hi > 0
+    side = np.zeros(soc_a.shape, dtype=np.int8)
+    for _ in range(CROSSING_ITERS):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x = np.where(f_lo > f_hi, (lo * f_hi - hi * f_lo) / (f_hi - f_lo), 0.5 * (lo + hi))
+        x = np.clip(x, lo, hi)
+        fx = f(x)
+        up = fx > 0  # still above: the crossing is later
+        # Illinois: halve the retained end's value when the same end is kept twice (no stalling).
+        f_hi = np.where(up & (side == 1), 0.5 * f_hi, f_hi)
+        f_lo = np.where(~up & (side == -1), 0.5 * f_lo, f_lo)
+        lo, f_lo = np.where(up, x, lo), np.where(up, fx, f_lo)
+        hi, f_hi = np.where(up, hi, x), np.where(up, f_hi, fx)
+        side = np.where(up, 1, -1).astype(np.int8)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = np.where(f_lo > f_hi, (lo * f_hi - hi * f_lo) / (f_hi - f_lo), 0.5 * (lo + hi))
+    # Already at or below the cutoff at the start under this demand (it steps up inside the step):
+    # the crossing is the step's start (early by less than a step, on the safe side).
+    return np.where(done, 1.0, np.where(np.isfinite(v_a) & (v_a > v_cut), np.clip(x, 0.0, 1.0), 0.0))
+
+
+def _step_power(breaks: np.ndarray, power_w: np.ndarray, peak_w: np.ndarray, t_k: np.ndarray, dt_s: float):
+    """Per step [t_k, t_k + dt): the mean demand, the peak of the leg in force at the step's start
+    and just before its end (the instants at which the cutoff is checked), and the start time of
+    the latter leg; (B, K) each."""
+    b = breaks.shape[0]
+    starts = np.concatenate([np.zeros((b, 1)), breaks], axis=1)  # (B, L + 1) leg start times
+    ends = np.concatenate([breaks, np.full((b, 1), np.inf)], axis=1)
+    edges = np.append(t_k, t_k[-1] + dt_s)  # (K + 1,)
+    # Time spent in each leg before each edge, then the energy drawn up to each edge.
+    inside = np.clip(edges[None, :, None] - starts[:, None, :], 0.0, (ends - starts)[:, None, :])
+    energy = np.where(inside > 0, inside * power_w[:, None, :], 0.0).sum(axis=2)  # (B, K + 1); NaN legs stay NaN
+    mean = np.diff(energy, axis=1) / dt_s
+    rows = np.arange(b)[:, None]
+    at_start = (breaks[:, None, :] <= edges[None, :-1, None]).sum(axis=2)
+    before_end = (breaks[:, None, :] < edges[None, 1:, None]).sum(axis=2)
+    return mean, peak_w[rows, at_start], peak_w[rows, before_end], starts[rows, before_end]
 
 
 def simulate_piecewise_to_cutoff(
@@ -256,6 +320,8 @@ def simulate_piecewise_to_cutoff(
     effects: EffectConfig | None = None,
     max_s: float = DEFAULT_MAX_S,
     voltage_guess_v: np.ndarray | None = None,
+    scheme: str = "zoh",
+    block_steps: int = BLOCK_STEPS,
 ) -> EnduranceResult:
     """:func:`simulate_to_cutoff` for a batch of piecewise-constant demands, solved a block of steps at once.
 
@@ -265,6 +331,13 @@ def simulate_piecewise_to_cutoff(
     result. Missing or non-finite entries start from the current of the initial state. (A voltage,
     not a current: it changes little when the demand of the similar problem differs.)
 
+    ``scheme``: "zoh" holds the current of a step's start over the step (the model of
+    :func:`simulate_to_cutoff` and :func:`battery.step`, first order in ``dt``); "trapezoid" draws
+    the mean of the currents at the step's start and end (the same demand at both) and integrates
+    the RC pair exactly for a current varying linearly over the step: second order, so a few tens of
+    steps give what the zero-order hold needs hundreds for. Both converge to the same solution as
+    ``dt`` -> 0; the end of the flight is found on the grid of step starts in both.
+
     Member ``b`` draws ``power_w[b, j]`` while ``t < breaks_s[b, j]`` (the first such ``j``; pad
     ``breaks_s`` with ``inf``) and ``power_w[b, -1]`` after the last break; ``peak_power_w`` (same
     shape) is the sustained peak checked for the cutoff. ``breaks_s``: (B, L); ``power_w``: (B, L + 1).
@@ -273,7 +346,7 @@ def simulate_piecewise_to_cutoff(
 
     Same discrete model, same step rule, same crossing interpolation and the same results (to
     ``BLOCK_CURRENT_RTOL``) as :func:`simulate_to_cutoff` with the equivalent power function, but
-    instead of one numpy step per time step it solves ``BLOCK_STEPS`` steps together: the currents
+    instead of one numpy step per time step it solves ``block_steps`` steps together: the currents
     of the block are iterated to their fixed point (state along the block from the currents by a
     cumulative sum for the charge and a first-order linear filter for the RC pair, then the
     currents from the state by :func:`battery.solve_current`). Each iteration makes one more step
@@ -299,7 +372,19 @@ def simulate_piecewise_to_cutoff(
     if np.ndim(decay) or np.ndim(r1):
         raise ValueError("simulate_piecewise_to_cutoff needs one scalar RC pair (R1, C1) for the batch")
     decay, r1 = float(decay), float(r1) if rc_on else 0.0
-    gain = r1 * (1.0 - decay)
+    if scheme == "zoh":
+        w_start, w_end = 1.0, 0.0
+        c_start, c_end = 1.0 - decay, 0.0
+    elif scheme == "trapezoid":
+        w_start = w_end = 0.5
+        # V_rc after a step whose current goes linearly from I_a to I_b (exact solution of
+        # dV/dt = (R1 I - V) / tau): a V + R1 (c_start I_a + c_end I_b), tau = R1 C1.
+        tau = r1 * float(c1) if r1 > 0 else 0.0
+        lag = tau * (1.0 - decay) / dt_s
+        c_start, c_end = lag - decay, 1.0 - lag
+    else:
+        raise ValueError(f"scheme must be 'zoh' or 'trapezoid', got {scheme!r}")
+    trap = w_end > 0
 
     def full(x):
         return np.broadcast_to(np.asarray(x, dtype=float), (nb,)).copy()
@@ -324,20 +409,32 @@ def simulate_piecewise_to_cutoff(
     # steps of that member, which are discarded: their floating-point warnings mean nothing.
     with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
         while live.size and k0 < n_steps:
-            kb = min(BLOCK_STEPS, n_steps - k0)
+            kb = min(block_steps, n_steps - k0)
             t_k = (k0 + np.arange(kb)) * dt_s
-            # Leg of every step: the number of breaks at or before its start (as the step function sees it).
-            leg = (breaks[live][:, None, :] <= t_k[None, :, None]).sum(axis=2)
-            p = np.take_along_axis(pw[live], leg, axis=1)
-            p_chk = np.take_along_axis(pk[live], leg, axis=1)
+            if trap:
+                # The demand averaged over each step (a leg may end inside it): the energy of the
+                # piecewise-constant demand is then exact, which second order needs. The cutoff is
+                # checked at every step's start and end under the peak of the leg in force there.
+                p, p_chk, p_chk_end, t_end_leg = _step_power(breaks[live], pw[live], pk[live], t_k, dt_s)
+            else:
+                # Leg of every step: the number of breaks at or before its start (as the step function sees it).
+                leg = (breaks[live][:, None, :] <= t_k[None, :, None]).sum(axis=2)
+                p_chk = np.take_along_axis(pk[live], leg, axis=1)
+                p = np.take_along_axis(pw[live], leg, axis=1)
             soc0, vrc0, r0l, capl = soc[live, None], v_rc[live, None], r0[live, None], cap[live, None]
             vcut_l = v_cut[live, None]
             zi = decay * vrc0
 
-            def state_along(i_a):
-                dq = i_a * (dt_s / S_PER_H)
+            def state_along(i_a, i_b):
+                """State at the steps' starts (and ends) from the currents at their starts (and ends)."""
+                if trap:
+                    dq = (w_start * i_a + w_end * i_b) * (dt_s / S_PER_H)
+                    u = c_start * i_a + c_end * i_b
+                else:
+                    dq = i_a * (dt_s / S_PER_H)
+                    u = c_start * i_a
                 soc_k = soc0 - _cumsum_before(dq) / capl
-                after = lfilter([gain], [1.0, -decay], i_a, axis=1, zi=zi)[0] if rc_on else np.zeros_like(i_a)
+                after = lfilter([r1], [1.0, -decay], u, axis=1, zi=zi)[0] if rc_on else np.zeros_like(i_a)
                 vrc_k = np.concatenate([vrc0, after[:, :-1]], axis=1)
                 return dq, soc_k, vrc_k, after
 
@@ -351,11 +448,18 @@ def simulate_piecewise_to_cutoff(
                     cur[:, :w] = np.where(ok, p[:, :w] / np.where(ok, g, 1.0), cur[:, :w])
             if k0 == 0:
                 first_block = np.full((nb, kb), np.nan)
-            for _it in range(BLOCK_MAX_ITERS):
-                _, soc_k, vrc_k, _ = state_along(cur)
+            end = cur
+            for _it in range(max(BLOCK_MAX_ITERS, kb + 1)):
+                dq, soc_k, vrc_k, after = state_along(cur, end)
                 emf = bat.ocv_v(params, soc_k) - vrc_k
                 new = bat.solve_current_feasible(emf, r0l, p)
                 moved = np.abs(new - cur) > BLOCK_CURRENT_RTOL * np.abs(new) + BLOCK_CURRENT_ATOL_A
+                if trap:
+                    new_end = bat.solve_current_feasible(bat.ocv_v(params, soc_k - dq / capl) - after, r0l, p)
+                    moved |= np.abs(new_end - end) > BLOCK_CURRENT_RTOL * np.abs(new_end) + BLOCK_CURRENT_ATOL_A
+                    end = new_end
+                else:
+                    end = new
                 # Only steps before a member's end matter: those before its terminal voltage at the
                 # mean demand first falls to the cutoff (the peak check ends it there or earlier; a
                 # NaN demand ends it too). Their state depends only on earlier steps, so once those
@@ -364,9 +468,11 @@ def simulate_piecewise_to_cutoff(
                 cur = new
                 if not (moved & before_end).any():
                     break
-            dq, soc_k, vrc_k, vrc_after = state_along(cur)
+            dq, soc_k, vrc_k, vrc_after = state_along(cur, end)
             ocv = bat.ocv_v(params, soc_k)
             cur, volt, feas = bat.solve_current(ocv, vrc_k, r0l, p)
+            if trap:
+                end, volt_end, _ = bat.solve_current(bat.ocv_v(params, soc_k - dq / capl), vrc_after, r0l, p)
             if peak_power_w is None:
                 v_chk, feas_chk = volt, feas
             else:
@@ -374,7 +480,7 @@ def simulate_piecewise_to_cutoff(
                 feas_chk = feas_pk & feas
             if k0 == 0:
                 first_block[live] = volt
-            de = volt * cur * (dt_s / S_PER_H)
+            de = (w_start * volt * cur + (w_end * volt_end * end if trap else 0.0)) * (dt_s / S_PER_H)
             q_k = q[live, None] + _cumsum_before(dq)
             e_k = e[live, None] + _cumsum_before(de)
 
@@ -388,10 +494,49 @@ def simulate_piecewise_to_cutoff(
             kv = np.where(volt_ev.any(axis=1), volt_ev.argmax(axis=1), kb)
             kr = np.where(res.any(axis=1), res.argmax(axis=1), kb)
             rows = np.arange(live.size)
+            ke = np.full(live.size, kb)
+            if trap:
+                # Second order: the end of every step is checked too (under the step's highest peak),
+                # and a crossing inside a step is placed from the model's voltage along it. A
+                # voltage event at a step's start then comes from a demand stepping up there.
+                _, v_end, feas_end = bat.solve_current(bat.ocv_v(params, soc_after), vrc_after, r0l, p_chk_end)
+                inside = ~volt_ev & ((v_end <= v_cut[live, None]) | ~feas_end)
+                ke = np.where(inside.any(axis=1), inside.argmax(axis=1), kb)
+                ei = (ke < kb) & (ke < kv) & (ke <= kr)
+                if ei.any():
+                    r, k = rows[ei], ke[ei]
+                    g = live[ei]
+                    pe = p_chk_end[r, k]
+                    sa, sb, va_rc, vb_rc = soc_k[r, k], soc_after[r, k], vrc_k[r, k], vrc_after[r, k]
+                    va = np.where(feas_chk[r, k], v_chk[r, k], np.nan)
+                    # A leg starting inside the step: the crossing is at or after its start, under its demand.
+                    tau0 = np.clip((t_end_leg[r, k] - t_k[k]) / dt_s, 0.0, 1.0)
+                    other = pe != p_chk[r, k]
+                    if other.any():
+                        o = tau0[other]
+                        sa, va_rc = sa.copy(), va_rc.copy()
+                        sa[other] += o * (sb[other] - sa[other])
+                        va_rc[other] += o * (vb_rc[other] - va_rc[other])
+                        _, v_o, f_o = bat.solve_current(bat.ocv_v(params, sa[other]), va_rc[other], r0[g][other], pe[other])
+                        va[other] = np.where(f_o, v_o, np.nan)
+                    else:
+                        tau0 = np.zeros_like(tau0)
+                    tau_in = _crossing_in_step(params, sa, sb, va_rc, vb_rc, r0[g], pe, v_cut[g], va,
+                                               np.where(feas_end[r, k], v_end[r, k], np.nan))
+                    tau = np.where(other, tau0 + tau_in * (1.0 - tau0), tau_in)
+                    time_s[g] = t_k[k] + tau * dt_s
+                    q[g] = q_k[r, k] + tau * dq[r, k]
+                    e[g] = e_k[r, k] + tau * de[r, k]
+                    soc[g] = soc_k[r, k] + tau * (soc_after[r, k] - soc_k[r, k])
+                    v_rc[g] = vrc_k[r, k] + tau * (vrc_after[r, k] - vrc_k[r, k])
+                    reason[g] = _CUTOFF
+                    kv = np.where(ei, kb, kv)
+                    kr = np.where(ei, kb, kr)
 
             # Voltage events at step kv (checked at its start, before the step is taken).
             ev = kv < kb
             ev &= kv <= kr
+            ev &= kv < ke
             if ev.any():
                 r, k = rows[ev], kv[ev]
                 g = live[ev]
@@ -401,6 +546,8 @@ def simulate_piecewise_to_cutoff(
                 vc, vcut, tk = v_chk[r, k], v_cut[g], t_k[k]
                 with np.errstate(divide="ignore", invalid="ignore"):
                     frac = np.where(np.isfinite(vp) & (vp > vc), (vp - vcut) / (vp - vc), 1.0)
+                if trap:
+                    frac = np.ones_like(frac)  # the step before ended above the cutoff: the event is here
                 back = (1.0 - np.clip(frac, 0.0, 1.0)) * (tk > 0)
                 is_cut, is_brown, is_unknown = cut[r, k], brown[r, k], unknown[r, k]
                 time_s[g] = np.where(is_cut, tk - back * dt_s, np.where(is_brown, tk, np.nan))
@@ -409,7 +556,7 @@ def simulate_piecewise_to_cutoff(
                 reason[g] = np.where(is_unknown, _UNKNOWN, np.where(is_brown, _BROWNOUT, _CUTOFF))
                 soc[g], v_rc[g] = soc_k[r, k], vrc_k[r, k]
             # Reserve reached inside step kr (interpolated within it).
-            er = (kr < kb) & (kr < kv)
+            er = (kr < kb) & (kr < kv) & (kr < ke)
             if er.any():
                 r, k = rows[er], kr[er]
                 g = live[er]
@@ -423,7 +570,8 @@ def simulate_piecewise_to_cutoff(
                 v_rc[g] = vrc_after[r, k]
                 reason[g] = _RESERVE
             # Members still flying carry the block's end state into the next block.
-            go = ~(ev | er)
+            done_inside = (ke < kb) & (ke < kv) & (ke <= kr)
+            go = ~(ev | er | done_inside)
             g = live[go]
             soc[g] = soc_after[go, -1]
             v_rc[g] = vrc_after[go, -1]

@@ -56,12 +56,17 @@ CURRENT_WINDOW_S = 15.0
 DEFAULT_CRUISE_M_S = 5.0
 DEFAULT_CLIMB_M_S = 3.0
 DEFAULT_LAND_M_S = 0.7
-#: Time-step target: about this many battery steps per run (cutoff is interpolated inside a step;
-#: 100 vs 1600 steps moves p50 by < 3 s (0.2 %) on a 23 min generic-1500 pack; the RC pair is
-#: discretised exactly, so steps of 20 s keep V_rc right).
-TARGET_STEPS = 100
+#: Time-step target: about this many battery steps per run, solved by the second-order block
+#: solver (``scheme="trapezoid"``, the cutoff placed inside its step from the model's voltage). On
+#: an 18 min generic-1500 flight (hover, a 240 W manoeuvre with 320 W peaks, a four-leg mission),
+#: 32 steps (43 s) put p05/p50/p95 within 0.5 s of a 0.5 s zero-order-hold reference; the former
+#: 100 first-order steps were 6 s off.
+TARGET_STEPS = 32
 MIN_DT_S = 0.5
-MAX_DT_S = 20.0
+MAX_DT_S = 60.0
+#: Steps per solver block: the cutoff of the longest member lands near TARGET_STEPS, with room for
+#: members that fly longer (the band's optimistic side); the few beyond continue in a second block.
+BLOCK_STEPS = 48
 #: Sustained peak power of the flight, for the cutoff check of ``current``: the 95th
 #: percentile of the measured power averaged over 1 s, over the last 120 s in the air. PX4 and the simulator judge
 #: the cutoff on a voltage low-passed over about a second (PX4 battery.cpp voltage filter), so shorter
@@ -475,7 +480,7 @@ def predict_scenarios(
     guess = warm.guess(key, t_s, dt_s) if warm is not None else None
     res = endurance.simulate_piecewise_to_cutoff(bp, ends_b[:, :n_leg], kp_b[:, None] * pw_b, dt_s, state=state0,
                                                  max_s=max_s, peak_power_w=kp_b[:, None] * pk_b if has_peaks else None,
-                                                 voltage_guess_v=guess)
+                                                 voltage_guess_v=guess, scheme="trapezoid", block_steps=BLOCK_STEPS)
     if warm is not None:
         warm.remember(key, t_s, dt_s, res.block_voltage_v)
     t = np.asarray(res.time_s, dtype=float).reshape(s, m)

@@ -180,8 +180,6 @@ TIME_REMAINING_STALE_S = 5.0
 DEFAULT_OFFBOARD_LOSS_S = float(PX4_PARAMS["COM_OF_LOSS_T"].default)
 #: STATUSTEXT.text is char[50] (common.xml).
 STATUSTEXT_LEN = 50
-#: Slack on a stream's due time (simulation seconds; far below any stream period or tick).
-STREAM_DUE_TOLERANCE_S = 1e-9
 #: Bound on messages handled per link per service() so a flood cannot stall the simulation.
 MAX_MSGS_PER_LINK = 500
 #: Earth magnetic field at the PX4 SITL home (Zurich), NED gauss (NOAA WMM2020: H 21.6 uT, Z 42.6 uT,
@@ -810,18 +808,14 @@ class MavlinkFace:
     # ---- streams --------------------------------------------------------------------------------------------
     def _send_due_streams(self, snap: VehicleSnapshot) -> None:
         now = self._now
-        # A stream counts as due within STREAM_DUE_TOLERANCE_S of its time: the schedule accumulates periods
-        # in floating point (0.1 * 3 = 0.30000000000000004), and without the tolerance streams meant to go
-        # out together (10 Hz with 20 Hz) drift onto different runner ticks.
-        limit = now + STREAM_DUE_TOLERANCE_S
-        if limit < self._earliest_due:
+        if now < self._earliest_due:
             return  # no stream is due (the scan below is ~10 us at the runner's tick rate)
         earliest = math.inf
         for name, hz in self._rates.items():
             if hz <= 0:
                 continue
             due = self._next_due.get(name)
-            if due is not None and limit < due:
+            if due is not None and now < due:
                 earliest = min(earliest, due)
                 continue
             period = 1.0 / hz

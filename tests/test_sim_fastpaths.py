@@ -3,7 +3,7 @@
 The 400 Hz step, the 200 Hz allocation and the MAVLink face work on Python floats (numpy's per-call cost on
 3-vectors and four rotors was most of a tick); these tests pin the behaviour that must not change with it:
 lists and arrays give the same step, numpy's NaN rules are kept, the battery figures follow a reset at once,
-and streams meant to go out together (20 Hz and 10 Hz) share runner ticks.
+and the stream rates hold with the face's due-time shortcut.
 """
 from __future__ import annotations
 
@@ -70,31 +70,33 @@ def test_snapshot_battery_follows_a_reset_at_once():
     assert v.dyn.remaining_fraction == after.remaining
 
 
-def test_streams_of_one_grid_share_ticks_and_keep_their_rates():
+def test_stream_rates_hold_with_the_due_time_shortcut():
+    # The face skips its stream scan until the earliest due time; the rates must come out as configured,
+    # also after a rate change (which resets the shortcut).
     client = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=255, source_component=190,
                                         dialect="ardupilotmega")
     port = client.port.getsockname()[1]
     vehicle = FakeVehicle()
     face = MavlinkFace(vehicle, [f"udpout:127.0.0.1:{port}"], rng=np.random.default_rng(3), noise=NoiseConfig.zero())
-    seen: dict[str, list[int]] = {}
+    counts: dict[str, int] = {}
     try:
         t, dt = 0.0, 0.02
-        for _ in range(int(round(10.0 / dt))):  # 10 s of simulation at the runner's 50 Hz tick
+        for i in range(int(round(10.0 / dt))):  # 10 s of simulation at the runner's 50 Hz tick
+            if i == 250:
+                face.set_rate_hz("LOCAL_POSITION_NED", 2.0)
+                counts["LOCAL_POSITION_NED@5s"] = counts.get("LOCAL_POSITION_NED", 0)
             vehicle.step(dt)
             t += dt
             face.service(t)
             while (m := client.recv_msg()) is not None:
-                if hasattr(m, "time_boot_ms"):
-                    seen.setdefault(m.get_type(), []).append(m.time_boot_ms)
+                counts[m.get_type()] = counts.get(m.get_type(), 0) + 1
     finally:
         face.close()
         client.close()
-    att = seen["ATTITUDE"]
-    # Rates in simulation time (DEFAULT_RATES_HZ: ATTITUDE 20 Hz, LOCAL_POSITION_NED 10 Hz, VFR_HUD has no time).
-    assert len(att) == pytest.approx(200, abs=2)
-    assert len(seen["LOCAL_POSITION_NED"]) == pytest.approx(100, abs=2)
-    assert len(seen["GLOBAL_POSITION_INT"]) == pytest.approx(100, abs=2)
-    # Every 10 Hz message goes out on a tick that also carries the 20 Hz ones (one estimate per such tick).
-    assert set(seen["LOCAL_POSITION_NED"]) <= set(att)
-    assert set(seen["GLOBAL_POSITION_INT"]) <= set(att)
-    assert set(seen["ATTITUDE_QUATERNION"]) == set(att)
+    # DEFAULT_RATES_HZ in simulation time: ATTITUDE 20 Hz, GLOBAL_POSITION_INT 10 Hz, BATTERY_STATUS 5 Hz.
+    assert counts["ATTITUDE"] == pytest.approx(200, abs=2)
+    assert counts["GLOBAL_POSITION_INT"] == pytest.approx(100, abs=2)
+    assert counts["BATTERY_STATUS"] == pytest.approx(50, abs=2)
+    # 10 Hz for 5 s, then 2 Hz for 5 s.
+    assert counts["LOCAL_POSITION_NED@5s"] == pytest.approx(50, abs=2)
+    assert counts["LOCAL_POSITION_NED"] - counts["LOCAL_POSITION_NED@5s"] == pytest.approx(10, abs=2)

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import numpy as np
+from scipy.signal import lfilter  # the RC pair's linear recurrence along a block, in C
 
 from . import battery as bat
 from .profile import BatteryParams, EffectConfig, Profile
@@ -354,8 +355,6 @@ def simulate_piecewise_to_cutoff(
     (fraction of the charge drawn in the block) x (dOCV/dSoC) / (terminal voltage), ~0.2 for a whole
     discharge, so 6-10 iterations reach ``BLOCK_CURRENT_RTOL``.
     """
-    from scipy.signal import lfilter  # scipy: the linear recurrence of the RC pair in C along the grid
-
     if not dt_s > 0 or not math.isfinite(dt_s):
         raise ValueError(f"dt_s must be a positive finite number, got {dt_s}")
     breaks = np.asarray(breaks_s, dtype=float)

@@ -105,6 +105,7 @@ class Dynamics:
         self.home_alt_amsl_m = float(home_alt_amsl_m)
         eff = profile.effects
         self._wind_on = eff.is_on("wind") or self.wind.active
+        self._gusts = self.wind.turbulent
         self._drag_on = eff.is_on("parasite_drag")
         self._cda = float(eff.get("parasite_drag", "drag_area_m2"))
         self.mass_kg = float(profile.total_mass_kg)
@@ -292,9 +293,12 @@ class Dynamics:
         ty = pitch_m + p * h_z
         tz = yaw_m
 
-        # Wind, air velocity, drag (NED).
-        wind = self.wind.step(dt)
-        self.wind_now = wind
+        # Wind, air velocity, drag (NED). Without gusts the wind is its mean (Wind.step would return it).
+        if self._gusts:
+            wind = self.wind.step(dt)
+            self.wind_now = wind
+        else:
+            wind = self.wind_now
         vx, vy, vz = self.vel
         if self._wind_on:
             ax_, ay_, az_ = fx.air_velocity_xyz(vx, vy, vz, wind)

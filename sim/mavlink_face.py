@@ -787,12 +787,13 @@ class MavlinkFace:
         euler = (roll + e[6], pitch + e[7], (yaw + e[8] + math.pi) % (2 * math.pi) - math.pi)
         k = 17
         rpm = units.rad_s_to_rpm(np.asarray(snap.rotor_speed_rad_s, dtype=float)).tolist()
+        p, v, w, a = snap.pos_ned_m, snap.vel_ned_m_s, snap.rates_frd_rad_s, snap.specific_force_frd_m_s2
         self._est = _Estimate(
-            pos=tuple(a + b for a, b in zip(snap.pos_ned_m, e[0:3])),
-            vel=tuple(a + b for a, b in zip(snap.vel_ned_m_s, e[3:6])),
-            euler=euler, q=tuple(_euler_to_quat(euler)),
-            rates=tuple(a + b for a, b in zip(snap.rates_frd_rad_s, e[9:12])),
-            accel=tuple(a + b for a, b in zip(snap.specific_force_frd_m_s2, e[12:15])),
+            pos=(p[0] + e[0], p[1] + e[1], p[2] + e[2]),
+            vel=(v[0] + e[3], v[1] + e[4], v[2] + e[5]),
+            euler=euler, q=_euler_to_quat(euler),
+            rates=(w[0] + e[9], w[1] + e[10], w[2] + e[11]),
+            accel=(a[0] + e[12], a[1] + e[13], a[2] + e[14]),
             voltage_v=snap.battery.voltage_v + n.voltage_bias_v + e[15],
             current_a=snap.battery.current_a + n.current_bias_a + e[16],
             rpm=[a + b for a, b in zip(rpm, e[k:k + n_motors])],

@@ -117,7 +117,9 @@ class SimVehicle:
                     self._omega_cmd = ctrl.update_attitude_rate(att_div * h, dyn.q, dyn.w, dyn.R)
                 else:
                     self._omega_cmd = self._idle
-            if armed:
+            # The ramps (spool-up, takeoff) only exist right after arming / while taking off.
+            if armed and (cmd.takeoff_ramp_start is not None or cmd.armed_since is not None
+                          and dyn.t_s - cmd.armed_since < self._params["COM_SPOOLUP_TIME"]):
                 ramp = self._ramp_limit()
                 if ramp is not None:
                     # min(command, ramp) with np.minimum's NaN rule, on floats.

@@ -30,8 +30,8 @@ INDUCED_NEWTON_ITERATIONS = 5
 
 # 0-d float64 operands for the array paths: numpy converts a Python float operand on every call, which is a
 # third of an operation's cost on a few elements; a 0-d array gives the same float64 numbers cheaper.
-_ZERO, _ONE, _TWO, _THREE, _MINUS_HALF = (np.array(x) for x in (0.0, 1.0, 2.0, 3.0, -0.5))
-_ISA_LAPSE_0D, _ISA_T0_0D, _ISA_EXPONENT_0D = (np.array(x) for x in (ISA_LAPSE_K_M, ISA_T0_K, ISA_DENSITY_EXPONENT))
+_ZERO, _ONE, _TWO, _MINUS_HALF = (np.array(x) for x in (0.0, 1.0, 2.0, -0.5))
+_ISA_LAPSE_0D, _ISA_T0_0D = (np.array(x) for x in (ISA_LAPSE_K_M, ISA_T0_K))
 _RATIO_MIN_0D = np.array(0.1)  # lowest density ratio kept (the clip of air_density_kg_m3)
 
 
@@ -208,7 +208,9 @@ def air_density_kg_m3(alt_amsl_m, rho_ref_kg_m3: float = ISA_RHO0_KG_M3, on: boo
     # same clipped/overflowed density either way).
     alt = np.where(np.isnan(alt), _ZERO, alt)
     ratio = np.maximum(_ONE - _ISA_LAPSE_0D * alt / _ISA_T0_0D, _RATIO_MIN_0D)
-    return rho_ref_kg_m3 * ratio**_ISA_EXPONENT_0D
+    # A Python-float exponent: with a 0-d one numpy takes its array power loop for scalar input too, which
+    # differs from the scalar pow in the last bit for some altitudes.
+    return rho_ref_kg_m3 * ratio**ISA_DENSITY_EXPONENT
 
 
 def air_velocity(vel_ned_m_s, wind_ned_m_s, on: bool = True):
@@ -378,7 +380,7 @@ def blade_profile_power_from_coeff_w(rho, disc_area_m2, rotor_radius_m, coeff, a
     else:
         with np.errstate(divide="ignore", invalid="ignore"):
             mu = np.where(tip > 0, v_par / tip, 0.0)
-    return coeff * rho * disc_area_m2 * tip**_THREE * (_ONE + advance_ratio_coeff * mu * mu)
+    return coeff * rho * disc_area_m2 * tip**3 * (_ONE + advance_ratio_coeff * mu * mu)
 
 
 def payload_mass_kg(base_mass_kg, payload_kg, on: bool = True):

@@ -288,12 +288,12 @@ def markdown(ctx: dict[str, Any]) -> str:
         rp = sp.get("replay", {})
         if "error" not in rp:
             dec = sp.get("replay_decode_only", {})
-            L += [f"* Replay: open_log + engine (update per sample, prediction() as the service calls it, "
-                  f"recomputed at 2 Hz of vehicle time) {rp['ours_samples_per_s']:.0f} samples/s = "
-                  f"{rp['ours_messages_per_s']:.0f} tlog messages/s; pymavlink `recv_match` parse of the same tlog "
-                  f"{rp['raw_messages_per_s']:.0f} messages/s; ratio **{rp['ratio']:.2f}** (median of "
+            L += [f"* Replay: `service.replay_log` (what `powersvc replay` runs: open_log, the engine fed in blocks "
+                  f"per record, a prediction record at 2 Hz of vehicle time, the summary) {rp['ours_samples_per_s']:.0f} "
+                  f"samples/s = {rp['ours_messages_per_s']:.0f} tlog messages/s; pymavlink `recv_match` parse of the "
+                  f"same tlog {rp['raw_messages_per_s']:.0f} messages/s; ratio **{rp['ratio']:.2f}** (median of "
                   f"{rp['repeats']}). open_log alone (no engine): {_num(dec.get('messages_per_s'), '.0f')} messages/s "
-                  "— the engine's cost dominates."]
+                  "(it frames the whole file but decodes only the messages the decoder uses)."]
         else:
             L += [f"* Replay: failed ({rp['error']})"]
         lv = sp.get("live", {})

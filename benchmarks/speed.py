@@ -1,7 +1,8 @@
 """Speed benchmarks (all measured in one run, on this machine; medians of repeats where stated).
 
-* replay throughput: open_log + VehicleEngine (update every sample, prediction() as the service calls it) over a
-  suite tlog, vs pymavlink's raw ``recv_match`` parse of every message of the same tlog (ratio of messages/s);
+* replay throughput: ``service.replay_log`` (what ``powersvc replay`` runs: open_log, the engine, a record at
+  2 Hz of vehicle time, the summary) over a suite tlog, vs pymavlink's raw ``recv_match`` parse of every message
+  of the same tlog (ratio of messages/s);
 * live latency: a pymavlink sender on loopback UDP -> LiveSource.poll -> engine.update -> prediction() ->
   VehiclePublisher.publish (Zenoh, peer on loopback, a subscriber in a second session); message-to-publish
   measured with perf_counter in one process (the sender records the send time of every emitting message by its
@@ -45,21 +46,18 @@ def replay_throughput(tlog: Path, profile, repeats: int = 3) -> dict[str, Any]:
     from pymavlink import mavutil
 
     from powersvc.adapters.logs import open_log
-    from powersvc.engine import VehicleEngine
+    from powersvc.service import replay_log
 
     ours, raw = [], []
     n_samples = n_msgs = n_raw = 0
+    n_msgs = open_log(tlog).n_messages
     for _ in range(repeats):
+        # The replay path itself (powersvc replay without an output file): open_log, one engine,
+        # samples in blocks per record, a prediction record at 2 Hz of vehicle time, the summary.
         t0 = time.perf_counter()
-        src = open_log(tlog)
-        eng = VehicleEngine(profile)
-        k = 0
-        for s in src:
-            eng.update(s)
-            eng.prediction()
-            k += 1
+        summary = replay_log(tlog, profile, rate_hz=2.0, progress=False)
         ours.append(time.perf_counter() - t0)
-        n_samples, n_msgs = k, src.n_messages
+        n_samples = summary.n_samples
         t0 = time.perf_counter()
         conn = mavutil.mavlink_connection(str(tlog), dialect="ardupilotmega")
         c = 0

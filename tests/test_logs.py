@@ -99,6 +99,8 @@ def test_dataflash_real_flight(dataflash_path):
     caps = src.capabilities
     for k in ("lat_deg", "lon_deg", "alt_amsl_m"):
         assert "GPS" in caps.lacks[k]
+    # Each sample is a battery record: its measurement time is known (not listed as lacking).
+    assert "battery_t_s" in caps.has and all(x.battery_t_s == x.t_s for x in s)
     # The current channel is uncalibrated: flagged, reason given with figures, values unknown.
     assert "implausibly low" in caps.lacks["current_a"] and " A at " in caps.lacks["current_a"]
     assert all(math.isnan(x.current_a) for x in s)

@@ -431,7 +431,9 @@ class _ColumnarSource(LogSource):
         caps = SourceCapabilities(name=f"{self.kind} {os.path.basename(self.path)}")
         for k in _SAMPLE_FIELDS:
             a = self.cols.get(k)
-            if k in self._lacks:
+            if k == "battery_t_s" and len(self.t_s):
+                caps.has.add(k)  # one sample per battery record: each carries its own measurement time
+            elif k in self._lacks:
                 caps.lacks[k] = self._lacks[k]
             elif a is not None and a.size and np.isfinite(a).any():
                 caps.has.add(k)

@@ -232,3 +232,10 @@ def test_leg_power_cache_is_the_model_at_quantised_legs():
     np.testing.assert_array_equal(cache.power_w(legs, 488.4), got)
     np.testing.assert_array_equal(pred.LegPowerCache(prof, size=1).power_w(legs, 488.4), got)
     assert cache.power_w(pred.Legs.empty()).shape == (0,)
+    # A full cache starts again without losing the legs of the call that fills it.
+    small = pred.LegPowerCache(prof, size=3)
+    small.power_w(legs, 488.4)
+    more = pred.Legs(np.array([1.0, 1.0]), np.array([8.0, 3.0]), np.zeros(2), np.zeros(2))
+    mixed = pred.Legs(np.concatenate([legs.duration_s, more.duration_s]), np.concatenate([legs.speed_h_m_s, more.speed_h_m_s]),
+                      np.concatenate([legs.climb_m_s, more.climb_m_s]), np.concatenate([legs.yaw_rad, more.yaw_rad]))
+    np.testing.assert_array_equal(small.power_w(mixed, 488.4)[:3], got)

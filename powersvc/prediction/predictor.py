@@ -237,7 +237,8 @@ class LegPowerCache:
         missing = sorted({k for k in keys if k not in self._w})
         if missing:
             if len(self._w) + len(missing) > self.size:
-                self._w.clear()
+                self._w.clear()  # full: start again (every key of this call is then computed)
+                missing = sorted(set(keys))
             q = np.array([k[:3] for k in missing], dtype=float)
             alt = alt_q * LEG_ALT_QUANTUM_M if alt_q is not None else math.nan
             z = np.zeros(len(missing))

@@ -326,3 +326,19 @@ def test_block_solver_trapezoid_converges_to_the_fine_step_solution():
     np.testing.assert_allclose(trap.energy_wh[long], ref.energy_wh[long], rtol=1e-2)
     with pytest.raises(ValueError, match="scheme"):
         en.simulate_piecewise_to_cutoff(bp, breaks, pw, dt, scheme="rk4")
+
+
+def test_block_solver_growing_blocks_reach_far_members_accurately():
+    """Blocks of 8 steps growing x2: members far beyond the first block keep second-order accuracy
+    (the steps grow, the scheme stays the same), within 0.5 % of the fine reference."""
+    bp, st, breaks, pw, pk = _piecewise_case(5)
+    bp = dataclasses.replace(bp, reserve_ah=0.0)
+    breaks[:] = np.inf  # constant demand: growth is for the long, steady tail of a run
+    ref = _stepwise(bp, st, breaks, pw, None, 0.05, 6 * 3600.0)
+    got = en.simulate_piecewise_to_cutoff(bp, breaks, pw, 10.0, state=st, scheme="trapezoid", block_steps=8,
+                                          block_growth=2.0)
+    far = ref.time_s > 8 * 10.0 * 3  # beyond the first two blocks
+    assert far.sum() >= 10
+    np.testing.assert_allclose(got.time_s[far], ref.time_s[far], rtol=5e-3)
+    with pytest.raises(ValueError, match="block_growth"):
+        en.simulate_piecewise_to_cutoff(bp, breaks, pw, 10.0, state=st, block_growth=2.0)  # zoh: no growth

@@ -323,6 +323,7 @@ def simulate_piecewise_to_cutoff(
     voltage_guess_v: np.ndarray | None = None,
     scheme: str = "zoh",
     block_steps: int = BLOCK_STEPS,
+    block_growth: float = 1.0,
 ) -> EnduranceResult:
     """:func:`simulate_to_cutoff` for a batch of piecewise-constant demands, solved a block of steps at once.
 
@@ -338,6 +339,10 @@ def simulate_piecewise_to_cutoff(
     the RC pair exactly for a current varying linearly over the step: second order, so a few tens of
     steps give what the zero-order hold needs hundreds for. Both converge to the same solution as
     ``dt`` -> 0; the end of the flight is found on the grid of step starts in both.
+
+    ``block_growth`` (trapezoid only): each block's step is this factor longer than the previous
+    block's, so members flying far beyond the first block (a band's far side) reach their end or the
+    horizon in a few blocks instead of many.
 
     Member ``b`` draws ``power_w[b, j]`` while ``t < breaks_s[b, j]`` (the first such ``j``; pad
     ``breaks_s`` with ``inf``) and ``power_w[b, -1]`` after the last break; ``peak_power_w`` (same
@@ -367,22 +372,26 @@ def simulate_piecewise_to_cutoff(
     nb = pw.shape[0]
     st = bat.initial_state(params) if state is None else state
     r0, r1, c1, rc_on = bat._circuit(params, effects)
-    decay = bat.rc_decay(r1, c1, dt_s) if rc_on else np.asarray(0.0)
-    if np.ndim(decay) or np.ndim(r1):
+    if np.ndim(r1) or np.ndim(c1):
         raise ValueError("simulate_piecewise_to_cutoff needs one scalar RC pair (R1, C1) for the batch")
-    decay, r1 = float(decay), float(r1) if rc_on else 0.0
-    if scheme == "zoh":
-        w_start, w_end = 1.0, 0.0
-        c_start, c_end = 1.0 - decay, 0.0
-    elif scheme == "trapezoid":
-        w_start = w_end = 0.5
+    r1 = float(r1) if rc_on else 0.0
+    tau_rc = r1 * float(c1) if r1 > 0 else 0.0
+    if scheme not in ("zoh", "trapezoid"):
+        raise ValueError(f"scheme must be 'zoh' or 'trapezoid', got {scheme!r}")
+    if not (block_growth >= 1.0 and (scheme == "trapezoid" or block_growth == 1.0)):
+        raise ValueError(f"block_growth must be >= 1 (and 1 for 'zoh'), got {block_growth}")
+    w_start, w_end = (1.0, 0.0) if scheme == "zoh" else (0.5, 0.5)
+
+    def coefficients(h: float) -> tuple[float, float, float]:
+        """RC decay over a step of ``h`` and the weights of the start/end currents in V_rc's update."""
+        decay = float(bat.rc_decay(r1, c1, h)) if rc_on else 0.0
+        if scheme == "zoh":
+            return decay, 1.0 - decay, 0.0
         # V_rc after a step whose current goes linearly from I_a to I_b (exact solution of
         # dV/dt = (R1 I - V) / tau): a V + R1 (c_start I_a + c_end I_b), tau = R1 C1.
-        tau = r1 * float(c1) if r1 > 0 else 0.0
-        lag = tau * (1.0 - decay) / dt_s
-        c_start, c_end = lag - decay, 1.0 - lag
-    else:
-        raise ValueError(f"scheme must be 'zoh' or 'trapezoid', got {scheme!r}")
+        lag = tau_rc * (1.0 - decay) / h
+        return decay, lag - decay, 1.0 - lag
+
     trap = w_end > 0
 
     def full(x):
@@ -402,19 +411,22 @@ def simulate_piecewise_to_cutoff(
     time_s[at_res] = 0.0
     live = np.flatnonzero(~at_res)
     first_block = np.zeros((nb, 0))
-    n_steps = int(math.ceil(max_s / dt_s))
+    n_left = int(math.ceil(max_s / dt_s))  # steps of dt_s to the horizon
+    t0 = 0.0
+    h = dt_s
     k0 = 0
     # Steps after a member's end (a demand it cannot meet: infinite or NaN currents) feed only later
     # steps of that member, which are discarded: their floating-point warnings mean nothing.
     with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
-        while live.size and k0 < n_steps:
-            kb = min(block_steps, n_steps - k0)
-            t_k = (k0 + np.arange(kb)) * dt_s
+        while live.size and n_left > 0:
+            kb = min(block_steps, n_left)
+            t_k = t0 + np.arange(kb) * h
+            decay, c_start, c_end = coefficients(h)
             if trap:
                 # The demand averaged over each step (a leg may end inside it): the energy of the
                 # piecewise-constant demand is then exact, which second order needs. The cutoff is
                 # checked at every step's start and end under the peak of the leg in force there.
-                p, p_chk, p_chk_end, t_end_leg = _step_power(breaks[live], pw[live], pk[live], t_k, dt_s)
+                p, p_chk, p_chk_end, t_end_leg = _step_power(breaks[live], pw[live], pk[live], t_k, h)
             else:
                 # Leg of every step: the number of breaks at or before its start (as the step function sees it).
                 leg = (breaks[live][:, None, :] <= t_k[None, :, None]).sum(axis=2)
@@ -427,10 +439,10 @@ def simulate_piecewise_to_cutoff(
             def state_along(i_a, i_b):
                 """State at the steps' starts (and ends) from the currents at their starts (and ends)."""
                 if trap:
-                    dq = (w_start * i_a + w_end * i_b) * (dt_s / S_PER_H)
+                    dq = (w_start * i_a + w_end * i_b) * (h / S_PER_H)
                     u = c_start * i_a + c_end * i_b
                 else:
-                    dq = i_a * (dt_s / S_PER_H)
+                    dq = i_a * (h / S_PER_H)
                     u = c_start * i_a
                 soc_k = soc0 - _cumsum_before(dq) / capl
                 after = lfilter([r1], [1.0, -decay], u, axis=1, zi=zi)[0] if rc_on else np.zeros_like(i_a)
@@ -479,7 +491,7 @@ def simulate_piecewise_to_cutoff(
                 feas_chk = feas_pk & feas
             if k0 == 0:
                 first_block[live] = volt
-            de = (w_start * volt * cur + (w_end * volt_end * end if trap else 0.0)) * (dt_s / S_PER_H)
+            de = (w_start * volt * cur + (w_end * volt_end * end if trap else 0.0)) * (h / S_PER_H)
             q_k = q[live, None] + _cumsum_before(dq)
             e_k = e[live, None] + _cumsum_before(de)
 
@@ -509,7 +521,7 @@ def simulate_piecewise_to_cutoff(
                     sa, sb, va_rc, vb_rc = soc_k[r, k], soc_after[r, k], vrc_k[r, k], vrc_after[r, k]
                     va = np.where(feas_chk[r, k], v_chk[r, k], np.nan)
                     # A leg starting inside the step: the crossing is at or after its start, under its demand.
-                    tau0 = np.clip((t_end_leg[r, k] - t_k[k]) / dt_s, 0.0, 1.0)
+                    tau0 = np.clip((t_end_leg[r, k] - t_k[k]) / h, 0.0, 1.0)
                     other = pe != p_chk[r, k]
                     if other.any():
                         o = tau0[other]
@@ -523,7 +535,7 @@ def simulate_piecewise_to_cutoff(
                     tau_in = _crossing_in_step(params, sa, sb, va_rc, vb_rc, r0[g], pe, v_cut[g], va,
                                                np.where(feas_end[r, k], v_end[r, k], np.nan))
                     tau = np.where(other, tau0 + tau_in * (1.0 - tau0), tau_in)
-                    time_s[g] = t_k[k] + tau * dt_s
+                    time_s[g] = t_k[k] + tau * h
                     q[g] = q_k[r, k] + tau * dq[r, k]
                     e[g] = e_k[r, k] + tau * de[r, k]
                     soc[g] = soc_k[r, k] + tau * (soc_after[r, k] - soc_k[r, k])
@@ -549,7 +561,7 @@ def simulate_piecewise_to_cutoff(
                     frac = np.ones_like(frac)  # the step before ended above the cutoff: the event is here
                 back = (1.0 - np.clip(frac, 0.0, 1.0)) * (tk > 0)
                 is_cut, is_brown, is_unknown = cut[r, k], brown[r, k], unknown[r, k]
-                time_s[g] = np.where(is_cut, tk - back * dt_s, np.where(is_brown, tk, np.nan))
+                time_s[g] = np.where(is_cut, tk - back * h, np.where(is_brown, tk, np.nan))
                 q[g] = q_k[r, k] - np.where(is_cut, back * dqp, 0.0)
                 e[g] = e_k[r, k] - np.where(is_cut, back * dep, 0.0)
                 reason[g] = np.where(is_unknown, _UNKNOWN, np.where(is_brown, _BROWNOUT, _CUTOFF))
@@ -562,7 +574,7 @@ def simulate_piecewise_to_cutoff(
                 ro, rn = rem_old[r, k], rem_new[r, k]
                 with np.errstate(divide="ignore", invalid="ignore"):
                     frac = np.clip(np.where(ro > rn, (ro - reserve[g]) / (ro - rn), 1.0), 0.0, 1.0)
-                time_s[g] = t_k[k] + frac * dt_s
+                time_s[g] = t_k[k] + frac * h
                 q[g] = q_k[r, k] + frac * dq[r, k]
                 e[g] = e_k[r, k] + frac * de[r, k]
                 soc[g] = soc_k[r, k] - frac * dq[r, k] / cap[g]
@@ -579,8 +591,12 @@ def simulate_piecewise_to_cutoff(
             v_prev[g], dq_prev[g], de_prev[g] = v_chk[go, -1], dq[go, -1], de[go, -1]
             live = g
             k0 += kb
+            t0 += kb * h
+            # Later blocks hold the members that fly longest (the band's far side): longer steps.
+            n_left = int(math.ceil((max_s - t0) / (h * block_growth) - 1e-9)) if t0 < max_s else 0
+            h *= block_growth
     reason[live] = _MAX_TIME
-    time_s[live] = n_steps * dt_s
+    time_s[live] = t0
     names = np.array(REASONS, dtype=object)[reason]
     return EnduranceResult(time_s=time_s, reason=names, energy_wh=e, charge_ah=q,
                            final_state=bat.BatteryState(soc, v_rc, q.copy(), e.copy()),

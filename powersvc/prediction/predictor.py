@@ -65,8 +65,11 @@ TARGET_STEPS = 32
 MIN_DT_S = 0.5
 MAX_DT_S = 60.0
 #: Steps per solver block: the cutoff of the longest member lands near TARGET_STEPS, with room for
-#: members that fly longer (the band's optimistic side); the few beyond continue in a second block.
+#: members that fly longer (the band's optimistic side); the few beyond continue in later blocks of
+#: steps BLOCK_GROWTH times longer each (a member with k_p at its clamp may fly hours: without
+#: growth it would take a dozen blocks to reach the horizon).
 BLOCK_STEPS = 48
+BLOCK_GROWTH = 2.0
 #: Sustained peak power of the flight, for the cutoff check of ``current``: the 95th
 #: percentile of the measured power averaged over 1 s, over the last 120 s in the air. PX4 and the simulator judge
 #: the cutoff on a voltage low-passed over about a second (PX4 battery.cpp voltage filter), so shorter
@@ -481,7 +484,8 @@ def predict_scenarios(
     guess = warm.guess(key, t_s, dt_s) if warm is not None else None
     res = endurance.simulate_piecewise_to_cutoff(bp, ends_b[:, :n_leg], kp_b[:, None] * pw_b, dt_s, state=state0,
                                                  max_s=max_s, peak_power_w=kp_b[:, None] * pk_b if has_peaks else None,
-                                                 voltage_guess_v=guess, scheme="trapezoid", block_steps=BLOCK_STEPS)
+                                                 voltage_guess_v=guess, scheme="trapezoid", block_steps=BLOCK_STEPS,
+                                                 block_growth=BLOCK_GROWTH)
     if warm is not None:
         warm.remember(key, t_s, dt_s, res.block_voltage_v)
     t = np.asarray(res.time_s, dtype=float).reshape(s, m)

@@ -342,3 +342,28 @@ def test_block_solver_growing_blocks_reach_far_members_accurately():
     np.testing.assert_allclose(got.time_s[far], ref.time_s[far], rtol=5e-3)
     with pytest.raises(ValueError, match="block_growth"):
         en.simulate_piecewise_to_cutoff(bp, breaks, pw, 10.0, state=st, block_growth=2.0)  # zoh: no growth
+
+
+@pytest.mark.parametrize("effects_on", [True, False])
+def test_float_path_equals_the_array_path(effects_on):
+    """One pack on floats (the simulator's 50 Hz step) gives what the array path gives, including
+    NaN demand, an infeasible demand, an empty pack and the ideal source (resistance effect off)."""
+    prof = load_profile("f450")
+    b = prof.battery
+    eff = prof.effects if effects_on else \
+        prof.with_effects(enabled=[e for e in prof.effects.enabled if e != "battery_resistance"]).effects
+    rng = np.random.default_rng(7)
+    cases = [(float(rng.uniform(0, 1)), float(rng.uniform(0, 0.4)), float(rng.uniform(20, 400))) for _ in range(40)]
+    cases += [(0.5, 0.1, math.nan), (0.5, 0.1, 1e5), (0.0, 0.0, 100.0), (1.0, 0.0, 0.0), (-0.05, 0.0, 50.0)]
+    for soc, vrc, p in cases:
+        st = bat.BatteryState(soc, vrc, 0.1, 1.2)
+        arr = bat.BatteryState(np.array([soc]), np.array([vrc]), np.array([0.1]), np.array([1.2]))
+        got = bat.step(b, st, p, 0.02, effects=eff)
+        ref = bat.step(b, arr, np.array([p]), 0.02, effects=eff)
+        for f in ("soc", "v_rc_v", "consumed_ah", "consumed_wh"):
+            np.testing.assert_allclose(float(getattr(got[0], f)), getattr(ref[0], f)[0], rtol=1e-13, atol=1e-15)
+        np.testing.assert_allclose([float(got[1]), float(got[2])], [ref[1][0], ref[2][0]], rtol=1e-13, atol=1e-15)
+        assert bool(got[3]) == bool(ref[3][0])
+        np.testing.assert_allclose(float(bat.ocv_v(b, soc)), bat.ocv_v(b, np.array([soc]))[0], rtol=1e-15)
+        np.testing.assert_allclose(float(bat.remaining_fraction(b, st)), bat.remaining_fraction(b, arr)[0], rtol=1e-15)
+    assert math.isnan(float(bat.ocv_v(b, math.nan)))

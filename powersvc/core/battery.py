@@ -15,6 +15,8 @@ current (zero-order hold), so the step is exact for piecewise-constant current a
 """
 from __future__ import annotations
 
+import bisect
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -60,8 +62,30 @@ def _table(params: BatteryParams) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(soc, dtype=float), np.asarray(v_cell, dtype=float)
 
 
+def _is_scalar(*xs) -> bool:
+    """True when every argument is a plain number (a 0-d array counts): the float paths apply."""
+    return all(isinstance(x, (float, int)) or (isinstance(x, np.ndarray | np.generic) and x.ndim == 0) for x in xs)
+
+
+def _ocv_float(chemistry: str, cells: float, soc: float) -> float:
+    """:func:`ocv_v` of one pack at one SoC on floats (the simulator asks at 50 Hz): the same
+    linear interpolation, held at the ends, NaN for NaN."""
+    xs, ys = OCV_TABLES_V_PER_CELL[chemistry]
+    if soc != soc:
+        return math.nan
+    if soc <= xs[0]:
+        return ys[0] * cells
+    if soc >= xs[-1]:
+        return ys[-1] * cells
+    j = bisect.bisect_right(xs, soc) - 1
+    slope = (ys[j + 1] - ys[j]) / (xs[j + 1] - xs[j])
+    return (slope * (soc - xs[j]) + ys[j]) * cells
+
+
 def ocv_v(params: BatteryParams, soc):
     """Open-circuit voltage of the pack [V] at ``soc`` (table interpolation, held at the ends)."""
+    if _is_scalar(soc, params.cells_series):
+        return np.float64(_ocv_float(params.chemistry, float(params.cells_series), float(soc)))
     soc_t, v_t = _table(params)
     return np.interp(np.asarray(soc, dtype=float), soc_t, v_t) * np.asarray(params.cells_series, dtype=float)
 
@@ -160,6 +184,37 @@ def _advance(params: BatteryParams, soc, v_rc, consumed_ah, consumed_wh, current
     return soc_new, v_rc_new, consumed_ah + dq_ah, consumed_wh + voltage * current * dt_s / S_PER_H
 
 
+def _step_float(params: BatteryParams, state: BatteryState, power_w: float, dt_s: float, r0: float, r1: float,
+                c1: float, rc_on: bool):
+    """:func:`step` of one pack on floats: the same equations in the same order (the simulator steps
+    one pack at 50 Hz, where numpy's per-call cost would dominate). Tested equal to the array path."""
+    soc, v_rc = float(state.soc), float(state.v_rc_v) if rc_on else 0.0
+    e = _ocv_float(params.chemistry, float(params.cells_series), soc) - v_rc
+    p = float(power_w)
+    if p != p or e != e or r0 != r0:
+        current = voltage = math.nan
+        feasible = True  # unknown, not infeasible (see solve_current)
+    else:
+        disc = e * e - 4.0 * r0 * p
+        feasible = disc >= 0.0 and e > 0.0
+        if feasible:
+            current = 2.0 * p / (e + math.sqrt(disc))
+        else:
+            current = max(e, 0.0) / (2.0 * r0) if r0 > R0_MIN_OHM else 0.0
+        voltage = e - r0 * current
+    cap = float(params.capacity_ah)
+    dq_ah = current * dt_s / S_PER_H
+    soc_new = soc - dq_ah / cap
+    if rc_on:
+        decay = math.exp(-dt_s / (r1 * c1)) if r1 > 0 else 0.0
+        v_rc_new = v_rc * decay + r1 * current * (1.0 - decay)
+    else:
+        v_rc_new = 0.0
+    new = BatteryState(np.float64(soc_new), np.float64(v_rc_new), np.float64(float(state.consumed_ah) + dq_ah),
+                       np.float64(float(state.consumed_wh) + voltage * current * dt_s / S_PER_H))
+    return new, np.float64(current), np.float64(voltage), np.bool_(feasible)
+
+
 def step(params: BatteryParams, state: BatteryState, power_w, dt_s: float, *, effects: EffectConfig | None = None):
     """Draw ``power_w`` for ``dt_s``. Returns (new_state, current_a, voltage_v, feasible).
 
@@ -167,6 +222,9 @@ def step(params: BatteryParams, state: BatteryState, power_w, dt_s: float, *, ef
     power is infeasible the pack delivers its maximum power (current at the max-power point).
     """
     r0, r1, c1, rc_on = _circuit(params, effects)
+    if _is_scalar(state.soc, state.v_rc_v, state.consumed_ah, state.consumed_wh, power_w, r0, r1, c1,
+                  params.capacity_ah, params.cells_series):
+        return _step_float(params, state, power_w, float(dt_s), float(r0), float(r1), float(c1), rc_on)
     v_rc = np.asarray(state.v_rc_v, dtype=float) if rc_on else np.zeros_like(np.asarray(state.v_rc_v, dtype=float))
     current, voltage, feasible = solve_current(ocv_v(params, state.soc), v_rc, r0, power_w)
     soc, v_rc_new, q, e = _advance(params, np.asarray(state.soc, dtype=float), v_rc, state.consumed_ah, state.consumed_wh,
@@ -210,6 +268,10 @@ def reserve_reached(params: BatteryParams, state: BatteryState):
 
 def remaining_fraction(params: BatteryParams, state: BatteryState):
     """Usable fraction left above the reserve, 0..1."""
+    if _is_scalar(state.soc, params.capacity_ah, params.reserve_ah):
+        cap, res = float(params.capacity_ah), float(params.reserve_ah)
+        f = (float(state.soc) * cap - res) / (cap - res)
+        return np.float64(f if f != f else min(max(f, 0.0), 1.0))
     cap = np.asarray(params.capacity_ah, dtype=float)
     res = np.asarray(params.reserve_ah, dtype=float)
     return np.clip((remaining_charge_ah(params, state) - res) / (cap - res), 0.0, 1.0)

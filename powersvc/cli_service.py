@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from powersvc.argtypes import pos_float
+from powersvc.argtypes import pos_float, pos_int
 from powersvc.cli import UsageError
 
 log = logging.getLogger(__name__)
@@ -196,7 +196,7 @@ def cmd_replay(args) -> int:
         try:
             summary = replay_log(args.log, profile, rate_hz=args.rate_hz, outputs=outputs, zenoh_output=zout,
                                  speed=args.speed, capacity_configured=not args.capacity_unknown, plan=plan,
-                                 progress=not args.no_progress)
+                                 progress=not args.no_progress, jobs=args.jobs)
         except LogError as exc:
             print(f"powersvc replay: nothing usable in {args.log}: {exc}", file=sys.stderr)
             return 1
@@ -230,6 +230,9 @@ def _configure_replay(p: argparse.ArgumentParser) -> None:
     p.add_argument("--capacity-unknown", action="store_true", help="estimate the pack capacity online")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("-j", "--jobs", type=pos_int, default=1, metavar="N",
+                   help="processes: N > 1 runs the records' battery forward model in N - 1 worker processes "
+                        "beside the log reader (as fast as possible only; default 1: one process)")
     add_zenoh_flags(p)
     p.set_defaults(func=cmd_replay)
 

@@ -94,6 +94,64 @@ def _tuple(x, n=None) -> np.ndarray:
     return a if n is None or a.shape == (n,) else np.full(n, np.nan)
 
 
+#: Hover as a steady leg (no speed, no climb, heading north) for the leg-power cache.
+_HOVER_LEG = pred.Legs(np.ones(1), np.zeros(1), np.zeros(1), np.zeros(1))
+
+
+@dataclass(frozen=True)
+class PredictionJob:
+    """The battery forward-model run of one prediction (see ``VehicleEngine.prediction_job``):
+    picklable, so it can run in another process."""
+
+    vehicle: str
+    params: Any
+    x: np.ndarray
+    P: np.ndarray
+    scenarios: tuple
+    dt_s: float | None
+    t_s: float
+    ctx: dict
+
+    def run(self, warm: "pred.WarmStart | None" = None) -> dict:
+        return pred.predict_scenarios(self.params, self.x, self.P, list(self.scenarios), dt_s=self.dt_s, warm=warm,
+                                      t_s=self.t_s)[0]
+
+    def finish(self, results: dict) -> Prediction:
+        """The Prediction from the results of ``predict_scenarios`` on this job."""
+        c = self.ctx
+        reasons, flags, converged, kp, common = dict(c["reasons"]), list(c["flags"]), c["converged"], c["kp"], c["common"]
+        bands: dict[str, Band] = {}
+        for name in ("hover", "current", "mission"):
+            if name in results:
+                bands[name] = results[name].time_to_cutoff
+                if not bands[name].known and results[name].reason == "max_time":
+                    reasons[name] = f"beyond the prediction horizon ({pred.MAX_HORIZON_S / 3600:.0f} h)"
+        ret_s = ret_wh = math.nan
+        if "return" in results:
+            r = results["return"]
+            bands["return"] = r.after_end_s
+            ret_s = r.after_end_s.p50
+            ret_wh = r.energy_left_at_end_wh.p50
+            if r.after_end_s.p05 < 0:
+                flags.append("return_at_risk" if ret_s >= 0 else "return_infeasible")
+        m_end = m_left = m_after = math.nan
+        if "mission" in results:
+            r = results["mission"]
+            m_end, m_left, m_after = r.end_s, r.energy_left_at_end_wh.p50, r.after_end_s.p50
+            if m_after < 0:
+                flags.append("mission_infeasible")
+        energy = results["current"].energy_to_cutoff_wh.p50
+        if not c["capacity_configured"] and not converged:
+            energy = math.nan
+            reasons["energy_remaining_wh"] = "capacity not configured and not yet estimated"
+        return Prediction(
+            converged=converged, soc=c["soc"], soc_sigma=c["soc_sigma"], energy_remaining_wh=energy,
+            time_remaining_s=bands, return_margin_s=ret_s, return_margin_wh=ret_wh,
+            mission_end_s=m_end, mission_energy_left_wh=m_left, reasons=reasons, flags=tuple(flags),
+            power_model_corrected_w=kp * c["model_w"], k_p=kp, capacity_ah=c["capacity_ah"],
+            capacity_sigma_ah=c["capacity_sigma_ah"], r0_ohm=c["r0_ohm"], mission_after_end_s=m_after, **common)
+
+
 class VehicleEngine:
     def __init__(self, profile: Profile, *, vehicle: str = "1", capacity_configured: bool = True, config: Any = None):
         self.profile = profile
@@ -135,7 +193,6 @@ class VehicleEngine:
         self._model_source = "none"
         self._cache: Prediction | None = None
         self._cache_t = -math.inf
-        self._hover_w_cache: tuple[float, float] | None = None
         self._leg_power = pred.LegPowerCache(profile)
         self._warm = pred.WarmStart()
 
@@ -305,14 +362,10 @@ class VehicleEngine:
         self._model_source = why
 
     def _hover_model_w(self, alt_amsl_m: float) -> float:
+        # The steady hover leg through the leg-power cache (1 m of altitude resolution, computed at
+        # the quantised altitude): climbs and descents revisit the same few altitudes.
         alt = float(alt_amsl_m) if math.isfinite(alt_amsl_m) else math.nan
-        key = round(alt, 0) if math.isfinite(alt) else math.nan
-        c = self._hover_w_cache
-        if c is not None and (c[0] == key or (math.isnan(c[0]) and math.isnan(key))):
-            return c[1]
-        w = pred.hover_model_power_w(self.profile, alt)
-        self._hover_w_cache = (key, w)
-        return w
+        return float(self._leg_power.power_w(_HOVER_LEG, alt)[0])
 
     # ------------------------------------------------------------------ output
     def _stale(self) -> bool:
@@ -330,6 +383,18 @@ class VehicleEngine:
         return p
 
     def _compute_prediction(self, stale: bool) -> Prediction:
+        job = self.prediction_job(stale)
+        if isinstance(job, Prediction):
+            return job
+        return self.finish_prediction(job, job.run(self._warm))
+
+    def prediction_job(self, stale: bool | None = None) -> "Prediction | PredictionJob":
+        """The prediction up to the battery forward model: a finished Prediction when there is
+        nothing to run (no battery data yet), else the job for ``predictor.predict_scenarios`` with
+        everything ``finish_prediction`` needs captured now (the engine may move on meanwhile: a
+        replay runs the jobs in another process). ``prediction()`` is job + run + finish."""
+        if stale is None:
+            stale = self._stale()
         s = self._last
         t = self._t_engine if math.isfinite(self._t_engine) else math.nan
         reasons: dict[str, str] = {}
@@ -415,38 +480,15 @@ class VehicleEngine:
 
         P = P.copy()
         P[KP, KP] += (POWER_MODEL_REL_SIGMA * kp) ** 2
-        results, _dt = pred.predict_scenarios(ekf.params, x, P, scenarios, dt_s=cfg.prediction_dt_s,
-                                              warm=self._warm, t_s=t)
-        bands: dict[str, Band] = {}
-        for name in ("hover", "current", "mission"):
-            if name in results:
-                bands[name] = results[name].time_to_cutoff
-                if not bands[name].known and results[name].reason == "max_time":
-                    reasons[name] = f"beyond the prediction horizon ({pred.MAX_HORIZON_S / 3600:.0f} h)"
-        ret_s = ret_wh = math.nan
-        if "return" in results:
-            r = results["return"]
-            bands["return"] = r.after_end_s
-            ret_s = r.after_end_s.p50
-            ret_wh = r.energy_left_at_end_wh.p50
-            if r.after_end_s.p05 < 0:
-                flags.append("return_at_risk" if ret_s >= 0 else "return_infeasible")
-        m_end = m_left = m_after = math.nan
-        if "mission" in results:
-            r = results["mission"]
-            m_end, m_left, m_after = r.end_s, r.energy_left_at_end_wh.p50, r.after_end_s.p50
-            if m_after < 0:
-                flags.append("mission_infeasible")
-        energy = results["current"].energy_to_cutoff_wh.p50
-        if not self.capacity_configured and not converged:
-            energy = math.nan
-            reasons["energy_remaining_wh"] = "capacity not configured and not yet estimated"
-        return Prediction(
-            converged=converged, soc=ekf.soc, soc_sigma=ekf.soc_sigma, energy_remaining_wh=energy,
-            time_remaining_s=bands, return_margin_s=ret_s, return_margin_wh=ret_wh,
-            mission_end_s=m_end, mission_energy_left_wh=m_left, reasons=reasons, flags=tuple(flags),
-            power_model_corrected_w=kp * self._model_w, k_p=kp, capacity_ah=ekf.capacity_ah,
-            capacity_sigma_ah=ekf.sigma(3), r0_ohm=ekf.r0_ohm, mission_after_end_s=m_after, **common)
+        ctx = dict(reasons=reasons, flags=flags, converged=converged, kp=kp, common=common, soc=ekf.soc,
+                   soc_sigma=ekf.soc_sigma, capacity_ah=ekf.capacity_ah, capacity_sigma_ah=ekf.sigma(3),
+                   r0_ohm=ekf.r0_ohm, model_w=self._model_w, capacity_configured=self.capacity_configured)
+        return PredictionJob(self.vehicle, ekf.params, np.array(x, dtype=float), P, tuple(scenarios),
+                             cfg.prediction_dt_s, t, ctx)
+
+    def finish_prediction(self, job: "PredictionJob", results: dict) -> Prediction:
+        """The Prediction of a job from the results of ``predict_scenarios`` on it."""
+        return job.finish(results)
 
     def power(self) -> dict:
         """Measured vs model power, per rotor, with ESC telemetry side by side where reported."""

@@ -30,6 +30,7 @@ import math
 import signal
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
@@ -555,11 +556,15 @@ def energy_integral_wh(t_s: np.ndarray, power_w: np.ndarray, *, max_gap_s: float
 def replay_log(path: str | Path, profile: Any, *, rate_hz: float = 2.0, outputs: Sequence[Any] = (),
                zenoh_output: Any = None, speed: float | None = None, capacity_configured: bool = True,
                plan: pred.MissionPlan | None = None, progress: bool = False,
-               sleep: Callable[[float], None] = time.sleep) -> ReplaySummary:
+               sleep: Callable[[float], None] = time.sleep, jobs: int = 1) -> ReplaySummary:
     """Replay a log through one engine per vehicle; predictions at ``rate_hz`` of log time.
 
     ``speed`` None = as fast as possible, N = N x real time. ``outputs``: objects with
     ``publish(prediction)`` (e.g. JsonlWriter). Raises ``LogError`` when the file cannot be read at all.
+    ``jobs`` > 1 (as fast as possible only): the battery forward model of the records runs in
+    ``jobs - 1`` worker processes while this one reads the log and updates the engines; records
+    come out in the same order with the same content (the solver's warm start differs, so figures
+    may differ in the last digits, ~1e-6 s).
     """
     from powersvc.adapters.logs import open_log
     from powersvc.engine import VehicleEngine
@@ -584,6 +589,26 @@ def replay_log(path: str | Path, profile: Any, *, rate_hz: float = 2.0, outputs:
         total = len(src) if hasattr(src, "__len__") else None
         bar = tqdm(total=total, unit="sample", desc=Path(path).name, leave=False, dynamic_ncols=True)
     cfg = dataclasses.replace(_EngineCfg(), rate_hz=rate_hz)
+
+    def emit(vehicle: str, p: Prediction, extras) -> None:
+        for out in outputs:
+            out.publish(p)
+        if extras is not None:
+            zpubs[vehicle].publish(p)
+            zpubs[vehicle].publish_power(extras[0])
+            zpubs[vehicle].publish_state(extras[1])
+        summary.n_predictions += 1  # (summary.final: the forced last record of each vehicle, below)
+
+    # Records in file order: the oldest job is finished and emitted first.
+    inflight: deque = deque()
+    pool = _PredictionWorkers(jobs - 1) if jobs > 1 and speed is None else None
+
+    def drain(*, block_until: bool, everything: bool = False) -> None:
+        while inflight and (everything or block_until or inflight[0][3] is None or pool.ready(inflight[0][3])):
+            vehicle, job, extras, k = inflight.popleft()
+            emit(vehicle, job if k is None else pool.result(k), extras)
+            block_until = False
+
     try:
         for s in src:
             summary.n_samples += 1
@@ -623,19 +648,21 @@ def replay_log(path: str | Path, profile: Any, *, rate_hz: float = 2.0, outputs:
                     next_pub[s.vehicle] = due + period if s.t_s - due < period else s.t_s + period
                     eng.update_many(block)
                     block.clear()
-                    p = eng.prediction()
-                    rec = p.to_json()
-                    for out in outputs:
-                        out.publish(p)
-                    if s.vehicle in zpubs:
-                        zpubs[s.vehicle].publish(p)
-                        zpubs[s.vehicle].publish_power(eng.power())
-                        zpubs[s.vehicle].publish_state(eng.state())
-                    summary.final[s.vehicle] = rec
-                    summary.n_predictions += 1
+                    extras = (eng.power(), eng.state()) if s.vehicle in zpubs else None
+                    if pool is None:
+                        # Computed at its instant (force): the engine's own rate limit counts engine time,
+                        # which jitters against the due instants and would repeat the previous record.
+                        emit(s.vehicle, eng.prediction(force=True), extras)
+                    else:
+                        job = eng.prediction_job()
+                        drain(block_until=len(inflight) >= MAX_JOBS_IN_FLIGHT)
+                        inflight.append((s.vehicle, job, extras, None if isinstance(job, Prediction) else pool.submit(job)))
+        drain(block_until=True, everything=True)
     finally:
         if bar is not None:
             bar.close()
+        if pool is not None:
+            pool.close()
     # the last state of the log gets a final record (the summary's "final predictions")
     for veh, eng in engines.items():
         eng.update_many(pending.get(veh, ()))
@@ -662,6 +689,95 @@ def replay_log(path: str | Path, profile: Any, *, rate_hz: float = 2.0, outputs:
     if hasattr(src, "close"):
         src.close()
     return summary
+
+
+#: Records waiting for their worker in a parallel replay. Bounded so that neither pipe can fill
+#: (a job is ~2 KB, a finished record ~1 KB; a pipe holds 64 KB): the reader and a worker can never
+#: both wait on a full pipe.
+MAX_JOBS_IN_FLIGHT = 16
+
+
+def _prediction_worker(requests, results) -> None:
+    """Worker process: PredictionJobs in, finished Predictions out, in order (one warm start per vehicle)."""
+    warm: dict[str, pred.WarmStart] = {}
+    while True:
+        try:
+            job = requests.recv()
+        except EOFError:
+            return
+        if job is None:
+            return
+        w = warm.get(job.vehicle)
+        if w is None:
+            w = warm[job.vehicle] = pred.WarmStart()
+        try:
+            results.send((True, job.finish(job.run(w))))
+        except Exception as exc:  # reported to the reader, which raises it: the worker must not die silently
+            results.send((False, f"{type(exc).__name__}: {exc}"))
+
+
+class _PredictionWorkers:
+    """Worker processes for the records' battery forward model, fed over pipes; results come back in
+    submission order. forkserver, not fork: the replay may hold threads (Zenoh, the progress bar)
+    that a forked child must not inherit; the server preloads the engine (numpy, scipy, filterpy),
+    and the processes start from a thread while this process reads the log."""
+
+    def __init__(self, n: int) -> None:
+        import multiprocessing
+
+        ctx = multiprocessing.get_context("forkserver")
+        ctx.set_forkserver_preload(["powersvc.engine", "powersvc.service"])
+        self._req, self._res, self._procs = [], [], []
+        for _ in range(n):
+            req_r, req_w = ctx.Pipe(duplex=False)
+            res_r, res_w = ctx.Pipe(duplex=False)
+            self._req.append(req_w)
+            self._res.append(res_r)
+            self._procs.append(ctx.Process(target=_prediction_worker, args=(req_r, res_w), daemon=True,
+                                           name="powersvc-prediction"))
+        self._started = threading.Event()
+        threading.Thread(target=self._start, name="prediction-workers-start", daemon=True).start()
+        self._next = 0
+
+    def _start(self) -> None:
+        try:
+            for p in self._procs:
+                p.start()
+        finally:
+            self._started.set()
+
+    def submit(self, job) -> int:
+        """Send a job; returns the index of the worker whose result pipe will carry its result."""
+        self._started.wait()
+        k = self._next % len(self._req)
+        self._next += 1
+        self._req[k].send(job)
+        return k
+
+    def ready(self, k: int) -> bool:
+        return self._res[k].poll()
+
+    def result(self, k: int):
+        ok, value = self._res[k].recv()
+        if not ok:
+            raise RuntimeError(f"prediction worker failed: {value}")
+        return value
+
+    def close(self) -> None:
+        self._started.wait()
+        for c in self._req:
+            try:
+                c.send(None)
+            except OSError:
+                pass  # the worker is gone already
+        for p in self._procs:
+            if p.pid is not None:
+                p.join(5.0)
+                if p.is_alive():
+                    p.terminate()
+                    p.join(1.0)
+        for c in self._req + self._res:
+            c.close()
 
 
 def _EngineCfg():

@@ -120,3 +120,18 @@ def test_replay_bad_input(tmp_path):
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "unknown profile" in r.stderr
     r = powersvc("replay", garbage, "--profile", "generic-1500", "--speed", "-3")
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_replay_with_a_prediction_worker_gives_the_same_records(tmp_path, ulog_path):
+    """--jobs 2: the records' battery forward model runs in a worker process; the records are the
+    same, in the same order (the worker keeps the same warm start per vehicle)."""
+    one, two = tmp_path / "one.jsonl", tmp_path / "two.jsonl"
+    r1 = powersvc("replay", ulog_path, "--profile", "generic-1500", "--out", one, "--no-progress", "--json")
+    r2 = powersvc("replay", ulog_path, "--profile", "generic-1500", "--out", two, "--no-progress", "--json",
+                  "--jobs", "2")
+    assert r1.returncode == 0 and r2.returncode == 0, r2.stderr[-2000:]
+    a, b = one.read_text().splitlines(), two.read_text().splitlines()
+    assert len(a) == len(b) == json.loads(r1.stdout)["n_predictions"] > 100
+    assert [json.loads(x) for x in a] == [json.loads(x) for x in b]
+    r = powersvc("replay", ulog_path, "--profile", "generic-1500", "--jobs", "0")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "--jobs" in r.stderr

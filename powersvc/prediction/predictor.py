@@ -260,9 +260,11 @@ def hover_model_power_w(profile: Profile, alt_amsl_m: float = math.nan) -> float
 class PowerWindow:
     """Time-windowed mean of a power series (NaN entries ignored).
 
-    Kept as two lists of floats with a moving start (amortised O(1) add and trim; the window of the
-    peak check holds ~1200 samples, which numpy reads from a float list in microseconds).
+    Kept in two numpy arrays with a moving start (amortised O(1) add and trim, compacted when the
+    dead head passes half the length), so the peak check reads the window as a view.
     """
+
+    _INITIAL_CAPACITY = 256
 
     def __init__(self, window_s: float = CURRENT_WINDOW_S):
         self.window_s = window_s
@@ -270,48 +272,60 @@ class PowerWindow:
 
     def add(self, t_s: float, power_w: float) -> None:
         if math.isfinite(power_w):
-            self._t.append(t_s)
-            self._p.append(power_w)
+            n = self._n
+            if n == len(self._p):
+                self._grow()
+                n = self._n
+            self._t[n] = t_s
+            self._p[n] = power_w
+            self._n = n + 1
             self._sum += power_w
         self._trim(t_s)
 
+    def _grow(self) -> None:
+        live = slice(self._i, self._n)
+        m = self._n - self._i
+        cap = max(self._INITIAL_CAPACITY, 2 * m)
+        t, p = np.empty(cap), np.empty(cap)
+        t[:m], p[:m] = self._t[live], self._p[live]
+        self._t, self._p, self._i, self._n = t, p, 0, m
+        self._sum = math.fsum(p[:m].tolist())  # re-summed on compaction: no drift of the running sum
+
     def _trim(self, t_s: float) -> None:
-        t, p, i = self._t, self._p, self._i
         lo = t_s - self.window_s
-        while i < len(t) and t[i] < lo:
+        t, p, i, n = self._t, self._p, self._i, self._n
+        while i < n and t[i] < lo:
             self._sum -= p[i]
             i += 1
-        if i > 256 and 2 * i > len(t):
-            del t[:i], p[:i]
-            i = 0
-            self._sum = math.fsum(p)  # re-summed on compaction: no drift of the running sum
         self._i = i
 
     def clear(self) -> None:
-        self._t: list[float] = []
-        self._p: list[float] = []
-        self._i = 0
+        self._t = np.empty(self._INITIAL_CAPACITY)
+        self._p = np.empty(self._INITIAL_CAPACITY)
+        self._i = self._n = 0
         self._sum = 0.0
 
     @property
     def mean_w(self) -> float:
-        n = len(self._t) - self._i
+        n = self._n - self._i
         return self._sum / n if n else math.nan
 
     def sustained_peak_w(self, smooth_s: float = PEAK_SMOOTH_S, percentile: float = PEAK_PERCENTILE) -> float:
         """The window's sustained peak: ``percentile`` of the power averaged over ``smooth_s``."""
         if len(self) < 2:
             return self.mean_w
-        p = np.asarray(self._p[self._i:])
-        dt = (self._t[-1] - self._t[self._i]) / (len(p) - 1)  # mean sample spacing
+        p = self._p[self._i:self._n]
+        dt = (self._t[self._n - 1] - self._t[self._i]) / (len(p) - 1)  # mean sample spacing
         n = max(1, int(round(smooth_s / dt))) if dt > 0 else 1
         if n > 1 and len(p) >= n:
-            c = np.cumsum(np.insert(p, 0, 0.0))
+            c = np.empty(len(p) + 1)
+            c[0] = 0.0
+            np.cumsum(p, out=c[1:])
             p = (c[n:] - c[:-n]) / n
         return float(np.percentile(p, percentile))
 
     def __len__(self) -> int:
-        return len(self._t) - self._i
+        return self._n - self._i
 
 
 # --------------------------------------------------------------------------------------------

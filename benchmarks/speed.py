@@ -48,16 +48,20 @@ def replay_throughput(tlog: Path, profile, repeats: int = 3) -> dict[str, Any]:
     from powersvc.adapters.logs import open_log
     from powersvc.service import replay_log
 
-    ours, raw = [], []
+    ours, ours_j2, raw = [], [], []
     n_samples = n_msgs = n_raw = 0
     n_msgs = open_log(tlog).n_messages
     for _ in range(repeats):
         # The replay path itself (powersvc replay without an output file): open_log, one engine,
-        # samples in blocks per record, a prediction record at 2 Hz of vehicle time, the summary.
+        # samples in blocks per record, a prediction record at 2 Hz of vehicle time, the summary;
+        # once in one process, once with --jobs 2 (the forward model in a worker process).
         t0 = time.perf_counter()
         summary = replay_log(tlog, profile, rate_hz=2.0, progress=False)
         ours.append(time.perf_counter() - t0)
         n_samples = summary.n_samples
+        t0 = time.perf_counter()
+        replay_log(tlog, profile, rate_hz=2.0, progress=False, jobs=2)
+        ours_j2.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         conn = mavutil.mavlink_connection(str(tlog), dialect="ardupilotmega")
         c = 0
@@ -69,11 +73,13 @@ def replay_throughput(tlog: Path, profile, repeats: int = 3) -> dict[str, Any]:
         conn.close()
         raw.append(time.perf_counter() - t0)
         n_raw = c
-    w_ours, w_raw = statistics.median(ours), statistics.median(raw)
+    w_ours, w_j2, w_raw = statistics.median(ours), statistics.median(ours_j2), statistics.median(raw)
     return {"tlog_messages": n_msgs, "samples": n_samples, "raw_messages_parsed": n_raw,
-            "ours_wall_s": w_ours, "raw_wall_s": w_raw,
+            "ours_wall_s": w_ours, "ours_jobs2_wall_s": w_j2, "raw_wall_s": w_raw,
             "ours_samples_per_s": n_samples / w_ours, "ours_messages_per_s": n_msgs / w_ours,
-            "raw_messages_per_s": n_raw / w_raw, "ratio": (n_msgs / w_ours) / (n_raw / w_raw), "repeats": repeats}
+            "ours_jobs2_messages_per_s": n_msgs / w_j2,
+            "raw_messages_per_s": n_raw / w_raw, "ratio": (n_msgs / w_ours) / (n_raw / w_raw),
+            "ratio_jobs2": (n_msgs / w_j2) / (n_raw / w_raw), "repeats": repeats}
 
 
 def replay_decode_only(tlog: Path) -> dict[str, Any]:

@@ -570,7 +570,9 @@ def replay_log(path: str | Path, profile: Any, *, rate_hz: float = 2.0, outputs:
     from powersvc.engine import VehicleEngine
 
     wall0 = time.monotonic()
-    src = open_log(str(path))
+    # Fields neither the engine nor the records read (ESC telemetry: the Zenoh power record does).
+    skip = REPLAY_UNREAD_FIELDS | (ESC_FIELDS if zenoh_output is None else frozenset())
+    src = open_log(str(path), skip_fields=skip)
     summary = ReplaySummary(path=str(path), fmt=type(src).__name__)
     period = 1.0 / rate_hz
     engines: dict[str, Any] = {}
@@ -655,7 +657,8 @@ def replay_log(path: str | Path, profile: Any, *, rate_hz: float = 2.0, outputs:
                         emit(s.vehicle, eng.prediction(force=True), extras)
                     else:
                         job = eng.prediction_job()
-                        drain(block_until=len(inflight) >= MAX_JOBS_IN_FLIGHT)
+                        if len(inflight) >= DRAIN_EVERY_JOBS:  # collect in batches: a pipe poll per record costs
+                            drain(block_until=len(inflight) >= MAX_JOBS_IN_FLIGHT)
                         inflight.append((s.vehicle, job, extras, None if isinstance(job, Prediction) else pool.submit(job)))
         drain(block_until=True, everything=True)
     finally:
@@ -691,10 +694,20 @@ def replay_log(path: str | Path, profile: Any, *, rate_hz: float = 2.0, outputs:
     return summary
 
 
-#: Records waiting for their worker in a parallel replay. Bounded so that neither pipe can fill
-#: (a job is ~2 KB, a finished record ~1 KB; a pipe holds 64 KB): the reader and a worker can never
-#: both wait on a full pipe.
-MAX_JOBS_IN_FLIGHT = 16
+#: Sample fields the replay's engine and prediction records never read: a .tlog replay leaves the
+#: messages that carry only these undecoded (IMU specific force, servo outputs, airspeed).
+REPLAY_UNREAD_FIELDS = frozenset({"accel_frd_m_s2", "motor_outputs", "airspeed_m_s"})
+ESC_FIELDS = frozenset({"esc_rpm", "esc_voltage_v", "esc_current_a"})
+#: Records waiting for their worker in a parallel replay (memory bound: ~2 KB each). While the
+#: workers start (~1 s: the server imports numpy, scipy, filterpy) the reader goes on and queues.
+MAX_JOBS_IN_FLIGHT = 4096
+#: Finished records are collected when this many are waiting (a pipe poll per record would cost
+#: ~0.1 ms each; the order and content do not depend on it).
+DRAIN_EVERY_JOBS = 8
+#: Jobs sent to the workers and not yet answered. Bounded so that neither pipe can fill (a job is
+#: ~2 KB, a finished record ~1 KB; a pipe holds 64 KB): the reader and a worker never both wait on a
+#: full pipe.
+MAX_JOBS_UNANSWERED = 24
 
 
 def _prediction_worker(requests, results) -> None:
@@ -736,29 +749,55 @@ class _PredictionWorkers:
             self._procs.append(ctx.Process(target=_prediction_worker, args=(req_r, res_w), daemon=True,
                                            name="powersvc-prediction"))
         self._started = threading.Event()
+        self._start_error: BaseException | None = None
         threading.Thread(target=self._start, name="prediction-workers-start", daemon=True).start()
         self._next = 0
+        self._backlog: deque = deque()  # (worker, job) not sent yet, oldest first
+        self._unanswered = 0
 
     def _start(self) -> None:
         try:
             for p in self._procs:
                 p.start()
+        except (OSError, RuntimeError) as exc:  # reported by the next submit/result, not lost in this thread
+            self._start_error = exc
         finally:
             self._started.set()
 
+    def _check_started(self) -> None:
+        if self._start_error is not None:
+            raise RuntimeError(f"prediction workers did not start: {self._start_error}") from self._start_error
+
     def submit(self, job) -> int:
-        """Send a job; returns the index of the worker whose result pipe will carry its result."""
-        self._started.wait()
+        """Queue a job (sent when a worker can take it); returns the index of the worker whose
+        result pipe will carry its result. Results must be collected in submission order."""
         k = self._next % len(self._req)
         self._next += 1
-        self._req[k].send(job)
+        self._backlog.append((k, job))
+        self._flush()
         return k
 
+    def _flush(self) -> None:
+        if not self._started.is_set():
+            return
+        self._check_started()
+        while self._backlog and self._unanswered < MAX_JOBS_UNANSWERED:
+            k, job = self._backlog.popleft()
+            self._req[k].send(job)
+            self._unanswered += 1
+
     def ready(self, k: int) -> bool:
+        """Whether the oldest uncollected job's result (on worker ``k``) can be read without waiting."""
+        self._flush()
         return self._res[k].poll()
 
     def result(self, k: int):
+        """The oldest uncollected job's result (waits for it). It was sent: every older job is answered."""
+        if self._backlog and not self._unanswered:
+            self._started.wait()
+            self._flush()
         ok, value = self._res[k].recv()
+        self._unanswered -= 1
         if not ok:
             raise RuntimeError(f"prediction worker failed: {value}")
         return value

@@ -257,6 +257,33 @@ def test_esc_servo_imu_units():
     assert s.in_air is True
 
 
+def test_tlog_skips_decoding_what_the_consumer_does_not_read(tmp_path):
+    """skip_fields: messages feeding only those fields are not decoded (values unknown), the rest is
+    the same sample for sample, and the capabilities still say the log has them."""
+    mav = _mav()
+    p = tmp_path / "s.tlog"
+    with open(p, "wb") as f:
+        for k in range(50):
+            t, ms = T0_US + 100_000 * k, 1000 + 100 * k
+            f.write(_record(mav, mav.servo_output_raw_encode(ms * 1000, 0, 1500, 1500, 1500, 1500, 0, 0, 0, 0), t))
+            f.write(_record(mav, mav.scaled_imu_encode(ms, 0, 0, -1000, 0, 0, 0, 0, 0, 0), t))
+            f.write(_record(mav, mav.vfr_hud_encode(7.5, 7.0, 90, 50, 0.0, 0.0), t))
+            f.write(_record(mav, mav.local_position_ned_encode(ms, 0.1 * k, 0, -5, 1.0, 0, 0), t))
+            f.write(_record(mav, mav.battery_status_encode(0, 0, 0, 2500, [16000] + [65535] * 9, 900, 1, 1, 50, 0), t))
+    skip = {"motor_outputs", "accel_frd_m_s2", "airspeed_m_s"}
+    full, part = list(open_log(p)), open_log(p, skip_fields=skip)
+    got = list(part)
+    assert len(got) == len(full) == 100
+    for a, b in zip(full, got):
+        assert math.isnan(b.airspeed_m_s) and b.motor_outputs == () and all(math.isnan(x) for x in b.accel_frd_m_s2)
+        assert (a.t_s, a.voltage_v, a.current_a, a.pos_ned_m, a.vel_ned_m_s) == (b.t_s, b.voltage_v, b.current_a,
+                                                                                 b.pos_ned_m, b.vel_ned_m_s)
+    assert full[-1].airspeed_m_s == pytest.approx(7.5)
+    caps = part.capabilities
+    assert skip <= caps.has and not (skip & set(caps.lacks))
+    assert any("not decoded" in n for n in caps.notes)
+
+
 # ---------------------------------------------------------------------------- damaged files
 def test_empty_and_random_files_raise(tmp_path):
     rng = np.random.default_rng(1234)

@@ -138,8 +138,12 @@ class TlogSource(LogSource):
 
     kind = "tlog"
 
-    def __init__(self, path: str) -> None:
+    def __init__(self, path: str, *, skip_fields: frozenset[str] = frozenset()) -> None:
         super().__init__(path)
+        #: Messages feeding only fields in ``skip_fields`` are framed but not decoded (a consumer
+        #: that does not read those fields, like the replay, saves their decoding).
+        self.skip_fields = frozenset(skip_fields)
+        self._skipped_ids = frozenset(i for i, f in md.ONLY_FIELDS_OF_MSG_ID.items() if f <= self.skip_fields)
         with open(self.path, "rb") as f:
             size = os.fstat(f.fileno()).st_size
             if size == 0:
@@ -195,7 +199,7 @@ class TlogSource(LogSource):
             pos += 8 + total
 
     def _scan(self) -> None:
-        used = md.USED_MSG_IDS
+        used = md.USED_MSG_IDS - self._skipped_ids
         mission_ids = (mavlink.MAVLINK_MSG_ID_MISSION_ITEM_INT, mavlink.MAVLINK_MSG_ID_MISSION_ITEM,
                        mavlink.MAVLINK_MSG_ID_MISSION_COUNT)
         offs: list[int] = []  # offset of the packet (after the timestamp) of used messages
@@ -324,13 +328,20 @@ class TlogSource(LogSource):
             "motor_outputs": ((36,), "no SERVO_OUTPUT_RAW"),
             "mission_seq": ((42,), "no MISSION_CURRENT"),
         }
+        not_decoded = []
         for k in _SAMPLE_FIELDS:
             if k in seen:
                 continue
             msg_ids, reason = why.get(k, ((), "not reported"))
+            if k in self.skip_fields and any(i in ids for i in msg_ids):
+                caps.has.add(k)  # the log carries it; this reader was asked not to decode it
+                not_decoded.append(k)
+                continue
             if msg_ids and any(i in ids for i in msg_ids):
                 reason = "message present but value unknown (sentinel) throughout"
             caps.lacks[k] = reason
+        if not_decoded:
+            caps.notes.append(f"present, not decoded (not needed here): {', '.join(sorted(not_decoded))}")
         caps.notes.append(f"{n} samples from vehicles {sorted(vehicles)}")
         if self._decoder_stats:
             caps.notes.append(f"decoder: {self._decoder_stats}")
@@ -1035,8 +1046,13 @@ def _sniff(path: str) -> str:
     return {".tlog": "tlog", ".bin": "dataflash", ".log": "dataflash", ".ulg": "ulog"}.get(ext, "unknown")
 
 
-def open_log(path: str | os.PathLike) -> LogSource:
-    """Open a flight log by content (magic bytes), extension as fallback. Raises LogError if unusable."""
+def open_log(path: str | os.PathLike, *, skip_fields: frozenset[str] | set[str] = frozenset()) -> LogSource:
+    """Open a flight log by content (magic bytes), extension as fallback. Raises LogError if unusable.
+
+    ``skip_fields``: sample fields the consumer does not read; a .tlog reader then leaves the
+    messages that feed only those fields undecoded (``mavlink_decode.ONLY_FIELDS_OF_MSG_ID``; their
+    sample values stay unknown, the capabilities still list them as present). The columnar
+    readers read their topics anyway."""
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise LogError(f"{path}: no such file")
@@ -1046,7 +1062,7 @@ def open_log(path: str | os.PathLike) -> LogSource:
     elif kind == "dataflash":
         src = DataFlashSource(path)
     elif kind == "tlog":
-        src = TlogSource(path)
+        src = TlogSource(path, skip_fields=frozenset(skip_fields))
     else:
         raise LogError(f"{path}: unknown log format (no ULog/DataFlash/tlog signature)")
     for e in src.errors:

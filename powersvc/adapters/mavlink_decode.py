@@ -369,6 +369,17 @@ class SampleAssembler:
 
 #: Message ids the assembler uses (a reader may skip decoding everything else).
 USED_MSG_IDS = frozenset(SampleAssembler("0")._handlers)
+#: Messages that feed only these sample fields (a reader told a consumer needs none of them may
+#: skip decoding them). Every other used message feeds fields the engine reads.
+ONLY_FIELDS_OF_MSG_ID: dict[int, frozenset[str]] = {
+    mavlink.MAVLINK_MSG_ID_HIGHRES_IMU: frozenset({"accel_frd_m_s2"}),
+    mavlink.MAVLINK_MSG_ID_SCALED_IMU: frozenset({"accel_frd_m_s2"}),
+    mavlink.MAVLINK_MSG_ID_RAW_IMU: frozenset({"accel_frd_m_s2"}),
+    mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: frozenset({"motor_outputs"}),
+    mavlink.MAVLINK_MSG_ID_VFR_HUD: frozenset({"airspeed_m_s"}),
+    mavlink.MAVLINK_MSG_ID_ESC_TELEMETRY_1_TO_4: frozenset({"esc_rpm", "esc_voltage_v", "esc_current_a"}),
+    mavlink.MAVLINK_MSG_ID_ESC_TELEMETRY_5_TO_8: frozenset({"esc_rpm", "esc_voltage_v", "esc_current_a"}),
+}
 
 
 class MavlinkDecoder:

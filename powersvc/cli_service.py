@@ -167,7 +167,7 @@ def _configure_run(p: argparse.ArgumentParser) -> None:
 def cmd_replay(args) -> int:
     from powersvc.adapters.logs import LogError
     from powersvc.core.profile import load_profile
-    from powersvc.service import JsonlWriter, PlanError, load_qgc_plan, replay_log
+    from powersvc.service import JsonlWriter, PlanError, PredictionWorkerError, load_qgc_plan, replay_log
 
     if not Path(args.log).is_file():
         raise UsageError(f"log file not found: {args.log}")
@@ -199,6 +199,9 @@ def cmd_replay(args) -> int:
                                  progress=not args.no_progress, jobs=args.jobs)
         except LogError as exc:
             print(f"powersvc replay: nothing usable in {args.log}: {exc}", file=sys.stderr)
+            return 1
+        except PredictionWorkerError as exc:
+            print(f"powersvc replay: {exc} (try --jobs 1)", file=sys.stderr)
             return 1
     finally:
         for o in outputs:

@@ -710,6 +710,10 @@ DRAIN_EVERY_JOBS = 8
 MAX_JOBS_UNANSWERED = 24
 
 
+class PredictionWorkerError(RuntimeError):
+    """A replay's prediction worker could not start or failed on a job."""
+
+
 def _prediction_worker(requests, results) -> None:
     """Worker process: PredictionJobs in, finished Predictions out, in order (one warm start per vehicle)."""
     warm: dict[str, pred.WarmStart] = {}
@@ -720,13 +724,14 @@ def _prediction_worker(requests, results) -> None:
             return
         if job is None:
             return
-        w = warm.get(job.vehicle)
-        if w is None:
-            w = warm[job.vehicle] = pred.WarmStart()
         try:
-            results.send((True, job.finish(job.run(w))))
+            w = warm.get(job.vehicle)
+            if w is None:
+                w = warm[job.vehicle] = pred.WarmStart()
+            out = (True, job.finish(job.run(w)))
         except Exception as exc:  # reported to the reader, which raises it: the worker must not die silently
-            results.send((False, f"{type(exc).__name__}: {exc}"))
+            out = (False, f"{type(exc).__name__}: {exc}")
+        results.send(out)
 
 
 class _PredictionWorkers:
@@ -766,7 +771,7 @@ class _PredictionWorkers:
 
     def _check_started(self) -> None:
         if self._start_error is not None:
-            raise RuntimeError(f"prediction workers did not start: {self._start_error}") from self._start_error
+            raise PredictionWorkerError(f"prediction workers did not start: {self._start_error}") from self._start_error
 
     def submit(self, job) -> int:
         """Queue a job (sent when a worker can take it); returns the index of the worker whose
@@ -796,10 +801,13 @@ class _PredictionWorkers:
         if self._backlog and not self._unanswered:
             self._started.wait()
             self._flush()
-        ok, value = self._res[k].recv()
+        try:
+            ok, value = self._res[k].recv()
+        except EOFError:
+            raise PredictionWorkerError("a prediction worker process exited") from None
         self._unanswered -= 1
         if not ok:
-            raise RuntimeError(f"prediction worker failed: {value}")
+            raise PredictionWorkerError(f"prediction worker failed: {value}")
         return value
 
     def close(self) -> None:

@@ -135,3 +135,18 @@ def test_replay_with_a_prediction_worker_gives_the_same_records(tmp_path, ulog_p
     assert [json.loads(x) for x in a] == [json.loads(x) for x in b]
     r = powersvc("replay", ulog_path, "--profile", "generic-1500", "--jobs", "0")
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "--jobs" in r.stderr
+
+
+def test_a_failing_prediction_worker_is_reported_not_hidden(monkeypatch):
+    """A worker that fails on a job: the replay raises PredictionWorkerError with the worker's reason
+    (the CLI prints it in one line and exits 1), and the worker processes are shut down."""
+    from powersvc import service as svc
+
+    workers = svc._PredictionWorkers(1)
+    try:
+        k = workers.submit(object())  # not a PredictionJob: the worker's job.finish fails
+        with pytest.raises(svc.PredictionWorkerError, match="AttributeError"):
+            workers.result(k)
+    finally:
+        workers.close()
+    assert all(not p.is_alive() for p in workers._procs)

@@ -233,9 +233,10 @@ def _configure_replay(p: argparse.ArgumentParser) -> None:
     p.add_argument("--capacity-unknown", action="store_true", help="estimate the pack capacity online")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("-j", "--jobs", type=pos_int, default=1, metavar="N",
+    p.add_argument("-j", "--jobs", type=pos_int, default=None, metavar="N",
                    help="processes: N > 1 runs the records' battery forward model in N - 1 worker processes "
-                        "beside the log reader (as fast as possible only; default 1: one process)")
+                        "beside the log reader (as fast as possible only). Default: 2 for a log of 10 min or "
+                        "more on a machine with 2+ cores, else 1")
     add_zenoh_flags(p)
     p.set_defaults(func=cmd_replay)
 

@@ -27,6 +27,7 @@ import dataclasses
 import json
 import logging
 import math
+import os
 import signal
 import threading
 import time
@@ -494,6 +495,8 @@ class ReplaySummary:
     notes: list[str] = field(default_factory=list)
     n_errors: int = 0
     wall_s: float = math.nan
+    #: Processes used: 1, or 1 + the prediction workers (``--jobs``).
+    jobs: int = 1
 
     @property
     def usable(self) -> bool:
@@ -504,7 +507,8 @@ class ReplaySummary:
             return "unknown" if x is None or (isinstance(x, float) and not math.isfinite(x)) else fmt.format(x)
 
         out = [f"log: {self.path} ({self.fmt}), {self.n_samples} samples, {self.n_errors} read errors",
-               f"duration: {f(self.duration_s)} s (replayed in {f(self.wall_s)} s wall)",
+               f"duration: {f(self.duration_s)} s (replayed in {f(self.wall_s)} s wall, {self.jobs} process"
+               f"{'es' if self.jobs > 1 else ''})",
                f"energy used (log V*I): {f(self.energy_used_wh, '{:.2f}')} Wh"
                + (f"  [{self.energy_note}]" if self.energy_note else "")]
         if math.isfinite(self.consumed_ah_log):
@@ -556,15 +560,18 @@ def energy_integral_wh(t_s: np.ndarray, power_w: np.ndarray, *, max_gap_s: float
 def replay_log(path: str | Path, profile: Any, *, rate_hz: float = 2.0, outputs: Sequence[Any] = (),
                zenoh_output: Any = None, speed: float | None = None, capacity_configured: bool = True,
                plan: pred.MissionPlan | None = None, progress: bool = False,
-               sleep: Callable[[float], None] = time.sleep, jobs: int = 1) -> ReplaySummary:
+               sleep: Callable[[float], None] = time.sleep, jobs: int | None = 1) -> ReplaySummary:
     """Replay a log through one engine per vehicle; predictions at ``rate_hz`` of log time.
 
     ``speed`` None = as fast as possible, N = N x real time. ``outputs``: objects with
     ``publish(prediction)`` (e.g. JsonlWriter). Raises ``LogError`` when the file cannot be read at all.
     ``jobs`` > 1 (as fast as possible only): the battery forward model of the records runs in
     ``jobs - 1`` worker processes while this one reads the log and updates the engines; records
-    come out in the same order with the same content (the solver's warm start differs, so figures
-    may differ in the last digits, ~1e-6 s).
+    come out in the same order with the same content. ``jobs=None``: automatic, 2 for a log of at
+    least ``AUTO_JOBS_MIN_LOG_S`` on a machine with 2 or more cores, else 1 (starting a worker costs
+    ~1 s); if the worker cannot start or dies, the records are computed here (with a warning). The
+    workers import the caller's ``__main__`` module (multiprocessing's rule): a script calling this
+    with ``jobs`` != 1 needs the ``if __name__ == "__main__":`` guard; the ``powersvc`` command has it.
     """
     from powersvc.adapters.logs import open_log
     from powersvc.engine import VehicleEngine
@@ -603,12 +610,16 @@ def replay_log(path: str | Path, profile: Any, *, rate_hz: float = 2.0, outputs:
 
     # Records in file order: the oldest job is finished and emitted first.
     inflight: deque = deque()
-    pool = _PredictionWorkers(jobs - 1) if jobs > 1 and speed is None else None
+    auto = jobs is None
+    if auto:
+        jobs = 2 if (os.cpu_count() or 1) >= 2 and src.duration_s >= AUTO_JOBS_MIN_LOG_S else 1
+    pool = _PredictionWorkers(jobs - 1, fallback=auto) if jobs > 1 and speed is None else None
+    summary.jobs = jobs if pool is not None else 1
 
     def drain(*, block_until: bool, everything: bool = False) -> None:
         while inflight and (everything or block_until or inflight[0][3] is None or pool.ready(inflight[0][3])):
             vehicle, job, extras, k = inflight.popleft()
-            emit(vehicle, job if k is None else pool.result(k), extras)
+            emit(vehicle, job if k is None else pool.result(k, job), extras)
             block_until = False
 
     try:
@@ -698,6 +709,10 @@ def replay_log(path: str | Path, profile: Any, *, rate_hz: float = 2.0, outputs:
 #: messages that carry only these undecoded (IMU specific force, servo outputs, airspeed).
 REPLAY_UNREAD_FIELDS = frozenset({"accel_frd_m_s2", "motor_outputs", "airspeed_m_s"})
 ESC_FIELDS = frozenset({"esc_rpm", "esc_voltage_v", "esc_current_a"})
+#: Automatic --jobs: a worker process for logs at least this long (on 2+ cores). Starting it costs
+#: ~1 s (the server imports numpy, scipy, filterpy); a 10 min log has 1200 records (~2.4 s of
+#: forward model at ~2 ms each), so from there the worker gains more than it costs.
+AUTO_JOBS_MIN_LOG_S = 600.0
 #: Records waiting for their worker in a parallel replay (memory bound: ~2 KB each). While the
 #: workers start (~1 s: the server imports numpy, scipy, filterpy) the reader goes on and queues.
 MAX_JOBS_IN_FLIGHT = 4096
@@ -740,8 +755,12 @@ class _PredictionWorkers:
     that a forked child must not inherit; the server preloads the engine (numpy, scipy, filterpy),
     and the processes start from a thread while this process reads the log."""
 
-    def __init__(self, n: int) -> None:
+    def __init__(self, n: int, *, fallback: bool = False) -> None:
         import multiprocessing
+
+        #: When the workers cannot start: compute the jobs here instead of failing (auto --jobs).
+        self._fallback = fallback
+        self._local_warm: dict[str, pred.WarmStart] = {}
 
         ctx = multiprocessing.get_context("forkserver")
         ctx.set_forkserver_preload(["powersvc.engine", "powersvc.service"])
@@ -766,12 +785,19 @@ class _PredictionWorkers:
                 p.start()
         except (OSError, RuntimeError) as exc:  # reported by the next submit/result, not lost in this thread
             self._start_error = exc
+            if self._fallback:
+                log.warning("replay: prediction workers did not start (%s); predicting in this process", exc)
         finally:
             self._started.set()
 
     def _check_started(self) -> None:
-        if self._start_error is not None:
+        if self._start_error is not None and not self._fallback:
             raise PredictionWorkerError(f"prediction workers did not start: {self._start_error}") from self._start_error
+
+    @property
+    def _local(self) -> bool:
+        """Workers failed to start and the jobs run in this process (fallback)."""
+        return self._start_error is not None and self._fallback
 
     def submit(self, job) -> int:
         """Queue a job (sent when a worker can take it); returns the index of the worker whose
@@ -786,25 +812,46 @@ class _PredictionWorkers:
         if not self._started.is_set():
             return
         self._check_started()
+        if self._local:
+            return
         while self._backlog and self._unanswered < MAX_JOBS_UNANSWERED:
-            k, job = self._backlog.popleft()
-            self._req[k].send(job)
+            k, job = self._backlog[0]
+            try:
+                self._req[k].send(job)
+            except OSError as exc:  # the worker is gone (broken pipe)
+                if not self._fallback:
+                    raise PredictionWorkerError(f"a prediction worker process is gone: {exc}") from exc
+                log.warning("replay: a prediction worker is gone (%s); predicting in this process", exc)
+                self._start_error = exc
+                return
+            self._backlog.popleft()
             self._unanswered += 1
 
     def ready(self, k: int) -> bool:
         """Whether the oldest uncollected job's result (on worker ``k``) can be read without waiting."""
         self._flush()
-        return self._res[k].poll()
+        return True if self._local else self._res[k].poll()
 
-    def result(self, k: int):
-        """The oldest uncollected job's result (waits for it). It was sent: every older job is answered."""
+    def result(self, k: int, job):
+        """The oldest uncollected job's result (waits for it); ``job`` is that job (computed here
+        if the workers are gone and ``fallback`` is on)."""
         if self._backlog and not self._unanswered:
             self._started.wait()
             self._flush()
+        if self._local:
+            if self._backlog and self._backlog[0][1] is job:
+                self._backlog.popleft()
+            w = self._local_warm.setdefault(job.vehicle, pred.WarmStart())
+            return job.finish(job.run(w))
         try:
             ok, value = self._res[k].recv()
         except EOFError:
-            raise PredictionWorkerError("a prediction worker process exited") from None
+            if not self._fallback:
+                raise PredictionWorkerError("a prediction worker process exited") from None
+            log.warning("replay: a prediction worker exited; predicting in this process")
+            self._start_error = PredictionWorkerError("a prediction worker process exited")
+            self._backlog.clear()  # every job still waiting is computed here from the reader's queue
+            return self.result(k, job)
         self._unanswered -= 1
         if not ok:
             raise PredictionWorkerError(f"prediction worker failed: {value}")
@@ -816,7 +863,7 @@ class _PredictionWorkers:
             try:
                 c.send(None)
             except OSError:
-                pass  # the worker is gone already
+                pass  # the worker is gone already (or never started)
         for p in self._procs:
             if p.pid is not None:
                 p.join(5.0)

@@ -144,9 +144,40 @@ def test_a_failing_prediction_worker_is_reported_not_hidden(monkeypatch):
 
     workers = svc._PredictionWorkers(1)
     try:
-        k = workers.submit(object())  # not a PredictionJob: the worker's job.finish fails
+        bad = object()  # not a PredictionJob: the worker's job handling fails
+        k = workers.submit(bad)
         with pytest.raises(svc.PredictionWorkerError, match="AttributeError"):
-            workers.result(k)
+            workers.result(k, bad)
     finally:
         workers.close()
     assert all(not p.is_alive() for p in workers._procs)
+
+
+def test_automatic_jobs_fall_back_to_this_process_when_the_worker_dies(short_job):
+    """--jobs automatic: a worker that dies does not lose the replay: its jobs are computed here,
+    with the same result."""
+    from powersvc import service as svc
+
+    workers = svc._PredictionWorkers(1, fallback=True)
+    try:
+        workers._started.wait(30)
+        for p in workers._procs:
+            p.kill()
+            p.join(5)
+        k = workers.submit(short_job)
+        got = workers.result(k, short_job)
+    finally:
+        workers.close()
+    assert got.to_json() == short_job.finish(short_job.run()).to_json()
+
+
+@pytest.fixture()
+def short_job():
+    from test_ekf import synth_flight
+
+    from powersvc.core.profile import load_profile
+    from powersvc.engine import VehicleEngine
+
+    eng = VehicleEngine(load_profile("f450"))
+    eng.update_many(synth_flight(pattern="mixed", duration_s=60.0, kp_truth=1.1, seed=4).samples)
+    return eng.prediction_job(stale=False)

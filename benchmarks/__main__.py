@@ -293,7 +293,8 @@ def markdown(ctx: dict[str, Any]) -> str:
                   f"samples/s = {rp['ours_messages_per_s']:.0f} tlog messages/s; pymavlink `recv_match` parse of the "
                   f"same tlog {rp['raw_messages_per_s']:.0f} messages/s; ratio **{rp['ratio']:.2f}** in one process, "
                   f"**{_num(rp.get('ratio_jobs2'))}** with `--jobs 2` (the records' battery forward model in a worker "
-                  f"process: {_num(rp.get('ours_jobs2_messages_per_s'), '.0f')} messages/s); median of "
+                  f"process: {_num(rp.get('ours_jobs2_messages_per_s'), '.0f')} messages/s; what `powersvc replay` does "
+                  f"by default for a log of 10 min or more on 2+ cores); median of "
                   f"{rp['repeats']}. open_log alone (no engine): {_num(dec.get('messages_per_s'), '.0f')} messages/s "
                   "(it frames the whole file but decodes only the messages the decoder uses)."]
         else:
@@ -365,7 +366,7 @@ def targets(ctx) -> list[tuple[str, str, bool | None]]:
     rp = sp.get("replay", {})
     rows.append(("replay >= 50 % of raw pymavlink parse (one process)", _num(rp.get("ratio")) if "ratio" in rp else "not run",
                  (rp["ratio"] >= TARGET_REPLAY_RATIO) if "ratio" in rp else None))
-    rows.append(("replay >= 50 % of raw pymavlink parse (`--jobs 2`)", _num(rp.get("ratio_jobs2")) if "ratio_jobs2" in rp
+    rows.append(("replay >= 50 % of raw pymavlink parse (`--jobs 2`, the default for this log)", _num(rp.get("ratio_jobs2")) if "ratio_jobs2" in rp
                  else "not run", (rp["ratio_jobs2"] >= TARGET_REPLAY_RATIO) if "ratio_jobs2" in rp else None))
     lv = sp.get("live", {})
     rows.append(("live p99 latency < 5 ms", f"{lv['p99_ms']:.2f} ms" if "p99_ms" in lv else "not run",

@@ -239,3 +239,20 @@ def test_leg_power_cache_is_the_model_at_quantised_legs():
     mixed = pred.Legs(np.concatenate([legs.duration_s, more.duration_s]), np.concatenate([legs.speed_h_m_s, more.speed_h_m_s]),
                       np.concatenate([legs.climb_m_s, more.climb_m_s]), np.concatenate([legs.yaw_rad, more.yaw_rad]))
     np.testing.assert_array_equal(small.power_w(mixed, 488.4)[:3], got)
+
+
+def test_power_window_peak_with_gaps_uses_the_sample_spacing():
+    """NaN samples are not stored: a window with gaps smooths over the same 1 s of samples as one
+    without (median spacing), so a gap does not raise the sustained peak."""
+    rng = np.random.default_rng(3)
+    t = np.arange(0.0, 120.0, 0.1)
+    p = 200.0 + 50.0 * rng.standard_normal(t.size)
+    full, gappy = pred.PowerWindow(120.0), pred.PowerWindow(120.0)
+    for k, (tt, pp) in enumerate(zip(t, p)):
+        full.add(tt, pp)
+        gappy.add(tt, math.nan if (k // 100) % 2 else pp)  # every other 10 s without power
+    ref = full.sustained_peak_w()
+    got = gappy.sustained_peak_w()
+    # Same smoothing (10 samples) over half the data: the same distribution, within sampling error.
+    assert got == pytest.approx(ref, rel=0.03)
+    assert len(gappy) == len(full) // 2

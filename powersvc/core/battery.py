@@ -223,7 +223,7 @@ def step(params: BatteryParams, state: BatteryState, power_w, dt_s: float, *, ef
     """
     r0, r1, c1, rc_on = _circuit(params, effects)
     if _is_scalar(state.soc, state.v_rc_v, state.consumed_ah, state.consumed_wh, power_w, r0, r1, c1,
-                  params.capacity_ah, params.cells_series):
+                  params.capacity_ah, params.cells_series) and params.capacity_ah > 0:  # degenerate packs: numpy's rules
         return _step_float(params, state, power_w, float(dt_s), float(r0), float(r1), float(c1), rc_on)
     v_rc = np.asarray(state.v_rc_v, dtype=float) if rc_on else np.zeros_like(np.asarray(state.v_rc_v, dtype=float))
     current, voltage, feasible = solve_current(ocv_v(params, state.soc), v_rc, r0, power_w)
@@ -268,7 +268,7 @@ def reserve_reached(params: BatteryParams, state: BatteryState):
 
 def remaining_fraction(params: BatteryParams, state: BatteryState):
     """Usable fraction left above the reserve, 0..1."""
-    if _is_scalar(state.soc, params.capacity_ah, params.reserve_ah):
+    if _is_scalar(state.soc, params.capacity_ah, params.reserve_ah) and params.capacity_ah > params.reserve_ah:
         cap, res = float(params.capacity_ah), float(params.reserve_ah)
         f = (float(state.soc) * cap - res) / (cap - res)
         return np.float64(f if f != f else min(max(f, 0.0), 1.0))

@@ -315,7 +315,8 @@ class PowerWindow:
         if len(self) < 2:
             return self.mean_w
         p = self._p[self._i:self._n]
-        dt = (self._t[self._n - 1] - self._t[self._i]) / (len(p) - 1)  # mean sample spacing
+        # Median spacing: NaN samples are not stored, so gaps must not stretch the spacing (a mean would).
+        dt = float(np.median(np.diff(self._t[self._i:self._n])))
         n = max(1, int(round(smooth_s / dt))) if dt > 0 else 1
         if n > 1 and len(p) >= n:
             c = np.empty(len(p) + 1)

@@ -367,3 +367,34 @@ def test_float_path_equals_the_array_path(effects_on):
         np.testing.assert_allclose(float(bat.ocv_v(b, soc)), bat.ocv_v(b, np.array([soc]))[0], rtol=1e-15)
         np.testing.assert_allclose(float(bat.remaining_fraction(b, st)), bat.remaining_fraction(b, arr)[0], rtol=1e-15)
     assert math.isnan(float(bat.ocv_v(b, math.nan)))
+
+
+@pytest.mark.parametrize("dt", [20.0, 60.0])
+def test_trapezoid_finds_a_cutoff_before_a_demand_step_down(dt):
+    """600 W reaches the cutoff; the demand drops to 100 W 2 s or 5 s later, inside a step. The
+    voltage recovers by the step's end, so only the check at the break (under the ending leg, with
+    the state carried there by a sub-step) sees the cutoff (review finding: it was missed)."""
+    b = dataclasses.replace(load_profile("generic-1500").battery, reserve_ah=0.0)
+    st = bat.BatteryState(np.array([1.0]), np.zeros(1), np.zeros(1), np.zeros(1))
+    t_cut = en.simulate_to_cutoff(b, np.array([600.0]), 0.05, state=st, record_trace=False).time_s[0]
+    for off in (2.0, 5.0):
+        brk, pw = np.array([[t_cut + off]]), np.array([[600.0, 100.0]])
+        ref = _stepwise(b, st, brk, pw, None, 0.05, 6 * 3600.0)
+        got = en.simulate_piecewise_to_cutoff(b, brk, pw, dt, state=st, scheme="trapezoid")
+        assert got.reason[0] == ref.reason[0] == "cutoff_voltage"
+        # Within 2 % of a step (a ~110 s flight is only two 60 s steps; before: ~1470 s, 13x too long).
+        assert abs(got.time_s[0] - ref.time_s[0]) <= 0.02 * dt
+
+
+@pytest.mark.parametrize("reserve_frac,dt", [(0.2, 60.0), (0.3, 120.0)])
+def test_trapezoid_reserve_before_a_cutoff_in_the_same_step(reserve_frac, dt):
+    """Reserve and cutoff in one long step: the earlier one ends the flight (review finding: the
+    cutoff always won)."""
+    b0 = load_profile("generic-1500").battery
+    b = dataclasses.replace(b0, reserve_ah=reserve_frac * b0.capacity_ah)
+    st = bat.BatteryState(np.array([1.0]), np.zeros(1), np.zeros(1), np.zeros(1))
+    brk, pw = np.zeros((1, 0)), np.array([[300.0]])
+    ref = _stepwise(b, st, np.full((1, 0), np.inf), pw, None, 0.05, 6 * 3600.0)
+    got = en.simulate_piecewise_to_cutoff(b, brk, pw, dt, state=st, scheme="trapezoid")
+    assert ref.reason[0] == got.reason[0] == "reserve"
+    assert abs(got.time_s[0] - ref.time_s[0]) <= 0.02 * dt

@@ -310,6 +310,158 @@ def _step_power(breaks: np.ndarray, power_w: np.ndarray, peak_w: np.ndarray, t_k
     return mean, peak_w[rows, at_start], peak_w[rows, before_end], starts[rows, before_end]
 
 
+#: Fixed-point iterations of the sub-step that carries a member's state from a step's start (or a
+#: leg's start inside it) to a leg break under that leg's demand (the currents at its two ends).
+SUBSTEP_ITERS = 3
+
+
+def _trapezoid_events(params, live, rows, t_k, h, kb, kv, kr, unknown, brown, cut, feas_chk, v_chk, p_chk, p_chk_end,
+                      breaks, peaks, soc_k, soc_after, vrc_k, vrc_after, dq, de, q_k, e_k, rem_old, rem_new,
+                      r0, v_cut, reserve, cap, time_s, q, e, soc, v_rc, reason, rc, means) -> np.ndarray:
+    """Ends of the members of one block for the second-order scheme; writes the ended members'
+    results into ``time_s``/``q``/``e``/``soc``/``v_rc``/``reason``, returns which ended.
+
+    Each member's end is the earliest of four candidates, each placed at its time:
+    a voltage event at a step's start (its demand steps up there, a NaN demand, a brownout);
+    the voltage crossing the cutoff inside a step, seen at the step's end; the voltage crossing it
+    before a leg break inside a step, under the ending leg's peak (a demand that steps down at the
+    break lets the voltage recover by the step's end, so the end check alone misses it); the reserve
+    inside a step. A crossing is placed from the model's voltage along the step (state interpolated
+    linearly within the step).
+    """
+    n = live.size
+    inf = np.full(n, np.inf)
+    vcut_l = v_cut[live]
+    step_t = t_k[np.minimum(kv, kb - 1)]
+    t_start = np.where(kv < kb, step_t, np.inf)
+
+    def crossing(r, k, ta, tb, p):
+        """Crossing time under demand ``p`` in step k between fractions ta < tb (or ta if already below)."""
+        sa = soc_k[r, k] + ta * (soc_after[r, k] - soc_k[r, k])
+        sb = soc_k[r, k] + tb * (soc_after[r, k] - soc_k[r, k])
+        va_rc = vrc_k[r, k] + ta * (vrc_after[r, k] - vrc_k[r, k])
+        vb_rc = vrc_k[r, k] + tb * (vrc_after[r, k] - vrc_k[r, k])
+        g = live[r]
+        _, va, fa = bat.solve_current(bat.ocv_v(params, sa), va_rc, r0[g], p)
+        _, vb, fb = bat.solve_current(bat.ocv_v(params, sb), vb_rc, r0[g], p)
+        x = _crossing_in_step(params, sa, sb, va_rc, vb_rc, r0[g], p, v_cut[g], np.where(fa, va, np.nan),
+                              np.where(fb, vb, np.nan))
+        return ta + x * (tb - ta)
+
+    def substep(r, k, ta, tb, p_mean, sa=None, va_rc=None):
+        """State at fraction tb of step k, drawing ``p_mean`` from fraction ta (state there given, or
+        interpolated): one trapezoidal sub-step, its end current iterated (the scheme of the steps)."""
+        g = live[r]
+        if sa is None:
+            sa = soc_k[r, k] + ta * (soc_after[r, k] - soc_k[r, k])
+            va_rc = vrc_k[r, k] + ta * (vrc_after[r, k] - vrc_k[r, k])
+        dt = (tb - ta) * h
+        decay, c_start, c_end, r1 = rc(dt)
+        i_a = bat.solve_current_feasible(bat.ocv_v(params, sa) - va_rc, r0[g], p_mean)
+        i_b = i_a
+        for _ in range(SUBSTEP_ITERS):
+            sb = sa - 0.5 * (i_a + i_b) * dt / S_PER_H / cap[g]
+            vb_rc = decay * va_rc + r1 * (c_start * i_a + c_end * i_b)
+            i_b = bat.solve_current_feasible(bat.ocv_v(params, sb) - vb_rc, r0[g], p_mean)
+        return sa, va_rc, sb, vb_rc
+
+    # Inside a step, seen at its end (under the peak of the leg in force just before the end).
+    _, v_end, feas_end = bat.solve_current(bat.ocv_v(params, soc_after), vrc_after, r0[live, None], p_chk_end)
+    inside = ~(unknown | brown | cut) & ((v_end <= vcut_l[:, None]) | ~feas_end)
+    ke = np.where(inside.any(axis=1), inside.argmax(axis=1), kb)
+    t_inside, f_inside = inf.copy(), np.zeros(n)
+    m = ke < kb
+    if m.any():
+        r, k = rows[m], ke[m]
+        pe = p_chk_end[r, k]
+        f = crossing(r, k, np.zeros(r.size), np.ones(r.size), pe)
+        if breaks.shape[1]:
+            # The leg in force at the end may start inside the step: the crossing is at or after its
+            # start, from the state there (a sub-step under the step's first leg) to the step's end.
+            starts = np.concatenate([np.zeros((n, 1)), breaks], axis=1)
+            leg_end = (breaks[r] < (t_k[k] + h)[:, None]).sum(axis=1)
+            leg_start = (breaks[r] <= t_k[k][:, None]).sum(axis=1)
+            o = leg_end != leg_start
+            if o.any():
+                ro, ko = r[o], k[o]
+                t0 = np.clip((starts[ro, leg_end[o]] - t_k[ko]) / h, 0.0, 1.0)
+                _, _, s0, v0 = substep(ro, ko, np.zeros(ro.size), t0, means[ro, leg_start[o]])
+                g = live[ro]
+                _, va, fa = bat.solve_current(bat.ocv_v(params, s0), v0, r0[g], pe[o])
+                x = _crossing_in_step(params, s0, soc_after[ro, ko], v0, vrc_after[ro, ko], r0[g], pe[o], v_cut[g],
+                                      np.where(fa, va, np.nan), np.where(feas_end[ro, ko], v_end[ro, ko], np.nan))
+                f[o] = t0 + x * (1.0 - t0)
+        f_inside[m] = f
+        t_inside[m] = t_k[k] + f * h
+    # Before each leg break inside the block's steps, under the ending leg's peak: the state at the
+    # break from a sub-step under that leg's demand (a step's own end state mixes in the next leg).
+    t_break, k_break, f_break = inf.copy(), np.zeros(n, dtype=int), np.zeros(n)
+    if breaks.shape[1]:
+        kj = np.floor((breaks - t_k[0]) / h)
+        ok = np.isfinite(breaks) & (kj >= 0) & (kj < kb)
+        r, j = np.nonzero(ok)
+        if r.size:
+            k = kj[r, j].astype(int)
+            tb = (breaks[r, j] - t_k[k]) / h
+            keep = tb > 0  # a break on a step start is the previous step's end check
+            r, j, k, tb = r[keep], j[keep], k[keep], tb[keep]
+            p = peaks[r, j]
+            leg_start = np.where(j > 0, breaks[r, np.maximum(j - 1, 0)], 0.0)
+            ta = np.clip((leg_start - t_k[k]) / h, 0.0, tb)
+            sa, va_rc, sb, vb_rc = substep(r, k, ta, tb, means[r, j])
+            _, vb, fb = bat.solve_current(bat.ocv_v(params, sb), vb_rc, r0[live[r]], p)
+            hit = np.isfinite(p) & (~fb | (vb <= vcut_l[r]))
+            if hit.any():
+                r, k, ta, tb, p = r[hit], k[hit], ta[hit], tb[hit], p[hit]
+                sa, va_rc, sb, vb_rc, vb, fb = sa[hit], va_rc[hit], sb[hit], vb_rc[hit], vb[hit], fb[hit]
+                g = live[r]
+                _, va, fa = bat.solve_current(bat.ocv_v(params, sa), va_rc, r0[g], p)
+                x = _crossing_in_step(params, sa, sb, va_rc, vb_rc, r0[g], p, v_cut[g], np.where(fa, va, np.nan),
+                                      np.where(fb, vb, np.nan))
+                fr = ta + x * (tb - ta)
+                tt = t_k[k] + fr * h
+                # The earliest break crossing of each member.
+                order = np.argsort(-tt, kind="stable")
+                t_break[r[order]], k_break[r[order]], f_break[r[order]] = tt[order], k[order], fr[order]
+    # The reserve inside step kr.
+    t_res, f_res = inf.copy(), np.zeros(n)
+    m = kr < kb
+    if m.any():
+        r, k = rows[m], kr[m]
+        ro, rn = rem_old[r, k], rem_new[r, k]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            f_res[m] = np.clip(np.where(ro > rn, (ro - reserve[live[r]]) / (ro - rn), 1.0), 0.0, 1.0)
+        t_res[m] = t_k[k] + f_res[m] * h
+
+    cand = np.stack([t_start, t_inside, t_break, t_res])
+    kind = np.argmin(cand, axis=0)  # ties: the earlier kind (a start event is checked first)
+    done = np.isfinite(cand.min(axis=0))
+    # Start events: at the step's start, the state there.
+    ev = done & (kind == 0)
+    if ev.any():
+        r, k = rows[ev], kv[ev]
+        g = live[ev]
+        is_brown, is_unknown = brown[r, k], unknown[r, k]
+        time_s[g] = np.where(is_unknown, np.nan, t_k[k])
+        q[g], e[g] = q_k[r, k], e_k[r, k]
+        reason[g] = np.where(is_unknown, _UNKNOWN, np.where(is_brown, _BROWNOUT, _CUTOFF))
+        soc[g], v_rc[g] = soc_k[r, k], vrc_k[r, k]
+    # Crossings inside a step and the reserve: at the fraction of their step.
+    for kk, k_of, f_of, why in ((1, ke, f_inside, _CUTOFF), (2, k_break, f_break, _CUTOFF), (3, kr, f_res, _RESERVE)):
+        ev = done & (kind == kk)
+        if not ev.any():
+            continue
+        r, k, f = rows[ev], k_of[ev], f_of[ev]
+        g = live[ev]
+        time_s[g] = t_k[k] + f * h
+        q[g] = q_k[r, k] + f * dq[r, k]
+        e[g] = e_k[r, k] + f * de[r, k]
+        soc[g] = soc_k[r, k] + f * (soc_after[r, k] - soc_k[r, k])
+        v_rc[g] = vrc_k[r, k] + f * (vrc_after[r, k] - vrc_k[r, k])
+        reason[g] = why
+    return done
+
+
 def simulate_piecewise_to_cutoff(
     params: BatteryParams,
     breaks_s: np.ndarray,
@@ -382,6 +534,17 @@ def simulate_piecewise_to_cutoff(
         raise ValueError(f"block_growth must be >= 1 (and 1 for 'zoh'), got {block_growth}")
     w_start, w_end = (1.0, 0.0) if scheme == "zoh" else (0.5, 0.5)
 
+    def rc_substep(dt):
+        """``coefficients`` of the trapezoid for an array of sub-step lengths, and R1."""
+        dt = np.asarray(dt, dtype=float)
+        if not rc_on or tau_rc <= 0:
+            z = np.zeros_like(dt)
+            return z, z, z, 0.0
+        decay = np.exp(-dt / tau_rc)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lag = np.where(dt > 0, tau_rc * (1.0 - decay) / dt, 1.0)
+        return decay, lag - decay, 1.0 - lag, r1
+
     def coefficients(h: float) -> tuple[float, float, float]:
         """RC decay over a step of ``h`` and the weights of the start/end currents in V_rc's update."""
         decay = float(bat.rc_decay(r1, c1, h)) if rc_on else 0.0
@@ -426,7 +589,7 @@ def simulate_piecewise_to_cutoff(
                 # The demand averaged over each step (a leg may end inside it): the energy of the
                 # piecewise-constant demand is then exact, which second order needs. The cutoff is
                 # checked at every step's start and end under the peak of the leg in force there.
-                p, p_chk, p_chk_end, t_end_leg = _step_power(breaks[live], pw[live], pk[live], t_k, h)
+                p, p_chk, p_chk_end, _ = _step_power(breaks[live], pw[live], pk[live], t_k, h)
             else:
                 # Leg of every step: the number of breaks at or before its start (as the step function sees it).
                 leg = (breaks[live][:, None, :] <= t_k[None, :, None]).sum(axis=2)
@@ -505,84 +668,47 @@ def simulate_piecewise_to_cutoff(
             kv = np.where(volt_ev.any(axis=1), volt_ev.argmax(axis=1), kb)
             kr = np.where(res.any(axis=1), res.argmax(axis=1), kb)
             rows = np.arange(live.size)
-            ke = np.full(live.size, kb)
-            if trap:
-                # Second order: the end of every step is checked too (under the step's highest peak),
-                # and a crossing inside a step is placed from the model's voltage along it. A
-                # voltage event at a step's start then comes from a demand stepping up there.
-                _, v_end, feas_end = bat.solve_current(bat.ocv_v(params, soc_after), vrc_after, r0l, p_chk_end)
-                inside = ~volt_ev & ((v_end <= v_cut[live, None]) | ~feas_end)
-                ke = np.where(inside.any(axis=1), inside.argmax(axis=1), kb)
-                ei = (ke < kb) & (ke < kv) & (ke <= kr)
-                if ei.any():
-                    r, k = rows[ei], ke[ei]
-                    g = live[ei]
-                    pe = p_chk_end[r, k]
-                    sa, sb, va_rc, vb_rc = soc_k[r, k], soc_after[r, k], vrc_k[r, k], vrc_after[r, k]
-                    va = np.where(feas_chk[r, k], v_chk[r, k], np.nan)
-                    # A leg starting inside the step: the crossing is at or after its start, under its demand.
-                    tau0 = np.clip((t_end_leg[r, k] - t_k[k]) / h, 0.0, 1.0)
-                    other = pe != p_chk[r, k]
-                    if other.any():
-                        o = tau0[other]
-                        sa, va_rc = sa.copy(), va_rc.copy()
-                        sa[other] += o * (sb[other] - sa[other])
-                        va_rc[other] += o * (vb_rc[other] - va_rc[other])
-                        _, v_o, f_o = bat.solve_current(bat.ocv_v(params, sa[other]), va_rc[other], r0[g][other], pe[other])
-                        va[other] = np.where(f_o, v_o, np.nan)
-                    else:
-                        tau0 = np.zeros_like(tau0)
-                    tau_in = _crossing_in_step(params, sa, sb, va_rc, vb_rc, r0[g], pe, v_cut[g], va,
-                                               np.where(feas_end[r, k], v_end[r, k], np.nan))
-                    tau = np.where(other, tau0 + tau_in * (1.0 - tau0), tau_in)
-                    time_s[g] = t_k[k] + tau * h
-                    q[g] = q_k[r, k] + tau * dq[r, k]
-                    e[g] = e_k[r, k] + tau * de[r, k]
-                    soc[g] = soc_k[r, k] + tau * (soc_after[r, k] - soc_k[r, k])
-                    v_rc[g] = vrc_k[r, k] + tau * (vrc_after[r, k] - vrc_k[r, k])
-                    reason[g] = _CUTOFF
-                    kv = np.where(ei, kb, kv)
-                    kr = np.where(ei, kb, kr)
-
-            # Voltage events at step kv (checked at its start, before the step is taken).
-            ev = kv < kb
-            ev &= kv <= kr
-            ev &= kv < ke
-            if ev.any():
-                r, k = rows[ev], kv[ev]
-                g = live[ev]
-                vp = np.where(k > 0, v_chk[r, np.maximum(k - 1, 0)], v_prev[g])
-                dqp = np.where(k > 0, dq[r, np.maximum(k - 1, 0)], dq_prev[g])
-                dep = np.where(k > 0, de[r, np.maximum(k - 1, 0)], de_prev[g])
-                vc, vcut, tk = v_chk[r, k], v_cut[g], t_k[k]
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    frac = np.where(np.isfinite(vp) & (vp > vc), (vp - vcut) / (vp - vc), 1.0)
-                if trap:
-                    frac = np.ones_like(frac)  # the step before ended above the cutoff: the event is here
-                back = (1.0 - np.clip(frac, 0.0, 1.0)) * (tk > 0)
-                is_cut, is_brown, is_unknown = cut[r, k], brown[r, k], unknown[r, k]
-                time_s[g] = np.where(is_cut, tk - back * h, np.where(is_brown, tk, np.nan))
-                q[g] = q_k[r, k] - np.where(is_cut, back * dqp, 0.0)
-                e[g] = e_k[r, k] - np.where(is_cut, back * dep, 0.0)
-                reason[g] = np.where(is_unknown, _UNKNOWN, np.where(is_brown, _BROWNOUT, _CUTOFF))
-                soc[g], v_rc[g] = soc_k[r, k], vrc_k[r, k]
-            # Reserve reached inside step kr (interpolated within it).
-            er = (kr < kb) & (kr < kv) & (kr < ke)
-            if er.any():
-                r, k = rows[er], kr[er]
-                g = live[er]
-                ro, rn = rem_old[r, k], rem_new[r, k]
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    frac = np.clip(np.where(ro > rn, (ro - reserve[g]) / (ro - rn), 1.0), 0.0, 1.0)
-                time_s[g] = t_k[k] + frac * h
-                q[g] = q_k[r, k] + frac * dq[r, k]
-                e[g] = e_k[r, k] + frac * de[r, k]
-                soc[g] = soc_k[r, k] - frac * dq[r, k] / cap[g]
-                v_rc[g] = vrc_after[r, k]
-                reason[g] = _RESERVE
+            if not trap:
+                # Voltage events at step kv (checked at its start, before the step is taken).
+                ev = (kv < kb) & (kv <= kr)
+                if ev.any():
+                    r, k = rows[ev], kv[ev]
+                    g = live[ev]
+                    vp = np.where(k > 0, v_chk[r, np.maximum(k - 1, 0)], v_prev[g])
+                    dqp = np.where(k > 0, dq[r, np.maximum(k - 1, 0)], dq_prev[g])
+                    dep = np.where(k > 0, de[r, np.maximum(k - 1, 0)], de_prev[g])
+                    vc, vcut, tk = v_chk[r, k], v_cut[g], t_k[k]
+                    with np.errstate(divide="ignore", invalid="ignore"):
+                        frac = np.where(np.isfinite(vp) & (vp > vc), (vp - vcut) / (vp - vc), 1.0)
+                    back = (1.0 - np.clip(frac, 0.0, 1.0)) * (tk > 0)
+                    is_cut, is_brown, is_unknown = cut[r, k], brown[r, k], unknown[r, k]
+                    time_s[g] = np.where(is_cut, tk - back * h, np.where(is_brown, tk, np.nan))
+                    q[g] = q_k[r, k] - np.where(is_cut, back * dqp, 0.0)
+                    e[g] = e_k[r, k] - np.where(is_cut, back * dep, 0.0)
+                    reason[g] = np.where(is_unknown, _UNKNOWN, np.where(is_brown, _BROWNOUT, _CUTOFF))
+                    soc[g], v_rc[g] = soc_k[r, k], vrc_k[r, k]
+                # Reserve reached inside step kr (interpolated within it).
+                er = (kr < kb) & (kr < kv)
+                if er.any():
+                    r, k = rows[er], kr[er]
+                    g = live[er]
+                    ro, rn = rem_old[r, k], rem_new[r, k]
+                    with np.errstate(divide="ignore", invalid="ignore"):
+                        frac = np.clip(np.where(ro > rn, (ro - reserve[g]) / (ro - rn), 1.0), 0.0, 1.0)
+                    time_s[g] = t_k[k] + frac * h
+                    q[g] = q_k[r, k] + frac * dq[r, k]
+                    e[g] = e_k[r, k] + frac * de[r, k]
+                    soc[g] = soc_k[r, k] - frac * dq[r, k] / cap[g]
+                    v_rc[g] = vrc_after[r, k]
+                    reason[g] = _RESERVE
+                done = ev | er
+            else:
+                done = _trapezoid_events(
+                    params, live, rows, t_k, h, kb, kv, kr, unknown, brown, cut, feas_chk, v_chk, p_chk, p_chk_end,
+                    breaks[live], pk[live], soc_k, soc_after, vrc_k, vrc_after, dq, de, q_k, e_k, rem_old, rem_new,
+                    r0, v_cut, reserve, cap, time_s, q, e, soc, v_rc, reason, rc_substep, pw[live])
             # Members still flying carry the block's end state into the next block.
-            done_inside = (ke < kb) & (ke < kv) & (ke <= kr)
-            go = ~(ev | er | done_inside)
+            go = ~done
             g = live[go]
             soc[g] = soc_after[go, -1]
             v_rc[g] = vrc_after[go, -1]

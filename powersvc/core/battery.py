@@ -84,7 +84,7 @@ def _ocv_float(chemistry: str, cells: float, soc: float) -> float:
 
 def ocv_v(params: BatteryParams, soc):
     """Open-circuit voltage of the pack [V] at ``soc`` (table interpolation, held at the ends)."""
-    if _is_scalar(soc, params.cells_series):
+    if not (type(soc) is np.ndarray and soc.ndim) and _is_scalar(soc, params.cells_series):  # arrays: no scan
         return np.float64(_ocv_float(params.chemistry, float(params.cells_series), float(soc)))
     soc_t, v_t = _table(params)
     return np.interp(np.asarray(soc, dtype=float), soc_t, v_t) * np.asarray(params.cells_series, dtype=float)

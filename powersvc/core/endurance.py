@@ -374,7 +374,17 @@ def _trapezoid_events(params, live, rows, t_k, h, kb, kv, kr, unknown, brown, cu
     if m.any():
         r, k = rows[m], ke[m]
         pe = p_chk_end[r, k]
-        f = crossing(r, k, np.zeros(r.size), np.ones(r.size), pe)
+        # The step's own start and end voltages where one demand holds over it (already solved).
+        same = pe == p_chk[r, k]
+        f = np.zeros(r.size)
+        if same.any():
+            rs, ks = r[same], k[same]
+            g = live[rs]
+            f[same] = _crossing_in_step(params, soc_k[rs, ks], soc_after[rs, ks], vrc_k[rs, ks], vrc_after[rs, ks],
+                                        r0[g], pe[same], v_cut[g], np.where(feas_chk[rs, ks], v_chk[rs, ks], np.nan),
+                                        np.where(feas_end[rs, ks], v_end[rs, ks], np.nan))
+        if (~same).any():
+            f[~same] = crossing(r[~same], k[~same], np.zeros((~same).sum()), np.ones((~same).sum()), pe[~same])
         if breaks.shape[1]:
             # The leg in force at the end may start inside the step: the crossing is at or after its
             # start, from the state there (a sub-step under the step's first leg) to the step's end.

@@ -171,6 +171,9 @@ def live_latency(profile, duration_s: float = 8.0, rate_hz: float = 20.0) -> dic
             nxt = t0 + k / rate_hz
             time.sleep(max(0.0, nxt - time.perf_counter()))
 
+    from powersvc.service import freeze_startup_heap
+
+    freeze_startup_heap()  # as Service.run does before its loop
     th = threading.Thread(target=send_loop, daemon=True)
     lat = []
     compute = []

@@ -446,6 +446,7 @@ class Service:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 old[sig] = signal.signal(sig, lambda *_: self.stop())
         t_end = None if max_s is None else self._clock() + max_s
+        freeze_startup_heap()
         log.info("service running: link %s, %.3g Hz, zenoh %s", self.config.mavlink, self.config.rate_hz,
                  "on" if self.zenoh is not None else "off")
         try:
@@ -723,6 +724,17 @@ DRAIN_EVERY_JOBS = 8
 #: ~2 KB, a finished record ~1 KB; a pipe holds 64 KB): the reader and a worker never both wait on a
 #: full pipe.
 MAX_JOBS_UNANSWERED = 24
+
+
+def freeze_startup_heap() -> None:
+    """Before a latency-sensitive loop: collect once, then move every object alive now (modules,
+    numpy/scipy/filterpy/zenoh internals, profiles) out of the garbage collector's view
+    (``gc.freeze``), so the collections during flight walk only what the loop allocates. On the live
+    benchmark the p99 message-to-publish latency drops from ~5.7 to ~4.4 ms (docs/BENCHMARKS.md)."""
+    import gc
+
+    gc.collect()
+    gc.freeze()
 
 
 class PredictionWorkerError(RuntimeError):

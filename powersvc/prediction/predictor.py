@@ -69,7 +69,7 @@ MAX_DT_S = 60.0
 #: steps BLOCK_GROWTH times longer each (a member with k_p at its clamp may fly hours: without
 #: growth it would take a dozen blocks to reach the horizon).
 BLOCK_STEPS = 48
-BLOCK_GROWTH = 2.0
+BLOCK_GROWTH = 4.0
 #: Sustained peak power of the flight, for the cutoff check of ``current``: the 95th
 #: percentile of the measured power averaged over 1 s, over the last 120 s in the air. PX4 and the simulator judge
 #: the cutoff on a voltage low-passed over about a second (PX4 battery.cpp voltage filter), so shorter

@@ -729,8 +729,9 @@ MAX_JOBS_UNANSWERED = 24
 def freeze_startup_heap() -> None:
     """Before a latency-sensitive loop: collect once, then move every object alive now (modules,
     numpy/scipy/filterpy/zenoh internals, profiles) out of the garbage collector's view
-    (``gc.freeze``), so the collections during flight walk only what the loop allocates. On the live
-    benchmark the p99 message-to-publish latency drops from ~5.7 to ~4.4 ms (docs/BENCHMARKS.md)."""
+    (``gc.freeze``), so the collections during flight walk only what the loop allocates: a full
+    collection of the service's startup heap (~87 000 objects) takes ~25 ms here, after the freeze
+    ~0 ms; without it, each full collection the loop triggers is a latency spike of that size."""
     import gc
 
     gc.collect()

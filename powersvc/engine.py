@@ -75,7 +75,7 @@ class EngineConfig:
     land_speed_m_s: float = pred.DEFAULT_LAND_M_S
     return_alt_m: float = math.nan
     home_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    #: Fixed prediction time step, s (None: adaptive, ~400 steps per run).
+    #: Fixed prediction time step, s (None: adaptive, ~predictor.TARGET_STEPS steps per run).
     prediction_dt_s: float | None = None
 
     @classmethod

@@ -293,9 +293,8 @@ def _crossing_in_step(params: BatteryParams, soc_a, soc_b, vrc_a, vrc_b, r0, pow
 
 
 def _step_power(breaks: np.ndarray, power_w: np.ndarray, peak_w: np.ndarray, t_k: np.ndarray, dt_s: float):
-    """Per step [t_k, t_k + dt): the mean demand, the peak of the leg in force at the step's start
-    and just before its end (the instants at which the cutoff is checked), and the start time of
-    the latter leg; (B, K) each."""
+    """Per step [t_k, t_k + dt): the mean demand, and the peak of the leg in force at the step's start
+    and just before its end (the instants at which the cutoff is checked); (B, K) each."""
     b = breaks.shape[0]
     starts = np.concatenate([np.zeros((b, 1)), breaks], axis=1)  # (B, L + 1) leg start times
     ends = np.concatenate([breaks, np.full((b, 1), np.inf)], axis=1)
@@ -307,7 +306,7 @@ def _step_power(breaks: np.ndarray, power_w: np.ndarray, peak_w: np.ndarray, t_k
     rows = np.arange(b)[:, None]
     at_start = (breaks[:, None, :] <= edges[None, :-1, None]).sum(axis=2)
     before_end = (breaks[:, None, :] < edges[None, 1:, None]).sum(axis=2)
-    return mean, peak_w[rows, at_start], peak_w[rows, before_end], starts[rows, before_end]
+    return mean, peak_w[rows, at_start], peak_w[rows, before_end]
 
 
 #: Fixed-point iterations of the sub-step that carries a member's state from a step's start (or a
@@ -599,7 +598,7 @@ def simulate_piecewise_to_cutoff(
                 # The demand averaged over each step (a leg may end inside it): the energy of the
                 # piecewise-constant demand is then exact, which second order needs. The cutoff is
                 # checked at every step's start and end under the peak of the leg in force there.
-                p, p_chk, p_chk_end, _ = _step_power(breaks[live], pw[live], pk[live], t_k, h)
+                p, p_chk, p_chk_end = _step_power(breaks[live], pw[live], pk[live], t_k, h)
             else:
                 # Leg of every step: the number of breaks at or before its start (as the step function sees it).
                 leg = (breaks[live][:, None, :] <= t_k[None, :, None]).sum(axis=2)

@@ -252,7 +252,23 @@ def _cumsum_before(a: np.ndarray) -> np.ndarray:
 CROSSING_ITERS = 3
 
 
-def _crossing_in_step(params: BatteryParams, soc_a, soc_b, vrc_a, vrc_b, r0, power_w, v_cut, v_a, v_b) -> np.ndarray:
+def _current(emf_v, r0_ohm, power_w):
+    """:func:`battery.solve_current_feasible` without its own ``errstate`` (the block solver holds one
+    around everything it calls): the physical root where the demand is feasible."""
+    return 2.0 * power_w / (emf_v + np.sqrt(np.maximum(emf_v * emf_v - 4.0 * r0_ohm * power_w, 0.0)))
+
+
+def _margin_v(params: BatteryParams, soc, v_rc, r0, power_w, v_cut) -> np.ndarray:
+    """Terminal voltage under ``power_w`` minus the cutoff [V] (:func:`battery.solve_current`'s voltage);
+    -1 where the pack cannot deliver the demand (below the cutoff too) or the demand is unknown: the
+    only quantity the cutoff search needs, in a third of the operations of the full solve."""
+    e = bat.ocv_v(params, soc) - v_rc
+    disc = e * e - 4.0 * r0 * power_w
+    v = e - r0 * (2.0 * power_w / (e + np.sqrt(np.maximum(disc, 0.0))))
+    return np.where((disc >= 0.0) & (e > 0.0), v - v_cut, -1.0)
+
+
+def _crossing_in_step(params: BatteryParams, soc_a, soc_b, vrc_a, vrc_b, r0, power_w, v_cut, f_a, f_b) -> np.ndarray:
     """Fraction of a step at which the terminal voltage under ``power_w`` reaches ``v_cut``, with the
     state moving linearly from (``soc_a``, ``vrc_a``) to (``soc_b``, ``vrc_b``) over the step.
 
@@ -261,23 +277,16 @@ def _crossing_in_step(params: BatteryParams, soc_a, soc_b, vrc_a, vrc_b, r0, pow
     error of the order of the step, whatever the scheme's order; here the voltage is the model's at
     every trial point. Where the voltage is still above the cutoff at the step's end (the demand
     changes there), the crossing is the step's end (1); where it is already below at the start, the
-    start (0). ``v_a``/``v_b``: the voltage at the step's
-    start and end under ``power_w`` (already known to the caller; NaN where infeasible)."""
-    def f(tau):
-        _, v, ok = bat.solve_current(bat.ocv_v(params, soc_a + tau * (soc_b - soc_a)), vrc_a + tau * (vrc_b - vrc_a),
-                                     r0, power_w)
-        return np.where(ok, v - v_cut, -1.0)  # an infeasible demand is below the cutoff too
-
+    start (0). ``f_a``/``f_b``: :func:`_margin_v` at the step's start and end under ``power_w``
+    (already known to the caller)."""
     lo, hi = np.zeros_like(soc_a), np.ones_like(soc_a)
-    f_lo = np.where(np.isfinite(v_a), v_a - v_cut, -1.0)
-    f_hi = np.where(np.isfinite(v_b), v_b - v_cut, -1.0)
+    f_lo, f_hi = f_a, f_b
     done = f_hi > 0
     side = np.zeros(soc_a.shape, dtype=np.int8)
     for _ in range(CROSSING_ITERS):
-        with np.errstate(divide="ignore", invalid="ignore"):
-            x = np.where(f_lo > f_hi, (lo * f_hi - hi * f_lo) / (f_hi - f_lo), 0.5 * (lo + hi))
+        x = np.where(f_lo > f_hi, (lo * f_hi - hi * f_lo) / (f_hi - f_lo), 0.5 * (lo + hi))
         x = np.clip(x, lo, hi)
-        fx = f(x)
+        fx = _margin_v(params, soc_a + x * (soc_b - soc_a), vrc_a + x * (vrc_b - vrc_a), r0, power_w, v_cut)
         up = fx > 0  # still above: the crossing is later
         # Illinois: halve the retained end's value when the same end is kept twice (no stalling).
         f_hi = np.where(up & (side == 1), 0.5 * f_hi, f_hi)
@@ -285,11 +294,10 @@ def _crossing_in_step(params: BatteryParams, soc_a, soc_b, vrc_a, vrc_b, r0, pow
         lo, f_lo = np.where(up, x, lo), np.where(up, fx, f_lo)
         hi, f_hi = np.where(up, hi, x), np.where(up, f_hi, fx)
         side = np.where(up, 1, -1).astype(np.int8)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        x = np.where(f_lo > f_hi, (lo * f_hi - hi * f_lo) / (f_hi - f_lo), 0.5 * (lo + hi))
+    x = np.where(f_lo > f_hi, (lo * f_hi - hi * f_lo) / (f_hi - f_lo), 0.5 * (lo + hi))
     # Already at or below the cutoff at the start under this demand (it steps up inside the step):
     # the crossing is the step's start (early by less than a step, on the safe side).
-    return np.where(done, 1.0, np.where(np.isfinite(v_a) & (v_a > v_cut), np.clip(x, 0.0, 1.0), 0.0))
+    return np.where(done, 1.0, np.where(f_a > 0, np.clip(x, 0.0, 1.0), 0.0))
 
 
 def _step_power(breaks: np.ndarray, power_w: np.ndarray, peak_w: np.ndarray, t_k: np.ndarray, dt_s: float):
@@ -315,7 +323,7 @@ SUBSTEP_ITERS = 3
 
 
 def _trapezoid_events(params, live, rows, t_k, h, kb, kv, kr, unknown, brown, cut, feas_chk, v_chk, p_chk, p_chk_end,
-                      breaks, peaks, soc_k, soc_after, vrc_k, vrc_after, dq, de, q_k, e_k, rem_old, rem_new,
+                      v_end, feas_end, breaks, peaks, soc_k, soc_after, vrc_k, vrc_after, dq, de, q_k, e_k, rem_old, rem_new,
                       r0, v_cut, reserve, cap, time_s, q, e, soc, v_rc, reason, rc, means) -> np.ndarray:
     """Ends of the members of one block for the second-order scheme; writes the ended members'
     results into ``time_s``/``q``/``e``/``soc``/``v_rc``/``reason``, returns which ended.
@@ -341,10 +349,9 @@ def _trapezoid_events(params, live, rows, t_k, h, kb, kv, kr, unknown, brown, cu
         va_rc = vrc_k[r, k] + ta * (vrc_after[r, k] - vrc_k[r, k])
         vb_rc = vrc_k[r, k] + tb * (vrc_after[r, k] - vrc_k[r, k])
         g = live[r]
-        _, va, fa = bat.solve_current(bat.ocv_v(params, sa), va_rc, r0[g], p)
-        _, vb, fb = bat.solve_current(bat.ocv_v(params, sb), vb_rc, r0[g], p)
-        x = _crossing_in_step(params, sa, sb, va_rc, vb_rc, r0[g], p, v_cut[g], np.where(fa, va, np.nan),
-                              np.where(fb, vb, np.nan))
+        x = _crossing_in_step(params, sa, sb, va_rc, vb_rc, r0[g], p, v_cut[g],
+                              _margin_v(params, sa, va_rc, r0[g], p, v_cut[g]),
+                              _margin_v(params, sb, vb_rc, r0[g], p, v_cut[g]))
         return ta + x * (tb - ta)
 
     def substep(r, k, ta, tb, p_mean, sa=None, va_rc=None):
@@ -356,16 +363,19 @@ def _trapezoid_events(params, live, rows, t_k, h, kb, kv, kr, unknown, brown, cu
             va_rc = vrc_k[r, k] + ta * (vrc_after[r, k] - vrc_k[r, k])
         dt = (tb - ta) * h
         decay, c_start, c_end, r1 = rc(dt)
-        i_a = bat.solve_current_feasible(bat.ocv_v(params, sa) - va_rc, r0[g], p_mean)
+        i_a = _current(bat.ocv_v(params, sa) - va_rc, r0[g], p_mean)
         i_b = i_a
         for _ in range(SUBSTEP_ITERS):
             sb = sa - 0.5 * (i_a + i_b) * dt / S_PER_H / cap[g]
             vb_rc = decay * va_rc + r1 * (c_start * i_a + c_end * i_b)
-            i_b = bat.solve_current_feasible(bat.ocv_v(params, sb) - vb_rc, r0[g], p_mean)
+            i_b = _current(bat.ocv_v(params, sb) - vb_rc, r0[g], p_mean)
         return sa, va_rc, sb, vb_rc
 
-    # Inside a step, seen at its end (under the peak of the leg in force just before the end).
-    _, v_end, feas_end = bat.solve_current(bat.ocv_v(params, soc_after), vrc_after, r0[live, None], p_chk_end)
+    # Inside a step, seen at its end (under the peak of the leg in force just before the end:
+    # ``v_end``, ``feas_end``).
+    # The checks' margins above the cutoff (-1 where infeasible or unknown), as _margin_v gives them.
+    m_chk = np.where(feas_chk & np.isfinite(v_chk), v_chk - vcut_l[:, None], -1.0)
+    m_end = np.where(feas_end & np.isfinite(v_end), v_end - vcut_l[:, None], -1.0)
     inside = ~(unknown | brown | cut) & ((v_end <= vcut_l[:, None]) | ~feas_end)
     ke = np.where(inside.any(axis=1), inside.argmax(axis=1), kb)
     t_inside, f_inside = inf.copy(), np.zeros(n)
@@ -380,8 +390,7 @@ def _trapezoid_events(params, live, rows, t_k, h, kb, kv, kr, unknown, brown, cu
             rs, ks = r[same], k[same]
             g = live[rs]
             f[same] = _crossing_in_step(params, soc_k[rs, ks], soc_after[rs, ks], vrc_k[rs, ks], vrc_after[rs, ks],
-                                        r0[g], pe[same], v_cut[g], np.where(feas_chk[rs, ks], v_chk[rs, ks], np.nan),
-                                        np.where(feas_end[rs, ks], v_end[rs, ks], np.nan))
+                                        r0[g], pe[same], v_cut[g], m_chk[rs, ks], m_end[rs, ks])
         if (~same).any():
             f[~same] = crossing(r[~same], k[~same], np.zeros((~same).sum()), np.ones((~same).sum()), pe[~same])
         if breaks.shape[1]:
@@ -396,9 +405,8 @@ def _trapezoid_events(params, live, rows, t_k, h, kb, kv, kr, unknown, brown, cu
                 t0 = np.clip((starts[ro, leg_end[o]] - t_k[ko]) / h, 0.0, 1.0)
                 _, _, s0, v0 = substep(ro, ko, np.zeros(ro.size), t0, means[ro, leg_start[o]])
                 g = live[ro]
-                _, va, fa = bat.solve_current(bat.ocv_v(params, s0), v0, r0[g], pe[o])
                 x = _crossing_in_step(params, s0, soc_after[ro, ko], v0, vrc_after[ro, ko], r0[g], pe[o], v_cut[g],
-                                      np.where(fa, va, np.nan), np.where(feas_end[ro, ko], v_end[ro, ko], np.nan))
+                                      _margin_v(params, s0, v0, r0[g], pe[o], v_cut[g]), m_end[ro, ko])
                 f[o] = t0 + x * (1.0 - t0)
         f_inside[m] = f
         t_inside[m] = t_k[k] + f * h
@@ -418,15 +426,14 @@ def _trapezoid_events(params, live, rows, t_k, h, kb, kv, kr, unknown, brown, cu
             leg_start = np.where(j > 0, breaks[r, np.maximum(j - 1, 0)], 0.0)
             ta = np.clip((leg_start - t_k[k]) / h, 0.0, tb)
             sa, va_rc, sb, vb_rc = substep(r, k, ta, tb, means[r, j])
-            _, vb, fb = bat.solve_current(bat.ocv_v(params, sb), vb_rc, r0[live[r]], p)
-            hit = np.isfinite(p) & (~fb | (vb <= vcut_l[r]))
+            fb = _margin_v(params, sb, vb_rc, r0[live[r]], p, vcut_l[r])
+            hit = np.isfinite(p) & (fb <= 0)
             if hit.any():
                 r, k, ta, tb, p = r[hit], k[hit], ta[hit], tb[hit], p[hit]
-                sa, va_rc, sb, vb_rc, vb, fb = sa[hit], va_rc[hit], sb[hit], vb_rc[hit], vb[hit], fb[hit]
+                sa, va_rc, sb, vb_rc, fb = sa[hit], va_rc[hit], sb[hit], vb_rc[hit], fb[hit]
                 g = live[r]
-                _, va, fa = bat.solve_current(bat.ocv_v(params, sa), va_rc, r0[g], p)
-                x = _crossing_in_step(params, sa, sb, va_rc, vb_rc, r0[g], p, v_cut[g], np.where(fa, va, np.nan),
-                                      np.where(fb, vb, np.nan))
+                x = _crossing_in_step(params, sa, sb, va_rc, vb_rc, r0[g], p, v_cut[g],
+                                      _margin_v(params, sa, va_rc, r0[g], p, v_cut[g]), fb)
                 fr = ta + x * (tb - ta)
                 tt = t_k[k] + fr * h
                 # The earliest break crossing of each member.
@@ -607,19 +614,45 @@ def simulate_piecewise_to_cutoff(
             soc0, vrc0, r0l, capl = soc[live, None], v_rc[live, None], r0[live, None], cap[live, None]
             vcut_l = v_cut[live, None]
             zi = decay * vrc0
+            n_live = live.size
+            # The state at the kb + 1 edges of the block's steps (edge k: the start of step k, edge k + 1
+            # its end): a step's end state is the next step's start state, so one OCV lookup and one
+            # current solve per edge serve both the start and the end currents of the trapezoid.
+            soc_e = np.empty((n_live, kb + 1))
+            vrc_e = np.empty((n_live, kb + 1))
+            vrc_e[:, :1] = vrc0
+            # (start, end) edge of every step, to read the edges' EMF as (B, 2, kb) in one indexing.
+            pair = np.stack([np.arange(kb), np.arange(1, kb + 1)]) if trap else np.arange(kb)[None, :]
+            p_pair = p[:, None, :]
+            p2, four_r0p = 2.0 * p_pair, 4.0 * r0l[:, :, None] * p_pair
 
-            def state_along(i_a, i_b):
-                """State at the steps' starts (and ends) from the currents at their starts (and ends)."""
+            def edges_from(i_ab):
+                """Charge per step and the state at the edges from the currents at the steps' starts
+                (``i_ab[:, 0]``) and, for the trapezoid, ends (``i_ab[:, 1]``)."""
                 if trap:
-                    dq = (w_start * i_a + w_end * i_b) * (h / S_PER_H)
+                    i_a, i_b = i_ab[:, 0], i_ab[:, 1]
+                    dq = (i_a + i_b) * (0.5 * h / S_PER_H)
                     u = c_start * i_a + c_end * i_b
                 else:
+                    i_a = i_ab[:, 0]
                     dq = i_a * (h / S_PER_H)
                     u = c_start * i_a
-                soc_k = soc0 - _cumsum_before(dq) / capl
-                after = lfilter([r1], [1.0, -decay], u, axis=1, zi=zi)[0] if rc_on else np.zeros_like(i_a)
-                vrc_k = np.concatenate([vrc0, after[:, :-1]], axis=1)
-                return dq, soc_k, vrc_k, after
+                soc_e[:, 0] = 0.0
+                np.cumsum(dq, axis=1, out=soc_e[:, 1:])
+                np.subtract(soc0, soc_e / capl, out=soc_e)
+                if rc_on:
+                    vrc_e[:, 1:] = lfilter([r1], [1.0, -decay], u, axis=1, zi=zi)[0]
+                else:
+                    vrc_e[:, 1:] = 0.0
+                return dq
+
+            def emf_pairs():
+                return (bat.ocv_v(params, soc_e) - vrc_e)[:, pair]
+
+            def currents(emf):
+                """:func:`battery.solve_current_feasible` on (B, 2, kb), the block's demand at both edges
+                (the errstate of the block holds)."""
+                return p2 / (emf + np.sqrt(np.maximum(emf * emf - four_r0p, 0.0)))
 
             cur = bat.solve_current(bat.ocv_v(params, soc0), vrc0, r0l, p)[0]
             if k0 == 0 and voltage_guess_v is not None:
@@ -631,36 +664,48 @@ def simulate_piecewise_to_cutoff(
                     cur[:, :w] = np.where(ok, p[:, :w] / np.where(ok, g, 1.0), cur[:, :w])
             if k0 == 0:
                 first_block = np.full((nb, kb), np.nan)
-            end = cur
+            # A step's end current starts as the next step's start current (the same state; the
+            # demand differs only at a leg change).
+            i_ab = np.empty((n_live, pair.shape[0], kb))
+            i_ab[:, 0] = cur
+            if trap:
+                i_ab[:, 1, :-1] = cur[:, 1:]
+                i_ab[:, 1, -1] = cur[:, -1]
             for _it in range(max(BLOCK_MAX_ITERS, kb + 1)):
-                dq, soc_k, vrc_k, after = state_along(cur, end)
-                emf = bat.ocv_v(params, soc_k) - vrc_k
-                new = bat.solve_current_feasible(emf, r0l, p)
-                moved = np.abs(new - cur) > BLOCK_CURRENT_RTOL * np.abs(new) + BLOCK_CURRENT_ATOL_A
-                if trap:
-                    new_end = bat.solve_current_feasible(bat.ocv_v(params, soc_k - dq / capl) - after, r0l, p)
-                    moved |= np.abs(new_end - end) > BLOCK_CURRENT_RTOL * np.abs(new_end) + BLOCK_CURRENT_ATOL_A
-                    end = new_end
-                else:
-                    end = new
+                edges_from(i_ab)
+                emf = emf_pairs()
+                new = currents(emf)
+                moved = (np.abs(new - i_ab) > BLOCK_CURRENT_RTOL * np.abs(new) + BLOCK_CURRENT_ATOL_A).any(axis=1)
                 # Only steps before a member's end matter: those before its terminal voltage at the
                 # mean demand first falls to the cutoff (the peak check ends it there or earlier; a
                 # NaN demand ends it too). Their state depends only on earlier steps, so once those
                 # are converged the end is found exactly; what comes after never feeds back.
-                before_end = np.logical_and.accumulate(emf - r0l * new > vcut_l, axis=1)
-                cur = new
+                before_end = np.logical_and.accumulate(emf[:, 0] - r0l * new[:, 0] > vcut_l, axis=1)
+                i_ab = new
                 if not (moved & before_end).any():
                     break
-            dq, soc_k, vrc_k, vrc_after = state_along(cur, end)
-            ocv = bat.ocv_v(params, soc_k)
-            cur, volt, feas = bat.solve_current(ocv, vrc_k, r0l, p)
+            dq = edges_from(i_ab)
+            ocv_e = bat.ocv_v(params, soc_e)
+            emf_e = ocv_e - vrc_e
+            soc_k, vrc_k, soc_after, vrc_after = soc_e[:, :-1], vrc_e[:, :-1], soc_e[:, 1:], vrc_e[:, 1:]
+            # Every voltage the events need from one solve: (start, mean demand), (end, mean demand),
+            # (start, peak at the start), (end, peak before the end).
             if trap:
-                end, volt_end, _ = bat.solve_current(bat.ocv_v(params, soc_k - dq / capl), vrc_after, r0l, p)
+                idx = np.concatenate([pair, pair])
+                demand = np.stack([p, p, p_chk, p_chk_end], axis=1)
+            else:
+                idx = np.concatenate([pair, pair])
+                demand = np.stack([p, p_chk], axis=1)
+            cur_all, volt_all, feas_all = bat.solve_current(emf_e[:, idx], 0.0, r0l[:, :, None], demand)
+            half = pair.shape[0]
+            cur, volt, feas = cur_all[:, 0], volt_all[:, 0], feas_all[:, 0]
+            if trap:
+                end, volt_end = cur_all[:, 1], volt_all[:, 1]
+                v_end, feas_end = volt_all[:, 3], feas_all[:, 3]
             if peak_power_w is None:
                 v_chk, feas_chk = volt, feas
             else:
-                _, v_chk, feas_pk = bat.solve_current(ocv, vrc_k, r0l, p_chk)
-                feas_chk = feas_pk & feas
+                v_chk, feas_chk = volt_all[:, half], feas_all[:, half] & feas
             if k0 == 0:
                 first_block[live] = volt
             de = (w_start * volt * cur + (w_end * volt_end * end if trap else 0.0)) * (h / S_PER_H)
@@ -670,7 +715,6 @@ def simulate_piecewise_to_cutoff(
             unknown = np.isnan(p)
             brown = ~feas_chk & ~unknown
             cut = ~brown & ~unknown & (v_chk <= v_cut[live, None])
-            soc_after = soc_k - dq / capl
             rem_old, rem_new = soc_k * capl, soc_after * capl
             res = rem_new <= reserve[live, None] + bat.CHARGE_TOLERANCE_AH
             volt_ev = unknown | brown | cut
@@ -714,7 +758,7 @@ def simulate_piecewise_to_cutoff(
             else:
                 done = _trapezoid_events(
                     params, live, rows, t_k, h, kb, kv, kr, unknown, brown, cut, feas_chk, v_chk, p_chk, p_chk_end,
-                    breaks[live], pk[live], soc_k, soc_after, vrc_k, vrc_after, dq, de, q_k, e_k, rem_old, rem_new,
+                    v_end, feas_end, breaks[live], pk[live], soc_k, soc_after, vrc_k, vrc_after, dq, de, q_k, e_k, rem_old, rem_new,
                     r0, v_cut, reserve, cap, time_s, q, e, soc, v_rc, reason, rc_substep, pw[live])
             # Members still flying carry the block's end state into the next block.
             go = ~done

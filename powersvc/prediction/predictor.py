@@ -512,7 +512,8 @@ def predict_scenarios(
     ends_s = np.array([sc.end_s for sc in scenarios])
     e_needed = kp[None, :] * np.array([sc.energy_model_wh for sc in scenarios])[:, None]
     # One vectorised band computation for every quantity of every scenario.
-    tb, eb, left, after = (bands_from_runs(a) for a in (t, e, e - e_needed, t - ends_s[:, None]))
+    bands = bands_from_runs(np.concatenate([t, e, e - e_needed, t - ends_s[:, None]]))
+    tb, eb, left, after = (bands[i * s:(i + 1) * s] for i in range(4))
     out: dict[str, ScenarioResult] = {}
     for i, sc in enumerate(scenarios):
         reason = str(reasons[i, 0])

@@ -4,9 +4,11 @@
   2 Hz of vehicle time, the summary) over a suite tlog, vs pymavlink's raw ``recv_match`` parse of every message
   of the same tlog (ratio of messages/s);
 * live latency: a pymavlink sender on loopback UDP -> LiveSource.poll -> engine.update -> prediction() ->
-  VehiclePublisher.publish (Zenoh, peer on loopback, a subscriber in a second session); message-to-publish
-  measured with perf_counter in one process (the sender records the send time of every emitting message by its
-  time_boot_ms), message-to-subscriber from the subscriber's callback;
+  VehiclePublisher.publish (Zenoh, peer on loopback); the sender and a Zenoh subscriber run in a second process
+  (the vehicle and the ground station are not on the service's interpreter in the field either);
+  message-to-publish from perf_counter (CLOCK_MONOTONIC, one clock for both processes: the sender records the
+  send time of every emitting message by its sequence number), publish-to-subscriber from the subscriber's
+  receipt of each new record;
 * vehicles at 10 Hz per core: N engines each fed 10 samples and asked for prediction() 10 times per simulated
   second (the engine recomputes at its 2 Hz); N = the largest count whose work per simulated second < 1 s wall;
 * simulator real-time factor for 1 and 10 vehicles: benchmarks/sim_speed.py (the simulator engineer's);
@@ -102,60 +104,45 @@ def _free_port(kind=socket.SOCK_DGRAM) -> int:
     return port
 
 
-def live_latency(profile, duration_s: float = 8.0, rate_hz: float = 20.0) -> dict[str, Any]:
-    os_env = __import__("os").environ
-    os_env.setdefault("MAVLINK20", "1")
+#: Seconds the peer process may take to import, open its Zenoh session and connect (spawned interpreter).
+PEER_START_TIMEOUT_S = 30.0
+
+
+def _live_peer(port: int, zenoh_endpoint: str, rate_hz: float, conn) -> None:
+    """The vehicle and the ground station of the live benchmark, in their own process (as they are in the
+    field): a pymavlink sender on UDP and a Zenoh subscriber. Sends ``("ready",)`` once connected, runs
+    until told to stop, then sends back the perf_counter time of every send (by sequence number) and of
+    every first receipt of a prediction (by its t_s). perf_counter is CLOCK_MONOTONIC on Linux: one
+    clock for both processes."""
+    import os
+
+    os.environ.setdefault("MAVLINK20", "1")
     from pymavlink import mavutil
 
     from powersvc.adapters import zenoh_out as zo
-    from powersvc.adapters.live import LiveSource
     from powersvc.config import ZenohOptions
-    from powersvc.engine import VehicleEngine
 
-    port = _free_port()
-    zport = _free_port(socket.SOCK_STREAM)
-    ep = f"tcp/127.0.0.1:{zport}"
-    src = LiveSource(f"udpin:127.0.0.1:{port}")
-    out = zo.ZenohOutput(ZenohOptions(mode="peer", listen=(ep,), multicast_scouting=False))
-    sub_sess = zo.open_session(ZenohOptions(mode="peer", connect=(ep,), multicast_scouting=False))
     sent: dict[int, float] = {}
-    sub_lat: list[float] = []
-    seen_t: set[float] = set()
-    timed: set[int] = set()
-    pub_send: dict[float, float] = {}
-    lock = threading.Lock()
+    received: dict[float, float] = {}
 
-    def on_rec(rec):
+    def on_rec(rec) -> None:
         now = time.perf_counter()
-        try:
-            t_s = rec.record["t_s"]
-        except (KeyError, TypeError):
-            return
-        # Between recomputes (2 Hz) the cached record is re-published: time only the first copy of each.
-        if t_s is None or t_s in seen_t:
-            return
-        seen_t.add(t_s)
-        t_send = pub_send.get(t_s)
-        if t_send is not None:
-            sub_lat.append(now - t_send)
+        t_s = rec.record.get("t_s") if isinstance(rec.record, dict) else None
+        # Between recomputes (2 Hz) the cached record is re-published: the first copy of each is timed.
+        if t_s is not None and t_s not in received:
+            received[t_s] = now
 
-    sub = None
-    try:
-        sub = zo.subscribe(sub_sess, "powersvc/*/prediction", on_rec)
-    except (AttributeError, TypeError) as exc:  # subscribe API differs: publish latency only
-        log.warning("zenoh subscriber not available: %s", exc)
-    pub = out.for_vehicle("1", profile=profile)
-    time.sleep(0.5)  # let the sessions connect
-    eng = VehicleEngine(profile, vehicle="1")
-    stop = threading.Event()
+    sess = zo.open_session(ZenohOptions(mode="peer", connect=(zenoh_endpoint,), multicast_scouting=False))
+    sub = zo.subscribe(sess, "powersvc/*/prediction", on_rec)
     sender = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=1, source_component=1,
                                         dialect="ardupilotmega")
-
-    def send_loop():
-        t0 = time.perf_counter()
-        k = 0
-        mav = sender.mav
-        while not stop.is_set():
+    mav = sender.mav
+    time.sleep(0.5)  # let the sessions connect
+    conn.send(("ready",))
+    t0 = time.perf_counter()
+    k = 0
+    try:
+        while not conn.poll(0):
             tb_ms = 10_000 + int(k * 1000 / rate_hz)
             if k % int(rate_hz) == 0:
                 mav.heartbeat_send(2, 12, 128 | 1, 0, 4)
@@ -163,24 +150,54 @@ def live_latency(profile, duration_s: float = 8.0, rate_hz: float = 20.0) -> dic
             # emits a second sample with the same x, which is not timed (first occurrence of each x only).
             mav.attitude_send(tb_ms, 0.01, 0.02, 0.0, 0.0, 0.0, 0.0)
             mav.extended_sys_state_send(0, 2)
-            with lock:
-                sent[k] = time.perf_counter()
+            sent[k] = time.perf_counter()
             mav.local_position_ned_send(tb_ms, float(k), 0.0, -10.0, 0.5, 0.0, 0.0)
             mav.battery_status_send(0, 0, 1, 32767, [3900, 3900, 3900, 3900] + [65535] * 6, 2000, 100, 100, 80, 0, 0)
             k += 1
-            nxt = t0 + k / rate_hz
-            time.sleep(max(0.0, nxt - time.perf_counter()))
+            time.sleep(max(0.0, t0 + k / rate_hz - time.perf_counter()))
+        time.sleep(0.2)  # the last publications in flight
+    finally:
+        sender.close()
+        sub.undeclare()
+        sess.close()
+    conn.send((sent, received))
 
+
+def live_latency(profile, duration_s: float = 8.0, rate_hz: float = 20.0) -> dict[str, Any]:
+    """Message-to-publish latency of the live path in this process; the sender and a subscriber run in a
+    second process (the vehicle and the ground station), so that only the service's own work is on its
+    interpreter, as in the field."""
+    import multiprocessing as mp
+
+    from powersvc.adapters import zenoh_out as zo
+    from powersvc.adapters.live import LiveSource
+    from powersvc.config import ZenohOptions
+    from powersvc.engine import VehicleEngine
     from powersvc.service import freeze_startup_heap
 
-    freeze_startup_heap()  # as Service.run does before its loop
-    th = threading.Thread(target=send_loop, daemon=True)
-    lat = []
+    port = _free_port()
+    zport = _free_port(socket.SOCK_STREAM)
+    ep = f"tcp/127.0.0.1:{zport}"
+    src = LiveSource(f"udpin:127.0.0.1:{port}")
+    out = zo.ZenohOutput(ZenohOptions(mode="peer", listen=(ep,), multicast_scouting=False))
+    pub = out.for_vehicle("1", profile=profile)
+    eng = VehicleEngine(profile, vehicle="1")
+    ctx = mp.get_context("spawn")
+    mine, theirs = ctx.Pipe()
+    peer = ctx.Process(target=_live_peer, args=(port, ep, rate_hz, theirs), daemon=True)
+    peer.start()
+    done_at: dict[int, float] = {}  # sequence number -> publish done, first sample of each
     compute = []
     n_pub = 0
-    th.start()
-    t_end = time.perf_counter() + duration_s
+    pub_of: dict[float, int] = {}  # record t_s -> the sequence number whose sample produced it
+    sent: dict[int, float] = {}
+    received: dict[float, float] = {}
     try:
+        if not mine.poll(PEER_START_TIMEOUT_S):
+            raise RuntimeError("live benchmark: the sender/subscriber process did not start")
+        mine.recv()
+        freeze_startup_heap()  # as Service.run does before its loop
+        t_end = time.perf_counter() + duration_s
         while time.perf_counter() < t_end:
             for s in src.poll(0.05):
                 a = time.perf_counter()
@@ -191,29 +208,23 @@ def live_latency(profile, duration_s: float = 8.0, rate_hz: float = 20.0) -> dic
                 done = time.perf_counter()
                 compute.append(done - a)
                 key = int(round(s.pos_ned_m[0])) if math.isfinite(s.pos_ned_m[0]) else -1
-                if key in timed:
-                    continue
-                timed.add(key)
-                with lock:
-                    t_send = sent.get(key)
-                if t_send is not None:
-                    lat.append(done - t_send)
-                    if p.t_s not in pub_send:
-                        pub_send[p.t_s] = t_send   # this sample produced a new record: the subscriber times it
+                if key not in done_at:
+                    done_at[key] = done
+                    pub_of.setdefault(p.t_s, key)  # the first sample after a recompute produced the record
+        mine.send("stop")
+        if mine.poll(10.0):
+            sent, received = mine.recv()
     finally:
-        stop.set()
-        th.join(2.0)
-        sender.close()
+        peer.join(5.0)
+        if peer.is_alive():
+            peer.terminate()
+            peer.join(2.0)
         src.close()
-        time.sleep(0.2)
-        if sub is not None:
-            try:
-                sub.undeclare()
-            except Exception as exc:  # noqa: BLE001 - closing path, report and go on
-                log.debug("undeclare: %s", exc)
         out.close()
-        sub_sess.close()
-    res = {"rate_hz": rate_hz, "duration_s": duration_s, "published": n_pub, "matched": len(lat)}
+    lat = [done_at[k] - sent[k] for k in sorted(done_at) if k in sent]
+    sub_lat = [received[t] - done_at[k] for t, k in pub_of.items() if t in received and k in done_at]
+    res = {"rate_hz": rate_hz, "duration_s": duration_s, "published": n_pub, "matched": len(lat),
+           "sender": "second process"}
     if lat:
         # The first messages include session warm-up and the first prediction (JIT-like caches): drop 1 s.
         skip = int(rate_hz)

@@ -256,3 +256,12 @@ def test_power_window_peak_with_gaps_uses_the_sample_spacing():
     # Same smoothing (10 samples) over half the data: the same distribution, within sampling error.
     assert got == pytest.approx(ref, rel=0.03)
     assert len(gappy) == len(full) // 2
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 10, 241])
+def test_quantile_linear_equals_numpy_percentile(n):
+    """The window's quantile (two order statistics by partial sort) is numpy's default 'linear' percentile."""
+    a = np.random.default_rng(n).normal(300.0, 40.0, n)
+    for q in (0.0, 5.0, 37.3, 50.0, 95.0, 100.0):
+        assert pred.quantile_linear(a, q) == pytest.approx(float(np.percentile(a, q)), rel=1e-13, abs=0.0)
+    assert math.isnan(pred.quantile_linear(np.zeros(0), 50.0))

@@ -285,7 +285,7 @@ def _crossing_in_step(params: BatteryParams, soc_a, soc_b, vrc_a, vrc_b, r0, pow
     side = np.zeros(soc_a.shape, dtype=np.int8)
     for _ in range(CROSSING_ITERS):
         x = np.where(f_lo > f_hi, (lo * f_hi - hi * f_lo) / (f_hi - f_lo), 0.5 * (lo + hi))
-        x = np.clip(x, lo, hi)
+        x = np.minimum(np.maximum(x, lo), hi)  # (np.clip's wrapper costs more than the clamp here)
         fx = _margin_v(params, soc_a + x * (soc_b - soc_a), vrc_a + x * (vrc_b - vrc_a), r0, power_w, v_cut)
         up = fx > 0  # still above: the crossing is later
         # Illinois: halve the retained end's value when the same end is kept twice (no stalling).
@@ -297,24 +297,45 @@ def _crossing_in_step(params: BatteryParams, soc_a, soc_b, vrc_a, vrc_b, r0, pow
     x = np.where(f_lo > f_hi, (lo * f_hi - hi * f_lo) / (f_hi - f_lo), 0.5 * (lo + hi))
     # Already at or below the cutoff at the start under this demand (it steps up inside the step):
     # the crossing is the step's start (early by less than a step, on the safe side).
-    return np.where(done, 1.0, np.where(f_a > 0, np.clip(x, 0.0, 1.0), 0.0))
+    return np.where(done, 1.0, np.where(f_a > 0, np.minimum(np.maximum(x, 0.0), 1.0), 0.0))
 
 
 def _step_power(breaks: np.ndarray, power_w: np.ndarray, peak_w: np.ndarray, t_k: np.ndarray, dt_s: float):
     """Per step [t_k, t_k + dt): the mean demand, and the peak of the leg in force at the step's start
-    and just before its end (the instants at which the cutoff is checked); (B, K) each."""
-    b = breaks.shape[0]
-    starts = np.concatenate([np.zeros((b, 1)), breaks], axis=1)  # (B, L + 1) leg start times
-    ends = np.concatenate([breaks, np.full((b, 1), np.inf)], axis=1)
+    and just before its end (the instants at which the cutoff is checked); (B, K) each.
+
+    ``breaks`` (B, L) ascending per row (inf-padded). The mean is the energy of the piecewise-constant
+    demand between the step's edges / dt: the energy to an edge is that of the legs completed before
+    it plus the part of the leg in force (a NaN leg makes the energy unknown from its start on).
+    """
+    b, n_brk = breaks.shape
+    kb = t_k.size
+    if n_brk == 0:  # one leg: the same demand in every step
+        shape = (b, kb)
+        return (np.broadcast_to(power_w[:, :1], shape), np.broadcast_to(peak_w[:, :1], shape),
+                np.broadcast_to(peak_w[:, :1], shape))
     edges = np.append(t_k, t_k[-1] + dt_s)  # (K + 1,)
-    # Time spent in each leg before each edge, then the energy drawn up to each edge.
-    inside = np.clip(edges[None, :, None] - starts[:, None, :], 0.0, (ends - starts)[:, None, :])
-    energy = np.where(inside > 0, inside * power_w[:, None, :], 0.0).sum(axis=2)  # (B, K + 1); NaN legs stay NaN
-    mean = np.diff(energy, axis=1) / dt_s
+    starts = np.concatenate([np.zeros((b, 1)), breaks], axis=1)  # (B, L + 1) leg start times
+    dur = np.concatenate([breaks, np.full((b, 1), np.inf)], axis=1) - starts
+    # Leg in force at each edge = breaks at or before it; just before the next edge = breaks before
+    # it. Counted for all rows by one sorted search: each break's edge index, offset per row so that
+    # the rows follow each other in one ascending array.
+    span = kb + 2
     rows = np.arange(b)[:, None]
-    at_start = (breaks[:, None, :] <= edges[None, :-1, None]).sum(axis=2)
-    before_end = (breaks[:, None, :] < edges[None, 1:, None]).sum(axis=2)
-    return mean, peak_w[rows, at_start], peak_w[rows, before_end]
+    off = rows * span
+    q = np.arange(kb + 1)[None, :] + off
+    first_at_or_after = (np.searchsorted(edges, breaks, side="left") + off).ravel()
+    first_after = (np.searchsorted(edges, breaks, side="right") + off).ravel()
+    at = np.searchsorted(first_at_or_after, q, side="right") - rows * n_brk  # (B, K + 1)
+    before_end = np.searchsorted(first_after, q[:, 1:], side="right") - rows * n_brk  # (B, K)
+    with np.errstate(invalid="ignore"):  # inf - inf of padded breaks: zero-length legs, no energy
+        leg_e = np.where(dur > 0, power_w * dur, 0.0)
+    done = np.zeros((b, n_brk + 1))
+    np.cumsum(leg_e[:, :-1], axis=1, out=done[:, 1:])  # energy of the legs before each leg
+    into = edges[None, :] - starts[rows, at]
+    energy = done[rows, at] + np.where(into > 0, power_w[rows, at] * into, 0.0)
+    mean = (energy[:, 1:] - energy[:, :-1]) / dt_s
+    return mean, peak_w[rows, at[:, :-1]], peak_w[rows, before_end]
 
 
 #: Fixed-point iterations of the sub-step that carries a member's state from a step's start (or a
@@ -402,7 +423,7 @@ def _trapezoid_events(params, live, rows, t_k, h, kb, kv, kr, unknown, brown, cu
             o = leg_end != leg_start
             if o.any():
                 ro, ko = r[o], k[o]
-                t0 = np.clip((starts[ro, leg_end[o]] - t_k[ko]) / h, 0.0, 1.0)
+                t0 = np.minimum(np.maximum((starts[ro, leg_end[o]] - t_k[ko]) / h, 0.0), 1.0)
                 _, _, s0, v0 = substep(ro, ko, np.zeros(ro.size), t0, means[ro, leg_start[o]])
                 g = live[ro]
                 x = _crossing_in_step(params, s0, soc_after[ro, ko], v0, vrc_after[ro, ko], r0[g], pe[o], v_cut[g],
@@ -424,7 +445,7 @@ def _trapezoid_events(params, live, rows, t_k, h, kb, kv, kr, unknown, brown, cu
             r, j, k, tb = r[keep], j[keep], k[keep], tb[keep]
             p = peaks[r, j]
             leg_start = np.where(j > 0, breaks[r, np.maximum(j - 1, 0)], 0.0)
-            ta = np.clip((leg_start - t_k[k]) / h, 0.0, tb)
+            ta = np.minimum(np.maximum((leg_start - t_k[k]) / h, 0.0), tb)
             sa, va_rc, sb, vb_rc = substep(r, k, ta, tb, means[r, j])
             fb = _margin_v(params, sb, vb_rc, r0[live[r]], p, vcut_l[r])
             hit = np.isfinite(p) & (fb <= 0)
@@ -446,10 +467,10 @@ def _trapezoid_events(params, live, rows, t_k, h, kb, kv, kr, unknown, brown, cu
         r, k = rows[m], kr[m]
         ro, rn = rem_old[r, k], rem_new[r, k]
         with np.errstate(divide="ignore", invalid="ignore"):
-            f_res[m] = np.clip(np.where(ro > rn, (ro - reserve[live[r]]) / (ro - rn), 1.0), 0.0, 1.0)
+            f_res[m] = np.minimum(np.maximum(np.where(ro > rn, (ro - reserve[live[r]]) / (ro - rn), 1.0), 0.0), 1.0)
         t_res[m] = t_k[k] + f_res[m] * h
 
-    cand = np.stack([t_start, t_inside, t_break, t_res])
+    cand = np.concatenate([t_start, t_inside, t_break, t_res]).reshape(4, n)
     kind = np.argmin(cand, axis=0)  # ties: the earlier kind (a start event is checked first)
     done = np.isfinite(cand.min(axis=0))
     # Start events: at the step's start, the state there.
@@ -574,7 +595,8 @@ def simulate_piecewise_to_cutoff(
     trap = w_end > 0
 
     def full(x):
-        return np.broadcast_to(np.asarray(x, dtype=float), (nb,)).copy()
+        a = np.asarray(x, dtype=float)
+        return a.copy() if a.shape == (nb,) else np.full(nb, a)  # np.full broadcasts a 0-d or (1,) value
 
     soc, v_rc = full(st.soc), full(st.v_rc_v if rc_on else 0.0)
     q, e = full(st.consumed_ah), full(st.consumed_wh)
@@ -622,7 +644,7 @@ def simulate_piecewise_to_cutoff(
             vrc_e = np.empty((n_live, kb + 1))
             vrc_e[:, :1] = vrc0
             # (start, end) edge of every step, to read the edges' EMF as (B, 2, kb) in one indexing.
-            pair = np.stack([np.arange(kb), np.arange(1, kb + 1)]) if trap else np.arange(kb)[None, :]
+            pair = (np.arange(kb)[None, :] + np.arange(2)[:, None]) if trap else np.arange(kb)[None, :]
             p_pair = p[:, None, :]
             p2, four_r0p = 2.0 * p_pair, 4.0 * r0l[:, :, None] * p_pair
 
@@ -664,12 +686,13 @@ def simulate_piecewise_to_cutoff(
                     cur[:, :w] = np.where(ok, p[:, :w] / np.where(ok, g, 1.0), cur[:, :w])
             if k0 == 0:
                 first_block = np.full((nb, kb), np.nan)
-            # A step's end current starts as the next step's start current (the same state; the
-            # demand differs only at a leg change).
+            # A step's end current starts from the next step's start current: the same state, so
+            # about the same voltage, under this step's demand (they differ at a leg change).
             i_ab = np.empty((n_live, pair.shape[0], kb))
             i_ab[:, 0] = cur
             if trap:
-                i_ab[:, 1, :-1] = cur[:, 1:]
+                nxt = cur[:, 1:] * (p[:, :-1] / p[:, 1:])
+                i_ab[:, 1, :-1] = np.where(np.isfinite(nxt), nxt, cur[:, :-1])
                 i_ab[:, 1, -1] = cur[:, -1]
             for _it in range(max(BLOCK_MAX_ITERS, kb + 1)):
                 edges_from(i_ab)
@@ -692,10 +715,10 @@ def simulate_piecewise_to_cutoff(
             # (start, peak at the start), (end, peak before the end).
             if trap:
                 idx = np.concatenate([pair, pair])
-                demand = np.stack([p, p, p_chk, p_chk_end], axis=1)
+                demand = np.concatenate([p, p, p_chk, p_chk_end], axis=1).reshape(n_live, 4, kb)
             else:
                 idx = np.concatenate([pair, pair])
-                demand = np.stack([p, p_chk], axis=1)
+                demand = np.concatenate([p, p_chk], axis=1).reshape(n_live, 2, kb)
             cur_all, volt_all, feas_all = bat.solve_current(emf_e[:, idx], 0.0, r0l[:, :, None], demand)
             half = pair.shape[0]
             cur, volt, feas = cur_all[:, 0], volt_all[:, 0], feas_all[:, 0]

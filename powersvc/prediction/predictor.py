@@ -256,6 +256,20 @@ def hover_model_power_w(profile: Profile, alt_amsl_m: float = math.nan) -> float
     return float(np.asarray(rm.maneuver_power(profile, kin).total_power_w))
 
 
+def quantile_linear(a: np.ndarray, q_percent: float) -> float:
+    """``np.percentile(a, q_percent)`` (its default "linear" method) of a 1-d array without NaN, by a
+    partial sort of the two order statistics it interpolates: the same value at a tenth of
+    np.percentile's call overhead, which dominates for the few hundred samples of a window."""
+    n = a.size
+    if n == 0:
+        return math.nan
+    k = (n - 1) * q_percent / 100.0
+    lo = int(math.floor(k))
+    hi = min(lo + 1, n - 1)
+    part = np.partition(a, (lo, hi)) if hi != lo else np.partition(a, lo)
+    return float(part[lo] + (part[hi] - part[lo]) * (k - lo))
+
+
 # --------------------------------------------------------------------------------------------
 class PowerWindow:
     """Time-windowed mean of a power series (NaN entries ignored).
@@ -316,14 +330,15 @@ class PowerWindow:
             return self.mean_w
         p = self._p[self._i:self._n]
         # Median spacing: NaN samples are not stored, so gaps must not stretch the spacing (a mean would).
-        dt = float(np.median(np.diff(self._t[self._i:self._n])))
+        t = self._t[self._i:self._n]
+        dt = quantile_linear(t[1:] - t[:-1], 50.0)
         n = max(1, int(round(smooth_s / dt))) if dt > 0 else 1
         if n > 1 and len(p) >= n:
             c = np.empty(len(p) + 1)
             c[0] = 0.0
             np.cumsum(p, out=c[1:])
             p = (c[n:] - c[:-n]) / n
-        return float(np.percentile(p, percentile))
+        return quantile_linear(p, percentile)
 
     def __len__(self) -> int:
         return self._n - self._i
@@ -435,8 +450,8 @@ class WarmStart:
             return None
         # New step j starts at t + j dt; in the old grid that is fractional index x.
         x = (t_s - self.t_s + np.arange(c.shape[1]) * dt_s) / self.dt_s
-        i0 = np.clip(np.floor(x).astype(int), 0, c.shape[1] - 2)
-        f = np.clip(x - i0, 0.0, 1.0)
+        i0 = np.minimum(np.maximum(np.floor(x).astype(int), 0), c.shape[1] - 2)
+        f = np.minimum(np.maximum(x - i0, 0.0), 1.0)
         return c[:, i0] * (1.0 - f) + c[:, i0 + 1] * f
 
     def remember(self, key: tuple, t_s: float, dt_s: float, voltage_v: np.ndarray) -> None:
@@ -467,8 +482,7 @@ def predict_scenarios(
     m = len(soc)
     s = len(scenarios)
     # Batch layout (scenario, member), flattened scenario-major.
-    tile = lambda a: np.tile(a, s)  # noqa: E731
-    soc_b, vrc_b, r0_b, q_b, kp_b = map(tile, (soc, v_rc, r0, q, kp))
+    soc_b, vrc_b, r0_b, q_b, kp_b = np.tile(np.stack([soc, v_rc, r0, q, kp]), s)
     # Breakpoints per scenario padded to a common length: power is piecewise constant.
     n_leg = max((len(sc.durations_s) for sc in scenarios), default=0)
     ends = np.full((s, n_leg + 1), np.inf)
@@ -487,10 +501,10 @@ def predict_scenarios(
 
     if dt_s is None:
         # Time step from the longest mean-member flight time by the ideal energy bound.
-        e_wh = float(np.clip(x[0], 0, 1) * x[3]) * params.nominal_voltage_v
+        e_wh = min(max(float(x[0]), 0.0), 1.0) * float(x[3]) * params.nominal_voltage_v
         p_min = max(float(np.nanmin(np.where(pw > 0, pw, np.nan))) * float(max(x[4], 0.05)), 1e-3) if np.any(pw > 0) else 1.0
         t_est = e_wh * S_PER_H / p_min
-        dt_s = float(np.clip(t_est / TARGET_STEPS, MIN_DT_S, MAX_DT_S)) if math.isfinite(t_est) else MAX_DT_S
+        dt_s = float(min(max(t_est / TARGET_STEPS, MIN_DT_S), MAX_DT_S)) if math.isfinite(t_est) else MAX_DT_S
 
     bp = dataclasses.replace(params, capacity_ah=q_b, r0_ohm=r0_b)
     state0 = bat.BatteryState(soc=soc_b, v_rc_v=vrc_b, consumed_ah=np.zeros(s * m), consumed_wh=np.zeros(s * m))

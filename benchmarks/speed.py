@@ -341,7 +341,7 @@ def run(tlog: Path, profile, *, quick: bool = False) -> dict[str, Any]:
         ("micro", lambda: micro_costs(tlog, profile, n_ekf=500 if quick else 2000, n_pred=20 if quick else 60)),
         ("replay", lambda: replay_throughput(tlog, profile, repeats=1 if quick else 3)),
         ("replay_decode_only", lambda: replay_decode_only(tlog)),
-        ("live", lambda: live_latency(profile, duration_s=3.0 if quick else 10.0)),
+        ("live", lambda: live_latency(profile, duration_s=3.0 if quick else 30.0)),
         ("fleet", lambda: vehicles_per_core(tlog, profile, sim_s=5.0 if quick else 20.0)),
         ("sim", lambda: sim_rtf(runs=1 if quick else 3, sim_s=10.0 if quick else 40.0)),
     ]

@@ -294,6 +294,20 @@ def test_block_solver_equals_the_step_by_step_simulation(seed, dt, max_s, peaks)
     np.testing.assert_allclose(got.final_state.v_rc_v, ref.final_state.v_rc_v, rtol=1e-4, atol=1e-7)
 
 
+@pytest.mark.parametrize("scheme", ["zoh", "trapezoid"])
+def test_block_solver_rc_closed_form_equals_the_filter(scheme, monkeypatch):
+    """The RC pair along a block by the scaled cumulative sum and by the recursive filter (used when a
+    block spans more than RC_SCALED_MAX_EXPONENT time constants) are the same recurrence."""
+    bp, st, breaks, pw, pk = _piecewise_case(6)
+    st = dataclasses.replace(st, v_rc_v=np.full(len(pw), 0.05))  # a polarised start: the initial term counts
+    got = en.simulate_piecewise_to_cutoff(bp, breaks, pw, 20.0, peak_power_w=pk, state=st, scheme=scheme)
+    monkeypatch.setattr(en, "RC_SCALED_MAX_EXPONENT", 0.0)
+    ref = en.simulate_piecewise_to_cutoff(bp, breaks, pw, 20.0, peak_power_w=pk, state=st, scheme=scheme)
+    assert list(got.reason) == list(ref.reason)
+    np.testing.assert_allclose(got.time_s, ref.time_s, rtol=1e-9)
+    np.testing.assert_allclose(got.final_state.v_rc_v, ref.final_state.v_rc_v, rtol=1e-9, atol=1e-12)
+
+
 def test_block_solver_rejects_bad_shapes():
     b = load_profile("generic-1500").battery
     with pytest.raises(ValueError, match="breaks_s"):

@@ -55,11 +55,22 @@ def initial_state(params: BatteryParams, soc=None) -> BatteryState:
 
 
 # --------------------------------------------------------------------------------------------
+#: The per-cell OCV tables as read-only arrays, made once per chemistry (the predictor looks them up
+#: a dozen times per prediction).
+_TABLE_ARRAYS: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+
+
 def _table(params: BatteryParams) -> tuple[np.ndarray, np.ndarray]:
     # Per-cell table times cells_series equals BatteryParams.ocv_table (interpolation is linear
     # in the ordinates) but also works when cells_series is an array (a batch of packs).
-    soc, v_cell = OCV_TABLES_V_PER_CELL[params.chemistry]
-    return np.asarray(soc, dtype=float), np.asarray(v_cell, dtype=float)
+    t = _TABLE_ARRAYS.get(params.chemistry)
+    if t is None:
+        soc, v_cell = OCV_TABLES_V_PER_CELL[params.chemistry]
+        t = (np.array(soc, dtype=float), np.array(v_cell, dtype=float))
+        for a in t:
+            a.setflags(write=False)
+        _TABLE_ARRAYS[params.chemistry] = t
+    return t
 
 
 def _is_scalar(*xs) -> bool:
@@ -87,7 +98,8 @@ def ocv_v(params: BatteryParams, soc):
     if not (type(soc) is np.ndarray and soc.ndim) and _is_scalar(soc, params.cells_series):  # arrays: no scan
         return np.float64(_ocv_float(params.chemistry, float(params.cells_series), float(soc)))
     soc_t, v_t = _table(params)
-    return np.interp(np.asarray(soc, dtype=float), soc_t, v_t) * np.asarray(params.cells_series, dtype=float)
+    cells = params.cells_series
+    return np.interp(soc, soc_t, v_t) * (cells if isinstance(cells, int | float) else np.asarray(cells, dtype=float))
 
 
 def docv_dsoc_v(params: BatteryParams, soc):

@@ -232,6 +232,9 @@ BLOCK_STEPS = 128
 #: Fixed-point iteration of a block stops when no current moves by more than this fraction of itself
 #: (plus ``BLOCK_CURRENT_ATOL_A``): the time to cutoff then carries a relative error of the same order,
 #: 0.02 s in a 30 min flight, far below anything reported (and below MAVLink's 10 mA current resolution).
+#: Largest block length in RC time constants (h kb / tau) for which the block solver's RC pair uses the
+#: scaled cumulative sum: its terms reach exp(this) x R1 x current, far inside the float range (1e308).
+RC_SCALED_MAX_EXPONENT = 300.0
 BLOCK_CURRENT_RTOL = 1e-5
 BLOCK_CURRENT_ATOL_A = 1e-9
 #: Bound on the iterations of one block. Iteration m is exact for the first m steps (the system is
@@ -637,6 +640,14 @@ def simulate_piecewise_to_cutoff(
             vcut_l = v_cut[live, None]
             zi = decay * vrc0
             n_live = live.size
+            # The RC recurrence V' = d V + R1 u along the block in closed form,
+            # V_k = d^k (V_0 + R1 sum_{j<k} d^-(j+1) u_j): a cumulative sum instead of a filter call. The
+            # scaled terms grow as d^-k = exp(k h / tau); beyond RC_SCALED_MAX_EXPONENT (they would
+            # approach the float range) the filter runs instead. Both are exact; they differ by rounding.
+            rc_scaled = rc_on and tau_rc > 0 and kb * h / tau_rc <= RC_SCALED_MAX_EXPONENT
+            if rc_scaled:
+                ramp = np.arange(1, kb + 1) * (h / tau_rc)
+                rc_up, rc_down = r1 * np.exp(ramp), np.exp(-ramp)
             # The state at the kb + 1 edges of the block's steps (edge k: the start of step k, edge k + 1
             # its end): a step's end state is the next step's start state, so one OCV lookup and one
             # current solve per edge serve both the start and the end currents of the trapezoid.
@@ -662,7 +673,11 @@ def simulate_piecewise_to_cutoff(
                 soc_e[:, 0] = 0.0
                 np.cumsum(dq, axis=1, out=soc_e[:, 1:])
                 np.subtract(soc0, soc_e / capl, out=soc_e)
-                if rc_on:
+                if rc_scaled:
+                    np.cumsum(u * rc_up, axis=1, out=vrc_e[:, 1:])
+                    vrc_e[:, 1:] += vrc0
+                    vrc_e[:, 1:] *= rc_down
+                elif rc_on:
                     vrc_e[:, 1:] = lfilter([r1], [1.0, -decay], u, axis=1, zi=zi)[0]
                 else:
                     vrc_e[:, 1:] = 0.0

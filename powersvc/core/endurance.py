@@ -397,9 +397,13 @@ def _trapezoid_events(params, live, rows, t_k, h, kb, kv, kr, unknown, brown, cu
 
     # Inside a step, seen at its end (under the peak of the leg in force just before the end:
     # ``v_end``, ``feas_end``).
-    # The checks' margins above the cutoff (-1 where infeasible or unknown), as _margin_v gives them.
-    m_chk = np.where(feas_chk & np.isfinite(v_chk), v_chk - vcut_l[:, None], -1.0)
-    m_end = np.where(feas_end & np.isfinite(v_end), v_end - vcut_l[:, None], -1.0)
+
+    def margin(v, ok, r, k):
+        """The checks' margins above the cutoff at steps (r, k) (-1 where infeasible or unknown, as
+        _margin_v gives them)."""
+        v = v[r, k]
+        return np.where(ok[r, k] & np.isfinite(v), v - vcut_l[r], -1.0)
+
     inside = ~(unknown | brown | cut) & ((v_end <= vcut_l[:, None]) | ~feas_end)
     ke = np.where(inside.any(axis=1), inside.argmax(axis=1), kb)
     t_inside, f_inside = inf.copy(), np.zeros(n)
@@ -414,7 +418,8 @@ def _trapezoid_events(params, live, rows, t_k, h, kb, kv, kr, unknown, brown, cu
             rs, ks = r[same], k[same]
             g = live[rs]
             f[same] = _crossing_in_step(params, soc_k[rs, ks], soc_after[rs, ks], vrc_k[rs, ks], vrc_after[rs, ks],
-                                        r0[g], pe[same], v_cut[g], m_chk[rs, ks], m_end[rs, ks])
+                                        r0[g], pe[same], v_cut[g], margin(v_chk, feas_chk, rs, ks),
+                                        margin(v_end, feas_end, rs, ks))
         if (~same).any():
             f[~same] = crossing(r[~same], k[~same], np.zeros((~same).sum()), np.ones((~same).sum()), pe[~same])
         if breaks.shape[1]:
@@ -430,7 +435,7 @@ def _trapezoid_events(params, live, rows, t_k, h, kb, kv, kr, unknown, brown, cu
                 _, _, s0, v0 = substep(ro, ko, np.zeros(ro.size), t0, means[ro, leg_start[o]])
                 g = live[ro]
                 x = _crossing_in_step(params, s0, soc_after[ro, ko], v0, vrc_after[ro, ko], r0[g], pe[o], v_cut[g],
-                                      _margin_v(params, s0, v0, r0[g], pe[o], v_cut[g]), m_end[ro, ko])
+                                      _margin_v(params, s0, v0, r0[g], pe[o], v_cut[g]), margin(v_end, feas_end, ro, ko))
                 f[o] = t0 + x * (1.0 - t0)
         f_inside[m] = f
         t_inside[m] = t_k[k] + f * h

@@ -27,6 +27,7 @@ p50 = f(mean) is the median of f(x) when f is monotone along the state, which th
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import math
 from collections import deque
@@ -360,11 +361,12 @@ class Scenario:
     after_w: float
     peak_floor_w: float = math.nan
 
-    @property
+    # Read several times per prediction: computed once (the fields are frozen).
+    @functools.cached_property
     def end_s(self) -> float:
         return float(np.sum(self.durations_s))
 
-    @property
+    @functools.cached_property
     def energy_model_wh(self) -> float:
         return float(np.sum(self.durations_s * self.model_power_w)) / S_PER_H
 
@@ -422,7 +424,7 @@ def band_from_runs(values: np.ndarray) -> Band:
 def _members(params: BatteryParams, x: np.ndarray, P: np.ndarray, z: float):
     """Battery params + state + k_p per sigma point (physically clamped)."""
     pts = x[None, :] + sigma_offsets(P, z)
-    soc = np.clip(pts[:, 0], 0.0, 1.0)
+    soc = np.minimum(np.maximum(pts[:, 0], 0.0), 1.0)
     v_rc = pts[:, 1]
     r0 = np.maximum(pts[:, 2], 0.0)
     q = np.maximum(pts[:, 3], 0.05 * max(x[3], 1e-6))

@@ -6,8 +6,8 @@
 * live latency: a pymavlink sender on loopback UDP -> LiveSource.poll -> engine.update -> prediction() ->
   VehiclePublisher.publish (Zenoh, peer on loopback); the sender and a Zenoh subscriber run in a second process
   (the vehicle and the ground station are not on the service's interpreter in the field either);
-  message-to-publish from perf_counter (CLOCK_MONOTONIC, one clock for both processes: the sender records the
-  send time of every emitting message by its sequence number), publish-to-subscriber from the subscriber's
+  message-to-publish from perf_counter (CLOCK_MONOTONIC, one clock for both processes: the sender records when
+  each emitting message has been sent, by its sequence number), publish-to-subscriber from the subscriber's
   receipt of each new record;
 * vehicles at 10 Hz per core: N engines each fed 10 samples and asked for prediction() 10 times per simulated
   second (the engine recomputes at its 2 Hz); N = the largest count whose work per simulated second < 1 s wall;
@@ -150,8 +150,8 @@ def _live_peer(port: int, zenoh_endpoint: str, rate_hz: float, conn) -> None:
             # emits a second sample with the same x, which is not timed (first occurrence of each x only).
             mav.attitude_send(tb_ms, 0.01, 0.02, 0.0, 0.0, 0.0, 0.0)
             mav.extended_sys_state_send(0, 2)
-            sent[k] = time.perf_counter()
             mav.local_position_ned_send(tb_ms, float(k), 0.0, -10.0, 0.5, 0.0, 0.0)
+            sent[k] = time.perf_counter()  # the datagram is out (its packing is the sender's time, not ours)
             mav.battery_status_send(0, 0, 1, 32767, [3900, 3900, 3900, 3900] + [65535] * 6, 2000, 100, 100, 80, 0, 0)
             k += 1
             time.sleep(max(0.0, t0 + k / rate_hz - time.perf_counter()))

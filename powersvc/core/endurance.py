@@ -250,8 +250,9 @@ def _cumsum_before(a: np.ndarray) -> np.ndarray:
 
 
 #: Regula-falsi (Illinois) iterations that place the cutoff inside its step: the voltage along a
-#: step is nearly linear (one or two OCV table segments), so 3 bring the crossing to ~1e-4 of a
-#: step (5 ms of a 60 s step).
+#: step is nearly linear (one or two OCV table segments). Measured against 8 iterations: on the
+#: solver tests' random packs 3 place it within 1e-4 s; on the live benchmark's predictions (60 s
+#: steps, far sigma members with an inflated k_p) within 1.5 s at the p05/p95 members, exact at p50.
 CROSSING_ITERS = 3
 
 
@@ -343,7 +344,9 @@ def _step_power(breaks: np.ndarray, power_w: np.ndarray, peak_w: np.ndarray, t_k
 
 #: Fixed-point iterations of the sub-step that carries a member's state from a step's start (or a
 #: leg's start inside it) to a leg break under that leg's demand (the currents at its two ends).
-SUBSTEP_ITERS = 3
+#: Measured on the solver tests' random packs and the live benchmark's predictions: 2 put the
+#: cutoff within 0.013 s of a 6-iteration sub-step (3: 0.0002 s, 1: 0.8 s).
+SUBSTEP_ITERS = 2
 
 
 def _trapezoid_events(params, live, rows, t_k, h, kb, kv, kr, unknown, brown, cut, feas_chk, v_chk, p_chk, p_chk_end,

@@ -301,12 +301,13 @@ def markdown(ctx: dict[str, Any]) -> str:
             L += [f"* Replay: failed ({rp['error']})"]
         lv = sp.get("live", {})
         if "p50_ms" in lv:
-            L += [f"* Live latency, pymavlink sender on loopback UDP at {lv['rate_hz']:.0f} Hz → LiveSource.poll → "
-                  f"engine.update → prediction() → Zenoh publish: p50 **{lv['p50_ms']:.2f} ms**, p99 "
+            L += [f"* Live latency, pymavlink sender (a second process, with the subscriber) on loopback UDP at "
+                  f"{lv['rate_hz']:.0f} Hz → LiveSource.poll → "
+                  f"engine.update → prediction() → Zenoh publish, {lv['duration_s']:.0f} s: p50 **{lv['p50_ms']:.2f} ms**, p99 "
                   f"**{lv['p99_ms']:.2f} ms** (max {lv['max_ms']:.1f} ms; {lv['matched']} messages timed). Compute "
                   f"alone (update + prediction + publish) p50 {lv['compute_p50_ms']:.2f} ms, p99 "
-                  f"{lv['compute_p99_ms']:.2f} ms: the p99 is the 2 Hz prediction recompute. To a Zenoh subscriber "
-                  f"in a second session (new records only): p50 {_num(lv.get('subscriber_p50_ms'))} ms, p99 "
+                  f"{lv['compute_p99_ms']:.2f} ms: the p99 is the 2 Hz prediction recompute. To the Zenoh subscriber "
+                  f"(new records only): p50 {_num(lv.get('subscriber_p50_ms'))} ms, p99 "
                   f"{_num(lv.get('subscriber_p99_ms'))} ms ({lv.get('subscriber_received', 0)} records)."]
         else:
             L += [f"* Live latency: {lv.get('error', 'no messages matched')}"]

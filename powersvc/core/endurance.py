@@ -524,6 +524,7 @@ def simulate_piecewise_to_cutoff(
     scheme: str = "zoh",
     block_steps: int = BLOCK_STEPS,
     block_growth: float = 1.0,
+    current_rtol: float = BLOCK_CURRENT_RTOL,
 ) -> EnduranceResult:
     """:func:`simulate_to_cutoff` for a batch of piecewise-constant demands, solved a block of steps at once.
 
@@ -543,6 +544,10 @@ def simulate_piecewise_to_cutoff(
     ``block_growth`` (trapezoid only): each block's step is this factor longer than the previous
     block's, so members flying far beyond the first block (a band's far side) reach their end or the
     horizon in a few blocks instead of many.
+
+    ``current_rtol``: the fixed-point iteration of a block stops when no current before a member's end
+    moves by more than this fraction (default ``BLOCK_CURRENT_RTOL``). The error left is about the
+    contraction factor (~0.15) times the last move, so the times carry a far smaller relative error.
 
     Member ``b`` draws ``power_w[b, j]`` while ``t < breaks_s[b, j]`` (the first such ``j``; pad
     ``breaks_s`` with ``inf``) and ``power_w[b, -1]`` after the last break; ``peak_power_w`` (same
@@ -721,7 +726,7 @@ def simulate_piecewise_to_cutoff(
                 edges_from(i_ab)
                 emf = emf_pairs()
                 new = currents(emf)
-                moved = (np.abs(new - i_ab) > BLOCK_CURRENT_RTOL * np.abs(new) + BLOCK_CURRENT_ATOL_A).any(axis=1)
+                moved = (np.abs(new - i_ab) > current_rtol * np.abs(new) + BLOCK_CURRENT_ATOL_A).any(axis=1)
                 # Only steps before a member's end matter: those before its terminal voltage at the
                 # mean demand first falls to the cutoff (the peak check ends it there or earlier; a
                 # NaN demand ends it too). Their state depends only on earlier steps, so once those

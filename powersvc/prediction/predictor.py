@@ -71,6 +71,10 @@ MAX_DT_S = 60.0
 #: growth it would take a dozen blocks to reach the horizon).
 BLOCK_STEPS = 48
 BLOCK_GROWTH = 4.0
+#: Fixed-point tolerance of the predictor's block solver (relative move of a current). Measured against
+#: 1e-5: the live benchmark's predictions within 0.0025 s, the solver tests' random packs within
+#: 9e-6 of their flight time; warm runs take 2.5 iterations instead of 4.3.
+PREDICTION_CURRENT_RTOL = 1e-3
 #: Sustained peak power of the flight, for the cutoff check of ``current``: the 95th
 #: percentile of the measured power averaged over 1 s, over the last 120 s in the air. PX4 and the simulator judge
 #: the cutoff on a voltage low-passed over about a second (PX4 battery.cpp voltage filter), so shorter
@@ -516,7 +520,7 @@ def predict_scenarios(
     res = endurance.simulate_piecewise_to_cutoff(bp, ends_b[:, :n_leg], kp_b[:, None] * pw_b, dt_s, state=state0,
                                                  max_s=max_s, peak_power_w=kp_b[:, None] * pk_b if has_peaks else None,
                                                  voltage_guess_v=guess, scheme="trapezoid", block_steps=BLOCK_STEPS,
-                                                 block_growth=BLOCK_GROWTH)
+                                                 block_growth=BLOCK_GROWTH, current_rtol=PREDICTION_CURRENT_RTOL)
     if warm is not None:
         warm.remember(key, t_s, dt_s, res.block_voltage_v)
     t = np.asarray(res.time_s, dtype=float).reshape(s, m)

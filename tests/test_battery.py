@@ -412,3 +412,110 @@ def test_trapezoid_reserve_before_a_cutoff_in_the_same_step(reserve_frac, dt):
     got = en.simulate_piecewise_to_cutoff(b, brk, pw, dt, state=st, scheme="trapezoid")
     assert ref.reason[0] == got.reason[0] == "reserve"
     assert abs(got.time_s[0] - ref.time_s[0]) <= 0.02 * dt
+
+
+def _step_power_reference(breaks, power_w, peak_w, t_k, dt_s):
+    """The step demand by brute force over (B, K + 1, L + 1): the time spent in every leg before
+    every edge (the formulation _step_power replaced by a sorted search)."""
+    b = breaks.shape[0]
+    starts = np.concatenate([np.zeros((b, 1)), breaks], axis=1)
+    ends = np.concatenate([breaks, np.full((b, 1), np.inf)], axis=1)
+    edges = np.append(t_k, t_k[-1] + dt_s)
+    with np.errstate(invalid="ignore"):
+        inside = np.clip(edges[None, :, None] - starts[:, None, :], 0.0, (ends - starts)[:, None, :])
+        energy = np.where(inside > 0, inside * power_w[:, None, :], 0.0).sum(axis=2)
+    rows = np.arange(b)[:, None]
+    at_start = (breaks[:, None, :] <= edges[None, :-1, None]).sum(axis=2)
+    before_end = (breaks[:, None, :] < edges[None, 1:, None]).sum(axis=2)
+    return np.diff(energy, axis=1) / dt_s, peak_w[rows, at_start], peak_w[rows, before_end]
+
+
+def test_step_power_equals_the_brute_force_on_adversarial_breaks():
+    """Breaks on step edges, repeated (zero-length legs), at 0, before the block's start (a later
+    block, t0 > 0), beyond it, inf-padded or all inf, NaN and zero demands, one member, L = 0."""
+    rng = np.random.default_rng(11)
+    for trial in range(400):
+        b, n_brk, kb = int(rng.integers(1, 5)), int(rng.integers(0, 5)), int(rng.integers(1, 9))
+        dt = float(rng.choice([1.0, 2.5, 10.0]))
+        t0 = float(rng.choice([0.0, dt * rng.integers(1, 20), rng.uniform(0.0, 100.0)]))
+        t_k = t0 + np.arange(kb) * dt
+        kind = trial % 5
+        if kind == 0:
+            brk = rng.uniform(0.0, t0 + kb * dt + 10.0, (b, n_brk))
+        elif kind == 1:  # on the edges (and repeated)
+            brk = t0 + rng.integers(-2, kb + 3, (b, n_brk)) * dt
+        elif kind == 2:
+            brk = np.full((b, n_brk), np.inf)
+        elif kind == 3:  # all before the block
+            brk = rng.uniform(0.0, max(t0, 1.0), (b, n_brk))
+        else:  # inf-padded
+            brk = rng.uniform(0.0, t0 + kb * dt, (b, n_brk))
+            brk[:, n_brk // 2:] = np.inf
+        brk = np.sort(np.maximum(brk, 0.0), axis=1)
+        pw = rng.uniform(-50.0, 400.0, (b, n_brk + 1))
+        pw[rng.random(pw.shape) < 0.15] = np.nan
+        pw[rng.random(pw.shape) < 0.1] = 0.0
+        pk = np.fmax(pw * 1.3, pw)
+        with np.errstate(invalid="ignore"):  # inf - inf of padded breaks (the solver holds this errstate)
+            got = en._step_power(brk, pw, pk, t_k, dt)
+        ref = _step_power_reference(brk, pw, pk, t_k, dt)
+        for g, r in zip(got, ref):
+            np.testing.assert_allclose(np.asarray(g), r, rtol=1e-9, atol=1e-9, equal_nan=True)
+    # L = 0: read-only broadcast views (nothing may write into them).
+    mean, start, end = en._step_power(np.zeros((2, 0)), np.array([[5.0], [7.0]]), np.array([[6.0], [8.0]]),
+                                      np.arange(3.0), 1.0)
+    assert not mean.flags.writeable and mean.shape == start.shape == end.shape == (2, 3)
+    np.testing.assert_array_equal(start, [[6.0] * 3, [8.0] * 3])
+
+
+@pytest.mark.parametrize("scheme", ["zoh", "trapezoid"])
+def test_block_solver_one_leg_equals_an_all_inf_break(scheme):
+    """L = 0 (the step demand's broadcast fast path, read-only) gives what one inf break gives
+    (the general path), with peaks, a voltage guess and growing blocks; a single member too."""
+    bp, st, _, pw, pk = _piecewise_case(8, n=12)
+    n = len(pw)
+    guess = np.random.default_rng(8).uniform(13.0, 16.5, (n, 20))
+    kw = dict(state=st, scheme=scheme, block_steps=8, block_growth=4.0 if scheme == "trapezoid" else 1.0,
+              voltage_guess_v=guess)
+    one = en.simulate_piecewise_to_cutoff(bp, np.zeros((n, 0)), pw[:, :1], 15.0, peak_power_w=pk[:, :1], **kw)
+    inf = en.simulate_piecewise_to_cutoff(bp, np.full((n, 1), np.inf), pw[:, :2], 15.0, peak_power_w=pk[:, :2], **kw)
+    assert list(one.reason) == list(inf.reason)
+    np.testing.assert_allclose(one.time_s, inf.time_s, rtol=1e-9)
+    np.testing.assert_allclose(one.energy_wh, inf.energy_wh, rtol=1e-9)
+    b1 = dataclasses.replace(bp, capacity_ah=bp.capacity_ah[:1], r0_ohm=bp.r0_ohm[:1])
+    s1 = bat.BatteryState(st.soc[:1], st.v_rc_v[:1], st.consumed_ah[:1], st.consumed_wh[:1])
+    single = en.simulate_piecewise_to_cutoff(b1, np.zeros((1, 0)), pw[:1, :1], 15.0, peak_power_w=pk[:1, :1],
+                                             **{**kw, "state": s1, "voltage_guess_v": guess[:1]})
+    assert single.reason[0] == one.reason[0]
+    # (The batch iterates until its slowest member converges: the same fixed point to its tolerance.)
+    np.testing.assert_allclose(single.time_s[0], one.time_s[0], rtol=1e-5)
+
+
+@pytest.mark.parametrize("scheme", ["zoh", "trapezoid"])
+def test_block_solver_rc_closed_form_near_its_threshold(scheme, monkeypatch):
+    """A block of just under RC_SCALED_MAX_EXPONENT time constants (scaled terms ~ e^300), a
+    polarised start and charging legs: the scaled sum still equals the filter."""
+    bp, st, breaks, pw, pk = _piecewise_case(9, n=20)
+    h, kb = 10.0, en.BLOCK_STEPS
+    tau = kb * h / (0.999 * en.RC_SCALED_MAX_EXPONENT)
+    bp = dataclasses.replace(bp, rc_c1_f=tau / bp.rc_r1_ohm)
+    st = dataclasses.replace(st, v_rc_v=np.linspace(-0.2, 0.4, len(pw)))
+    pw = pw.copy()
+    pw[::3, 1] = -80.0  # charging
+    kw = dict(peak_power_w=np.maximum(pk, pw), state=st, scheme=scheme, max_s=kb * h)
+    got = en.simulate_piecewise_to_cutoff(bp, breaks, pw, h, **kw)
+    monkeypatch.setattr(en, "RC_SCALED_MAX_EXPONENT", 0.0)
+    ref = en.simulate_piecewise_to_cutoff(bp, breaks, pw, h, **kw)
+    assert list(got.reason) == list(ref.reason)
+    np.testing.assert_allclose(got.time_s, ref.time_s, rtol=1e-9)
+    np.testing.assert_allclose(got.final_state.v_rc_v, ref.final_state.v_rc_v, rtol=1e-9, atol=1e-12)
+
+
+def test_ocv_of_int_and_list_inputs_equals_float(pack):
+    """ocv_v no longer converts its input: ints, lists, tuples and int cell counts give the float result."""
+    ref = bat.ocv_v(pack, np.array([0.0, 1.0]))
+    for soc in (np.array([0, 1]), [0, 1], (0, 1), np.array([0.0, 1.0], dtype=np.float32)):
+        np.testing.assert_allclose(bat.ocv_v(pack, soc), ref, rtol=1e-7)
+    assert float(bat.ocv_v(pack, 1)) == pytest.approx(float(ref[1]))
+    for cells in (np.int64(pack.cells_series), np.array([pack.cells_series, pack.cells_series])):
+        np.testing.assert_allclose(bat.ocv_v(dataclasses.replace(pack, cells_series=cells), np.array([0.0, 1.0])), ref)

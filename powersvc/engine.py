@@ -195,6 +195,7 @@ class VehicleEngine:
         self._cache_t = -math.inf
         self._leg_power = pred.LegPowerCache(profile)
         self._warm = pred.WarmStart()
+        self._warned_nonfinite = False
 
     # ------------------------------------------------------------------ input
     @property
@@ -430,6 +431,18 @@ class VehicleEngine:
             flags.append("capacity_estimated")
         x = ekf.x
         P = ekf.P
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(P))):
+            # A numerical failure of the filter: no prediction from it (unknown, not a made-up time).
+            if not self._warned_nonfinite:
+                log.warning("vehicle %s: battery filter state is not finite; no time remaining until it recovers",
+                            self.vehicle)
+                self._warned_nonfinite = True
+            reasons["time_remaining_s"] = "battery filter state is not finite"
+            return Prediction(converged=False, soc=math.nan, soc_sigma=math.nan, energy_remaining_wh=math.nan,
+                              time_remaining_s={}, reasons=reasons,
+                              flags=tuple(flags + ["filter_not_finite"] + [f for f in ("not_converged",) if f not in flags]),
+                              **common)
+        self._warned_nonfinite = False
         kp = float(x[4])
         alt = s.alt_amsl_m if s is not None else math.nan
         hover_w = self._hover_model_w(alt)

@@ -519,3 +519,21 @@ def test_ocv_of_int_and_list_inputs_equals_float(pack):
     assert float(bat.ocv_v(pack, 1)) == pytest.approx(float(ref[1]))
     for cells in (np.int64(pack.cells_series), np.array([pack.cells_series, pack.cells_series])):
         np.testing.assert_allclose(bat.ocv_v(dataclasses.replace(pack, cells_series=cells), np.array([0.0, 1.0])), ref)
+
+
+@pytest.mark.parametrize("field", ["soc", "v_rc_v", "r0_ohm"])
+def test_trapezoid_nan_state_is_not_a_cutoff_at_a_leg_break(field):
+    """A member whose state (or R0) is NaN has no voltage: a leg break inside a step must not turn it
+    into a cutoff at the break's leg start. Before 87a94c6 (and without the break, or with the break
+    on a step edge) it flies to the horizon like any member with no voltage event."""
+    b = load_profile("generic-1500").battery
+    bp = dataclasses.replace(b, r0_ohm=np.array([np.nan if field == "r0_ohm" else b.r0_ohm]))
+    st = bat.BatteryState(np.array([np.nan if field == "soc" else 0.9]),
+                          np.array([np.nan if field == "v_rc_v" else 0.0]), np.zeros(1), np.zeros(1))
+    kw = dict(power_w=np.array([[200.0, 100.0]]), dt_s=10.0, state=st, scheme="trapezoid", max_s=3600.0)
+    on_edge = en.simulate_piecewise_to_cutoff(bp, np.array([[90.0]]), **kw)
+    inside = en.simulate_piecewise_to_cutoff(bp, np.array([[95.0]]), **kw)
+    assert on_edge.reason[0] == "max_time"
+    assert inside.reason[0] == on_edge.reason[0]  # fails: 'cutoff_voltage' at t = 90 s
+
+

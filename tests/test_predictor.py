@@ -265,3 +265,34 @@ def test_quantile_linear_equals_numpy_percentile(n):
     for q in (0.0, 5.0, 37.3, 50.0, 95.0, 100.0):
         assert pred.quantile_linear(a, q) == pytest.approx(float(np.percentile(a, q)), rel=1e-13, abs=0.0)
     assert math.isnan(pred.quantile_linear(np.zeros(0), 50.0))
+
+
+def test_predictor_nan_state_is_unknown_not_a_confident_cutoff():
+    """A NaN in the battery state (here V_rc) gives no voltage: the mission band stays unknown instead
+    of a cutoff placed at a leg break (review finding on the block solver's break check)."""
+    b = load_profile("f450").battery
+    x = np.array([0.8, np.nan, 0.03, 1.5, 1.0])
+    P = np.diag([1e-4, 1e-4, 1e-6, 1e-3, 1e-3])
+    sc = [pred.Scenario("mission", np.array([125.0, 60.0]), np.array([200.0, 150.0]), 150.0)]
+    res, _ = pred.predict_scenarios(b, x, P, sc, dt_s=10.0)
+    assert res["mission"].reason != "cutoff_voltage"
+    assert not res["mission"].time_to_cutoff.known
+
+
+def test_non_finite_filter_state_gives_no_time_remaining_with_a_reason():
+    """A filter that failed numerically (NaN in the state) publishes unknown times with the reason,
+    and predictions return once the state is finite again."""
+    f = synth_flight(pattern="hover", duration_s=30.0, seed=2)
+    eng = VehicleEngine(load_profile("f450"))
+    for s in f.samples:
+        eng.update(s)
+    assert eng.prediction(force=True).time_remaining_s["hover"].known
+    good = eng.ekf.kf.x.copy()
+    eng.ekf.kf.x[1, 0] = math.nan
+    p = eng.prediction(force=True)
+    assert p.time_remaining_s == {} and "not finite" in p.reasons["time_remaining_s"]
+    assert "filter_not_finite" in p.flags and p.flags.count("not_converged") == 1
+    j = p.to_json()
+    assert all(j["time_remaining_s"][k]["p50"] is None for k in SCENARIOS)
+    eng.ekf.kf.x[:] = good
+    assert eng.prediction(force=True).time_remaining_s["hover"].known

@@ -264,12 +264,13 @@ def _current(emf_v, r0_ohm, power_w):
 
 def _margin_v(params: BatteryParams, soc, v_rc, r0, power_w, v_cut) -> np.ndarray:
     """Terminal voltage under ``power_w`` minus the cutoff [V] (:func:`battery.solve_current`'s voltage);
-    -1 where the pack cannot deliver the demand (below the cutoff too) or the demand is unknown: the
-    only quantity the cutoff search needs, in a third of the operations of the full solve."""
+    -1 where the pack cannot deliver the demand (below the cutoff too); NaN where the demand or the
+    state is unknown (as solve_current's NaN voltage: unknown is not at the cutoff). The only quantity
+    the cutoff search needs, in a third of the operations of the full solve."""
     e = bat.ocv_v(params, soc) - v_rc
-    disc = e * e - 4.0 * r0 * power_w
+    disc = e * e - 4.0 * r0 * power_w  # NaN exactly where the state, R0 or the demand is NaN
     v = e - r0 * (2.0 * power_w / (e + np.sqrt(np.maximum(disc, 0.0))))
-    return np.where((disc >= 0.0) & (e > 0.0), v - v_cut, -1.0)
+    return np.where((disc >= 0.0) & (e > 0.0), v - v_cut, np.where(np.isnan(disc), np.nan, -1.0))
 
 
 def _crossing_in_step(params: BatteryParams, soc_a, soc_b, vrc_a, vrc_b, r0, power_w, v_cut, f_a, f_b) -> np.ndarray:
@@ -320,7 +321,8 @@ def _step_power(breaks: np.ndarray, power_w: np.ndarray, peak_w: np.ndarray, t_k
                 np.broadcast_to(peak_w[:, :1], shape))
     edges = np.append(t_k, t_k[-1] + dt_s)  # (K + 1,)
     starts = np.concatenate([np.zeros((b, 1)), breaks], axis=1)  # (B, L + 1) leg start times
-    dur = np.concatenate([breaks, np.full((b, 1), np.inf)], axis=1) - starts
+    with np.errstate(invalid="ignore"):  # inf - inf of padded breaks: zero-length legs, no energy
+        dur = np.concatenate([breaks, np.full((b, 1), np.inf)], axis=1) - starts
     # Leg in force at each edge = breaks at or before it; just before the next edge = breaks before
     # it. Counted for all rows by one sorted search: each break's edge index, offset per row so that
     # the rows follow each other in one ascending array.
@@ -332,7 +334,7 @@ def _step_power(breaks: np.ndarray, power_w: np.ndarray, peak_w: np.ndarray, t_k
     first_after = (np.searchsorted(edges, breaks, side="right") + off).ravel()
     at = np.searchsorted(first_at_or_after, q, side="right") - rows * n_brk  # (B, K + 1)
     before_end = np.searchsorted(first_after, q[:, 1:], side="right") - rows * n_brk  # (B, K)
-    with np.errstate(invalid="ignore"):  # inf - inf of padded breaks: zero-length legs, no energy
+    with np.errstate(invalid="ignore"):  # 0 x inf of a zero demand on the open last leg
         leg_e = np.where(dur > 0, power_w * dur, 0.0)
     done = np.zeros((b, n_brk + 1))
     np.cumsum(leg_e[:, :-1], axis=1, out=done[:, 1:])  # energy of the legs before each leg
@@ -345,7 +347,8 @@ def _step_power(breaks: np.ndarray, power_w: np.ndarray, peak_w: np.ndarray, t_k
 #: Fixed-point iterations of the sub-step that carries a member's state from a step's start (or a
 #: leg's start inside it) to a leg break under that leg's demand (the currents at its two ends).
 #: Measured on the solver tests' random packs and the live benchmark's predictions: 2 put the
-#: cutoff within 0.013 s of a 6-iteration sub-step (3: 0.0002 s, 1: 0.8 s).
+#: cutoff within 0.013 s of a 6-iteration sub-step (3: 0.0002 s, 1: 0.8 s); on steps grown to 640 s
+#: (later blocks) within 0.2 s, far below the error of such a step itself.
 SUBSTEP_ITERS = 2
 
 

@@ -441,8 +441,10 @@ class WarmStart:
 
     Consecutive predictions of one vehicle differ by a fraction of a second of flight: the
     voltages of the new grid are the old ones read at the shifted times (linear interpolation),
-    and the block solver starts from demand / voltage. It changes the iteration count only, never
-    the result (the solver iterates to the same fixed point)."""
+    and the block solver starts from demand / voltage. It changes the iteration count, and the
+    result only within the solver's tolerance (the same fixed point to PREDICTION_CURRENT_RTOL: warm
+    and cold runs differ by milliseconds, measured up to 15 ms; a replay worker that fails over to
+    this process restarts its warm start, so its records may differ from a one-process run by that)."""
 
     def __init__(self) -> None:
         self.key: tuple | None = None

@@ -68,8 +68,11 @@ MAX_DT_S = 60.0
 #: Steps per solver block: the cutoff of the longest member lands near TARGET_STEPS, with room for
 #: members that fly longer (the band's optimistic side); the few beyond continue in later blocks of
 #: steps BLOCK_GROWTH times longer each (a member with k_p at its clamp may fly hours: without
-#: growth it would take a dozen blocks to reach the horizon).
-BLOCK_STEPS = 48
+#: growth it would take a dozen blocks to reach the horizon). 40 leaves 25 % of room (the ideal-energy
+#: estimate that sets the step already overstates the flight by the sag); the live benchmark's widely
+#: spread members (k_p inflated) end inside one block of 32 steps. Every element of a block costs, so
+#: 40 instead of 48 steps makes a prediction ~5 % cheaper.
+BLOCK_STEPS = 40
 BLOCK_GROWTH = 4.0
 #: Fixed-point tolerance of the predictor's block solver (relative move of a current). Measured against
 #: 1e-5: the live benchmark's predictions within 0.0025 s, the solver tests' random packs within

@@ -240,6 +240,20 @@ def live_latency(profile, duration_s: float = 8.0, rate_hz: float = 20.0) -> dic
     return res
 
 
+def live_latency_runs(profile, runs: int = 3, duration_s: float = 30.0) -> dict[str, Any]:
+    """:func:`live_latency` ``runs`` times (fresh sockets, sessions and peer each time): the run with the
+    median p99 is reported, with every run's p99. A p99 of one 30 s run rests on its ~6 slowest of ~600
+    messages, and on this shared machine it moves by about +-0.5 ms from run to run."""
+    out = [live_latency(profile, duration_s=duration_s) for _ in range(runs)]
+    ok = sorted((r for r in out if "p99_ms" in r), key=lambda r: r["p99_ms"])
+    if not ok:
+        return out[0]
+    res = dict(ok[len(ok) // 2])
+    res["p99_runs_ms"] = [r["p99_ms"] for r in out if "p99_ms" in r]
+    res["runs"] = runs
+    return res
+
+
 # ------------------------------------------------------------------------------------------------ fleet
 def vehicles_per_core(tlog: Path, profile, sim_s: float = 20.0, max_n: int = 400) -> dict[str, Any]:
     """Largest N with (N engines at 10 Hz for sim_s simulated s) taking < sim_s wall."""
@@ -341,7 +355,7 @@ def run(tlog: Path, profile, *, quick: bool = False) -> dict[str, Any]:
         ("micro", lambda: micro_costs(tlog, profile, n_ekf=500 if quick else 2000, n_pred=20 if quick else 60)),
         ("replay", lambda: replay_throughput(tlog, profile, repeats=1 if quick else 3)),
         ("replay_decode_only", lambda: replay_decode_only(tlog)),
-        ("live", lambda: live_latency(profile, duration_s=3.0 if quick else 30.0)),
+        ("live", lambda: live_latency_runs(profile, runs=1 if quick else 3, duration_s=3.0 if quick else 30.0)),
         ("fleet", lambda: vehicles_per_core(tlog, profile, sim_s=5.0 if quick else 20.0)),
         ("sim", lambda: sim_rtf(runs=1 if quick else 3, sim_s=10.0 if quick else 40.0)),
     ]

@@ -707,7 +707,8 @@ def simulate_piecewise_to_cutoff(
                 (the errstate of the block holds)."""
                 return p2 / (emf + np.sqrt(np.maximum(emf * emf - four_r0p, 0.0)))
 
-            cur = bat.solve_current(bat.ocv_v(params, soc0), vrc0, r0l, p)[0]
+            # First guess: every step at the block's initial state (only the iteration count depends on it).
+            cur = _current(bat.ocv_v(params, soc0) - vrc0, r0l, p)
             if k0 == 0 and voltage_guess_v is not None:
                 g = np.asarray(voltage_guess_v, dtype=float)
                 if g.ndim == 2 and g.shape[0] == nb:

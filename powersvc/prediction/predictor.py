@@ -59,20 +59,21 @@ DEFAULT_CLIMB_M_S = 3.0
 DEFAULT_LAND_M_S = 0.7
 #: Time-step target: about this many battery steps per run, solved by the second-order block
 #: solver (``scheme="trapezoid"``, the cutoff placed inside its step from the model's voltage). On
-#: an 18 min generic-1500 flight (hover, a 240 W manoeuvre with 320 W peaks, a four-leg mission),
-#: 32 steps (43 s) put p05/p50/p95 within 0.5 s of a 0.5 s zero-order-hold reference; the former
-#: 100 first-order steps were 6 s off.
-TARGET_STEPS = 32
+#: generic-1500 flights of 12-18 min (hover at 200 W, 240 W with 320 W peaks, a four-leg mission;
+#: the sigma spread of a converged filter), 24 steps (56 s) put p05/p50/p95 within 1.1 s of a 0.25 s
+#: reference of the same solver, 32 steps within 1.4 s (the rest is the crossing search at the far
+#: members, not the step); the former 100 first-order steps were 6 s off. Each step costs time
+#: (the arrays are members x steps): 24 instead of 32 makes a prediction ~13 % cheaper.
+TARGET_STEPS = 24
 MIN_DT_S = 0.5
 MAX_DT_S = 60.0
 #: Steps per solver block: the cutoff of the longest member lands near TARGET_STEPS, with room for
 #: members that fly longer (the band's optimistic side); the few beyond continue in later blocks of
 #: steps BLOCK_GROWTH times longer each (a member with k_p at its clamp may fly hours: without
-#: growth it would take a dozen blocks to reach the horizon). 40 leaves 25 % of room (the ideal-energy
+#: growth it would take a dozen blocks to reach the horizon). 30 leaves 25 % of room (the ideal-energy
 #: estimate that sets the step already overstates the flight by the sag); the live benchmark's widely
-#: spread members (k_p inflated) end inside one block of 32 steps. Every element of a block costs, so
-#: 40 instead of 48 steps makes a prediction ~5 % cheaper.
-BLOCK_STEPS = 40
+#: spread members (k_p inflated) end inside the first block.
+BLOCK_STEPS = 30
 BLOCK_GROWTH = 4.0
 #: Fixed-point tolerance of the predictor's block solver (relative move of a current). Measured against
 #: 1e-5: the live benchmark's predictions within 0.0025 s, the solver tests' random packs within

@@ -116,9 +116,11 @@ def docv_dsoc_v(params: BatteryParams, soc):
 
 
 # --------------------------------------------------------------------------------------------
-def _root_current(e, disc, p):
-    """The physical root I = 2 P / (E + sqrt(E^2 - 4 R0 P)) where ``disc`` = E^2 - 4 R0 P >= 0."""
-    return 2.0 * p / (e + np.sqrt(np.maximum(disc, 0.0)))
+def root_current_a(emf_v, disc_v2, power_w):
+    """The physical root of P = (E - R0 I) I: I = 2 P / (E + sqrt(E^2 - 4 R0 P)), ``disc_v2`` = E^2 - 4 R0 P
+    (the one place of this formula; exact where ``disc_v2`` >= 0, the discriminant clipped at 0 elsewhere).
+    No checks and no ``errstate``: for the solvers that iterate on it (:mod:`endurance`) and hold one."""
+    return 2.0 * power_w / (emf_v + np.sqrt(np.maximum(disc_v2, 0.0)))
 
 
 def solve_current_feasible(emf_v, r0_ohm, power_w):
@@ -126,7 +128,7 @@ def solve_current_feasible(emf_v, r0_ohm, power_w):
     (elsewhere not meaningful), without the checks: for iterations over many points of one
     trajectory (``endurance``) whose infeasible points are found afterwards with :func:`solve_current`."""
     with np.errstate(divide="ignore", invalid="ignore"):
-        return _root_current(emf_v, emf_v * emf_v - 4.0 * r0_ohm * power_w, power_w)
+        return root_current_a(emf_v, emf_v * emf_v - 4.0 * r0_ohm * power_w, power_w)
 
 
 def solve_current(ocv_v, v_rc_v, r0_ohm, power_w):
@@ -143,7 +145,7 @@ def solve_current(ocv_v, v_rc_v, r0_ohm, power_w):
     disc = e * e - 4.0 * r0 * p
     feasible = (disc >= 0.0) & (e > 0.0)
     with np.errstate(divide="ignore", invalid="ignore"):
-        i_ok = np.where(feasible, _root_current(e, disc, p), 0.0)
+        i_ok = np.where(feasible, root_current_a(e, disc, p), 0.0)
         # Max-power point; with R0 = 0 and E <= 0 there is no current that helps: none flows.
         i_max = np.where(r0 > R0_MIN_OHM, np.maximum(e, 0.0) / (2.0 * r0), 0.0)
     current = np.where(feasible, i_ok, i_max)

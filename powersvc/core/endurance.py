@@ -259,7 +259,7 @@ CROSSING_ITERS = 3
 def _current(emf_v, r0_ohm, power_w):
     """:func:`battery.solve_current_feasible` without its own ``errstate`` (the block solver holds one
     around everything it calls): the physical root where the demand is feasible."""
-    return 2.0 * power_w / (emf_v + np.sqrt(np.maximum(emf_v * emf_v - 4.0 * r0_ohm * power_w, 0.0)))
+    return bat.root_current_a(emf_v, emf_v * emf_v - 4.0 * r0_ohm * power_w, power_w)
 
 
 def _margin_v(params: BatteryParams, soc, v_rc, r0, power_w, v_cut) -> np.ndarray:
@@ -269,7 +269,7 @@ def _margin_v(params: BatteryParams, soc, v_rc, r0, power_w, v_cut) -> np.ndarra
     the cutoff search needs, in a third of the operations of the full solve."""
     e = bat.ocv_v(params, soc) - v_rc
     disc = e * e - 4.0 * r0 * power_w  # NaN exactly where the state, R0 or the demand is NaN
-    v = e - r0 * (2.0 * power_w / (e + np.sqrt(np.maximum(disc, 0.0))))
+    v = e - r0 * bat.root_current_a(e, disc, power_w)
     return np.where((disc >= 0.0) & (e > 0.0), v - v_cut, np.where(np.isnan(disc), np.nan, -1.0))
 
 
@@ -673,7 +673,7 @@ def simulate_piecewise_to_cutoff(
             # (start, end) edge of every step, to read the edges' EMF as (B, 2, kb) in one indexing.
             pair = (np.arange(kb)[None, :] + np.arange(2)[:, None]) if trap else np.arange(kb)[None, :]
             p_pair = p[:, None, :]
-            p2, four_r0p = 2.0 * p_pair, 4.0 * r0l[:, :, None] * p_pair
+            four_r0p = 4.0 * r0l[:, :, None] * p_pair
 
             def edges_from(i_ab):
                 """Charge per step and the state at the edges from the currents at the steps' starts
@@ -703,9 +703,9 @@ def simulate_piecewise_to_cutoff(
                 return (bat.ocv_v(params, soc_e) - vrc_e)[:, pair]
 
             def currents(emf):
-                """:func:`battery.solve_current_feasible` on (B, 2, kb), the block's demand at both edges
-                (the errstate of the block holds)."""
-                return p2 / (emf + np.sqrt(np.maximum(emf * emf - four_r0p, 0.0)))
+                """:func:`battery.root_current_a` on (B, 2, kb), the block's demand at both edges
+                (the errstate of the block holds; 4 R0 P made once per block)."""
+                return bat.root_current_a(emf, emf * emf - four_r0p, p_pair)
 
             # First guess: every step at the block's initial state (only the iteration count depends on it).
             cur = _current(bat.ocv_v(params, soc0) - vrc0, r0l, p)

@@ -21,7 +21,6 @@ import logging
 import math
 import socket
 import statistics
-import threading
 import time
 import warnings
 from pathlib import Path

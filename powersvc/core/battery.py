@@ -123,14 +123,6 @@ def root_current_a(emf_v, disc_v2, power_w):
     return 2.0 * power_w / (emf_v + np.sqrt(np.maximum(disc_v2, 0.0)))
 
 
-def solve_current_feasible(emf_v, r0_ohm, power_w):
-    """:func:`solve_current`'s current for E = OCV - V_rc = ``emf_v`` where the power is feasible
-    (elsewhere not meaningful), without the checks: for iterations over many points of one
-    trajectory (``endurance``) whose infeasible points are found afterwards with :func:`solve_current`."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return root_current_a(emf_v, emf_v * emf_v - 4.0 * r0_ohm * power_w, power_w)
-
-
 def solve_current(ocv_v, v_rc_v, r0_ohm, power_w):
     """Current that delivers ``power_w`` at the terminals: P = V I with V = OCV - V_rc - R0 I.
 

@@ -257,8 +257,9 @@ CROSSING_ITERS = 3
 
 
 def _current(emf_v, r0_ohm, power_w):
-    """:func:`battery.solve_current_feasible` without its own ``errstate`` (the block solver holds one
-    around everything it calls): the physical root where the demand is feasible."""
+    """The current that delivers ``power_w`` from E = ``emf_v`` through R0 where the demand is feasible
+    (:func:`battery.root_current_a`; the block solver's ``errstate`` holds, infeasible points are found
+    afterwards with :func:`battery.solve_current`)."""
     return bat.root_current_a(emf_v, emf_v * emf_v - 4.0 * r0_ohm * power_w, power_w)
 
 

@@ -30,7 +30,6 @@ import dataclasses
 import functools
 import logging
 import math
-from collections import deque
 from dataclasses import dataclass
 from typing import Sequence
 

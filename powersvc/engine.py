@@ -5,6 +5,11 @@ rotor model power -> battery EKF (voltage + power pseudo-measurement) -> power w
 ``prediction()`` runs the expensive part (sigma-point propagation of four scenarios through the
 battery model) at most ``rate_hz`` times per second of vehicle time and caches the record.
 
+The live service splits the two further, so that a record goes out within a millisecond or two of
+the message it reflects: ``refresh()`` runs the forward model on the present state when the link is
+idle, and ``prediction_from_run()`` builds a record of the newest state (time, SoC, power, flags)
+with the time figures of that run (``predicted_from_t_s`` says from which state).
+
 Robustness:
 
 * NaN fields are unknown: each stage skips what it lacks (see the kinematic filter and the EKF).
@@ -116,10 +121,19 @@ class PredictionJob:
         return pred.predict_scenarios(self.params, self.x, self.P, list(self.scenarios), dt_s=self.dt_s, warm=warm,
                                       t_s=self.t_s)[0]
 
-    def finish(self, results: dict) -> Prediction:
-        """The Prediction from the results of ``predict_scenarios`` on this job."""
+    def finish(self, results: dict, run_t_s: float | None = None) -> Prediction:
+        """The Prediction from the results of ``predict_scenarios``: on this job, or (``run_t_s``: the
+        engine time of its state) on an earlier job of the same vehicle. Then only the scenarios this
+        job has are reported (a mission completed since has none), and one the run lacked is unknown."""
         c = self.ctx
         reasons, flags, converged, kp, common = dict(c["reasons"]), list(c["flags"]), c["converged"], c["kp"], c["common"]
+        if run_t_s is None:
+            run_t_s = self.t_s
+        else:
+            names = {sc.name for sc in self.scenarios}
+            for name in names - results.keys():
+                reasons[name] = "not computed yet (in the next prediction)"
+            results = {k: r for k, r in results.items() if k in names}
         bands: dict[str, Band] = {}
         for name in ("hover", "current", "mission"):
             if name in results:
@@ -149,7 +163,8 @@ class PredictionJob:
             time_remaining_s=bands, return_margin_s=ret_s, return_margin_wh=ret_wh,
             mission_end_s=m_end, mission_energy_left_wh=m_left, reasons=reasons, flags=tuple(flags),
             power_model_corrected_w=kp * c["model_w"], k_p=kp, capacity_ah=c["capacity_ah"],
-            capacity_sigma_ah=c["capacity_sigma_ah"], r0_ohm=c["r0_ohm"], mission_after_end_s=m_after, **common)
+            capacity_sigma_ah=c["capacity_sigma_ah"], r0_ohm=c["r0_ohm"], mission_after_end_s=m_after,
+            predicted_from_t_s=run_t_s, **common)
 
 
 class VehicleEngine:
@@ -196,6 +211,8 @@ class VehicleEngine:
         self._leg_power = pred.LegPowerCache(profile)
         self._warm = pred.WarmStart()
         self._warned_nonfinite = False
+        self._run: dict | None = None      # results of the last refresh() (None: none, or nothing to run)
+        self._run_t = math.nan             # engine time of the state it ran from
 
     # ------------------------------------------------------------------ input
     @property
@@ -502,6 +519,31 @@ class VehicleEngine:
     def finish_prediction(self, job: "PredictionJob", results: dict) -> Prediction:
         """The Prediction of a job from the results of ``predict_scenarios`` on it."""
         return job.finish(results)
+
+    # ------------------------------------------------------------------ pipelined output (live service)
+    @property
+    def run_t_s(self) -> float:
+        """Engine time of the state the last ``refresh()`` ran from (NaN before the first)."""
+        return self._run_t
+
+    def refresh(self) -> None:
+        """Run the battery forward model on the present state now and keep its results, for the
+        records ``prediction_from_run()`` builds. The service calls it when its link is idle."""
+        job = self.prediction_job()
+        self._run_t = self._t_engine
+        self._run = None if isinstance(job, Prediction) else job.run(self._warm)
+
+    def prediction_from_run(self, stale: bool | None = None) -> Prediction:
+        """A record of the present state (t_s, SoC, measured and model power, flags) with the time
+        figures (time remaining, energy remaining, return, mission) of the last ``refresh()``, which
+        may be from an earlier state: ``predicted_from_t_s`` says which. Without a usable run (none
+        yet, or the last had no battery data) it runs the forward model first."""
+        job = self.prediction_job(stale)
+        if isinstance(job, Prediction):
+            return job
+        if self._run is None:
+            self._run, self._run_t = job.run(self._warm), job.t_s
+        return job.finish(self._run, run_t_s=self._run_t)
 
     def power(self) -> dict:
         """Measured vs model power, per rotor, with ESC telemetry side by side where reported."""

@@ -6,9 +6,17 @@
     while running:
         samples = source.poll(timeout)            # reconnecting is the source's job
         engine[vehicle].update_many(its samples)  # per vehicle, in order (rotor model vectorised)
-        every 1/rate_hz s (wall clock): for each vehicle
-            prediction = engine.prediction()      # compute ...
-            publisher.publish(prediction)         # ... then publish (Zenoh, MAVLink), power and state too
+        for each vehicle whose record is due (every 1/rate_hz s of wall clock):
+            right after its next message:         # the record reflects it and goes out at once
+                prediction = engine.prediction_from_run()
+                publisher.publish(prediction)     # Zenoh, MAVLink; power and state too
+        if the link is idle: engine.refresh()     # the forward model, for the record due next
+
+Latency: the forward model (sigma points through the battery model, milliseconds) runs in idle
+time shortly before a record is due (``REFRESH_LEAD_INTERVALS`` telemetry intervals ahead), so a
+due record costs only the cheap part after its message. Its time figures then come from the state
+one or two messages earlier (``predicted_from_t_s`` in the record). When no idle run happened since
+the previous record (irregular telemetry, a saturated loop), the record runs the model itself first.
 
 Stale: a vehicle whose telemetry stopped for ``stale_after_s`` keeps being published with
 ``stale = true`` (the last numbers, flagged), so a display can show "no data" instead of freezing.
@@ -58,6 +66,19 @@ MISSION_TIMEOUT_S = 5.0
 MISSION_RETRY_S = 10.0
 #: Largest gap between two samples the replay energy integral bridges (s); longer gaps are reported.
 ENERGY_MAX_GAP_S = 2.0
+#: A due record waits at most this long (s, wall clock; and at most half the publish period) for the
+#: vehicle's next message, so that it reflects that message and goes out right after it. Telemetry
+#: quieter than that (a gap, a stale vehicle) gets its record anyway, from the last state.
+PUBLISH_WAIT_MAX_S = 0.25
+#: The forward model of a vehicle runs when the link is idle within this many telemetry intervals
+#: before its record is due: two, so that jitter of the arrival times still leaves one message in
+#: the window, and the figures come from the state one or two messages before the record's.
+REFRESH_LEAD_INTERVALS = 2.0
+#: Arrivals closer than this (s) belong to one telemetry burst (an autopilot sends a stream group
+#: back to back, within about a millisecond) and do not count as a telemetry interval.
+BURST_S = 0.005
+#: Smoothing factor of the per-vehicle telemetry interval estimate (exponential moving average).
+INTERVAL_EWMA_ALPHA = 0.1
 
 
 class ServiceError(RuntimeError):
@@ -258,6 +279,25 @@ class _Vehicle:
     next_mission_try: float = 0.0
     origin: GeoOrigin | None = None
     n_published: int = 0
+    next_publish: float = 0.0                       # wall clock the next record is due at
+    published_t_s: float = -math.inf                # engine time of the last record
+    last_rx: float = math.nan                       # wall clock of the last poll that brought samples
+    interval_s: float = math.nan                    # telemetry interval (EWMA, bursts merged)
+    n_idle_runs: int = 0                            # forward-model runs in idle time ...
+    n_inline_runs: int = 0                          # ... and on the publish path (none idle since the last)
+
+    def note_arrival(self, now: float) -> None:
+        if math.isfinite(self.last_rx):
+            gap = now - self.last_rx
+            if gap >= BURST_S:
+                self.interval_s = gap if not math.isfinite(self.interval_s) else \
+                    self.interval_s + INTERVAL_EWMA_ALPHA * (gap - self.interval_s)
+        self.last_rx = now
+
+    def run_is_current(self) -> bool:
+        """A forward-model run made since the last record, or on the newest state."""
+        r, t = self.engine.run_t_s, self.engine.t_s
+        return math.isfinite(r) and (r > self.published_t_s or r >= t)
 
 
 class Service:
@@ -315,7 +355,6 @@ class Service:
             self.companion = CompanionOutputs(self._write_link, clock=clock)
         self._hooked_conn = None
         self._mission_totals: dict[str, int] = {}
-        self._next_publish = clock()
         self.n_samples = 0
         self.n_ticks = 0
 
@@ -353,7 +392,7 @@ class Service:
                                        capacity_configured=self.config.capacity_configured, config=self.config)
             if self.plan is not None:
                 eng.set_mission(self.plan)
-            v = self.vehicles[vehicle] = _Vehicle(vehicle, eng)
+            v = self.vehicles[vehicle] = _Vehicle(vehicle, eng, next_publish=self._clock())  # first record at once
             if self.zenoh is not None:
                 v.zenoh = self.zenoh.for_vehicle(vehicle, profile=self.profile)
                 v.outputs.append(v.zenoh)
@@ -403,9 +442,11 @@ class Service:
 
     # ------------------------------------------------------------------ loop
     def step(self, timeout_s: float = 0.05) -> int:
-        """One loop iteration: poll, update engines, publish when due. Returns samples consumed."""
+        """One loop iteration: poll, update engines, publish what is due, then (link idle) run the
+        forward model of the vehicle whose record is due next. Returns samples consumed."""
         self._install_mission_hook()
         samples = self.source.poll(timeout_s)
+        now = self._clock()
         by_vehicle: dict[str, list] = {}
         for s in samples:
             by_vehicle.setdefault(s.vehicle, []).append(s)
@@ -414,30 +455,64 @@ class Service:
             if v.origin is None:
                 v.origin = GeoOrigin.from_sample(block[0])
             v.engine.update_many(block)  # one vectorised model call for what arrived since the last poll
+            v.note_arrival(now)
         self.n_samples += len(samples)
+        period = self.config.period_s
+        wait = min(PUBLISH_WAIT_MAX_S, 0.5 * period)
+        published = False
+        for v in list(self.vehicles.values()):
+            if now >= v.next_publish and (v.vehicle in by_vehicle or now >= v.next_publish + wait):
+                # Scheduled from the previous deadline (no drift); after a long stall restart from now.
+                v.next_publish = max(v.next_publish + period, now)
+                self.publish(v)
+                published = True
+        if published:
+            self.n_ticks += 1
+        elif self.companion is not None:
+            self.companion.tick()
         now = self._clock()
         for v in list(self.vehicles.values()):
             self._maybe_download_mission(v, now)
-        if now >= self._next_publish:
-            # Schedule from the previous deadline (no drift); after a long stall restart from now.
-            self._next_publish = max(self._next_publish + self.config.period_s, now)
-            self.publish_all()
-        elif self.companion is not None:
-            self.companion.tick()
+        self._refresh_when_idle(now)
         return len(samples)
 
+    def _refresh_when_idle(self, now: float) -> None:
+        """Run one vehicle's forward model, if the link is idle and a record is due soon."""
+        pending = getattr(self.source, "pending", None)
+        if pending is not None and pending():
+            return
+        period = self.config.period_s
+        due = []
+        for v in self.vehicles.values():
+            lead = min(REFRESH_LEAD_INTERVALS * v.interval_s, 0.5 * period) if math.isfinite(v.interval_s) else 0.0
+            if now >= v.next_publish - lead and not v.run_is_current():
+                due.append(v)
+        if due:
+            v = min(due, key=lambda x: x.next_publish)
+            v.engine.refresh()
+            v.n_idle_runs += 1
+
+    def publish(self, v: _Vehicle) -> None:
+        """Publish one record of vehicle ``v`` (and its power and state) now."""
+        if not v.run_is_current():
+            v.engine.refresh()
+            v.n_inline_runs += 1
+        p = v.engine.prediction_from_run()
+        if not p.stale and hasattr(self.source, "stale") and self.source.stale(v.vehicle):
+            p = dataclasses.replace(p, stale=True, flags=tuple(p.flags) + ("stale",))
+        for out in v.outputs:
+            out.publish(p)
+        if v.zenoh is not None:
+            v.zenoh.publish_power(v.engine.power())
+            v.zenoh.publish_state(v.engine.state())
+        v.published_t_s = v.engine.t_s
+        v.n_published += 1
+
     def publish_all(self) -> None:
+        """Publish a record of every vehicle now (whatever is due)."""
         self.n_ticks += 1
         for v in self.vehicles.values():
-            p = v.engine.prediction()
-            if not p.stale and hasattr(self.source, "stale") and self.source.stale(v.vehicle):
-                p = dataclasses.replace(p, stale=True, flags=tuple(p.flags) + ("stale",))
-            for out in v.outputs:
-                out.publish(p)
-            if v.zenoh is not None:
-                v.zenoh.publish_power(v.engine.power())
-                v.zenoh.publish_state(v.engine.state())
-            v.n_published += 1
+            self.publish(v)
 
     def run(self, *, install_signals: bool = True, max_s: float | None = None) -> int:
         """Run until stop(), SIGINT/SIGTERM, or ``max_s`` seconds. Returns 0."""

@@ -264,6 +264,21 @@ class LiveSource:
                 return out
             self._wait_readable(min(rest, 0.05))
 
+    def pending(self) -> bool:
+        """True when samples or link input wait to be read (a select with no timeout; links without a
+        selectable descriptor report False). The service runs its forward models only when this is
+        False, so that a message never waits behind one."""
+        if self._pending:
+            return True
+        fd = getattr(self.conn, "fd", None) if self.conn is not None else None
+        if fd is None:
+            return False
+        try:
+            r, _, _ = select.select([fd], [], [], 0.0)
+        except (OSError, ValueError):
+            return True  # let poll() find out and handle the link loss
+        return bool(r)
+
     # ------------------------------------------------------------------ state
     @property
     def vehicles(self) -> list[str]:

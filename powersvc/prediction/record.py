@@ -74,11 +74,16 @@ class Prediction:
     r0_ohm: float = math.nan
     #: Mission: time left (p50) at the ``current`` power after the mission ends.
     mission_after_end_s: float = math.nan
+    #: ``t_s`` of the filter state the forward-model figures (time remaining, energy remaining,
+    #: return, mission) were computed from: ``t_s`` itself, or (live service) up to a couple of
+    #: telemetry intervals before it. NaN when there are no such figures.
+    predicted_from_t_s: float = math.nan
 
     def to_json(self) -> dict[str, Any]:
         return {
             "schema": PREDICTION_SCHEMA,
             "t_s": _num(self.t_s),
+            "predicted_from_t_s": _num(self.predicted_from_t_s),
             "vehicle": self.vehicle,
             "converged": bool(self.converged),
             "stale": bool(self.stale),

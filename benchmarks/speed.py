@@ -110,8 +110,8 @@ PEER_START_TIMEOUT_S = 30.0
 def _live_peer(port: int, zenoh_endpoint: str, rate_hz: float, conn) -> None:
     """The vehicle and the ground station of the live benchmark, in their own process (as they are in the
     field): a pymavlink sender on UDP and a Zenoh subscriber. Sends ``("ready",)`` once connected, runs
-    until told to stop, then sends back the perf_counter time of every send (by sequence number) and of
-    every first receipt of a prediction (by its t_s). perf_counter is CLOCK_MONOTONIC on Linux: one
+    until told to stop, then sends back the perf_counter time of every burst sent (by sequence number) and
+    of every first receipt of a prediction record (by its t_s). perf_counter is CLOCK_MONOTONIC on Linux: one
     clock for both processes."""
     import os
 
@@ -127,7 +127,7 @@ def _live_peer(port: int, zenoh_endpoint: str, rate_hz: float, conn) -> None:
     def on_rec(rec) -> None:
         now = time.perf_counter()
         t_s = rec.record.get("t_s") if isinstance(rec.record, dict) else None
-        # Between recomputes (2 Hz) the cached record is re-published: the first copy of each is timed.
+        # A stale vehicle's last record is re-published: the first copy of each is timed.
         if t_s is not None and t_s not in received:
             received[t_s] = now
 
@@ -145,12 +145,13 @@ def _live_peer(port: int, zenoh_endpoint: str, rate_hz: float, conn) -> None:
             tb_ms = 10_000 + int(k * 1000 / rate_hz)
             if k % int(rate_hz) == 0:
                 mav.heartbeat_send(2, 12, 128 | 1, 0, 4)
-            # The sequence number rides in LOCAL_POSITION_NED.x (it emits a sample); BATTERY_STATUS follows and
-            # emits a second sample with the same x, which is not timed (first occurrence of each x only).
+            # Message k carries time_boot_ms 10 s + k / rate: a record's t_s (seconds since the first sample)
+            # names the burst it reflects. Timed from its first datagram (conservative: the later ones of the
+            # burst go out some 10 us after it).
             mav.attitude_send(tb_ms, 0.01, 0.02, 0.0, 0.0, 0.0, 0.0)
+            sent[k] = time.perf_counter()  # the datagram is out (its packing is the sender's time, not ours)
             mav.extended_sys_state_send(0, 2)
             mav.local_position_ned_send(tb_ms, float(k), 0.0, -10.0, 0.5, 0.0, 0.0)
-            sent[k] = time.perf_counter()  # the datagram is out (its packing is the sender's time, not ours)
             mav.battery_status_send(0, 0, 1, 32767, [3900, 3900, 3900, 3900] + [65535] * 6, 2000, 100, 100, 80, 0, 0)
             k += 1
             time.sleep(max(0.0, t0 + k / rate_hz - time.perf_counter()))
@@ -162,33 +163,66 @@ def _live_peer(port: int, zenoh_endpoint: str, rate_hz: float, conn) -> None:
     conn.send((sent, received))
 
 
+class _TimedPublisher:
+    """A vehicle's Zenoh publisher that notes when each record's put returned (perf_counter, by t_s)."""
+
+    def __init__(self, pub, done: dict) -> None:
+        self._pub, self._done = pub, done
+
+    def publish(self, p) -> None:
+        self._pub.publish(p)
+        self._done.setdefault(p.t_s, (time.perf_counter(), p.predicted_from_t_s))
+
+    def __getattr__(self, name):  # publish_power, publish_state, close: the real publisher's
+        return getattr(self._pub, name)
+
+
+class _TimedOutput:
+    """The service's ZenohOutput, with its prediction publishers timed."""
+
+    def __init__(self, out) -> None:
+        self._out, self.done = out, {}
+
+    def for_vehicle(self, vehicle: str, profile=None):
+        return _TimedPublisher(self._out.for_vehicle(vehicle, profile=profile), self.done)
+
+    def close(self) -> None:
+        self._out.close()
+
+
 def live_latency(profile, duration_s: float = 8.0, rate_hz: float = 20.0) -> dict[str, Any]:
-    """Message-to-publish latency of the live path in this process; the sender and a subscriber run in a
-    second process (the vehicle and the ground station), so that only the service's own work is on its
-    interpreter, as in the field."""
+    """Message-to-publish latency of the live service: ``Service.step`` in this process, as ``powersvc
+    run`` loops it (LiveSource on UDP, engine, Zenoh peer, records at the default rate); the sender and
+    a subscriber run in a second process (the vehicle and the ground station), so that only the
+    service's own work is on its interpreter, as in the field. A record's latency is from the send of
+    the message it reflects (its t_s) to the return of its Zenoh put."""
     import multiprocessing as mp
 
     from powersvc.adapters import zenoh_out as zo
     from powersvc.adapters.live import LiveSource
-    from powersvc.config import ZenohOptions
+    from powersvc.config import ServiceConfig, ZenohOptions
     from powersvc.engine import VehicleEngine
-    from powersvc.service import freeze_startup_heap
+    from powersvc.service import Service, freeze_startup_heap
 
     port = _free_port()
     zport = _free_port(socket.SOCK_STREAM)
     ep = f"tcp/127.0.0.1:{zport}"
-    src = LiveSource(f"udpin:127.0.0.1:{port}")
-    out = zo.ZenohOutput(ZenohOptions(mode="peer", listen=(ep,), multicast_scouting=False))
-    pub = out.for_vehicle("1", profile=profile)
-    eng = VehicleEngine(profile, vehicle="1")
+    run_s: list[float] = []
+
+    class TimedEngine(VehicleEngine):
+        def refresh(self) -> None:
+            a = time.perf_counter()
+            super().refresh()
+            run_s.append(time.perf_counter() - a)
+
+    cfg = ServiceConfig(mavlink=f"udpin:127.0.0.1:{port}", profile=profile.name, mavlink_out=False)
+    src = LiveSource(cfg.mavlink, stale_after_s=cfg.stale_after_s, reconnect=True)
+    out = _TimedOutput(zo.ZenohOutput(ZenohOptions(mode="peer", listen=(ep,), multicast_scouting=False)))
+    svc = Service(cfg, source=src, zenoh_output=out, profile=profile, engine_factory=TimedEngine)
     ctx = mp.get_context("spawn")
     mine, theirs = ctx.Pipe()
     peer = ctx.Process(target=_live_peer, args=(port, ep, rate_hz, theirs), daemon=True)
     peer.start()
-    done_at: dict[int, float] = {}  # sequence number -> publish done, first sample of each
-    compute = []
-    n_pub = 0
-    pub_of: dict[float, int] = {}  # record t_s -> the sequence number whose sample produced it
     sent: dict[int, float] = {}
     received: dict[float, float] = {}
     try:
@@ -198,18 +232,7 @@ def live_latency(profile, duration_s: float = 8.0, rate_hz: float = 20.0) -> dic
         freeze_startup_heap()  # as Service.run does before its loop
         t_end = time.perf_counter() + duration_s
         while time.perf_counter() < t_end:
-            for s in src.poll(0.05):
-                a = time.perf_counter()
-                eng.update(s)
-                p = eng.prediction()
-                pub.publish(p)
-                n_pub += 1
-                done = time.perf_counter()
-                compute.append(done - a)
-                key = int(round(s.pos_ned_m[0])) if math.isfinite(s.pos_ned_m[0]) else -1
-                if key not in done_at:
-                    done_at[key] = done
-                    pub_of.setdefault(p.t_s, key)  # the first sample after a recompute produced the record
+            svc.step(min(0.05, cfg.period_s))  # as Service.run
         mine.send("stop")
         if mine.poll(10.0):
             sent, received = mine.recv()
@@ -218,20 +241,29 @@ def live_latency(profile, duration_s: float = 8.0, rate_hz: float = 20.0) -> dic
         if peer.is_alive():
             peer.terminate()
             peer.join(2.0)
-        src.close()
+        svc.close()
         out.close()
-    lat = [done_at[k] - sent[k] for k in sorted(done_at) if k in sent]
-    sub_lat = [received[t] - done_at[k] for t, k in pub_of.items() if t in received and k in done_at]
-    res = {"rate_hz": rate_hz, "duration_s": duration_s, "published": n_pub, "matched": len(lat),
-           "sender": "second process"}
+    # t_s of a record -> the sequence number of the message it reflects (the sender's clock: k / rate)
+    seq = {t: int(round(t * rate_hz)) for t in out.done}
+    rows = sorted((t, done, frm) for t, (done, frm) in out.done.items() if seq[t] in sent)
+    # The first record includes session warm-up and the first forward model (caches): dropped.
+    rows = rows[1:] if len(rows) > 2 else rows
+    lat = [done - sent[seq[t]] for t, done, _ in rows]
+    age = [t - frm for t, _, frm in rows if math.isfinite(frm)]
+    sub_lat = [received[t] - sent[seq[t]] for t, _, _ in rows if t in received]
+    v = svc.vehicles.get("1")
+    res = {"rate_hz": rate_hz, "publish_hz": cfg.rate_hz, "duration_s": duration_s, "matched": len(lat),
+           "sender": "second process", "idle_runs": v.n_idle_runs if v else 0,
+           "inline_runs": v.n_inline_runs if v else 0}
     if lat:
-        # The first messages include session warm-up and the first prediction (JIT-like caches): drop 1 s.
-        skip = int(rate_hz)
-        arr = np.array(lat[skip:] if len(lat) > 2 * skip else lat) * 1e3
-        res.update({"p50_ms": float(np.percentile(arr, 50)), "p99_ms": float(np.percentile(arr, 99)),
-                    "max_ms": float(arr.max())})
-        c = np.array(compute) * 1e3
-        res.update({"compute_p50_ms": float(np.percentile(c, 50)), "compute_p99_ms": float(np.percentile(c, 99))})
+        arr = np.array(lat) * 1e3
+        res.update({"latencies_ms": [float(x) for x in arr], "p50_ms": float(np.percentile(arr, 50)),
+                    "p99_ms": float(np.percentile(arr, 99)), "max_ms": float(arr.max())})
+    if age:
+        res.update({"figures_age_p50_s": float(np.percentile(age, 50)), "figures_age_max_s": float(max(age))})
+    if run_s:
+        c = np.array(run_s) * 1e3
+        res.update({"model_run_p50_ms": float(np.percentile(c, 50)), "model_run_p99_ms": float(np.percentile(c, 99))})
     if sub_lat:
         arr = np.array(sub_lat) * 1e3
         res.update({"subscriber_received": len(sub_lat), "subscriber_p50_ms": float(np.percentile(arr, 50)),
@@ -239,17 +271,28 @@ def live_latency(profile, duration_s: float = 8.0, rate_hz: float = 20.0) -> dic
     return res
 
 
-def live_latency_runs(profile, runs: int = 3, duration_s: float = 30.0) -> dict[str, Any]:
-    """:func:`live_latency` ``runs`` times (fresh sockets, sessions and peer each time): the run with the
-    median p99 is reported, with every run's p99. A p99 of one 30 s run rests on its ~6 slowest of ~600
-    messages, and on this shared machine it moves by about +-0.5 ms from run to run."""
+def live_latency_runs(profile, runs: int = 3, duration_s: float = 60.0) -> dict[str, Any]:
+    """:func:`live_latency` ``runs`` times (fresh sockets, sessions, service and peer each time), pooled:
+    at the default 2 Hz a run of 60 s gives ~120 records, so a p99 of one run rests on its one or two
+    slowest records; the pooled p99 on ~4 of ~360. Each run's p99 is reported too."""
     out = [live_latency(profile, duration_s=duration_s) for _ in range(runs)]
-    ok = sorted((r for r in out if "p99_ms" in r), key=lambda r: r["p99_ms"])
+    ok = [r for r in out if "p99_ms" in r]
     if not ok:
         return out[0]
-    res = dict(ok[len(ok) // 2])
-    res["p99_runs_ms"] = [r["p99_ms"] for r in out if "p99_ms" in r]
-    res["runs"] = runs
+    lat = np.concatenate([r["latencies_ms"] for r in ok])
+    res = {k: v for k, v in ok[0].items() if k != "latencies_ms"}
+    res.update({"p50_ms": float(np.percentile(lat, 50)), "p99_ms": float(np.percentile(lat, 99)),
+                "max_ms": float(lat.max()), "matched": int(len(lat)), "runs": runs,
+                "p99_runs_ms": [r["p99_ms"] for r in ok],
+                "idle_runs": sum(r["idle_runs"] for r in ok), "inline_runs": sum(r["inline_runs"] for r in ok)})
+    for key in ("figures_age_max_s", "model_run_p99_ms", "subscriber_p99_ms"):
+        vals = [r[key] for r in ok if key in r]
+        if vals:
+            res[key] = max(vals)
+    for key in ("figures_age_p50_s", "model_run_p50_ms", "subscriber_p50_ms"):
+        vals = [r[key] for r in ok if key in r]
+        if vals:
+            res[key] = float(np.median(vals))
     return res
 
 
@@ -354,7 +397,7 @@ def run(tlog: Path, profile, *, quick: bool = False) -> dict[str, Any]:
         ("micro", lambda: micro_costs(tlog, profile, n_ekf=500 if quick else 2000, n_pred=20 if quick else 60)),
         ("replay", lambda: replay_throughput(tlog, profile, repeats=1 if quick else 3)),
         ("replay_decode_only", lambda: replay_decode_only(tlog)),
-        ("live", lambda: live_latency_runs(profile, runs=1 if quick else 3, duration_s=3.0 if quick else 30.0)),
+        ("live", lambda: live_latency_runs(profile, runs=1 if quick else 3, duration_s=3.0 if quick else 60.0)),
         ("fleet", lambda: vehicles_per_core(tlog, profile, sim_s=5.0 if quick else 20.0)),
         ("sim", lambda: sim_rtf(runs=1 if quick else 3, sim_s=10.0 if quick else 40.0)),
     ]

@@ -277,6 +277,7 @@ class _Vehicle:
     mission_total: int | None = None                # MISSION_CURRENT.total last seen
     mission_loaded_total: int | None = None
     next_mission_try: float = 0.0
+    mission_download: Any = None                    # a live MissionDownload in progress
     origin: GeoOrigin | None = None
     n_published: int = 0
     next_publish: float = 0.0                       # wall clock the next record is due at
@@ -404,7 +405,25 @@ class Service:
         return v
 
     def _maybe_download_mission(self, v: _Vehicle, now: float) -> None:
-        if self.plan is not None or not hasattr(self.source, "download_mission"):
+        """Start, or collect, the vehicle's mission download (it runs inside the source's poll: the
+        loop never waits for the vehicle)."""
+        if self.plan is not None or not hasattr(self.source, "start_mission_download"):
+            return
+        from powersvc.adapters.live import MissionDownloadError
+
+        dl = v.mission_download
+        if dl is not None:
+            if not dl.finished:
+                return
+            v.mission_download = None
+            try:
+                records = dl.result()
+            except MissionDownloadError as exc:
+                log.warning("vehicle %s: mission download failed (%s); retry in %.0f s", v.vehicle, exc,
+                            MISSION_RETRY_S)
+                v.next_mission_try = now + MISSION_RETRY_S
+                return
+            self._set_downloaded_mission(v, records, now)
             return
         total = self._mission_totals.get(v.vehicle)
         first = v.mission_loaded_total is None
@@ -415,16 +434,14 @@ class Service:
             sysid = int(v.vehicle)
         except ValueError:
             return
-        from powersvc.adapters.live import MissionDownloadError
-
         try:
-            records = self.source.download_mission(sysid, timeout_s=MISSION_TIMEOUT_S)
-        except (MissionDownloadError, ConnectionError, OSError) as exc:
-            log.warning("vehicle %s: mission download failed (%s); retry in %.0f s", v.vehicle, exc, MISSION_RETRY_S)
+            v.mission_download = self.source.start_mission_download(sysid, timeout_s=MISSION_TIMEOUT_S)
+        except (ConnectionError, OSError) as exc:
+            log.warning("vehicle %s: mission download not started (%s); retry in %.0f s", v.vehicle, exc,
+                        MISSION_RETRY_S)
             v.next_mission_try = now + MISSION_RETRY_S
-            if first:
-                v.mission_loaded_total = None
-            return
+
+    def _set_downloaded_mission(self, v: _Vehicle, records: list, now: float) -> None:
         plan, notes = mission_plan_from_items(items_from_records(records), v.origin,
                                               cruise_speed_m_s=self.config_cruise())
         if plan is None and records and v.origin is None:

@@ -151,3 +151,84 @@ def test_tcp_reconnect_after_link_loss(free_tcp_port):
     finally:
         src.close()
         srv.close()
+
+
+# ------------------------------------------------------------------ mission download state machine
+def _from_vehicle(msg, sysid: int = 1, compid: int = 1):
+    """``msg`` as received from (sysid, compid): packed and parsed, so get_srcSystem() is set."""
+    tx = new_mavlink()
+    tx.srcSystem, tx.srcComponent = sysid, compid
+    rx = new_mavlink()
+    return rx.parse_char(msg.pack(tx))
+
+
+def _download(timeout_s: float = 2.0):
+    from powersvc.adapters.live import MissionDownload
+
+    sent = []
+    dl = MissionDownload(sent.append, new_mavlink(), 1, 1, mavlink.MAV_MISSION_TYPE_MISSION, timeout_s, now=0.0)
+    return dl, sent
+
+
+def test_mission_download_state_machine_happy_path_and_retries():
+    from powersvc.adapters.live import MISSION_RETRY_S
+
+    dl, sent = _download()
+    enc = new_mavlink()
+    assert [m.get_type() for m in sent] == ["MISSION_REQUEST_LIST"]
+    dl.tick(MISSION_RETRY_S / 2)
+    assert len(sent) == 1                                   # not yet due again
+    dl.tick(MISSION_RETRY_S)
+    assert [m.get_type() for m in sent] == ["MISSION_REQUEST_LIST"] * 2   # unanswered: re-sent
+    dl.on_message(_from_vehicle(enc.mission_count_encode(255, 190, 2, 0)), 0.6)
+    assert sent[-1].get_type() == "MISSION_REQUEST_INT" and sent[-1].seq == 0
+    item = enc.mission_item_int_encode(255, 190, 0, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 22, 0, 1,
+                                       0, 0, 0, 0, 473977420, 85455940, 10.0, 0)
+    dl.on_message(_from_vehicle(item, sysid=2), 0.7)       # another vehicle's item: ignored
+    dl.on_message(_from_vehicle(item, compid=191), 0.7)    # another component's: ignored
+    assert sent[-1].seq == 0 and not dl.finished
+    dl.on_message(_from_vehicle(item), 0.7)
+    assert sent[-1].get_type() == "MISSION_REQUEST_INT" and sent[-1].seq == 1
+    dl.on_message(_from_vehicle(item), 0.75)               # a duplicate of item 0: not item 1
+    assert not dl.finished
+    with pytest.raises(Exception, match="in progress"):
+        dl.result()
+    item1 = enc.mission_item_int_encode(255, 190, 1, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 16, 0, 1,
+                                        0, 0, 0, 0, 473980000, 85460000, 20.0, 0)
+    dl.on_message(_from_vehicle(item1), 0.8)
+    assert dl.finished and sent[-1].get_type() == "MISSION_ACK"
+    assert [(r.seq, r.command) for r in dl.result()] == [(0, 22), (1, 16)]
+
+
+def test_mission_download_state_machine_failures():
+    from powersvc.adapters.live import MissionDownloadError
+
+    dl, sent = _download(timeout_s=2.0)
+    for k in range(1, 9):
+        dl.tick(0.25 * k)
+    assert dl.finished
+    with pytest.raises(MissionDownloadError, match="no MISSION_COUNT within 2.0 s"):
+        dl.result()
+    assert all(m.get_type() == "MISSION_REQUEST_LIST" for m in sent)
+    # the vehicle aborts while items are being requested
+    dl, sent = _download()
+    enc = new_mavlink()
+    dl.on_message(_from_vehicle(enc.mission_count_encode(255, 190, 3, 0)), 0.1)
+    dl.on_message(_from_vehicle(enc.mission_ack_encode(255, 190, mavlink.MAV_MISSION_ERROR, 0)), 0.2)
+    with pytest.raises(MissionDownloadError, match="aborted by MISSION_ACK"):
+        dl.result()
+    # no mission on the vehicle: an empty list, acknowledged
+    dl, sent = _download()
+    dl.on_message(_from_vehicle(enc.mission_count_encode(255, 190, 0, 0)), 0.1)
+    assert dl.finished and dl.result() == [] and sent[-1].get_type() == "MISSION_ACK"
+    # the link is down when a request is due: no crash; the timeout decides
+    def down(_msg):
+        raise ConnectionError("link down")
+
+    from powersvc.adapters.live import MissionDownload
+
+    dl = MissionDownload(down, new_mavlink(), 1, 1, mavlink.MAV_MISSION_TYPE_MISSION, 1.0, now=0.0)
+    dl.tick(0.6)
+    dl.tick(1.1)
+    with pytest.raises(MissionDownloadError):
+        dl.result()

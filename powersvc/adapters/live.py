@@ -82,6 +82,83 @@ def _is_stream_url(url: str) -> bool:
     return not url.startswith(("udp", "udpin", "udpout", "udpbcast", "mcast"))
 
 
+class MissionDownload:
+    """One mission download, advanced by the source's poll loop (it never blocks that loop):
+    MISSION_REQUEST_LIST -> MISSION_COUNT -> (MISSION_REQUEST_INT -> MISSION_ITEM_INT)* -> MISSION_ACK.
+    A request without an answer is re-sent every ``MISSION_RETRY_S``; the download fails when
+    ``timeout_s`` runs out or the vehicle aborts it with a MISSION_ACK. ``finished`` tells when
+    ``result()`` has the items (or raises ``MissionDownloadError``)."""
+
+    def __init__(self, send: Callable[[object], None], mav, sysid: int, compid: int, mission_type: int,
+                 timeout_s: float, now: float) -> None:
+        self._send, self._mav = send, mav
+        self.sysid, self.compid, self.mission_type = sysid, compid, mission_type
+        self.timeout_s = timeout_s
+        self._deadline = now + timeout_s
+        self._count: int | None = None
+        self._items: list[MissionItemRecord] = []
+        self._error: str | None = None
+        self.finished = False
+        self._request(now)
+
+    def _request(self, now: float) -> None:
+        if self._count is None:
+            msg = self._mav.mission_request_list_encode(self.sysid, self.compid, self.mission_type)
+        else:
+            msg = self._mav.mission_request_int_encode(self.sysid, self.compid, len(self._items), self.mission_type)
+        self._next_send = now + MISSION_RETRY_S
+        try:
+            self._send(msg)
+        except (ConnectionError, OSError) as exc:  # link down for now: the next retry or the timeout decides
+            log.debug("vehicle %d: mission request not sent (%s)", self.sysid, exc)
+
+    def _done(self, error: str | None = None) -> None:
+        self._error, self.finished = error, True
+        if error is None:
+            try:
+                self._send(self._mav.mission_ack_encode(self.sysid, self.compid, mavlink.MAV_MISSION_ACCEPTED,
+                                                        self.mission_type))
+            except (ConnectionError, OSError) as exc:  # the items are ours; the vehicle times out on its side
+                log.debug("vehicle %d: mission ACK not sent (%s)", self.sysid, exc)
+
+    def on_message(self, msg, now: float) -> None:
+        if self.finished or msg.get_srcSystem() != self.sysid or msg.get_srcComponent() != self.compid \
+                or getattr(msg, "mission_type", 0) != self.mission_type:
+            return
+        typ = msg.get_type()
+        if typ == "MISSION_COUNT" and self._count is None:
+            self._count = int(msg.count)
+            if self._count == 0:
+                self._done()
+            else:
+                self._request(now)
+        elif typ == "MISSION_ITEM_INT" and self._count is not None and msg.seq == len(self._items):
+            self._items.append(MissionItemRecord.from_message(msg))
+            if len(self._items) == self._count:
+                self._done()
+            else:
+                self._request(now)
+        elif typ == "MISSION_ACK" and self._count is not None:
+            self._done(f"vehicle {self.sysid}: download aborted by MISSION_ACK type {msg.type}")
+
+    def tick(self, now: float) -> None:
+        if self.finished:
+            return
+        if now >= self._deadline:
+            self._done(f"vehicle {self.sysid}: no MISSION_COUNT within {self.timeout_s} s" if self._count is None
+                       else f"vehicle {self.sysid}: item {len(self._items)}/{self._count} not received within "
+                            f"{self.timeout_s} s")
+        elif now >= self._next_send:
+            self._request(now)
+
+    def result(self) -> list[MissionItemRecord]:
+        if not self.finished:
+            raise MissionDownloadError(f"vehicle {self.sysid}: download still in progress")
+        if self._error is not None:
+            raise MissionDownloadError(self._error)
+        return list(self._items)
+
+
 class LiveSource:
     """Telemetry from a live MAVLink link, decoded per vehicle (system id)."""
 
@@ -101,6 +178,7 @@ class LiveSource:
         self.n_reconnects = 0
         self._last_rx: dict[str, float] = {}  # vehicle -> clock() of its last message
         self._pending: list[TelemetrySample] = []  # samples decoded while inside download_mission
+        self._downloads: dict[int, MissionDownload] = {}  # in progress, by system id
         self._backoff_s = RECONNECT_BACKOFF_MIN_S
         self._next_attempt = 0.0
         self.conn = None
@@ -241,8 +319,20 @@ class LiveSource:
             return
         if type(msg).id in md.USED_MSG_IDS and msg.get_srcComponent() == self.decoder.autopilot_component:
             self._last_rx[veh] = now
+        if self._downloads:
+            dl = self._downloads.get(msg.get_srcSystem())
+            if dl is not None:
+                dl.on_message(msg, now)
         if s is not None and out is not None:
             out.append(s)
+
+    def _tick_downloads(self) -> None:
+        if self._downloads:
+            now = self.clock()
+            for sysid, dl in list(self._downloads.items()):
+                dl.tick(now)
+                if dl.finished:
+                    del self._downloads[sysid]
 
     def poll(self, timeout_s: float = 0.0) -> list[TelemetrySample]:
         """Samples emitted within ``timeout_s`` (returns early when some arrived)."""
@@ -253,12 +343,14 @@ class LiveSource:
             if self.conn is None:
                 self._try_reconnect()
                 if self.conn is None:
+                    self._tick_downloads()
                     rest = deadline - self.clock()
                     if rest > 0:
                         time.sleep(min(rest, 0.05))
                         continue
                     return out
             self._drain(out)
+            self._tick_downloads()
             rest = deadline - self.clock()
             if out or rest <= 0:
                 return out
@@ -307,73 +399,24 @@ class LiveSource:
         self.conn.mav.send(msg)
 
     # ------------------------------------------------------------------ mission download
-    def _recv_until(self, match: Callable[[object], bool], timeout_s: float):
-        """Receive until ``match(msg)``; other telemetry keeps being decoded into ``_pending``."""
-        deadline = self.clock() + timeout_s
-        while True:
-            if self.conn is None:
-                self._try_reconnect()
-                if self.conn is None:
-                    return None
-            while self.conn is not None:
-                try:
-                    msgs = self._next_msgs()
-                except mavlink.MAVError:
-                    self.n_bad_data += 1
-                    continue
-                except OSError as e:
-                    if _is_stream_url(self.url):
-                        self._link_lost(str(e))
-                    break
-                if msgs is None:
-                    break
-                found = None
-                for msg in msgs:
-                    self._handle(msg, self._pending)
-                    if found is None and msg.get_type() != "BAD_DATA" and match(msg):
-                        found = msg
-                if found is not None:
-                    return found
-            rest = deadline - self.clock()
-            if rest <= 0:
-                return None
-            self._wait_readable(min(rest, 0.02))
+    def start_mission_download(self, sysid: int, timeout_s: float = 10.0, *, compid: int = md.AUTOPILOT_COMPONENT,
+                               mission_type: int = mavlink.MAV_MISSION_TYPE_MISSION) -> MissionDownload:
+        """Start downloading ``sysid``'s mission; ``poll()`` advances it (see :class:`MissionDownload`).
+        A download already running for that vehicle is replaced."""
+        if self.conn is None:
+            raise ConnectionError(f"{self.url}: not connected")
+        dl = MissionDownload(self.send, self.mav, sysid, compid, mission_type, timeout_s, self.clock())
+        if not dl.finished:
+            self._downloads[sysid] = dl
+        return dl
 
     def download_mission(self, sysid: int, timeout_s: float = 10.0, *, compid: int = md.AUTOPILOT_COMPONENT,
                          mission_type: int = mavlink.MAV_MISSION_TYPE_MISSION) -> list[MissionItemRecord]:
-        """MISSION_REQUEST_LIST -> MISSION_COUNT -> (MISSION_REQUEST_INT -> MISSION_ITEM_INT)* -> MISSION_ACK.
-
-        Requests are re-sent every ``MISSION_RETRY_S`` without an answer; raises
-        ``MissionDownloadError`` when ``timeout_s`` runs out.
-        """
-        t_end = self.clock() + timeout_s
-
-        def left() -> float:
-            return t_end - self.clock()
-
-        def from_vehicle(m, typ: str) -> bool:
-            return m.get_type() == typ and m.get_srcSystem() == sysid and m.get_srcComponent() == compid \
-                and getattr(m, "mission_type", 0) == mission_type
-
-        count_msg = None
-        while count_msg is None:
-            if left() <= 0:
-                raise MissionDownloadError(f"vehicle {sysid}: no MISSION_COUNT within {timeout_s} s")
-            self.send(self.mav.mission_request_list_encode(sysid, compid, mission_type))
-            count_msg = self._recv_until(lambda m: from_vehicle(m, "MISSION_COUNT"), min(MISSION_RETRY_S, left()))
-        items: list[MissionItemRecord] = []
-        for seq in range(count_msg.count):
-            got = None
-            while got is None:
-                if left() <= 0:
-                    raise MissionDownloadError(f"vehicle {sysid}: item {seq}/{count_msg.count} not received "
-                                               f"within {timeout_s} s")
-                self.send(self.mav.mission_request_int_encode(sysid, compid, seq, mission_type))
-                got = self._recv_until(lambda m: (from_vehicle(m, "MISSION_ITEM_INT") and m.seq == seq)
-                                       or (from_vehicle(m, "MISSION_ACK")),
-                                       min(MISSION_RETRY_S, left()))
-                if got is not None and got.get_type() == "MISSION_ACK":
-                    raise MissionDownloadError(f"vehicle {sysid}: download aborted by MISSION_ACK type {got.type}")
-            items.append(MissionItemRecord.from_message(got))
-        self.send(self.mav.mission_ack_encode(sysid, compid, mavlink.MAV_MISSION_ACCEPTED, mission_type))
-        return items
+        """The mission of ``sysid``, blocking until it is downloaded (raises ``MissionDownloadError``
+        when ``timeout_s`` runs out). Telemetry received meanwhile is kept for the next ``poll()``."""
+        dl = self.start_mission_download(sysid, timeout_s, compid=compid, mission_type=mission_type)
+        kept: list[TelemetrySample] = []
+        while not dl.finished:
+            kept.extend(self.poll(min(MISSION_RETRY_S, timeout_s)))
+        self._pending = kept + self._pending
+        return dl.result()

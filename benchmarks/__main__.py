@@ -301,16 +301,21 @@ def markdown(ctx: dict[str, Any]) -> str:
             L += [f"* Replay: failed ({rp['error']})"]
         lv = sp.get("live", {})
         if "p50_ms" in lv:
-            L += [f"* Live latency, pymavlink sender (a second process, with the subscriber) on loopback UDP at "
-                  f"{lv['rate_hz']:.0f} Hz → LiveSource.poll → "
-                  f"engine.update → prediction() → Zenoh publish, {lv['duration_s']:.0f} s: p50 **{lv['p50_ms']:.2f} ms**, p99 "
-                  f"**{lv['p99_ms']:.2f} ms** (max {lv['max_ms']:.1f} ms; {lv['matched']} messages timed; the run with "
-                  f"the median p99 of {lv.get('runs', 1)}, p99 of each run: "
-                  f"{', '.join(f'{x:.2f}' for x in lv.get('p99_runs_ms', [lv['p99_ms']]))} ms). Compute "
-                  f"alone (update + prediction + publish) p50 {lv['compute_p50_ms']:.2f} ms, p99 "
-                  f"{lv['compute_p99_ms']:.2f} ms: the p99 is the 2 Hz prediction recompute. To the Zenoh subscriber "
-                  f"(new records only): p50 {_num(lv.get('subscriber_p50_ms'))} ms, p99 "
-                  f"{_num(lv.get('subscriber_p99_ms'))} ms ({lv.get('subscriber_received', 0)} records)."]
+            L += [f"* Live latency, message to Zenoh publish, of the service loop itself (`Service.step` as "
+                  f"`powersvc run` loops it: LiveSource on loopback UDP, engine, embedded Zenoh peer, records at "
+                  f"the default {_num(lv.get('publish_hz'), '.0f')} Hz); a pymavlink sender at {lv['rate_hz']:.0f} Hz "
+                  f"(bursts of 4 messages) and a Zenoh subscriber in a second process: p50 **{lv['p50_ms']:.2f} ms**, "
+                  f"p99 **{lv['p99_ms']:.2f} ms**, max {lv['max_ms']:.1f} ms over {lv['matched']} records "
+                  f"({lv.get('runs', 1)} runs of {lv['duration_s']:.0f} s pooled; p99 of each run: "
+                  f"{', '.join(f'{x:.2f}' for x in lv.get('p99_runs_ms', [lv['p99_ms']]))} ms). A record's latency "
+                  f"runs from the send of the first datagram of the burst it reflects (its `t_s`) to the return of "
+                  f"its Zenoh put. The forward model ran {lv.get('idle_runs', 0)} times in idle time and "
+                  f"{lv.get('inline_runs', 0)} times on the publish path; one run took p50 "
+                  f"{_num(lv.get('model_run_p50_ms'))} ms, p99 {_num(lv.get('model_run_p99_ms'))} ms (worst run), and its "
+                  f"figures were {_num(lv.get('figures_age_p50_s'))} s (max {_num(lv.get('figures_age_max_s'))} s) "
+                  f"of vehicle time older than the record (`predicted_from_t_s`). Sender to subscriber, end to "
+                  f"end: p50 {_num(lv.get('subscriber_p50_ms'))} ms, p99 {_num(lv.get('subscriber_p99_ms'))} ms (worst run) "
+                  f"({lv.get('subscriber_received', 0)} records)."]
         else:
             L += [f"* Live latency: {lv.get('error', 'no messages matched')}"]
         fl = sp.get("fleet", {})

@@ -284,7 +284,8 @@ def live_latency_runs(profile, runs: int = 3, duration_s: float = 60.0) -> dict[
     res.update({"p50_ms": float(np.percentile(lat, 50)), "p99_ms": float(np.percentile(lat, 99)),
                 "max_ms": float(lat.max()), "matched": int(len(lat)), "runs": runs,
                 "p99_runs_ms": [r["p99_ms"] for r in ok],
-                "idle_runs": sum(r["idle_runs"] for r in ok), "inline_runs": sum(r["inline_runs"] for r in ok)})
+                "idle_runs": sum(r["idle_runs"] for r in ok), "inline_runs": sum(r["inline_runs"] for r in ok),
+                "subscriber_received": sum(r.get("subscriber_received", 0) for r in ok)})
     for key in ("figures_age_max_s", "model_run_p99_ms", "subscriber_p99_ms"):
         vals = [r[key] for r in ok if key in r]
         if vals:

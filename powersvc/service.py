@@ -278,6 +278,7 @@ class _Vehicle:
     mission_loaded_total: int | None = None
     next_mission_try: float = 0.0
     mission_download: Any = None                    # a live MissionDownload in progress
+    mission_failures: int = 0                       # failed downloads in a row
     origin: GeoOrigin | None = None
     n_published: int = 0
     next_publish: float = 0.0                       # wall clock the next record is due at
@@ -419,10 +420,13 @@ class Service:
             try:
                 records = dl.result()
             except MissionDownloadError as exc:
-                log.warning("vehicle %s: mission download failed (%s); retry in %.0f s", v.vehicle, exc,
-                            MISSION_RETRY_S)
+                v.mission_failures += 1
+                # said once; a vehicle without the mission protocol would otherwise log it every 15 s
+                (log.warning if v.mission_failures == 1 else log.debug)(
+                    "vehicle %s: mission download failed (%s); retrying every %.0f s", v.vehicle, exc, MISSION_RETRY_S)
                 v.next_mission_try = now + MISSION_RETRY_S
                 return
+            v.mission_failures = 0
             self._set_downloaded_mission(v, records, now)
             return
         total = self._mission_totals.get(v.vehicle)

@@ -321,8 +321,8 @@ def markdown(ctx: dict[str, Any]) -> str:
         fl = sp.get("fleet", {})
         if "n_at_10hz" in fl:
             L += [f"* Vehicles at 10 Hz per core: **{fl['n_at_10hz']}** (one vehicle costs "
-                  f"{fl['per_vehicle_wall_ms_per_sim_s']:.1f} ms of wall per simulated second: 10 updates + "
-                  f"prediction() at 10 Hz, recomputed at 2 Hz; verified: {fl['n_at_10hz']} vehicles took "
+                  f"{fl['per_vehicle_wall_ms_per_sim_s']:.1f} ms of wall per simulated second: 10 updates and 2 "
+                  f"records, each a forward-model run and the record built from it, as the service does; verified: {fl['n_at_10hz']} vehicles took "
                   f"{fl['verified_wall_per_sim_s']:.2f} s per simulated second over {fl['sim_s']:.0f} s)."]
         sm = sp.get("sim", {})
         if "1" in sm:

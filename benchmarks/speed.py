@@ -28,6 +28,8 @@ from typing import Any
 
 import numpy as np
 
+from powersvc.config import DEFAULT_RATE_HZ
+
 log = logging.getLogger(__name__)
 
 
@@ -322,11 +324,16 @@ def vehicles_per_core(tlog: Path, profile, sim_s: float = 20.0, max_n: int = 400
         for e in engines:
             for s in samples[:50]:
                 e.update(s)
+        # What Service does per vehicle: every sample updates the engine; every 5th (2 Hz records at 10 Hz
+        # telemetry) runs the forward model (refresh, idle time in the service) and builds the record.
+        every = int(round(10.0 / DEFAULT_RATE_HZ))
         t0 = time.perf_counter()
-        for s in stream:
+        for k, s in enumerate(stream):
             for e in engines:
                 e.update(s)
-                e.prediction()
+                if k % every == 0:
+                    e.refresh()
+                    e.prediction_from_run()
         return time.perf_counter() - t0
 
     probe = 5

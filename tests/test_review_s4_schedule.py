@@ -1,0 +1,217 @@
+"""Review of the live service's record schedule and the engine's refresh / prediction_from_run split.
+
+Defects are pinned as strict xfails (they pass while the defect is there and fail, asking for the
+marker to go, once it is fixed); edge cases that behave as claimed are plain tests.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import pytest
+
+from powersvc import service as svc_mod
+from powersvc.config import ServiceConfig
+from powersvc.core.profile import load_profile
+from powersvc.engine import VehicleEngine
+from test_ekf import PROFILE, synth_flight
+from test_service_schedule import Clock, Recorder, ScriptedSource
+
+
+def _engine_after(samples) -> VehicleEngine:
+    eng = VehicleEngine(load_profile(PROFILE))
+    for s in samples:
+        eng.update(s)
+    return eng
+
+
+# ------------------------------------------------------------------ reboot with a new pack
+@pytest.fixture(scope="module")
+def low_and_full():
+    low = synth_flight(pattern="hover", duration_s=30.0, seed=11, start_soc=0.30)
+    full = synth_flight(pattern="hover", duration_s=10.0, seed=12, start_soc=0.98)
+    return low, full
+
+
+def _reboot_sample(low, full):
+    # the autopilot rebooted on a fresh pack: its clock restarts (60 s behind), the voltage is a full pack's
+    s = full.samples[-1]
+    return dataclasses.replace(s, t_s=low.samples[0].t_s - 60.0)
+
+
+def test_reboot_on_new_pack_resets_the_battery_filter(low_and_full):
+    """Precondition of the next test: the reboot really re-initialises the battery filter."""
+    low, full = low_and_full
+    eng = _engine_after(low.samples)
+    soc_before = eng.prediction(force=True).soc
+    eng.update(_reboot_sample(low, full))
+    assert eng.counters["reboots"] == 1 and eng.counters["battery_reinit"] == 1
+    assert eng.prediction(force=True).soc > soc_before + 0.3
+
+
+@pytest.mark.xfail(strict=True, reason="refresh() results survive a reboot/battery re-init: the record after the "
+                                       "reboot shows the old pack's time figures with the new pack's SoC, and "
+                                       "run_is_current() calls that run current (engine time does not advance)")
+def test_record_after_reboot_does_not_use_the_old_packs_run(low_and_full):
+    low, full = low_and_full
+    eng = _engine_after(low.samples)
+    v = svc_mod._Vehicle("1", eng)
+    eng.refresh()                                   # idle-time run on the old (30 %) pack
+    v.published_t_s = eng.t_s - 0.1                 # the previous record was one message earlier
+    old_hover = eng.prediction_from_run().time_remaining_s["hover"].p50
+    eng.update(_reboot_sample(low, full))           # reboot, full pack: filter re-initialised
+    ref = eng.prediction(force=True)                # what the state says now
+    # the service would publish without a new run: the old run counts as current ...
+    runs_again = not v.run_is_current()
+    p = eng.prediction_from_run()
+    # ... and the record mixes the new SoC with the old pack's time remaining, claiming it is from now
+    assert p.soc == pytest.approx(ref.soc)
+    assert p.predicted_from_t_s == p.t_s
+    assert runs_again or p.time_remaining_s["hover"].p50 == pytest.approx(ref.time_remaining_s["hover"].p50, rel=0.05), \
+        (f"record hover p50 {p.time_remaining_s['hover'].p50:.0f} s (old run {old_hover:.0f} s) vs "
+         f"{ref.time_remaining_s['hover'].p50:.0f} s from the present state")
+
+
+# ------------------------------------------------------------------ a state change without a time change
+@pytest.mark.xfail(strict=True, reason="run_is_current() and predicted_from_t_s identify a state by engine time; a "
+                                       "live BATTERY_STATUS/SYS_STATUS sample carries the t_s of the preceding timed "
+                                       "message, so a run made before it is taken as a run on the newest state")
+def test_same_time_battery_sample_after_the_run_is_not_taken_as_run_on_it():
+    fl = synth_flight(pattern="hover", duration_s=40.0, seed=5, start_soc=0.6)
+    eng = _engine_after(fl.samples)
+    v = svc_mod._Vehicle("1", eng)
+    v.published_t_s = eng.t_s - 0.5
+    eng.refresh()                                   # idle run after the position message at t
+    last = fl.samples[-1]
+    soc_run = eng.prediction_from_run().soc
+    # the battery message after it: same t_s (BATTERY_STATUS has no time field; the decoder gives it
+    # the previous timed message's), 0.1 V lower: the battery filter takes it (SoC moves)
+    eng.update(dataclasses.replace(last, voltage_v=last.voltage_v - 0.1))
+    ref = eng.prediction(force=True)
+    p = eng.prediction_from_run()
+    assert p.t_s == p.predicted_from_t_s           # the record says: figures from this very state
+    assert ref.soc < soc_run - 1e-4                # the state did change
+    # the service skips the run (r >= t) and the claimed state is not the one the figures come from
+    assert not v.run_is_current() or p.time_remaining_s["current"].p50 == pytest.approx(
+        ref.time_remaining_s["current"].p50, rel=1e-3)
+
+
+# ------------------------------------------------------------------ low-rate telemetry
+def _run_svc(samples, arrival, *, rate_hz=2.0, extra_s=0.0):
+    clock = Clock()
+    src = ScriptedSource(samples, arrival, clock)
+    rec = Recorder(clock)
+    cfg = ServiceConfig(profile=PROFILE, zenoh_enabled=False, mavlink_out=False, rate_hz=rate_hz)
+    svc = svc_mod.Service(cfg, source=src, zenoh_output=rec, clock=clock)
+    while not src.exhausted:
+        svc.step(0.05)
+    t_end = clock.now + extra_s
+    while clock.now < t_end:
+        svc.step(0.05)
+    return svc, rec
+
+
+@pytest.fixture(scope="module")
+def one_hz():
+    fl = synth_flight(pattern="mixed", duration_s=40.0, seed=9)
+    return fl.samples[::10]                          # 1 Hz telemetry (every 10th of the 10 Hz flight)
+
+
+def test_1hz_telemetry_keeps_2hz_records_on_average(one_hz):
+    t0 = one_hz[0].t_s
+    arrival = [s.t_s - t0 for s in one_hz]
+    svc, rec = _run_svc(one_hz, arrival)
+    span = arrival[-1]
+    assert abs(len(rec.records) - (2.0 * span + 1)) <= 2
+    # every new state is published (none skipped), each once as a fresh record
+    fresh = {round(p.t_s, 6) for _, p in rec.records}
+    assert len(fresh) == len(one_hz)
+    # each new state needs its own run: with 1 Hz telemetry no idle run can precede it (lead window
+    # 0.25 s, state unchanged inside it) -> the inline path, predicted_from_t_s == t_s
+    v = svc.vehicles["1"]
+    assert v.n_inline_runs >= len(one_hz) - 1
+    for _, p in rec.records:
+        assert p.predicted_from_t_s == p.t_s
+
+
+@pytest.mark.xfail(strict=True, reason="telemetry slower than PUBLISH_WAIT_MAX_S whose messages arrive just before "
+                                       "a deadline: every record goes out 0.25 s after the message it reflects, "
+                                       "although nothing newer can arrive in that wait")
+def test_1hz_telemetry_just_before_the_deadline_is_published_without_a_wasted_wait(one_hz):
+    t0 = one_hz[0].t_s
+    # the vehicle's clock runs 0.2 % fast against the wall: messages drift ahead of the 0.5 s grid
+    arrival = [(s.t_s - t0) * 0.998 for s in one_hz]
+    _, rec = _run_svc(one_hz, arrival)
+    arrival_of = {round(s.t_s - t0, 6): a for s, a in zip(one_hz, arrival)}
+    lat = []
+    seen = set()
+    for wall, p in rec.records:
+        k = round(p.t_s, 6)
+        if k not in seen:                            # first record of each state
+            seen.add(k)
+            lat.append(wall - arrival_of[k])
+    # the design's promise: a record right after its message (here: within one 50 ms poll)
+    assert max(lat[1:]) <= 0.05, f"message-to-record latency up to {max(lat):.3f} s"
+
+
+def test_1hz_records_interval_jitter(one_hz):
+    """Pin: with 1 Hz telemetry the 2 Hz records alternate between the message and the wait timeout,
+    so record intervals are about 0.25 / 0.75 s (+- one 50 ms poll); the average rate is kept."""
+    t0 = one_hz[0].t_s
+    arrival = [s.t_s - t0 + 0.3 for s in one_hz]     # messages 0.3 s after each full second
+    _, rec = _run_svc(one_hz, arrival)
+    gaps = [round(b[0] - a[0], 6) for a, b in zip(rec.records[1:], rec.records[2:])]
+    assert min(gaps) >= 0.2 - 1e-9 and max(gaps) <= 0.8 + 1e-9
+    assert max(gaps) >= 0.75 - 1e-9                   # not the nominal 0.5 s
+    assert (rec.records[-1][0] - rec.records[1][0]) / (len(rec.records) - 2) == pytest.approx(0.5, abs=0.02)
+
+
+# ------------------------------------------------------------------ several vehicles
+def test_two_interleaved_vehicles_both_get_idle_runs_and_records():
+    fl = synth_flight(pattern="mixed", duration_s=30.0, seed=4)
+    a = fl.samples
+    b = [dataclasses.replace(s, vehicle="2") for s in fl.samples]
+    t0 = a[0].t_s
+    merged = sorted([(s.t_s - t0, s) for s in a] + [(s.t_s - t0 + 0.05, s) for s in b], key=lambda x: x[0])
+    clock = Clock()
+    src = ScriptedSource([s for _, s in merged], [t for t, _ in merged], clock)
+    rec_by: dict[str, list] = {"1": [], "2": []}
+
+    class R(Recorder):
+        def publish(self, p) -> None:
+            rec_by[p.vehicle].append((clock.now, p))
+
+    rec = R(clock)
+    cfg = ServiceConfig(profile=PROFILE, zenoh_enabled=False, mavlink_out=False, rate_hz=2.0)
+    svc = svc_mod.Service(cfg, source=src, zenoh_output=rec, clock=clock)
+    while not src.exhausted:
+        svc.step(0.05)
+    span = merged[-1][0]
+    for veh in ("1", "2"):
+        v = svc.vehicles[veh]
+        assert abs(len(rec_by[veh]) - (2.0 * span + 1)) <= 2
+        assert v.n_inline_runs <= 2                  # the idle time suffices for both
+        for wall, p in rec_by[veh]:
+            assert p.t_s - p.predicted_from_t_s <= svc_mod.REFRESH_LEAD_INTERVALS * 0.1 + 1e-6
+
+
+# ------------------------------------------------------------------ replay unchanged
+def test_replay_records_have_figures_from_their_own_state(tmp_path):
+    """The replay path computes each record at its instant: predicted_from_t_s == t_s."""
+    import json
+
+    from powersvc.prediction.record import Prediction
+
+    fl = synth_flight(pattern="hover", duration_s=20.0, seed=2)
+    eng = _engine_after(fl.samples)
+    p = eng.prediction(force=True)
+    assert isinstance(p, Prediction) and p.predicted_from_t_s == p.t_s
+    job = eng.prediction_job()
+    q = job.finish(job.run())
+    assert q.predicted_from_t_s == q.t_s
+    assert json.loads(json.dumps(q.to_json()))["predicted_from_t_s"] == pytest.approx(q.t_s)
+    # no battery data: no figures, predicted_from_t_s unknown (null)
+    e2 = VehicleEngine(load_profile(PROFILE))
+    e2.update(dataclasses.replace(fl.samples[0], voltage_v=math.nan, current_a=math.nan))
+    r = e2.prediction_from_run()
+    assert r.to_json()["predicted_from_t_s"] is None

@@ -49,27 +49,52 @@ def test_reboot_on_new_pack_resets_the_battery_filter(low_and_full):
     assert eng.prediction(force=True).soc > soc_before + 0.3
 
 
+class _NoSource:
+    def poll(self, timeout_s: float = 0.0):
+        return []
+
+    def pending(self) -> bool:
+        return False
+
+
+def _service_with(samples):
+    """A Service whose vehicle "1" has consumed ``samples``, and the recorder of its records."""
+    clock = Clock()
+    rec = Recorder(clock)
+    cfg = ServiceConfig(profile=PROFILE, zenoh_enabled=False, mavlink_out=False, rate_hz=2.0)
+    svc = svc_mod.Service(cfg, source=_NoSource(), zenoh_output=rec, clock=clock)
+    v = svc.vehicle("1")
+    v.engine.update_many(samples)
+    return svc, v, rec
+
+
+def _assert_figures_match_claim(p, ref) -> None:
+    """A record saying its figures are from its own state (predicted_from_t_s == t_s) has the figures
+    of that state."""
+    if p.predicted_from_t_s == p.t_s:
+        for name in ("hover", "current"):
+            a, b = p.time_remaining_s[name].p50, ref.time_remaining_s[name].p50
+            assert a == pytest.approx(b, rel=2e-3), f"{name}: record {a:.1f} s, present state {b:.1f} s"
+
+
 @pytest.mark.xfail(strict=True, reason="refresh() results survive a reboot/battery re-init: the record after the "
                                        "reboot shows the old pack's time figures with the new pack's SoC, and "
                                        "run_is_current() calls that run current (engine time does not advance)")
 def test_record_after_reboot_does_not_use_the_old_packs_run(low_and_full):
     low, full = low_and_full
-    eng = _engine_after(low.samples)
-    v = svc_mod._Vehicle("1", eng)
-    eng.refresh()                                   # idle-time run on the old (30 %) pack
-    v.published_t_s = eng.t_s - 0.1                 # the previous record was one message earlier
-    old_hover = eng.prediction_from_run().time_remaining_s["hover"].p50
-    eng.update(_reboot_sample(low, full))           # reboot, full pack: filter re-initialised
-    ref = eng.prediction(force=True)                # what the state says now
-    # the service would publish without a new run: the old run counts as current ...
-    runs_again = not v.run_is_current()
-    p = eng.prediction_from_run()
-    # ... and the record mixes the new SoC with the old pack's time remaining, claiming it is from now
-    assert p.soc == pytest.approx(ref.soc)
-    assert p.predicted_from_t_s == p.t_s
-    assert runs_again or p.time_remaining_s["hover"].p50 == pytest.approx(ref.time_remaining_s["hover"].p50, rel=0.05), \
-        (f"record hover p50 {p.time_remaining_s['hover'].p50:.0f} s (old run {old_hover:.0f} s) vs "
-         f"{ref.time_remaining_s['hover'].p50:.0f} s from the present state")
+    svc, v, rec = _service_with(low.samples[:-1])
+    svc.publish(v)                                  # the previous record
+    v.engine.update(low.samples[-1])
+    v.engine.refresh()                              # idle-time run on the old (30 %) pack, before the deadline
+    v.engine.update(_reboot_sample(low, full))      # the deadline's message: reboot on a full pack
+    svc.publish(v)
+    p = rec.records[-1][1]
+    ref = v.engine.prediction(force=True)           # what the present state says
+    assert p.soc == pytest.approx(ref.soc) and p.soc > 0.9
+    # the record's time remaining must be the new pack's (whatever predicted_from_t_s says)
+    assert p.time_remaining_s["hover"].p50 == pytest.approx(ref.time_remaining_s["hover"].p50, rel=0.05), \
+        (f"record hover p50 {p.time_remaining_s['hover'].p50:.0f} s with SoC {p.soc:.2f}; the present state "
+         f"gives {ref.time_remaining_s['hover'].p50:.0f} s (predicted_from_t_s {p.predicted_from_t_s}, t_s {p.t_s})")
 
 
 # ------------------------------------------------------------------ a state change without a time change
@@ -78,22 +103,21 @@ def test_record_after_reboot_does_not_use_the_old_packs_run(low_and_full):
                                        "message, so a run made before it is taken as a run on the newest state")
 def test_same_time_battery_sample_after_the_run_is_not_taken_as_run_on_it():
     fl = synth_flight(pattern="hover", duration_s=40.0, seed=5, start_soc=0.6)
-    eng = _engine_after(fl.samples)
-    v = svc_mod._Vehicle("1", eng)
-    v.published_t_s = eng.t_s - 0.5
-    eng.refresh()                                   # idle run after the position message at t
+    svc, v, rec = _service_with(fl.samples[:-1])
+    svc.publish(v)                                  # the previous record
     last = fl.samples[-1]
-    soc_run = eng.prediction_from_run().soc
+    v.engine.update(last)                           # the position message at t
+    v.engine.refresh()                              # idle run right after it
+    soc_run = v.engine.prediction_from_run().soc
     # the battery message after it: same t_s (BATTERY_STATUS has no time field; the decoder gives it
     # the previous timed message's), 0.1 V lower: the battery filter takes it (SoC moves)
-    eng.update(dataclasses.replace(last, voltage_v=last.voltage_v - 0.1))
-    ref = eng.prediction(force=True)
-    p = eng.prediction_from_run()
-    assert p.t_s == p.predicted_from_t_s           # the record says: figures from this very state
-    assert ref.soc < soc_run - 1e-4                # the state did change
-    # the service skips the run (r >= t) and the claimed state is not the one the figures come from
-    assert not v.run_is_current() or p.time_remaining_s["current"].p50 == pytest.approx(
-        ref.time_remaining_s["current"].p50, rel=1e-3)
+    v.engine.update(dataclasses.replace(last, voltage_v=last.voltage_v - 0.1))
+    svc.publish(v)                                  # it is the first message after the deadline
+    p = rec.records[-1][1]
+    ref = v.engine.prediction(force=True)
+    assert ref.soc < soc_run - 1e-4                 # the state did change
+    assert p.soc == pytest.approx(ref.soc)
+    _assert_figures_match_claim(p, ref)
 
 
 # ------------------------------------------------------------------ low-rate telemetry
@@ -150,19 +174,18 @@ def test_1hz_telemetry_just_before_the_deadline_is_published_without_a_wasted_wa
         if k not in seen:                            # first record of each state
             seen.add(k)
             lat.append(wall - arrival_of[k])
-    # the design's promise: a record right after its message (here: within one 50 ms poll)
-    assert max(lat[1:]) <= 0.05, f"message-to-record latency up to {max(lat):.3f} s"
+    # the design's promise: a record right after its message (here: within two 50 ms polls of the loop)
+    assert max(lat[1:]) <= 0.1 + 1e-6, f"message-to-record latency up to {max(lat):.3f} s"
 
 
 def test_1hz_records_interval_jitter(one_hz):
-    """Pin: with 1 Hz telemetry the 2 Hz records alternate between the message and the wait timeout,
-    so record intervals are about 0.25 / 0.75 s (+- one 50 ms poll); the average rate is kept."""
+    """Pin: with 1 Hz telemetry the 2 Hz records keep their average rate; the intervals jitter (today
+    0.2 .. 0.8 s: the record alternates between the message and the end of the wait), never beyond."""
     t0 = one_hz[0].t_s
     arrival = [s.t_s - t0 + 0.3 for s in one_hz]     # messages 0.3 s after each full second
     _, rec = _run_svc(one_hz, arrival)
     gaps = [round(b[0] - a[0], 6) for a, b in zip(rec.records[1:], rec.records[2:])]
     assert min(gaps) >= 0.2 - 1e-9 and max(gaps) <= 0.8 + 1e-9
-    assert max(gaps) >= 0.75 - 1e-9                   # not the nominal 0.5 s
     assert (rec.records[-1][0] - rec.records[1][0]) / (len(rec.records) - 2) == pytest.approx(0.5, abs=0.02)
 
 

@@ -234,7 +234,7 @@ def live_latency(profile, duration_s: float = 8.0, rate_hz: float = 20.0) -> dic
         freeze_startup_heap()  # as Service.run does before its loop
         t_end = time.perf_counter() + duration_s
         while time.perf_counter() < t_end:
-            svc.step(min(0.05, cfg.period_s))  # as Service.run
+            svc.step(svc.poll_timeout_s())  # as Service.run
         mine.send("stop")
         if mine.poll(10.0):
             sent, received = mine.recv()

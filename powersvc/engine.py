@@ -213,6 +213,8 @@ class VehicleEngine:
         self._warned_nonfinite = False
         self._run: dict | None = None      # results of the last refresh() (None: none, or nothing to run)
         self._run_t = math.nan             # engine time of the state it ran from
+        self._state_gen = 0                # +1 per sample consumed, reboot, mission change
+        self._run_gen = -1                 # _state_gen of the state the kept run is from
 
     # ------------------------------------------------------------------ input
     @property
@@ -223,6 +225,9 @@ class VehicleEngine:
     def set_mission(self, plan: pred.MissionPlan | None) -> None:
         self.plan = plan
         self._cache = None
+        if self._run is not None:
+            self._run.pop("mission", None)  # another plan's: "not computed yet" until the next run
+        self._state_gen += 1                # and the kept run is no longer on the present state
 
     def _engine_time(self, t_vehicle: float) -> tuple[float, bool]:
         """Map the vehicle clock to engine time; detect reboots."""
@@ -289,7 +294,9 @@ class VehicleEngine:
                 self.ekf.reset()
                 self.counters["battery_reinit"] += 1
             self._cache = None
+            self._run, self._run_t = None, math.nan  # a run on the old pack / clock segment is no figure for this one
         self._t_engine = t
+        self._state_gen += 1
         self._wall_last = time.monotonic()
         self._last = sample
 
@@ -522,6 +529,17 @@ class VehicleEngine:
 
     # ------------------------------------------------------------------ pipelined output (live service)
     @property
+    def state_gen(self) -> int:
+        """Generation of the present state: +1 per sample consumed and per mission change (engine time
+        alone cannot tell states apart: a battery message carries no time of its own)."""
+        return self._state_gen
+
+    @property
+    def run_gen(self) -> int:
+        """``state_gen`` of the state the kept run is from (-1: none)."""
+        return self._run_gen if math.isfinite(self._run_t) else -1
+
+    @property
     def run_t_s(self) -> float:
         """Engine time of the state the last ``refresh()`` ran from (NaN before the first)."""
         return self._run_t
@@ -530,7 +548,7 @@ class VehicleEngine:
         """Run the battery forward model on the present state now and keep its results, for the
         records ``prediction_from_run()`` builds. The service calls it when its link is idle."""
         job = self.prediction_job()
-        self._run_t = self._t_engine
+        self._run_t, self._run_gen = self._t_engine, self._state_gen
         self._run = None if isinstance(job, Prediction) else job.run(self._warm)
 
     def prediction_from_run(self, stale: bool | None = None) -> Prediction:
@@ -541,8 +559,9 @@ class VehicleEngine:
         job = self.prediction_job(stale)
         if isinstance(job, Prediction):
             return job
-        if self._run is None:
-            self._run, self._run_t = job.run(self._warm), job.t_s
+        if self._run is None or (self._run_gen != self._state_gen and not self._run_t < job.t_s):
+            # no run, or one on an earlier state that predicted_from_t_s could not tell from this one
+            self._run, self._run_t, self._run_gen = job.run(self._warm), job.t_s, self._state_gen
         return job.finish(self._run, run_t_s=self._run_t)
 
     def power(self) -> dict:

@@ -79,6 +79,9 @@ REFRESH_LEAD_INTERVALS = 2.0
 BURST_S = 0.005
 #: Smoothing factor of the per-vehicle telemetry interval estimate (exponential moving average).
 INTERVAL_EWMA_ALPHA = 0.1
+#: Longest single wait for input in the loop (s): bounds how late the stop flag, heartbeats and
+#: mission-download timers are looked at.
+POLL_MAX_S = 0.05
 
 
 class ServiceError(RuntimeError):
@@ -283,6 +286,7 @@ class _Vehicle:
     n_published: int = 0
     next_publish: float = 0.0                       # wall clock the next record is due at
     published_t_s: float = -math.inf                # engine time of the last record
+    published_gen: int = -1                         # engine state generation of the last record
     last_rx: float = math.nan                       # wall clock of the last poll that brought samples
     interval_s: float = math.nan                    # telemetry interval (EWMA, bursts merged)
     n_idle_runs: int = 0                            # forward-model runs in idle time ...
@@ -298,8 +302,9 @@ class _Vehicle:
 
     def run_is_current(self) -> bool:
         """A forward-model run made since the last record, or on the newest state."""
-        r, t = self.engine.run_t_s, self.engine.t_s
-        return math.isfinite(r) and (r > self.published_t_s or r >= t)
+        e = self.engine
+        g = e.run_gen
+        return g >= 0 and (g == e.state_gen or (g > self.published_gen and e.run_t_s < e.t_s))
 
 
 class Service:
@@ -482,7 +487,9 @@ class Service:
         wait = min(PUBLISH_WAIT_MAX_S, 0.5 * period)
         published = False
         for v in list(self.vehicles.values()):
-            if now >= v.next_publish and (v.vehicle in by_vehicle or now >= v.next_publish + wait):
+            # no message can come within the wait (the next is expected later): publish the last state now
+            hopeless = math.isfinite(v.interval_s) and v.last_rx + v.interval_s > v.next_publish + wait
+            if now >= v.next_publish and (v.vehicle in by_vehicle or now >= v.next_publish + wait or hopeless):
                 # Scheduled from the previous deadline (no drift); after a long stall restart from now.
                 v.next_publish = max(v.next_publish + period, now)
                 self.publish(v)
@@ -496,6 +503,17 @@ class Service:
             self._maybe_download_mission(v, now)
         self._refresh_when_idle(now)
         return len(samples)
+
+    def poll_timeout_s(self) -> float:
+        """How long the next poll may wait: at most ``POLL_MAX_S``, and no later than the next moment a
+        record could be due without a message (its deadline, or the end of its wait)."""
+        now = self._clock()
+        wait = min(PUBLISH_WAIT_MAX_S, 0.5 * self.config.period_s)
+        t = POLL_MAX_S
+        for v in self.vehicles.values():
+            at = v.next_publish if now < v.next_publish else v.next_publish + wait
+            t = min(t, at - now)
+        return max(0.0, t)
 
     def _refresh_when_idle(self, now: float) -> None:
         """Run one vehicle's forward model, if the link is idle and a record is due soon."""
@@ -527,6 +545,7 @@ class Service:
             v.zenoh.publish_power(v.engine.power())
             v.zenoh.publish_state(v.engine.state())
         v.published_t_s = v.engine.t_s
+        v.published_gen = v.engine.state_gen
         v.n_published += 1
 
     def publish_all(self) -> None:
@@ -547,7 +566,7 @@ class Service:
                  "on" if self.zenoh is not None else "off")
         try:
             while not self._stop.is_set():
-                self.step(min(0.05, self.config.period_s))
+                self.step(self.poll_timeout_s())
                 if t_end is not None and self._clock() >= t_end:
                     break
         finally:

@@ -1,6 +1,6 @@
 """Review of the non-blocking mission download (MissionDownload, LiveSource.start_mission_download).
 
-Defects are pinned as strict xfails; behaviour that is right is pinned with plain tests. Loopback only;
+Defects the review found (fixed since) and behaviour that was right are pinned with plain tests. Loopback only;
 every socket is closed at the end of its test.
 """
 from __future__ import annotations
@@ -25,13 +25,11 @@ def _from_vehicle(msg, sysid: int = 1, compid: int = 1):
 
 def _download(timeout_s: float = 5.0):
     sent: list = []
-    dl = MissionDownload(sent.append, new_mavlink(), 1, 1, mavlink.MAV_MISSION_TYPE_MISSION, timeout_s, now=0.0)
+    dl = MissionDownload(sent.append, new_mavlink(), 1, 1, mavlink.MAV_MISSION_TYPE_MISSION, timeout_s, now=0.0,
+                         own_system=OUR_SYSID, own_component=190)
     return dl, sent
 
 
-@pytest.mark.xfail(strict=True, reason="a MISSION_ACK error answering MISSION_REQUEST_LIST (mission type not "
-                                       "supported, vehicle busy with another transfer) is ignored: the download "
-                                       "runs into its timeout instead of ending at once")
 def test_ack_error_to_request_list_ends_the_download():
     dl, _ = _download(timeout_s=5.0)
     enc = new_mavlink()
@@ -40,9 +38,6 @@ def test_ack_error_to_request_list_ends_the_download():
     assert dl.finished
 
 
-@pytest.mark.xfail(strict=True, reason="MISSION_COUNT/ITEM/ACK are not checked against target_system: an ACK the "
-                                       "vehicle sends to another ground station (its own upload finishing) aborts "
-                                       "our download")
 def test_ack_addressed_to_another_gcs_does_not_abort_ours():
     dl, _ = _download()
     enc = new_mavlink()
@@ -73,28 +68,29 @@ def test_stale_answers_and_other_mission_types_are_ignored():
     assert sent[-1].get_type() == "MISSION_ACK" and sent[-1].type == mavlink.MAV_MISSION_ACCEPTED
 
 
-def test_timeout_counts_the_whole_download_not_one_item():
-    """Pin (pre-existing behaviour): timeout_s bounds the whole transfer, so a vehicle answering every
-    request within the retry time still fails a long mission on a slow link."""
+def test_timeout_counts_from_the_last_answer():
+    """Each answer restarts the timeout: a vehicle answering every request within the retry time
+    completes a mission longer than the timeout (a slow radio); one that stops answering fails."""
     dl, _ = _download(timeout_s=1.0)
     enc = new_mavlink()
     dl.on_message(_from_vehicle(enc.mission_count_encode(OUR_SYSID, 190, 50, 0)), 0.1)
     t = 0.1
-    for seq in range(15):                                          # one item every 0.05 s: all answered
+    for seq in range(50):                                          # one item every 0.05 s: 2.5 s in all
         t += 0.05
         item = enc.mission_item_int_encode(OUR_SYSID, 190, seq, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 16, 0, 1,
                                            0, 0, 0, 0, 473977420, 85455940, 10.0, 0)
-        dl.on_message(_from_vehicle(item), t)
         dl.tick(t)
-    dl.tick(1.05)
-    assert dl.finished
-    with pytest.raises(MissionDownloadError, match="item 15/50"):
+        dl.on_message(_from_vehicle(item), t)
+    assert dl.finished and len(dl.result()) == 50
+    dl, _ = _download(timeout_s=1.0)
+    dl.on_message(_from_vehicle(enc.mission_count_encode(OUR_SYSID, 190, 50, 0)), 0.5)
+    dl.tick(1.4)
+    assert not dl.finished                                         # 0.9 s since the count
+    dl.tick(1.5)
+    with pytest.raises(MissionDownloadError, match="item 0/50 not received within 1.0 s of the previous answer"):
         dl.result()
 
 
-@pytest.mark.xfail(strict=True, reason="start_mission_download replaces a running download without finishing it: "
-                                       "the replaced MissionDownload is never ticked again and never finishes, so a "
-                                       "holder of it (Service._maybe_download_mission) waits for it forever")
 def test_replaced_download_finishes(free_udp_port):
     src = LiveSource(f"udpin:127.0.0.1:{free_udp_port}")
     try:

@@ -1,7 +1,6 @@
 """Review of the live service's record schedule and the engine's refresh / prediction_from_run split.
 
-Defects are pinned as strict xfails (they pass while the defect is there and fail, asking for the
-marker to go, once it is fixed); edge cases that behave as claimed are plain tests.
+Defects the review found (fixed since) and edge cases that behave as claimed are pinned with plain tests.
 """
 from __future__ import annotations
 
@@ -77,9 +76,6 @@ def _assert_figures_match_claim(p, ref) -> None:
             assert a == pytest.approx(b, rel=2e-3), f"{name}: record {a:.1f} s, present state {b:.1f} s"
 
 
-@pytest.mark.xfail(strict=True, reason="refresh() results survive a reboot/battery re-init: the record after the "
-                                       "reboot shows the old pack's time figures with the new pack's SoC, and "
-                                       "run_is_current() calls that run current (engine time does not advance)")
 def test_record_after_reboot_does_not_use_the_old_packs_run(low_and_full):
     low, full = low_and_full
     svc, v, rec = _service_with(low.samples[:-1])
@@ -98,9 +94,6 @@ def test_record_after_reboot_does_not_use_the_old_packs_run(low_and_full):
 
 
 # ------------------------------------------------------------------ a state change without a time change
-@pytest.mark.xfail(strict=True, reason="run_is_current() and predicted_from_t_s identify a state by engine time; a "
-                                       "live BATTERY_STATUS/SYS_STATUS sample carries the t_s of the preceding timed "
-                                       "message, so a run made before it is taken as a run on the newest state")
 def test_same_time_battery_sample_after_the_run_is_not_taken_as_run_on_it():
     fl = synth_flight(pattern="hover", duration_s=40.0, seed=5, start_soc=0.6)
     svc, v, rec = _service_with(fl.samples[:-1])
@@ -158,9 +151,6 @@ def test_1hz_telemetry_keeps_2hz_records_on_average(one_hz):
         assert p.predicted_from_t_s == p.t_s
 
 
-@pytest.mark.xfail(strict=True, reason="telemetry slower than PUBLISH_WAIT_MAX_S whose messages arrive just before "
-                                       "a deadline: every record goes out 0.25 s after the message it reflects, "
-                                       "although nothing newer can arrive in that wait")
 def test_1hz_telemetry_just_before_the_deadline_is_published_without_a_wasted_wait(one_hz):
     t0 = one_hz[0].t_s
     # the vehicle's clock runs 0.2 % fast against the wall: messages drift ahead of the 0.5 s grid

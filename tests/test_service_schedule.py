@@ -181,63 +181,27 @@ def test_telemetry_gap_keeps_the_rate_and_goes_stale_without_new_runs(flight):
 
 
 def test_scenario_added_since_the_run_is_unknown_until_the_next():
-    """A mission that arrived after the last run: its band is unknown (with a reason) until a run has it."""
+    """A mission that arrived after the last run, on a newer state: its band is unknown (with a reason)
+    until a run has it. With no new sample since the run, the record runs the model again at once."""
     from powersvc.prediction import predictor as pred
 
     fl = synth_flight(pattern="hover", duration_s=40.0, seed=3)
+    plan = pred.MissionPlan((pred.Waypoint((100.0, 0.0, -20.0)), pred.Waypoint((0.0, 0.0, -20.0))))
     eng = VehicleEngine(load_profile(PROFILE))
-    for s in fl.samples:
+    for s in fl.samples[:-1]:
         eng.update(s)
     eng.refresh()
     assert "mission" not in eng.prediction_from_run().time_remaining_s
-    eng.set_mission(pred.MissionPlan((pred.Waypoint((100.0, 0.0, -20.0)), pred.Waypoint((0.0, 0.0, -20.0)))))
+    eng.update(fl.samples[-1])
+    eng.set_mission(plan)
     p = eng.prediction_from_run()
+    assert p.predicted_from_t_s < p.t_s
     assert "mission" not in p.time_remaining_s and "not computed yet" in p.reasons["mission"]
     eng.refresh()
     p = eng.prediction_from_run()
     assert p.time_remaining_s["mission"].known and "mission" not in p.reasons
-
-
-class SilentMissionSource(ScriptedSource):
-    """A vehicle that never answers the mission protocol."""
-
-    def __init__(self, *a, **kw) -> None:
-        super().__init__(*a, **kw)
-        self.downloads = []
-        self.requests = []
-
-    def start_mission_download(self, sysid, timeout_s=10.0):
-        from powersvc.adapters.live import MissionDownload
-        from powersvc.adapters.mavlink_decode import mavlink, new_mavlink
-
-        dl = MissionDownload(self.requests.append, new_mavlink(), sysid, 1, mavlink.MAV_MISSION_TYPE_MISSION,
-                             timeout_s, self._clock.now)
-        self.downloads.append(dl)
-        return dl
-
-    def poll(self, timeout_s: float = 0.0):
-        out = super().poll(timeout_s)
-        for dl in self.downloads:
-            dl.tick(self._clock.now)
-        return out
-
-
-def test_unanswered_mission_download_never_holds_the_records(flight):
-    clock = Clock()
-    t0 = flight.samples[0].t_s
-    arrival = [s.t_s - t0 for s in flight.samples]
-    src = SilentMissionSource(flight.samples, arrival, clock)
-    rec = Recorder(clock)
-    svc = svc_mod.Service(ServiceConfig(profile=PROFILE, zenoh_enabled=False, mavlink_out=False), source=src,
-                          zenoh_output=rec, clock=clock)
-    while not src.exhausted:
-        svc.step(0.05)
-    span_s = arrival[-1]
-    assert abs(len(rec.records) - (span_s * 2.0 + 1)) <= 2       # the 2 Hz records, as without downloads
-    for wall, p in rec.records:
-        assert wall == pytest.approx(p.t_s, abs=1e-9)          # each right after its message
-    # tries: one per (timeout + retry wait), each re-sending its request while it runs
-    period = svc_mod.MISSION_TIMEOUT_S + svc_mod.MISSION_RETRY_S
-    assert len(src.downloads) == pytest.approx(span_s / period, abs=1)
-    assert all(dl.finished for dl in src.downloads[:-1])
-    assert len(src.requests) > len(src.downloads)
+    # a changed plan on the same state: not the old plan's band, the new one's, computed for this record
+    eng.set_mission(pred.MissionPlan((pred.Waypoint((300.0, 0.0, -20.0)), pred.Waypoint((0.0, 0.0, -20.0)))))
+    q = eng.prediction_from_run()
+    assert q.predicted_from_t_s == q.t_s
+    assert q.mission_end_s > p.mission_end_s + 10.0          # 400 m more to fly

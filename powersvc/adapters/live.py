@@ -85,14 +85,18 @@ def _is_stream_url(url: str) -> bool:
 class MissionDownload:
     """One mission download, advanced by the source's poll loop (it never blocks that loop):
     MISSION_REQUEST_LIST -> MISSION_COUNT -> (MISSION_REQUEST_INT -> MISSION_ITEM_INT)* -> MISSION_ACK.
-    A request without an answer is re-sent every ``MISSION_RETRY_S``; the download fails when
-    ``timeout_s`` runs out or the vehicle aborts it with a MISSION_ACK. ``finished`` tells when
+    A request without an answer is re-sent every ``MISSION_RETRY_S``; the download fails when the
+    vehicle has not answered for ``timeout_s`` (each answer restarts it, so a long mission on a slow
+    radio still completes) or aborts it with a MISSION_ACK. ``finished`` tells when
     ``result()`` has the items (or raises ``MissionDownloadError``)."""
 
     def __init__(self, send: Callable[[object], None], mav, sysid: int, compid: int, mission_type: int,
-                 timeout_s: float, now: float) -> None:
+                 timeout_s: float, now: float, *, own_system: int = 0, own_component: int = 0) -> None:
         self._send, self._mav = send, mav
         self.sysid, self.compid, self.mission_type = sysid, compid, mission_type
+        # Answers addressed to another ground station on the link (its own transfer) are not ours;
+        # 0 = broadcast (and "not known" for own ids) is accepted.
+        self._own = (own_system, own_component)
         self.timeout_s = timeout_s
         self._deadline = now + timeout_s
         self._count: int | None = None
@@ -125,21 +129,32 @@ class MissionDownload:
         if self.finished or msg.get_srcSystem() != self.sysid or msg.get_srcComponent() != self.compid \
                 or getattr(msg, "mission_type", 0) != self.mission_type:
             return
+        for target, own in ((getattr(msg, "target_system", 0), self._own[0]),
+                            (getattr(msg, "target_component", 0), self._own[1])):
+            if target and own and target != own:
+                return
         typ = msg.get_type()
         if typ == "MISSION_COUNT" and self._count is None:
+            self._deadline = now + self.timeout_s
             self._count = int(msg.count)
             if self._count == 0:
                 self._done()
             else:
                 self._request(now)
         elif typ == "MISSION_ITEM_INT" and self._count is not None and msg.seq == len(self._items):
+            self._deadline = now + self.timeout_s
             self._items.append(MissionItemRecord.from_message(msg))
             if len(self._items) == self._count:
                 self._done()
             else:
                 self._request(now)
-        elif typ == "MISSION_ACK" and self._count is not None:
+        elif typ == "MISSION_ACK":  # an error answer to the list request too (e.g. MAV_MISSION_UNSUPPORTED)
             self._done(f"vehicle {self.sysid}: download aborted by MISSION_ACK type {msg.type}")
+
+    def cancel(self, reason: str) -> None:
+        """End the download now with ``reason`` as its error (no ACK is sent)."""
+        if not self.finished:
+            self._error, self.finished = reason, True
 
     def tick(self, now: float) -> None:
         if self.finished:
@@ -147,7 +162,7 @@ class MissionDownload:
         if now >= self._deadline:
             self._done(f"vehicle {self.sysid}: no MISSION_COUNT within {self.timeout_s} s" if self._count is None
                        else f"vehicle {self.sysid}: item {len(self._items)}/{self._count} not received within "
-                            f"{self.timeout_s} s")
+                            f"{self.timeout_s} s of the previous answer")
         elif now >= self._next_send:
             self._request(now)
 
@@ -402,10 +417,14 @@ class LiveSource:
     def start_mission_download(self, sysid: int, timeout_s: float = 10.0, *, compid: int = md.AUTOPILOT_COMPONENT,
                                mission_type: int = mavlink.MAV_MISSION_TYPE_MISSION) -> MissionDownload:
         """Start downloading ``sysid``'s mission; ``poll()`` advances it (see :class:`MissionDownload`).
-        A download already running for that vehicle is replaced."""
+        A download already running for that vehicle is replaced (it ends with an error)."""
         if self.conn is None:
             raise ConnectionError(f"{self.url}: not connected")
-        dl = MissionDownload(self.send, self.mav, sysid, compid, mission_type, timeout_s, self.clock())
+        old = self._downloads.pop(sysid, None)
+        if old is not None:
+            old.cancel(f"vehicle {sysid}: replaced by a new download")
+        dl = MissionDownload(self.send, self.mav, sysid, compid, mission_type, timeout_s, self.clock(),
+                             own_system=self.source_system, own_component=self.source_component)
         if not dl.finished:
             self._downloads[sysid] = dl
         return dl
@@ -413,7 +432,7 @@ class LiveSource:
     def download_mission(self, sysid: int, timeout_s: float = 10.0, *, compid: int = md.AUTOPILOT_COMPONENT,
                          mission_type: int = mavlink.MAV_MISSION_TYPE_MISSION) -> list[MissionItemRecord]:
         """The mission of ``sysid``, blocking until it is downloaded (raises ``MissionDownloadError``
-        when ``timeout_s`` runs out). Telemetry received meanwhile is kept for the next ``poll()``."""
+        when the vehicle stops answering for ``timeout_s``). Telemetry received meanwhile is kept for the next ``poll()``."""
         dl = self.start_mission_download(sysid, timeout_s, compid=compid, mission_type=mission_type)
         kept: list[TelemetrySample] = []
         while not dl.finished:

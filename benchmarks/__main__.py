@@ -318,11 +318,27 @@ def markdown(ctx: dict[str, Any]) -> str:
                   f"({lv.get('subscriber_received', 0)} records)."]
         else:
             L += [f"* Live latency: {lv.get('error', 'no messages matched')}"]
+        lf = sp.get("live_fleet", {})
+        if "p50_ms" in lf:
+            L += [f"* Live latency with {lf['vehicles']} vehicles on one link (system ids 1-{lf['vehicles']}, "
+                  f"{lf['rate_hz']:.0f} Hz each, each burst sent up to {lf['jitter_ms']:.0f} ms after its tick, seeded "
+                  f"uniform; otherwise as above): p50 **{lf['p50_ms']:.2f} ms**, p99 **{lf['p99_ms']:.2f} ms**, max "
+                  f"{lf['max_ms']:.1f} ms over {lf['matched']} records ({lf.get('runs', 1)} runs of "
+                  f"{lf['duration_s']:.0f} s pooled; p99 of each run: "
+                  f"{', '.join(f'{x:.2f}' for x in lf.get('p99_runs_ms', [lf['p99_ms']]))} ms); "
+                  f"{lf.get('idle_runs', 0)} forward-model runs in idle time, {lf.get('inline_runs', 0)} inline; figures "
+                  f"{_num(lf.get('figures_age_p50_s'))} s (max {_num(lf.get('figures_age_max_s'))} s) older than the "
+                  "record. The forward models of all vehicles run in this one thread: a burst that arrives "
+                  "during another vehicle's run (2-4 ms) waits for it, so the tail grows with the number of "
+                  "vehicles on the link (their runs keep the loop busy that fraction of the time)."]
+        elif lf:
+            L += [f"* Live latency, several vehicles: {lf.get('error', 'no records matched')}"]
         fl = sp.get("fleet", {})
         if "n_at_10hz" in fl:
             L += [f"* Vehicles at 10 Hz per core: **{fl['n_at_10hz']}** (one vehicle costs "
                   f"{fl['per_vehicle_wall_ms_per_sim_s']:.1f} ms of wall per simulated second: 10 updates and 2 "
-                  f"records, each a forward-model run and the record built from it, as the service does; verified: {fl['n_at_10hz']} vehicles took "
+                  f"records, each a forward-model run and the record built from it, as the engine does in the "
+                  f"service; engine cost only: MAVLink decoding, the JSON and the Zenoh puts come on top; verified: {fl['n_at_10hz']} vehicles took "
                   f"{fl['verified_wall_per_sim_s']:.2f} s per simulated second over {fl['sim_s']:.0f} s)."]
         sm = sp.get("sim", {})
         if "1" in sm:
@@ -377,8 +393,15 @@ def targets(ctx) -> list[tuple[str, str, bool | None]]:
     rows.append(("replay >= 50 % of raw pymavlink parse (`--jobs 2`, the default for this log)", _num(rp.get("ratio_jobs2")) if "ratio_jobs2" in rp
                  else "not run", (rp["ratio_jobs2"] >= TARGET_REPLAY_RATIO) if "ratio_jobs2" in rp else None))
     lv = sp.get("live", {})
-    rows.append(("live p99 latency < 5 ms", f"{lv['p99_ms']:.2f} ms" if "p99_ms" in lv else "not run",
-                 (lv["p99_ms"] < TARGET_P99_MS) if "p99_ms" in lv else None))
+    rows.append(("live p99 latency < 5 ms (one vehicle: message → its record; the record's time figures from "
+                 "the state one or two messages earlier)",
+                 f"{lv['p99_ms']:.2f} ms (figures ≤ {_num(lv.get('figures_age_max_s'))} s older)" if "p99_ms" in lv
+                 else "not run", (lv["p99_ms"] < TARGET_P99_MS) if "p99_ms" in lv else None))
+    lf = sp.get("live_fleet", {})
+    if "p99_ms" in lf:
+        rows.append((f"the same, {lf['vehicles']} vehicles on one link at {lf['rate_hz']:.0f} Hz, arrivals jittered "
+                     f"{lf['jitter_ms']:.0f} ms (not a stated target; a ground station's link)",
+                     f"{lf['p99_ms']:.2f} ms", lf["p99_ms"] < TARGET_P99_MS))
     fl = sp.get("fleet", {})
     rows.append((">= 50 vehicles at 10 Hz per core", str(fl.get("n_at_10hz", "not run")),
                  (fl["n_at_10hz"] >= TARGET_VEHICLES) if "n_at_10hz" in fl else None))

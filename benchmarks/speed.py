@@ -105,17 +105,25 @@ def _free_port(kind=socket.SOCK_DGRAM) -> int:
     return port
 
 
+#: The live fleet variant: vehicles on one link, and the most a burst arrives after its tick (s).
+FLEET_LINK_VEHICLES = 10
+FLEET_LINK_JITTER_S = 0.02
 #: Seconds the peer process may take to import, open its Zenoh session and connect (spawned interpreter).
 PEER_START_TIMEOUT_S = 30.0
 
 
-def _live_peer(port: int, zenoh_endpoint: str, rate_hz: float, conn) -> None:
-    """The vehicle and the ground station of the live benchmark, in their own process (as they are in the
-    field): a pymavlink sender on UDP and a Zenoh subscriber. Sends ``("ready",)`` once connected, runs
-    until told to stop, then sends back the perf_counter time of every burst sent (by sequence number) and
-    of every first receipt of a prediction record (by its t_s). perf_counter is CLOCK_MONOTONIC on Linux: one
-    clock for both processes."""
+def _live_peer(port: int, zenoh_endpoint: str, rate_hz: float, conn, n_vehicles: int = 1, jitter_s: float = 0.0,
+               seed: int = 0) -> None:
+    """The vehicles and the ground station of the live benchmark, in their own process (as they are in the
+    field): a pymavlink sender on UDP and a Zenoh subscriber. Each tick, every vehicle (system ids 1..N, in
+    a shuffled order) sends its burst, each burst delayed by a uniform random 0..``jitter_s`` (a radio link's
+    scheduling; seeded). Sends ``("ready",)`` once connected, runs until told to stop, then sends back the
+    perf_counter time of every burst sent (by (vehicle, sequence number)) and of every first receipt of a
+    prediction record (by (vehicle, t_s)). perf_counter is CLOCK_MONOTONIC on Linux: one clock for both
+    processes."""
     import os
+
+    import numpy as np
 
     os.environ.setdefault("MAVLINK20", "1")
     from pymavlink import mavutil
@@ -123,15 +131,17 @@ def _live_peer(port: int, zenoh_endpoint: str, rate_hz: float, conn) -> None:
     from powersvc.adapters import zenoh_out as zo
     from powersvc.config import ZenohOptions
 
-    sent: dict[int, float] = {}
-    received: dict[float, float] = {}
+    rng = np.random.default_rng(seed)
+    sent: dict[tuple[str, int], float] = {}
+    received: dict[tuple[str, float], float] = {}
 
     def on_rec(rec) -> None:
         now = time.perf_counter()
-        t_s = rec.record.get("t_s") if isinstance(rec.record, dict) else None
+        r = rec.record if isinstance(rec.record, dict) else {}
+        key = (r.get("vehicle"), r.get("t_s"))
         # A stale vehicle's last record is re-published: the first copy of each is timed.
-        if t_s is not None and t_s not in received:
-            received[t_s] = now
+        if key[1] is not None and key not in received:
+            received[key] = now
 
     sess = zo.open_session(ZenohOptions(mode="peer", connect=(zenoh_endpoint,), multicast_scouting=False))
     sub = zo.subscribe(sess, "powersvc/*/prediction", on_rec)
@@ -145,16 +155,22 @@ def _live_peer(port: int, zenoh_endpoint: str, rate_hz: float, conn) -> None:
     try:
         while not conn.poll(0):
             tb_ms = 10_000 + int(k * 1000 / rate_hz)
-            if k % int(rate_hz) == 0:
-                mav.heartbeat_send(2, 12, 128 | 1, 0, 4)
-            # Message k carries time_boot_ms 10 s + k / rate: a record's t_s (seconds since the first sample)
-            # names the burst it reflects. Timed from its first datagram (conservative: the later ones of the
-            # burst go out some 10 us after it).
-            mav.attitude_send(tb_ms, 0.01, 0.02, 0.0, 0.0, 0.0, 0.0)
-            sent[k] = time.perf_counter()  # the datagram is out (its packing is the sender's time, not ours)
-            mav.extended_sys_state_send(0, 2)
-            mav.local_position_ned_send(tb_ms, float(k), 0.0, -10.0, 0.5, 0.0, 0.0)
-            mav.battery_status_send(0, 0, 1, 32767, [3900, 3900, 3900, 3900] + [65535] * 6, 2000, 100, 100, 80, 0, 0)
+            t_tick = t0 + k / rate_hz
+            offsets = np.sort(rng.uniform(0.0, jitter_s, n_vehicles)) if jitter_s > 0 else np.zeros(n_vehicles)
+            for sysid, off in zip(rng.permutation(n_vehicles) + 1, offsets):
+                time.sleep(max(0.0, t_tick + off - time.perf_counter()))
+                mav.srcSystem = int(sysid)
+                if k % max(1, int(rate_hz)) == 0:
+                    mav.heartbeat_send(2, 12, 128 | 1, 0, 4)
+                # Message k carries time_boot_ms 10 s + k / rate: a record's t_s (seconds since the vehicle's
+                # first sample) names the burst it reflects. Timed from its first datagram (conservative: the
+                # later ones of the burst go out some 10 us after it).
+                mav.attitude_send(tb_ms, 0.01, 0.02, 0.0, 0.0, 0.0, 0.0)
+                sent[(str(sysid), k)] = time.perf_counter()  # the datagram is out (packing is the sender's time)
+                mav.extended_sys_state_send(0, 2)
+                mav.local_position_ned_send(tb_ms, float(k), 0.0, -10.0, 0.5, 0.0, 0.0)
+                mav.battery_status_send(0, 0, 1, 32767, [3900, 3900, 3900, 3900] + [65535] * 6, 2000, 100, 100, 80,
+                                        0, 0)
             k += 1
             time.sleep(max(0.0, t0 + k / rate_hz - time.perf_counter()))
         time.sleep(0.2)  # the last publications in flight
@@ -166,14 +182,15 @@ def _live_peer(port: int, zenoh_endpoint: str, rate_hz: float, conn) -> None:
 
 
 class _TimedPublisher:
-    """A vehicle's Zenoh publisher that notes when each record's put returned (perf_counter, by t_s)."""
+    """A vehicle's Zenoh publisher that notes when each record's put returned (perf_counter, by
+    (vehicle, t_s)), with the record's predicted_from_t_s."""
 
     def __init__(self, pub, done: dict) -> None:
         self._pub, self._done = pub, done
 
     def publish(self, p) -> None:
         self._pub.publish(p)
-        self._done.setdefault(p.t_s, (time.perf_counter(), p.predicted_from_t_s))
+        self._done.setdefault((p.vehicle, p.t_s), (time.perf_counter(), p.predicted_from_t_s))
 
     def __getattr__(self, name):  # publish_power, publish_state, close: the real publisher's
         return getattr(self._pub, name)
@@ -192,12 +209,14 @@ class _TimedOutput:
         self._out.close()
 
 
-def live_latency(profile, duration_s: float = 8.0, rate_hz: float = 20.0) -> dict[str, Any]:
+def live_latency(profile, duration_s: float = 8.0, rate_hz: float = 20.0, n_vehicles: int = 1,
+                 jitter_s: float = 0.0, seed: int = 0) -> dict[str, Any]:
     """Message-to-publish latency of the live service: ``Service.step`` in this process, as ``powersvc
-    run`` loops it (LiveSource on UDP, engine, Zenoh peer, records at the default rate); the sender and
-    a subscriber run in a second process (the vehicle and the ground station), so that only the
-    service's own work is on its interpreter, as in the field. A record's latency is from the send of
-    the message it reflects (its t_s) to the return of its Zenoh put."""
+    run`` loops it (LiveSource on UDP, one engine per vehicle, Zenoh peer, records at the default rate);
+    the sender (``n_vehicles`` on one link, arrivals jittered by up to ``jitter_s``) and a subscriber run
+    in a second process (the vehicles and the ground station), so that only the service's own work is on
+    its interpreter, as in the field. A record's latency is from the send of the first datagram of the
+    burst it reflects (its vehicle and t_s) to the return of its Zenoh put."""
     import multiprocessing as mp
 
     from powersvc.adapters import zenoh_out as zo
@@ -223,10 +242,10 @@ def live_latency(profile, duration_s: float = 8.0, rate_hz: float = 20.0) -> dic
     svc = Service(cfg, source=src, zenoh_output=out, profile=profile, engine_factory=TimedEngine)
     ctx = mp.get_context("spawn")
     mine, theirs = ctx.Pipe()
-    peer = ctx.Process(target=_live_peer, args=(port, ep, rate_hz, theirs), daemon=True)
+    peer = ctx.Process(target=_live_peer, args=(port, ep, rate_hz, theirs, n_vehicles, jitter_s, seed), daemon=True)
     peer.start()
-    sent: dict[int, float] = {}
-    received: dict[float, float] = {}
+    sent: dict[tuple[str, int], float] = {}
+    received: dict[tuple[str, float], float] = {}
     try:
         if not mine.poll(PEER_START_TIMEOUT_S):
             raise RuntimeError("live benchmark: the sender/subscriber process did not start")
@@ -245,18 +264,19 @@ def live_latency(profile, duration_s: float = 8.0, rate_hz: float = 20.0) -> dic
             peer.join(2.0)
         svc.close()
         out.close()
-    # t_s of a record -> the sequence number of the message it reflects (the sender's clock: k / rate)
-    seq = {t: int(round(t * rate_hz)) for t in out.done}
-    rows = sorted((t, done, frm) for t, (done, frm) in out.done.items() if seq[t] in sent)
-    # The first record includes session warm-up and the first forward model (caches): dropped.
-    rows = rows[1:] if len(rows) > 2 else rows
-    lat = [done - sent[seq[t]] for t, done, _ in rows]
-    age = [t - frm for t, _, frm in rows if math.isfinite(frm)]
-    sub_lat = [received[t] - sent[seq[t]] for t, _, _ in rows if t in received]
-    v = svc.vehicles.get("1")
+    # (vehicle, t_s) of a record -> the burst it reflects: t_s = k / rate on the vehicle's clock
+    burst = {key: (key[0], int(round(key[1] * rate_hz))) for key in out.done}
+    rows = sorted((key, done, frm) for key, (done, frm) in out.done.items() if burst[key] in sent)
+    # Each vehicle's first record includes session warm-up and its first forward model (caches): dropped.
+    firsts = {min((r for r in rows if r[0][0] == veh), key=lambda r: r[0][1])[0] for veh in {r[0][0] for r in rows}}
+    rows = [r for r in rows if r[0] not in firsts] or rows
+    lat = [done - sent[burst[key]] for key, done, _ in rows]
+    age = [key[1] - frm for key, _, frm in rows if math.isfinite(frm)]
+    sub_lat = [received[key] - sent[burst[key]] for key, _, _ in rows if key in received]
     res = {"rate_hz": rate_hz, "publish_hz": cfg.rate_hz, "duration_s": duration_s, "matched": len(lat),
-           "sender": "second process", "idle_runs": v.n_idle_runs if v else 0,
-           "inline_runs": v.n_inline_runs if v else 0}
+           "vehicles": n_vehicles, "jitter_ms": jitter_s * 1e3, "sender": "second process",
+           "idle_runs": sum(v.n_idle_runs for v in svc.vehicles.values()),
+           "inline_runs": sum(v.n_inline_runs for v in svc.vehicles.values())}
     if lat:
         arr = np.array(lat) * 1e3
         res.update({"latencies_ms": [float(x) for x in arr], "p50_ms": float(np.percentile(arr, 50)),
@@ -273,11 +293,13 @@ def live_latency(profile, duration_s: float = 8.0, rate_hz: float = 20.0) -> dic
     return res
 
 
-def live_latency_runs(profile, runs: int = 3, duration_s: float = 60.0) -> dict[str, Any]:
-    """:func:`live_latency` ``runs`` times (fresh sockets, sessions, service and peer each time), pooled:
-    at the default 2 Hz a run of 60 s gives ~120 records, so a p99 of one run rests on its one or two
-    slowest records; the pooled p99 on ~4 of ~360. Each run's p99 is reported too."""
-    out = [live_latency(profile, duration_s=duration_s) for _ in range(runs)]
+def live_latency_runs(profile, runs: int = 3, duration_s: float = 60.0, **kw) -> dict[str, Any]:
+    """:func:`live_latency` ``runs`` times (fresh sockets, sessions, service and peer each time; ``kw``
+    passed on, the seed varied per run), pooled: at the default 2 Hz a run of 60 s gives ~120 records
+    per vehicle, so a p99 of one run rests on its one or two slowest records; the pooled p99 on ~4 of
+    ~360. Each run's p99 is reported too."""
+    seed = kw.pop("seed", 0)
+    out = [live_latency(profile, duration_s=duration_s, seed=seed + i, **kw) for i in range(runs)]
     ok = [r for r in out if "p99_ms" in r]
     if not ok:
         return out[0]
@@ -406,6 +428,10 @@ def run(tlog: Path, profile, *, quick: bool = False) -> dict[str, Any]:
         ("replay", lambda: replay_throughput(tlog, profile, repeats=1 if quick else 3)),
         ("replay_decode_only", lambda: replay_decode_only(tlog)),
         ("live", lambda: live_latency_runs(profile, runs=1 if quick else 3, duration_s=3.0 if quick else 60.0)),
+        # A ground station's link: 10 vehicles at 10 Hz, each burst up to 20 ms late (seeded).
+        ("live_fleet", lambda: live_latency_runs(profile, runs=1 if quick else 2, duration_s=3.0 if quick else 60.0,
+                                                 rate_hz=10.0, n_vehicles=FLEET_LINK_VEHICLES,
+                                                 jitter_s=FLEET_LINK_JITTER_S)),
         ("fleet", lambda: vehicles_per_core(tlog, profile, sim_s=5.0 if quick else 20.0)),
         ("sim", lambda: sim_rtf(runs=1 if quick else 3, sim_s=10.0 if quick else 40.0)),
     ]

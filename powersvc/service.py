@@ -528,6 +528,10 @@ class Service:
                 due.append(v)
         if due:
             v = min(due, key=lambda x: x.next_publish)
+            if now < v.next_publish and any(now >= w.next_publish for w in self.vehicles.values()):
+                # Another vehicle's record is due and waits for its message: a run now would hold that
+                # message up. This one's record is not due yet: its run can come after.
+                return
             v.engine.refresh()
             v.n_idle_runs += 1
 

@@ -205,3 +205,26 @@ def test_scenario_added_since_the_run_is_unknown_until_the_next():
     q = eng.prediction_from_run()
     assert q.predicted_from_t_s == q.t_s
     assert q.mission_end_s > p.mission_end_s + 10.0          # 400 m more to fly
+
+
+def test_idle_run_waits_while_another_vehicles_record_is_due(flight):
+    """Vehicle 2's record is due and waits for its message; vehicle 1's is not due yet. The idle run goes
+    to vehicle 2 (its own record needs it); vehicle 1's waits until no record is waiting."""
+    clock = Clock()
+    clock.now = 100.0
+    src = ScriptedSource([], [], clock)
+    svc = svc_mod.Service(ServiceConfig(profile=PROFILE, zenoh_enabled=False, mavlink_out=False), source=src,
+                          zenoh_output=Recorder(clock), clock=clock)
+    a, b = svc.vehicle("1"), svc.vehicle("2")
+    for v in (a, b):
+        v.engine.update_many(flight.samples[:50])
+        v.interval_s = TELEMETRY_DT_S
+    a.next_publish = clock.now + 0.05          # inside its lead window (2 intervals), not due
+    b.next_publish = clock.now - 0.01          # due, waiting for its message
+    svc._refresh_when_idle(clock.now)
+    assert (a.n_idle_runs, b.n_idle_runs) == (0, 1)
+    svc._refresh_when_idle(clock.now)
+    assert a.n_idle_runs == 0                  # b still waits: a's run would hold b's message up
+    b.next_publish += 0.5                      # b's record went out
+    svc._refresh_when_idle(clock.now)
+    assert a.n_idle_runs == 1

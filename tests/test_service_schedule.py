@@ -228,3 +228,48 @@ def test_idle_run_waits_while_another_vehicles_record_is_due(flight):
     b.next_publish += 0.5                      # b's record went out
     svc._refresh_when_idle(clock.now)
     assert a.n_idle_runs == 1
+
+
+class SilentMissionSource(ScriptedSource):
+    """A vehicle that never answers the mission protocol."""
+
+    def __init__(self, *a, **kw) -> None:
+        super().__init__(*a, **kw)
+        self.downloads = []
+        self.requests = []
+
+    def start_mission_download(self, sysid, timeout_s=10.0):
+        from powersvc.adapters.live import MissionDownload
+        from powersvc.adapters.mavlink_decode import mavlink, new_mavlink
+
+        dl = MissionDownload(self.requests.append, new_mavlink(), sysid, 1, mavlink.MAV_MISSION_TYPE_MISSION,
+                             timeout_s, self._clock.now)
+        self.downloads.append(dl)
+        return dl
+
+    def poll(self, timeout_s: float = 0.0):
+        out = super().poll(timeout_s)
+        for dl in self.downloads:
+            dl.tick(self._clock.now)
+        return out
+
+
+def test_unanswered_mission_download_never_holds_the_records(flight):
+    clock = Clock()
+    t0 = flight.samples[0].t_s
+    arrival = [s.t_s - t0 for s in flight.samples]
+    src = SilentMissionSource(flight.samples, arrival, clock)
+    rec = Recorder(clock)
+    svc = svc_mod.Service(ServiceConfig(profile=PROFILE, zenoh_enabled=False, mavlink_out=False), source=src,
+                          zenoh_output=rec, clock=clock)
+    while not src.exhausted:
+        svc.step(0.05)
+    span_s = arrival[-1]
+    assert abs(len(rec.records) - (span_s * 2.0 + 1)) <= 2       # the 2 Hz records, as without downloads
+    for wall, p in rec.records:
+        assert wall == pytest.approx(p.t_s, abs=1e-9)          # each right after its message
+    # tries: one per (timeout + retry wait), each re-sending its request while it runs
+    period = svc_mod.MISSION_TIMEOUT_S + svc_mod.MISSION_RETRY_S
+    assert len(src.downloads) == pytest.approx(span_s / period, abs=1)
+    assert all(dl.finished for dl in src.downloads[:-1])
+    assert len(src.requests) > len(src.downloads)

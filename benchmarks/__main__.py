@@ -67,6 +67,14 @@ def _num(x: float, fmt: str = ".2f") -> str:
     return format(x, fmt) if x is not None and isinstance(x, (int, float)) and math.isfinite(x) else "—"
 
 
+def _live_pooled(lv: dict) -> str:
+    """p50/p99/max of a pooled live-latency result, with its runs."""
+    runs = ", ".join(f"{x:.2f}" for x in lv.get("p99_runs_ms", [lv["p99_ms"]]))
+    return (f"p50 **{lv['p50_ms']:.2f} ms**, p99 **{lv['p99_ms']:.2f} ms**, max {lv['max_ms']:.1f} ms over "
+            f"{lv['matched']} records ({lv.get('runs', 1)} runs of {lv['duration_s']:.0f} s pooled; p99 of each "
+            f"run: {runs} ms)")
+
+
 def _met(ok: bool | None) -> str:
     return "—" if ok is None else ("**MET**" if ok else "**NOT MET**")
 
@@ -304,11 +312,8 @@ def markdown(ctx: dict[str, Any]) -> str:
             L += [f"* Live latency, message to Zenoh publish, of the service loop itself (`Service.step` as "
                   f"`powersvc run` loops it: LiveSource on loopback UDP, engine, embedded Zenoh peer, records at "
                   f"the default {_num(lv.get('publish_hz'), '.0f')} Hz); a pymavlink sender at {lv['rate_hz']:.0f} Hz "
-                  f"(bursts of 4 messages) and a Zenoh subscriber in a second process: p50 **{lv['p50_ms']:.2f} ms**, "
-                  f"p99 **{lv['p99_ms']:.2f} ms**, max {lv['max_ms']:.1f} ms over {lv['matched']} records "
-                  f"({lv.get('runs', 1)} runs of {lv['duration_s']:.0f} s pooled; p99 of each run: "
-                  f"{', '.join(f'{x:.2f}' for x in lv.get('p99_runs_ms', [lv['p99_ms']]))} ms). A record's latency "
-                  f"runs from the send of the first datagram of the burst it reflects (its `t_s`) to the return of "
+                  f"(bursts of 4 messages) and a Zenoh subscriber in a second process: {_live_pooled(lv)}. "
+                  f"A record's latency runs from the send of the first datagram of the burst it reflects (its `t_s`) to the return of "
                   f"its Zenoh put. The forward model ran {lv.get('idle_runs', 0)} times in idle time and "
                   f"{lv.get('inline_runs', 0)} times on the publish path; one run took p50 "
                   f"{_num(lv.get('model_run_p50_ms'))} ms, p99 {_num(lv.get('model_run_p99_ms'))} ms (worst run), and its "
@@ -322,10 +327,7 @@ def markdown(ctx: dict[str, Any]) -> str:
         if "p50_ms" in lf:
             L += [f"* Live latency with {lf['vehicles']} vehicles on one link (system ids 1-{lf['vehicles']}, "
                   f"{lf['rate_hz']:.0f} Hz each, each burst sent up to {lf['jitter_ms']:.0f} ms after its tick, seeded "
-                  f"uniform; otherwise as above): p50 **{lf['p50_ms']:.2f} ms**, p99 **{lf['p99_ms']:.2f} ms**, max "
-                  f"{lf['max_ms']:.1f} ms over {lf['matched']} records ({lf.get('runs', 1)} runs of "
-                  f"{lf['duration_s']:.0f} s pooled; p99 of each run: "
-                  f"{', '.join(f'{x:.2f}' for x in lf.get('p99_runs_ms', [lf['p99_ms']]))} ms); "
+                  f"uniform; otherwise as above): {_live_pooled(lf)}; "
                   f"{lf.get('idle_runs', 0)} forward-model runs in idle time, {lf.get('inline_runs', 0)} inline; figures "
                   f"{_num(lf.get('figures_age_p50_s'))} s (max {_num(lf.get('figures_age_max_s'))} s) older than the "
                   "record. The forward models of all vehicles run in this one thread: a burst that arrives "

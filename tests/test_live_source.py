@@ -120,12 +120,18 @@ def test_mission_download(free_udp_port):
         src.close()
 
 
-def test_tcp_reconnect_after_link_loss(free_tcp_port):
+def tcp_listener(port: int) -> socket.socket:
+    """A loopback TCP server socket (the vehicle side of a tcp: link), accept() times out after 5 s."""
     srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    srv.bind(("127.0.0.1", free_tcp_port))
+    srv.bind(("127.0.0.1", port))
     srv.listen(2)
     srv.settimeout(5.0)
+    return srv
+
+
+def test_tcp_reconnect_after_link_loss(free_tcp_port):
+    srv = tcp_listener(free_tcp_port)
     mav = new_mavlink()
     mav.srcSystem, mav.srcComponent = 3, 1
 

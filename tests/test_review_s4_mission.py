@@ -13,6 +13,7 @@ import pytest
 
 from powersvc.adapters.live import LiveSource, MissionDownload, MissionDownloadError
 from powersvc.adapters.mavlink_decode import mavlink, new_mavlink
+from test_live_source import tcp_listener
 
 OUR_SYSID = 255
 
@@ -116,11 +117,7 @@ def _read_msgs(conn: socket.socket, mav, timeout_s: float) -> list:
 def test_download_survives_a_tcp_reconnect(free_tcp_port):
     """The link drops after MISSION_REQUEST_LIST; the download re-sends on the new connection and
     completes there (its retries and timeout span the reconnect)."""
-    srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-    srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    srv.bind(("127.0.0.1", free_tcp_port))
-    srv.listen(2)
-    srv.settimeout(5.0)
+    srv = tcp_listener(free_tcp_port)
     veh = new_mavlink()
     veh.srcSystem, veh.srcComponent = 1, 1
     src = LiveSource(f"tcp:127.0.0.1:{free_tcp_port}", reconnect=True)

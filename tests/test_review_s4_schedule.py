@@ -14,7 +14,7 @@ from powersvc.config import ServiceConfig
 from powersvc.core.profile import load_profile
 from powersvc.engine import VehicleEngine
 from test_ekf import PROFILE, synth_flight
-from test_service_schedule import Clock, Recorder, ScriptedSource
+from test_service_schedule import Clock, Recorder, ScriptedSource, run_service
 
 
 def _engine_after(samples) -> VehicleEngine:
@@ -114,18 +114,7 @@ def test_same_time_battery_sample_after_the_run_is_not_taken_as_run_on_it():
 
 
 # ------------------------------------------------------------------ low-rate telemetry
-def _run_svc(samples, arrival, *, rate_hz=2.0, extra_s=0.0):
-    clock = Clock()
-    src = ScriptedSource(samples, arrival, clock)
-    rec = Recorder(clock)
-    cfg = ServiceConfig(profile=PROFILE, zenoh_enabled=False, mavlink_out=False, rate_hz=rate_hz)
-    svc = svc_mod.Service(cfg, source=src, zenoh_output=rec, clock=clock)
-    while not src.exhausted:
-        svc.step(0.05)
-    t_end = clock.now + extra_s
-    while clock.now < t_end:
-        svc.step(0.05)
-    return svc, rec
+_run_svc = run_service
 
 
 @pytest.fixture(scope="module")

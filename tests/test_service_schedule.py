@@ -86,11 +86,10 @@ def flight():
     return synth_flight(pattern="mixed", duration_s=60.0, seed=7)
 
 
-def _run(flight, *, always_pending=False, extra_s=0.0, rate_hz=2.0):
+def run_service(samples, arrival, *, always_pending=False, extra_s=0.0, rate_hz=2.0):
+    """The service on the scripted link until it has delivered everything, then ``extra_s`` more."""
     clock = Clock()
-    t0 = flight.samples[0].t_s
-    arrival = [s.t_s - t0 for s in flight.samples]
-    src = ScriptedSource(flight.samples, arrival, clock, always_pending=always_pending)
+    src = ScriptedSource(samples, arrival, clock, always_pending=always_pending)
     rec = Recorder(clock)
     cfg = ServiceConfig(profile=PROFILE, zenoh_enabled=False, mavlink_out=False, rate_hz=rate_hz)
     svc = svc_mod.Service(cfg, source=src, zenoh_output=rec, clock=clock)
@@ -99,6 +98,13 @@ def _run(flight, *, always_pending=False, extra_s=0.0, rate_hz=2.0):
     t_end = clock.now + extra_s
     while clock.now < t_end:
         svc.step(0.05)
+    return svc, rec
+
+
+def _run(flight, **kw):
+    t0 = flight.samples[0].t_s
+    arrival = [s.t_s - t0 for s in flight.samples]
+    svc, rec = run_service(flight.samples, arrival, **kw)
     return svc, rec, arrival
 
 

@@ -5,7 +5,7 @@ rotor model power -> battery EKF (voltage + power pseudo-measurement) -> power w
 ``prediction()`` runs the expensive part (sigma-point propagation of four scenarios through the
 battery model) at most ``rate_hz`` times per second of vehicle time and caches the record.
 
-The live service splits the two further, so that a record goes out within a millisecond or two of
+The live service splits the two further, so that a record goes out within a few milliseconds of
 the message it reflects: ``refresh()`` runs the forward model on the present state when the link is
 idle, and ``prediction_from_run()`` builds a record of the newest state (time, SoC, power, flags)
 with the time figures of that run (``predicted_from_t_s`` says from which state).

@@ -285,7 +285,6 @@ class _Vehicle:
     origin: GeoOrigin | None = None
     n_published: int = 0
     next_publish: float = 0.0                       # wall clock the next record is due at
-    published_t_s: float = -math.inf                # engine time of the last record
     published_gen: int = -1                         # engine state generation of the last record
     last_rx: float = math.nan                       # wall clock of the last poll that brought samples
     interval_s: float = math.nan                    # telemetry interval (EWMA, bursts merged)
@@ -548,7 +547,6 @@ class Service:
         if v.zenoh is not None:
             v.zenoh.publish_power(v.engine.power())
             v.zenoh.publish_state(v.engine.state())
-        v.published_t_s = v.engine.t_s
         v.published_gen = v.engine.state_gen
         v.n_published += 1
 

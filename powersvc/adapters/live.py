@@ -432,7 +432,8 @@ class LiveSource:
     def download_mission(self, sysid: int, timeout_s: float = 10.0, *, compid: int = md.AUTOPILOT_COMPONENT,
                          mission_type: int = mavlink.MAV_MISSION_TYPE_MISSION) -> list[MissionItemRecord]:
         """The mission of ``sysid``, blocking until it is downloaded (raises ``MissionDownloadError``
-        when the vehicle stops answering for ``timeout_s``). Telemetry received meanwhile is kept for the next ``poll()``."""
+        when the vehicle stops answering for ``timeout_s``). Telemetry received meanwhile is kept for
+        the next ``poll()``."""
         dl = self.start_mission_download(sysid, timeout_s, compid=compid, mission_type=mission_type)
         kept: list[TelemetrySample] = []
         while not dl.finished:

@@ -226,7 +226,10 @@ class VehicleEngine:
         self.plan = plan
         self._cache = None
         if self._run is not None:
-            self._run.pop("mission", None)  # another plan's: "not computed yet" until the next run
+            # another plan's: "not computed yet" until the next run (the return legs use the plan's home,
+            # ground, return altitude and speeds too)
+            self._run.pop("mission", None)
+            self._run.pop("return", None)
         self._state_gen += 1                # and the kept run is no longer on the present state
 
     def _engine_time(self, t_vehicle: float) -> tuple[float, bool]:

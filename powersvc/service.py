@@ -277,7 +277,7 @@ class _Vehicle:
     engine: Any
     outputs: list = field(default_factory=list)     # objects with .publish(prediction)
     zenoh: Any = None                               # VehiclePublisher (also power/state)
-    mission_total: int | None = None                # MISSION_CURRENT.total last seen
+    mission_total: int | None = None                # MISSION_CURRENT.total the last download answers
     mission_loaded_total: int | None = None
     next_mission_try: float = 0.0
     mission_download: Any = None                    # a live MissionDownload in progress
@@ -380,7 +380,9 @@ class Service:
         def hook(_conn, msg) -> None:
             if msg.get_type() == "MISSION_CURRENT" and msg.get_srcComponent() == 1:
                 total = getattr(msg, "total", None)
-                if total is not None and total != 0xFFFF:  # UINT16_MAX = not supported (common.xml)
+                # common.xml: 0 = not supported (also a message without the extension), UINT16_MAX = no
+                # mission. Only its changes matter: ArduPilot leaves home out of it, PX4 does not.
+                if total:
                     self._mission_totals[str(msg.get_srcSystem())] = int(total)
 
         conn.message_hooks.append(hook)
@@ -435,7 +437,9 @@ class Service:
             return
         total = self._mission_totals.get(v.vehicle)
         first = v.mission_loaded_total is None
-        changed = total is not None and total != v.mission_loaded_total
+        if v.mission_total is None and not first:
+            v.mission_total = total  # the first total seen after a download that started without one
+        changed = total is not None and total != v.mission_total
         if not (first or changed) or now < v.next_mission_try:
             return
         try:
@@ -444,6 +448,7 @@ class Service:
             return
         try:
             v.mission_download = self.source.start_mission_download(sysid, timeout_s=MISSION_TIMEOUT_S)
+            v.mission_total = total  # the total this download answers: a later change starts another
         except (ConnectionError, OSError) as exc:
             log.warning("vehicle %s: mission download not started (%s); retry in %.0f s", v.vehicle, exc,
                         MISSION_RETRY_S)
@@ -484,11 +489,16 @@ class Service:
         self.n_samples += len(samples)
         period = self.config.period_s
         wait = min(PUBLISH_WAIT_MAX_S, 0.5 * period)
+        stale = getattr(self.source, "stale", None)
         published = False
         for v in list(self.vehicles.values()):
-            # no message can come within the wait (the next is expected later): publish the last state now
-            hopeless = math.isfinite(v.interval_s) and v.last_rx + v.interval_s > v.next_publish + wait
-            if now >= v.next_publish and (v.vehicle in by_vehicle or now >= v.next_publish + wait or hopeless):
+            if now < v.next_publish:
+                continue
+            # Due: right after a message of this vehicle, at the end of the wait, or at once when no message
+            # can come within the wait (the next one is expected later, or the vehicle is stale).
+            if (v.vehicle in by_vehicle or now >= v.next_publish + wait
+                    or (math.isfinite(v.interval_s) and v.last_rx + v.interval_s > v.next_publish + wait)
+                    or (stale is not None and stale(v.vehicle))):
                 # Scheduled from the previous deadline (no drift); after a long stall restart from now.
                 v.next_publish = max(v.next_publish + period, now)
                 self.publish(v)

@@ -1,6 +1,6 @@
 """Review s4b of the live service's run bookkeeping and mission handling (changes since a784271).
 
-Defects are strict xfails (they pass once fixed); behaviour checked and found right is pinned.
+Defects this review found (fixed since) and behaviour checked and found right are pinned.
 Scripted link and clock only (no sockets).
 """
 from __future__ import annotations
@@ -23,8 +23,6 @@ UINT16_MAX = 0xFFFF
 
 
 # ------------------------------------------------------------------ a changed plan and the kept run
-@pytest.mark.xfail(strict=True, reason="set_mission pops only 'mission' from the kept run; 'return' depends on "
-                                       "the plan's home/return altitude/speeds and keeps the old plan's figure")
 def test_changed_plan_return_band_is_the_new_plans_or_unknown():
     fl = synth_flight(pattern="hover", duration_s=40.0, seed=3)
     near = pred.MissionPlan((pred.Waypoint((10.0, 0.0, -20.0)),), home_ned_m=(0.0, 0.0, 0.0))
@@ -110,24 +108,16 @@ def test_mission_downloaded_once_when_total_matches_the_item_count():
     assert svc.vehicles["1"].engine.plan is not None
 
 
-@pytest.mark.xfail(strict=True, reason="MISSION_CURRENT.total 0 means 'not supported' (common.xml; also what a "
-                                       "message without the extension decodes to); the service compares it with "
-                                       "the item count and re-downloads the mission on every step")
 def test_total_zero_not_supported_does_not_loop_downloads():
     src, _ = _downloads_with_total(0)
     assert src.n_downloads == 1, f"{src.n_downloads} downloads in 4 s"
 
 
-@pytest.mark.xfail(strict=True, reason="ArduPilot excludes home (item 0) from MISSION_CURRENT.total (common.xml "
-                                       "allows it) but sends it in MISSION_COUNT: total != len(items) forever -> "
-                                       "back-to-back downloads")
 def test_total_excluding_home_does_not_loop_downloads():
     src, _ = _downloads_with_total(3 - 1)
     assert src.n_downloads == 1, f"{src.n_downloads} downloads in 4 s"
 
 
-@pytest.mark.xfail(strict=True, reason="UINT16_MAX means 'no mission on the vehicle' (common.xml); the hook "
-                                       "drops it as 'not supported', so a cleared mission keeps the old plan")
 def test_cleared_mission_is_noticed():
     fl = synth_flight(pattern="hover", duration_s=4.0, seed=5)
     t0 = fl.samples[0].t_s

@@ -91,13 +91,14 @@ Q_REL_RW_PER_SQRT_S = 1e-4
 KP_RW_PER_SQRT_S = 2e-3
 
 #: Priors (1 sigma).
-#: Configured capacity, relative 1 sigma: 0.20. The configured value is the nameplate (or a user's entry), not
-#: the pack's present capacity. Capacity fade to 80 % of rated is the usual end-of-life criterion (cycle life is
-#: commonly rated "to 80 %" in LiPo/Li-ion datasheets; Plett 2016, BMS vol. II ch. 4: SOH by capacity fade), so a pack near the
-#: end of its service life is an ordinary case, at 1 sigma, and one flown past it (or configured one pack size
-#: off, e.g. 4000 vs 5000 mAh) within 2 sigma. The former 10 % put end of life at 2 sigma: on a half-charged
-#: pack (flat OCV, so the coulomb count needs minutes to outweigh the prior) the estimate stayed near the
-#: nameplate for ~4 min and the time remaining of an 80 % pack was predicted ~20 % long.
+#: Configured capacity, relative 1 sigma: 0.20. The configured value is the nameplate (or a user's entry),
+#: not the pack's present capacity. Capacity fade to 80 % of rated is the usual end-of-life criterion
+#: (cycle life is commonly rated "to 80 %" in LiPo/Li-ion datasheets; Plett 2016, BMS vol. II ch. 4: SOH
+#: by capacity fade), so a pack near the end of its service life is an ordinary case, at 1 sigma, and one
+#: flown past it (or configured one pack size off, e.g. 4000 vs 5000 mAh) within 2 sigma. The former 10 %
+#: put end of life at 2 sigma: on a half-charged pack (flat OCV, so the coulomb count needs minutes to
+#: outweigh the prior) the estimate stayed near the nameplate for ~4 min and the time remaining of an
+#: 80 % pack was predicted ~20 % long.
 CAPACITY_CONFIGURED_REL_SIGMA = 0.20
 CAPACITY_UNCONFIGURED_REL_SIGMA = 0.5  # see capacity_prior
 R0_PRIOR_REL_SIGMA = 0.5
@@ -134,8 +135,9 @@ def capacity_prior(params: BatteryParams, *, capacity_configured: bool, mass_kg:
                       prior_ah: float | None = None) -> tuple[float, float]:
     """Prior mean and 1-sigma of the capacity.
 
-    Configured: the configured value, 20 % sigma (ageing to the 80 % end of life at 1 sigma). Not configured: ``prior_ah`` if given,
-    else ``mass * fraction * specific energy / nominal voltage`` (wide: 50 % sigma).
+    Configured: the configured value, 20 % sigma (ageing to the 80 % end of life at 1 sigma). Not
+    configured: ``prior_ah`` if given, else ``mass * fraction * specific energy / nominal voltage``
+    (wide: 50 % sigma).
     """
     if capacity_configured:
         return params.capacity_ah, CAPACITY_CONFIGURED_REL_SIGMA * params.capacity_ah

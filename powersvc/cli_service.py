@@ -99,6 +99,9 @@ def _service_flags(args) -> dict[str, Any]:
         "stale_after_s": args.stale_after_s, "source_system": args.source_system,
         "mavlink_out": args.mavlink_out, "capacity_configured": args.capacity_configured,
         "zenoh_enabled": args.zenoh_enabled, "zenoh": zenoh_flags(args),
+        "max_vehicles": args.max_vehicles, "evict_after_s": args.evict_after_s,
+        "allow_sysids": args.allow_sysids or None, "signing_key_file": args.signing_key_file,
+        "state_dir": "" if args.no_state else args.state_dir,
     }
     if args.zenoh_config is not None and args.zenoh_config.endswith(".toml"):
         raise UsageError(f"-c/--config takes the Zenoh JSON5 config; {args.zenoh_config} looks like the powersvc "
@@ -134,7 +137,10 @@ def cmd_run(args) -> int:
 
 
 def _configure_run(p: argparse.ArgumentParser) -> None:
-    from powersvc.config import DEFAULT_MAVLINK_URL, DEFAULT_RATE_HZ, DEFAULT_STALE_AFTER_S
+    from powersvc.config import (
+        DEFAULT_EVICT_AFTER_S, DEFAULT_MAVLINK_URL, DEFAULT_MAX_VEHICLES, DEFAULT_RATE_HZ, DEFAULT_STALE_AFTER_S,
+        STATE_DIRECTORY_ENV,
+    )
 
     p.add_argument("--mavlink", default=None, metavar="URL",
                    help=f"pymavlink URL of the autopilot link (default {DEFAULT_MAVLINK_URL}, where powersim's "
@@ -158,6 +164,22 @@ def _configure_run(p: argparse.ArgumentParser) -> None:
                    help="MAVLink output only")
     p.add_argument("--duration", type=pos_float, default=None, metavar="S", help="stop after S seconds")
     p.add_argument("--print-config", action="store_true", help="print the effective configuration and exit")
+    g = p.add_argument_group("vehicles and trust")
+    g.add_argument("--max-vehicles", type=pos_int, default=None, metavar="N",
+                   help=f"system ids served at once; more are refused until one is evicted "
+                        f"(default {DEFAULT_MAX_VEHICLES})")
+    g.add_argument("--evict-after-s", type=pos_float, default=None, metavar="S",
+                   help=f"telemetry silence before a vehicle is dropped, published once as gone "
+                        f"(default {DEFAULT_EVICT_AFTER_S:g} s)")
+    g.add_argument("--allow-sysid", dest="allow_sysids", type=pos_int, action="append", default=[], metavar="ID",
+                   help="accept telemetry only from this MAVLink system id (repeatable; default: any)")
+    g.add_argument("--signing-key-file", default=None, metavar="PATH",
+                   help="MAVLink 2 signing key (32 raw bytes or 64 hex digits, as powersim's): unsigned or "
+                        "wrongly signed frames are refused and ours are signed (default: unsigned)")
+    g.add_argument("--state-dir", default=None, metavar="DIR",
+                   help=f"where the learned pack state is kept across restarts (default ${STATE_DIRECTORY_ENV}, "
+                        "which systemd sets from StateDirectory=; unset: not kept)")
+    g.add_argument("--no-state", action="store_true", help="do not restore or keep the pack state")
     add_zenoh_flags(p)
     p.set_defaults(func=cmd_run)
 

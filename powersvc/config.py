@@ -14,6 +14,11 @@ options live in a ``[zenoh]`` table with the names of the Zenoh examples' flags:
     capacity_configured = true          # --capacity-unknown sets false
     zenoh_enabled = true                # --no-zenoh sets false
     log_level = "info"                  # --log-level
+    max_vehicles = 16                   # --max-vehicles
+    evict_after_s = 60.0                # --evict-after-s
+    allow_sysids = [1]                  # --allow-sysid ID (repeatable; default: any)
+    signing_key_file = "mavlink.key"    # --signing-key-file
+    state_dir = "/var/lib/powersvc"     # --state-dir (--no-state sets "")
 
     [zenoh]
     mode = "peer"                       # -m/--mode {peer,client,router}
@@ -35,6 +40,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -53,6 +59,19 @@ DEFAULT_STALE_AFTER_S = 2.0
 #: MAVLink system id the service uses for its own requests (mission download): 255 = GCS convention.
 DEFAULT_SOURCE_SYSTEM = 255
 DEFAULT_DIALECT = "ardupilotmega"
+#: Vehicles (MAVLink system ids) served at once: a companion serves one, a ground station a small
+#: fleet. New ids beyond it are refused (counted) until an admitted one is evicted; it bounds the
+#: memory and the loop time a flood of forged system ids can take (about 1 MB per engine).
+DEFAULT_MAX_VEHICLES = 16
+#: Telemetry silence after which a vehicle is evicted (published once as gone, its liveliness token
+#: undeclared, its engine dropped, its pack state kept on disk): a minute, far beyond the stale flag
+#: and beyond a typical radio fade, short enough that forged ids do not stay.
+DEFAULT_EVICT_AFTER_S = 60.0
+#: Environment variable systemd sets to the unit's StateDirectory= (systemd.exec(5)): the default
+#: state directory of the service when it runs as the shipped unit.
+STATE_DIRECTORY_ENV = "STATE_DIRECTORY"
+#: Upper bound of --max-vehicles: MAVLink has 255 system ids.
+MAX_VEHICLES_LIMIT = 255
 ZENOH_MODES = ("peer", "client", "router")
 LOG_LEVELS = ("debug", "info", "warning", "error")
 #: Zenoh endpoint protocols (zenoh 1.x link plugins shipped in eclipse-zenoh wheels).
@@ -94,6 +113,17 @@ class ServiceConfig:
     capacity_configured: bool = True
     zenoh_enabled: bool = True
     log_level: str = "info"
+    #: Vehicles served at once; further system ids are refused until one is evicted.
+    max_vehicles: int = DEFAULT_MAX_VEHICLES
+    #: Telemetry silence (s, wall clock) after which a vehicle is evicted.
+    evict_after_s: float = DEFAULT_EVICT_AFTER_S
+    #: System ids accepted (empty: any).
+    allow_sysids: tuple[int, ...] = ()
+    #: MAVLink 2 signing key file (32 raw bytes or 64 hex digits, as powersim's): frames not signed with
+    #: it are refused and ours are signed. None: unsigned.
+    signing_key_file: str | None = None
+    #: Directory of the persisted pack state (None: not persisted). Default: $STATE_DIRECTORY (systemd).
+    state_dir: str | None = None
     zenoh: ZenohOptions = field(default_factory=ZenohOptions)
     #: Where the values came from (for error messages and ``--print-config``), key -> "default"/"file"/"flag".
     origin: Mapping[str, str] = field(default_factory=dict, compare=False)
@@ -108,7 +138,7 @@ class ServiceConfig:
         for k in _TOP_KEYS:
             v = getattr(self, k)
             if v is not None:
-                out[k] = v
+                out[k] = list(v) if isinstance(v, tuple) else v
         z: dict[str, Any] = {}
         for k, attr in _ZENOH_KEYS.items():
             v = getattr(self.zenoh, attr)
@@ -132,12 +162,17 @@ _TOP_KEYS: dict[str, tuple[type, ...]] = {
     "capacity_configured": (bool,),
     "zenoh_enabled": (bool,),
     "log_level": (str,),
+    "max_vehicles": (int,),
+    "evict_after_s": (int, float),
+    "allow_sysids": (list, tuple),
+    "signing_key_file": (str,),
+    "state_dir": (str,),
 }
 #: [zenoh] file keys -> ZenohOptions attribute.
 _ZENOH_KEYS = {"mode": "mode", "connect": "connect", "listen": "listen", "config": "config_file",
                "multicast_scouting": "multicast_scouting"}
 #: Keys whose value is a path resolved against the config file's directory.
-_PATH_KEYS = ("plan",)
+_PATH_KEYS = ("plan", "signing_key_file", "state_dir")
 
 
 def _close_match(key: str, known) -> str:
@@ -170,7 +205,7 @@ def read_toml(path: str | Path) -> dict[str, Any]:
             raise ConfigError(f"{p}: unknown key 'zenoh.{k}'{_close_match(k, _ZENOH_KEYS)}")
     base = p.resolve().parent
     for k in _PATH_KEYS:
-        if isinstance(data.get(k), str) and not Path(data[k]).is_absolute():
+        if isinstance(data.get(k), str) and data[k] and not Path(data[k]).is_absolute():
             data[k] = str(base / data[k])
     if isinstance(z.get("config"), str) and not Path(z["config"]).is_absolute():
         z["config"] = str(base / z["config"])
@@ -232,6 +267,21 @@ def zenoh_options(values: Mapping[str, Any], where: str) -> ZenohOptions:
                         multicast_scouting=ms)
 
 
+def _sysids(where: str, value: Any) -> tuple[int, ...]:
+    ids = tuple(value)
+    for i in ids:
+        if isinstance(i, bool) or not isinstance(i, int) or not 1 <= i <= 255:
+            raise ConfigError(f"{where}: allow_sysids must be MAVLink system ids 1..255, got {i!r}")
+    return ids
+
+
+def default_state_dir(environ: Mapping[str, str] | None = None) -> str | None:
+    """systemd's ``$STATE_DIRECTORY`` (the first entry, it is colon-separated) or None (off)."""
+    env = os.environ if environ is None else environ
+    d = env.get(STATE_DIRECTORY_ENV, "")
+    return d.split(":")[0] or None
+
+
 def build_config(flags: Mapping[str, Any] | None = None, *, file: str | Path | None = None,
                  defaults: ServiceConfig | None = None) -> ServiceConfig:
     """Merge defaults < file < flags and validate.
@@ -286,6 +336,21 @@ def build_config(flags: Mapping[str, Any] | None = None, *, file: str | Path | N
         raise ConfigError(f"{where_of('log_level')}: log_level must be one of {', '.join(LOG_LEVELS)}")
     if merged["plan"] is not None and not Path(merged["plan"]).is_file():
         raise ConfigError(f"{where_of('plan')}: plan file not found: {merged['plan']}")
+    mv = merged["max_vehicles"]
+    if not 1 <= mv <= MAX_VEHICLES_LIMIT:
+        raise ConfigError(f"{where_of('max_vehicles')}: max_vehicles must be 1..{MAX_VEHICLES_LIMIT}, got {mv}")
+    evict = float(merged["evict_after_s"])
+    if not (math.isfinite(evict) and evict > stale):
+        raise ConfigError(f"{where_of('evict_after_s')}: evict_after_s must be finite and longer than "
+                          f"stale_after_s ({stale:g} s), got {evict!r}")
+    sysids = _sysids(where_of("allow_sysids"), merged["allow_sysids"])
+    key = merged["signing_key_file"]
+    if key is not None and not Path(key).is_file():
+        raise ConfigError(f"{where_of('signing_key_file')}: signing key file not found: {key}")
+    state_dir = merged["state_dir"]
+    if origin["state_dir"] == "default" and state_dir is None:
+        state_dir = default_state_dir()
+    state_dir = state_dir or None  # "" (--no-state) = off
     zwhere = ", ".join(sorted({str(file) if o == "file" else "command line" for o in zorigin.values()
                                if o != "default"})) or "default"
     zopts = zenoh_options(zmerged, zwhere)
@@ -293,5 +358,6 @@ def build_config(flags: Mapping[str, Any] | None = None, *, file: str | Path | N
     return ServiceConfig(mavlink=merged["mavlink"], profile=merged["profile"], rate_hz=rate, plan=merged["plan"],
                          stale_after_s=stale, source_system=ss, dialect=merged["dialect"],
                          mavlink_out=merged["mavlink_out"], capacity_configured=merged["capacity_configured"],
-                         zenoh_enabled=merged["zenoh_enabled"], log_level=merged["log_level"], zenoh=zopts,
-                         origin=all_origin)
+                         zenoh_enabled=merged["zenoh_enabled"], log_level=merged["log_level"],
+                         max_vehicles=mv, evict_after_s=evict, allow_sysids=sysids, signing_key_file=key,
+                         state_dir=state_dir, zenoh=zopts, origin=all_origin)

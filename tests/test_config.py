@@ -1,6 +1,9 @@
 """Service configuration: precedence flags > file > defaults, validation with clear errors."""
 from __future__ import annotations
 
+import math
+from pathlib import Path
+
 import pytest
 
 from powersvc.config import (DEFAULT_MAVLINK_URL, DEFAULT_RATE_HZ, ConfigError, ServiceConfig, ZenohOptions,
@@ -129,3 +132,36 @@ def test_to_toml_dict_round_trip(tmp_path):
     assert tomllib.loads(f.read_text())["zenoh"]["mode"] == "client"
     c2 = build_config(file=f)
     assert c2 == c
+
+
+def test_vehicle_and_trust_keys_from_file_and_flags(tmp_path):
+    key = tmp_path / "mav.key"
+    key.write_bytes(bytes(32))
+    f = write(tmp_path, 'max_vehicles = 3\nevict_after_s = 30\nallow_sysids = [1, 7]\n'
+                        'signing_key_file = "mav.key"\nstate_dir = "state"\n')
+    c = build_config({"max_vehicles": 5}, file=f)
+    assert c.max_vehicles == 5 and c.evict_after_s == 30.0 and c.allow_sysids == (1, 7)
+    # relative paths in the file are the file's directory's
+    assert Path(c.signing_key_file) == key.resolve() and Path(c.state_dir) == (tmp_path / "state").resolve()
+
+
+@pytest.mark.parametrize("flags, msg", [
+    ({"max_vehicles": 0}, "max_vehicles"),
+    ({"max_vehicles": 256}, "max_vehicles"),
+    ({"evict_after_s": 1.0}, "evict_after_s"),          # not beyond the 2 s stale flag
+    ({"evict_after_s": math.inf}, "evict_after_s"),
+    ({"allow_sysids": [0]}, "allow_sysids"),
+    ({"allow_sysids": [True]}, "allow_sysids"),
+    ({"signing_key_file": "/nonexistent/key"}, "signing key"),
+])
+def test_vehicle_and_trust_keys_rejected(flags, msg):
+    with pytest.raises(ConfigError, match=msg):
+        build_config(flags)
+
+
+def test_state_dir_defaults_to_systemd_state_directory(monkeypatch):
+    monkeypatch.setenv("STATE_DIRECTORY", "/var/lib/powersvc:/var/lib/other")
+    assert build_config({}).state_dir == "/var/lib/powersvc"
+    assert build_config({"state_dir": ""}).state_dir is None  # --no-state
+    monkeypatch.delenv("STATE_DIRECTORY")
+    assert build_config({}).state_dir is None

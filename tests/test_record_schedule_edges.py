@@ -1,6 +1,4 @@
-"""Review of the live service's record schedule and the engine's refresh / prediction_from_run split.
-
-Defects the review found (fixed since) and edge cases that behave as claimed are pinned with plain tests.
+"""The live service's record schedule and the engine's refresh / prediction_from_run split: edge cases.
 """
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
-"""Review of the non-blocking mission download (MissionDownload, LiveSource.start_mission_download).
+"""The non-blocking mission download (MissionDownload, LiveSource.start_mission_download).
 
-Defects the review found (fixed since) and behaviour that was right are pinned with plain tests. Loopback only;
+Loopback only;
 every socket is closed at the end of its test.
 """
 from __future__ import annotations

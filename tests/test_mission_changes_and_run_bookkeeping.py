@@ -1,6 +1,5 @@
-"""Review s4b of the live service's run bookkeeping and mission handling (changes since a784271).
+"""The live service's run bookkeeping and mission handling: MISSION_CURRENT.total changes, plan changes.
 
-Defects this review found (fixed since) and behaviour checked and found right are pinned.
 Scripted link and clock only (no sockets).
 """
 from __future__ import annotations

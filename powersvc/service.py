@@ -49,6 +49,7 @@ import numpy as np
 from powersvc.config import ServiceConfig
 from powersvc.core import units
 from powersvc.core.geo import geodetic_to_ned, ned_to_geodetic
+from powersvc.core.limits import DropCounter
 from powersvc.prediction import predictor as pred
 from powersvc.prediction.record import Prediction
 
@@ -82,6 +83,9 @@ INTERVAL_EWMA_ALPHA = 0.1
 #: Longest single wait for input in the loop (s): bounds how late the stop flag, heartbeats and
 #: mission-download timers are looked at.
 POLL_MAX_S = 0.05
+#: How often the loop looks for vehicles silent for ``evict_after_s`` (s): eviction is late by at
+#: most this, against a silence of a minute by default.
+EVICT_CHECK_S = 1.0
 
 
 class ServiceError(RuntimeError):
@@ -340,8 +344,11 @@ class Service:
 
             try:
                 source = LiveSource(config.mavlink, source_system=config.source_system, dialect=config.dialect,
-                                    stale_after_s=config.stale_after_s, reconnect=True)
+                                    stale_after_s=config.stale_after_s, reconnect=True,
+                                    max_vehicles=config.max_vehicles, evict_after_s=config.evict_after_s,
+                                    allow_sysids=config.allow_sysids)
             except (OSError, ValueError) as exc:
+                # pyserial's SerialException is an OSError: a missing device is one line too
                 raise ServiceError(f"cannot open MAVLink link {config.mavlink!r}: {exc}") from exc
         self.source = source
         self._own_zenoh = zenoh_output is None and config.zenoh_enabled
@@ -363,6 +370,11 @@ class Service:
         self._mission_totals: dict[str, int] = {}
         self.n_samples = 0
         self.n_ticks = 0
+        #: Vehicles evicted after a silence of ``evict_after_s`` (each published once as gone).
+        self.n_evicted = 0
+        self._next_evict_check = self._clock() + EVICT_CHECK_S
+        #: Samples of vehicles beyond ``max_vehicles`` (a source that does not bound them itself).
+        self.drops = DropCounter("service")
 
     # ------------------------------------------------------------------ link helpers
     def _write_link(self, buf: bytes) -> None:
@@ -481,6 +493,9 @@ class Service:
         for s in samples:
             by_vehicle.setdefault(s.vehicle, []).append(s)
         for vid, block in by_vehicle.items():
+            if vid not in self.vehicles and len(self.vehicles) >= self.config.max_vehicles:
+                self.drops.drop("max_vehicles", f"vehicle {vid}: {self.config.max_vehicles} served already")
+                continue
             v = self.vehicle(vid)
             if v.origin is None:
                 v.origin = GeoOrigin.from_sample(block[0])
@@ -510,8 +525,54 @@ class Service:
         now = self._clock()
         for v in list(self.vehicles.values()):
             self._maybe_download_mission(v, now)
+        self._evict_silent(now)
         self._refresh_when_idle(now)
         return len(samples)
+
+    # ------------------------------------------------------------------ eviction
+    def _evict_silent(self, now: float) -> None:
+        """Evict the vehicles silent for ``evict_after_s`` (looked at every ``EVICT_CHECK_S``). The
+        live source decides what is silent (any accepted message of the system id counts, and it
+        frees the id's slot); another source: no samples for that long."""
+        if now < self._next_evict_check:
+            return
+        self._next_evict_check = now + EVICT_CHECK_S
+        expire = getattr(self.source, "expire", None)
+        if expire is not None:
+            silent = [str(sysid) for sysid in expire()]
+        else:
+            silent = [vid for vid, v in self.vehicles.items()
+                      if math.isfinite(v.last_rx) and now - v.last_rx > self.config.evict_after_s]
+        for vid in silent:
+            v = self.vehicles.get(vid)
+            if v is not None:
+                self._evict(v, f"no telemetry for {self.config.evict_after_s:g} s")
+
+    def _evict(self, v: _Vehicle, reason: str) -> None:
+        """The one place a vehicle leaves the running service: published once as gone (a record with
+        the flag ``gone`` and every figure null), its liveliness token undeclared, its engine, outputs
+        and mission state dropped. A later message of the same id starts a new vehicle."""
+        self.vehicles.pop(v.vehicle, None)
+        self._mission_totals.pop(v.vehicle, None)
+        if v.mission_download is not None:
+            v.mission_download.cancel(f"vehicle {v.vehicle}: evicted")
+        if v.zenoh is not None:
+            v.zenoh.publish_gone(getattr(v.engine, "t_s", math.nan), reason)
+            drop = getattr(self.zenoh, "drop_vehicle", None)
+            if drop is not None:
+                drop(v.vehicle)
+            else:
+                v.zenoh.close()
+        if self.companion is not None:
+            self.companion.vehicles.pop(v.vehicle, None)  # its companion HEARTBEAT stops too
+        forget = getattr(self.source, "forget", None)
+        if forget is not None:
+            try:
+                forget(int(v.vehicle))
+            except ValueError:
+                pass  # not a system id: nothing kept for it by the link
+        self.n_evicted += 1
+        log.info("vehicle %s: evicted (%s), %d records published", v.vehicle, reason, v.n_published)
 
     def poll_timeout_s(self) -> float:
         """How long the next poll may wait: at most ``POLL_MAX_S``, and no later than the next moment a

@@ -6,20 +6,32 @@ non-blocking beyond ``timeout_s`` and returns the samples emitted meanwhile (any
 link, ``sample.vehicle`` = system id). Garbage on the link is counted (``n_bad_data``) and
 skipped. Stream links (tcp, serial) are re-opened after a loss with exponential backoff when
 ``reconnect`` is set. ``download_mission`` runs the MAVLink mission download protocol.
+
+Input is bounded and shared fairly (docs/service.md, "Load, admission and eviction"): each poll
+reads at most ``UDP_READ_BUDGET`` datagrams (stream links: ``STREAM_MSGS_PER_POLL`` messages) and
+parses at most ``PARSE_BUDGET`` of them, one per vehicle in turn. Before the expensive pymavlink
+parse, a datagram is looked at cheaply (its first MAVLink frame's system id) and dropped when that
+id is refused (``allow_sysids``), new while ``max_vehicles`` ids are served, over its vehicle's
+quota, or when it is not MAVLink at all; ``drops`` counts each reason. A system id is admitted by
+its first frame that parses; ``expire()`` lets go of the ids silent for ``evict_after_s``.
 """
 from __future__ import annotations
 
+import errno
 import logging
 import math
 import select
 import socket
 import time
+from collections import deque
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Iterable
 
 from powersvc.adapters import mavlink_decode as md
 from powersvc.adapters.mavlink_decode import mavlink, mavutil
+from powersvc.config import DEFAULT_EVICT_AFTER_S, DEFAULT_MAX_VEHICLES
 from powersvc.core import units
+from powersvc.core.limits import DropCounter
 from powersvc.samples import TelemetrySample
 
 log = logging.getLogger(__name__)
@@ -37,6 +49,82 @@ _GLOBAL_FRAMES = frozenset(getattr(mavlink, n) for n in (
     "MAV_FRAME_GLOBAL", "MAV_FRAME_GLOBAL_RELATIVE_ALT", "MAV_FRAME_GLOBAL_INT",
     "MAV_FRAME_GLOBAL_RELATIVE_ALT_INT", "MAV_FRAME_GLOBAL_TERRAIN_ALT", "MAV_FRAME_GLOBAL_TERRAIN_ALT_INT")
     if hasattr(mavlink, n))
+
+# --- load bounds (docs/service.md, "Load, admission and eviction") -------------------------------
+#: MAVLink start bytes and the offset of the system id in each header (MAVLink serialization:
+#: v2 frame STX 0xFD, len, incompat, compat, seq, sysid; v1 frame STX 0xFE, len, seq, sysid).
+MAVLINK_V2_STX, MAVLINK_V2_SYSID_AT = 0xFD, 5
+MAVLINK_V1_STX, MAVLINK_V1_SYSID_AT = 0xFE, 3
+#: Datagrams read from a UDP socket per poll at most. Reading and dropping one costs ~1-2 us; the
+#: bound keeps one loop step short under any flood (at 20 000 datagrams/s and a ~5 ms step there
+#: are ~100 waiting), while reading far faster than any flood arrives keeps the kernel's buffer
+#: from overflowing and dropping the good vehicle's datagrams with the rest.
+UDP_READ_BUDGET = 2048
+#: MAVLink messages read per poll at most on a stream link (tcp, serial): the same bound for bytes.
+STREAM_MSGS_PER_POLL = 256
+#: Datagrams parsed per poll at most (pymavlink's parse and our decode cost ~50-100 us each), taken
+#: one per vehicle in turn, so that a saturated loop still serves every vehicle its share.
+PARSE_BUDGET = 64
+#: Per-vehicle quota of datagrams parsed per second (token bucket rate) and its burst. The busiest
+#: stock stream set, PX4's "onboard" mode (mavlink_main.cpp, MAVLINK_MODE_ONBOARD: ATTITUDE 100 Hz,
+#: HIGHRES_IMU 50, ATTITUDE_QUATERNION 50, LOCAL_POSITION_NED 30, ODOMETRY 30 and some twenty
+#: streams at 10 Hz or less), sends ~400 messages/s: 2.5 x that leaves room for a router merging
+#: streams; what is beyond is not a vehicle's telemetry.
+VEHICLE_MAX_DATAGRAMS_S = 1000.0
+VEHICLE_BURST_DATAGRAMS = 500.0
+#: Accepted datagrams waiting to be parsed, per vehicle (and for the one lane of not yet admitted
+#: system ids): a quarter second of the quota; beyond it the loop is saturated and they are dropped.
+LANE_MAX_DATAGRAMS = 256
+#: Receive buffer asked for a UDP link (bytes): at a 20 000 datagrams/s flood a small datagram takes
+#: ~1 kB of kernel memory (skb truesize), so 4 MiB absorbs ~0.2 s of it while the loop runs a
+#: forward model. Linux caps it at net.core.rmem_max (socket(7)); the value granted is logged.
+UDP_RCVBUF_BYTES = 4 * 1024 * 1024
+#: Largest UDP payload (IPv4: 65535 - 8 UDP - 20 IP header bytes).
+UDP_MAX_PAYLOAD = 65507
+
+
+def header_sysid(buf) -> int | None:
+    """The system id of the MAVLink frame at the start of ``buf`` (bytes-like), or None when ``buf``
+    does not start with a MAVLink v1/v2 header. Only a look at the header: no CRC, no signature."""
+    n = len(buf)
+    if n > MAVLINK_V2_SYSID_AT and buf[0] == MAVLINK_V2_STX:
+        return buf[MAVLINK_V2_SYSID_AT]
+    if n > MAVLINK_V1_SYSID_AT and buf[0] == MAVLINK_V1_STX:
+        return buf[MAVLINK_V1_SYSID_AT]
+    return None
+
+
+class LinkInUseError(OSError):
+    """The UDP port of a ``udpin`` link is bound by another socket (another ``powersvc run``?)."""
+
+
+def _udpin_address(url: str) -> tuple[str, int] | None:
+    """(host, port) of a ``udpin:HOST:PORT`` / ``udp:HOST:PORT`` (listening) URL, else None."""
+    for prefix in ("udpin:", "udp:"):
+        if url.startswith(prefix):
+            host, _, port = url[len(prefix):].rpartition(":")
+            try:
+                return host, int(port)
+            except ValueError:
+                return None
+    return None
+
+
+def _check_port_free(host: str, port: int) -> None:
+    """Raise LinkInUseError when another socket holds (host, port). pymavlink binds udpin with
+    SO_REUSEADDR, and on Linux two sockets that both set it may bind the same UDP port (the datagrams
+    then go to one of them): a second instance would start silently. A bind without it fails while
+    any socket holds the port."""
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        probe.bind((host, port))
+    except OSError as exc:
+        if exc.errno == errno.EADDRINUSE:
+            raise LinkInUseError(exc.errno, f"UDP port {host}:{port} is already in use (another powersvc run "
+                                            "on this port?)") from None
+        raise
+    finally:
+        probe.close()
 
 
 class MissionDownloadError(RuntimeError):
@@ -179,7 +267,8 @@ class LiveSource:
 
     def __init__(self, url: str, *, source_system: int = 255, source_component: int = GCS_COMPONENT,
                  dialect: str = md.DIALECT, stale_after_s: float = 2.0, reconnect: bool = True,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, max_vehicles: int = DEFAULT_MAX_VEHICLES,
+                 evict_after_s: float = DEFAULT_EVICT_AFTER_S, allow_sysids: Iterable[int] = ()) -> None:
         self.url = url
         self.source_system = source_system
         self.source_component = source_component
@@ -196,18 +285,50 @@ class LiveSource:
         self._downloads: dict[int, MissionDownload] = {}  # in progress, by system id
         self._backoff_s = RECONNECT_BACKOFF_MIN_S
         self._next_attempt = 0.0
+        # Admission and fairness (module docstring): what was refused, by reason.
+        self.max_vehicles = int(max_vehicles)
+        self.evict_after_s = float(evict_after_s)
+        self.allow_sysids = frozenset(int(x) for x in allow_sysids) or None
+        self.drops = DropCounter(f"mavlink {url}")
+        self._admitted: dict[int, float] = {}  # system id -> clock() of its last accepted message
+        self._lanes: dict[int, deque] = {}  # admitted system id -> datagrams waiting to be parsed
+        self._newcomers: deque = deque()  # datagrams of system ids not admitted yet (one shared lane)
+        self._tokens: dict[int, tuple[float, float]] = {}  # system id -> (tokens, clock() of refill)
+        self._rr = 0  # round-robin start of the parse phase
+        self._rxbuf = bytearray(UDP_MAX_PAYLOAD)
+        self._rxview = memoryview(self._rxbuf)
+        self._sock: socket.socket | None = None
         self.conn = None
         self._datagram = not _is_stream_url(url)
         self._open()
 
     # ------------------------------------------------------------------ connection
     def _open(self) -> None:
+        listen = _udpin_address(self.url)
+        if listen is not None:
+            _check_port_free(*listen)
         self.conn = mavutil.mavlink_connection(
             self.url, source_system=self.source_system, source_component=self.source_component,
             # retries=0: one connect attempt; our own backoff handles the rest without blocking poll().
             dialect=self.dialect, autoreconnect=False, retries=0)
         self.conn.mav.robust_parsing = True
         self._backoff_s = RECONNECT_BACKOFF_MIN_S
+        port = getattr(self.conn, "port", None)
+        self._sock = port if isinstance(port, socket.socket) and port.type == socket.SOCK_DGRAM else None
+        if self._sock is not None:
+            self._setup_udp_socket(listen is not None)
+
+    def _setup_udp_socket(self, bound_here: bool) -> None:
+        s = self._sock
+        if bound_here:
+            # Bound now: take SO_REUSEADDR back, so that no later socket can share the port with us.
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 0)
+        try:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RCVBUF_BYTES)
+        except OSError as exc:
+            log.warning("%s: receive buffer not enlarged (%s)", self.url, exc)
+        # Linux reports twice the granted size (the kernel's bookkeeping share, socket(7)).
+        log.info("%s: UDP receive buffer %d bytes", self.url, s.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
 
     @property
     def mav(self):
@@ -225,6 +346,7 @@ class LiveSource:
         self._next_attempt = self.clock() + self._backoff_s
 
     def _close_conn(self) -> None:
+        self._sock = None
         if self.conn is not None:
             try:
                 self.conn.close()
@@ -278,60 +400,201 @@ class LiveSource:
                 return False
         return bool(r)
 
-    def _recv_datagram_msgs(self) -> list | None:
-        """UDP: parse one datagram on its own. A MAVLink packet never spans datagrams, so bytes left
-        over from a previous (garbage) datagram are dropped instead of eating the next real packet."""
-        s = self.conn.recv()
-        if not s:
+    # --- datagram links: cheap read and admission, then a bounded, fair parse ---------------------
+    def _read_datagram(self) -> tuple[object, object] | None:
+        """One datagram (a memoryview into the receive buffer, valid until the next read; and the
+        sender's address), or None when none is waiting."""
+        if self._sock is None:  # a datagram link that is not a plain UDP socket (multicast): pymavlink reads
+            data = self.conn.recv()
+            return (memoryview(bytes(data)) if isinstance(data, str) else memoryview(data), None) if data else None
+        try:
+            n, addr = self._sock.recvfrom_into(self._rxbuf)
+        except (BlockingIOError, InterruptedError, ConnectionRefusedError):
+            # ConnectionRefused: udpout after an ICMP port unreachable (pymavlink treats it as no data)
             return None
-        mav = self.conn.mav
+        return self._rxview[:n], addr
+
+    def _take_token(self, sysid: int, now: float) -> bool:
+        """Spend one of the vehicle's parse tokens (token bucket, ``VEHICLE_MAX_DATAGRAMS_S``)."""
+        tokens, t = self._tokens.get(sysid, (VEHICLE_BURST_DATAGRAMS, now))
+        tokens = min(VEHICLE_BURST_DATAGRAMS, tokens + (now - t) * VEHICLE_MAX_DATAGRAMS_S)
+        if tokens < 1.0:
+            self._tokens[sysid] = (tokens, now)
+            return False
+        self._tokens[sysid] = (tokens - 1.0, now)
+        return True
+
+    def _read_datagrams(self) -> None:
+        """Read what the socket holds (at most ``UDP_READ_BUDGET``) and queue what may be parsed."""
+        now = self.clock()
+        allow = self.allow_sysids
+        lanes = self._lanes
+        for _ in range(UDP_READ_BUDGET):
+            got = self._read_datagram()
+            if got is None:
+                return
+            data, addr = got
+            sysid = header_sysid(data)
+            if sysid is None:
+                self.n_bad_data += 1
+                self.drops.drop("not_mavlink", f"{len(data)} bytes not starting with a MAVLink header")
+                continue
+            if allow is not None and sysid not in allow:
+                self.drops.drop("allowlist", f"system id {sysid} not in --allow-sysid")
+                continue
+            lane = lanes.get(sysid)
+            if lane is None:
+                if len(self._admitted) >= self.max_vehicles:
+                    self.drops.drop("max_vehicles", f"system id {sysid}: {self.max_vehicles} vehicles served already")
+                    continue
+                lane = self._newcomers
+            if not self._take_token(sysid, now):
+                self.drops.drop("over_quota", f"system id {sysid} above {VEHICLE_MAX_DATAGRAMS_S:g} datagrams/s")
+                continue
+            if len(lane) >= LANE_MAX_DATAGRAMS:
+                self.drops.drop("backlog", f"system id {sysid}: {LANE_MAX_DATAGRAMS} datagrams waiting to be parsed")
+                continue
+            lane.append((bytes(data), addr))
+
+    def _parse_datagram(self, data: bytes, addr) -> list:
+        """Parse one datagram on its own (as pymavlink's udp recv_msg would, plus its client
+        bookkeeping). A MAVLink packet never spans datagrams, so bytes left over from a previous
+        (garbage) datagram are dropped instead of eating the next real packet."""
+        conn = self.conn
+        if addr is not None and getattr(conn, "udp_server", False):
+            # pymavlink's udpin replies to every client it heard: only senders we accepted count.
+            conn.clients.add(addr)
+            conn.clients_last_alive[addr] = time.time()
+        mav = conn.mav
         if mav.buf_len() > 0:
             self.n_bad_data += 1
             mav.buf = bytearray()
             mav.buf_index = 0
             mav.expected_length = mavlink.HEADER_LEN_V1 + 2
-        msgs = mav.parse_buffer(s) or []
+        msgs = mav.parse_buffer(data) or []
         for m in msgs:
-            self.conn.post_message(m)
+            conn.post_message(m)
         return msgs
 
-    def _next_msgs(self) -> list | None:
-        if self._datagram:
-            return self._recv_datagram_msgs()
-        m = self.conn.recv_msg()
-        return None if m is None else [m]
+    def _parse_lanes(self, out: list[TelemetrySample]) -> None:
+        """Parse up to ``PARSE_BUDGET`` queued datagrams, one per lane in turn (round-robin)."""
+        lanes = [q for q in self._lanes.values() if q]
+        if self._newcomers:
+            lanes.append(self._newcomers)
+        budget = PARSE_BUDGET
+        while lanes and budget > 0 and self.conn is not None:
+            k = self._rr % len(lanes)
+            self._rr += 1
+            for lane in lanes[k:] + lanes[:k]:
+                if budget <= 0 or self.conn is None:
+                    break
+                data, addr = lane.popleft()
+                budget -= 1
+                try:
+                    msgs = self._parse_datagram(data, addr)
+                except mavlink.MAVError as e:  # bad CRC / framing with robust parsing off somewhere
+                    self.n_bad_data += 1
+                    log.debug("bad data: %s", e)
+                    continue
+                for msg in msgs:
+                    self._handle(msg, out)
+            lanes = [q for q in lanes if q]
 
-    def _drain(self, out: list[TelemetrySample]) -> None:
-        """Read every message currently buffered; decode; append samples."""
-        while self.conn is not None:
+    def backlog(self) -> int:
+        """Datagrams read and accepted but not parsed yet."""
+        return sum(len(q) for q in self._lanes.values()) + len(self._newcomers)
+
+    def _drain_datagrams(self, out: list[TelemetrySample]) -> None:
+        try:
+            self._read_datagrams()
+        except OSError as e:
+            log.debug("udp recv: %s", e)
+        self._parse_lanes(out)
+
+    # --- stream links -------------------------------------------------------------------------------
+    def _drain_stream(self, out: list[TelemetrySample]) -> None:
+        """Read at most ``STREAM_MSGS_PER_POLL`` messages of what is buffered; decode; append samples."""
+        for _ in range(STREAM_MSGS_PER_POLL):
+            if self.conn is None:
+                return
             try:
-                msgs = self._next_msgs()
+                msg = self.conn.recv_msg()
             except mavlink.MAVError as e:  # bad CRC / framing with robust parsing off somewhere
                 self.n_bad_data += 1
                 log.debug("bad data: %s", e)
                 continue
-            except OSError as e:
-                if _is_stream_url(self.url):
-                    self._link_lost(str(e))
-                else:
-                    log.debug("udp recv: %s", e)
+            except OSError as e:  # includes serial.SerialException: the device went away
+                self._link_lost(str(e))
                 return
-            if msgs is None:
+            if msg is None:
                 return
-            for msg in msgs:
-                self._handle(msg, out)
+            self._handle(msg, out)
+
+    def _drain(self, out: list[TelemetrySample]) -> None:
+        """One bounded round of input: read, admit, parse, decode; append samples."""
+        if self.conn is None:
+            return
+        if self._datagram:
+            self._drain_datagrams(out)
+        else:
+            self._drain_stream(out)
+
+    # --- admission ----------------------------------------------------------------------------------
+    def _admit(self, sysid: int, now: float) -> bool:
+        """Whether a parsed message of ``sysid`` is accepted; admits a new id while there is room."""
+        if sysid in self._admitted:
+            self._admitted[sysid] = now
+            return True
+        if self.allow_sysids is not None and sysid not in self.allow_sysids:
+            self.drops.drop("allowlist", f"system id {sysid} not in --allow-sysid")
+            return False
+        if len(self._admitted) >= self.max_vehicles:
+            self.drops.drop("max_vehicles", f"system id {sysid}: {self.max_vehicles} vehicles served already")
+            return False
+        self._admitted[sysid] = now
+        self._lanes[sysid] = deque()
+        log.info("%s: system id %d admitted (%d of %d)", self.url, sysid, len(self._admitted), self.max_vehicles)
+        return True
+
+    def expire(self) -> list[int]:
+        """Let go of the system ids silent for ``evict_after_s``: their slot, queue, quota, decoder
+        state and mission download are dropped. Returns them (the service evicts their vehicles)."""
+        now = self.clock()
+        gone = [sid for sid, t in self._admitted.items() if now - t > self.evict_after_s]
+        for sid in gone:
+            self.forget(sid)
+        return gone
+
+    def forget(self, sysid: int) -> None:
+        """Drop everything kept for ``sysid`` (a later message admits it anew, as a new vehicle)."""
+        self._admitted.pop(sysid, None)
+        self._lanes.pop(sysid, None)
+        self._tokens.pop(sysid, None)
+        self._last_rx.pop(str(sysid), None)
+        self.decoder.forget(sysid)
+        dl = self._downloads.pop(sysid, None)
+        if dl is not None:
+            dl.cancel(f"vehicle {sysid}: evicted")
+
+    @property
+    def admitted(self) -> list[int]:
+        """System ids admitted now."""
+        return sorted(self._admitted)
 
     def _handle(self, msg, out: list[TelemetrySample] | None) -> None:
         if msg.get_type() == "BAD_DATA":
             self.n_bad_data += 1
             return
-        self.n_messages += 1
-        now = self.clock()
-        s = self.decoder.decode(msg, now)
         try:
-            veh = str(msg.get_srcSystem())
+            sysid = int(msg.get_srcSystem())
         except (AttributeError, TypeError):
             return
+        now = self.clock()
+        if not self._admit(sysid, now):
+            return
+        self.n_messages += 1
+        s = self.decoder.decode(msg, now)
+        veh = str(sysid)
         if type(msg).id in md.USED_MSG_IDS and msg.get_srcComponent() == self.decoder.autopilot_component:
             self._last_rx[veh] = now
         if self._downloads:
@@ -369,13 +632,14 @@ class LiveSource:
             rest = deadline - self.clock()
             if out or rest <= 0:
                 return out
-            self._wait_readable(min(rest, 0.05))
+            if not self.backlog():
+                self._wait_readable(min(rest, 0.05))
 
     def pending(self) -> bool:
         """True when samples or link input wait to be read (a select with no timeout; links without a
         selectable descriptor report False). The service runs its forward models only when this is
         False, so that a message never waits behind one."""
-        if self._pending:
+        if self._pending or self.backlog():
             return True
         fd = getattr(self.conn, "fd", None) if self.conn is not None else None
         if fd is None:

@@ -402,6 +402,10 @@ class MavlinkDecoder:
             a = self.assemblers[sysid] = SampleAssembler(str(sysid), n_motors=self.n_motors)
         return a
 
+    def forget(self, sysid: int) -> None:
+        """Drop the assembler of ``sysid`` (an evicted vehicle: memory stays bounded)."""
+        self.assemblers.pop(sysid, None)
+
     @property
     def segments_started(self) -> int:
         """Total number of new segments (reboots / clock steps back) over all vehicles."""

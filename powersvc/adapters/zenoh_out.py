@@ -8,7 +8,8 @@ Key expressions, for vehicle ``<v>`` (MAVLink system id, or a log's name):
 * ``powersvc/<v>/state`` - filter state and uncertainty (``powersvc/state/v1``), same, and a queryable
   answering ``get`` with the latest state;
 * ``powersvc/<v>/profile`` - queryable answering with the vehicle profile (``powersvc/profile/v1``);
-* ``powersvc/<v>/alive`` - liveliness token, present while the service runs.
+* ``powersvc/<v>/alive`` - liveliness token, present while the service serves the vehicle (undeclared
+  at shutdown, and when the vehicle is evicted after its last record, flagged ``gone``).
 
 Every payload is UTF-8 JSON with encoding ``application/json;<schema>`` (``Encoding.APPLICATION_JSON
 .with_schema(schema)``), and the record carries ``"schema"`` itself so a consumer that only sees bytes
@@ -205,6 +206,16 @@ class VehiclePublisher:
         self._put("prediction", rec)
         return rec
 
+    def publish_gone(self, t_s: float, reason: str) -> dict[str, Any]:
+        """The vehicle's last record: it was evicted (telemetry silent for ``--evict-after-s``). Flags
+        ``gone`` and ``stale``, every figure null, ``reasons.gone`` says why; ``t_s`` is the vehicle's
+        last. The caller closes the publisher next (its liveliness token goes with it)."""
+        p = Prediction(t_s=t_s, vehicle=self.vehicle, converged=False, soc=math.nan, soc_sigma=math.nan,
+                       energy_remaining_wh=math.nan, power_measured_w=math.nan, power_model_w=math.nan,
+                       rotor_power_w=(), time_remaining_s={}, reasons={"gone": reason}, stale=True,
+                       flags=("stale", "gone"))
+        return self.publish(p)
+
     def publish_power(self, power: Mapping[str, Any]) -> dict[str, Any]:
         rec = envelope(POWER_SCHEMA, self.vehicle, power)
         self._put("power", rec)
@@ -280,6 +291,13 @@ class ZenohOutput:
                 profile = self._profile_for(vehicle)
             pub = self.vehicles[vehicle] = VehiclePublisher(self.session, vehicle, profile=profile)
         return pub
+
+    def drop_vehicle(self, vehicle: str) -> None:
+        """Close the vehicle's publisher (liveliness token first) and forget it; ``for_vehicle`` makes
+        a new one if the vehicle comes back."""
+        pub = self.vehicles.pop(vehicle, None)
+        if pub is not None:
+            pub.close()
 
     def close(self) -> None:
         if self._closed:

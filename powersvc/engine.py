@@ -13,11 +13,20 @@ with the time figures of that run (``predicted_from_t_s`` says from which state)
 Robustness:
 
 * NaN fields are unknown: each stage skips what it lacks (see the kinematic filter and the EKF).
-* A sample without a finite time is dropped (counted).
-* Time going backwards by more than ``REBOOT_BACKSTEP_S``: the autopilot rebooted. The kinematic
-  filter is reset; the battery filter is kept when the voltage is continuous with its prediction
-  (same pack: |innovation| < ``REBOOT_VOLTAGE_GATE_SIGMA`` sigma), else re-initialised (a pack swap).
-  The engine clock (``t_s`` of the records: seconds since the first sample) continues monotonically.
+* Every sample is checked against the physical ranges of ``core.limits`` on the way in
+  (``samples.validated_sample``): a non-finite or absurd field is unknown, never integrated, and
+  counted by field in ``drops`` (reported in the state record). A sample without a usable time is
+  dropped (counted).
+* Clock segments: a new segment of the source (``sample.segment`` changed: the MAVLink decoder saw
+  a reboot or a clock jump; for a source that does not track segments, ``segment`` None, the same
+  detector ``samples.SegmentClock`` runs here) resets the kinematic filter; the battery filter is
+  kept when the voltage is continuous with its prediction (same pack: |innovation| <
+  ``REBOOT_VOLTAGE_GATE_SIGMA`` sigma), else re-initialised (a pack swap). The gap between segments
+  is unknown and not integrated: the engine clock (``t_s`` of the records: seconds since the first
+  sample, without the gaps between segments) continues from where it was, monotonically.
+* Outputs: a published figure outside its plausible range (``OutputLimits``: model power beyond
+  what the profile's motors can draw, SoC, times, energies) is unknown with a reason and the flag
+  ``implausible_output``, never a number like 1e100 W.
 * Stale: no sample for ``stale_after_s`` of wall-clock time marks the record ``stale``.
 """
 from __future__ import annotations
@@ -36,14 +45,13 @@ from .core.profile import Profile
 from .estimation.battery_ekf import KP, BatteryEKF
 from .estimation.kinematics import KinematicFilter, states_from_rows
 from .prediction import predictor as pred
-from .prediction.record import POWER_SCHEMA, STATE_SCHEMA, Band, Prediction
-from .samples import TelemetrySample
+from .core import limits
+from .core.limits import DropCounter, Range
+from .prediction.record import POWER_SCHEMA, STATE_SCHEMA, Band, OutputLimits, Prediction, checked
+from .samples import SegmentClock, TelemetrySample, validated_sample
 
 log = logging.getLogger(__name__)
 
-#: A backwards step of the vehicle clock larger than this is a reboot; smaller ones (jitter between
-#: merged message streams) are ignored. 0.5 s: MAVLink streams are merged at >= 4 Hz.
-REBOOT_BACKSTEP_S = 0.5
 #: Voltage continuity gate across a reboot, in innovation sigmas (same pack: small innovation).
 REBOOT_VOLTAGE_GATE_SIGMA = 5.0
 #: Terminal voltages a pack of the profile's cell count can show: from 2.5 V/cell (below any
@@ -158,13 +166,13 @@ class PredictionJob:
         if not c["capacity_configured"] and not converged:
             energy = math.nan
             reasons["energy_remaining_wh"] = "capacity not configured and not yet estimated"
-        return Prediction(
+        return checked(Prediction(
             converged=converged, soc=c["soc"], soc_sigma=c["soc_sigma"], energy_remaining_wh=energy,
             time_remaining_s=bands, return_margin_s=ret_s, return_margin_wh=ret_wh,
             mission_end_s=m_end, mission_energy_left_wh=m_left, reasons=reasons, flags=tuple(flags),
             power_model_corrected_w=kp * c["model_w"], k_p=kp, capacity_ah=c["capacity_ah"],
             capacity_sigma_ah=c["capacity_sigma_ah"], r0_ohm=c["r0_ohm"], mission_after_end_s=m_after,
-            predicted_from_t_s=run_t_s, **common)
+            predicted_from_t_s=run_t_s, **common), c["limits"])
 
 
 class VehicleEngine:
@@ -183,8 +191,14 @@ class VehicleEngine:
         self.peak_window = pred.PowerWindow(pred.PEAK_WINDOW_S)
         self.measured_window = pred.PowerWindow(self.config.current_window_s)
         self.plan: pred.MissionPlan | None = None
-        self.counters = {"samples": 0, "dropped_no_time": 0, "reboots": 0, "battery_reinit": 0, "model_fallback": 0,
-                         "voltage_implausible": 0}
+        self.counters = {"samples": 0, "dropped_no_time": 0, "reboots": 0, "clock_jumps": 0, "battery_reinit": 0,
+                         "model_fallback": 0, "voltage_implausible": 0}
+        #: Sample fields refused on the way in (non-finite / outside their physical range), by field.
+        self.drops = DropCounter(f"vehicle {self.vehicle} engine")
+        #: Plausible ranges of the published figures.
+        self.output_limits = OutputLimits.for_profile(profile)
+        self._segment_clock = SegmentClock()   # for sources that do not track segments (segment None)
+        self._source_segment: int | None = None
         bp = profile.battery
         self._pack_v_range = (PACK_MIN_V_PER_CELL * bp.cells_series, PACK_FULL_MARGIN * bp.full_voltage_v)
         self._implausible_v = math.nan
@@ -232,20 +246,31 @@ class VehicleEngine:
             self._run.pop("return", None)
         self._state_gen += 1                # and the kept run is no longer on the present state
 
-    def _engine_time(self, t_vehicle: float) -> tuple[float, bool]:
-        """Map the vehicle clock to engine time; detect reboots."""
+    def _new_segment(self, sample: TelemetrySample, t_vehicle: float) -> str | None:
+        """The clock segment decision for this sample, made once: ``"reboot"`` (clock back),
+        ``"jump"`` (clock ahead) or None. A source that tracks segments has decided already
+        (``sample.segment``); for one that does not, the shared detector decides here."""
+        seg = sample.segment
+        if seg is None:
+            return self._segment_clock.observe(t_vehicle)
+        prev, self._source_segment = self._source_segment, seg
+        if prev is None or seg == prev:
+            return None
+        return "reboot" if t_vehicle < self._t_last_vehicle else "jump"
+
+    def _engine_time(self, t_vehicle: float, new_segment: bool) -> float:
+        """Map the vehicle clock to engine time: monotonic, and continuous across segments."""
         if not math.isfinite(self._t0_vehicle):
             self._t0_vehicle = t_vehicle
             self._t_last_vehicle = t_vehicle
-            return 0.0, False
-        rebooted = t_vehicle < self._t_last_vehicle - REBOOT_BACKSTEP_S
-        if rebooted:
+            return 0.0
+        if new_segment:
             # Continue the engine clock from where it was (gap unknown: assume none).
             self._t_offset = self._t_engine - (t_vehicle - self._t0_vehicle)
-        self._t_last_vehicle = max(t_vehicle, self._t_last_vehicle) if not rebooted else t_vehicle
+        self._t_last_vehicle = max(t_vehicle, self._t_last_vehicle) if not new_segment else t_vehicle
         t = (t_vehicle - self._t0_vehicle) + self._t_offset
         # Small backward jitter: hold the clock.
-        return max(t, self._t_engine), rebooted
+        return max(t, self._t_engine)
 
     def update(self, sample: TelemetrySample) -> None:
         """Consume one sample (compute only; no I/O)."""
@@ -257,30 +282,32 @@ class VehicleEngine:
         several samples at once use it."""
         block: list[tuple[float, TelemetrySample, Any, bool]] = []
         for sample in samples:
-            t_v = float(sample.t_s)
-            if not math.isfinite(t_v):
+            checked = validated_sample(sample, self.drops)
+            if checked is None:  # no usable time (counted in drops too)
                 self.counters["dropped_no_time"] += 1
                 continue
-            if block and self._is_reboot(t_v):
-                # The reboot decision reads the battery filter: bring it up to this sample first.
+            sample = checked
+            t_v = float(sample.t_s)
+            kind = self._new_segment(sample, t_v)
+            if block and kind is not None:
+                # The segment's battery decision reads the battery filter: bring it up to this sample first.
                 self._finish_block(block)
                 block = []
-            block.append(self._update_kinematics(sample, t_v))
+            block.append(self._update_kinematics(sample, t_v, kind))
         if block:
             self._finish_block(block)
 
-    def _is_reboot(self, t_vehicle: float) -> bool:
-        return math.isfinite(self._t0_vehicle) and t_vehicle < self._t_last_vehicle - REBOOT_BACKSTEP_S
-
-    def _update_kinematics(self, sample: TelemetrySample, t_v: float) -> tuple[float, TelemetrySample, Any, bool]:
-        """Clock, reboot handling and the kinematic filter of one sample; the model comes after."""
+    def _update_kinematics(self, sample: TelemetrySample, t_v: float,
+                           segment_kind: str | None) -> tuple[float, TelemetrySample, Any, bool]:
+        """Clock, segment handling and the kinematic filter of one sample; the model comes after."""
         self.counters["samples"] += 1
-        backstep = self._t_last_vehicle - t_v if math.isfinite(self._t_last_vehicle) else 0.0
-        t, rebooted = self._engine_time(t_v)
+        step = t_v - self._t_last_vehicle if math.isfinite(self._t_last_vehicle) else 0.0
+        rebooted = segment_kind is not None and math.isfinite(self._t0_vehicle)
+        t = self._engine_time(t_v, rebooted)
         if rebooted:
             v = float(sample.voltage_v)
             i = float(sample.current_a)
-            self.counters["reboots"] += 1
+            self.counters["reboots" if segment_kind == "reboot" else "clock_jumps"] += 1
             self.kin.reset()
             self.model_window.clear()
             self.peak_window.clear()
@@ -291,8 +318,8 @@ class VehicleEngine:
                 keep = abs(innov) < REBOOT_VOLTAGE_GATE_SIGMA * self.ekf.innovation_sigma_v(i)
             elif self.ekf.initialized:
                 keep = True  # nothing says the pack changed; the next voltage is gated anyway
-            log.warning("vehicle %s: clock went back %.1f s (reboot); battery filter %s", self.vehicle,
-                        backstep, "kept" if keep else "re-initialised")
+            log.warning("vehicle %s: new clock segment (%s, vehicle clock %+.1f s, not integrated); battery filter %s",
+                        self.vehicle, segment_kind, step, "kept" if keep else "re-initialised")
             if not keep:
                 self.ekf.reset()
                 self.counters["battery_reinit"] += 1
@@ -449,8 +476,9 @@ class VehicleEngine:
                                                f"{b.cells_series}S {b.chemistry} pack ({lo:.1f}-{hi:.1f} V): "
                                                "wrong profile or cell count")
                 flags.append("pack_voltage_mismatch")
-            return Prediction(converged=False, soc=math.nan, soc_sigma=math.nan, energy_remaining_wh=math.nan,
-                              time_remaining_s={}, reasons=reasons, flags=tuple(flags + ["not_converged"]), **common)
+            return checked(Prediction(converged=False, soc=math.nan, soc_sigma=math.nan, energy_remaining_wh=math.nan,
+                                      time_remaining_s={}, reasons=reasons, flags=tuple(flags + ["not_converged"]),
+                                      **common), self.output_limits)
         converged = ekf.converged
         if not converged:
             flags.append("not_converged")
@@ -465,10 +493,11 @@ class VehicleEngine:
                             self.vehicle)
                 self._warned_nonfinite = True
             reasons["time_remaining_s"] = "battery filter state is not finite"
-            return Prediction(converged=False, soc=math.nan, soc_sigma=math.nan, energy_remaining_wh=math.nan,
-                              time_remaining_s={}, reasons=reasons,
-                              flags=tuple(flags + ["filter_not_finite"] + [f for f in ("not_converged",) if f not in flags]),
-                              **common)
+            return checked(Prediction(
+                converged=False, soc=math.nan, soc_sigma=math.nan, energy_remaining_wh=math.nan,
+                time_remaining_s={}, reasons=reasons,
+                flags=tuple(flags + ["filter_not_finite"] + [f for f in ("not_converged",) if f not in flags]),
+                **common), self.output_limits)
         self._warned_nonfinite = False
         kp = float(x[4])
         alt = s.alt_amsl_m if s is not None else math.nan
@@ -522,7 +551,8 @@ class VehicleEngine:
         P[KP, KP] += (POWER_MODEL_REL_SIGMA * kp) ** 2
         ctx = dict(reasons=reasons, flags=flags, converged=converged, kp=kp, common=common, soc=ekf.soc,
                    soc_sigma=ekf.soc_sigma, capacity_ah=ekf.capacity_ah, capacity_sigma_ah=ekf.sigma(3),
-                   r0_ohm=ekf.r0_ohm, model_w=self._model_w, capacity_configured=self.capacity_configured)
+                   r0_ohm=ekf.r0_ohm, model_w=self._model_w, capacity_configured=self.capacity_configured,
+                   limits=self.output_limits)
         return PredictionJob(self.vehicle, ekf.params, np.array(x, dtype=float), P, tuple(scenarios),
                              cfg.prediction_dt_s, t, ctx)
 
@@ -590,7 +620,7 @@ class VehicleEngine:
                 "esc_power_w": float(esc_i[k] * esc_v[k]),
                 "esc_rpm": float(esc_rpm[k]),
             })
-        return {
+        out = {
             "schema": POWER_SCHEMA,
             "t_s": self._t_engine,
             "vehicle": self.vehicle,
@@ -603,6 +633,30 @@ class VehicleEngine:
             "window_measured_w": self.measured_window.mean_w,
             "rotors": rotors,
         }
+        return self._checked_power(out)
+
+    def _checked_power(self, out: dict) -> dict:
+        """The power record with implausible figures unknown (NaN) and why, under ``reasons``
+        (the same plausible ranges as the prediction record)."""
+        lim = self.output_limits
+        reasons: dict[str, str] = {}
+
+        def check(d: dict, key: str, rng: Range, path: str) -> None:
+            x = d[key]
+            if x == x and not limits.finite_in(float(x), rng):
+                reasons[path] = f"implausible value {x:.6g} outside [{rng.lo:.6g}, {rng.hi:.6g}] ({rng.source})"
+                d[key] = math.nan
+
+        for key in ("measured_w", "window_measured_w"):
+            check(out, key, limits.OUTPUT_MEASURED_POWER_W, key)
+        for key in ("model_w", "model_corrected_w", "window_model_w"):
+            check(out, key, lim.model_power_w, key)
+        for r in out["rotors"]:
+            check(r, "model_w", lim.rotor_power_w, f"rotors.{r['index']}.model_w")
+            check(r, "esc_power_w", limits.OUTPUT_MEASURED_POWER_W, f"rotors.{r['index']}.esc_power_w")
+        if reasons:
+            out["reasons"] = reasons
+        return out
 
     def state(self) -> dict:
         """Filter state, covariance, sigmas and counters."""
@@ -611,5 +665,6 @@ class VehicleEngine:
                "kinematics": {"vel_ned_m_s": self.kin.vel_ned_m_s.tolist(), "acc_ned_m_s2": self.kin.acc_ned_m_s2.tolist(),
                               "flags": sorted(self._last_kin_flags), "resets": self.kin.resets},
                "counters": dict(self.counters),
+               "drops": dict(self.drops.counts),
                "mission": None if self.plan is None else {"waypoints": len(self.plan.waypoints)}}
         return out

@@ -7,10 +7,34 @@ never provide is reported separately by the source (``SourceCapabilities``).
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
+from powersvc.core import limits
+from powersvc.core.limits import DropCounter, Range
+
 NAN = math.nan
+
+# --- clock segments ----------------------------------------------------------------------------
+#: A vehicle clock stepping back more than this starts a new segment (a reboot, the next boot of a
+#: log). Smaller steps are the reordering of merged message streams: the slowest stream the MAVLink
+#: decoder merges is sent at 1 Hz (SYS_STATUS / BATTERY_STATUS, PX4 and ArduPilot stream defaults),
+#: so a message up to one second late is late, not a reboot.
+REBOOT_BACKSTEP_S = 1.0
+#: A vehicle clock running ahead of the receive clock by more than this starts a new segment too (a
+#: forged or corrupted time, a clock step): the filters never integrate such a "gap". 30 s is far
+#: beyond link latency and buffering (a telemetry radio buffers < 1 s, a stalled reader a few
+#: seconds) and beyond every gap the filters bridge by prediction (kinematic filter 2 s, one battery
+#: filter step 5 s). A real outage advances both clocks alike and stays one segment. A source with
+#: vehicle time only (a DataFlash or ULog reader) cannot tell a forged step from a real gap (a log
+#: holds real gaps of minutes, e.g. logging paused while disarmed): there a forward step is no new
+#: segment, and the filters' own gap bounds apply (battery_ekf.MAX_GAP_S).
+CLOCK_JUMP_S = 30.0
+#: How fast the vehicle clock may legitimately run ahead of the receive clock, s/s: 1000 ppm, ten
+#: times the tolerance of the crystals autopilots and hosts run on (+-20..100 ppm), so a genuine
+#: clock drift never adds up to a jump; a forger stepping ahead gains at most this rate.
+CLOCK_DRIFT_MAX = 1e-3
 
 
 def _nan3() -> tuple[float, float, float]:
@@ -70,6 +94,10 @@ class TelemetrySample:
     motor_outputs: tuple[float, ...] = ()
     #: Index of the mission item the vehicle is flying to (MISSION_CURRENT), -1 unknown.
     mission_seq: int = -1
+    #: Clock segment of the source (``SegmentClock``): +1 at each reboot or clock jump the source
+    #: detected. None: the source does not track segments (the engine then detects them itself,
+    #: with the same detector).
+    segment: int | None = None
 
     @property
     def power_w(self) -> float:
@@ -91,3 +119,141 @@ class SourceCapabilities:
         if self.lacks:
             parts.append("lacks " + "; ".join(f"{k} ({v})" for k, v in sorted(self.lacks.items())))
         return ". ".join(parts)
+
+
+class SegmentClock:
+    """The one detector of vehicle-clock discontinuities (used by the MAVLink decoder per vehicle,
+    and by the engine for sources that do not track segments).
+
+    ``observe(t_s, rx_s)`` takes the vehicle time of a message and, when there is one, the time the
+    receiver saw it (the receive/log clock). It returns ``"reboot"`` when the vehicle clock went
+    back by more than ``REBOOT_BACKSTEP_S``, ``"jump"`` when it ran ahead of the receive clock by
+    more than ``CLOCK_JUMP_S`` (only with a receive clock: see ``CLOCK_JUMP_S``), else None. Either
+    starts a new segment (``segment`` + 1) anchored at ``t_s``.
+
+    "Ahead" is measured against the segment's clock offset (vehicle minus receive time) of its
+    least-delayed message, which may itself move ahead by at most ``CLOCK_DRIFT_MAX`` per second:
+    a late message is never ahead, and a series of forged steps each below the bound gains no more
+    than one bound in total.
+    """
+
+    def __init__(self) -> None:
+        self.segment = 0
+        self._t_max = math.nan      # newest vehicle time of the segment
+        self._offset = math.nan     # vehicle - receive time of the least-delayed message (drift-limited)
+        self._rx_offset = math.nan  # receive time at which _offset was set
+
+    def _allowed_offset(self, rx_s: float) -> float:
+        return self._offset + CLOCK_DRIFT_MAX * max(0.0, rx_s - self._rx_offset)
+
+    def classify(self, t_s: float, rx_s: float = NAN) -> str | None:
+        """What ``observe`` would say, without changing anything."""
+        if not math.isfinite(self._t_max):
+            return None
+        if t_s < self._t_max - REBOOT_BACKSTEP_S:
+            return "reboot"
+        if not (math.isfinite(rx_s) and math.isfinite(self._offset)):
+            return None
+        return "jump" if (t_s - rx_s) - self._allowed_offset(rx_s) > CLOCK_JUMP_S else None
+
+    def observe(self, t_s: float, rx_s: float = NAN) -> str | None:
+        kind = self.classify(t_s, rx_s)
+        if kind is not None:
+            self.segment += 1
+        if kind is not None or not t_s <= self._t_max:  # new segment, first time, or newest time
+            self._t_max = t_s
+        if math.isfinite(rx_s):
+            d = t_s - rx_s
+            if kind is not None or not math.isfinite(self._offset):
+                self._offset, self._rx_offset = d, rx_s
+            else:
+                allowed = self._allowed_offset(rx_s)
+                if d > allowed:  # less delayed than the reference: it moves ahead, drift-limited
+                    self._offset, self._rx_offset = allowed, rx_s
+        return kind
+
+
+# --- validation ------------------------------------------------------------------------------
+_SCALAR_RANGES: dict[str, Range] = {
+    "voltage_v": limits.VOLTAGE_V, "current_a": limits.CURRENT_A, "consumed_ah": limits.CONSUMED_AH,
+    "consumed_wh": limits.CONSUMED_WH, "battery_t_s": limits.VEHICLE_TIME_S,
+    "autopilot_remaining": limits.REMAINING_FRACTION,
+    "autopilot_time_remaining_s": limits.AUTOPILOT_TIME_REMAINING_S,
+    "height_agl_m": limits.HEIGHT_AGL_M, "alt_amsl_m": limits.ALTITUDE_AMSL_M, "lat_deg": limits.LATITUDE_DEG,
+    "lon_deg": limits.LONGITUDE_DEG, "airspeed_m_s": limits.AIRSPEED_M_S,
+}
+_VECTOR_RANGES: dict[str, Range] = {
+    "pos_ned_m": limits.POSITION_M, "vel_ned_m_s": limits.VELOCITY_M_S, "acc_ned_m_s2": limits.ACCEL_M_S2,
+    "rates_frd_rad_s": limits.BODY_RATE_RAD_S, "accel_frd_m_s2": limits.ACCEL_M_S2,
+}
+#: Per-motor tuples: each entry stands alone (one ESC's bad reading does not void the others).
+_PER_MOTOR_RANGES: dict[str, Range] = {
+    "esc_rpm": limits.RPM, "esc_voltage_v": limits.VOLTAGE_V, "esc_current_a": limits.ESC_CURRENT_A,
+    "motor_outputs": limits.MOTOR_OUTPUT,
+}
+
+
+def _ok(x: float, r: Range) -> bool:
+    # NaN (unknown) passes; inf and out-of-range values do not.
+    return x != x or r.lo <= x <= r.hi
+
+
+#: A quaternion this close to unit norm is kept as it is (float64 rounding of a unit quaternion).
+UNIT_NORM_TOL = 1e-12
+
+
+def unit_quaternion(q) -> tuple[float, float, float, float] | None:
+    """``q`` renormalised when its norm is within ``limits.QUAT_NORM``; None when it is not a
+    rotation (non-finite, zero, far from unit)."""
+    try:
+        w, x, y, z = (float(c) for c in q)
+    except (TypeError, ValueError):
+        return None
+    n = math.sqrt(w * w + x * x + y * y + z * z)  # inf/NaN components give a non-finite norm
+    if not limits.finite_in(n, limits.QUAT_NORM):
+        return None
+    if abs(n - 1.0) <= UNIT_NORM_TOL:
+        return (w, x, y, z)
+    return (w / n, x / n, y / n, z / n)
+
+
+def validated_sample(s: TelemetrySample, drops: DropCounter) -> TelemetrySample | None:
+    """``s`` with every field outside its physical range (``core.limits``) made unknown, each one
+    counted in ``drops`` by field name; None (counted) when its time is not a usable time.
+
+    A vector (position, velocity, rates, attitude...) is unknown as a whole when one component is
+    bad; per-motor tuples are checked entry by entry. A valid sample comes back as the same object.
+    """
+    t = s.t_s
+    if not (isinstance(t, (int, float)) and limits.finite_in(float(t), limits.VEHICLE_TIME_S)):
+        drops.drop("t_s", f"vehicle {s.vehicle}: t_s = {t!r}")
+        return None
+    bad: dict = {}
+    for name, r in _SCALAR_RANGES.items():
+        x = getattr(s, name)
+        if not _ok(x, r):
+            bad[name] = NAN
+    for name, r in _VECTOR_RANGES.items():
+        v = getattr(s, name)
+        if not all(_ok(c, r) for c in v):
+            bad[name] = (NAN, NAN, NAN)
+    q = s.q_wxyz
+    if not all(c != c for c in q):  # a quaternion is known: it must be a rotation
+        u = unit_quaternion(q)
+        if u is None:
+            bad["q_wxyz"] = (NAN, NAN, NAN, NAN)
+        elif u != tuple(q):
+            bad["q_wxyz"] = u  # renormalised, not refused
+    for name, r in _PER_MOTOR_RANGES.items():
+        v = getattr(s, name)
+        if not all(_ok(c, r) for c in v):
+            bad[name] = tuple(c if _ok(c, r) else NAN for c in v)
+    if not limits.finite_in(float(s.mission_seq), limits.MISSION_SEQ):
+        bad["mission_seq"] = -1
+    if not bad:
+        return s
+    for name, value in bad.items():
+        if name == "q_wxyz" and value[0] == value[0]:
+            continue  # renormalised
+        drops.drop(f"sample.{name}", f"vehicle {s.vehicle}: {name} = {getattr(s, name)!r}")
+    return dataclasses.replace(s, **bad)

@@ -612,7 +612,7 @@ class Service:
             v.n_inline_runs += 1
         p = v.engine.prediction_from_run()
         if not p.stale and hasattr(self.source, "stale") and self.source.stale(v.vehicle):
-            p = dataclasses.replace(p, stale=True, flags=tuple(p.flags) + ("stale",))
+            p = dataclasses.replace(p, stale=True)  # the record adds the "stale" flag (Prediction.__post_init__)
         for out in v.outputs:
             out.publish(p)
         if v.zenoh is not None:
@@ -775,6 +775,7 @@ def replay_log(path: str | Path, profile: Any, *, rate_hz: float = 2.0, outputs:
     zpubs: dict[str, Any] = {}
     next_pub: dict[str, float] = {}
     last_t: dict[str, float] = {}
+    segment_of: dict[str, int | None] = {}
     pending: dict[str, list] = {}
     t_list: list[float] = []
     p_list: list[float] = []
@@ -825,6 +826,13 @@ def replay_log(path: str | Path, profile: Any, *, rate_hz: float = 2.0, outputs:
                 if zenoh_output is not None:
                     zpubs[s.vehicle] = zenoh_output.for_vehicle(s.vehicle, profile=profile)
                 summary.vehicles.append(s.vehicle)
+            if math.isfinite(s.t_s) and segment_of.setdefault(s.vehicle, s.segment) != s.segment:
+                # A new clock segment (reboot, forged or corrupted time): the vehicle's schedule and the
+                # pacing restart on its clock (a forged far-future time must not hold both forever).
+                segment_of[s.vehicle] = s.segment
+                next_pub.pop(s.vehicle, None)
+                if speed is not None and math.isfinite(t_first):
+                    t_first = s.t_s - (time.monotonic() - wall0) * speed  # paced on from now
             if speed is not None and math.isfinite(s.t_s):
                 if not math.isfinite(t_first):
                     t_first = s.t_s

@@ -14,8 +14,18 @@ Emit rule (documented in docs/sources.md):
 Time base: the message's own ``time_boot_ms`` / ``time_usec`` (boot-relative) when it has one;
 otherwise the log/receive timestamp shifted by the last observed (boot - log) offset. Emitted
 ``t_s`` never goes backwards within a segment (small reordering between streams is clamped).
-A vehicle clock going backwards by more than ``REBOOT_BACKSTEP_S`` starts a new segment: a
-warning is logged, the assembler's state is reset, ``segment`` is incremented, emission goes on.
+Clock segments (``samples.SegmentClock``, the one detector): a vehicle clock going backwards by
+more than ``REBOOT_BACKSTEP_S`` (a reboot), or running ahead of the receive clock by more than
+``CLOCK_JUMP_S`` (a forged or corrupted time), starts a new segment: a warning is logged, the
+assembler's state is reset, ``segment`` is incremented (and carried by every sample), emission goes
+on. The engine reacts to the sample's segment; it does not detect again.
+
+Validation at the edge: every field read is checked against its physical range
+(``core.limits``) before it changes anything. A message whose measurement is not finite or out of
+range is dropped whole (an ATTITUDE with roll = inf leaves the last attitude as it was, and its time
+is not observed either); a bad auxiliary field (a consumed-charge counter, one ESC of four, one
+servo channel) is unknown on its own. Each drop is counted by reason in the decoder's
+``DropCounter`` (``MavlinkDecoder.drops.counts``; logged once per reason, then summarised).
 
 Only messages from the autopilot component (1) are used, and only vehicle heartbeats (not GCS,
 companion, gimbal ...) update ``armed``: a companion's BATTERY_STATUS must not override the
@@ -36,8 +46,11 @@ os.environ.setdefault("MAVLINK_DIALECT", "ardupilotmega")
 from pymavlink import mavutil  # noqa: E402  (after the environment is set)
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
-from powersvc.core import units  # noqa: E402
-from powersvc.samples import TelemetrySample  # noqa: E402
+from powersvc.core import limits, units  # noqa: E402
+from powersvc.core.limits import DropCounter  # noqa: E402
+from powersvc.samples import (  # noqa: E402
+    CLOCK_JUMP_S, REBOOT_BACKSTEP_S, SegmentClock, TelemetrySample, unit_quaternion,
+)
 
 log = logging.getLogger(__name__)
 
@@ -49,8 +62,7 @@ INT16_MAX = 32767
 INT32_MAX = 2**31 - 1
 #: time_usec above this is UNIX-epoch time, not time since boot (1e12 us = 11.6 days of uptime).
 BOOT_TIME_USEC_MAX = 1e12
-#: A vehicle clock stepping back more than this is a reboot / new log segment (brief: 1 s).
-REBOOT_BACKSTEP_S = 1.0
+# REBOOT_BACKSTEP_S, CLOCK_JUMP_S: samples.py (one detector for every source).
 #: MAV_COMP_ID_AUTOPILOT1.
 AUTOPILOT_COMPONENT = mavlink.MAV_COMP_ID_AUTOPILOT1
 #: PWM range used to normalise SERVO_OUTPUT_RAW / RCOU to 0..1 (standard RC PWM, 1000-2000 us).
@@ -73,8 +85,11 @@ from powersvc.core.units import (  # noqa: E402  (after the dialect environment 
 def euler_zyx_to_quat_wxyz(roll_rad: float, pitch_rad: float, yaw_rad: float) -> tuple[float, float, float, float]:
     """Aerospace Z-Y-X (yaw, pitch, roll) Euler angles -> quaternion body->NED (w, x, y, z).
 
-    MAVLink ATTITUDE and ArduPilot ATT use this sequence. Scalar version (per message).
+    MAVLink ATTITUDE and ArduPilot ATT use this sequence. Scalar version (per message). Never
+    raises: a non-finite angle gives an unknown (NaN) quaternion.
     """
+    if not (math.isfinite(roll_rad) and math.isfinite(pitch_rad) and math.isfinite(yaw_rad)):
+        return (math.nan, math.nan, math.nan, math.nan)
     cr, sr = math.cos(roll_rad * 0.5), math.sin(roll_rad * 0.5)
     cp, sp = math.cos(pitch_rad * 0.5), math.sin(pitch_rad * 0.5)
     cy, sy = math.cos(yaw_rad * 0.5), math.sin(yaw_rad * 0.5)
@@ -105,22 +120,123 @@ def _f(x) -> float:
 _SAMPLE_DEFAULTS: dict[str, Any] = {
     fd.name: (fd.default_factory() if fd.default is MISSING else fd.default)
     for fd in dc_fields(TelemetrySample)
-    if fd.name not in ("t_s", "vehicle")
+    if fd.name not in ("t_s", "vehicle", "segment")
 }
 _ESC_BANK_SIZE = 4
+
+
+# --- range checks (each returns a drop reason, or None when the message may be used) ---------
+def _all_in(values, rng: limits.Range) -> bool:
+    return limits.all_in((float(v) for v in values), rng)
+
+
+def _check_attitude(m) -> str | None:
+    if not _all_in((m.roll, m.pitch, m.yaw), limits.ANGLE_RAD):
+        return "ATTITUDE.angle"
+    if not _all_in((m.rollspeed, m.pitchspeed, m.yawspeed), limits.BODY_RATE_RAD_S):
+        return "ATTITUDE.rate"
+    return None
+
+
+def _check_attitude_quaternion(m) -> str | None:
+    if unit_quaternion((m.q1, m.q2, m.q3, m.q4)) is None:
+        return "ATTITUDE_QUATERNION.q"
+    if not _all_in((m.rollspeed, m.pitchspeed, m.yawspeed), limits.BODY_RATE_RAD_S):
+        return "ATTITUDE_QUATERNION.rate"
+    return None
+
+
+def _check_local_position_ned(m) -> str | None:
+    if not _all_in((m.x, m.y, m.z), limits.POSITION_M):
+        return "LOCAL_POSITION_NED.position"
+    if not _all_in((m.vx, m.vy, m.vz), limits.VELOCITY_M_S):
+        return "LOCAL_POSITION_NED.velocity"
+    return None
+
+
+def _check_lat_lon(kind: str, m) -> str | None:
+    if not (limits.finite_in(units.degE7_to_deg(m.lat), limits.LATITUDE_DEG)
+            and limits.finite_in(units.degE7_to_deg(m.lon), limits.LONGITUDE_DEG)):
+        return f"{kind}.lat_lon"
+    return None
+
+
+def _check_global_position_int(m) -> str | None:
+    r = _check_lat_lon("GLOBAL_POSITION_INT", m)
+    if r is not None:
+        return r
+    if not limits.finite_in(mm_to_m(m.alt), limits.ALTITUDE_AMSL_M):
+        return "GLOBAL_POSITION_INT.alt"
+    if not limits.finite_in(mm_to_m(m.relative_alt), limits.HEIGHT_AGL_M):
+        return "GLOBAL_POSITION_INT.relative_alt"
+    if not _all_in((cm_to_m(m.vx), cm_to_m(m.vy), cm_to_m(m.vz)), limits.VELOCITY_M_S):
+        return "GLOBAL_POSITION_INT.velocity"
+    return None
+
+
+def _check_gps_raw_int(m) -> str | None:
+    if m.fix_type < mavlink.GPS_FIX_TYPE_2D_FIX:
+        return None  # not used (no fix): nothing to check
+    r = _check_lat_lon("GPS_RAW_INT", m)
+    if r is None and m.fix_type >= mavlink.GPS_FIX_TYPE_3D_FIX and not limits.finite_in(mm_to_m(m.alt),
+                                                                                      limits.ALTITUDE_AMSL_M):
+        r = "GPS_RAW_INT.alt"
+    return r
+
+
+def _check_highres_imu(m) -> str | None:
+    return None if _all_in((m.xacc, m.yacc, m.zacc), limits.ACCEL_M_S2) else "HIGHRES_IMU.acc"
+
+
+def _check_mg_imu(m) -> str | None:
+    if _all_in((mg_to_m_s2(m.xacc), mg_to_m_s2(m.yacc), mg_to_m_s2(m.zacc)), limits.ACCEL_M_S2):
+        return None
+    return f"{m.get_type()}.acc"
+
+
+def _check_vfr_hud(m) -> str | None:
+    return None if limits.finite_in(float(m.airspeed), limits.AIRSPEED_M_S) else "VFR_HUD.airspeed"
+
+
+def _battery_voltage_v(m) -> tuple[float, str | None]:
+    """Pack voltage of a BATTERY_STATUS (NaN: not reported) and a drop reason when the cells are bad."""
+    # Cells: UINT16_MAX = unused; a pack without cell monitoring puts the total in cell 0.
+    cells = [c for c in m.voltages if c != UINT16_MAX]
+    # voltages_ext (cells 11..14): 0 = unused (a real 0 mV is sent as 1).
+    cells += [c for c in (getattr(m, "voltages_ext", None) or ()) if c != 0]
+    if not cells:
+        return math.nan, None
+    # No per-cell bound: ArduPilot without cell monitoring splits a pack above 65.5 V over the first
+    # cells in 65534 mV chunks. The total bounds every cell (each is >= 0: uint16).
+    v = _f(units.mv_to_v(sum(cells)))
+    return v, (None if limits.finite_in(v, limits.VOLTAGE_V) else "BATTERY_STATUS.voltage")
+
+
+def _check_battery_status(m) -> str | None:
+    if m.id != 0:
+        return None  # not used
+    return _battery_voltage_v(m)[1]
+
+
+def _check_sys_status(m) -> str | None:
+    if m.voltage_battery != UINT16_MAX and not limits.finite_in(units.mv_to_v(m.voltage_battery), limits.VOLTAGE_V):
+        return "SYS_STATUS.voltage"
+    return None
 
 
 class SampleAssembler:
     """Latest-value state of one vehicle; see the module docstring for the emit rule."""
 
-    def __init__(self, vehicle: str, *, n_motors: int | None = None) -> None:
+    def __init__(self, vehicle: str, *, n_motors: int | None = None, drops: DropCounter | None = None) -> None:
         self.vehicle = vehicle
         self.n_motors = n_motors
-        #: Index of the current segment (0 for the first boot seen; +1 per detected reboot).
-        self.segment = 0
-        #: Number of messages from this vehicle used / emitted samples.
+        #: Refused messages and fields, by reason (shared by the decoder's assemblers).
+        self.drops = drops if drops is not None else DropCounter(f"mavlink vehicle {vehicle}")
+        self._clock = SegmentClock()
+        #: Number of messages from this vehicle used / emitted samples / dropped (whole or in part).
         self.n_used = 0
         self.n_emitted = 0
+        self.n_dropped = 0
         self._handlers: dict[int, Callable[[Any], bool]] = {
             mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
             mavlink.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
@@ -140,7 +256,30 @@ class SampleAssembler:
             mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: self._mission_current,
             mavlink.MAVLINK_MSG_ID_VFR_HUD: self._vfr_hud,
         }
+        #: Range checks run before a message changes anything: a reason (drop key) or None.
+        self._checks: dict[int, Callable[[Any], str | None]] = {
+            mavlink.MAVLINK_MSG_ID_SYS_STATUS: _check_sys_status,
+            mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: _check_battery_status,
+            mavlink.MAVLINK_MSG_ID_ATTITUDE: _check_attitude,
+            mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: _check_attitude_quaternion,
+            mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: _check_local_position_ned,
+            mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: _check_global_position_int,
+            mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: _check_gps_raw_int,
+            mavlink.MAVLINK_MSG_ID_HIGHRES_IMU: _check_highres_imu,
+            mavlink.MAVLINK_MSG_ID_SCALED_IMU: _check_mg_imu,
+            mavlink.MAVLINK_MSG_ID_RAW_IMU: _check_mg_imu,
+            mavlink.MAVLINK_MSG_ID_VFR_HUD: _check_vfr_hud,
+        }
         self._reset()
+
+    @property
+    def segment(self) -> int:
+        """Index of the current segment (0 for the first boot seen; +1 per reboot or clock jump)."""
+        return self._clock.segment
+
+    def _drop(self, reason: str, detail: str = "") -> None:
+        self.n_dropped += 1
+        self.drops.drop(reason, f"vehicle {self.vehicle}{': ' + detail if detail else ''}")
 
     # ------------------------------------------------------------------ state
     def _reset(self) -> None:
@@ -164,12 +303,16 @@ class SampleAssembler:
         return dict(self._v)
 
     def _observe_boot_time(self, t_boot: float, log_t: float | None) -> None:
-        if self._t_boot_max is not None and t_boot < self._t_boot_max - REBOOT_BACKSTEP_S:
-            log.warning("vehicle %s: clock went back %.3f s -> %.3f s: reboot or new segment %d",
-                        self.vehicle, self._t_boot_max, t_boot, self.segment + 1)
-            seg = self.segment + 1
+        kind = self._clock.observe(t_boot, math.nan if log_t is None else log_t)
+        if kind is not None:
+            if kind == "reboot":
+                log.warning("vehicle %s: clock went back %.3f s -> %.3f s: reboot or new segment %d",
+                            self.vehicle, self._t_boot_max, t_boot, self.segment)
+            else:
+                log.warning("vehicle %s: clock jumped ahead %.3f s -> %.3f s (more than %.0f s beyond the "
+                            "receive clock): new segment %d, the gap is not integrated", self.vehicle,
+                            self._t_boot_max, t_boot, CLOCK_JUMP_S, self.segment)
             self._reset()
-            self.segment = seg
         if self._t_boot_max is None:
             # First vehicle time: earlier emissions were on the log/receive clock; the time base
             # changes here, so the monotonic clamp must not hold later samples at that clock.
@@ -202,9 +345,16 @@ class SampleAssembler:
     def handle(self, msg, log_time_s: float | None = None) -> TelemetrySample | None:
         """Feed one decoded message; return a sample when the emit rule fires, else None."""
         # type(msg).id: BATTERY_STATUS / HIGHRES_IMU / RAW_IMU have a field called "id" too.
-        h = self._handlers.get(type(msg).id)
+        mid = type(msg).id
+        h = self._handlers.get(mid)
         if h is None:
             return None
+        check = self._checks.get(mid)
+        if check is not None:
+            reason = check(msg)
+            if reason is not None:
+                self._drop(reason)
+                return None
         t = self._time(msg, log_time_s)
         self._t_msg = t
         self.n_used += 1
@@ -216,7 +366,7 @@ class SampleAssembler:
         t = max(t, self._t_emit_last)
         self._t_emit_last = t
         self.n_emitted += 1
-        return TelemetrySample(t_s=t, vehicle=self.vehicle, **self._v)
+        return TelemetrySample(t_s=t, vehicle=self.vehicle, segment=self.segment, **self._v)
 
     # ------------------------------------------------------------------ handlers
     # Each returns True when the message triggers an emission.
@@ -232,29 +382,35 @@ class SampleAssembler:
         v = self._v
         v["voltage_v"] = math.nan if m.voltage_battery == UINT16_MAX else _f(units.mv_to_v(m.voltage_battery))
         v["current_a"] = math.nan if m.current_battery < 0 else _f(units.ca_to_a(m.current_battery))
-        v["autopilot_remaining"] = math.nan if m.battery_remaining < 0 else percent_to_fraction(m.battery_remaining)
+        v["autopilot_remaining"] = self._aux("SYS_STATUS.battery_remaining", math.nan if m.battery_remaining < 0
+                                             else percent_to_fraction(m.battery_remaining), limits.REMAINING_FRACTION)
         v["battery_t_s"] = self._t_msg
         return True
+
+    def _aux(self, reason: str, value: float, rng: limits.Range) -> float:
+        """An auxiliary field on its own: NaN stays unknown, a bad value becomes unknown (counted)."""
+        if value != value or limits.finite_in(value, rng):
+            return value
+        self._drop(reason, f"{value!r}")
+        return math.nan
 
     def _battery_status(self, m) -> bool:
         if m.id != 0:
             return False  # only the primary battery feeds the sample
         self._battery_status_seen = True
         v = self._v
-        # Cells: UINT16_MAX = unused; a pack without cell monitoring puts the total in cell 0.
-        mv = sum(c for c in m.voltages if c != UINT16_MAX)
-        n_valid = sum(1 for c in m.voltages if c != UINT16_MAX)
-        # voltages_ext (cells 11..14): 0 = unused (a real 0 mV is sent as 1).
-        ext = getattr(m, "voltages_ext", None) or ()
-        mv += sum(c for c in ext if c != 0)
-        n_valid += sum(1 for c in ext if c != 0)
-        v["voltage_v"] = _f(units.mv_to_v(mv)) if n_valid else math.nan
+        v["voltage_v"] = _battery_voltage_v(m)[0]  # checked (_check_battery_status)
         v["current_a"] = math.nan if m.current_battery < 0 else _f(units.ca_to_a(m.current_battery))
-        v["consumed_ah"] = math.nan if m.current_consumed < 0 else _f(units.mah_to_ah(m.current_consumed))
-        v["consumed_wh"] = math.nan if m.energy_consumed < 0 else _f(units.hj_to_wh(m.energy_consumed))
-        v["autopilot_remaining"] = math.nan if m.battery_remaining < 0 else percent_to_fraction(m.battery_remaining)
+        aux = self._aux
+        v["consumed_ah"] = aux("BATTERY_STATUS.current_consumed", math.nan if m.current_consumed < 0
+                               else _f(units.mah_to_ah(m.current_consumed)), limits.CONSUMED_AH)
+        v["consumed_wh"] = aux("BATTERY_STATUS.energy_consumed", math.nan if m.energy_consumed < 0
+                               else _f(units.hj_to_wh(m.energy_consumed)), limits.CONSUMED_WH)
+        v["autopilot_remaining"] = aux("BATTERY_STATUS.battery_remaining", math.nan if m.battery_remaining < 0
+                                       else percent_to_fraction(m.battery_remaining), limits.REMAINING_FRACTION)
         tr = getattr(m, "time_remaining", 0)
-        v["autopilot_time_remaining_s"] = math.nan if tr <= 0 else float(tr)
+        v["autopilot_time_remaining_s"] = aux("BATTERY_STATUS.time_remaining", math.nan if tr <= 0 else float(tr),
+                                              limits.AUTOPILOT_TIME_REMAINING_S)
         v["battery_t_s"] = self._t_msg
         return True
 
@@ -264,7 +420,7 @@ class SampleAssembler:
         return False
 
     def _attitude_quaternion(self, m) -> bool:
-        self._v["q_wxyz"] = (float(m.q1), float(m.q2), float(m.q3), float(m.q4))
+        self._v["q_wxyz"] = unit_quaternion((m.q1, m.q2, m.q3, m.q4))  # checked: a rotation, renormalised
         self._v["rates_frd_rad_s"] = (float(m.rollspeed), float(m.pitchspeed), float(m.yawspeed))
         return False
 
@@ -325,11 +481,13 @@ class SampleAssembler:
         return False
 
     def _esc(self, m, base: int) -> bool:
+        aux = self._aux
         for i in range(_ESC_BANK_SIZE):
-            self._esc_rpm[base + i] = float(m.rpm[i])
+            self._esc_rpm[base + i] = aux("ESC_TELEMETRY.rpm", float(m.rpm[i]), limits.RPM)
             # An ESC that sends telemetry is powered: 0 cV means "not measured".
-            self._esc_v[base + i] = cv_to_v(m.voltage[i]) if m.voltage[i] > 0 else math.nan
-            self._esc_a[base + i] = _f(units.ca_to_a(m.current[i]))
+            self._esc_v[base + i] = aux("ESC_TELEMETRY.voltage", cv_to_v(m.voltage[i]) if m.voltage[i] > 0
+                                        else math.nan, limits.VOLTAGE_V)
+            self._esc_a[base + i] = aux("ESC_TELEMETRY.current", _f(units.ca_to_a(m.current[i])), limits.ESC_CURRENT_A)
         self._esc_n = max(self._esc_n, base + _ESC_BANK_SIZE)
         n = self._esc_n
         self._v["esc_rpm"] = tuple(self._esc_rpm[:n])
@@ -355,7 +513,16 @@ class SampleAssembler:
             while n < len(pwm) and pwm[n] > 0:
                 n += 1
             pwm = pwm[:n]
-        self._v["motor_outputs"] = tuple(pwm_us_to_unit(float(p)) if p > 0 else math.nan for p in pwm)
+        out = []
+        for p in pwm:
+            if p <= 0:
+                out.append(math.nan)
+            elif limits.finite_in(float(p), limits.SERVO_PWM_US):
+                out.append(pwm_us_to_unit(float(p)))
+            else:
+                self._drop("SERVO_OUTPUT_RAW.pwm", f"{p} us")
+                out.append(math.nan)
+        self._v["motor_outputs"] = tuple(out)
         return False
 
     def _mission_current(self, m) -> bool:
@@ -363,7 +530,7 @@ class SampleAssembler:
         return False
 
     def _vfr_hud(self, m) -> bool:
-        self._v["airspeed_m_s"] = float(m.airspeed)
+        self._v["airspeed_m_s"] = float(m.airspeed)  # checked (_check_vfr_hud)
         return False
 
 
@@ -392,6 +559,8 @@ class MavlinkDecoder:
     def __init__(self, *, autopilot_component: int = AUTOPILOT_COMPONENT, n_motors: int | None = None) -> None:
         self.autopilot_component = autopilot_component
         self.n_motors = n_motors
+        #: Messages and fields refused by the range checks, by reason (``drops.counts``), all vehicles.
+        self.drops = DropCounter("mavlink decode")
         self.assemblers: dict[int, SampleAssembler] = {}
         self.n_ignored_component = 0
         self.n_bad_data = 0
@@ -399,7 +568,7 @@ class MavlinkDecoder:
     def assembler(self, sysid: int) -> SampleAssembler:
         a = self.assemblers.get(sysid)
         if a is None:
-            a = self.assemblers[sysid] = SampleAssembler(str(sysid), n_motors=self.n_motors)
+            a = self.assemblers[sysid] = SampleAssembler(str(sysid), n_motors=self.n_motors, drops=self.drops)
         return a
 
     def forget(self, sysid: int) -> None:

@@ -69,6 +69,38 @@ QUAT_NORM = Range(0.9, 1.1, "unit quaternion, float32 rounding and slack")
 #: Charge / energy drawn since boot (Ah, Wh): a day of heavy-lift flying is far below these.
 CONSUMED_AH = Range(0.0, 1000.0, "far beyond any single pack")
 CONSUMED_WH = Range(0.0, 50000.0, "far beyond any single pack")
+#: The autopilot's remaining fraction (BATTERY_STATUS/SYS_STATUS battery_remaining 0..100 %).
+REMAINING_FRACTION = Range(0.0, 1.0, "battery_remaining 0..100 % (common.xml)")
+#: The autopilot's own time-remaining estimate, s: a day is beyond any multirotor endurance.
+AUTOPILOT_TIME_REMAINING_S = Range(0.0, 86400.0, "a day, beyond multirotor endurance (< 1 h)")
+#: Servo / motor PWM pulse, us: RC PWM is 1000-2000 us; 800-2200 us holds every stack's
+#: configurable PWM_MIN/MAX (PX4 PWM_MAIN_MIN/MAX, ArduPilot SERVOn_MIN/MAX limits).
+SERVO_PWM_US = Range(800.0, 2200.0, "RC PWM 1000-2000 us, PWM_MIN/MAX configurable 800-2200 us")
+#: A sample's vehicle time, s: boot clocks (uint32 ms: 49.7 days) and log/receive clocks (UNIX time,
+#: ~1.7e9 s) fit; 1e10 s (317 years) keeps float64 at microsecond resolution.
+VEHICLE_TIME_S = Range(-1.0e10, 1.0e10, "boot and UNIX clocks, float64 us resolution")
+#: Mission item index (MISSION_CURRENT.seq is uint16; -1 = unknown).
+MISSION_SEQ = Range(-1.0, 65535.0, "MISSION_CURRENT.seq uint16, -1 unknown")
+
+# --- published figures (the engine's outputs, checked before a record goes out) ------------
+#: State of charge: the battery filter keeps it within [-0.2, 1.2] (OCV table ends); a figure beyond
+#: this is a failure, not a pack.
+OUTPUT_SOC = Range(-0.25, 1.25, "battery filter clamp [-0.2, 1.2] + slack")
+#: 1-sigma of the SoC: a fraction of the full pack.
+OUTPUT_SOC_SIGMA = Range(0.0, 1.0, "a fraction of the pack")
+#: Energy figures (remaining, margins), Wh: within CONSUMED_WH's bound either sign.
+OUTPUT_ENERGY_WH = Range(-CONSUMED_WH.hi, CONSUMED_WH.hi, "as CONSUMED_WH")
+#: Capacity estimate, Ah: within CONSUMED_AH's bound.
+OUTPUT_CAPACITY_AH = Range(0.0, CONSUMED_AH.hi, "as CONSUMED_AH")
+#: Measured power V*I, W: what the input ranges allow.
+OUTPUT_MEASURED_POWER_W = Range(VOLTAGE_V.hi * CURRENT_A.lo, VOLTAGE_V.hi * CURRENT_A.hi,
+                                "VOLTAGE_V x CURRENT_A")
+#: Time figures (time remaining, margins, mission end), s: twice the prediction horizon
+#: (predictor.MAX_HORIZON_S = 6 h) either sign; tests check the horizon stays inside.
+OUTPUT_TIME_S = Range(-12.0 * 3600.0, 12.0 * 3600.0, "2 x the 6 h prediction horizon")
+#: Plausible model power relative to the profile's bound (n motors at stall on a full pack): the
+#: profile's motor parameters are uncertain by far less than this factor.
+OUTPUT_POWER_MARGIN = 2.0
 
 #: A drop reason is logged once when first seen, then at most one line per this interval (s).
 DROP_LOG_INTERVAL_S = 10.0

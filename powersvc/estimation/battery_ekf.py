@@ -21,7 +21,10 @@ Capacity is observable through the OCV slope: the coulomb count moves the SoC by
 voltage tells how far the OCV actually moved. So the filter works without a configured capacity,
 from a wide prior (see :func:`capacity_prior`).
 
-Robustness: NaN measurements are skipped (never treated as 0); innovations whose squared
+Robustness: NaN measurements are skipped (never treated as 0); a non-finite or out-of-range input
+(``core.limits``: voltage, current, model power; a non-finite time) is refused and counted
+(``stats.refused``), never integrated; a gap longer than ``MAX_GAP_S`` is not integrated either
+(``stats.gaps_not_integrated``: the time is re-anchored and the SoC uncertainty widened); innovations whose squared
 Mahalanobis distance exceeds ``CHI2_GATE_1DOF`` are rejected and counted; after
 ``MAX_CONSECUTIVE_REJECTIONS`` in a row the filter is assumed to be wrong rather than the sensor
 and the covariance is inflated (then the measurement is used). Covariance update in Joseph form
@@ -42,7 +45,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
-from ..core import battery
+from ..core import battery, limits
 from ..core.profile import NOMINAL_V_PER_CELL, BatteryParams
 from ..core.units import S_PER_H
 
@@ -117,9 +120,14 @@ CONVERGED_SOC_SIGMA = 0.03
 CONVERGED_MIN_LOADED_S = 20.0
 CONVERGED_CAPACITY_REL_SIGMA = 0.15
 
-#: Longest time step integrated as one step, s. A longer gap is integrated with the held current
-#: and extra uncertainty (unknown load in between).
+#: Longest time step integrated as one step, s. A longer gap is integrated in such steps with the
+#: held current.
 MAX_DT_S = 5.0
+#: Longest gap integrated at all, s: one hour, longer than a multirotor flight on one pack, so the
+#: held current no longer describes what happened in between; it also bounds the work of one step
+#: (720 predictions). A longer gap is not integrated: the time is re-anchored and the SoC variance
+#: widened by the loaded-SoC prior (``SOC_LOADED_SIGMA``), for the voltage to re-pin it.
+MAX_GAP_S = 3600.0
 #: Typical LiPo pack specific energy, Wh/kg (hobby LiPo 130-180 Wh/kg), and the battery mass fraction
 #: of a multirotor's take-off mass (20-35 %; DJI Air 2: 0.18 kg of 0.57 kg = 0.32): used only for the
 #: capacity prior when none is configured.
@@ -160,6 +168,9 @@ class EKFStats:
     eig_floor_hits: int = 0
     loaded_s: float = 0.0
     last_nis_voltage: float = math.nan
+    #: Inputs refused (non-finite or outside their physical range) and gaps not integrated.
+    refused: int = 0
+    gaps_not_integrated: int = 0
     extra: dict = field(default_factory=dict)
 
 
@@ -274,6 +285,7 @@ class BatteryEKF:
             "rejected_voltage": s.rejected_voltage, "rejected_power": s.rejected_power,
             "skipped_nan": s.skipped_nan, "inflations": s.inflations, "eig_floor_hits": s.eig_floor_hits,
             "loaded_s": s.loaded_s, "last_nis_voltage": s.last_nis_voltage,
+            "refused": s.refused, "gaps_not_integrated": s.gaps_not_integrated,
         }
         return out
 
@@ -451,14 +463,27 @@ class BatteryEKF:
 
         Both measurements are gated one by one against the predicted state and the accepted ones
         are applied in one update (the same result as sequential scalar updates, since their
-        noises are independent, at half the cost).
+        noises are independent, at half the cost). A non-finite time refuses the step; a
+        non-finite or out-of-range input is unknown (refused, counted).
         """
+        if not math.isfinite(t_s):
+            self.stats.refused += 1
+            return
+        voltage_v = self._admit(voltage_v, limits.VOLTAGE_V)
+        current_a = self._admit(current_a, limits.CURRENT_A)
+        power_model_w = self._admit(power_model_w, limits.OUTPUT_MEASURED_POWER_W)
         if not self.initialized:
             if math.isfinite(voltage_v):
                 self.initialize(t_s, voltage_v, current_a)
             return
         dt = float(t_s) - self.t_s
-        if dt > 0:
+        if dt > MAX_GAP_S:
+            log.warning("battery EKF: %.0f s gap not integrated (longer than %.0f s); SoC uncertainty widened",
+                        dt, MAX_GAP_S)
+            self.stats.gaps_not_integrated += 1
+            self.kf.P[SOC, SOC] += SOC_LOADED_SIGMA**2
+            self.t_s = float(t_s)
+        elif dt > 0:
             remaining = dt
             # Zero-order hold of the previous current over (t_prev, t]: that is how the charge was
             # drawn (a sample reports the current flowing from then on). Long gaps are integrated in
@@ -479,6 +504,13 @@ class BatteryEKF:
         if math.isfinite(voltage_v) and math.isfinite(current_a):
             rows.append(self._power_row(voltage_v * current_a, power_model_w))
         self._apply([r for r in rows if r is not None])
+
+    def _admit(self, x: float, rng: limits.Range) -> float:
+        """``x`` when unknown (NaN) or finite within ``rng``; else NaN, counted as refused."""
+        if x != x or limits.finite_in(x, rng):
+            return x
+        self.stats.refused += 1
+        return math.nan
 
     def innovation_v(self, voltage_v: float, current_a: float) -> float:
         """Measured minus predicted terminal voltage (for continuity checks)."""

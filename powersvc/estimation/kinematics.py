@@ -13,7 +13,9 @@ Missing data stays missing: without a velocity the acceleration is unknown (``ki
 the caller falls back to steady-state power, flagged); without rates the moment terms use zero
 rate (flagged); without a quaternion the attitude comes from differential flatness (the body
 -z axis along the required force, flagged). Time jumps (dt < 0 or > ``MAX_DT_S``) reset both
-filters and are flagged.
+filters and are flagged. Inputs outside their physical range (``core.limits``: velocity, rates,
+acceleration; a quaternion that is no rotation) are refused as missing (counted in ``refused``,
+flagged ``input_refused``); a non-finite time refuses the whole step (the state is not touched).
 """
 from __future__ import annotations
 
@@ -26,8 +28,10 @@ import numpy as np
 from filterpy.kalman import KalmanFilter
 from filterpy.kalman import update as kf_update
 
+from ..core import limits
 from ..core.rotation import quat_to_dcm
 from ..core.rotor_model import KinematicState, attitude_for_thrust_direction
+from ..samples import unit_quaternion
 
 log = logging.getLogger(__name__)
 
@@ -142,6 +146,8 @@ class KinematicFilter:
     def __init__(self, *, g_m_s2: float = 9.80665):
         self.g_m_s2 = g_m_s2
         self.resets = 0
+        #: Inputs refused (non-finite time, or a vector outside its physical range).
+        self.refused = 0
         self._reset()
 
     def _reset(self) -> None:
@@ -187,6 +193,16 @@ class KinematicFilter:
         kf = self._kf
         kf.x, kf.P = kf_update(kf.x, kf.P, np.asarray(z, dtype=float)[:, None], _R[part], _H_ROWS[part])
 
+    def _admit(self, v, rng: limits.Range, flags: set[str]):
+        """``v`` when missing or every known component finite within ``rng``; else None (refused).
+        A NaN component makes the vector missing (``_finite``), as before; inf or an absurd value
+        is refused."""
+        if v is None or all(c != c or limits.finite_in(c, rng) for c in v):
+            return v
+        self.refused += 1
+        flags.add("input_refused")
+        return None
+
     @property
     def vel_ned_m_s(self) -> np.ndarray:
         return self._kf.x[VEL, 0].copy() if self._init["vel"] else np.full(3, np.nan)
@@ -199,6 +215,12 @@ class KinematicFilter:
                height_agl_m: float = math.nan, alt_amsl_m: float = math.nan) -> KinematicEstimate:
         flags: set[str] = set()
         t_s = float(t_s)
+        if not math.isfinite(t_s):
+            self.refused += 1
+            return KinematicEstimate(t_s, None, frozenset({"input_refused", "no_velocity"}))
+        vel_ned_m_s = self._admit(vel_ned_m_s, limits.VELOCITY_M_S, flags)
+        rates_frd_rad_s = self._admit(rates_frd_rad_s, limits.BODY_RATE_RAD_S, flags)
+        acc_ned_m_s2 = self._admit(acc_ned_m_s2, limits.ACCEL_M_S2, flags)
         if math.isfinite(self._t_last):
             dt = t_s - self._t_last
             # dt == 0: two messages of one instant (a logger cycle emits BATTERY_STATUS and
@@ -248,7 +270,10 @@ class KinematicFilter:
         else:
             flags.add("no_rates")
             w = wd = (0.0, 0.0, 0.0)
-        q = tuple(q_wxyz) if _finite(q_wxyz) and math.fsum(c * c for c in q_wxyz) > 0.25 else None
+        q = unit_quaternion(q_wxyz) if _finite(q_wxyz) else None
+        if q is None and _finite(q_wxyz):
+            self.refused += 1
+            flags.add("input_refused")
         if q is None:
             flags.add("attitude_from_flatness")
         row = KinematicRow(tuple(x[0:3]), tuple(x[3:6]), w, wd, q, float(height_agl_m), float(alt_amsl_m), self.g_m_s2)

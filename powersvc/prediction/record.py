@@ -2,12 +2,20 @@
 
 Schema ``powersvc/prediction/v1`` (documented in docs/schema.md). Unknown values are ``None``
 in JSON (NaN in Python), never 0.
+
+Before a record goes out its figures are checked against their plausible ranges (``checked``,
+``OutputLimits``): one outside is unknown, with a reason and the flag ``implausible_output``.
+``stale`` and the ``"stale"`` flag are kept together here (``Prediction.__post_init__``).
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any
+
+from ..core import limits
+from ..core.limits import Range
 
 PREDICTION_SCHEMA = "powersvc/prediction/v1"
 POWER_SCHEMA = "powersvc/power/v1"
@@ -38,6 +46,9 @@ class Band:
 
 
 UNKNOWN = Band()
+#: Flag of a record in which a figure was outside its plausible range (and is unknown now).
+IMPLAUSIBLE_FLAG = "implausible_output"
+STALE_FLAG = "stale"
 
 
 @dataclass(frozen=True)
@@ -79,6 +90,17 @@ class Prediction:
     #: telemetry intervals before it. NaN when there are no such figures.
     predicted_from_t_s: float = math.nan
 
+    def __post_init__(self) -> None:
+        # The one place that keeps the "stale" flag with ``stale`` (a replace(stale=...) too).
+        flags = tuple(self.flags)
+        has = STALE_FLAG in flags
+        if self.stale and not has:
+            flags += (STALE_FLAG,)
+        elif not self.stale and has:
+            flags = tuple(f for f in flags if f != STALE_FLAG)
+        if flags != self.flags:
+            object.__setattr__(self, "flags", flags)
+
     def to_json(self) -> dict[str, Any]:
         return {
             "schema": PREDICTION_SCHEMA,
@@ -105,3 +127,86 @@ class Prediction:
             "reasons": dict(self.reasons),
             "flags": list(self.flags),
         }
+
+
+# ------------------------------------------------------------------ plausibility of the outputs
+@dataclass(frozen=True)
+class OutputLimits:
+    """Plausible ranges of a vehicle's published figures; the profile-independent ones are in
+    ``core.limits`` (OUTPUT_*), the power bounds come from the profile (``for_profile``)."""
+
+    #: Total model power (and corrected model power), W.
+    model_power_w: Range = Range(-math.inf, math.inf, "no profile bound")
+    #: One rotor's model power, W.
+    rotor_power_w: Range = Range(-math.inf, math.inf, "no profile bound")
+
+    @classmethod
+    def for_profile(cls, profile: Any) -> "OutputLimits":
+        """Power bounds from what the profile's motors can draw: each motor stalled on a full pack,
+        ``V_full^2 / R_motor / esc_efficiency`` (zero back-EMF: the most current its winding lets
+        through), times ``limits.OUTPUT_POWER_MARGIN``."""
+        m, b = profile.motor, profile.battery
+        per_motor = b.full_voltage_v ** 2 / m.resistance_ohm / max(m.esc_efficiency, 1e-3)
+        bound = limits.OUTPUT_POWER_MARGIN * per_motor
+        src = f"{limits.OUTPUT_POWER_MARGIN:g} x motor stall power on a full pack ({profile.name})"
+        return cls(model_power_w=Range(-bound * profile.n_rotors, bound * profile.n_rotors, src),
+                   rotor_power_w=Range(-bound, bound, src))
+
+
+def _implausible(x: float, rng: Range) -> bool:
+    """Known (not NaN) and not a finite value inside ``rng``."""
+    return x == x and not limits.finite_in(float(x), rng)
+
+
+def _why(x: float, rng: Range) -> str:
+    return f"implausible value {x:.6g} outside [{rng.lo:.6g}, {rng.hi:.6g}] ({rng.source}): not published"
+
+
+def checked(p: Prediction, lim: OutputLimits) -> Prediction:
+    """``p`` with every figure outside its plausible range unknown (NaN, ``null`` in JSON), the
+    reason under the field's dotted JSON path in ``reasons`` and the flag ``implausible_output``.
+    A plausible record comes back as the same object."""
+    changes: dict[str, Any] = {}
+    reasons: dict[str, str] = {}
+    scalars = (
+        ("t_s", "t_s", limits.VEHICLE_TIME_S), ("predicted_from_t_s", "predicted_from_t_s", limits.VEHICLE_TIME_S),
+        ("soc", "soc", limits.OUTPUT_SOC), ("soc_sigma", "soc_sigma", limits.OUTPUT_SOC_SIGMA),
+        ("energy_remaining_wh", "energy_remaining_wh", limits.OUTPUT_ENERGY_WH),
+        ("power_measured_w", "power_w.measured", limits.OUTPUT_MEASURED_POWER_W),
+        ("power_model_w", "power_w.model", lim.model_power_w),
+        ("power_model_corrected_w", "power_w.model_corrected", lim.model_power_w),
+        ("return_margin_s", "return.margin_s", limits.OUTPUT_TIME_S),
+        ("return_margin_wh", "return.margin_wh", limits.OUTPUT_ENERGY_WH),
+        ("mission_end_s", "mission.end_s", limits.OUTPUT_TIME_S),
+        ("mission_energy_left_wh", "mission.energy_left_wh", limits.OUTPUT_ENERGY_WH),
+        ("mission_after_end_s", "mission.after_end_s", limits.OUTPUT_TIME_S),
+        ("capacity_ah", "battery.capacity_ah", limits.OUTPUT_CAPACITY_AH),
+        ("capacity_sigma_ah", "battery.capacity_sigma_ah", limits.OUTPUT_CAPACITY_AH),
+    )
+    for attr, path, rng in scalars:
+        x = getattr(p, attr)
+        if _implausible(x, rng):
+            changes[attr] = math.nan
+            reasons[path] = _why(x, rng)
+    for attr, path in (("k_p", "battery.k_p"), ("r0_ohm", "battery.r0_ohm")):
+        x = getattr(p, attr)
+        if x == x and not math.isfinite(x):
+            changes[attr] = math.nan
+            reasons[path] = "not finite: not published"
+    rotors = p.rotor_power_w
+    if any(_implausible(x, lim.rotor_power_w) for x in rotors):
+        bad = next(x for x in rotors if _implausible(x, lim.rotor_power_w))
+        changes["rotor_power_w"] = tuple(math.nan if _implausible(x, lim.rotor_power_w) else x for x in rotors)
+        reasons["power_w.rotors"] = _why(bad, lim.rotor_power_w)
+    bands = dict(p.time_remaining_s)
+    for name, b in p.time_remaining_s.items():
+        bad = [x for x in (b.p05, b.p50, b.p95) if _implausible(x, limits.OUTPUT_TIME_S)]
+        if bad:
+            bands[name] = UNKNOWN
+            reasons[f"time_remaining_s.{name}"] = _why(bad[0], limits.OUTPUT_TIME_S)
+    if bands != p.time_remaining_s:
+        changes["time_remaining_s"] = bands
+    if not changes:
+        return p
+    flags = tuple(p.flags) + (() if IMPLAUSIBLE_FLAG in p.flags else (IMPLAUSIBLE_FLAG,))
+    return dataclasses.replace(p, reasons={**p.reasons, **reasons}, flags=flags, **changes)

@@ -341,12 +341,17 @@ class Service:
         self._own_source = source is None
         if source is None:
             from powersvc.adapters.live import LiveSource
+            from powersvc.adapters.mavlink_signing import read_signing_key
 
+            try:
+                key = read_signing_key(config.signing_key_file) if config.signing_key_file else None
+            except (OSError, ValueError) as exc:
+                raise ServiceError(f"signing key: {exc}") from exc
             try:
                 source = LiveSource(config.mavlink, source_system=config.source_system, dialect=config.dialect,
                                     stale_after_s=config.stale_after_s, reconnect=True,
                                     max_vehicles=config.max_vehicles, evict_after_s=config.evict_after_s,
-                                    allow_sysids=config.allow_sysids)
+                                    allow_sysids=config.allow_sysids, signing_key=key)
             except (OSError, ValueError) as exc:
                 # pyserial's SerialException is an OSError: a missing device is one line too
                 raise ServiceError(f"cannot open MAVLink link {config.mavlink!r}: {exc}") from exc
@@ -365,7 +370,7 @@ class Service:
         if config.mavlink_out and hasattr(source, "conn"):
             from powersvc.adapters.mavlink_out import CompanionOutputs
 
-            self.companion = CompanionOutputs(self._write_link, clock=clock)
+            self.companion = CompanionOutputs(self._write_link, clock=clock, signing=getattr(source, "signing", None))
         self._hooked_conn = None
         self._mission_totals: dict[str, int] = {}
         self.n_samples = 0

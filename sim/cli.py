@@ -12,6 +12,7 @@ import math
 import sys
 from pathlib import Path
 
+from powersvc.adapters.mavlink_signing import read_signing_key
 from powersvc.argtypes import nonneg_float, pos_float
 from powersvc.core import effects as fx
 from powersvc.core.profile import ProfileError, shipped_profile_names
@@ -109,25 +110,6 @@ def _path_for(base: Path, i: int, n: int, suffix: str) -> Path:
     if n == 1:
         return base
     return base.with_name(f"{base.stem}_{i + 1}{base.suffix or suffix}")
-
-
-#: MAVLink 2 signing keys are 32 bytes (mavlink.io/en/guide/message_signing.html).
-SIGNING_KEY_BYTES = 32
-
-
-def read_signing_key(path: Path) -> bytes:
-    """32 raw bytes, or 64 hex digits (whitespace ignored)."""
-    data = path.read_bytes()
-    if len(data) == SIGNING_KEY_BYTES:
-        return data
-    text = data.decode("ascii", errors="replace").strip()
-    try:
-        key = bytes.fromhex(text)
-    except ValueError:
-        key = b""
-    if len(key) != SIGNING_KEY_BYTES:
-        raise ValueError(f"{path}: a signing key is {SIGNING_KEY_BYTES} raw bytes or {2 * SIGNING_KEY_BYTES} hex digits")
-    return key
 
 
 def main(argv=None) -> int:

@@ -14,6 +14,11 @@ parse, a datagram is looked at cheaply (its first MAVLink frame's system id) and
 id is refused (``allow_sysids``), new while ``max_vehicles`` ids are served, over its vehicle's
 quota, or when it is not MAVLink at all; ``drops`` counts each reason. A system id is admitted by
 its first frame that parses; ``expire()`` lets go of the ids silent for ``evict_after_s``.
+
+With ``signing_key`` (MAVLink 2 signing, see :mod:`powersvc.adapters.mavlink_signing`) every frame that is
+not signed with that key is refused before decoding, counted in ``n_rejected_signature`` (by reason in
+``signature_drops``, logged rate-limited), and what we send is signed; the signing state survives a
+reconnect (``signing``, shared with the companion output).
 """
 from __future__ import annotations
 
@@ -28,6 +33,7 @@ from dataclasses import dataclass
 from typing import Callable, Iterable
 
 from powersvc.adapters import mavlink_decode as md
+from powersvc.adapters import mavlink_signing as msig
 from powersvc.adapters.mavlink_decode import mavlink, mavutil
 from powersvc.config import DEFAULT_EVICT_AFTER_S, DEFAULT_MAX_VEHICLES
 from powersvc.core import units
@@ -268,7 +274,8 @@ class LiveSource:
     def __init__(self, url: str, *, source_system: int = 255, source_component: int = GCS_COMPONENT,
                  dialect: str = md.DIALECT, stale_after_s: float = 2.0, reconnect: bool = True,
                  clock: Callable[[], float] = time.monotonic, max_vehicles: int = DEFAULT_MAX_VEHICLES,
-                 evict_after_s: float = DEFAULT_EVICT_AFTER_S, allow_sysids: Iterable[int] = ()) -> None:
+                 evict_after_s: float = DEFAULT_EVICT_AFTER_S, allow_sysids: Iterable[int] = (),
+                 signing_key: bytes | None = None) -> None:
         self.url = url
         self.source_system = source_system
         self.source_component = source_component
@@ -280,6 +287,11 @@ class LiveSource:
         self.n_bad_data = 0
         self.n_messages = 0
         self.n_reconnects = 0
+        #: MAVLink 2 signing: the key, the pymavlink signing state (None: unsigned link), frames refused.
+        self._signing_key = signing_key
+        self.signing = None
+        self.n_rejected_signature = 0
+        self.signature_drops = DropCounter(f"{url}: MAVLink signing", clock=clock, logger=log)
         self._last_rx: dict[str, float] = {}  # vehicle -> clock() of its last message
         self._pending: list[TelemetrySample] = []  # samples decoded while inside download_mission
         self._downloads: dict[int, MissionDownload] = {}  # in progress, by system id
@@ -307,11 +319,14 @@ class LiveSource:
         listen = _udpin_address(self.url)
         if listen is not None:
             _check_port_free(*listen)
-        self.conn = mavutil.mavlink_connection(
+        conn = mavutil.mavlink_connection(
             self.url, source_system=self.source_system, source_component=self.source_component,
             # retries=0: one connect attempt; our own backoff handles the rest without blocking poll().
             dialect=self.dialect, autoreconnect=False, retries=0)
-        self.conn.mav.robust_parsing = True
+        conn.mav.robust_parsing = True
+        if self._signing_key is not None:  # before the first read, also after a reconnect
+            self.signing = msig.enable(conn, self._signing_key, self.signing)
+        self.conn = conn
         self._backoff_s = RECONNECT_BACKOFF_MIN_S
         port = getattr(self.conn, "port", None)
         self._sock = port if isinstance(port, socket.socket) and port.type == socket.SOCK_DGRAM else None
@@ -439,6 +454,9 @@ class LiveSource:
                 self.n_bad_data += 1
                 self.drops.drop("not_mavlink", f"{len(data)} bytes not starting with a MAVLink header")
                 continue
+            if self.signing is not None and msig.unsigned_frame(data):
+                self._count_refused(data)  # before any quota: an unsigned flood under a real id costs it nothing
+                continue
             if allow is not None and sysid not in allow:
                 self.drops.drop("allowlist", f"system id {sysid} not in --allow-sysid")
                 continue
@@ -461,10 +479,6 @@ class LiveSource:
         bookkeeping). A MAVLink packet never spans datagrams, so bytes left over from a previous
         (garbage) datagram are dropped instead of eating the next real packet."""
         conn = self.conn
-        if addr is not None and getattr(conn, "udp_server", False):
-            # pymavlink's udpin replies to every client it heard: only senders we accepted count.
-            conn.clients.add(addr)
-            conn.clients_last_alive[addr] = time.time()
         mav = conn.mav
         if mav.buf_len() > 0:
             self.n_bad_data += 1
@@ -472,6 +486,12 @@ class LiveSource:
             mav.buf_index = 0
             mav.expected_length = mavlink.HEADER_LEN_V1 + 2
         msgs = mav.parse_buffer(data) or []
+        if addr is not None and getattr(conn, "udp_server", False) and (
+                self.signing is None or any(m.get_signed() for m in msgs)):
+            # pymavlink's udpin replies to every client it heard: only senders we accepted count
+            # (with signing: those whose frames carry a valid signature).
+            conn.clients.add(addr)
+            conn.clients_last_alive[addr] = time.time()
         for m in msgs:
             conn.post_message(m)
         return msgs
@@ -581,7 +601,32 @@ class LiveSource:
         """System ids admitted now."""
         return sorted(self._admitted)
 
+    def _refuse_unsigned(self, msg) -> bool:
+        """Signing on: count and drop a frame refused for its signature, and an unsigned one that pymavlink
+        passes (a message id unknown to the dialect is returned before its signature is checked)."""
+        if self.signing is None:
+            return False
+        if msig.is_signature_refusal(msg):
+            self._count_refused(bytes(getattr(msg, "data", b"")))
+        elif msg.get_type() != "BAD_DATA" and not msg.get_signed():
+            # signed or not, the signature of a message id the dialect does not know is never checked
+            self._count_refused(bytes(msg.get_msgbuf()),
+                                "unknown message id" if msg.get_type().startswith("UNKNOWN") else None)
+        else:
+            return False
+        return True
+
+    def _count_refused(self, frame: bytes, reason: str | None = None) -> None:
+        """One frame refused by signing: counted by reason (unsigned / bad signature: wrong key, replayed
+        or stale timestamp), logged rate-limited."""
+        if reason is None:
+            reason = "unsigned" if msig.unsigned_frame(frame) else "bad signature"
+        self.n_rejected_signature += 1
+        self.signature_drops.drop(reason, f"system id {header_sysid(frame)}")
+
     def _handle(self, msg, out: list[TelemetrySample] | None) -> None:
+        if self._refuse_unsigned(msg):
+            return
         if msg.get_type() == "BAD_DATA":
             self.n_bad_data += 1
             return
@@ -675,6 +720,7 @@ class LiveSource:
         """Send a pymavlink message object on the link (with our source system/component)."""
         if self.conn is None:
             raise ConnectionError(f"{self.url}: not connected")
+        msig.refresh_timestamp(self.signing)
         self.conn.mav.send(msg)
 
     # ------------------------------------------------------------------ mission download

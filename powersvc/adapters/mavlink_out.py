@@ -14,7 +14,9 @@ component overwrites the autopilot's numbers in a GCS (models.md section 8).
 
 Messages are packed with our own per-vehicle encoder (own sequence numbers, our sysid/compid) and
 written as bytes on the source's connection, so the source's own GCS identity (255/190) used for
-requests is untouched.
+requests is untouched. With MAVLink 2 signing on the link (``signing``: the source's pymavlink signing
+state, :mod:`powersvc.adapters.mavlink_signing`) they are signed with it: one timestamp, strictly
+increasing over every stream we send, following the clock.
 
 Also here: :func:`follow_predictions`, the hook the built-in simulator uses to put the service's
 prediction into its *own* BATTERY_STATUS.time_remaining (the autopilot filling its own field, as a
@@ -28,6 +30,7 @@ import threading
 import time
 from typing import Any, Callable, Mapping
 
+from powersvc.adapters import mavlink_signing as msig
 from powersvc.adapters.mavlink_decode import mavlink
 from powersvc.prediction.record import Prediction
 
@@ -64,7 +67,7 @@ class CompanionOutput:
     """Companion component for one vehicle: heartbeat + named values, written through ``write(bytes)``."""
 
     def __init__(self, write: Callable[[bytes], Any], sysid: int, *, compid: int = COMPANION_COMPONENT,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, signing=None) -> None:
         if not 1 <= int(sysid) <= 255:
             raise ValueError(f"MAVLink system id must be 1..255, got {sysid!r}")
         self._write = write
@@ -73,6 +76,8 @@ class CompanionOutput:
         self._clock = clock
         self._t0 = clock()
         self._mav = mavlink.MAVLink(None, srcSystem=self.sysid, srcComponent=self.compid)
+        if signing is not None:  # the link's signing state itself (not a copy): its timestamp never repeats
+            self._mav.signing = signing
         self._next_heartbeat = -math.inf
         self.n_sent = 0
         self.n_errors = 0
@@ -83,7 +88,9 @@ class CompanionOutput:
 
     def _send(self, msg) -> None:
         try:
+            msig.refresh_timestamp(self._mav.signing)  # no-op when unsigned
             self._write(msg.pack(self._mav))
+            self._mav.seq = (self._mav.seq + 1) % 256
             self.n_sent += 1
         except (OSError, ConnectionError, AttributeError) as exc:
             # link down (reconnect is the source's job) or no peer address yet on udpin: skip this one
@@ -115,9 +122,12 @@ class CompanionOutput:
 class CompanionOutputs:
     """One :class:`CompanionOutput` per vehicle on one link (several vehicles by system id)."""
 
-    def __init__(self, write: Callable[[bytes], Any], *, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(self, write: Callable[[bytes], Any], *, clock: Callable[[], float] = time.monotonic,
+                 signing=None) -> None:
         self._write = write
         self._clock = clock
+        #: pymavlink signing state of the link (LiveSource.signing), None: unsigned.
+        self._signing = signing
         self.vehicles: dict[str, CompanionOutput] = {}
 
     def for_vehicle(self, vehicle: str) -> CompanionOutput | None:
@@ -130,7 +140,8 @@ class CompanionOutputs:
                 return None
             if not 1 <= sysid <= 255:
                 return None
-            out = self.vehicles[vehicle] = CompanionOutput(self._write, sysid, clock=self._clock)
+            out = self.vehicles[vehicle] = CompanionOutput(self._write, sysid, clock=self._clock,
+                                                           signing=self._signing)
         return out
 
     def tick(self) -> None:

@@ -407,8 +407,8 @@ def cmd_demo(args) -> int:
     cfg = ServiceConfig(mavlink=f"udpin:127.0.0.1:{udp}", profile=args.profile, rate_hz=args.rate_hz,
                         zenoh=ZenohOptions(mode="peer", listen=(endpoint,), multicast_scouting=False))
     svc = Service(cfg, profile=profile)
-    sub_session = zo.open_session(ZenohOptions(mode="peer", connect=(endpoint,), multicast_scouting=False),
-                                  need_timestamps=False)
+    sub_session = zo.open_session(ZenohOptions(mode="peer", connect=(endpoint,), listen=("tcp/127.0.0.1:0",),
+                                               multicast_scouting=False), need_timestamps=False)
     lock = threading.Lock()
 
     def on_record(r: zo.Received) -> None:

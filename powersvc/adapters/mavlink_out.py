@@ -198,7 +198,8 @@ class PredictionFeed:
 def _loopback_default():
     from powersvc.config import ZenohOptions
 
-    return ZenohOptions(multicast_scouting=False)
+    # Loopback only: zenoh's own default would listen on every interface (tcp/[::]:0).
+    return ZenohOptions(listen=("tcp/127.0.0.1:0",), multicast_scouting=False)
 
 
 def follow_predictions(vehicle: str | int, callback: Callable[[float], Any], *, scenario: str = "current",

@@ -21,6 +21,7 @@ Compute is split from publish: the service computes a :class:`Prediction` and ca
 from __future__ import annotations
 
 import dataclasses
+import ipaddress
 import json
 import logging
 import math
@@ -92,6 +93,7 @@ def zenoh_config(opts: ZenohOptions, *, need_timestamps: bool = True) -> zenoh.C
 
 def open_session(opts: ZenohOptions, *, need_timestamps: bool = True) -> zenoh.Session:
     conf = zenoh_config(opts, need_timestamps=need_timestamps)
+    warn_if_exposed(conf)
     try:
         return zenoh.open(conf)
     except zenoh.ZError as exc:
@@ -107,6 +109,94 @@ def _describe(opts: ZenohOptions) -> str:
     if opts.config_file:
         parts.append(f"config={opts.config_file}")
     return " ".join(parts)
+
+
+# ------------------------------------------------------------------------------------------------
+# Exposure: what a session's configuration lets other machines do (a start-up warning, not a refusal).
+#: Zenoh's defaults where the config leaves a key null (eclipse-zenoh 1.10 DEFAULT_CONFIG.json5): a session is a
+#: peer, multicast scouting is on, and a peer listens on tcp/[::]:0 (every interface) - checked with
+#: ``zenoh.Config().get_json("listen/endpoints")`` = {"router": ["tcp/[::]:7447"], "peer": ["tcp/[::]:0"]}.
+ZENOH_DEFAULT_MODE = "peer"
+ZENOH_DEFAULT_MULTICAST_SCOUTING = True
+#: Link protocols that are TLS (quic is TLS 1.3 underneath, zenoh's transport/link/tls settings serve both).
+_TLS_PROTOCOLS = frozenset({"tls", "quic"})
+#: Link protocols that do not leave the machine (or the point-to-point wire): no network exposure.
+_LOCAL_PROTOCOLS = frozenset({"unixsock-stream", "unixpipe", "vsock", "serial"})
+_warned: set[str] = set()
+
+
+def _conf_value(conf: zenoh.Config, key: str) -> Any:
+    try:
+        return json.loads(conf.get_json(key))
+    except (zenoh.ZError, ValueError):
+        return None
+
+
+def _endpoints(conf: zenoh.Config, key: str, mode: str) -> list[str]:
+    """An endpoint list of the config, for ``mode`` when the value is per mode ({"router": [...], ...})."""
+    v = _conf_value(conf, key)
+    if isinstance(v, dict):
+        v = v.get(mode, [])
+    return [str(e) for e in v] if isinstance(v, list) else []
+
+
+def _protocol(endpoint: str) -> str:
+    return endpoint.split("/", 1)[0].lower() if "/" in endpoint else ""
+
+
+def _is_loopback(endpoint: str) -> bool:
+    """True for an endpoint bound to this machine only (127.0.0.0/8, ::1, localhost, or a local protocol)."""
+    if _protocol(endpoint) in _LOCAL_PROTOCOLS:
+        return True
+    address = endpoint.split("/", 1)[-1].split("?", 1)[0].split("#", 1)[0]
+    host = address[1:address.find("]")] if address.startswith("[") else address.rsplit(":", 1)[0]
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:  # a host name: it may resolve anywhere
+        return False
+
+
+def exposure(conf: zenoh.Config) -> list[str]:
+    """What in ``conf`` lets other machines reach the session unprotected (empty: loopback only, or TLS
+    with mutual authentication or access control). Reasons are short phrases for one log line."""
+    mode = _conf_value(conf, "mode") or ZENOH_DEFAULT_MODE
+    listen = [e for e in _endpoints(conf, "listen/endpoints", mode) if not _is_loopback(e)]
+    connect = [e for e in _endpoints(conf, "connect/endpoints", mode) if not _is_loopback(e)]
+    plain_listen = [e for e in listen if _protocol(e) not in _TLS_PROTOCOLS]
+    tls_listen = [e for e in listen if _protocol(e) in _TLS_PROTOCOLS]
+    plain_connect = [e for e in connect if _protocol(e) not in _TLS_PROTOCOLS]
+    multicast = _conf_value(conf, "scouting/multicast/enabled")
+    multicast = ZENOH_DEFAULT_MULTICAST_SCOUTING if multicast is None else bool(multicast)
+    # A client with explicit endpoints goes to its router; a peer or router also joins whoever answers.
+    scouting = multicast and (mode != "client" or not connect)
+    mtls = bool(_conf_value(conf, "transport/link/tls/enable_mtls"))
+    acl = bool(_conf_value(conf, "access_control/enabled"))
+    reasons = []
+    if plain_listen:
+        reasons.append(f"listens on {', '.join(plain_listen)} without TLS")
+    if tls_listen and not mtls and not acl:
+        reasons.append(f"listens on {', '.join(tls_listen)} without client certificates (mTLS)")
+    if plain_connect:
+        reasons.append(f"connects to {', '.join(plain_connect)} without TLS")
+    if scouting:
+        reasons.append("multicast scouting is on (it joins any Zenoh node that answers on the LAN)")
+    if (plain_listen or scouting or (tls_listen and not mtls)) and not acl:
+        reasons.append("no access control: any peer that reaches it may publish on powersvc/**")
+    return reasons
+
+
+def warn_if_exposed(conf: zenoh.Config) -> None:
+    """One warning line at start-up when :func:`exposure` finds something (once per process and finding)."""
+    reasons = exposure(conf)
+    if not reasons:
+        return
+    line = ("Zenoh session reachable beyond loopback without protection: " + "; ".join(reasons)
+            + ". For production use TLS with access control (deploy/README.md, docs/service.md \"Trust\").")
+    if line not in _warned:
+        _warned.add(line)
+        log.warning("%s", line)
 
 
 # ------------------------------------------------------------------------------------------------

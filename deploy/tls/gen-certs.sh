@@ -1,7 +1,7 @@
 #!/bin/sh
 # Example certificates for deploy/zenoh/router-tls-acl.json5 (a private CA, a router, a companion,
 # a ground client). For trials only: keep the CA key offline for a real fleet.
-#   sh deploy/tls/gen-certs.sh OUT_DIR [VEHICLE_ID]
+#   sh deploy/tls/gen-certs.sh OUT_DIR [VEHICLE_ID]      (environment: DAYS, ROUTER_SAN)
 set -eu
 OUT=${1:-./certs}
 VEH=${2:-1}
@@ -17,8 +17,10 @@ leaf() {  # name common-name subjectAltName
         -extfile "$1.ext" -out "$1.pem" >/dev/null 2>&1
     rm -f "$1.csr" "$1.ext"
 }
-# The router's name must match what clients connect to (tls/router:7448, tls/localhost:7448).
-leaf router powersvc-router "DNS:router,DNS:localhost,IP:127.0.0.1"
+# The router's name must match what clients connect to (tls/router:7448, tls/localhost:7448);
+# ROUTER_SAN replaces these names with the ground station's, e.g. ROUTER_SAN="DNS:router,IP:192.168.144.10".
+ROUTER_SAN=${ROUTER_SAN:-DNS:router,DNS:localhost,IP:127.0.0.1}
+leaf router powersvc-router "$ROUTER_SAN"
 # Access control matches these common names (cert_common_names in the router config).
 leaf companion "companion-$VEH" "DNS:companion-$VEH"
 leaf gcs gcs-1 "DNS:gcs-1"

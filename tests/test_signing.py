@@ -286,22 +286,16 @@ def test_mission_download_from_a_signing_vehicle(tmp_path, service_signs):
                                 signing_key_file=str(_key_file(tmp_path)) if service_signs else None))
     runner.start()
     try:
-        def plan():
-            svc.step(0.05)
-            v = svc.vehicles.get("1")
-            return v is not None and v.engine.plan is not None
-
-        def refused():
-            svc.step(0.05)
-            return face.rejected_signature_count >= 2
+        def stepping_until(cond):
+            return netutil.wait_for(lambda: (svc.step(0.05), cond())[1], 30.0, step_s=0.0)
 
         if service_signs:
-            assert netutil.wait_for(plan, 30.0, step_s=0.0)
+            assert stepping_until(lambda: "1" in svc.vehicles and svc.vehicles["1"].engine.plan is not None)
             n_waypoints = sum(1 for it in items if it.command == mavlink.MAV_CMD_NAV_WAYPOINT)
             assert len(svc.vehicles["1"].engine.plan.waypoints) >= n_waypoints
             assert face.rejected_signature_count == 0 and svc.source.n_rejected_signature == 0
         else:
-            assert netutil.wait_for(refused, 30.0, step_s=0.0)
+            assert stepping_until(lambda: face.rejected_signature_count >= 2)
             assert svc.vehicles["1"].engine.plan is None
     finally:
         runner.stop()

@@ -9,6 +9,8 @@ from __future__ import annotations
 import datetime as dt
 import socket
 import struct
+import subprocess
+import sys
 import time
 
 import pytest
@@ -19,7 +21,7 @@ from powersvc.adapters import mavlink_signing as msig
 from powersvc.adapters.live import LiveSource
 from powersvc.adapters.mavlink_decode import mavlink, mavutil, new_mavlink
 from powersvc.config import ServiceConfig
-from powersvc.service import Service, ServiceError
+from powersvc.service import Service
 
 KEY = bytes(range(32))
 WRONG_KEY = bytes(32)
@@ -311,6 +313,8 @@ def test_key_file_formats_and_a_bad_key_is_one_clear_error(tmp_path):
     hexf.write_text(f"  {KEY.hex().upper()}\n")
     bad.write_text("not a key\n")
     assert msig.read_signing_key(raw) == KEY == msig.read_signing_key(hexf)
-    with pytest.raises(ServiceError, match="signing key"):
-        Service(ServiceConfig(mavlink="udpin:127.0.0.1:0", profile="generic-1500", zenoh_enabled=False,
-                              signing_key_file=str(bad)))
+    proc = subprocess.run([sys.executable, "-m", "powersvc", "run", "--mavlink", "udpin:127.0.0.1:0", "--profile",
+                           "generic-1500", "--no-zenoh", "--no-state", "--signing-key-file", str(bad)],
+                          capture_output=True, text=True, timeout=60)
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1 and "signing key" in lines[0] and str(bad) in lines[0]

@@ -193,9 +193,15 @@ _PER_MOTOR_RANGES: dict[str, Range] = {
 }
 
 
-def _ok(x: float, r: Range) -> bool:
-    # NaN (unknown) passes; inf and out-of-range values do not.
-    return x != x or r.lo <= x <= r.hi
+# (name, lo, hi) rows: the check runs on every sample of every source, so it is kept to plain compares.
+_SCALAR_ROWS = tuple((n, r.lo, r.hi) for n, r in _SCALAR_RANGES.items())
+_VECTOR_ROWS = tuple((n, r.lo, r.hi) for n, r in _VECTOR_RANGES.items())
+_PER_MOTOR_ROWS = tuple((n, r.lo, r.hi) for n, r in _PER_MOTOR_RANGES.items())
+
+
+def _bad(x: float, lo: float, hi: float) -> bool:
+    """Known (not NaN) and not inside [lo, hi] (inf never is: the bounds are finite)."""
+    return not lo <= x <= hi and x == x
 
 
 #: A quaternion this close to unit norm is kept as it is (float64 rounding of a unit quaternion).
@@ -229,25 +235,27 @@ def validated_sample(s: TelemetrySample, drops: DropCounter) -> TelemetrySample 
         drops.drop("t_s", f"vehicle {s.vehicle}: t_s = {t!r}")
         return None
     bad: dict = {}
-    for name, r in _SCALAR_RANGES.items():
+    for name, lo, hi in _SCALAR_ROWS:
         x = getattr(s, name)
-        if not _ok(x, r):
+        if not lo <= x <= hi and x == x:
             bad[name] = NAN
-    for name, r in _VECTOR_RANGES.items():
-        v = getattr(s, name)
-        if not all(_ok(c, r) for c in v):
+    for name, lo, hi in _VECTOR_ROWS:
+        a, b, c = getattr(s, name)
+        if (not lo <= a <= hi and a == a) or (not lo <= b <= hi and b == b) or (not lo <= c <= hi and c == c):
             bad[name] = (NAN, NAN, NAN)
     q = s.q_wxyz
-    if not all(c != c for c in q):  # a quaternion is known: it must be a rotation
+    if q[0] == q[0] or q[1] == q[1] or q[2] == q[2] or q[3] == q[3]:  # known: it must be a rotation
         u = unit_quaternion(q)
         if u is None:
             bad["q_wxyz"] = (NAN, NAN, NAN, NAN)
         elif u != tuple(q):
             bad["q_wxyz"] = u  # renormalised, not refused
-    for name, r in _PER_MOTOR_RANGES.items():
+    for name, lo, hi in _PER_MOTOR_ROWS:
         v = getattr(s, name)
-        if not all(_ok(c, r) for c in v):
-            bad[name] = tuple(c if _ok(c, r) else NAN for c in v)
+        for c in v:
+            if not lo <= c <= hi and c == c:
+                bad[name] = tuple(NAN if _bad(x, lo, hi) else x for x in v)
+                break
     if not limits.finite_in(float(s.mission_seq), limits.MISSION_SEQ):
         bad["mission_seq"] = -1
     if not bad:

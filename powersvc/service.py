@@ -622,9 +622,19 @@ class Service:
             out.publish(p)
         if v.zenoh is not None:
             v.zenoh.publish_power(v.engine.power())
-            v.zenoh.publish_state(v.engine.state())
+            v.zenoh.publish_state(self._state_record(v))
         v.published_gen = v.engine.state_gen
         v.n_published += 1
+
+    def _state_record(self, v: _Vehicle) -> dict:
+        """The engine's state record, its ``drops`` completed with what the MAVLink decoder refused
+        from this vehicle (by message and reason) before any sample was made."""
+        st = v.engine.state()
+        dec = getattr(self.source, "decoder", None)
+        a = dec.assemblers.get(int(v.vehicle)) if dec is not None and v.vehicle.isdigit() else None
+        if a is not None and a.drop_counts and isinstance(st.get("drops"), dict):
+            st["drops"] = {**a.drop_counts, **st["drops"]}
+        return st
 
     def publish_all(self) -> None:
         """Publish a record of every vehicle now (whatever is due)."""

@@ -130,10 +130,21 @@ class Sender:
         except (OverflowError, ValueError, TypeError, __import__("struct").error):
             return None  # pymavlink cannot encode it: it cannot come off a wire either
 
+    def reproducers(self) -> None:
+        """Issue 12's frames, from the good vehicle's own id: inf roll, rollspeed and vx of 1e38, and
+        the forged time_boot_ms = 2**32 - 2."""
+        m = self.fuzz_mav[1]
+        for msg in (hs.inf_roll_attitude(m), m.attitude_encode(10_000, 0.0, 0.0, 0.0, 1e38, 0.0, 0.0),
+                    m.local_position_ned_encode(10_000, 0.0, 0.0, -5.0, 1e38, 0.0, 0.0),
+                    hs.forged_local_position(m)):
+            self.sock.sendto(msg.pack(m), self.addr)
+
     def run(self, stop: threading.Event) -> None:
         i = 0
         while not stop.is_set() and self.k < FUZZ_TICKS:
             self.good_tick()
+            if self.k == FUZZ_TICKS // 2:
+                self.reproducers()
             for _ in range(FUZZ_PER_TICK):
                 if self.fuzz:
                     buf = self.fuzz_datagram(self.fuzz[i % len(self.fuzz)])
@@ -219,7 +230,45 @@ def test_service_survives_fuzz_and_keeps_publishing_the_good_vehicle(fuzz, schem
     for r in rec.state:
         assert zo.validate_json(r, schemas["powersvc/state/v1"]) == []
         zo.dumps(r)
+    # what the decoder refused from the good vehicle is reported in its state record
+    drops = [r for r in rec.state if r["vehicle"] == "1"][-1]["drops"]
+    assert {"ATTITUDE.angle", "ATTITUDE.rate", "LOCAL_POSITION_NED.velocity"} <= drops.keys()
     # the good vehicle's figures stayed usable: a known SoC and hover time at the end (fuzz from its own
     # id may have moved them with plausible fake numbers, never out of range: checked above)
     final = mine[-1].to_json()
     assert final["soc"] is not None and final["time_remaining_s"]["hover"]["p50"] is not None
+
+
+def test_powersvc_run_survives_the_issue_reproducers(tmp_path):
+    """The issue's reproducer through the CLI: `powersvc run --no-zenoh` on a UDP port, the frames from
+    pymavlink; the process keeps running, logs the drops (once per reason) and stops cleanly."""
+    import signal
+    import subprocess
+    import sys
+
+    port = netutil.free_port(socket.SOCK_DGRAM)
+    err = tmp_path / "svc.err"
+    with open(err, "w") as ferr:
+        proc = subprocess.Popen([sys.executable, "-m", "powersvc", "run", "--mavlink", f"udpin:127.0.0.1:{port}",
+                                 "--profile", PROFILE, "--no-zenoh"], stdout=subprocess.DEVNULL, stderr=ferr)
+    sender = Sender(port, [])
+    try:
+        def feed() -> bool:  # until the service is up and has seen the frames (it logs the drops)
+            for _k in range(2):
+                sender.good_tick()
+            sender.reproducers()
+            return "dropped LOCAL_POSITION_NED.velocity" in err.read_text() or proc.poll() is not None
+
+        assert netutil.wait_for(feed, WAIT_S, step_s=0.2)
+        assert proc.poll() is None                                  # still running
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(WAIT_S) == 0
+    finally:
+        sender.close()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+    text = err.read_text()
+    assert "Traceback" not in text and "math domain error" not in text
+    assert text.count("dropped ATTITUDE.angle") == 1                # logged once, then summarised
+    assert "clock jumped ahead" in text

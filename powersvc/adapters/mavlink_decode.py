@@ -237,6 +237,8 @@ class SampleAssembler:
         self.n_used = 0
         self.n_emitted = 0
         self.n_dropped = 0
+        #: This vehicle's drops by reason (the shared ``drops`` counts all vehicles together).
+        self.drop_counts: dict[str, int] = {}
         self._handlers: dict[int, Callable[[Any], bool]] = {
             mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
             mavlink.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
@@ -279,6 +281,7 @@ class SampleAssembler:
 
     def _drop(self, reason: str, detail: str = "") -> None:
         self.n_dropped += 1
+        self.drop_counts[reason] = self.drop_counts.get(reason, 0) + 1
         self.drops.drop(reason, f"vehicle {self.vehicle}{': ' + detail if detail else ''}")
 
     # ------------------------------------------------------------------ state

@@ -197,7 +197,13 @@ class KinematicFilter:
         """``v`` when missing or every known component finite within ``rng``; else None (refused).
         A NaN component makes the vector missing (``_finite``), as before; inf or an absurd value
         is refused."""
-        if v is None or all(c != c or limits.finite_in(c, rng) for c in v):
+        if v is None:
+            return v
+        lo, hi = rng.lo, rng.hi
+        for c in v:
+            if not lo <= c <= hi and c == c:  # known and outside (inf is outside the finite bounds)
+                break
+        else:
             return v
         self.refused += 1
         flags.add("input_refused")

@@ -230,9 +230,12 @@ def validated_sample(s: TelemetrySample, drops: DropCounter) -> TelemetrySample 
     A vector (position, velocity, rates, attitude...) is unknown as a whole when one component is
     bad; per-motor tuples are checked entry by entry. A valid sample comes back as the same object.
     """
-    t = s.t_s
-    if not (isinstance(t, (int, float)) and limits.finite_in(float(t), limits.VEHICLE_TIME_S)):
-        drops.drop("t_s", f"vehicle {s.vehicle}: t_s = {t!r}")
+    try:
+        t = float(s.t_s)
+    except (TypeError, ValueError):
+        t = NAN
+    if not limits.finite_in(t, limits.VEHICLE_TIME_S):
+        drops.drop("t_s", f"vehicle {s.vehicle}: t_s = {s.t_s!r}")
         return None
     bad: dict = {}
     for name, lo, hi in _SCALAR_ROWS:

@@ -147,3 +147,30 @@ def test_filters_refuse_what_reaches_them_directly():
     kin = KinematicFilter()
     est = kin.update(0.0, (1e38, 0.0, 0.0), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0))
     assert est.row is None and "input_refused" in est.flags and kin.refused == 1
+
+
+def test_replay_reports_what_the_engine_refused(monkeypatch, hover_samples):
+    """A log reader that let absurd values through (here a stand-in for one): the replay finishes,
+    its figures are sane, and its summary says what was refused."""
+    from powersvc import service
+    from powersvc.adapters import logs
+    from powersvc.samples import SourceCapabilities
+
+    plain = [dataclasses.replace(s, segment=None, vehicle="log") for s in hover_samples]
+    plain[50] = dataclasses.replace(plain[50], vel_ned_m_s=(1e38, 0.0, 0.0))
+    plain[60] = dataclasses.replace(plain[60], voltage_v=math.inf)
+
+    class Reader:
+        errors: list = []
+        duration_s = plain[-1].t_s - plain[0].t_s
+        capabilities = SourceCapabilities(name="stand-in")
+
+        def __iter__(self):
+            return iter(plain)
+
+    monkeypatch.setattr(logs, "open_log", lambda path, **kw: Reader())
+    summary = service.replay_log("stand-in.bin", load_profile(PROFILE), jobs=1)
+    note = next(n for n in summary.notes if "refused" in n)
+    assert "'sample.vel_ned_m_s': 1" in note and "'sample.voltage_v': 1" in note
+    final = summary.final["log"]
+    assert 0.0 <= final["soc"] <= 1.0 and final["time_remaining_s"]["hover"]["p50"] > 300.0

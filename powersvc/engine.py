@@ -40,14 +40,15 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from .core import limits
 from .core import rotor_model as rm
+from .core.limits import DropCounter, Range
 from .core.profile import Profile
 from .estimation.battery_ekf import KP, BatteryEKF
 from .estimation.kinematics import KinematicFilter, states_from_rows
 from .prediction import predictor as pred
-from .core import limits
-from .core.limits import DropCounter, Range
-from .prediction.record import POWER_SCHEMA, STATE_SCHEMA, Band, OutputLimits, Prediction, checked
+from .prediction.record import (POWER_SCHEMA, STATE_SCHEMA, Band, OutputLimits, Prediction, checked, implausible,
+                                implausible_reason)
 from .samples import SegmentClock, TelemetrySample, validated_sample
 
 log = logging.getLogger(__name__)
@@ -282,11 +283,11 @@ class VehicleEngine:
         several samples at once use it."""
         block: list[tuple[float, TelemetrySample, Any, bool]] = []
         for sample in samples:
-            checked = validated_sample(sample, self.drops)
-            if checked is None:  # no usable time (counted in drops too)
+            valid = validated_sample(sample, self.drops)
+            if valid is None:  # no usable time (counted in drops too)
                 self.counters["dropped_no_time"] += 1
                 continue
-            sample = checked
+            sample = valid
             t_v = float(sample.t_s)
             kind = self._new_segment(sample, t_v)
             if block and kind is not None:
@@ -642,9 +643,8 @@ class VehicleEngine:
         reasons: dict[str, str] = {}
 
         def check(d: dict, key: str, rng: Range, path: str) -> None:
-            x = d[key]
-            if x == x and not limits.finite_in(float(x), rng):
-                reasons[path] = f"implausible value {x:.6g} outside [{rng.lo:.6g}, {rng.hi:.6g}] ({rng.source})"
+            if implausible(d[key], rng):
+                reasons[path] = implausible_reason(d[key], rng)
                 d[key] = math.nan
 
         for key in ("measured_w", "window_measured_w"):

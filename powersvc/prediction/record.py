@@ -153,12 +153,13 @@ class OutputLimits:
                    rotor_power_w=Range(-bound, bound, src))
 
 
-def _implausible(x: float, rng: Range) -> bool:
+def implausible(x: float, rng: Range) -> bool:
     """Known (not NaN) and not a finite value inside ``rng``."""
     return x == x and not limits.finite_in(float(x), rng)
 
 
-def _why(x: float, rng: Range) -> str:
+def implausible_reason(x: float, rng: Range) -> str:
+    """The ``reasons`` entry of a figure ``implausible`` in ``rng``."""
     return f"implausible value {x:.6g} outside [{rng.lo:.6g}, {rng.hi:.6g}] ({rng.source}): not published"
 
 
@@ -185,25 +186,25 @@ def checked(p: Prediction, lim: OutputLimits) -> Prediction:
     )
     for attr, path, rng in scalars:
         x = getattr(p, attr)
-        if _implausible(x, rng):
+        if implausible(x, rng):
             changes[attr] = math.nan
-            reasons[path] = _why(x, rng)
+            reasons[path] = implausible_reason(x, rng)
     for attr, path in (("k_p", "battery.k_p"), ("r0_ohm", "battery.r0_ohm")):
         x = getattr(p, attr)
         if x == x and not math.isfinite(x):
             changes[attr] = math.nan
             reasons[path] = "not finite: not published"
     rotors = p.rotor_power_w
-    if any(_implausible(x, lim.rotor_power_w) for x in rotors):
-        bad = next(x for x in rotors if _implausible(x, lim.rotor_power_w))
-        changes["rotor_power_w"] = tuple(math.nan if _implausible(x, lim.rotor_power_w) else x for x in rotors)
-        reasons["power_w.rotors"] = _why(bad, lim.rotor_power_w)
+    if any(implausible(x, lim.rotor_power_w) for x in rotors):
+        bad = next(x for x in rotors if implausible(x, lim.rotor_power_w))
+        changes["rotor_power_w"] = tuple(math.nan if implausible(x, lim.rotor_power_w) else x for x in rotors)
+        reasons["power_w.rotors"] = implausible_reason(bad, lim.rotor_power_w)
     bands = dict(p.time_remaining_s)
     for name, b in p.time_remaining_s.items():
-        bad = [x for x in (b.p05, b.p50, b.p95) if _implausible(x, limits.OUTPUT_TIME_S)]
+        bad = [x for x in (b.p05, b.p50, b.p95) if implausible(x, limits.OUTPUT_TIME_S)]
         if bad:
             bands[name] = UNKNOWN
-            reasons[f"time_remaining_s.{name}"] = _why(bad[0], limits.OUTPUT_TIME_S)
+            reasons[f"time_remaining_s.{name}"] = implausible_reason(bad[0], limits.OUTPUT_TIME_S)
     if bands != p.time_remaining_s:
         changes["time_remaining_s"] = bands
     if not changes:

@@ -156,6 +156,10 @@ class SegmentClock:
             return None
         return "jump" if (t_s - rx_s) - self._allowed_offset(rx_s) > CLOCK_JUMP_S else None
 
+    def new_segment(self) -> None:
+        """Start a new segment at the last observed time: the source changed its time base."""
+        self.segment += 1
+
     def observe(self, t_s: float, rx_s: float = NAN) -> str | None:
         kind = self.classify(t_s, rx_s)
         if kind is not None:

@@ -177,3 +177,25 @@ def test_replay_of_a_tlog_with_the_reproducers_ends_with_sane_figures(tmp_path):
     assert hover > 300.0 and hover == pytest.approx(f_ref["time_remaining_s"]["hover"]["p50"], rel=0.05)
     # the records keep coming after the forged time (2 Hz over the whole log, not frozen at 49 days)
     assert got["n_predictions"] >= ref["n_predictions"] - 3
+
+
+def test_samples_before_the_first_vehicle_time_end_their_segment():
+    """A battery message before any timed one goes out on the receive clock (seconds of host uptime);
+    the first vehicle time changes the time base: a new segment, so the engine does not hold its
+    clock at the receive clock's value (it continues from where it was)."""
+    mav, rx, dec = hs.new_mav(), md.new_mavlink(), md.MavlinkDecoder()
+    e = engine_mod.VehicleEngine(load_profile(PROFILE))
+    first = None
+    for k in range(100):
+        msgs = hs.tick(mav, k)
+        if k == 0:  # the battery message first
+            msgs = [m for m in msgs if m.get_type() == "BATTERY_STATUS"] + \
+                   [m for m in msgs if m.get_type() != "BATTERY_STATUS"]
+        for m in msgs:
+            s = dec.decode(rx.decode(bytearray(m.pack(mav))), 5000.0 + k * hs.TICK_S)
+            if s is not None:
+                first = first or s
+                e.update(s)
+    assert first.t_s == pytest.approx(5000.0) and first.segment == 0
+    assert dec.assemblers[1].segment == 1
+    assert e.t_s == pytest.approx(99 * hs.TICK_S, abs=0.3)        # advances with the vehicle clock

@@ -318,7 +318,10 @@ class SampleAssembler:
             self._reset()
         if self._t_boot_max is None:
             # First vehicle time: earlier emissions were on the log/receive clock; the time base
-            # changes here, so the monotonic clamp must not hold later samples at that clock.
+            # changes here, so the monotonic clamp must not hold later samples at that clock, and
+            # for whoever got those samples it is a new segment (a step of the clock, not a gap).
+            if kind is None and math.isfinite(self._t_emit_last):
+                self._clock.new_segment()
             self._t_emit_last = -math.inf
         if self._t_boot_max is None or t_boot > self._t_boot_max:
             self._t_boot_max = t_boot

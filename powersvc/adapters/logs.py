@@ -21,7 +21,6 @@ import logging
 import math
 import mmap
 import os
-import re
 import struct
 import warnings
 from dataclasses import dataclass, field
@@ -31,7 +30,8 @@ import numpy as np
 
 from powersvc.adapters import mavlink_decode as md
 from powersvc.adapters.mavlink_decode import mavlink
-from powersvc.core import units
+from powersvc.core import limits, units
+from powersvc.core.limits import DropCounter
 from powersvc.samples import SourceCapabilities, TelemetrySample
 
 log = logging.getLogger(__name__)
@@ -88,6 +88,10 @@ class LogSource:
         self.path = str(path)
         self.errors: list[ReadError] = []
         self.n_messages = 0
+        #: Bytes skipped while resynchronising past corruption (binary formats that resync).
+        self.skipped_bytes = 0
+        #: Values and rows refused by the range and time checks, counted by reason.
+        self.drops = DropCounter(f"log {os.path.basename(self.path)}", logger=log)
         self.duration_s = math.nan
         self._capabilities: SourceCapabilities | None = None
 
@@ -398,6 +402,90 @@ def _asof(topic: _Topic | None, t_query: np.ndarray, cols: list[str], max_age_s:
     return out
 
 
+# --- validation at the edge: time columns and physical ranges (core/limits.py) ---------------
+#: A topic's clock stepping forward by more than this between two rows is a jump (see
+#: ``_time_keep_mask``). Pauses of logging are longer (the ArduCopter log here pauses 140 s while
+#: disarmed) and are kept: only the few rows alone after a jump are dropped.
+LOG_TIME_JUMP_S = 30.0
+#: A run of at most this many rows after a jump is a corrupted time stamp, not a resumed log (a
+#: flipped byte damages one record; a resumed log has a topic's rate times the pause).
+ISOLATED_MAX_ROWS = 2
+#: Topics with at least this many rows are periodic (the jump rule applies); sparser ones (events,
+#: arming) are only kept within the span of the periodic ones.
+PERIODIC_MIN_ROWS = 20
+#: Physical range of every column a columnar reader turns into a sample field.
+_FIELD_RANGES: dict[str, limits.Range] = {
+    "voltage_v": limits.VOLTAGE_V, "current_a": limits.CURRENT_A, "consumed_ah": limits.CONSUMED_AH,
+    "consumed_wh": limits.CONSUMED_WH, "pos_ned_m": limits.POSITION_M, "vel_ned_m_s": limits.VELOCITY_M_S,
+    "acc_ned_m_s2": limits.ACCEL_M_S2, "rates_frd_rad_s": limits.BODY_RATE_RAD_S,
+    "accel_frd_m_s2": limits.ACCEL_M_S2, "height_agl_m": limits.HEIGHT_AGL_M,
+    "alt_amsl_m": limits.ALTITUDE_AMSL_M, "lat_deg": limits.LATITUDE_DEG, "lon_deg": limits.LONGITUDE_DEG,
+    "airspeed_m_s": limits.AIRSPEED_M_S, "motor_outputs": limits.MOTOR_OUTPUT,
+}
+
+
+def _outside(a: np.ndarray, rng: limits.Range) -> np.ndarray:
+    """Mask of values that are known (not NaN) but not finite inside ``rng`` (NaN = unknown passes)."""
+    with np.errstate(invalid="ignore"):
+        return ~np.isnan(a) & ~((a >= rng.lo) & (a <= rng.hi))
+
+
+def _longest_nondecreasing(t: np.ndarray) -> np.ndarray:
+    """Mask of one longest non-decreasing subsequence of ``t`` (patience sorting, O(n log n))."""
+    import bisect
+
+    vals: list[float] = []
+    ends: list[int] = []
+    prev = [-1] * len(t)
+    for i, x in enumerate(t.tolist()):
+        k = bisect.bisect_right(vals, x)
+        if k:
+            prev[i] = ends[k - 1]
+        if k == len(vals):
+            vals.append(x)
+            ends.append(i)
+        else:
+            vals[k] = x
+            ends[k] = i
+    on = np.zeros(len(t), dtype=bool)
+    j = ends[-1] if ends else -1
+    while j >= 0:
+        on[j] = True
+        j = prev[j]
+    return on
+
+
+def _time_keep_mask(t: np.ndarray, drops: DropCounter, what: str, *, periodic: bool) -> np.ndarray:
+    """Rows of one topic (file order) whose time can be trusted.
+
+    Refused: a time that is not finite or negative (boot clocks count up from 0); rows off the
+    topic's longest non-decreasing run (one topic is written in time order, so a corrupted stamp
+    steps back or ahead of its neighbours and leaves the run); for periodic topics, a run of at
+    most ``ISOLATED_MAX_ROWS`` rows after a forward jump of more than ``LOG_TIME_JUMP_S`` (a
+    corrupted stamp at the end of the run). Counted by reason in ``drops``.
+    """
+    keep = np.isfinite(t) & (t >= 0.0)
+    drops.drop("time not finite or negative", what, int((~keep).sum()))
+    idx = np.flatnonzero(keep)
+    tt = t[idx]
+    if len(tt) > 1 and (np.diff(tt) < 0).any():
+        on = _longest_nondecreasing(tt)
+        drops.drop("time out of order", what, int((~on).sum()))
+        keep[idx[~on]] = False
+        idx, tt = idx[on], tt[on]
+    if periodic and len(tt) > ISOLATED_MAX_ROWS:
+        cuts = np.flatnonzero(np.diff(tt) > LOG_TIME_JUMP_S) + 1
+        if cuts.size:
+            bounds = np.concatenate([[0], cuts, [len(tt)]])
+            sizes = np.diff(bounds)
+            if sizes.max() > ISOLATED_MAX_ROWS:
+                for a, b in zip(bounds[:-1], bounds[1:]):
+                    if b - a <= ISOLATED_MAX_ROWS:
+                        keep[idx[a:b]] = False
+                        drops.drop("time jump", what, int(b - a))
+    return keep
+
+
 class _ColumnarSource(LogSource):
     """Holds merged columns: scalar fields (N,), vector fields (N, k), bool fields as 0/1/NaN."""
 
@@ -452,6 +540,66 @@ class _ColumnarSource(LogSource):
                 caps.lacks[k] = "not in this log" if a is None else "present but unknown throughout"
         caps.notes.extend(self._notes)
         return caps
+
+
+    # ---------------------------------------------------------------------- validation at the edge
+    def _clean_times(self, topics: dict[str, _Topic]) -> dict[str, _Topic]:
+        """Drop the rows of each topic whose time cannot be trusted (``_time_keep_mask``); the sparse
+        topics keep only rows within ``LOG_TIME_JUMP_S`` of the periodic topics' span."""
+        keeps = {name: _time_keep_mask(tp.t_s, self.drops, name, periodic=len(tp.t_s) >= PERIODIC_MIN_ROWS)
+                 for name, tp in topics.items()}
+        spans = [(tp.t_s[keeps[k]].min(), tp.t_s[keeps[k]].max()) for k, tp in topics.items()
+                 if len(tp.t_s) >= PERIODIC_MIN_ROWS and keeps[k].any()]
+        if spans:
+            lo = min(a for a, _ in spans) - LOG_TIME_JUMP_S
+            hi = max(b for _, b in spans) + LOG_TIME_JUMP_S
+            for k, tp in topics.items():
+                if len(tp.t_s) < PERIODIC_MIN_ROWS:
+                    out = keeps[k] & ((tp.t_s < lo) | (tp.t_s > hi))
+                    self.drops.drop("time jump", k, int(out.sum()))
+                    keeps[k] &= ~out
+        out: dict[str, _Topic] = {}
+        for k, tp in topics.items():
+            m = keeps[k]
+            out[k] = tp if m.all() else _Topic(tp.t_s[m], {c: np.asarray(v)[m] for c, v in tp.cols.items()})
+        return out
+
+    def _check_ranges(self) -> None:
+        """Every field column against its physical range (core/limits.py), vectorised: a value
+        outside is unknown (NaN), a vector with one bad component is unknown as a whole; counted."""
+        c = self.cols
+        for k, rng in _FIELD_RANGES.items():
+            a = c.get(k)
+            if a is None or not a.size:
+                continue
+            bad = _outside(a, rng)
+            if k in self._VEC and a.ndim == 2:
+                rows = bad.any(axis=1)
+                if rows.any():
+                    a = a.copy()
+                    a[rows] = np.nan
+                    self.drops.drop(f"{k} out of range", f"[{rng.lo:g}, {rng.hi:g}]", int(rows.sum()))
+            elif bad.any():
+                a = np.where(bad, np.nan, a)
+                self.drops.drop(f"{k} out of range", f"[{rng.lo:g}, {rng.hi:g}]", int(bad.sum()))
+            c[k] = a
+        q = c.get("q_wxyz")
+        if q is not None and q.size:
+            with np.errstate(invalid="ignore"):
+                norm = np.sqrt(np.sum(q * q, axis=1))
+            bad = ~np.isnan(norm) & ~((norm >= limits.QUAT_NORM.lo) & (norm <= limits.QUAT_NORM.hi))
+            if bad.any():
+                q = q.copy()
+                q[bad] = np.nan
+                c["q_wxyz"] = q
+                self.drops.drop("q_wxyz not a unit quaternion", "", int(bad.sum()))
+        for k in self._BOOL:
+            a = c.get(k)
+            if a is not None and a.size:
+                bad = ~np.isnan(a) & (a != 0.0) & (a != 1.0)
+                if bad.any():
+                    c[k] = np.where(bad, np.nan, a)
+                    self.drops.drop(f"{k} not a boolean", "", int(bad.sum()))
 
     # ---------------------------------------------------------------------- shared plausibility
     def _check_current_plausibility(self, capacity_ah: float) -> None:
@@ -524,7 +672,217 @@ _DF_TYPES = ["CURR", "BAT", "ATT", "GPS", "POS", "CTUN", "BARO", "IMU", "RCOU", 
 #: ArduPilot LOG_EVENT ids (AP_Logger/LogStructure.h: LogEvent).
 DF_EV_ARMED, DF_EV_DISARMED, DF_EV_LAND_COMPLETE, DF_EV_NOT_LANDED = 10, 11, 18, 28
 _INT_FMT = set("bBhHiIqQ")
-_SKIP_RE = re.compile(r"Skipped (\d+) bad bytes in log at offset (\d+)")
+#: Every DataFlash record starts with these two bytes, then one message type byte
+#: (AP_Logger/LogStructure.h: HEAD_BYTE1 0xA3, HEAD_BYTE2 0x95).
+DF_HEAD1, DF_HEAD2 = 0xA3, 0x95
+DF_HEADER_LEN = 3
+#: The FMT record that defines every other type: type 128, 89 bytes, "BBnNZ" (LogStructure.h:
+#: LOG_FORMAT_MSG, struct log_Format).
+DF_FMT_TYPE, DF_FMT_LEN = 0x80, 89
+#: DataFlash format characters (LogStructure.h, "Format characters in the format string") as
+#: little-endian numpy dtypes, with the divisor of the scaled ones (c/C/e/E centi-units, L degE7);
+#: the same table as pymavlink's DFReader.FORMAT_TO_STRUCT, whose values these reproduce.
+_DF_DTYPES: dict[str, tuple[Any, float | None]] = {
+    "a": (("<i2", (32,)), None), "b": ("i1", None), "B": ("u1", None), "g": ("<f2", None),
+    "h": ("<i2", None), "H": ("<u2", None), "i": ("<i4", None), "I": ("<u4", None), "f": ("<f4", None),
+    "d": ("<f8", None), "n": ("S4", None), "N": ("S16", None), "Z": ("S64", None),
+    "c": ("<i2", 0.01), "C": ("<u2", 0.01), "e": ("<i4", 0.01), "E": ("<u4", 0.01), "L": ("<i4", 1.0e-7),
+    "M": ("i1", None), "q": ("<i8", None), "Q": ("<u8", None)}
+#: A uniform region (erased flash 0xFF, zero-filled blocks) is checked in chunks of this many bytes
+#: (bounds the temporary memory of the check).
+_UNIFORM_CHUNK = 1 << 20
+#: At most this many skipped regions are listed one by one in ``.errors``; the rest are summed.
+MAX_LISTED_SKIPS = 20
+
+
+@dataclass(frozen=True)
+class _DfFormat:
+    typ: int
+    name: str
+    length: int  # whole record, header included
+    fmt: str
+    columns: tuple[str, ...]
+    dtype: np.dtype
+
+
+def _df_format(typ: int, name: str, length: int, fmt: str, columns: str) -> _DfFormat | None:
+    """A FMT record's definition, or None when it is not self-consistent (corrupt FMT)."""
+    cols = tuple(c for c in columns.split(",") if c) if columns else ()
+    if not fmt or len(cols) != len(fmt) or len(set(cols)) != len(cols) or any(c not in _DF_DTYPES for c in fmt):
+        return None
+    try:
+        dt = np.dtype([(c, _DF_DTYPES[ch][0]) for c, ch in zip(cols, fmt)])
+    except (TypeError, ValueError):
+        return None
+    if dt.itemsize + DF_HEADER_LEN != length:
+        return None
+    return _DfFormat(typ, name, length, fmt, cols, dt)
+
+
+def _cstr(b: bytes) -> str:
+    return b.split(b"\0", 1)[0].decode("utf-8", errors="replace")
+
+
+class _DataFlashScan:
+    """One pass over a binary DataFlash log: record offsets per type, resynchronising past bad bytes.
+
+    A record is accepted when its type is defined (FMT) and the next record's header follows it
+    (or the file ends, or a uniform fill region follows); anything else - zero or 0xFF filled
+    regions, flipped bytes, a torn record - is skipped by searching (``bytes.find``, C speed) for the
+    next header whose record is itself followed by a header. Reading therefore goes on after
+    corruption, and a bad region costs a search, not a Python step per byte.
+    """
+
+    def __init__(self, buf: mmap.mmap) -> None:
+        self.buf = buf
+        self.n = len(buf)
+        self.formats: dict[int, _DfFormat] = {
+            DF_FMT_TYPE: _df_format(DF_FMT_TYPE, "FMT", DF_FMT_LEN, "BBnNZ", "Type,Length,Name,Format,Columns")}
+        #: (format, [record offsets]) in file order; a type redefined by a later FMT gets a new group.
+        self.groups: list[tuple[_DfFormat, list[int]]] = []
+        self.skips: list[tuple[int, int]] = []  # (offset, bytes) of each skipped region
+        self.bad_formats = 0
+        self.truncated_at: int | None = None
+        self.n_records = 0
+        self._lengths = [0] * 256
+        self._lengths[DF_FMT_TYPE] = DF_FMT_LEN
+        self._group_of: dict[int, list[int]] = {}
+        self._walk()
+
+    @property
+    def skipped_bytes(self) -> int:
+        return sum(k for _, k in self.skips)
+
+    def _is_head(self, pos: int) -> bool:
+        buf = self.buf
+        return pos + 2 <= self.n and buf[pos] == DF_HEAD1 and buf[pos + 1] == DF_HEAD2
+
+    def _walk(self) -> None:
+        buf, n, lengths = self.buf, self.n, self._lengths
+        pos = 0
+        while pos + DF_HEADER_LEN <= n:
+            if buf[pos] == DF_HEAD1 and buf[pos + 1] == DF_HEAD2:
+                typ = buf[pos + 2]
+                ln = lengths[typ]
+                if ln:
+                    end = pos + ln
+                    if end > n:
+                        self.truncated_at = pos
+                        return
+                    if end == n or (end + 1 == n) or (buf[end] == DF_HEAD1 and buf[end + 1] == DF_HEAD2):
+                        self._accept(typ, pos)
+                        pos = end
+                        continue
+                    nxt = self._resync(end)
+                    if self._uniform(end, nxt if nxt >= 0 else n):
+                        self._accept(typ, pos)  # a record, then fill up to the next one
+                        pos = end
+                    else:
+                        # The record is not followed by a header: misframed or torn. Skip it too.
+                        nxt = self._resync(pos + 1)
+                    self._skip(pos, nxt)
+                    if nxt < 0:
+                        return
+                    pos = nxt
+                    continue
+            nxt = self._resync(pos + 1)
+            self._skip(pos, nxt)
+            if nxt < 0:
+                return
+            pos = nxt
+
+    def _skip(self, start: int, nxt: int) -> None:
+        end = self.n if nxt < 0 else nxt
+        if end > start:
+            self.skips.append((start, end - start))
+
+    def _accept(self, typ: int, pos: int) -> None:
+        self.n_records += 1
+        if typ == DF_FMT_TYPE:
+            self._define(pos)
+        offs = self._group_of.get(typ)
+        if offs is None:
+            offs = self._group_of[typ] = []
+            self.groups.append((self.formats[typ], offs))
+        offs.append(pos)
+
+    def _define(self, pos: int) -> None:
+        body = self.buf[pos + DF_HEADER_LEN:pos + DF_FMT_LEN]
+        typ, length, name, fmt, cols = struct.unpack("<BB4s16s64s", body)
+        try:
+            f = _df_format(typ, _cstr(name), length, _cstr(fmt), _cstr(cols))
+        except UnicodeDecodeError:  # pragma: no cover - errors="replace"
+            f = None
+        if typ == DF_FMT_TYPE:
+            return  # the log's own definition of FMT: fixed, already known
+        if f is None:
+            self.bad_formats += 1
+            return
+        old = self.formats.get(typ)
+        if old is not None and (old.length, old.fmt, old.columns, old.name) == (f.length, f.fmt, f.columns, f.name):
+            return
+        self.formats[typ] = f
+        self._lengths[typ] = f.length
+        self._group_of.pop(typ, None)  # records after this FMT form a new group
+
+    def _resync(self, start: int) -> int:
+        """Next offset >= start holding a defined record that is followed by a header (or the end)."""
+        buf, n, lengths = self.buf, self.n, self._lengths
+        head = bytes((DF_HEAD1, DF_HEAD2))
+        pos = start
+        while True:
+            c = buf.find(head, pos)
+            if c < 0 or c + DF_HEADER_LEN > n:
+                return -1
+            ln = lengths[buf[c + 2]]
+            if ln and (c + ln >= n - 1 or self._is_head(c + ln)):
+                return c
+            pos = c + 1
+
+    def _uniform(self, a: int, b: int) -> bool:
+        """buf[a:b] is one repeated byte (erased or zeroed flash), checked chunk by chunk."""
+        if b - a <= 0:
+            return True
+        arr = np.frombuffer(self.buf, dtype=np.uint8, count=b - a, offset=a)
+        v = arr[0]
+        for k in range(0, len(arr), _UNIFORM_CHUNK):
+            if not (arr[k:k + _UNIFORM_CHUNK] == v).all():
+                return False
+        return True
+
+    def columns(self, name: str) -> tuple[dict[str, np.ndarray], dict[str, tuple[str, float | None]]] | None:
+        """Columns of every record named ``name`` (file order): numbers as float64, scaled types
+        divided as pymavlink does, strings as bytes arrays; and {column: (format char, multiplier)}."""
+        groups = [(f, offs) for f, offs in self.groups if f.name == name and offs]
+        if not groups:
+            return None
+        arr = np.frombuffer(self.buf, dtype=np.uint8)
+        parts: list[dict[str, np.ndarray]] = []
+        info: dict[str, tuple[str, float | None]] = {}
+        for f, offs in groups:
+            o = np.asarray(offs, dtype=np.int64)
+            idx = o[:, None] + (DF_HEADER_LEN + np.arange(f.dtype.itemsize, dtype=np.int64))
+            rec = arr[idx].reshape(-1).view(f.dtype)
+            cols = {}
+            for c, ch in zip(f.columns, f.fmt):
+                mult = _DF_DTYPES[ch][1]
+                info.setdefault(c, (ch, mult))
+                if ch == "a":
+                    continue  # int16[32] arrays: not read
+                v = rec[c]
+                if v.dtype.kind == "S":
+                    cols[c] = v
+                    continue
+                v = v.astype(float)
+                if mult is not None:
+                    # As pymavlink: dividing by 1/mult (100, 1e7) is more accurate than multiplying.
+                    v = v / (1 / mult)
+                cols[c] = v
+            parts.append(cols)
+        if len(parts) == 1:
+            return parts[0], info
+        common = [c for c in parts[0] if all(c in p and p[c].dtype.kind == parts[0][c].dtype.kind for p in parts)]
+        return {c: np.concatenate([p[c] for p in parts]) for c in common}, info
 
 
 class DataFlashSource(_ColumnarSource):
@@ -532,37 +890,90 @@ class DataFlashSource(_ColumnarSource):
 
     def __init__(self, path: str) -> None:
         super().__init__(path)
+        self._params: dict[str, float] = {}
+        self._cmds: list[dict] = []
+        self._fmt_info: dict[str, dict[str, tuple[str, float | None]]] = {}
+        with open(self.path, "rb") as f:
+            head = f.read(len(DATAFLASH_TEXT_HEAD))
+        if not head:
+            raise LogError(f"{self.path}: empty file")
+        topics = self._read_text() if head.startswith(DATAFLASH_TEXT_HEAD) else self._read_binary()
+        self._topics = self._clean_times(topics)
+        self._build()
+
+    # ---------------------------------------------------------------------- binary
+    def _read_binary(self) -> dict[str, _Topic]:
+        with open(self.path, "rb") as f:
+            buf = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+        try:
+            scan = _DataFlashScan(buf)
+            topics: dict[str, _Topic] = {}
+            n = 0
+            for name in _DF_TYPES:
+                got = scan.columns(name)
+                if got is None:
+                    continue
+                cols, info = got
+                rows = len(next(iter(cols.values()))) if cols else 0
+                n += rows
+                self._fmt_info[name] = info
+                if name == "PARM":
+                    if "Name" in cols and "Value" in cols:
+                        self._params.update(zip((_cstr(b) for b in cols["Name"].tolist()), cols["Value"].tolist()))
+                    continue
+                if name == "CMD":
+                    num = {k: v for k, v in cols.items() if v.dtype.kind == "f"}
+                    self._cmds = [dict(zip(num, r)) for r in zip(*(v.tolist() for v in num.values()))]
+                    continue
+                tp = self._columns_to_topic(name, {k: v for k, v in cols.items() if v.dtype.kind == "f"})
+                if tp is not None:
+                    topics[name] = tp
+        finally:
+            buf.close()  # the column arrays are copies
+        self.n_messages = n
+        self.skipped_bytes = scan.skipped_bytes
+        for k, (off, nb) in enumerate(scan.skips):
+            if k < MAX_LISTED_SKIPS:
+                self.errors.append(ReadError(f"skipped {nb} bad bytes (resynchronised on the next record header)",
+                                             off, None))
+        if len(scan.skips) > MAX_LISTED_SKIPS:
+            rest = scan.skips[MAX_LISTED_SKIPS:]
+            self.errors.append(ReadError(f"skipped {sum(k for _, k in rest)} bad bytes more in {len(rest)} regions",
+                                         rest[0][0], None))
+        if scan.bad_formats:
+            self.errors.append(ReadError(f"{scan.bad_formats} inconsistent FMT records ignored (their types "
+                                         "cannot be read)", None, None))
+        if scan.truncated_at is not None:
+            self.errors.append(ReadError(f"reading stopped at byte {scan.truncated_at}: file ends inside a record "
+                                         f"({scan.n - scan.truncated_at} bytes left, truncated)",
+                                         scan.truncated_at, None))
+        return topics
+
+    def _columns_to_topic(self, name: str, cols: dict[str, np.ndarray]) -> _Topic | None:
+        if "TimeUS" in cols:
+            t = cols["TimeUS"] / 1e6
+        elif "TimeMS" in cols:  # logs before ArduPilot 3.3 time in ms
+            t = cols["TimeMS"] / 1e3
+        else:
+            self._notes.append(f"{name} records without a time column: not used")
+            return None
+        return _Topic(t_s=t, cols=cols)
+
+    # ---------------------------------------------------------------------- text (.log)
+    def _read_text(self) -> dict[str, _Topic]:
         from pymavlink import DFReader
 
         captured = io.StringIO()
         rows: dict[str, list[tuple]] = {k: [] for k in _DF_TYPES}
         colnames: dict[str, list[str]] = {}
-        self._params: dict[str, float] = {}
-        self._cmds: list[dict] = []
         n = 0
-        # DFReader reports bad bytes with print(); capture them into .errors instead.
+        # DFReader reports bad lines with print(); capture them into .errors instead.
         with contextlib.redirect_stdout(captured), contextlib.redirect_stderr(captured):
             try:
-                with open(self.path, "rb") as f:
-                    head = f.read(5)
-                if head.startswith(DATAFLASH_TEXT_HEAD):
-                    reader = DFReader.DFReader_text(self.path)
-                else:
-                    # The compiled fast indexer writes bad-header reports to the C-level stderr,
-                    # where they cannot be captured; the Python indexer is as fast on these sizes.
-                    saved = os.environ.get("PYMAVLINK_FAST_INDEX")
-                    os.environ["PYMAVLINK_FAST_INDEX"] = "0"
-                    try:
-                        reader = DFReader.DFReader_binary(self.path)
-                    finally:
-                        if saved is None:
-                            os.environ.pop("PYMAVLINK_FAST_INDEX", None)
-                        else:
-                            os.environ["PYMAVLINK_FAST_INDEX"] = saved
+                reader = DFReader.DFReader_text(self.path)
             except (struct.error, ValueError, IndexError, KeyError, TypeError, OSError, UnicodeDecodeError,
                     AttributeError) as e:
                 raise LogError(f"{self.path}: not a readable DataFlash log: {e!r}") from e
-            self._reader = reader
             while True:
                 try:
                     m = reader.recv_match(type=_DF_TYPES)
@@ -575,7 +986,8 @@ class DataFlashSource(_ColumnarSource):
                 n += 1
                 typ = m.get_type()
                 if typ == "PARM":
-                    self._params[m.Name] = float(m.Value)
+                    with contextlib.suppress(TypeError, ValueError):
+                        self._params[m.Name] = float(m.Value)
                     continue
                 if typ == "CMD":
                     self._cmds.append(m.to_dict())
@@ -583,63 +995,30 @@ class DataFlashSource(_ColumnarSource):
                 if typ not in colnames:
                     colnames[typ] = list(m.get_fieldnames())
                     fmt = m.fmt
-                    self._fmt_info = getattr(self, "_fmt_info", {})
                     self._fmt_info[typ] = {c: (fmt.format[i], fmt.msg_mults[i] if fmt.msg_mults else None)
                                            for i, c in enumerate(fmt.columns)}
                 try:
                     rows[typ].append(tuple(getattr(m, c) for c in colnames[typ]))
                 except (AttributeError, TypeError, ValueError) as e:
                     self.errors.append(ReadError(f"bad {typ} record skipped: {e!r}", getattr(reader, "offset", None), n))
-        n_bad_hdr = 0
-        first_bad_hdr: int | None = None
         for line in captured.getvalue().splitlines():
-            mm = _SKIP_RE.search(line)
-            if mm:
-                self.errors.append(ReadError(f"skipped {mm.group(1)} bad bytes", int(mm.group(2)), None))
-            elif line.startswith(("bad header", "unknown msg type")):
-                n_bad_hdr += 1  # one line per bad byte while indexing: summarise
-                if first_bad_hdr is None:
-                    mo = re.search(r"at (\d+)", line)
-                    first_bad_hdr = int(mo.group(1)) if mo else None
-            elif line.strip():
+            if line.strip():
                 log.debug("DFReader: %s", line)
-        if n_bad_hdr:
-            self.errors.append(ReadError(f"indexer found {n_bad_hdr} bad header positions", first_bad_hdr, None))
-        self._check_tail(reader)
         self.n_messages = n
-        self._topics = {typ: self._to_topic(rows[typ], colnames.get(typ, [])) for typ in rows if rows[typ]}
-        self._build()
-
-    def _check_tail(self, reader) -> None:
-        """Binary logs: report bytes after the last complete record (a log cut mid-record)."""
-        offsets = getattr(reader, "offsets", None)
-        data_len = getattr(reader, "data_len", None)
-        if not offsets or data_len is None:
-            return
-        last_off, last_len = -1, 0
-        for mtype, offs in enumerate(offsets):
-            if len(offs) and mtype in reader.formats and int(offs[-1]) > last_off:
-                last_off, last_len = int(offs[-1]), reader.formats[mtype].len
-        if last_off < 0:
-            return
-        end = last_off + last_len
-        if end > data_len:
-            self.errors.append(ReadError(f"reading stopped at byte {last_off}: file ends inside a record "
-                                         f"({data_len - last_off} of {last_len} bytes, truncated)", last_off, None))
-        elif end < data_len:
-            self.errors.append(ReadError(f"reading stopped at byte {end}: {data_len - end} trailing bytes do not "
-                                         f"form a complete record (file truncated or padded)", end, None))
-
-    @staticmethod
-    def _to_topic(rows: list[tuple], names: list[str]) -> _Topic:
-        cols = {}
-        for j, c in enumerate(names):
-            col = [r[j] for r in rows]
-            try:
-                cols[c] = np.asarray(col, dtype=float)
-            except (TypeError, ValueError):
-                continue  # strings (e.g. names) are not needed
-        return _Topic(t_s=cols["TimeUS"] / 1e6, cols=cols)
+        topics = {}
+        for typ, r in rows.items():
+            if not r:
+                continue
+            cols = {}
+            for j, c in enumerate(colnames.get(typ, [])):
+                try:
+                    cols[c] = np.asarray([x[j] for x in r], dtype=float)
+                except (TypeError, ValueError):
+                    continue  # strings (e.g. names) are not needed
+            tp = self._columns_to_topic(typ, cols)
+            if tp is not None:
+                topics[typ] = tp
+        return topics
 
     def _unit_scale(self, typ: str, col: str, raw_to_si) -> Any:
         """Integer columns without a multiplier are in the old centi-units; floats are SI already."""
@@ -700,7 +1079,11 @@ class DataFlashSource(_ColumnarSource):
 
         att = _asof(T.get("ATT"), t, ["Roll", "Pitch", "Yaw"], age)
         if "ATT" in T:
-            c["q_wxyz"] = md.euler_zyx_to_quat_wxyz_array(*(units.deg_to_rad(att[k]) for k in ("Roll", "Pitch", "Yaw")))
+            ang = [units.deg_to_rad(att[k]) for k in ("Roll", "Pitch", "Yaw")]
+            bad = np.any([_outside(a, limits.ANGLE_RAD) for a in ang], axis=0)
+            self.drops.drop("attitude angle out of range", f"[{limits.ANGLE_RAD.lo:g}, {limits.ANGLE_RAD.hi:g}] rad",
+                            int(bad.sum()))
+            c["q_wxyz"] = md.euler_zyx_to_quat_wxyz_array(*(np.where(bad, np.nan, a) for a in ang))
         else:
             self._lacks["q_wxyz"] = "no ATT records"
         imu = self._instance0("IMU")
@@ -758,6 +1141,7 @@ class DataFlashSource(_ColumnarSource):
             self._lacks[k] = "no ESC telemetry records read"
         self._lacks["mission_seq"] = "not mapped from DataFlash"
         self._events(t)
+        self._check_ranges()
         cap_mah = self._params.get("BATT_CAPACITY", math.nan)
         if "current_a" in c:
             self._check_current_plausibility(float(units.mah_to_ah(cap_mah)))
@@ -828,6 +1212,11 @@ class ULogSource(_ColumnarSource):
         super().__init__(path)
         self._ulog = self._parse()
         self.n_messages = sum(len(d.data["timestamp"]) for d in self._ulog.data_list)
+        topics: dict[str, _Topic] = {}
+        for d in self._ulog.data_list:
+            if d.multi_id == 0 and len(d.data["timestamp"]) and d.name not in topics:
+                topics[d.name] = _Topic(d.data["timestamp"].astype(float) / 1e6, dict(d.data))
+        self._topics = self._clean_times(topics)
         self._build()
 
     def _parse(self):
@@ -893,19 +1282,18 @@ class ULogSource(_ColumnarSource):
             self.errors.append(ReadError(f"reading stopped at byte {pos}: {n - pos} trailing bytes", pos, k))
 
     def _topic(self, name: str) -> _Topic | None:
-        for d in self._ulog.data_list:
-            if d.name == name and d.multi_id == 0 and len(d.data["timestamp"]):
-                return _Topic(d.data["timestamp"].astype(float) / 1e6,
-                              {k: v for k, v in d.data.items()})
-        return None
+        tp = self._topics.get(name)
+        return tp if tp is not None and len(tp.t_s) else None
 
     def _build(self) -> None:
         u = self._ulog
         if not u.data_list:
             raise LogError(f"{self.path}: ULog without data messages")
-        starts = [d.data["timestamp"][0] for d in u.data_list if len(d.data["timestamp"])]
-        ends = [d.data["timestamp"][-1] for d in u.data_list if len(d.data["timestamp"])]
-        self.duration_s = (max(ends) - min(starts)) / 1e6
+        # Over the rows whose time passed the checks; in integer microseconds as logged.
+        ts = [tp.cols["timestamp"] for tp in self._topics.values() if len(tp.t_s)]
+        if not ts:
+            raise LogError(f"{self.path}: ULog without data messages with a usable time stamp")
+        self.duration_s = (max(int(a.max()) for a in ts) - min(int(a.min()) for a in ts)) / 1e6
         bat = self._topic("battery_status")
         if bat is None:
             raise LogError(f"{self.path}: ULog without battery_status: nothing to emit")
@@ -1022,6 +1410,7 @@ class ULogSource(_ColumnarSource):
         for k in ("esc_rpm", "esc_voltage_v", "esc_current_a"):
             self._lacks[k] = "no esc_status read"
         self._lacks["mission_seq"] = "not mapped from ULog"
+        self._check_ranges()
         cap = float(u.initial_parameters.get("BAT1_CAPACITY", -1.0))
         self._check_current_plausibility(float(units.mah_to_ah(cap)) if cap > 0 else math.nan)
 

@@ -138,17 +138,20 @@ class DropCounter:
     def total(self) -> int:
         return sum(self.counts.values())
 
-    def drop(self, reason: str, detail: str = "") -> None:
-        """Count one refused input. ``reason`` is a short stable key (counted); ``detail`` is logged."""
+    def drop(self, reason: str, detail: str = "", n: int = 1) -> None:
+        """Count refused inputs (``n`` at once, e.g. the rows of a column mask). ``reason`` is a short
+        stable key (counted); ``detail`` is logged."""
+        if n <= 0:
+            return
         first = reason not in self.counts
-        self.counts[reason] = self.counts.get(reason, 0) + 1
+        self.counts[reason] = self.counts.get(reason, 0) + n
         now = self._clock()
         if first:
             self._log.warning("%s: dropped %s%s (further drops summarised every %.0f s)", self.name, reason,
                               f": {detail}" if detail else "", self.interval_s)
             self._next_log = max(self._next_log, now + self.interval_s)
             return
-        self._since_log[reason] = self._since_log.get(reason, 0) + 1
+        self._since_log[reason] = self._since_log.get(reason, 0) + n
         if now >= self._next_log:
             self._log.warning("%s: dropped in the last %.0f s: %s", self.name, self.interval_s,
                               ", ".join(f"{k} x{n}" for k, n in sorted(self._since_log.items())))

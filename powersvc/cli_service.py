@@ -187,12 +187,21 @@ def _configure_run(p: argparse.ArgumentParser) -> None:
 # ------------------------------------------------------------------------------------------------
 # replay
 def cmd_replay(args) -> int:
-    from powersvc.adapters.logs import LogError
+    import os
+    import stat
+
+    from powersvc.adapters.logs import LogAccessError, LogError
     from powersvc.core.profile import load_profile
     from powersvc.service import JsonlWriter, PlanError, PredictionWorkerError, load_qgc_plan, replay_log
 
-    if not Path(args.log).is_file():
-        raise UsageError(f"log file not found: {args.log}")
+    try:
+        is_file = stat.S_ISREG(os.stat(args.log).st_mode)
+    except FileNotFoundError as exc:
+        raise UsageError(f"log file not found: {args.log}") from exc
+    except OSError as exc:  # e.g. a folder on the way without search permission
+        raise UsageError(f"cannot read log file {args.log}: {exc.strerror or exc}") from exc
+    if not is_file:
+        raise UsageError(f"log is not a regular file: {args.log}")
     profile = load_profile(args.profile)
     plan = None
     if args.plan:
@@ -219,6 +228,8 @@ def cmd_replay(args) -> int:
             summary = replay_log(args.log, profile, rate_hz=args.rate_hz, outputs=outputs, zenoh_output=zout,
                                  speed=args.speed, capacity_configured=not args.capacity_unknown, plan=plan,
                                  progress=not args.no_progress, jobs=args.jobs)
+        except LogAccessError as exc:  # the file exists but cannot be read: the user's to fix (exit 2)
+            raise UsageError(str(exc)) from exc
         except LogError as exc:
             print(f"powersvc replay: nothing usable in {args.log}: {exc}", file=sys.stderr)
             return 1

@@ -698,6 +698,12 @@ class ReplaySummary:
     lacks: dict[str, str] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
     n_errors: int = 0
+    #: The first read errors (where reading skipped or stopped, and why), at most MAX_LISTED_ERRORS.
+    errors: list[str] = field(default_factory=list)
+    #: Bytes the reader skipped to resynchronise past corruption.
+    skipped_bytes: int = 0
+    #: Values and rows refused by the reader's range and time checks, by reason.
+    dropped: dict[str, int] = field(default_factory=dict)
     wall_s: float = math.nan
     #: Processes used: 1, or 1 + the prediction workers (``--jobs``).
     jobs: int = 1
@@ -732,6 +738,14 @@ class ReplaySummary:
             out.append("the log lacked:")
             out += [f"  {k}: {v}" for k, v in sorted(self.lacks.items())]
         out += [f"note: {n}" for n in self.notes]
+        if self.skipped_bytes:
+            out.append(f"skipped {self.skipped_bytes} bad bytes (resynchronised past corruption)")
+        if self.dropped:
+            out.append("dropped by the range and time checks: "
+                       + ", ".join(f"{k} x{v}" for k, v in sorted(self.dropped.items())))
+        out += [f"read error: {e}" for e in self.errors]
+        if self.n_errors > len(self.errors):
+            out.append(f"read error: ... {self.n_errors - len(self.errors)} more")
         return out
 
     def to_json(self) -> dict[str, Any]:
@@ -901,7 +915,15 @@ def replay_log(path: str | Path, profile: Any, *, rate_hz: float = 2.0, outputs:
         if eng.drops.counts:  # what the engine's range check refused from the samples (docs/sources.md)
             summary.notes.append(f"vehicle {veh}: sample fields refused: {dict(sorted(eng.drops.counts.items()))}")
     summary.n_errors = len(src.errors)
-    summary.duration_s = float(src.duration_s)
+    summary.errors = [e.reason for e in src.errors[:MAX_LISTED_ERRORS]]
+    summary.skipped_bytes = int(getattr(src, "skipped_bytes", 0))
+    drops = getattr(src, "drops", None)
+    summary.dropped = dict(drops.counts) if drops is not None else {}
+    duration = float(src.duration_s)
+    # A span is never negative; one that is not known is said so, not made up.
+    summary.duration_s = duration if math.isfinite(duration) and duration >= 0.0 else math.nan
+    if not math.isfinite(summary.duration_s):
+        summary.notes.append("duration unknown: no record time in the log passed the time checks")
     summary.consumed_ah_log = consumed
     if "current_a" in caps.lacks:
         summary.energy_note = f"current unusable: {caps.lacks['current_a']}"
@@ -920,6 +942,8 @@ def replay_log(path: str | Path, profile: Any, *, rate_hz: float = 2.0, outputs:
     return summary
 
 
+#: Read errors listed one by one in the replay summary (the rest are counted).
+MAX_LISTED_ERRORS = 5
 #: Sample fields the replay's engine and prediction records never read: a .tlog replay leaves the
 #: messages that carry only these undecoded (IMU specific force, servo outputs, airspeed).
 REPLAY_UNREAD_FIELDS = frozenset({"accel_frd_m_s2", "motor_outputs", "airspeed_m_s"})

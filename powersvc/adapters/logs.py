@@ -69,6 +69,10 @@ class LogError(Exception):
     """Nothing usable could be read from the file (empty, garbage, unknown format)."""
 
 
+class LogAccessError(LogError):
+    """The file could not be opened or read at all (permission denied, I/O error, not a file)."""
+
+
 @dataclass(frozen=True)
 class ReadError:
     """Where reading skipped or stopped, and why."""
@@ -212,13 +216,14 @@ class TlogSource(LogSource):
         moffs: list[tuple[int, int, int]] = []
         present: set[int] = set()
         frames = 0
-        t_first = t_last = None
+        chained: list[int] = []  # times of records that follow the previous one without a gap
+        prev_end = -1
         for pos, total, msgid, t_us in self._frames(self.errors):
             frames += 1
             present.add(msgid)
-            if t_first is None:
-                t_first = t_us
-            t_last = t_us
+            if pos == prev_end:
+                chained.append(t_us)
+            prev_end = pos + 8 + total
             if msgid in used:
                 offs.append(pos + 8)
                 lens.append(total)
@@ -233,7 +238,12 @@ class TlogSource(LogSource):
         self._present_ids = present
         if frames == 0 or len(offs) == 0:
             raise LogError(f"{self.path}: no MAVLink telemetry records found ({frames} framed records)")
-        self.duration_s = (t_last - t_first) / 1e6
+        if not self._any_packet_decodes():
+            raise LogError(f"{self.path}: none of the {len(offs)} framed telemetry packets decodes (bad CRC): "
+                           "not a MAVLink log")
+        # Before decoding: from the records framed back to back (a record found alone in garbage
+        # carries a random time stamp), their clock checked as a log's; exact after iterating.
+        self.duration_s = self._span_s(np.asarray(chained, dtype=float) * 1e-6, None)
 
     def iter_messages(self, msg_ids: set[int] | frozenset[int] | None = None) -> Iterator[tuple[float, Any]]:
         """(log time s, decoded pymavlink message) for every record with an id in ``msg_ids``
@@ -264,9 +274,27 @@ class TlogSource(LogSource):
                 return p
             pos = p + 1
 
+    def _any_packet_decodes(self) -> bool:
+        """One telemetry packet passes its CRC (the first, in a real log; garbage frames few)."""
+        decode = md.new_mavlink().decode
+        for o, ln in zip(self._offs.tolist(), self._lens.tolist()):
+            try:
+                decode(bytearray(self._buf[o:o + ln]))
+                return True
+            except mavlink.MAVError:
+                continue
+        return False
+
+    @staticmethod
+    def _span_s(t_s: np.ndarray, drops: DropCounter | None) -> float:
+        """Span of a record clock after the log time checks (``_time_keep_mask``); NaN if empty."""
+        keep = _time_keep_mask(t_s, drops or DropCounter("tlog", logger=log), "tlog record time", periodic=True)
+        return float(t_s[keep].max() - t_s[keep].min()) if keep.any() else math.nan
+
     def __iter__(self) -> Iterator[TelemetrySample]:
         mav = md.new_mavlink()
         dec = md.MavlinkDecoder()
+        t_ok: list[int] = []  # log times of the packets that decoded (CRC good)
         buf = self._buf
         decode = mav.decode
         handle = dec.decode
@@ -285,6 +313,7 @@ class TlogSource(LogSource):
                 if n_crc <= 20:  # do not flood .errors with one entry per bad packet
                     self.errors.append(ReadError(f"bad packet skipped: {e}", o - 8, i))
                 continue
+            t_ok.append(t_us)
             s = handle(msg, t_us * 1e-6)
             if s is not None:
                 n += 1
@@ -297,6 +326,8 @@ class TlogSource(LogSource):
         self._decoder_stats = {"bad_packets": n_crc, "segments_started": dec.segments_started,
                                "ignored_component": dec.n_ignored_component}
         self._content = (n, seen, vehicles)
+        # The log's span over the packets that decoded, its clock checked (never negative).
+        self.duration_s = self._span_s(np.asarray(t_ok, dtype=float) * 1e-6, self.drops)
 
     def _compute_capabilities(self) -> SourceCapabilities:
         caps = SourceCapabilities(name=f"tlog {os.path.basename(self.path)}")
@@ -1443,17 +1474,22 @@ def open_log(path: str | os.PathLike, *, skip_fields: frozenset[str] | set[str] 
     sample values stay unknown, the capabilities still list them as present). The columnar
     readers read their topics anyway."""
     path = os.fspath(path)
+    if not os.path.exists(path):
+        raise LogAccessError(f"{path}: no such file")
     if not os.path.isfile(path):
-        raise LogError(f"{path}: no such file")
-    kind = _sniff(path)
-    if kind == "ulog":
-        src: LogSource = ULogSource(path)
-    elif kind == "dataflash":
-        src = DataFlashSource(path)
-    elif kind == "tlog":
-        src = TlogSource(path, skip_fields=frozenset(skip_fields))
-    else:
-        raise LogError(f"{path}: unknown log format (no ULog/DataFlash/tlog signature)")
+        raise LogAccessError(f"{path}: not a regular file")
+    try:
+        kind = _sniff(path)
+        if kind == "ulog":
+            src: LogSource = ULogSource(path)
+        elif kind == "dataflash":
+            src = DataFlashSource(path)
+        elif kind == "tlog":
+            src = TlogSource(path, skip_fields=frozenset(skip_fields))
+        else:
+            raise LogError(f"{path}: unknown log format (no ULog/DataFlash/tlog signature)")
+    except OSError as e:  # permission denied, I/O error: one line, not a traceback
+        raise LogAccessError(f"{path}: cannot read: {e.strerror or e}") from e
     for e in src.errors:
         log.warning("%s: %s (offset=%s, message=%s)", path, e.reason, e.offset, e.message_index)
     return src

@@ -21,6 +21,7 @@ import logging
 import math
 import mmap
 import os
+import re
 import struct
 import warnings
 from dataclasses import dataclass, field
@@ -1234,6 +1235,54 @@ ULOG_HEADER_LEN = 16
 _ULOG_MSG_TYPES = frozenset(b"BFIMPQARDLCSO")
 #: PX4 vehicle_status.arming_state ARMING_STATE_ARMED (msg/VehicleStatus.msg, v1.14+).
 PX4_ARMING_STATE_ARMED = 2
+#: Largest plausible ULog message, bytes: pyulog treats larger ones (and size 0) as corruption
+#: (pyulog core.py, ULog._check_packet_corruption).
+ULOG_MAX_MSG_SIZE = 10000
+#: Plausible message headers in a row that resynchronise the walk after corruption (a random
+#: header passes with probability ~13/256 x 10000/65536, three in a row ~1e-6).
+ULOG_RESYNC_CHAIN = 3
+_ULOG_TYPE_RE = re.compile(b"[" + re.escape(bytes(sorted(_ULOG_MSG_TYPES))) + b"]")
+
+
+def _ulog_header_ok(data: bytes, pos: int, n: int) -> int:
+    """The message size when a plausible ULog message starts at ``pos`` and fits the file, else -1."""
+    if pos + 3 > n:
+        return -1
+    size = data[pos] | (data[pos + 1] << 8)
+    if data[pos + 2] not in _ULOG_MSG_TYPES or not 0 < size <= ULOG_MAX_MSG_SIZE or pos + 3 + size > n:
+        return -1
+    return size
+
+
+def _ulog_header_torn(data: bytes, pos: int, n: int) -> bool:
+    """A plausible ULog message header at ``pos`` whose message the end of the file cuts."""
+    if pos + 3 > n:
+        return pos < n  # not even a whole header left
+    size = data[pos] | (data[pos + 1] << 8)
+    return data[pos + 2] in _ULOG_MSG_TYPES and 0 < size <= ULOG_MAX_MSG_SIZE and pos + 3 + size > n
+
+
+def _ulog_resync(data: bytes, start: int, n: int) -> int:
+    """Next offset >= start where ``ULOG_RESYNC_CHAIN`` plausible messages follow each other (or
+    reach the end of the file); -1 if none. Candidates are found by a C-speed search for a type byte."""
+    pos = start
+    while True:
+        m = _ULOG_TYPE_RE.search(data, pos + 2)
+        if m is None:
+            return -1
+        c = m.start() - 2
+        q = c
+        for _ in range(ULOG_RESYNC_CHAIN):
+            if q == n:
+                break
+            size = _ulog_header_ok(data, q, n)
+            if size < 0:
+                q = -1
+                break
+            q += 3 + size
+        if q >= 0:
+            return c
+        pos = c + 1
 
 
 class ULogSource(_ColumnarSource):
@@ -1259,7 +1308,9 @@ class ULogSource(_ColumnarSource):
         if not data:
             raise LogError(f"{self.path}: empty file")
         if data.startswith(ULOG_MAGIC):
-            self._scan_framing(data)
+            # pyulog loops forever on some corrupt headers (a size past the end in the definitions)
+            # and stops at others: it gets the well-framed messages only.
+            data = self._repair_framing(data)
         # Parse from memory so a failure can be retried on a shorter prefix (salvage).
         end = len(data)
         last_exc: Exception | None = None
@@ -1290,27 +1341,52 @@ class ULogSource(_ColumnarSource):
             return u
         raise LogError(f"{self.path}: not a readable ULog: {last_exc!r}")
 
-    def _scan_framing(self, data: bytes) -> None:
-        """Walk the ULog message framing (uint16 size, uint8 type) to find where the file stops
-        being well-formed: pyulog silently stops at a cut, and resyncs over corrupt headers."""
-        pos = ULOG_HEADER_LEN
+    def _repair_framing(self, data: bytes) -> bytes:
+        """The file with its corrupt ULog messages cut out, and without a torn last message.
+
+        Walks the message framing (uint16 size, uint8 type); a message is kept when its header is
+        plausible (``_ulog_header_ok``) and the next message's header is too (or the file ends).
+        Past anything else the walk resynchronises on the next run of ``ULOG_RESYNC_CHAIN``
+        plausible headers. Each skip and a cut at the end is reported; a clean file is returned
+        unchanged."""
         n = len(data)
+        pos = ULOG_HEADER_LEN
+        spans: list[tuple[int, int]] = []
+        skips: list[tuple[int, int]] = []
+        start = pos
         k = 0
-        while pos + 3 <= n:
-            size = data[pos] | (data[pos + 1] << 8)
-            typ = data[pos + 2]
-            if typ not in _ULOG_MSG_TYPES:
-                self.errors.append(ReadError(f"corrupt ULog message header (type byte {typ:#04x}); "
-                                             f"data after it depends on pyulog's resync", pos, k))
-                return
-            if pos + 3 + size > n:
+        while pos < n:
+            size = _ulog_header_ok(data, pos, n)
+            if size >= 0:
+                nxt = pos + 3 + size
+                if nxt == n or _ulog_header_ok(data, nxt, n) >= 0 or _ulog_header_torn(data, nxt, n):
+                    pos = nxt
+                    k += 1
+                    continue
+            elif _ulog_header_torn(data, pos, n) and _ulog_resync(data, pos + 1, n) < 0:
                 self.errors.append(ReadError(f"reading stopped at byte {pos}: file ends inside a ULog message "
-                                             f"({n - pos} of {size + 3} bytes, truncated)", pos, k))
-                return
-            pos += 3 + size
-            k += 1
-        if pos < n:
-            self.errors.append(ReadError(f"reading stopped at byte {pos}: {n - pos} trailing bytes", pos, k))
+                                             f"({n - pos} of {3 + (data[pos] | (data[pos + 1] << 8))} bytes, "
+                                             "truncated)", pos, k))
+                spans.append((start, pos))
+                start = n
+                break
+            nxt = _ulog_resync(data, pos + 1, n)
+            spans.append((start, pos))
+            end = n if nxt < 0 else nxt
+            skips.append((pos, end - pos))
+            start = pos = end
+        spans.append((start, n))
+        self.skipped_bytes = sum(b for _, b in skips)
+        for i, (off, nb) in enumerate(skips[:MAX_LISTED_SKIPS]):
+            self.errors.append(ReadError(f"skipped {nb} bad bytes (corrupt ULog messages; resynchronised on the "
+                                         "message framing)", off, None))
+        if len(skips) > MAX_LISTED_SKIPS:
+            rest = skips[MAX_LISTED_SKIPS:]
+            self.errors.append(ReadError(f"skipped {sum(b for _, b in rest)} bad bytes more in {len(rest)} regions",
+                                         rest[0][0], None))
+        if len(spans) == 1 and spans[0] == (ULOG_HEADER_LEN, n):
+            return data
+        return data[:ULOG_HEADER_LEN] + b"".join(data[a:b] for a, b in spans if b > a)
 
     def _topic(self, name: str) -> _Topic | None:
         tp = self._topics.get(name)

@@ -919,6 +919,9 @@ def replay_log(path: str | Path, profile: Any, *, rate_hz: float = 2.0, outputs:
     summary.skipped_bytes = int(getattr(src, "skipped_bytes", 0))
     drops = getattr(src, "drops", None)
     summary.dropped = dict(drops.counts) if drops is not None else {}
+    for eng in engines.values():  # what the engine's own checks refused after the reader's
+        for k, v in getattr(getattr(eng, "drops", None), "counts", {}).items():
+            summary.dropped[f"engine: {k}"] = summary.dropped.get(f"engine: {k}", 0) + v
     duration = float(src.duration_s)
     # A span is never negative; one that is not known is said so, not made up.
     summary.duration_s = duration if math.isfinite(duration) and duration >= 0.0 else math.nan

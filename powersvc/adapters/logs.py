@@ -33,7 +33,8 @@ from powersvc.adapters import mavlink_decode as md
 from powersvc.adapters.mavlink_decode import mavlink
 from powersvc.core import limits, units
 from powersvc.core.limits import DropCounter
-from powersvc.samples import SourceCapabilities, TelemetrySample
+from powersvc import samples
+from powersvc.samples import CLOCK_JUMP_S, SourceCapabilities, TelemetrySample
 
 log = logging.getLogger(__name__)
 
@@ -296,6 +297,7 @@ class TlogSource(LogSource):
         mav = md.new_mavlink()
         dec = md.MavlinkDecoder()
         t_ok: list[int] = []  # log times of the packets that decoded (CRC good)
+        self.drops = DropCounter(f"log {os.path.basename(self.path)}", logger=log)  # counts of this pass
         buf = self._buf
         decode = mav.decode
         handle = dec.decode
@@ -326,6 +328,8 @@ class TlogSource(LogSource):
                 yield s
         self._decoder_stats = {"bad_packets": n_crc, "segments_started": dec.segments_started,
                                "ignored_component": dec.n_ignored_component}
+        for k, v in dec.drops.counts.items():  # the decoder's range checks (logged there already)
+            self.drops.counts[k] = self.drops.counts.get(k, 0) + v
         self._content = (n, seen, vehicles)
         # The log's span over the packets that decoded, its clock checked (never negative).
         self.duration_s = self._span_s(np.asarray(t_ok, dtype=float) * 1e-6, self.drops)
@@ -435,25 +439,17 @@ def _asof(topic: _Topic | None, t_query: np.ndarray, cols: list[str], max_age_s:
 
 
 # --- validation at the edge: time columns and physical ranges (core/limits.py) ---------------
-#: A topic's clock stepping forward by more than this between two rows is a jump (see
-#: ``_time_keep_mask``). Pauses of logging are longer (the ArduCopter log here pauses 140 s while
-#: disarmed) and are kept: only the few rows alone after a jump are dropped.
-LOG_TIME_JUMP_S = 30.0
-#: A run of at most this many rows after a jump is a corrupted time stamp, not a resumed log (a
-#: flipped byte damages one record; a resumed log has a topic's rate times the pause).
+#: A run of at most this many rows after a forward step of more than ``samples.CLOCK_JUMP_S`` is a
+#: corrupted time stamp, not a resumed log (a flipped byte damages one record; a log resumed after
+#: a pause - the ArduCopter log here pauses 140 s while disarmed - has a topic's rate times more).
 ISOLATED_MAX_ROWS = 2
 #: Topics with at least this many rows are periodic (the jump rule applies); sparser ones (events,
 #: arming) are only kept within the span of the periodic ones.
 PERIODIC_MIN_ROWS = 20
-#: Physical range of every column a columnar reader turns into a sample field.
-_FIELD_RANGES: dict[str, limits.Range] = {
-    "voltage_v": limits.VOLTAGE_V, "current_a": limits.CURRENT_A, "consumed_ah": limits.CONSUMED_AH,
-    "consumed_wh": limits.CONSUMED_WH, "pos_ned_m": limits.POSITION_M, "vel_ned_m_s": limits.VELOCITY_M_S,
-    "acc_ned_m_s2": limits.ACCEL_M_S2, "rates_frd_rad_s": limits.BODY_RATE_RAD_S,
-    "accel_frd_m_s2": limits.ACCEL_M_S2, "height_agl_m": limits.HEIGHT_AGL_M,
-    "alt_amsl_m": limits.ALTITUDE_AMSL_M, "lat_deg": limits.LATITUDE_DEG, "lon_deg": limits.LONGITUDE_DEG,
-    "airspeed_m_s": limits.AIRSPEED_M_S, "motor_outputs": limits.MOTOR_OUTPUT,
-}
+#: Physical range of every column a columnar reader turns into a sample field: the table the
+#: per-sample check uses (samples.validated_sample), applied here to whole columns.
+_FIELD_RANGES: dict[str, limits.Range] = {**samples._SCALAR_RANGES, **samples._VECTOR_RANGES,
+                                          **samples._PER_MOTOR_RANGES}
 
 
 def _outside(a: np.ndarray, rng: limits.Range) -> np.ndarray:
@@ -490,13 +486,15 @@ def _longest_nondecreasing(t: np.ndarray) -> np.ndarray:
 def _time_keep_mask(t: np.ndarray, drops: DropCounter, what: str, *, periodic: bool) -> np.ndarray:
     """Rows of one topic (file order) whose time can be trusted.
 
-    Refused: a time that is not finite or negative (boot clocks count up from 0); rows off the
-    topic's longest non-decreasing run (one topic is written in time order, so a corrupted stamp
-    steps back or ahead of its neighbours and leaves the run); for periodic topics, a run of at
-    most ``ISOLATED_MAX_ROWS`` rows after a forward jump of more than ``LOG_TIME_JUMP_S`` (a
-    corrupted stamp at the end of the run). Counted by reason in ``drops``.
+    Refused: a time that is not finite, negative (boot clocks count up from 0) or beyond
+    ``limits.VEHICLE_TIME_S``; rows off the topic's longest non-decreasing run (one topic is
+    written in time order, so a corrupted stamp steps back or ahead of its neighbours and leaves
+    the run); for periodic topics, a run of at most ``ISOLATED_MAX_ROWS`` rows after a forward
+    jump of more than ``CLOCK_JUMP_S`` (a corrupted stamp at the end of the run). Counted by
+    reason in ``drops``.
     """
-    keep = np.isfinite(t) & (t >= 0.0)
+    with np.errstate(invalid="ignore"):
+        keep = (t >= 0.0) & (t <= limits.VEHICLE_TIME_S.hi)  # NaN compares false
     drops.drop("time not finite or negative", what, int((~keep).sum()))
     idx = np.flatnonzero(keep)
     tt = t[idx]
@@ -506,7 +504,7 @@ def _time_keep_mask(t: np.ndarray, drops: DropCounter, what: str, *, periodic: b
         keep[idx[~on]] = False
         idx, tt = idx[on], tt[on]
     if periodic and len(tt) > ISOLATED_MAX_ROWS:
-        cuts = np.flatnonzero(np.diff(tt) > LOG_TIME_JUMP_S) + 1
+        cuts = np.flatnonzero(np.diff(tt) > CLOCK_JUMP_S) + 1
         if cuts.size:
             bounds = np.concatenate([[0], cuts, [len(tt)]])
             sizes = np.diff(bounds)
@@ -577,14 +575,14 @@ class _ColumnarSource(LogSource):
     # ---------------------------------------------------------------------- validation at the edge
     def _clean_times(self, topics: dict[str, _Topic]) -> dict[str, _Topic]:
         """Drop the rows of each topic whose time cannot be trusted (``_time_keep_mask``); the sparse
-        topics keep only rows within ``LOG_TIME_JUMP_S`` of the periodic topics' span."""
+        topics keep only rows within ``CLOCK_JUMP_S`` of the periodic topics' span."""
         keeps = {name: _time_keep_mask(tp.t_s, self.drops, name, periodic=len(tp.t_s) >= PERIODIC_MIN_ROWS)
                  for name, tp in topics.items()}
         spans = [(tp.t_s[keeps[k]].min(), tp.t_s[keeps[k]].max()) for k, tp in topics.items()
                  if len(tp.t_s) >= PERIODIC_MIN_ROWS and keeps[k].any()]
         if spans:
-            lo = min(a for a, _ in spans) - LOG_TIME_JUMP_S
-            hi = max(b for _, b in spans) + LOG_TIME_JUMP_S
+            lo = min(a for a, _ in spans) - CLOCK_JUMP_S
+            hi = max(b for _, b in spans) + CLOCK_JUMP_S
             for k, tp in topics.items():
                 if len(tp.t_s) < PERIODIC_MIN_ROWS:
                     out = keeps[k] & ((tp.t_s < lo) | (tp.t_s > hi))
@@ -1166,7 +1164,11 @@ class DataFlashSource(_ColumnarSource):
                     break
             r = _asof(rc, t, used, age)
             pwm = np.stack([r[k] for k in used], axis=1) if used else np.zeros((n, 0))
-            c["motor_outputs"] = np.where(pwm > 0, md.pwm_us_to_unit(np.nan_to_num(pwm)), np.nan)
+            # 0 us: channel off (unknown); outside the PWM range: garbage, not full or idle throttle.
+            bad = (pwm != 0) & _outside(pwm, limits.SERVO_PWM_US)
+            self.drops.drop("RCOU pwm out of range", f"[{limits.SERVO_PWM_US.lo:g}, {limits.SERVO_PWM_US.hi:g}] us",
+                            int(bad.sum()))
+            c["motor_outputs"] = np.where((pwm > 0) & ~bad, md.pwm_us_to_unit(np.nan_to_num(pwm)), np.nan)
         else:
             self._lacks["motor_outputs"] = "no RCOU records"
         for k in ("esc_rpm", "esc_voltage_v", "esc_current_a"):

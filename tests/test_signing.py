@@ -277,10 +277,10 @@ def _sim_with_mission(udp: int, key: bytes | None):
 
 
 @pytest.mark.parametrize("service_signs", [True, False])
-def test_mission_download_from_a_signing_vehicle(tmp_path, service_signs):
+def test_mission_download_from_a_signing_vehicle(tmp_path, caplog, service_signs):
     """The simulator's MAVLink face with signing on: the signed service downloads the mission into the engine
     and the vehicle refuses none of its requests; an unsigned service's requests are refused (the issue's
-    "mission download fails forever")."""
+    "mission download fails forever"), and it says once why."""
     udp = netutil.free_port(socket.SOCK_DGRAM)
     items, face, runner = _sim_with_mission(udp, KEY)
     svc = Service(ServiceConfig(mavlink=f"udpin:127.0.0.1:{udp}", profile="generic-1500", zenoh_enabled=False,
@@ -299,6 +299,8 @@ def test_mission_download_from_a_signing_vehicle(tmp_path, service_signs):
         else:
             assert stepping_until(lambda: face.rejected_signature_count >= 2)
             assert svc.vehicles["1"].engine.plan is None
+        hints = [r for r in caplog.records if "signs its MAVLink frames" in r.getMessage()]
+        assert len(hints) == (0 if service_signs else 1)
     finally:
         runner.stop()
         runner.join(5)

@@ -292,6 +292,7 @@ class LiveSource:
         self.signing = None
         self.n_rejected_signature = 0
         self.signature_drops = DropCounter(f"{url}: MAVLink signing", clock=clock, logger=log)
+        self._signing_vehicles: set[int] = set()  # without a key: system ids seen signing (told once)
         self._last_rx: dict[str, float] = {}  # vehicle -> clock() of its last message
         self._pending: list[TelemetrySample] = []  # samples decoded while inside download_mission
         self._downloads: dict[int, MissionDownload] = {}  # in progress, by system id
@@ -605,6 +606,7 @@ class LiveSource:
         """Signing on: count and drop a frame refused for its signature, and an unsigned one that pymavlink
         passes (a message id unknown to the dialect is returned before its signature is checked)."""
         if self.signing is None:
+            self._hint_signing_vehicle(msg)
             return False
         if msig.is_signature_refusal(msg):
             self._count_refused(bytes(getattr(msg, "data", b"")))
@@ -615,6 +617,18 @@ class LiveSource:
         else:
             return False
         return True
+
+    def _hint_signing_vehicle(self, msg) -> None:
+        """No key, but a vehicle signs its frames: say once (per system id) what that costs."""
+        if msg.get_type() == "BAD_DATA":
+            return
+        sysid = msg.get_srcSystem()
+        if sysid in self._signing_vehicles or msig.unsigned_frame(msg.get_msgbuf()):
+            return
+        self._signing_vehicles.add(sysid)
+        log.warning("%s: vehicle %d signs its MAVLink frames but no signing key is set (--signing-key-file): "
+                    "they are decoded unchecked, and it refuses our unsigned requests (mission download)",
+                    self.url, sysid)
 
     def _count_refused(self, frame: bytes, reason: str | None = None) -> None:
         """One frame refused by signing: counted by reason (unsigned / bad signature: wrong key, replayed

@@ -3,8 +3,6 @@ does not restart-loop on a configuration error such as a missing serial device."
 from __future__ import annotations
 
 import configparser
-import subprocess
-import sys
 from pathlib import Path
 
 from powersvc.adapters import zenoh_out as zo
@@ -40,19 +38,9 @@ def test_unit_keeps_state_and_does_not_restart_on_exit_2():
     u = _unit()
     svc = u["Service"]
     assert svc["StateDirectory"] == "powersvc"
+    # exit 2 = bad configuration, e.g. a missing serial device (tests/test_serial_link.py): no restart
     assert svc["Restart"] == "on-failure" and svc["RestartPreventExitStatus"] == "2"
     # a crash loop is bounded: StartLimitBurst starts within StartLimitIntervalSec, RestartSec apart
     burst, interval_s, restart_s = int(u["Unit"]["StartLimitBurst"]), float(u["Unit"]["StartLimitIntervalSec"]), \
         float(svc["RestartSec"])
     assert burst * restart_s < interval_s
-
-
-def test_missing_serial_device_is_one_line_and_exit_2(tmp_path):
-    """What the unit does not restart on: `powersvc run` on a serial device that is not there."""
-    missing = tmp_path / "ttyACM9"
-    proc = subprocess.run([sys.executable, "-m", "powersvc", "run", "--mavlink", f"{missing},57600",
-                           "--profile", "generic-1500", "--no-zenoh", "--no-state"],
-                          capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 2
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and str(missing) in lines[0]

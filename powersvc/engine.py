@@ -44,7 +44,9 @@ from .core import limits
 from .core import rotor_model as rm
 from .core.limits import DropCounter, Range
 from .core.profile import Profile
-from .estimation.battery_ekf import KP, BatteryEKF
+from .core.units import S_PER_H
+from .estimation import pack_state as ps
+from .estimation.battery_ekf import KP, MAX_GAP_S, BatteryEKF
 from .estimation.kinematics import KinematicFilter, states_from_rows
 from .prediction import predictor as pred
 from .prediction.record import (POWER_SCHEMA, STATE_SCHEMA, Band, OutputLimits, Prediction, checked, implausible,
@@ -230,6 +232,14 @@ class VehicleEngine:
         self._run_t = math.nan             # engine time of the state it ran from
         self._state_gen = 0                # +1 per sample consumed, reboot, mission change
         self._run_gen = -1                 # _state_gen of the state the kept run is from
+        # Pack state across restarts (offer_pack_state): the candidate waits for the first plausible voltage.
+        self._pack_candidate: ps.PackState | None = None
+        self._pack_candidate_age_s = math.nan
+        self._pack_same_boot = False       # the first sample's clock went on from the candidate's
+        self._battery_serial: str | None = None
+        #: What the last restore took (pack_state.RestoreKind) and why.
+        self.pack_restore = ps.RestoreKind.NONE
+        self.pack_restore_reason = "no saved state offered"
 
     # ------------------------------------------------------------------ input
     @property
@@ -264,6 +274,12 @@ class VehicleEngine:
         if not math.isfinite(self._t0_vehicle):
             self._t0_vehicle = t_vehicle
             self._t_last_vehicle = t_vehicle
+            if self._same_boot_as_candidate(t_vehicle):
+                # The vehicle clock goes on from the saved state's: so does the engine clock (t_s).
+                c = self._pack_candidate
+                self._pack_same_boot = True
+                self._t0_vehicle, self._t_offset = c.vehicle_t_s, c.t_s
+                return (t_vehicle - c.vehicle_t_s) + c.t_s
             return 0.0
         if new_segment:
             # Continue the engine clock from where it was (gap unknown: assume none).
@@ -315,8 +331,7 @@ class VehicleEngine:
             self.measured_window.clear()
             keep = False
             if self.ekf.initialized and math.isfinite(v) and math.isfinite(i):
-                innov = self.ekf.innovation_v(v, i)
-                keep = abs(innov) < REBOOT_VOLTAGE_GATE_SIGMA * self.ekf.innovation_sigma_v(i)
+                keep = self._voltage_continuous(v, i)
             elif self.ekf.initialized:
                 keep = True  # nothing says the pack changed; the next voltage is gated anyway
             log.warning("vehicle %s: new clock segment (%s, vehicle clock %+.1f s, not integrated); battery filter %s",
@@ -401,8 +416,11 @@ class VehicleEngine:
         # A battery measurement repeated by a sample of another message is fused once (the filter
         # would otherwise count it as several independent measurements and grow overconfident).
         bt = float(sample.battery_t_s)
+        self._note_battery_serial(sample.battery_serial)
         if not (math.isfinite(bt) and bt == self._last_battery_t):
-            self.ekf.step(t, v, i, self._model_w if carrying else math.nan)
+            if not (self._pack_candidate is not None and math.isfinite(v) and not self.ekf.initialized
+                    and self._restore_pack(t, sample, v, i)):
+                self.ekf.step(t, v, i, self._model_w if carrying else math.nan)
         self._last_battery_t = bt
         self.model_window.add(t, self._model_w)
         # Peaks from the measured power (what pulls the voltage down; the model's derived accelerations
@@ -483,6 +501,10 @@ class VehicleEngine:
         converged = ekf.converged
         if not converged:
             flags.append("not_converged")
+        if self.pack_restore == ps.RestoreKind.FULL:
+            flags.append("pack_state_restored")
+        elif self.pack_restore == ps.RestoreKind.PRIOR:
+            flags.append("pack_prior_restored")
         if not self.capacity_configured:
             flags.append("capacity_estimated")
         x = ekf.x
@@ -666,5 +688,115 @@ class VehicleEngine:
                               "flags": sorted(self._last_kin_flags), "resets": self.kin.resets},
                "counters": dict(self.counters),
                "drops": dict(self.drops.counts),
+               "pack_state": {"restored": self.pack_restore, "reason": self.pack_restore_reason},
                "mission": None if self.plan is None else {"waypoints": len(self.plan.waypoints)}}
         return out
+
+    # ------------------------------------------------------------------ pack state across restarts
+    def _voltage_continuous(self, voltage_v: float, current_a: float) -> bool:
+        """The voltage fits the battery filter's prediction of it (|innovation| below
+        ``REBOOT_VOLTAGE_GATE_SIGMA`` of its sigma): the same pack. Used across reboots and restores."""
+        innov = self.ekf.innovation_v(voltage_v, current_a)
+        return abs(innov) < REBOOT_VOLTAGE_GATE_SIGMA * self.ekf.innovation_sigma_v(current_a)
+
+    def offer_pack_state(self, state: ps.PackState, *, age_s: float) -> bool:
+        """A saved pack state (``age_s`` old, wall clock) to restore from, before the first sample.
+        Refused at once (False, logged) when it is of another vehicle or pack configuration; else
+        kept until the first plausible voltage decides what it restores (pack_state module docstring)."""
+        b = self.profile.battery
+        why = ps.identity_mismatch(state, vehicle=self.vehicle, profile=self.profile.name,
+                                   cells_series=b.cells_series, chemistry=b.chemistry,
+                                   nominal_capacity_ah=b.capacity_ah)
+        if why is None and math.isfinite(self._t0_vehicle):
+            why = "offered after the first sample"
+        if why is not None:
+            log.warning("vehicle %s: saved pack state ignored: %s", self.vehicle, why)
+            self.pack_restore_reason = f"saved state ignored: {why}"
+            return False
+        self._pack_candidate, self._pack_candidate_age_s = state, float(age_s)
+        self.pack_restore_reason = "saved state offered, waiting for the first voltage"
+        return True
+
+    def _same_boot_as_candidate(self, t_vehicle: float) -> bool:
+        c = self._pack_candidate
+        return (c is not None and self._pack_candidate_age_s <= ps.PACK_STATE_MAX_AGE_S
+                and math.isfinite(c.vehicle_t_s) and math.isfinite(c.t_s)
+                and t_vehicle >= c.vehicle_t_s - REBOOT_BACKSTEP_S)
+
+    def _restore_gap(self, c: ps.PackState, t: float, sample: TelemetrySample) -> tuple[float, float]:
+        """The gap since the saved state (s) and the mean current over it (A, NaN: unknown). Same boot:
+        the vehicle clock's gap and the autopilot's charge counter; else the wall-clock age, load unknown."""
+        if not self._pack_same_boot:
+            return max(self._pack_candidate_age_s, 0.0), math.nan
+        gap = max(t - c.t_s, 0.0)
+        dq_ah = float(sample.consumed_ah) - c.consumed_ah
+        ok = gap > 0 and math.isfinite(dq_ah) and dq_ah >= 0   # a counter that went back was reset: unknown
+        return gap, (dq_ah * S_PER_H / gap if ok else math.nan)
+
+    def _restore_pack(self, t: float, sample: TelemetrySample, v: float, i: float) -> bool:
+        """Decide on the offered pack state at the first plausible voltage. Returns True when the
+        battery filter took this sample already (a fresh initialisation under restored priors)."""
+        c, age = self._pack_candidate, self._pack_candidate_age_s
+        self._pack_candidate = None
+        serial = sample.battery_serial
+        gap, i_gap = self._restore_gap(c, t, sample)
+        if ps.serials_differ(c.battery_serial, serial):
+            why = f"battery serial {serial!r}, the saved state's is {c.battery_serial!r}"
+        elif not age <= ps.PACK_STATE_MAX_AGE_S:
+            why = f"saved {age:.0f} s ago (more than {ps.PACK_STATE_MAX_AGE_S:.0f} s)"
+        elif not gap <= MAX_GAP_S:  # a vehicle clock far ahead: another boot taken for this one
+            why = f"{gap:.0f} s of vehicle clock since the saved state (more than {MAX_GAP_S:.0f} s)"
+        elif not math.isfinite(i):
+            why = "no current to check the voltage against"
+        else:
+            self.ekf.import_state(c.x, c.P, t_s=t - gap, last_current_a=c.last_current_a, loaded_s=c.loaded_s)
+            self.ekf.bridge_gap(t, i_gap)
+            if self._voltage_continuous(v, i):
+                self.pack_restore = ps.RestoreKind.FULL
+                self.pack_restore_reason = (f"same pack: {v:.2f} V fits the saved state after {gap:.0f} s "
+                                            f"({'charge counter' if math.isfinite(i_gap) else 'load unknown'})")
+                self._battery_serial = self._battery_serial or c.battery_serial
+                self.counters["pack_state_restores"] = self.counters.get("pack_state_restores", 0) + 1
+                log.info("vehicle %s: pack state restored (saved %.0f s ago): SoC %.3f, capacity %.3f Ah, "
+                         "R0 %.4f ohm", self.vehicle, age, self.ekf.soc, self.ekf.capacity_ah, self.ekf.r0_ohm)
+                return False
+            predicted = v - self.ekf.innovation_v(v, i)
+            why = f"{v:.2f} V does not fit the saved state's {predicted:.2f} V (another or recharged pack)"
+            self.ekf.reset()
+        self.ekf.step(t, v, i)  # initialised from this voltage, as on a first start
+        prior = ps.prior_from_state(c, same_battery=ps.serials_match(c.battery_serial, serial))
+        self.ekf.apply_prior(capacity_ah=prior.capacity_ah, r0_ohm=prior.r0_ohm, k_p=prior.k_p)
+        taken = [n for n, p in (("capacity", prior.capacity_ah), ("R0", prior.r0_ohm), ("k_p", prior.k_p)) if p]
+        self.pack_restore = ps.RestoreKind.PRIOR if taken else ps.RestoreKind.NONE
+        self.pack_restore_reason = f"{why}; SoC from the voltage, prior of the saved state: {', '.join(taken) or 'none'}"
+        log.warning("vehicle %s: saved pack state not restored in full: %s", self.vehicle, self.pack_restore_reason)
+        return True
+
+    def _note_battery_serial(self, serial: str | None) -> None:
+        """A battery serial that changes is another pack: the battery filter starts again."""
+        if serial is None or serial == self._battery_serial:
+            return
+        if self._battery_serial is not None and self.ekf.initialized:
+            log.warning("vehicle %s: battery serial %r -> %r: another pack, battery filter re-initialised",
+                        self.vehicle, self._battery_serial, serial)
+            self.ekf.reset()
+            self.counters["battery_reinit"] += 1
+            self.pack_restore = ps.RestoreKind.NONE
+            self.pack_restore_reason = "battery serial changed"
+        self._battery_serial = serial
+
+    def export_pack_state(self, *, unix_s: float) -> ps.PackState | None:
+        """The learned pack state now, for a later restart (None before the battery filter started).
+        ``unix_s``: the wall clock (UNIX time) to stamp it with (the service's clock; this module has none)."""
+        e = self.ekf.export_state()
+        if e is None:
+            return None
+        s = self._last
+        b = self.profile.battery
+        # the vehicle clock at the filter's time (the filter may lag the engine by a non-battery sample)
+        vehicle_t = self._t_last_vehicle - (self._t_engine - e["t_s"])
+        return ps.PackState(vehicle=self.vehicle, profile=self.profile.name, cells_series=b.cells_series,
+                            chemistry=b.chemistry, nominal_capacity_ah=b.capacity_ah,
+                            battery_serial=self._battery_serial, saved_unix_s=float(unix_s), t_s=e["t_s"],
+                            vehicle_t_s=vehicle_t, consumed_ah=float(s.consumed_ah) if s is not None else math.nan,
+                            last_current_a=e["last_current_a"], loaded_s=e["loaded_s"], x=e["x"], P=e["P"])

@@ -66,6 +66,8 @@ class TelemetrySample:
     autopilot_remaining: float = NAN
     #: Autopilot's own time-remaining estimate in s (NaN when 0 = unknown).
     autopilot_time_remaining_s: float = NAN
+    #: Serial number of the (primary) battery where MAVLink gives one (SMART_BATTERY_INFO), None unknown.
+    battery_serial: str | None = None
     # --- kinematics ----------------------------------------------------------------------
     pos_ned_m: tuple[float, float, float] = field(default_factory=_nan3)
     vel_ned_m_s: tuple[float, float, float] = field(default_factory=_nan3)

@@ -80,6 +80,11 @@ REFRESH_LEAD_INTERVALS = 2.0
 BURST_S = 0.005
 #: Smoothing factor of the per-vehicle telemetry interval estimate (exponential moving average).
 INTERVAL_EWMA_ALPHA = 0.1
+#: Wall-clock interval between two saves of a vehicle's pack state (disk and Zenoh ``pack_state``), s.
+#: What a crash loses is bridged on restart (the autopilot's charge counter covers the SoC); the learned
+#: capacity and R0 move by far less than their sigma in 15 s (battery_ekf random walks). ~2 KB per
+#: save: 4 per minute is no load on an SD card or a radio link.
+PACK_STATE_SAVE_INTERVAL_S = 15.0
 #: Longest single wait for input in the loop (s): bounds how late the stop flag, heartbeats and
 #: mission-download timers are looked at.
 POLL_MAX_S = 0.05
@@ -294,6 +299,7 @@ class _Vehicle:
     interval_s: float = math.nan                    # telemetry interval (EWMA, bursts merged)
     n_idle_runs: int = 0                            # forward-model runs in idle time ...
     n_inline_runs: int = 0                          # ... and on the publish path (none idle since the last)
+    next_pack_save: float = 0.0                     # wall clock the pack state is saved next at
 
     def note_arrival(self, now: float) -> None:
         if math.isfinite(self.last_rx):
@@ -373,6 +379,8 @@ class Service:
             self.companion = CompanionOutputs(self._write_link, clock=clock, signing=getattr(source, "signing", None))
         self._hooked_conn = None
         self._mission_totals: dict[str, int] = {}
+        self._unix_clock: Callable[[], float] = time.time  # stamps and ages of saved pack states
+        self.state_store, self.pack_feed = self._open_pack_state(config)
         self.n_samples = 0
         self.n_ticks = 0
         #: Vehicles evicted after a silence of ``evict_after_s`` (each published once as gone).
@@ -426,7 +434,60 @@ class Service:
                 if comp is not None:
                     v.outputs.append(comp)
             log.info("vehicle %s: engine started (profile %s)", vehicle, self.profile.name)
+            self._offer_pack_state(v)
         return v
+
+    # ------------------------------------------------------------------ pack state across restarts
+    def _open_pack_state(self, config: ServiceConfig) -> tuple[Any, Any]:
+        """The state store (``--state-dir``) and, with Zenoh, the feed of other instances' pack states.
+        Without a state directory neither (``--no-state``); the pack state is still published on Zenoh."""
+        if config.state_dir is None:
+            return None, None
+        from powersvc.adapters.state_store import StateStore, StateStoreError
+
+        try:
+            store = StateStore(config.state_dir)
+        except StateStoreError as exc:
+            log.warning("pack state not kept on disk: %s", exc)
+            store = None
+        feed = self.zenoh.pack_state_feed() if hasattr(self.zenoh, "pack_state_feed") else None
+        return store, feed
+
+    def _offer_pack_state(self, v: _Vehicle) -> None:
+        """Give a new vehicle's engine the newest saved pack state (disk or another instance on Zenoh);
+        the engine decides with the telemetry what it restores."""
+        v.next_pack_save = self._clock() + PACK_STATE_SAVE_INTERVAL_S
+        if not hasattr(v.engine, "offer_pack_state") or (self.state_store is None and self.pack_feed is None):
+            return
+        from powersvc.estimation.pack_state import PackState, PackStateError, newest
+
+        states = self.state_store.load(v.vehicle) if self.state_store is not None else []
+        rec = self.pack_feed.latest(v.vehicle) if self.pack_feed is not None else None
+        if rec is not None:
+            try:
+                states.append(PackState.from_json(rec))
+            except PackStateError as exc:
+                log.warning("vehicle %s: pack state from Zenoh ignored: %s", v.vehicle, exc)
+        best = newest(states)
+        if best is not None:
+            v.engine.offer_pack_state(best, age_s=self._unix_clock() - best.saved_unix_s)
+
+    def save_pack_state(self, v: _Vehicle) -> None:
+        """Save the vehicle's pack state now: to disk (background write) and on Zenoh."""
+        export = getattr(v.engine, "export_pack_state", None)
+        state = export(unix_s=self._unix_clock()) if export is not None else None
+        if state is None:
+            return
+        if self.state_store is not None:
+            self.state_store.save_later(state)
+        if v.zenoh is not None:
+            v.zenoh.publish_pack_state(state.to_json())
+
+    def _save_pack_states_due(self, now: float) -> None:
+        for v in self.vehicles.values():
+            if now >= v.next_pack_save:
+                v.next_pack_save = now + PACK_STATE_SAVE_INTERVAL_S
+                self.save_pack_state(v)
 
     def _maybe_download_mission(self, v: _Vehicle, now: float) -> None:
         """Start, or collect, the vehicle's mission download (it runs inside the source's poll: the
@@ -528,6 +589,7 @@ class Service:
         elif self.companion is not None:
             self.companion.tick()
         now = self._clock()
+        self._save_pack_states_due(now)
         for v in list(self.vehicles.values()):
             self._maybe_download_mission(v, now)
         self._evict_silent(now)
@@ -667,7 +729,14 @@ class Service:
         self._stop.set()
 
     def close(self) -> None:
-        """Undeclare liveliness tokens and publishers, close Zenoh (if ours) and the link."""
+        """Save the pack states, undeclare liveliness tokens and publishers, close Zenoh (if ours) and the link."""
+        for v in self.vehicles.values():
+            self.save_pack_state(v)
+        if self.state_store is not None:
+            self.state_store.close()
+        if self.pack_feed is not None:
+            self.pack_feed.close()
+            self.pack_feed = None
         if self.zenoh is not None:
             if self._own_zenoh:
                 self.zenoh.close()

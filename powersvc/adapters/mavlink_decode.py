@@ -257,6 +257,7 @@ class SampleAssembler:
             mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: self._servo_output_raw,
             mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: self._mission_current,
             mavlink.MAVLINK_MSG_ID_VFR_HUD: self._vfr_hud,
+            mavlink.MAVLINK_MSG_ID_SMART_BATTERY_INFO: self._battery_info,
         }
         #: Range checks run before a message changes anything: a reason (drop key) or None.
         self._checks: dict[int, Callable[[Any], str | None]] = {
@@ -272,6 +273,8 @@ class SampleAssembler:
             mavlink.MAVLINK_MSG_ID_RAW_IMU: _check_mg_imu,
             mavlink.MAVLINK_MSG_ID_VFR_HUD: _check_vfr_hud,
         }
+        if hasattr(mavlink, "MAVLINK_MSG_ID_BATTERY_INFO"):  # development.xml; not in every dialect build
+            self._handlers[mavlink.MAVLINK_MSG_ID_BATTERY_INFO] = self._battery_info
         self._reset()
 
     @property
@@ -419,6 +422,19 @@ class SampleAssembler:
                                               limits.AUTOPILOT_TIME_REMAINING_S)
         v["battery_t_s"] = self._t_msg
         return True
+
+    def _battery_info(self, m) -> bool:
+        # SMART_BATTERY_INFO / BATTERY_INFO serial_number: char[16] / char[32], "" or all NUL = not given.
+        if getattr(m, "id", 0) != 0:
+            return False  # only the primary battery, as BATTERY_STATUS
+        sn = getattr(m, "serial_number", "")
+        if isinstance(sn, bytes):
+            sn = sn.decode("utf-8", errors="replace")
+        elif isinstance(sn, int):  # int32 in MAVLink before the char[16] change; 0 = not given
+            sn = str(sn) if sn > 0 else ""
+        sn = str(sn).replace("\x00", "").strip()
+        self._v["battery_serial"] = sn if sn and sn.isprintable() else None
+        return False
 
     def _attitude(self, m) -> bool:
         self._v["q_wxyz"] = euler_zyx_to_quat_wxyz(m.roll, m.pitch, m.yaw)

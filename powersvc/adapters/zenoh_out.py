@@ -7,6 +7,9 @@ Key expressions, for vehicle ``<v>`` (MAVLink system id, or a log's name):
 * ``powersvc/<v>/power`` - measured and model power, per rotor (``powersvc/power/v1``), same;
 * ``powersvc/<v>/state`` - filter state and uncertainty (``powersvc/state/v1``), same, and a queryable
   answering ``get`` with the latest state;
+* ``powersvc/<v>/pack_state`` - the learned pack state (``powersvc/pack_state/v1``), same, published at
+  each save of it (docs/service.md "Pack state across restarts"); a standby instance subscribes to it
+  (:class:`PackStateFeed`);
 * ``powersvc/<v>/profile`` - queryable answering with the vehicle profile (``powersvc/profile/v1``);
 * ``powersvc/<v>/alive`` - liveliness token, present while the service serves the vehicle (undeclared
   at shutdown, and when the vehicle is evicted after its last record, flagged ``gone``).
@@ -34,13 +37,14 @@ import zenoh
 import zenoh.ext
 
 from powersvc.config import ZenohOptions
+from powersvc.estimation.pack_state import PACK_STATE_SCHEMA
 from powersvc.prediction.record import POWER_SCHEMA, PREDICTION_SCHEMA, STATE_SCHEMA, Prediction
 
 log = logging.getLogger(__name__)
 
 KEY_ROOT = "powersvc"
 PROFILE_SCHEMA = "powersvc/profile/v1"
-TOPICS = ("prediction", "power", "state")
+TOPICS = ("prediction", "power", "state", "pack_state")
 #: Samples each advanced publisher keeps for late joiners: the latest record is all a display needs.
 CACHE_SAMPLES = 1
 #: Characters Zenoh reserves in a key chunk (wildcards, separators, verbatim marker, selector syntax).
@@ -269,7 +273,8 @@ class VehiclePublisher:
         self._profile_json = dumps(profile_record(profile)) if profile is not None else None
         self._closed = False
         self.n_published = {t: 0 for t in TOPICS}
-        schemas = {"prediction": PREDICTION_SCHEMA, "power": POWER_SCHEMA, "state": STATE_SCHEMA}
+        schemas = {"prediction": PREDICTION_SCHEMA, "power": POWER_SCHEMA, "state": STATE_SCHEMA,
+                   "pack_state": PACK_STATE_SCHEMA}
         self._pubs: dict[str, Any] = {}
         self._queryables: list[Any] = []
         self._token = None
@@ -287,7 +292,8 @@ class VehiclePublisher:
         except zenoh.ZError as exc:
             self.close()
             raise ZenohOutputError(f"cannot declare Zenoh entities for vehicle {vehicle}: {exc}") from exc
-        log.info("zenoh: publishing powersvc/%s/{prediction,power,state}, queryables state/profile, token alive",
+        log.info("zenoh: publishing powersvc/%s/{prediction,power,state,pack_state}, queryables state/profile, "
+                 "token alive",
                  self.vehicle)
 
     # --- publish ----------------------------------------------------------------------------------
@@ -318,6 +324,10 @@ class VehiclePublisher:
             self._latest_state = text
         self._put_text("state", text)
         return rec
+
+    def publish_pack_state(self, record: Mapping[str, Any]) -> None:
+        """The learned pack state (``PackState.to_json()``), for a standby instance."""
+        self._put("pack_state", record)
 
     def _put(self, topic: str, rec: Mapping[str, Any]) -> None:
         self._put_text(topic, dumps(rec))
@@ -389,6 +399,10 @@ class ZenohOutput:
         if pub is not None:
             pub.close()
 
+    def pack_state_feed(self) -> "PackStateFeed":
+        """A subscriber to every vehicle's ``pack_state`` on this session (see :class:`PackStateFeed`)."""
+        return PackStateFeed(self.session)
+
     def close(self) -> None:
         if self._closed:
             return
@@ -455,6 +469,42 @@ def subscribe(session: zenoh.Session, key_expr: str, callback: Callable[[Receive
     # every run). A publisher that appears after the subscriber is received live anyway.
     hist = zenoh.ext.HistoryConfig(detect_late_publishers=False, max_samples=CACHE_SAMPLES) if history else None
     return zenoh.ext.declare_advanced_subscriber(session, key_expr, on_sample, history=hist)
+
+
+class PackStateFeed:
+    """The latest ``powersvc/<v>/pack_state`` record of every vehicle another instance publishes: a
+    standby's restore candidates. Records are kept as received (JSON objects); the service checks them
+    (``PackState.from_json``, then the engine's fit check). Only records whose ``vehicle`` matches the
+    key's are kept. A standby must be subscribed before the primary dies: the primary's cache goes
+    with it (a Zenoh storage on ``powersvc/*/pack_state`` keeps the last one beyond that)."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self._lock = threading.Lock()
+        self._latest: dict[str, dict[str, Any]] = {}
+        self.n_received = 0
+        self.n_ignored = 0
+        self._sub = subscribe(session, f"{KEY_ROOT}/*/pack_state", self._on_record)
+
+    def _on_record(self, r: Received) -> None:
+        vehicle = r.key.split("/")[1]
+        rec = r.record
+        if r.kind != "put" or not isinstance(rec, dict) or rec.get("vehicle") != vehicle:
+            self.n_ignored += 1
+            return
+        with self._lock:
+            self._latest[vehicle] = rec
+            self.n_received += 1
+
+    def latest(self, vehicle: str) -> dict[str, Any] | None:
+        with self._lock:
+            rec = self._latest.get(str(vehicle))
+        return None if rec is None else dict(rec)
+
+    def close(self) -> None:
+        try:
+            self._sub.undeclare()
+        except zenoh.ZError as exc:  # session already closed
+            log.debug("pack_state subscriber undeclare failed: %s", exc)
 
 
 def watch_liveliness(session: zenoh.Session, key_expr: str, callback: Callable[[str, bool], None]):

@@ -320,6 +320,64 @@ class BatteryEKF:
         log.info("battery EKF init: V=%.3f I=%.2f -> SoC %.3f +- %.3f (%s), Q prior %.3f +- %.3f Ah",
                  voltage_v, current_a, soc0, sig_soc, "rest" if at_rest else "loaded", self.q0_ah, self.q0_sigma_ah)
 
+    # ------------------------------------------------------------------ export / import (pack state)
+    def export_state(self) -> dict | None:
+        """What a restart needs to go on: state, covariance (symmetrised), time, last current and the
+        loaded time of the convergence test. None before initialisation."""
+        if not self.initialized:
+            return None
+        P = 0.5 * (self.kf.P + self.kf.P.T)
+        return {"x": tuple(float(v) for v in self.kf.x[:, 0]), "P": tuple(tuple(float(v) for v in r) for r in P),
+                "t_s": self.t_s, "last_current_a": self._last_current_a, "loaded_s": self.stats.loaded_s}
+
+    def import_state(self, x, P, *, t_s: float, last_current_a: float = math.nan, loaded_s: float = 0.0) -> None:
+        """Take a saved state as the filter's own, at filter time ``t_s`` (see ``bridge_gap``)."""
+        x = np.asarray(x, dtype=float).reshape(DIM_X, 1)
+        P = np.asarray(P, dtype=float).reshape(DIM_X, DIM_X)
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(P))):
+            raise ValueError("imported battery state is not finite")
+        self.reset()
+        self.kf.x = x.copy()
+        self.kf.P = 0.5 * (P + P.T)
+        self.kf.R = np.array([[self.voltage_sigma_v**2]])
+        self._clamp()
+        self._condition()
+        self.initialized = True
+        self.t_s = float(t_s)
+        self._last_current_a = float(last_current_a)
+        self.stats.loaded_s = float(loaded_s)
+
+    def bridge_gap(self, t_s: float, mean_current_a: float = math.nan) -> None:
+        """Predict over a gap without samples up to ``t_s``: with the mean current over it when known
+        (an autopilot charge counter), else the held last current with the unknown-load noise of
+        ``predict``. Pieces of at most ``MAX_DT_S``, as ``step`` does."""
+        remaining = float(t_s) - self.t_s
+        while remaining > 1e-9:
+            h = min(remaining, MAX_DT_S)
+            self.predict(h, mean_current_a)
+            remaining -= h
+        self.t_s = max(self.t_s, float(t_s))
+        if math.isfinite(mean_current_a):
+            self._last_current_a = float(mean_current_a)
+
+    def apply_prior(self, *, capacity_ah: tuple[float, float] | None = None,
+                    r0_ohm: tuple[float, float] | None = None, k_p: tuple[float, float] | None = None) -> None:
+        """Replace the priors of the freshly initialised filter by (mean, sigma) pairs from an earlier
+        estimate (cross-covariances zero, as in ``initialize``)."""
+        if not self.initialized:
+            raise RuntimeError("apply_prior needs an initialised filter")
+        for idx, pr in ((Q, capacity_ah), (R0, r0_ohm), (KP, k_p)):
+            if pr is None:
+                continue
+            mean, sig = float(pr[0]), float(pr[1])
+            if not (math.isfinite(mean) and math.isfinite(sig) and sig > 0):
+                continue
+            self.kf.x[idx, 0] = mean
+            self.kf.P[idx, :] = 0.0
+            self.kf.P[:, idx] = 0.0
+            self.kf.P[idx, idx] = sig * sig
+        self._clamp()
+
     def reset(self) -> None:
         self.initialized = False
         self.t_s = math.nan

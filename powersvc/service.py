@@ -480,8 +480,9 @@ class Service:
             return
         if self.state_store is not None:
             self.state_store.save_later(state)
-        if v.zenoh is not None:
-            v.zenoh.publish_pack_state(state.to_json())
+        publish = getattr(v.zenoh, "publish_pack_state", None)  # (a test's stand-in publisher may lack it)
+        if publish is not None:
+            publish(state.to_json())
 
     def _save_pack_states_due(self, now: float) -> None:
         for v in self.vehicles.values():

@@ -1,0 +1,266 @@
+"""Pack state across restarts through the real service: `powersvc run` subprocesses fed over loopback UDP
+by the simulator (hovering, a real discharge, the capacity learned with --capacity-unknown).
+
+One flight, four restarts in order (the learning takes most of the time, so they share it):
+
+1. kill -9 mid-flight and restart on the same state directory: capacity and R0 within their sigma of
+   before, with the learned sigma, SoC and t_s continuous;
+2. a standby instance (its own, empty state directory) takes the vehicle over from the Zenoh
+   ``pack_state`` of the primary after a kill -9 of the primary;
+3. a new, full pack after an autopilot reboot is not taken for the old one.
+
+A UDP relay between the simulator and the services plays the MAVLink router that switches the link
+from one instance to the other. Zenoh: loopback TCP, multicast scouting off, explicit endpoints.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+import netutil
+from powersvc.adapters import zenoh_out as zo
+from powersvc.config import ZenohOptions
+from powersvc.estimation.battery_ekf import CAPACITY_UNCONFIGURED_REL_SIGMA, SOC_LOADED_SIGMA
+
+PROFILE = "generic-1500"
+#: Simulated seconds per wall second: a minute of hover in ~6 s.
+SPEEDUP = 10.0
+#: Hover starts at this SoC: on the steep part of the LiPo OCV curve the capacity is learned in minutes.
+INITIAL_SOC = 0.45
+WAIT_S = 60.0
+DOCS = Path(__file__).resolve().parents[1] / "docs" / "schema.md"
+
+
+class Relay:
+    """UDP relay simulator <-> one service at a time (the MAVLink router that fails over)."""
+
+    def __init__(self) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.05)
+        self.port = self.sock.getsockname()[1]
+        self.target: tuple[str, int] | None = None
+        self.sim_addr = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="relay", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except socket.timeout:
+                continue
+            except OSError:
+                return
+            try:
+                if addr == self.target:
+                    if self.sim_addr is not None:
+                        self.sock.sendto(data, self.sim_addr)
+                else:
+                    self.sim_addr = addr
+                    if self.target is not None:
+                        self.sock.sendto(data, self.target)
+            except OSError:
+                pass  # the service is down (ICMP port unreachable): the router drops it
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2)
+        self.sock.close()
+
+
+class Records:
+    """Every Zenoh record the services publish, as (wall time, key, record)."""
+
+    def __init__(self, session) -> None:
+        self.lock = threading.Lock()
+        self.got: list[tuple[float, str, dict]] = []
+        self.sub = zo.subscribe(session, "powersvc/**", self._on)
+
+    def _on(self, r: zo.Received) -> None:
+        if isinstance(r.record, dict):
+            with self.lock:
+                self.got.append((time.monotonic(), r.key, r.record))
+
+    def of(self, topic: str, since: float = 0.0) -> list[dict]:
+        with self.lock:
+            return [rec for t, k, rec in self.got if k == f"powersvc/1/{topic}" and t >= since]
+
+
+def start_service(tmp: Path, name: str, udp: int, connect: list[str], listen: str, state_dir: Path):
+    cmd = [sys.executable, "-m", "powersvc", "run", "--mavlink", f"udpin:127.0.0.1:{udp}", "--profile", PROFILE,
+           "--capacity-unknown", "--state-dir", str(state_dir), "--rate", "4", "--no-mavlink-out",
+           "--no-multicast-scouting", "-l", listen]
+    for ep in connect:
+        cmd += ["-e", ep]
+    return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=open(tmp / f"{name}.err", "w"),
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+
+
+def kill9(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+
+
+def stop(proc: subprocess.Popen) -> int:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+    return proc.returncode
+
+
+def wait_for(cond, timeout_s: float = WAIT_S) -> bool:
+    return netutil.wait_for(cond, timeout_s, 0.05)
+
+
+def ep_port() -> str:
+    return f"tcp/127.0.0.1:{netutil.free_port(socket.SOCK_STREAM)}"
+
+
+def udp_port() -> int:
+    return netutil.free_port(socket.SOCK_DGRAM)
+
+
+def learned(rec: dict) -> bool:
+    """A pack_state record whose capacity sigma is far below the unconfigured prior's (learned)."""
+    i = rec["state_names"].index("capacity_ah")
+    return rec["sigma"][i] < 0.3 * CAPACITY_UNCONFIGURED_REL_SIGMA * rec["x"][i]
+
+
+def start_sim(relay_port: int, *, initial_soc: float, seed: int):
+    from sim.mavlink_face import MavlinkFace
+    from sim.runner import Runner
+    from sim.vehicle import SimVehicle
+
+    veh = SimVehicle(PROFILE, sysid=1, seed=seed, initial_soc=initial_soc)
+    face = MavlinkFace(veh, [f"udpout:127.0.0.1:{relay_port}"], sysid=1)
+    veh.arm()
+    veh.takeoff(10.0)
+    runner = Runner([veh], [face], mode="speedup", speedup=SPEEDUP)
+    runner.start()
+    return veh, face, runner
+
+
+def stop_sim(face, runner) -> None:
+    runner.stop()
+    runner.join(5)
+    face.close()
+
+
+def test_kill_mid_flight_restart_standby_takeover_and_new_pack(tmp_path):
+    schemas = zo.schemas_from_markdown(DOCS.read_text(encoding="utf-8"))
+    test_ep = ep_port()
+    session = zo.open_session(ZenohOptions(mode="peer", listen=(test_ep,), multicast_scouting=False))
+    records = Records(session)
+    relay = Relay()
+    procs: list[subprocess.Popen] = []
+    sim = None
+    state_a, state_b = tmp_path / "state-a", tmp_path / "state-b"
+    try:
+        sim = start_sim(relay.port, initial_soc=INITIAL_SOC, seed=3)
+        # ---- primary: learns the pack, saves it (disk and Zenoh) -------------------------------------
+        udp_a, ep_a = udp_port(), ep_port()
+        procs.append(primary := start_service(tmp_path, "primary", udp_a, [test_ep], ep_a, state_a))
+        relay.target = ("127.0.0.1", udp_a)
+        err = lambda name: (tmp_path / f"{name}.err").read_text()[-3000:]  # noqa: E731
+        t0 = time.monotonic()
+        assert wait_for(lambda: any(learned(r) for r in records.of("pack_state"))), err("primary")
+        print(f"learned after {time.monotonic() - t0:.1f} s")
+        assert wait_for(lambda: (state_a / "pack-1.json").exists())
+        for rec in records.of("pack_state"):
+            assert zo.validate_json(rec, schemas["powersvc/pack_state/v1"]) == []
+        time.sleep(0.5)
+        before = records.of("prediction")[-1]
+        saved = json.loads((state_a / "pack-1.json").read_text())
+        kill9(primary)
+
+        # ---- 1. restart on the same state directory (kill -9: no shutdown save) ------------------------
+        t_kill = time.monotonic()
+        udp_a2, ep_a2 = udp_port(), ep_port()
+        procs.append(restarted := start_service(tmp_path, "restarted", udp_a2, [test_ep], ep_a2, state_a))
+        relay.target = ("127.0.0.1", udp_a2)
+        assert wait_for(lambda: len(records.of("prediction", t_kill)) >= 3), err("restarted")
+        after = records.of("prediction", t_kill)[0]
+        bb, ab = before["battery"], after["battery"]
+        i_q, i_r = saved["state_names"].index("capacity_ah"), saved["state_names"].index("r0_ohm")
+        assert "pack_state_restored" in after["flags"], (after["flags"], err("restarted"))
+        # capacity and R0 within their sigma of the record before the kill, and of the saved state
+        assert abs(ab["capacity_ah"] - bb["capacity_ah"]) < bb["capacity_sigma_ah"]
+        assert abs(ab["capacity_ah"] - saved["x"][i_q]) < saved["sigma"][i_q]
+        assert abs(ab["r0_ohm"] - bb["r0_ohm"]) < saved["sigma"][i_r]
+        assert abs(ab["r0_ohm"] - saved["x"][i_r]) < saved["sigma"][i_r]
+        # the learned sigma goes on, not the prior's (the issue: 3.39 -> 4.07 Ah with the prior's sigma)
+        assert ab["capacity_sigma_ah"] < 1.5 * bb["capacity_sigma_ah"]
+        # t_s goes on (same boot), SoC continuous: the filter's own sigma, not a fresh loaded-voltage one
+        assert after["t_s"] > before["t_s"]
+        assert after["soc_sigma"] < SOC_LOADED_SIGMA
+        # the discharge rate of the last minute (simulated) before the kill, as the filter saw it
+        ref = next(r for r in records.of("prediction") if r["soc"] is not None and r["t_s"] >= before["t_s"] - 60.0)
+        rate = (before["soc"] - ref["soc"]) / (before["t_s"] - ref["t_s"])
+        expect = before["soc"] + rate * (after["t_s"] - before["t_s"])
+        assert abs(after["soc"] - expect) < 0.03, (after["soc"], expect)
+        state = records.of("state", t_kill)[-1]
+        assert state["pack_state"]["restored"] == "full"
+
+        # ---- 2. a standby takes over from the primary's Zenoh pack_state -------------------------------
+        udp_b = udp_port()
+        procs.append(standby := start_service(tmp_path, "standby", udp_b, [test_ep, ep_a2], ep_port(), state_b))
+        # the standby is connected once it is a peer of this session (it subscribes right after opening);
+        # the primary's next save after that reaches it
+        peers = lambda: len(list(session.info.peers_zid()))  # noqa: E731
+        n_peers = peers()
+        assert wait_for(lambda: peers() > n_peers), err("standby")
+        t_standby = time.monotonic()
+        assert wait_for(lambda: len(records.of("pack_state", t_standby + 1.0)) >= 1), err("restarted")
+        time.sleep(0.5)
+        last_primary = records.of("prediction")[-1]
+        assert not any(state_b.glob("pack-*.json"))  # the standby never had this vehicle: nothing on its disk
+        kill9(restarted)
+        t_over = time.monotonic()
+        relay.target = ("127.0.0.1", udp_b)
+        assert wait_for(lambda: len(records.of("prediction", t_over)) >= 3), err("standby")
+        taken = records.of("prediction", t_over)[0]
+        assert "pack_state_restored" in taken["flags"], (taken["flags"], err("standby"))
+        lb, tb = last_primary["battery"], taken["battery"]
+        assert abs(tb["capacity_ah"] - lb["capacity_ah"]) < lb["capacity_sigma_ah"]
+        assert tb["capacity_sigma_ah"] < 1.5 * lb["capacity_sigma_ah"]
+        assert stop(standby) == 0, err("standby")  # SIGTERM: saves on shutdown
+        assert (state_b / "pack-1.json").exists()
+
+        # ---- 3. a new, full pack after a reboot (new boot: the clock restarts) ------------------------
+        stop_sim(*sim[1:])
+        sim = None
+        old_soc = json.loads((state_a / "pack-1.json").read_text())["x"][0]
+        sim = start_sim(relay.port, initial_soc=1.0, seed=4)
+        udp_a3 = udp_port()
+        t_new = time.monotonic()
+        procs.append(start_service(tmp_path, "newpack", udp_a3, [test_ep], ep_port(), state_a))
+        relay.target = ("127.0.0.1", udp_a3)
+        assert wait_for(lambda: any(r["soc"] is not None for r in records.of("prediction", t_new))), err("newpack")
+        first = next(r for r in records.of("prediction", t_new) if r["soc"] is not None)
+        assert first["soc"] > 0.9 > old_soc + 0.2, (first["soc"], old_soc)   # the OCV of the new pack
+        assert "pack_state_restored" not in first["flags"] and "pack_prior_restored" in first["flags"]
+        assert first["t_s"] < 30.0                                          # a new engine clock
+    finally:
+        for p in reversed(procs):
+            kill9(p) if p.poll() is None else None
+        if sim is not None:
+            stop_sim(*sim[1:])
+        relay.close()
+        records.sub.undeclare()
+        session.close()

@@ -789,8 +789,8 @@ class VehicleEngine:
         """The learned pack state now, for a later restart (None before the battery filter started).
         ``unix_s``: the wall clock (UNIX time) to stamp it with (the service's clock; this module has none)."""
         e = self.ekf.export_state()
-        if e is None:
-            return None
+        if e is None or not (np.all(np.isfinite(e["x"])) and np.all(np.isfinite(e["P"]))):
+            return None  # nothing learned yet, or a numerical failure that must not outlive a restart
         s = self._last
         b = self.profile.battery
         # the vehicle clock at the filter's time (the filter may lag the engine by a non-battery sample)

@@ -473,7 +473,9 @@ class Service:
             v.engine.offer_pack_state(best, age_s=self._unix_clock() - best.saved_unix_s)
 
     def save_pack_state(self, v: _Vehicle) -> None:
-        """Save the vehicle's pack state now: to disk (background write) and on Zenoh."""
+        """Save the vehicle's pack state now: to disk (background write) and on Zenoh. Called every
+        ``PACK_STATE_SAVE_INTERVAL_S`` and at ``close()``; a vehicle that is dropped (evicted) must be
+        saved with it first, so that it is restored when it comes back."""
         export = getattr(v.engine, "export_pack_state", None)
         state = export(unix_s=self._unix_clock()) if export is not None else None
         if state is None:

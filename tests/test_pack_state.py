@@ -235,3 +235,47 @@ def test_ekf_import_needs_finite_numbers():
     with pytest.raises(ValueError):
         ekf.import_state([math.nan] * 5, [[0.0] * 5] * 5, t_s=0.0)
     assert not ekf.initialized
+
+
+# ------------------------------------------------------------------ battery identity from MAVLink
+def test_smart_battery_info_serial_reaches_the_sample_and_a_change_restarts_the_filter():
+    from powersvc.adapters.mavlink_decode import MavlinkDecoder, new_mavlink
+
+    mav, parser, decoder = new_mavlink(), new_mavlink(), MavlinkDecoder()
+    mav.srcSystem, mav.srcComponent = 1, 1
+
+    clock = iter(range(1, 100))
+
+    def decode(msg):
+        (m,) = parser.parse_buffer(msg.pack(mav))
+        return decoder.decode(m, log_time_s=float(next(clock)))  # BATTERY_STATUS has no time of its own
+
+    def info(serial: bytes, battery_id: int = 0):
+        return mav.smart_battery_info_encode(battery_id, 1, 1, 5000, 5000, 12, serial, b"pack", 500, 13200, 13200,
+                                             13200, 16800, 4, 30000, 60000, b"")
+
+    def status(mv_total: int):
+        return mav.battery_status_encode(0, 1, 1, 2500, [mv_total] + [65535] * 9, 1000, -1, -1, 80)
+
+    assert decode(status(15200)).battery_serial is None             # no SMART_BATTERY_INFO: unknown
+    decode(info(b"SN-0042"))
+    assert decode(status(15200)).battery_serial == "SN-0042"
+    decode(info(b"SN-9999", battery_id=1))                          # another battery of the vehicle
+    assert decode(status(15200)).battery_serial == "SN-0042"
+    decode(info(b"\x00" * 16))                                      # all NUL: not given
+    assert decode(status(15200)).battery_serial is None
+    # the engine: a serial that changes is another pack
+    e = new_engine()
+    e.update(TelemetrySample(t_s=1.0, voltage_v=15.2, current_a=1.0, battery_serial="SN-0042"))
+    assert e.ekf.initialized
+    e.update(TelemetrySample(t_s=1.1, voltage_v=16.7, current_a=1.0, battery_serial="SN-0043"))
+    assert e.counters["battery_reinit"] == 1
+    assert e.export_pack_state(unix_s=0.0).battery_serial == "SN-0043"
+
+
+def test_a_filter_that_failed_numerically_exports_nothing(saved):
+    e = new_engine()
+    e.update(TelemetrySample(t_s=1.0, voltage_v=15.2, current_a=1.0))
+    assert e.export_pack_state(unix_s=0.0) is not None
+    e.ekf.kf.x[3, 0] = math.nan
+    assert e.export_pack_state(unix_s=0.0) is None

@@ -30,6 +30,7 @@ import netutil
 from powersvc.adapters import zenoh_out as zo
 from powersvc.config import ZenohOptions
 from powersvc.estimation.battery_ekf import CAPACITY_UNCONFIGURED_REL_SIGMA, SOC_LOADED_SIGMA
+from test_service_e2e import _stop as stop
 
 PROFILE = "generic-1500"
 #: Simulated seconds per wall second: a minute of hover in ~6 s.
@@ -38,6 +39,16 @@ SPEEDUP = 10.0
 INITIAL_SOC = 0.45
 WAIT_S = 60.0
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "schema.md"
+
+
+#: A well-formed record of vehicle 1 from another profile (f450), battery serial X1: to be ignored.
+OTHER_PROFILE_RECORD = json.dumps({
+    "schema": "powersvc/pack_state/v1", "vehicle": "1", "profile": "f450", "cells_series": 4, "chemistry": "lipo",
+    "nominal_capacity_ah": 5.0, "battery_serial": "X1", "saved_unix_s": 0.0, "t_s": 100.0, "vehicle_t_s": 100.0,
+    "consumed_ah": 1.0, "last_current_a": 10.0, "loaded_s": 90.0,
+    "state_names": ["soc", "v_rc_v", "r0_ohm", "capacity_ah", "k_p"], "x": [0.5, 0.0, 0.03, 5.0, 1.0],
+    "sigma": [0.1, 0.1, 0.01, 0.5, 0.1],
+    "covariance": [[0.01, 0, 0, 0, 0], [0, 0.01, 0, 0, 0], [0, 0, 1e-4, 0, 0], [0, 0, 0, 0.25, 0], [0, 0, 0, 0, 0.01]]})
 
 
 class Relay:
@@ -113,17 +124,6 @@ def kill9(proc: subprocess.Popen) -> None:
         proc.wait(10)
 
 
-def stop(proc: subprocess.Popen) -> int:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
-    return proc.returncode
-
-
 def wait_for(cond, timeout_s: float = WAIT_S) -> bool:
     return netutil.wait_for(cond, timeout_s, 0.05)
 
@@ -174,6 +174,11 @@ def test_kill_mid_flight_restart_standby_takeover_and_new_pack(tmp_path):
     try:
         sim = start_sim(relay.port, initial_soc=INITIAL_SOC, seed=3)
         # ---- primary: learns the pack, saves it (disk and Zenoh) -------------------------------------
+        # what the state directory holds before: a torn file and a record of another profile
+        state_a.mkdir()
+        (state_a / "pack-1.json").write_text('{"schema": "powersvc/pack_state/v1", "vehicle": "1", "x": [0.5,')
+        other = dict(json.loads(OTHER_PROFILE_RECORD), saved_unix_s=time.time() - 5.0)
+        (state_a / "pack-1-sn-X1.json").write_text(json.dumps(other))
         udp_a, ep_a = udp_port(), ep_port()
         procs.append(primary := start_service(tmp_path, "primary", udp_a, [test_ep], ep_a, state_a))
         relay.target = ("127.0.0.1", udp_a)
@@ -184,6 +189,9 @@ def test_kill_mid_flight_restart_standby_takeover_and_new_pack(tmp_path):
         assert wait_for(lambda: (state_a / "pack-1.json").exists())
         for rec in records.of("pack_state"):
             assert zo.validate_json(rec, schemas["powersvc/pack_state/v1"]) == []
+        # both ignored with a warning, the service ran on from the profile's priors
+        assert "pack state" in err("primary") and "ignored" in err("primary") and "f450" in err("primary")
+        assert not any("restored" in f for r in records.of("prediction") for f in r["flags"])
         time.sleep(0.5)
         before = records.of("prediction")[-1]
         saved = json.loads((state_a / "pack-1.json").read_text())

@@ -622,6 +622,7 @@ class Service:
         """The one place a vehicle leaves the running service: published once as gone (a record with
         the flag ``gone`` and every figure null), its liveliness token undeclared, its engine, outputs
         and mission state dropped. A later message of the same id starts a new vehicle."""
+        self.save_pack_state(v)  # first, while its publisher is there: restored if it comes back
         self.vehicles.pop(v.vehicle, None)
         self._mission_totals.pop(v.vehicle, None)
         if v.mission_download is not None:

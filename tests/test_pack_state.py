@@ -279,3 +279,31 @@ def test_a_filter_that_failed_numerically_exports_nothing(saved):
     assert e.export_pack_state(unix_s=0.0) is not None
     e.ekf.kf.x[3, 0] = math.nan
     assert e.export_pack_state(unix_s=0.0) is None
+
+
+# ------------------------------------------------------------------ the service: eviction and return
+def test_an_evicted_vehicle_is_saved_and_restored_when_it_comes_back(free_udp_port, monkeypatch, tmp_path):
+    import netutil
+    from mavlink_feed import UdpVehicle
+    from powersvc import service as svc_mod
+    from test_vehicle_admission_and_flood import Outputs, _run, _service
+
+    monkeypatch.setattr(svc_mod, "EVICT_CHECK_S", 0.1)
+    svc = _service(free_udp_port, Outputs(), evict_after_s=1.0, state_dir=str(tmp_path))
+    v5 = UdpVehicle(free_udp_port, 5)
+    try:
+        _run(svc, [v5], 1.0)
+        first = svc.vehicles["5"].engine
+        assert first.ekf.initialized and not (tmp_path / file_name("5", None)).exists()
+        _run(svc, [], 4.0, until=lambda: "5" not in svc.vehicles)
+        assert "5" not in svc.vehicles
+        assert netutil.wait_for(lambda: (tmp_path / file_name("5", None)).exists(), 5.0)  # background write
+        saved = StateStore(tmp_path).load("5")
+        assert len(saved) == 1 and saved[0].soc == pytest.approx(first.ekf.soc)
+        _run(svc, [v5], 1.0, until=lambda: "5" in svc.vehicles and svc.vehicles["5"].engine.ekf.initialized)
+        back = svc.vehicles["5"].engine
+        assert back is not first and back.pack_restore == RestoreKind.FULL, back.pack_restore_reason
+        assert back.t_s > first.t_s          # the vehicle clock went on: so does t_s
+    finally:
+        v5.close()
+        svc.close()

@@ -38,6 +38,11 @@ SPEEDUP = 10.0
 #: Hover starts at this SoC: on the steep part of the LiPo OCV curve the capacity is learned in minutes.
 INITIAL_SOC = 0.45
 WAIT_S = 60.0
+#: Streams the engine does not need, off: sped up, the rest stays below the live link's per-vehicle
+#: quota (powersvc.adapters.live.VEHICLE_MAX_DATAGRAMS_S), as a real vehicle's stream does.
+QUIET_STREAMS = {name: 0.0 for name in ("ATTITUDE_QUATERNION", "HIGHRES_IMU", "ESC_TELEMETRY_1_TO_4",
+                                         "ESC_TELEMETRY_5_TO_8", "ESC_TELEMETRY_9_TO_12", "SERVO_OUTPUT_RAW",
+                                         "GPS_RAW_INT", "VFR_HUD")}
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "schema.md"
 
 
@@ -148,7 +153,7 @@ def start_sim(relay_port: int, *, initial_soc: float, seed: int):
     from sim.vehicle import SimVehicle
 
     veh = SimVehicle(PROFILE, sysid=1, seed=seed, initial_soc=initial_soc)
-    face = MavlinkFace(veh, [f"udpout:127.0.0.1:{relay_port}"], sysid=1)
+    face = MavlinkFace(veh, [f"udpout:127.0.0.1:{relay_port}"], sysid=1, rates_hz=QUIET_STREAMS)
     veh.arm()
     veh.takeoff(10.0)
     runner = Runner([veh], [face], mode="speedup", speedup=SPEEDUP)
@@ -190,7 +195,8 @@ def test_kill_mid_flight_restart_standby_takeover_and_new_pack(tmp_path):
         for rec in records.of("pack_state"):
             assert zo.validate_json(rec, schemas["powersvc/pack_state/v1"]) == []
         # both ignored with a warning, the service ran on from the profile's priors
-        assert "pack state" in err("primary") and "ignored" in err("primary") and "f450" in err("primary")
+        log_primary = (tmp_path / "primary.err").read_text()
+        assert "pack state" in log_primary and "ignored" in log_primary and "profile 'f450'" in log_primary
         assert not any("restored" in f for r in records.of("prediction") for f in r["flags"])
         time.sleep(0.5)
         before = records.of("prediction")[-1]

@@ -51,7 +51,7 @@ from .estimation.kinematics import KinematicFilter, states_from_rows
 from .prediction import predictor as pred
 from .prediction.record import (POWER_SCHEMA, STATE_SCHEMA, Band, OutputLimits, Prediction, checked, implausible,
                                 implausible_reason)
-from .samples import SegmentClock, TelemetrySample, validated_sample
+from .samples import CLOCK_JUMP_S, REBOOT_BACKSTEP_S, SegmentClock, TelemetrySample, validated_sample
 
 log = logging.getLogger(__name__)
 
@@ -718,10 +718,14 @@ class VehicleEngine:
         return True
 
     def _same_boot_as_candidate(self, t_vehicle: float) -> bool:
+        """The first sample's vehicle clock went on from the candidate's: not back (a reboot), and not
+        ahead of the wall-clock age by more than the segment detector's jump bound (``CLOCK_JUMP_S``):
+        a later boot with a longer uptime, or a time that is not the vehicle's, is another clock."""
         c = self._pack_candidate
-        return (c is not None and self._pack_candidate_age_s <= ps.PACK_STATE_MAX_AGE_S
-                and math.isfinite(c.vehicle_t_s) and math.isfinite(c.t_s)
-                and t_vehicle >= c.vehicle_t_s - REBOOT_BACKSTEP_S)
+        if c is None or not self._pack_candidate_age_s <= ps.PACK_STATE_MAX_AGE_S:
+            return False
+        ahead_s = t_vehicle - c.vehicle_t_s
+        return math.isfinite(c.t_s) and -REBOOT_BACKSTEP_S <= ahead_s <= self._pack_candidate_age_s + CLOCK_JUMP_S
 
     def _restore_gap(self, c: ps.PackState, t: float, sample: TelemetrySample) -> tuple[float, float]:
         """The gap since the saved state (s) and the mean current over it (A, NaN: unknown). Same boot:

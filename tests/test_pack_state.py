@@ -307,3 +307,14 @@ def test_an_evicted_vehicle_is_saved_and_restored_when_it_comes_back(free_udp_po
     finally:
         v5.close()
         svc.close()
+
+
+def test_a_vehicle_clock_far_ahead_of_the_wall_clock_is_another_boot(flight, saved):
+    from powersvc.samples import CLOCK_JUMP_S
+
+    e = new_engine()
+    e.offer_pack_state(saved[1], age_s=5.0)
+    # a later boot up for longer than the saved one (or a time that is not the vehicle's)
+    ahead = 5.0 + CLOCK_JUMP_S + 100.0
+    e.update(dataclasses.replace(flight.samples[CUT], t_s=saved[1].vehicle_t_s + ahead))
+    assert e.t_s == 0.0                 # not the saved clock: the engine clock starts at 0

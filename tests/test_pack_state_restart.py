@@ -33,7 +33,8 @@ from powersvc.estimation.battery_ekf import CAPACITY_UNCONFIGURED_REL_SIGMA, SOC
 from test_service_e2e import _stop as stop
 
 PROFILE = "generic-1500"
-#: Simulated seconds per wall second: a minute of hover in ~6 s.
+#: Simulated seconds per wall second while the filter learns: a minute of hover in ~6 s. The restarts
+#: run at real time: a vehicle clock ahead of the wall clock is another clock (a segment "jump").
 SPEEDUP = 10.0
 #: Hover starts at this SoC: on the steep part of the LiPo OCV curve the capacity is learned in minutes.
 INITIAL_SOC = 0.45
@@ -44,6 +45,7 @@ QUIET_STREAMS = {name: 0.0 for name in ("ATTITUDE_QUATERNION", "HIGHRES_IMU", "E
                                          "ESC_TELEMETRY_5_TO_8", "ESC_TELEMETRY_9_TO_12", "SERVO_OUTPUT_RAW",
                                          "GPS_RAW_INT", "VFR_HUD")}
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "schema.md"
+LOCAL_POSITION_NED_ID = 32  # common.xml
 
 
 #: A well-formed record of vehicle 1 from another profile (f450), battery serial X1: to be ignored.
@@ -57,18 +59,31 @@ OTHER_PROFILE_RECORD = json.dumps({
 
 
 class Relay:
-    """UDP relay simulator <-> one service at a time (the MAVLink router that fails over)."""
+    """UDP relay simulator <-> one service at a time (the MAVLink router that fails over). It hands the
+    link over at a LOCAL_POSITION_NED, a message with the vehicle's time: a first sample from an untimed
+    message (BATTERY_STATUS) would carry the receive clock, a start-up case of the decoder's time base
+    that is not this test's subject."""
 
     def __init__(self) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
         self.sock.settimeout(0.05)
         self.port = self.sock.getsockname()[1]
-        self.target: tuple[str, int] | None = None
+        self._target: tuple[str, int] | None = None
+        self._handed_over = False
         self.sim_addr = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="relay", daemon=True)
         self._thread.start()
+
+    @property
+    def target(self):
+        return self._target
+
+    @target.setter
+    def target(self, addr) -> None:
+        self._handed_over = False
+        self._target = addr
 
     def _run(self) -> None:
         while not self._stop.is_set():
@@ -84,7 +99,10 @@ class Relay:
                         self.sock.sendto(data, self.sim_addr)
                 else:
                     self.sim_addr = addr
-                    if self.target is not None:
+                    if not self._handed_over:  # MAVLink 2 frame: message id in bytes 7..9
+                        self._handed_over = (len(data) > 9 and data[0] == 0xFD
+                                             and int.from_bytes(data[7:10], "little") == LOCAL_POSITION_NED_ID)
+                    if self.target is not None and self._handed_over:
                         self.sock.sendto(data, self.target)
             except OSError:
                 pass  # the service is down (ICMP port unreachable): the router drops it
@@ -147,24 +165,40 @@ def learned(rec: dict) -> bool:
     return rec["sigma"][i] < 0.3 * CAPACITY_UNCONFIGURED_REL_SIGMA * rec["x"][i]
 
 
-def start_sim(relay_port: int, *, initial_soc: float, seed: int):
-    from sim.mavlink_face import MavlinkFace
-    from sim.runner import Runner
-    from sim.vehicle import SimVehicle
+class PacedSim:
+    """The simulator (a hovering vehicle, its MAVLink face) ticked in a thread at a speed-up that can
+    change while it runs (``speed``; the pacing is re-anchored, the simulated clock goes on)."""
 
-    veh = SimVehicle(PROFILE, sysid=1, seed=seed, initial_soc=initial_soc)
-    face = MavlinkFace(veh, [f"udpout:127.0.0.1:{relay_port}"], sysid=1, rates_hz=QUIET_STREAMS)
-    veh.arm()
-    veh.takeoff(10.0)
-    runner = Runner([veh], [face], mode="speedup", speedup=SPEEDUP)
-    runner.start()
-    return veh, face, runner
+    def __init__(self, relay_port: int, *, initial_soc: float, seed: int, speed: float) -> None:
+        from sim.mavlink_face import MavlinkFace
+        from sim.runner import Runner
+        from sim.vehicle import SimVehicle
 
+        veh = SimVehicle(PROFILE, sysid=1, seed=seed, initial_soc=initial_soc)
+        self.face = MavlinkFace(veh, [f"udpout:127.0.0.1:{relay_port}"], sysid=1, rates_hz=QUIET_STREAMS)
+        veh.arm()
+        veh.takeoff(10.0)
+        self.runner = Runner([veh], [self.face])
+        self.speed = speed
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="paced-sim", daemon=True)
+        self._thread.start()
 
-def stop_sim(face, runner) -> None:
-    runner.stop()
-    runner.join(5)
-    face.close()
+    def _run(self) -> None:
+        r = self.runner
+        speed, w0, s0 = self.speed, time.monotonic(), r.t_s
+        while not self._stop.is_set():
+            if self.speed != speed:
+                speed, w0, s0 = self.speed, time.monotonic(), r.t_s
+            r.tick()
+            ahead = w0 + (r.t_s - s0) / speed - time.monotonic()
+            if ahead > 0:
+                time.sleep(ahead)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        self.face.close()
 
 
 def test_kill_mid_flight_restart_standby_takeover_and_new_pack(tmp_path):
@@ -176,72 +210,67 @@ def test_kill_mid_flight_restart_standby_takeover_and_new_pack(tmp_path):
     procs: list[subprocess.Popen] = []
     sim = None
     state_a, state_b = tmp_path / "state-a", tmp_path / "state-b"
+    err = lambda name: (tmp_path / f"{name}.err").read_text()[-3000:]  # noqa: E731
+    peers = lambda: len(list(session.info.peers_zid()))  # noqa: E731
     try:
-        sim = start_sim(relay.port, initial_soc=INITIAL_SOC, seed=3)
-        # ---- primary: learns the pack, saves it (disk and Zenoh) -------------------------------------
         # what the state directory holds before: a torn file and a record of another profile
         state_a.mkdir()
         (state_a / "pack-1.json").write_text('{"schema": "powersvc/pack_state/v1", "vehicle": "1", "x": [0.5,')
         other = dict(json.loads(OTHER_PROFILE_RECORD), saved_unix_s=time.time() - 5.0)
         (state_a / "pack-1-sn-X1.json").write_text(json.dumps(other))
-        udp_a, ep_a = udp_port(), ep_port()
+        sim = PacedSim(relay.port, initial_soc=INITIAL_SOC, seed=3, speed=SPEEDUP)
+        # ---- primary (learns the pack, saves it on disk and Zenoh) and a standby (no telemetry yet) --------
+        udp_a, ep_a, udp_b, ep_b = udp_port(), ep_port(), udp_port(), ep_port()
         procs.append(primary := start_service(tmp_path, "primary", udp_a, [test_ep], ep_a, state_a))
         relay.target = ("127.0.0.1", udp_a)
-        err = lambda name: (tmp_path / f"{name}.err").read_text()[-3000:]  # noqa: E731
-        t0 = time.monotonic()
+        procs.append(standby := start_service(tmp_path, "standby", udp_b, [test_ep, ep_a], ep_b, state_b))
+        assert wait_for(lambda: peers() >= 2), err("standby")
         assert wait_for(lambda: any(learned(r) for r in records.of("pack_state"))), err("primary")
-        print(f"learned after {time.monotonic() - t0:.1f} s")
         assert wait_for(lambda: (state_a / "pack-1.json").exists())
         for rec in records.of("pack_state"):
             assert zo.validate_json(rec, schemas["powersvc/pack_state/v1"]) == []
-        # both ignored with a warning, the service ran on from the profile's priors
+        # the torn file and the other profile's record were ignored with a warning, the service ran on
         log_primary = (tmp_path / "primary.err").read_text()
         assert "pack state" in log_primary and "ignored" in log_primary and "profile 'f450'" in log_primary
         assert not any("restored" in f for r in records.of("prediction") for f in r["flags"])
-        time.sleep(0.5)
+        # real time from here on; the kill comes after a save made at real time
+        sim.speed = 1.0
+        t_real = time.monotonic()
+        assert wait_for(lambda: len(records.of("pack_state", t_real + 0.5)) >= 1), err("primary")
+        time.sleep(1.0)
         before = records.of("prediction")[-1]
         saved = json.loads((state_a / "pack-1.json").read_text())
         kill9(primary)
 
         # ---- 1. restart on the same state directory (kill -9: no shutdown save) ------------------------
         t_kill = time.monotonic()
-        udp_a2, ep_a2 = udp_port(), ep_port()
-        procs.append(restarted := start_service(tmp_path, "restarted", udp_a2, [test_ep], ep_a2, state_a))
+        udp_a2 = udp_port()
+        procs.append(restarted := start_service(tmp_path, "restarted", udp_a2, [test_ep, ep_b], ep_port(), state_a))
         relay.target = ("127.0.0.1", udp_a2)
         assert wait_for(lambda: len(records.of("prediction", t_kill)) >= 3), err("restarted")
         after = records.of("prediction", t_kill)[0]
         bb, ab = before["battery"], after["battery"]
         i_q, i_r = saved["state_names"].index("capacity_ah"), saved["state_names"].index("r0_ohm")
         assert "pack_state_restored" in after["flags"], (after["flags"], err("restarted"))
-        # capacity and R0 within their sigma of the record before the kill, and of the saved state
+        # capacity and R0 within their sigma of the last record before the kill, and of the saved state
         assert abs(ab["capacity_ah"] - bb["capacity_ah"]) < bb["capacity_sigma_ah"]
         assert abs(ab["capacity_ah"] - saved["x"][i_q]) < saved["sigma"][i_q]
         assert abs(ab["r0_ohm"] - bb["r0_ohm"]) < saved["sigma"][i_r]
         assert abs(ab["r0_ohm"] - saved["x"][i_r]) < saved["sigma"][i_r]
         # the learned sigma goes on, not the prior's (the issue: 3.39 -> 4.07 Ah with the prior's sigma)
         assert ab["capacity_sigma_ah"] < 1.5 * bb["capacity_sigma_ah"]
-        # t_s goes on (same boot), SoC continuous: the filter's own sigma, not a fresh loaded-voltage one
+        # t_s goes on (same boot); SoC continuous: the filter's own sigma, not a fresh loaded-voltage one,
+        # and on the discharge line of the last 20 s (real time) before the kill
         assert after["t_s"] > before["t_s"]
         assert after["soc_sigma"] < SOC_LOADED_SIGMA
-        # the discharge rate of the last minute (simulated) before the kill, as the filter saw it
-        ref = next(r for r in records.of("prediction") if r["soc"] is not None and r["t_s"] >= before["t_s"] - 60.0)
+        ref = next(r for r in records.of("prediction") if r["soc"] is not None and r["t_s"] >= before["t_s"] - 20.0)
         rate = (before["soc"] - ref["soc"]) / (before["t_s"] - ref["t_s"])
         expect = before["soc"] + rate * (after["t_s"] - before["t_s"])
         assert abs(after["soc"] - expect) < 0.03, (after["soc"], expect)
-        state = records.of("state", t_kill)[-1]
-        assert state["pack_state"]["restored"] == "full"
+        assert records.of("state", t_kill)[-1]["pack_state"]["restored"] == "full"
 
-        # ---- 2. a standby takes over from the primary's Zenoh pack_state -------------------------------
-        udp_b = udp_port()
-        procs.append(standby := start_service(tmp_path, "standby", udp_b, [test_ep, ep_a2], ep_port(), state_b))
-        # the standby is connected once it is a peer of this session (it subscribes right after opening);
-        # the primary's next save after that reaches it
-        peers = lambda: len(list(session.info.peers_zid()))  # noqa: E731
-        n_peers = peers()
-        assert wait_for(lambda: peers() > n_peers), err("standby")
-        t_standby = time.monotonic()
-        assert wait_for(lambda: len(records.of("pack_state", t_standby + 1.0)) >= 1), err("restarted")
-        time.sleep(0.5)
+        # ---- 2. the standby takes over from the Zenoh pack_state it received --------------------------
+        time.sleep(1.0)
         last_primary = records.of("prediction")[-1]
         assert not any(state_b.glob("pack-*.json"))  # the standby never had this vehicle: nothing on its disk
         kill9(restarted)
@@ -253,14 +282,15 @@ def test_kill_mid_flight_restart_standby_takeover_and_new_pack(tmp_path):
         lb, tb = last_primary["battery"], taken["battery"]
         assert abs(tb["capacity_ah"] - lb["capacity_ah"]) < lb["capacity_sigma_ah"]
         assert tb["capacity_sigma_ah"] < 1.5 * lb["capacity_sigma_ah"]
-        assert stop(standby) == 0, err("standby")  # SIGTERM: saves on shutdown
+        assert abs(taken["soc"] - last_primary["soc"]) < 0.03
+        assert stop(standby) == 0, err("standby")  # SIGTERM: saved on shutdown
         assert (state_b / "pack-1.json").exists()
 
         # ---- 3. a new, full pack after a reboot (new boot: the clock restarts) ------------------------
-        stop_sim(*sim[1:])
+        sim.close()
         sim = None
         old_soc = json.loads((state_a / "pack-1.json").read_text())["x"][0]
-        sim = start_sim(relay.port, initial_soc=1.0, seed=4)
+        sim = PacedSim(relay.port, initial_soc=1.0, seed=4, speed=1.0)
         udp_a3 = udp_port()
         t_new = time.monotonic()
         procs.append(start_service(tmp_path, "newpack", udp_a3, [test_ep], ep_port(), state_a))
@@ -272,9 +302,10 @@ def test_kill_mid_flight_restart_standby_takeover_and_new_pack(tmp_path):
         assert first["t_s"] < 30.0                                          # a new engine clock
     finally:
         for p in reversed(procs):
-            kill9(p) if p.poll() is None else None
+            if p.poll() is None:
+                kill9(p)
         if sim is not None:
-            stop_sim(*sim[1:])
+            sim.close()
         relay.close()
         records.sub.undeclare()
         session.close()

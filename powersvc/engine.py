@@ -51,7 +51,8 @@ from .estimation.kinematics import KinematicFilter, states_from_rows
 from .prediction import predictor as pred
 from .prediction.record import (POWER_SCHEMA, STATE_SCHEMA, Band, OutputLimits, Prediction, checked, implausible,
                                 implausible_reason)
-from .samples import CLOCK_JUMP_S, REBOOT_BACKSTEP_S, SegmentClock, TelemetrySample, validated_sample
+from . import samples as samples_mod  # its REBOOT_BACKSTEP_S, CLOCK_JUMP_S: the one clock detector
+from .samples import SegmentClock, TelemetrySample, validated_sample
 
 log = logging.getLogger(__name__)
 
@@ -725,7 +726,8 @@ class VehicleEngine:
         if c is None or not self._pack_candidate_age_s <= ps.PACK_STATE_MAX_AGE_S:
             return False
         ahead_s = t_vehicle - c.vehicle_t_s
-        return math.isfinite(c.t_s) and -REBOOT_BACKSTEP_S <= ahead_s <= self._pack_candidate_age_s + CLOCK_JUMP_S
+        return (math.isfinite(c.t_s) and -samples_mod.REBOOT_BACKSTEP_S <= ahead_s
+                <= self._pack_candidate_age_s + samples_mod.CLOCK_JUMP_S)
 
     def _restore_gap(self, c: ps.PackState, t: float, sample: TelemetrySample) -> tuple[float, float]:
         """The gap since the saved state (s) and the mean current over it (A, NaN: unknown). Same boot:

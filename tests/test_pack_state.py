@@ -318,3 +318,32 @@ def test_a_vehicle_clock_far_ahead_of_the_wall_clock_is_another_boot(flight, sav
     ahead = 5.0 + CLOCK_JUMP_S + 100.0
     e.update(dataclasses.replace(flight.samples[CUT], t_s=saved[1].vehicle_t_s + ahead))
     assert e.t_s == 0.0                 # not the saved clock: the engine clock starts at 0
+
+
+# ------------------------------------------------------------------ Zenoh: pack_state and the standby's feed
+def test_published_pack_state_reaches_the_feed_and_foreign_records_do_not(saved, monkeypatch):
+    import netutil
+    from powersvc.adapters import zenoh_out as zo
+    from powersvc.config import ZenohOptions
+
+    ep = f"tcp/127.0.0.1:{netutil.free_port()}"
+    a = zo.open_session(ZenohOptions(mode="peer", listen=(ep,), multicast_scouting=False))
+    b = zo.open_session(ZenohOptions(mode="peer", connect=(ep,), multicast_scouting=False))
+    try:
+        feed = zo.ZenohOutput(session=b).pack_state_feed()
+        pub = zo.ZenohOutput(session=a).for_vehicle("1")
+        rec = saved[1].to_json()
+        assert netutil.wait_for(lambda: (pub.publish_pack_state(rec), feed.latest("1"))[1] is not None, 10.0)
+        assert PackState.from_json(feed.latest("1")) == saved[1]
+        # a record under another vehicle's key is not that vehicle's
+        zo.ZenohOutput(session=a).for_vehicle("2").publish_pack_state(rec)
+        assert netutil.wait_for(lambda: feed.n_ignored >= 1, 10.0) and feed.latest("2") is None
+        # bounded: no more vehicles than MAVLink has system ids
+        monkeypatch.setattr(zo, "MAX_VEHICLES_LIMIT", 1)
+        n = feed.n_ignored
+        zo.ZenohOutput(session=a).for_vehicle("3").publish_pack_state(dict(rec, vehicle="3"))
+        assert netutil.wait_for(lambda: feed.n_ignored > n, 10.0) and feed.latest("3") is None
+        feed.close()
+    finally:
+        b.close()
+        a.close()

@@ -36,7 +36,7 @@ import numpy as np
 import zenoh
 import zenoh.ext
 
-from powersvc.config import ZenohOptions
+from powersvc.config import MAX_VEHICLES_LIMIT, ZenohOptions
 from powersvc.estimation.pack_state import PACK_STATE_SCHEMA
 from powersvc.prediction.record import POWER_SCHEMA, PREDICTION_SCHEMA, STATE_SCHEMA, Prediction
 
@@ -475,7 +475,8 @@ class PackStateFeed:
     """The latest ``powersvc/<v>/pack_state`` record of every vehicle another instance publishes: a
     standby's restore candidates. Records are kept as received (JSON objects); the service checks them
     (``PackState.from_json``, then the engine's fit check). Only records whose ``vehicle`` matches the
-    key's are kept. A standby must be subscribed before the primary dies: the primary's cache goes
+    key's are kept, for at most ``MAX_VEHICLES_LIMIT`` vehicles (MAVLink has 255 system ids). A
+    standby must be subscribed before the primary dies: the primary's cache goes
     with it (a Zenoh storage on ``powersvc/*/pack_state`` keeps the last one beyond that)."""
 
     def __init__(self, session: zenoh.Session) -> None:
@@ -492,6 +493,9 @@ class PackStateFeed:
             self.n_ignored += 1
             return
         with self._lock:
+            if vehicle not in self._latest and len(self._latest) >= MAX_VEHICLES_LIMIT:
+                self.n_ignored += 1  # bounded: a peer publishing under made-up vehicle ids gains nothing
+                return
             self._latest[vehicle] = rec
             self.n_received += 1
 

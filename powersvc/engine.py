@@ -238,6 +238,7 @@ class VehicleEngine:
         self._pack_candidate_age_s = math.nan
         self._pack_same_boot = False       # the first sample's clock went on from the candidate's
         self._battery_serial: str | None = None
+        self._battery_vehicle_t = math.nan  # vehicle clock of the battery filter's last step (export)
         #: What the last restore took (pack_state.RestoreKind) and why.
         self.pack_restore = ps.RestoreKind.NONE
         self.pack_restore_reason = "no saved state offered"
@@ -422,6 +423,7 @@ class VehicleEngine:
             if not (self._pack_candidate is not None and math.isfinite(v) and not self.ekf.initialized
                     and self._restore_pack(t, sample, v, i)):
                 self.ekf.step(t, v, i, self._model_w if carrying else math.nan)
+            self._battery_vehicle_t = float(sample.t_s)  # the vehicle clock of the filter's last step
         self._last_battery_t = bt
         self.model_window.add(t, self._model_w)
         # Peaks from the measured power (what pulls the voltage down; the model's derived accelerations
@@ -799,10 +801,8 @@ class VehicleEngine:
             return None  # nothing learned yet, or a numerical failure that must not outlive a restart
         s = self._last
         b = self.profile.battery
-        # the vehicle clock at the filter's time (the filter may lag the engine by a non-battery sample)
-        vehicle_t = self._t_last_vehicle - (self._t_engine - e["t_s"])
         return ps.PackState(vehicle=self.vehicle, profile=self.profile.name, cells_series=b.cells_series,
                             chemistry=b.chemistry, nominal_capacity_ah=b.capacity_ah,
                             battery_serial=self._battery_serial, saved_unix_s=float(unix_s), t_s=e["t_s"],
-                            vehicle_t_s=vehicle_t, consumed_ah=float(s.consumed_ah) if s is not None else math.nan,
+                            vehicle_t_s=self._battery_vehicle_t, consumed_ah=float(s.consumed_ah) if s is not None else math.nan,
                             last_current_a=e["last_current_a"], loaded_s=e["loaded_s"], x=e["x"], P=e["P"])

@@ -159,6 +159,11 @@ def udp_port() -> int:
     return netutil.free_port(socket.SOCK_DGRAM)
 
 
+def with_battery(preds: list[dict]) -> list[dict]:
+    """The records from the first battery voltage on (before it the filter, and a restore, wait)."""
+    return [r for r in preds if r["soc"] is not None]
+
+
 def learned(rec: dict) -> bool:
     """A pack_state record whose capacity sigma is far below the unconfigured prior's (learned)."""
     i = rec["state_names"].index("capacity_ah")
@@ -247,8 +252,8 @@ def test_kill_mid_flight_restart_standby_takeover_and_new_pack(tmp_path):
         udp_a2 = udp_port()
         procs.append(restarted := start_service(tmp_path, "restarted", udp_a2, [test_ep, ep_b], ep_port(), state_a))
         relay.target = ("127.0.0.1", udp_a2)
-        assert wait_for(lambda: len(records.of("prediction", t_kill)) >= 3), err("restarted")
-        after = records.of("prediction", t_kill)[0]
+        assert wait_for(lambda: len(with_battery(records.of("prediction", t_kill))) >= 3), err("restarted")
+        after = with_battery(records.of("prediction", t_kill))[0]
         bb, ab = before["battery"], after["battery"]
         i_q, i_r = saved["state_names"].index("capacity_ah"), saved["state_names"].index("r0_ohm")
         assert "pack_state_restored" in after["flags"], (after["flags"], err("restarted"))
@@ -276,8 +281,8 @@ def test_kill_mid_flight_restart_standby_takeover_and_new_pack(tmp_path):
         kill9(restarted)
         t_over = time.monotonic()
         relay.target = ("127.0.0.1", udp_b)
-        assert wait_for(lambda: len(records.of("prediction", t_over)) >= 3), err("standby")
-        taken = records.of("prediction", t_over)[0]
+        assert wait_for(lambda: len(with_battery(records.of("prediction", t_over))) >= 3), err("standby")
+        taken = with_battery(records.of("prediction", t_over))[0]
         assert "pack_state_restored" in taken["flags"], (taken["flags"], err("standby"))
         lb, tb = last_primary["battery"], taken["battery"]
         assert abs(tb["capacity_ah"] - lb["capacity_ah"]) < lb["capacity_sigma_ah"]
@@ -295,8 +300,8 @@ def test_kill_mid_flight_restart_standby_takeover_and_new_pack(tmp_path):
         t_new = time.monotonic()
         procs.append(start_service(tmp_path, "newpack", udp_a3, [test_ep], ep_port(), state_a))
         relay.target = ("127.0.0.1", udp_a3)
-        assert wait_for(lambda: any(r["soc"] is not None for r in records.of("prediction", t_new))), err("newpack")
-        first = next(r for r in records.of("prediction", t_new) if r["soc"] is not None)
+        assert wait_for(lambda: with_battery(records.of("prediction", t_new))), err("newpack")
+        first = with_battery(records.of("prediction", t_new))[0]
         assert first["soc"] > 0.9 > old_soc + 0.2, (first["soc"], old_soc)   # the OCV of the new pack
         assert "pack_state_restored" not in first["flags"] and "pack_prior_restored" in first["flags"]
         assert first["t_s"] < 30.0                                          # a new engine clock

@@ -299,3 +299,36 @@ def test_replay_of_a_damaged_log_prints_no_traceback(tmp_path, dataflash_path):
                         "--no-progress"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and "Traceback" not in r.stderr
     assert "skipped 200000 bad bytes" in r.stdout and "truncated" in r.stdout
+
+
+# ---------------------------------------------------------------------------- ULog bad regions
+@pytest.mark.parametrize("damage", ["zeros", "ff", "header", "garbage"])
+def test_ulog_resyncs_past_a_bad_region_and_reads_the_rest(tmp_path, ulog_path, damage):
+    data = ulog_path.read_bytes()
+    full = list(open_log(ulog_path))
+    at = ulog_boundary(data, len(data) // 2)
+    bad = {"zeros": data[:at] + b"\x00" * MB + data[at:], "ff": data[:at] + b"\xff" * MB + data[at:],
+           "header": data[:at] + bytes([7, 0, 0x07]) + data[at + 3:],  # a message header destroyed
+           "garbage": data[:at] + np.random.default_rng(9).integers(0, 256, 50_000, dtype=np.uint8).tobytes()
+           + data[at:]}[damage]
+    p = tmp_path / f"{damage}.ulg"
+    p.write_bytes(bad)
+    src = open_log(p)
+    s = list(src)
+    assert len(s) >= len(full) - 1 and s[-1].t_s == full[-1].t_s  # read to the end
+    # Reported where it is: at the damage, or at the message before it (a message is kept only when
+    # the next header is plausible).
+    assert src.skipped_bytes > 0
+    assert any("skipped" in e.reason and 0 <= at - e.offset <= logs.ULOG_MAX_MSG_SIZE + 3 for e in src.errors)
+    if damage in ("zeros", "ff"):
+        assert src.skipped_bytes == MB and [(x.t_s, x.voltage_v) for x in s] == [(x.t_s, x.voltage_v) for x in full]
+
+
+def test_ulog_with_a_size_past_the_end_in_its_definitions_does_not_hang(tmp_path, ulog_path):
+    """pyulog loops forever on this one (a definitions message claiming 28 KB of a 3.5 KB file)."""
+    data = bytearray(ulog_path.read_bytes()[:ulog_boundary(ulog_path.read_bytes(), 1600)])
+    data += struct.pack("<HB", 28767, ord("a")) + bytes(1820)
+    p = tmp_path / "defs.ulg"
+    p.write_bytes(bytes(data))
+    r = replay(p)
+    assert r.rc == 1 and _one_error_line(r, "nothing usable"), r.stderr

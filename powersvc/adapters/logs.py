@@ -1365,6 +1365,14 @@ class ULogSource(_ColumnarSource):
                     pos = nxt
                     k += 1
                     continue
+                after = _ulog_resync(data, nxt, n)
+                end = n if after < 0 else after
+                if data.count(data[nxt:nxt + 1], nxt, end) == end - nxt:  # then a fill (0x00 / 0xFF)
+                    spans.append((start, nxt))
+                    skips.append((nxt, end - nxt))
+                    start = pos = end
+                    k += 1
+                    continue
             elif _ulog_header_torn(data, pos, n) and _ulog_resync(data, pos + 1, n) < 0:
                 self.errors.append(ReadError(f"reading stopped at byte {pos}: file ends inside a ULog message "
                                              f"({n - pos} of {3 + (data[pos] | (data[pos + 1] << 8))} bytes, "

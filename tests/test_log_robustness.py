@@ -332,3 +332,25 @@ def test_ulog_with_a_size_past_the_end_in_its_definitions_does_not_hang(tmp_path
     p.write_bytes(bytes(data))
     r = replay(p)
     assert r.rc == 1 and _one_error_line(r, "nothing usable"), r.stderr
+
+
+@pytest.mark.parametrize("tail", [1, 2])
+def test_ulog_ending_inside_a_message_header_is_reported_as_truncated(tmp_path, ulog_path, tail):
+    data = ulog_path.read_bytes()
+    end = ulog_boundary(data, 700_000)
+    p = tmp_path / "cut.ulg"
+    p.write_bytes(data[:end + tail])  # one or two bytes of the next header: found by the fuzz test
+    src = open_log(p)
+    assert len(list(src)) > 0
+    assert [e.offset for e in src.errors] == [end] and "truncated" in src.errors[0].reason
+
+
+@pytest.mark.parametrize("tail", [1, 2])
+def test_bin_ending_inside_a_record_header_is_reported_as_truncated(tmp_path, dataflash_path, tail):
+    data = dataflash_path.read_bytes()
+    end = dataflash_boundary(data, 300_000)
+    p = tmp_path / "cut.bin"
+    p.write_bytes(data[:end + tail])
+    src = open_log(p)
+    assert len(list(src)) > 0
+    assert [e.offset for e in src.errors] == [end] and "truncated" in src.errors[0].reason

@@ -820,6 +820,8 @@ class _DataFlashScan:
             if nxt < 0:
                 return
             pos = nxt
+        if pos < n:  # one or two bytes of a header left
+            self.truncated_at = pos
 
     def _skip(self, start: int, nxt: int) -> None:
         end = self.n if nxt < 0 else nxt
@@ -1374,9 +1376,9 @@ class ULogSource(_ColumnarSource):
                     k += 1
                     continue
             elif _ulog_header_torn(data, pos, n) and _ulog_resync(data, pos + 1, n) < 0:
+                whole = f"{3 + (data[pos] | (data[pos + 1] << 8))} bytes" if pos + 3 <= n else "a 3-byte header"
                 self.errors.append(ReadError(f"reading stopped at byte {pos}: file ends inside a ULog message "
-                                             f"({n - pos} of {3 + (data[pos] | (data[pos + 1] << 8))} bytes, "
-                                             "truncated)", pos, k))
+                                             f"({n - pos} of {whole}, truncated)", pos, k))
                 spans.append((start, pos))
                 start = n
                 break

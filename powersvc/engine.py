@@ -283,6 +283,15 @@ class VehicleEngine:
                 self._t0_vehicle, self._t_offset = c.vehicle_t_s, c.t_s
                 return (t_vehicle - c.vehicle_t_s) + c.t_s
             return 0.0
+        if new_segment and self._pack_candidate is not None and not self._pack_same_boot \
+                and self._same_boot_as_candidate(t_vehicle):
+            # The first samples were on another clock (the receive clock of a first untimed message,
+            # before the vehicle's time was known); this one goes on from the saved state's clock.
+            c = self._pack_candidate
+            self._pack_same_boot = True
+            self._t0_vehicle, self._t_offset = c.vehicle_t_s, c.t_s
+            self._t_last_vehicle = t_vehicle
+            return max((t_vehicle - c.vehicle_t_s) + c.t_s, self._t_engine)
         if new_segment:
             # Continue the engine clock from where it was (gap unknown: assume none).
             self._t_offset = self._t_engine - (t_vehicle - self._t0_vehicle)
@@ -420,8 +429,12 @@ class VehicleEngine:
         bt = float(sample.battery_t_s)
         self._note_battery_serial(sample.battery_serial)
         if not (math.isfinite(bt) and bt == self._last_battery_t):
-            if not (self._pack_candidate is not None and math.isfinite(v) and not self.ekf.initialized
-                    and self._restore_pack(t, sample, v, i)):
+            taken = False
+            if self._pack_candidate is not None and math.isfinite(v) and not self.ekf.initialized:
+                # A saved state is decided from the second sample on (the first waits): the first may be
+                # on the receive clock (its message had no time), and the clock segment that follows tells.
+                taken = self.counters["samples"] < 2 or self._restore_pack(t, sample, v, i)
+            if not taken:
                 self.ekf.step(t, v, i, self._model_w if carrying else math.nan)
             self._battery_vehicle_t = float(sample.t_s)  # the vehicle clock of the filter's last step
         self._last_battery_t = bt

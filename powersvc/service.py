@@ -20,8 +20,13 @@ the previous record (irregular telemetry, a saturated loop), the record runs the
 
 Stale: a vehicle whose telemetry stopped for ``stale_after_s`` keeps being published with
 ``stale = true`` (the last numbers, flagged), so a display can show "no data" instead of freezing.
-Shutdown: SIGINT/SIGTERM set a flag; the loop exits, undeclares the liveliness tokens and closes
-the Zenoh session and the link.
+Shutdown: SIGINT/SIGTERM set a flag; the loop exits, saves the pack states, undeclares the
+liveliness tokens and closes the Zenoh session and the link.
+
+Pack state (docs/service.md "Pack state across restarts"): each vehicle's learned battery state is
+saved every ``PACK_STATE_SAVE_INTERVAL_S`` (state directory and Zenoh ``pack_state``), on eviction
+and at shutdown, and offered to the engine of a vehicle when it first appears (newest of disk and
+Zenoh); the engine decides with the telemetry what it restores.
 
 Mission: from ``--plan FILE`` (QGroundControl ``.plan``) for every vehicle, or downloaded from each
 vehicle over the MAVLink mission protocol when it first appears and whenever its MISSION_CURRENT

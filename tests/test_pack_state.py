@@ -116,7 +116,8 @@ def test_a_new_full_pack_after_a_reboot_is_not_the_old_one(saved):
     e = new_engine()
     e.offer_pack_state(st, age_s=60.0)
     full_v = load_profile(PROFILE).battery.full_voltage_v
-    e.update(TelemetrySample(t_s=0.5, voltage_v=full_v, current_a=0.2))  # new boot, full pack at rest
+    for t in (0.4, 0.5):  # new boot, full pack at rest (decided at the second sample)
+        e.update(TelemetrySample(t_s=t, voltage_v=full_v, current_a=0.2))
     assert e.pack_restore == RestoreKind.PRIOR, e.pack_restore_reason
     assert e.ekf.soc > 0.95 > st.soc + 0.3           # the OCV of the new pack, not the old SoC
     # no battery serial: capacity and R0 are the profile's priors, k_p (the airframe's) is kept
@@ -125,7 +126,7 @@ def test_a_new_full_pack_after_a_reboot_is_not_the_old_one(saved):
     assert e.ekf.capacity_ah == fresh.ekf.capacity_ah and e.ekf.sigma(battery_ekf.Q) == fresh.ekf.sigma(battery_ekf.Q)
     assert e.ekf.r0_ohm == fresh.ekf.r0_ohm
     assert e.ekf.k_p == pytest.approx(st.k_p)
-    assert e.t_s == 0.0                              # another boot: the engine clock starts again
+    assert e.t_s == pytest.approx(0.1)               # another boot: the engine clock starts again
     p = e.prediction(force=True)
     assert "pack_prior_restored" in p.flags and "pack_state_restored" not in p.flags
 
@@ -135,7 +136,8 @@ def test_same_serial_recharged_keeps_capacity_and_r0_as_prior(saved):
     e = new_engine()
     e.offer_pack_state(st, age_s=2 * 86400.0)   # two days later: SoC not restored whatever the voltage
     full_v = load_profile(PROFILE).battery.full_voltage_v
-    e.update(TelemetrySample(t_s=0.5, voltage_v=full_v, current_a=0.2, battery_serial="SN42"))
+    for t in (0.4, 0.5):
+        e.update(TelemetrySample(t_s=t, voltage_v=full_v, current_a=0.2, battery_serial="SN42"))
     assert e.pack_restore == RestoreKind.PRIOR and "ago" in e.pack_restore_reason
     pr = prior_from_state(st, same_battery=True)
     assert e.ekf.capacity_ah == pytest.approx(st.capacity_ah)
@@ -158,6 +160,7 @@ def test_stale_state_mid_flight_is_no_soc(flight, saved):
     e = new_engine()
     e.offer_pack_state(saved[1], age_s=PACK_STATE_MAX_AGE_S + 1.0)
     e.update(flight.samples[CUT + 20])
+    e.update(flight.samples[CUT + 21])
     assert e.pack_restore == RestoreKind.PRIOR
     assert e.ekf.soc_sigma >= battery_ekf.SOC_LOADED_SIGMA - 1e-9  # initialised from a loaded voltage
 
@@ -347,3 +350,19 @@ def test_published_pack_state_reaches_the_feed_and_foreign_records_do_not(saved,
     finally:
         b.close()
         a.close()
+
+
+def test_a_first_sample_on_the_receive_clock_does_not_hide_the_same_boot(flight, saved):
+    """A restarted service whose first decoded message had no time (BATTERY_STATUS) gets a sample on the
+    receive clock, then the vehicle clock (a new segment): the saved clock is recognised there."""
+    st = saved[1]
+    e = new_engine()
+    e.offer_pack_state(st, age_s=5.0)
+    first = dataclasses.replace(flight.samples[CUT + 20], t_s=2500.0, battery_t_s=2500.0, segment=0)
+    e.update(first)
+    assert not e.ekf.initialized                     # the first sample waits
+    for s in flight.samples[CUT + 21:CUT + 100]:
+        e.update(dataclasses.replace(s, segment=1))
+    assert e.pack_restore == RestoreKind.FULL, e.pack_restore_reason
+    assert e.t_s == pytest.approx(st.t_s + (flight.samples[CUT + 99].t_s - st.vehicle_t_s))
+    assert abs(e.ekf.capacity_ah - st.capacity_ah) < st.sigma("capacity_ah")

@@ -45,7 +45,6 @@ QUIET_STREAMS = {name: 0.0 for name in ("ATTITUDE_QUATERNION", "HIGHRES_IMU", "E
                                          "ESC_TELEMETRY_5_TO_8", "ESC_TELEMETRY_9_TO_12", "SERVO_OUTPUT_RAW",
                                          "GPS_RAW_INT", "VFR_HUD")}
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "schema.md"
-LOCAL_POSITION_NED_ID = 32  # common.xml
 
 
 #: A well-formed record of vehicle 1 from another profile (f450), battery serial X1: to be ignored.
@@ -59,31 +58,19 @@ OTHER_PROFILE_RECORD = json.dumps({
 
 
 class Relay:
-    """UDP relay simulator <-> one service at a time (the MAVLink router that fails over). It hands the
-    link over at a LOCAL_POSITION_NED, a message with the vehicle's time: a first sample from an untimed
-    message (BATTERY_STATUS) would carry the receive clock, a start-up case of the decoder's time base
-    that is not this test's subject."""
+    """UDP relay simulator <-> one service at a time (the MAVLink router that fails over, at whatever
+    message comes next: a timed one, or an untimed BATTERY_STATUS whose sample is on the receive clock)."""
 
     def __init__(self) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
         self.sock.settimeout(0.05)
         self.port = self.sock.getsockname()[1]
-        self._target: tuple[str, int] | None = None
-        self._handed_over = False
+        self.target: tuple[str, int] | None = None
         self.sim_addr = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="relay", daemon=True)
         self._thread.start()
-
-    @property
-    def target(self):
-        return self._target
-
-    @target.setter
-    def target(self, addr) -> None:
-        self._handed_over = False
-        self._target = addr
 
     def _run(self) -> None:
         while not self._stop.is_set():
@@ -99,10 +86,7 @@ class Relay:
                         self.sock.sendto(data, self.sim_addr)
                 else:
                     self.sim_addr = addr
-                    if not self._handed_over:  # MAVLink 2 frame: message id in bytes 7..9
-                        self._handed_over = (len(data) > 9 and data[0] == 0xFD
-                                             and int.from_bytes(data[7:10], "little") == LOCAL_POSITION_NED_ID)
-                    if self.target is not None and self._handed_over:
+                    if self.target is not None:
                         self.sock.sendto(data, self.target)
             except OSError:
                 pass  # the service is down (ICMP port unreachable): the router drops it

@@ -354,3 +354,24 @@ def test_bin_ending_inside_a_record_header_is_reported_as_truncated(tmp_path, da
     src = open_log(p)
     assert len(list(src)) > 0
     assert [e.offset for e in src.errors] == [end] and "truncated" in src.errors[0].reason
+
+
+def test_tlog_record_stamps_far_off_and_filled_regions_do_not_change_the_span(tmp_path):
+    data = tlog_bytes(300)  # 30 s at 10 Hz: 29.9 s from the first record to the last
+    prefix = struct.pack(">Q", 1_700_000_000_000_000)[:4]
+    last, mid = data.rfind(prefix), data.find(prefix, len(data) // 2)
+    cases = {}
+    b = bytearray(data)
+    b[last:last + 8] = struct.pack(">Q", 4_000_000_000_000_000)  # the last record stamped in 2096
+    cases["late"] = (bytes(b), {"time jump": 1})
+    b = bytearray(data)
+    b[mid:mid + 8] = struct.pack(">Q", 1_000_000_000_000_000)  # one in the middle in 2001
+    cases["early"] = (bytes(b), {"time out of order": 1})
+    cases["zeros"] = (data[:mid] + b"\x00" * MB + data[mid:], {})
+    for name, (bad, drops) in cases.items():
+        p = tmp_path / f"{name}.tlog"
+        p.write_bytes(bad)
+        src = open_log(p)
+        assert len(list(src)) == 600, name  # BATTERY_STATUS + LOCAL_POSITION_NED per tick
+        assert src.duration_s == pytest.approx(29.9, abs=1e-6) and src.drops.counts == drops, name
+    assert src.errors and "skipped 1000000 bytes" in src.errors[0].reason

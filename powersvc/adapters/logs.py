@@ -290,7 +290,7 @@ class TlogSource(LogSource):
     @staticmethod
     def _span_s(t_s: np.ndarray, drops: DropCounter | None) -> float:
         """Span of a record clock after the log time checks (``_time_keep_mask``); NaN if empty."""
-        keep = _time_keep_mask(t_s, drops or DropCounter("tlog", logger=log), "tlog record time", periodic=True)
+        keep = _time_keep_mask(t_s, drops, "tlog record time", periodic=True)
         return float(t_s[keep].max() - t_s[keep].min()) if keep.any() else math.nan
 
     def __iter__(self) -> Iterator[TelemetrySample]:
@@ -483,7 +483,7 @@ def _longest_nondecreasing(t: np.ndarray) -> np.ndarray:
     return on
 
 
-def _time_keep_mask(t: np.ndarray, drops: DropCounter, what: str, *, periodic: bool) -> np.ndarray:
+def _time_keep_mask(t: np.ndarray, drops: DropCounter | None, what: str, *, periodic: bool) -> np.ndarray:
     """Rows of one topic (file order) whose time can be trusted.
 
     Refused: a time that is not finite, negative (boot clocks count up from 0) or beyond
@@ -491,16 +491,20 @@ def _time_keep_mask(t: np.ndarray, drops: DropCounter, what: str, *, periodic: b
     written in time order, so a corrupted stamp steps back or ahead of its neighbours and leaves
     the run); for periodic topics, a run of at most ``ISOLATED_MAX_ROWS`` rows after a forward
     jump of more than ``CLOCK_JUMP_S`` (a corrupted stamp at the end of the run). Counted by
-    reason in ``drops``.
+    reason in ``drops`` (None: not counted).
     """
+    def count(reason: str, n: int) -> None:
+        if drops is not None:
+            drops.drop(reason, what, n)
+
     with np.errstate(invalid="ignore"):
         keep = (t >= 0.0) & (t <= limits.VEHICLE_TIME_S.hi)  # NaN compares false
-    drops.drop("time not finite or negative", what, int((~keep).sum()))
+    count("time not finite or negative", int((~keep).sum()))
     idx = np.flatnonzero(keep)
     tt = t[idx]
     if len(tt) > 1 and (np.diff(tt) < 0).any():
         on = _longest_nondecreasing(tt)
-        drops.drop("time out of order", what, int((~on).sum()))
+        count("time out of order", int((~on).sum()))
         keep[idx[~on]] = False
         idx, tt = idx[on], tt[on]
     if periodic and len(tt) > ISOLATED_MAX_ROWS:
@@ -512,7 +516,7 @@ def _time_keep_mask(t: np.ndarray, drops: DropCounter, what: str, *, periodic: b
                 for a, b in zip(bounds[:-1], bounds[1:]):
                     if b - a <= ISOLATED_MAX_ROWS:
                         keep[idx[a:b]] = False
-                        drops.drop("time jump", what, int(b - a))
+                        count("time jump", int(b - a))
     return keep
 
 

@@ -174,3 +174,11 @@ def test_replay_reports_what_the_engine_refused(monkeypatch, hover_samples):
     assert "'sample.vel_ned_m_s': 1" in note and "'sample.voltage_v': 1" in note
     final = summary.final["log"]
     assert 0.0 <= final["soc"] <= 1.0 and final["time_remaining_s"]["hover"]["p50"] > 300.0
+
+
+def test_ideal_winding_profile_has_no_power_bound_but_still_refuses_non_finite():
+    prof = load_profile(PROFILE).replace("motor", resistance_ohm=0.0)
+    lim = OutputLimits.for_profile(prof)
+    assert lim.model_power_w.hi == math.inf
+    p = checked(_record(power_model_w=5e4, power_model_corrected_w=math.inf), lim)
+    assert p.power_model_w == 5e4 and math.isnan(p.power_model_corrected_w)

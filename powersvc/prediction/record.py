@@ -144,9 +144,11 @@ class OutputLimits:
     def for_profile(cls, profile: Any) -> "OutputLimits":
         """Power bounds from what the profile's motors can draw: each motor stalled on a full pack,
         ``V_full^2 / R_motor / esc_efficiency`` (zero back-EMF: the most current its winding lets
-        through), times ``limits.OUTPUT_POWER_MARGIN``."""
+        through), times ``limits.OUTPUT_POWER_MARGIN``. A profile with an ideal winding (0 ohm) gives
+        no power bound (non-finite figures are still refused)."""
         m, b = profile.motor, profile.battery
-        per_motor = b.full_voltage_v ** 2 / m.resistance_ohm / max(m.esc_efficiency, 1e-3)
+        # esc_efficiency > 0 and resistance_ohm >= 0: checked by the profile loader
+        per_motor = b.full_voltage_v ** 2 / (m.resistance_ohm * m.esc_efficiency) if m.resistance_ohm > 0 else math.inf
         bound = limits.OUTPUT_POWER_MARGIN * per_motor
         src = f"{limits.OUTPUT_POWER_MARGIN:g} x motor stall power on a full pack ({profile.name})"
         return cls(model_power_w=Range(-bound * profile.n_rotors, bound * profile.n_rotors, src),

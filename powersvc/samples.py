@@ -4,6 +4,10 @@ simulator) is translated into before the core sees it.
 Pure data, no I/O. Every physical field carries its unit and frame in its name. A value the
 source did not provide (or provided as a sentinel) is NaN, never 0; which fields a source can
 never provide is reported separately by the source (``SourceCapabilities``).
+
+Beside the type, what every source and the engine share about it: the one clock-segment detector
+(``SegmentClock``, its constants below) and the range check of a whole sample against
+``core.limits`` (``validated_sample``).
 """
 from __future__ import annotations
 

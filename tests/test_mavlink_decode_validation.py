@@ -174,3 +174,9 @@ def test_no_sample_carries_a_non_finite_or_absurd_value(msgs):
         assert validated_sample(s, probe) is s, probe.counts
         assert math.isfinite(s.t_s) and limits.finite_in(s.t_s, limits.VEHICLE_TIME_S)
 
+
+
+def test_input_ranges_are_finite():
+    """The decoder's plain compares refuse inf because every input range has finite bounds."""
+    ranges = {n: r for n, r in vars(limits).items() if isinstance(r, limits.Range) and not n.startswith("OUTPUT_")}
+    assert ranges and all(math.isfinite(r.lo) and math.isfinite(r.hi) for r in ranges.values())

@@ -127,7 +127,13 @@ _ESC_BANK_SIZE = 4
 
 # --- range checks (each returns a drop reason, or None when the message may be used) ---------
 def _all_in(values, rng: limits.Range) -> bool:
-    return limits.all_in((float(v) for v in values), rng)
+    """Every value inside ``rng`` (NaN and inf never are: the input ranges are finite). Plain
+    compares: it runs on every message of a log."""
+    lo, hi = rng.lo, rng.hi
+    for v in values:
+        if not lo <= v <= hi:
+            return False
+    return True
 
 
 def _check_attitude(m) -> str | None:

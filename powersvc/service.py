@@ -989,9 +989,6 @@ def replay_log(path: str | Path, profile: Any, *, rate_hz: float = 2.0, outputs:
     caps = src.capabilities
     summary.lacks = dict(caps.lacks)
     summary.notes = list(caps.notes)
-    for veh, eng in engines.items():
-        if eng.drops.counts:  # what the engine's range check refused from the samples (docs/sources.md)
-            summary.notes.append(f"vehicle {veh}: sample fields refused: {dict(sorted(eng.drops.counts.items()))}")
     summary.n_errors = len(src.errors)
     summary.errors = [e.reason for e in src.errors[:MAX_LISTED_ERRORS]]
     summary.skipped_bytes = int(getattr(src, "skipped_bytes", 0))

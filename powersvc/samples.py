@@ -26,7 +26,8 @@ NAN = math.nan
 #: decoder merges is sent at 1 Hz (SYS_STATUS / BATTERY_STATUS, PX4 and ArduPilot stream defaults),
 #: so a message up to one second late is late, not a reboot.
 REBOOT_BACKSTEP_S = 1.0
-#: A vehicle clock running ahead of the receive clock by more than this starts a new segment too (a
+#: A vehicle clock stepping ahead of the receive clock by more than this (plus ``CLOCK_RATE_MAX`` times
+#: the receive interval) starts a new segment too (a
 #: forged or corrupted time, a clock step): the filters never integrate such a "gap". 30 s is far
 #: beyond link latency and buffering (a telemetry radio buffers < 1 s, a stalled reader a few
 #: seconds) and beyond every gap the filters bridge by prediction (kinematic filter 2 s, one battery
@@ -35,10 +36,12 @@ REBOOT_BACKSTEP_S = 1.0
 #: holds real gaps of minutes, e.g. logging paused while disarmed): there a forward step is no new
 #: segment, and the filters' own gap bounds apply (battery_ekf.MAX_GAP_S).
 CLOCK_JUMP_S = 30.0
-#: How fast the vehicle clock may legitimately run ahead of the receive clock, s/s: 1000 ppm, ten
-#: times the tolerance of the crystals autopilots and hosts run on (+-20..100 ppm), so a genuine
-#: clock drift never adds up to a jump; a forger stepping ahead gains at most this rate.
-CLOCK_DRIFT_MAX = 1e-3
+#: How much faster than the receive clock a vehicle clock may run, s/s: a sped-up simulation runs the
+#: vehicle clock N times the wall clock (``powersvc demo`` flies powersim at 10x; powersim reaches
+#: ~58x on a 2-core host, docs/sim.md; PX4 SITL's PX4_SIM_SPEED_FACTOR likewise). 100 is beyond both.
+#: A forward step between two successive newest messages beyond ``CLOCK_JUMP_S`` plus this rate times
+#: their receive interval is a jump.
+CLOCK_RATE_MAX = 100.0
 
 
 def _nan3() -> tuple[float, float, float]:
@@ -133,24 +136,21 @@ class SegmentClock:
 
     ``observe(t_s, rx_s)`` takes the vehicle time of a message and, when there is one, the time the
     receiver saw it (the receive/log clock). It returns ``"reboot"`` when the vehicle clock went
-    back by more than ``REBOOT_BACKSTEP_S``, ``"jump"`` when it ran ahead of the receive clock by
-    more than ``CLOCK_JUMP_S`` (only with a receive clock: see ``CLOCK_JUMP_S``), else None. Either
+    back by more than ``REBOOT_BACKSTEP_S``, ``"jump"`` when it stepped ahead of the receive clock by
+    more than ``CLOCK_JUMP_S`` (plus ``CLOCK_RATE_MAX`` times the receive interval) (only with a receive clock: see ``CLOCK_JUMP_S``), else None. Either
     starts a new segment (``segment`` + 1) anchored at ``t_s``.
 
-    "Ahead" is measured against the segment's clock offset (vehicle minus receive time) of its
-    least-delayed message, which may itself move ahead by at most ``CLOCK_DRIFT_MAX`` per second:
-    a late message is never ahead, and a series of forged steps each below the bound gains no more
-    than one bound in total.
+    "Ahead" is measured from the newest message before it: the vehicle clock may advance by up to
+    ``CLOCK_RATE_MAX`` times the receive interval (a sped-up simulation) plus ``CLOCK_JUMP_S`` (link
+    buffering). A late message is never ahead; a real outage advances both clocks alike. A forger on
+    an unsigned link can still walk the clock in steps below the bound: MAVLink signing
+    (``--signing-key-file``) refuses its frames before they get here.
     """
 
     def __init__(self) -> None:
         self.segment = 0
         self._t_max = math.nan      # newest vehicle time of the segment
-        self._offset = math.nan     # vehicle - receive time of the least-delayed message (drift-limited)
-        self._rx_offset = math.nan  # receive time at which _offset was set
-
-    def _allowed_offset(self, rx_s: float) -> float:
-        return self._offset + CLOCK_DRIFT_MAX * max(0.0, rx_s - self._rx_offset)
+        self._rx_at_t_max = math.nan  # receive time of the message that set _t_max
 
     def classify(self, t_s: float, rx_s: float = NAN) -> str | None:
         """What ``observe`` would say, without changing anything."""
@@ -158,9 +158,10 @@ class SegmentClock:
             return None
         if t_s < self._t_max - REBOOT_BACKSTEP_S:
             return "reboot"
-        if not (math.isfinite(rx_s) and math.isfinite(self._offset)):
+        if not (math.isfinite(rx_s) and math.isfinite(self._rx_at_t_max)):
             return None
-        return "jump" if (t_s - rx_s) - self._allowed_offset(rx_s) > CLOCK_JUMP_S else None
+        allowed_s = CLOCK_JUMP_S + CLOCK_RATE_MAX * max(0.0, rx_s - self._rx_at_t_max)
+        return "jump" if t_s - self._t_max > allowed_s else None
 
     def new_segment(self) -> None:
         """Start a new segment at the last observed time: the source changed its time base."""
@@ -172,14 +173,7 @@ class SegmentClock:
             self.segment += 1
         if kind is not None or not t_s <= self._t_max:  # new segment, first time, or newest time
             self._t_max = t_s
-        if math.isfinite(rx_s):
-            d = t_s - rx_s
-            if kind is not None or not math.isfinite(self._offset):
-                self._offset, self._rx_offset = d, rx_s
-            else:
-                allowed = self._allowed_offset(rx_s)
-                if d > allowed:  # less delayed than the reference: it moves ahead, drift-limited
-                    self._offset, self._rx_offset = allowed, rx_s
+            self._rx_at_t_max = rx_s
         return kind
 
 

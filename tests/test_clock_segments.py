@@ -22,7 +22,7 @@ from powersvc import samples
 from powersvc.adapters import mavlink_decode as md
 from powersvc.core.profile import load_profile
 from powersvc.estimation import battery_ekf
-from powersvc.samples import CLOCK_JUMP_S, REBOOT_BACKSTEP_S, SegmentClock
+from powersvc.samples import CLOCK_JUMP_S, CLOCK_RATE_MAX, REBOOT_BACKSTEP_S, SegmentClock
 
 PROFILE = "generic-1500"
 #: Guard against a hang only (the replay of 60 s of telemetry takes a few seconds); not a timing test.
@@ -53,12 +53,26 @@ def test_forward_jump_is_measured_against_the_receive_clock():
     assert c.observe((2**32 - 2) / 1000.0, 120.1) == "jump" and c.segment == 1
 
 
-def test_forged_steps_each_below_the_bound_gain_at_most_one_bound():
+def test_a_sped_up_simulator_clock_stays_one_segment():
+    """powersim at 10x (the demo) and at its ~58x maximum (docs/sim.md): the vehicle clock runs N
+    times the receive clock, for minutes, without a segment; a forged step on top is still one."""
+    for speedup in (10.0, 58.0):
+        c = SegmentClock()
+        rx = 0.0
+        for _ in range(3000):               # 5 minutes of wall clock at 10 Hz
+            rx += 0.1
+            assert c.observe(100.0 + speedup * rx, rx) is None
+        assert c.segment == 0
+        assert c.observe((2**32 - 2) / 1000.0, rx + 0.1) == "jump" and c.segment == 1
+
+
+def test_a_step_is_a_jump_beyond_the_bound_plus_the_rate_times_the_receive_interval():
     c = SegmentClock()
     c.observe(100.0, 0.0)
-    step = 0.9 * CLOCK_JUMP_S
-    assert c.observe(100.0 + step, 0.1) is None                  # below the bound: accepted once
-    assert c.observe(100.0 + 2 * step, 0.2) == "jump"            # the next step adds up: caught
+    dt_rx = 0.1
+    allowed_s = CLOCK_JUMP_S + CLOCK_RATE_MAX * dt_rx
+    assert c.observe(100.0 + 0.99 * allowed_s, dt_rx) is None
+    assert c.observe(100.0 + 0.99 * allowed_s + 1.01 * allowed_s, 2 * dt_rx) == "jump"
 
 
 def test_without_a_receive_clock_a_forward_step_is_no_segment():

@@ -321,8 +321,8 @@ class SampleAssembler:
                 log.warning("vehicle %s: clock went back %.3f s -> %.3f s: reboot or new segment %d",
                             self.vehicle, self._t_boot_max, t_boot, self.segment)
             else:
-                log.warning("vehicle %s: clock jumped ahead %.3f s -> %.3f s (more than %.0f s beyond the "
-                            "receive clock): new segment %d, the gap is not integrated", self.vehicle,
+                log.warning("vehicle %s: clock jumped ahead %.3f s -> %.3f s (more than %.0f s beyond what the "
+                            "receive clock allows): new segment %d, the gap is not integrated", self.vehicle,
                             self._t_boot_max, t_boot, CLOCK_JUMP_S, self.segment)
             self._reset()
         if self._t_boot_max is None:

@@ -178,7 +178,9 @@ class SegmentClock:
 
 
 # --- validation ------------------------------------------------------------------------------
-_SCALAR_RANGES: dict[str, Range] = {
+#: The physical range of each TelemetrySample field (core/limits.py), by kind; the log readers mask their
+#: columns with the same tables.
+SCALAR_RANGES: dict[str, Range] = {
     "voltage_v": limits.VOLTAGE_V, "current_a": limits.CURRENT_A, "consumed_ah": limits.CONSUMED_AH,
     "consumed_wh": limits.CONSUMED_WH, "battery_t_s": limits.VEHICLE_TIME_S,
     "autopilot_remaining": limits.REMAINING_FRACTION,
@@ -186,21 +188,21 @@ _SCALAR_RANGES: dict[str, Range] = {
     "height_agl_m": limits.HEIGHT_AGL_M, "alt_amsl_m": limits.ALTITUDE_AMSL_M, "lat_deg": limits.LATITUDE_DEG,
     "lon_deg": limits.LONGITUDE_DEG, "airspeed_m_s": limits.AIRSPEED_M_S,
 }
-_VECTOR_RANGES: dict[str, Range] = {
+VECTOR_RANGES: dict[str, Range] = {
     "pos_ned_m": limits.POSITION_M, "vel_ned_m_s": limits.VELOCITY_M_S, "acc_ned_m_s2": limits.ACCEL_M_S2,
     "rates_frd_rad_s": limits.BODY_RATE_RAD_S, "accel_frd_m_s2": limits.ACCEL_M_S2,
 }
 #: Per-motor tuples: each entry stands alone (one ESC's bad reading does not void the others).
-_PER_MOTOR_RANGES: dict[str, Range] = {
+PER_MOTOR_RANGES: dict[str, Range] = {
     "esc_rpm": limits.RPM, "esc_voltage_v": limits.VOLTAGE_V, "esc_current_a": limits.ESC_CURRENT_A,
     "motor_outputs": limits.MOTOR_OUTPUT,
 }
 
 
 # (name, lo, hi) rows: the check runs on every sample of every source, so it is kept to plain compares.
-_SCALAR_ROWS = tuple((n, r.lo, r.hi) for n, r in _SCALAR_RANGES.items())
-_VECTOR_ROWS = tuple((n, r.lo, r.hi) for n, r in _VECTOR_RANGES.items())
-_PER_MOTOR_ROWS = tuple((n, r.lo, r.hi) for n, r in _PER_MOTOR_RANGES.items())
+_SCALAR_ROWS = tuple((n, r.lo, r.hi) for n, r in SCALAR_RANGES.items())
+_VECTOR_ROWS = tuple((n, r.lo, r.hi) for n, r in VECTOR_RANGES.items())
+_PER_MOTOR_ROWS = tuple((n, r.lo, r.hi) for n, r in PER_MOTOR_RANGES.items())
 
 
 def _bad(x: float, lo: float, hi: float) -> bool:

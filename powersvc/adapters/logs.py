@@ -448,8 +448,8 @@ ISOLATED_MAX_ROWS = 2
 PERIODIC_MIN_ROWS = 20
 #: Physical range of every column a columnar reader turns into a sample field: the table the
 #: per-sample check uses (samples.validated_sample), applied here to whole columns.
-_FIELD_RANGES: dict[str, limits.Range] = {**samples._SCALAR_RANGES, **samples._VECTOR_RANGES,
-                                          **samples._PER_MOTOR_RANGES}
+_FIELD_RANGES: dict[str, limits.Range] = {**samples.SCALAR_RANGES, **samples.VECTOR_RANGES,
+                                          **samples.PER_MOTOR_RANGES}
 
 
 def _outside(a: np.ndarray, rng: limits.Range) -> np.ndarray:

@@ -38,6 +38,9 @@ TARGET_REPLAY_RATIO = 0.5         # replay >= 50 % of raw pymavlink parse
 TARGET_P99_MS = 5.0               # live p99 latency < 5 ms
 TARGET_VEHICLES = 50              # >= 50 vehicles at 10 Hz per core
 TARGET_SIM_RTF = 50.0             # simulator >= 50x real time
+#: Issue 12: the good vehicle keeps its configured record rate under a 20 k/s flood; a record is one
+#: period late at most once per window (counting the windows' ends), hence the 0.95.
+TARGET_FLOOD_RATE_FRACTION = 0.95
 
 
 def machine_info() -> dict[str, str]:
@@ -335,6 +338,7 @@ def markdown(ctx: dict[str, Any]) -> str:
                   "vehicles on the link (their runs keep the loop busy that fraction of the time)."]
         elif lf:
             L += [f"* Live latency, several vehicles: {lf.get('error', 'no records matched')}"]
+        L += flood_lines(sp)
         fl = sp.get("fleet", {})
         if "n_at_10hz" in fl:
             L += [f"* Vehicles at 10 Hz per core: **{fl['n_at_10hz']}** (one vehicle costs "
@@ -360,6 +364,43 @@ def markdown(ctx: dict[str, Any]) -> str:
           "Flights are cached under `.bench-cache/` keyed by a hash of the scenario file and of the simulator/core "
           "code (`benchmarks/accuracy.py: code_version`); delete it to regenerate. See `benchmarks/README.md`.", ""]
     return "\n".join(L)
+
+
+def flood_lines(sp: dict) -> list[str]:
+    """Section 4's flood rows: record rate under foreign traffic, memory after many system ids."""
+    L: list[str] = []
+    fd = sp.get("flood", {})
+    if "rows" in fd:
+        r0 = fd["rows"][0]
+        L += [f"* Flood (`benchmarks/speed.py: flood_runs`; `Service.step` looped as `powersvc run` does, LiveSource on "
+              f"loopback UDP with the default limits, records at {r0['configured_hz']:g} Hz counted at the output, no "
+              f"Zenoh): vehicle 1 sends its 10 Hz telemetry while system id 2 sends LOCAL_POSITION_NED datagrams "
+              f"(each one parsed is a sample and an engine update) for {fd['duration_s']:.0f} s, both from a "
+              "second process. Good vehicle's records during the flood:", "",
+              "| foreign datagrams/s (asked / sent) | frames per datagram | good-vehicle records/s (not stale) | "
+              "its telemetry span, s | dropped (by reason) | loop CPU (whole run) |", "|---|---|---|---|---|---|"]
+        for r in fd["rows"]:
+            drops = ", ".join(f"{k} {v}" for k, v in sorted(r["drops"].items())) or "none"
+            L.append(f"| {r['flood_hz_asked']:.0f} / {r['flood_hz_sent']:.0f} | {r.get('frames_per_datagram', 1)} | "
+                     f"**{r['good_record_hz']:.2f}** "
+                     f"({r['good_fresh_record_hz']:.2f}) | {_num(r['good_t_s_span'], '.1f')} | {drops} | "
+                     f"{_pct(r['loop_cpu_fraction'], 0)} |")
+        L += [""]
+    elif fd:
+        L += [f"* Flood: {fd.get('error', 'not run')}"]
+    mem = sp.get("memory_ids", {})
+    if "default" in mem:
+        d, a = mem["default"], mem["all"]
+        L += [f"* Memory (`memory_runs`): RSS of `powersvc run` (no Zenoh) after {d['datagrams']} datagrams from "
+              f"{d['pairs']} distinct (system id, component id) pairs over all {d['system_ids']} system ids: at the default "
+              f"`--max-vehicles {d['max_vehicles']}`, {d['admitted']} admitted, {d['engines']} engines, RSS "
+              f"{d['rss_before_kb'] / 1024:.0f} → **{d['rss_after_kb'] / 1024:.0f} MB** (+{d['rss_growth_kb'] / 1024:.1f} MB); "
+              f"with `--max-vehicles {a['max_vehicles']}` (every id admitted), {a['admitted']} admitted, {a['engines']} "
+              f"engines, RSS {a['rss_before_kb'] / 1024:.0f} → {a['rss_after_kb'] / 1024:.0f} MB "
+              f"(+{a['rss_growth_kb'] / 1024:.1f} MB): the limit bounds what forged ids can take."]
+    elif mem:
+        L += [f"* Memory after many system ids: {mem.get('error', 'not run')}"]
+    return L
 
 
 # ============================================================================================== analysis
@@ -404,6 +445,18 @@ def targets(ctx) -> list[tuple[str, str, bool | None]]:
         rows.append((f"the same, {lf['vehicles']} vehicles on one link at {lf['rate_hz']:.0f} Hz, arrivals jittered "
                      f"{lf['jitter_ms']:.0f} ms (not a stated target; a ground station's link)",
                      f"{lf['p99_ms']:.2f} ms", lf["p99_ms"] < TARGET_P99_MS))
+    fd = [r for r in sp.get("flood", {}).get("rows", [])]
+    top = min((r for r in fd if r["flood_hz_asked"] == max(x["flood_hz_asked"] for x in fd)),
+              key=lambda r: r["good_record_hz"]) if fd else None
+    rows.append(("good vehicle keeps its record rate under 20 k datagrams/s from another system id",
+                 f"{top['good_record_hz']:.2f} Hz of {top['configured_hz']:g} Hz at {top['flood_hz_sent']:.0f}/s sent "
+                 f"(the worse of 1 and 32 frames per datagram)"
+                 if top else "not run",
+                 (top["good_record_hz"] >= TARGET_FLOOD_RATE_FRACTION * top["configured_hz"]) if top else None))
+    mem = sp.get("memory_ids", {}).get("default")
+    rows.append(("memory after 10 000 distinct system/component ids bounded by --max-vehicles",
+                 f"{mem['engines']} engines, +{mem['rss_growth_kb'] / 1024:.1f} MB" if mem else "not run",
+                 (mem["engines"] <= mem["max_vehicles"]) if mem else None))
     fl = sp.get("fleet", {})
     rows.append((">= 50 vehicles at 10 Hz per core", str(fl.get("n_at_10hz", "not run")),
                  (fl["n_at_10hz"] >= TARGET_VEHICLES) if "n_at_10hz" in fl else None))

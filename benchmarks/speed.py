@@ -12,7 +12,10 @@
 * vehicles at 10 Hz per core: N engines each fed 10 samples and asked for prediction() 10 times per simulated
   second (the engine recomputes at its 2 Hz); N = the largest count whose work per simulated second < 1 s wall;
 * simulator real-time factor for 1 and 10 vehicles: benchmarks/sim_speed.py (the simulator engineer's);
-* cost of one battery-EKF step and one prediction (median of many calls).
+* cost of one battery-EKF step and one prediction (median of many calls);
+* flood: the good vehicle's record rate while another system id sends 2 k, 5 k and 20 k datagrams/s
+  (``flood_runs``), and the RSS of ``powersvc run`` after 10 000 datagrams from distinct system and
+  component ids (``memory_runs``); on their own: ``python -m benchmarks.speed flood [DURATION_S]``.
 """
 from __future__ import annotations
 
@@ -181,6 +184,14 @@ def _live_peer(port: int, zenoh_endpoint: str, rate_hz: float, conn, n_vehicles:
     conn.send((sent, received))
 
 
+def _end_peer(peer) -> None:
+    """Wait for a benchmark's peer process to end; terminate it if it does not."""
+    peer.join(5.0)
+    if peer.is_alive():
+        peer.terminate()
+        peer.join(2.0)
+
+
 class _TimedPublisher:
     """A vehicle's Zenoh publisher that notes when each record's put returned (perf_counter, by
     (vehicle, t_s)), with the record's predicted_from_t_s."""
@@ -258,10 +269,7 @@ def live_latency(profile, duration_s: float = 8.0, rate_hz: float = 20.0, n_vehi
         if mine.poll(10.0):
             sent, received = mine.recv()
     finally:
-        peer.join(5.0)
-        if peer.is_alive():
-            peer.terminate()
-            peer.join(2.0)
+        _end_peer(peer)
         svc.close()
         out.close()
     # (vehicle, t_s) of a record -> the burst it reflects: t_s = k / rate on the vehicle's clock
@@ -319,6 +327,244 @@ def live_latency_runs(profile, runs: int = 3, duration_s: float = 60.0, **kw) ->
         if vals:
             res[key] = float(np.median(vals))
     return res
+
+
+# ------------------------------------------------------------------------------------------------ flood
+#: Foreign traffic of the flood benchmark (datagrams/s from another system id; issue 12's figures).
+FLOOD_RATES_HZ = (2000.0, 5000.0, 20000.0)
+#: The good vehicle's telemetry: 10 Hz stream groups of 4-5 datagrams (as the live benchmark's sender).
+FLOOD_GOOD_RATE_HZ = 10.0
+#: Seconds of the good vehicle alone before the flood (admitted, its first records out) and after it.
+FLOOD_LEAD_S = 2.0
+FLOOD_TAIL_S = 0.5
+#: The forged system id, and the frames of its flood: LOCAL_POSITION_NED with the clock advancing
+#: (each one parsed is a sample, an engine update: the costliest kind of foreign datagram).
+FLOOD_SYSID = 2
+FLOOD_RING_DATAGRAMS = 1024
+#: Frames per flood datagram: one (as autopilots and routers send), and as many as fit an Ethernet
+#: MTU (1472 bytes of UDP payload / 42 bytes per MAVLink 2 LOCAL_POSITION_NED frame = 35; 32 used),
+#: a flood that costs a reader who parses whole datagrams 32 times as much.
+FLOOD_FRAMES_PER_DATAGRAM = (1, 32)
+#: Memory benchmark: datagrams from distinct (system id, component id) pairs, every system id first
+#: from its autopilot component (so each would start an engine if admitted).
+MEMORY_DATAGRAMS = 10_000
+MEMORY_SEND_RATE_HZ = 5000.0
+#: Seconds given to ``powersvc run`` to start, and to settle after the datagrams (records, GC).
+MEMORY_START_TIMEOUT_S = 30.0
+MEMORY_SETTLE_S = 2.0
+
+
+def _flood_peer(port: int, rate_hz: float, duration_s: float, conn, frames_per_datagram: int = 1) -> None:
+    """Second process: vehicle 1's 10 Hz stream throughout; ``rate_hz`` datagrams/s from
+    ``FLOOD_SYSID`` during ``duration_s`` after ``FLOOD_LEAD_S``. Plain sockets, frames packed ahead.
+    Sends back the perf_counter of the flood's start and end and the counts sent."""
+    import os
+
+    os.environ.setdefault("MAVLINK20", "1")
+    from powersvc.adapters.mavlink_decode import mavlink, new_mavlink
+
+    good, bad = new_mavlink(), new_mavlink()
+    good.srcSystem, good.srcComponent = 1, 1
+    bad.srcSystem, bad.srcComponent = FLOOD_SYSID, 1
+    f = frames_per_datagram
+    ring = [b"".join(bad.local_position_ned_encode(10_000 + k * f + j, float(k), 0.0, -10.0, 1.0, 0.0, 0.0).pack(bad)
+                     for j in range(f)) for k in range(FLOOD_RING_DATAGRAMS)]
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    addr = ("127.0.0.1", port)
+
+    def burst(k: int) -> None:
+        t_ms = 10_000 + int(k * 1000 / FLOOD_GOOD_RATE_HZ)
+        frames = [good.attitude_encode(t_ms, 0.01, 0.02, 0.0, 0.0, 0.0, 0.0),
+                  good.extended_sys_state_encode(0, mavlink.MAV_LANDED_STATE_IN_AIR),
+                  good.local_position_ned_encode(t_ms, float(k), 0.0, -10.0, 0.5, 0.0, 0.0),
+                  good.battery_status_encode(0, 0, 1, 32767, [3900] * 4 + [65535] * 6, 2000, 100, 100, 80)]
+        if k % int(FLOOD_GOOD_RATE_HZ) == 0:
+            frames.insert(0, good.heartbeat_encode(2, 12, 128 | 1, 0, 4))
+        for f in frames:
+            sock.sendto(f.pack(good), addr)
+
+    conn.send(("ready",))
+    t0 = time.perf_counter()
+    t_start, t_stop = t0 + FLOOD_LEAD_S, t0 + FLOOD_LEAD_S + duration_s
+    t_end = t_stop + FLOOD_TAIL_S
+    k = n_flood = 0
+    next_burst = t0
+    while True:
+        now = time.perf_counter()
+        if now >= t_end:
+            break
+        if now >= next_burst:
+            burst(k)
+            k += 1
+            next_burst = t0 + k / FLOOD_GOOD_RATE_HZ
+        if t_start <= now < t_stop:
+            due = int((now - t_start) * rate_hz)
+            while n_flood < due:
+                sock.sendto(ring[n_flood % FLOOD_RING_DATAGRAMS], addr)
+                n_flood += 1
+        time.sleep(0.0005)
+    sock.close()
+    conn.send({"t_start": t_start, "t_stop": t_stop, "flood_sent": n_flood, "good_bursts": k})
+
+
+class _CountingOutput:
+    """A ZenohOutput stand-in that notes each prediction record: (perf_counter, vehicle, t_s, stale)."""
+
+    def __init__(self) -> None:
+        self.records: list[tuple[float, str, float, bool]] = []
+
+    def for_vehicle(self, vehicle: str, profile=None):
+        return self
+
+    def publish(self, p) -> None:
+        self.records.append((time.perf_counter(), p.vehicle, p.t_s, p.stale))
+
+    def publish_power(self, _rec) -> None:
+        pass
+
+    def publish_state(self, _rec) -> None:
+        pass
+
+    def publish_gone(self, _t_s, _reason) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def flood_record_rate(profile, rate_hz: float, duration_s: float = 10.0, frames_per_datagram: int = 1
+                      ) -> dict[str, Any]:
+    """The good vehicle's record rate while another system id floods the link with ``rate_hz``
+    datagrams/s (of ``frames_per_datagram`` frames each): ``Service.step`` looped in this process as
+    ``powersvc run`` does (LiveSource on loopback UDP, default limits, records at the default rate;
+    the records counted at the output instead of Zenoh), the vehicle and the flood sent from a
+    second process."""
+    import multiprocessing as mp
+
+    from powersvc.config import ServiceConfig
+    from powersvc.service import Service, freeze_startup_heap
+
+    port = _free_port()
+    cfg = ServiceConfig(mavlink=f"udpin:127.0.0.1:{port}", profile=profile.name, mavlink_out=False,
+                        zenoh_enabled=False)
+    out = _CountingOutput()
+    svc = Service(cfg, zenoh_output=out, profile=profile)
+    ctx = mp.get_context("spawn")
+    mine, theirs = ctx.Pipe()
+    peer = ctx.Process(target=_flood_peer, args=(port, rate_hz, duration_s, theirs, frames_per_datagram),
+                       daemon=True)
+    peer.start()
+    info: dict[str, Any] = {}
+    try:
+        if not mine.poll(PEER_START_TIMEOUT_S):
+            raise RuntimeError("flood benchmark: the sender process did not start")
+        mine.recv()
+        freeze_startup_heap()
+        cpu0, wall0 = time.process_time(), time.perf_counter()
+        while not mine.poll(0):
+            svc.step(svc.poll_timeout_s())
+        info = mine.recv()
+        cpu_s, wall_s = time.process_time() - cpu0, time.perf_counter() - wall0
+        drops = dict(svc.source.drops.counts)
+        assemblers = {sid: a.n_emitted for sid, a in svc.source.decoder.assemblers.items()}
+    finally:
+        _end_peer(peer)
+        svc.close()
+    t0, t1 = info["t_start"], info["t_stop"]
+    good = [r for r in out.records if r[1] == "1" and t0 <= r[0] < t1]
+    fresh = [r for r in good if not r[3]]
+    t_s = [r[2] for r in good]
+    return {"flood_hz_asked": rate_hz, "flood_hz_sent": info["flood_sent"] / duration_s, "duration_s": duration_s,
+            "frames_per_datagram": frames_per_datagram,
+            "good_records": len(good), "good_record_hz": len(good) / duration_s,
+            "good_fresh_record_hz": len(fresh) / duration_s, "configured_hz": cfg.rate_hz,
+            "good_t_s_span": (max(t_s) - min(t_s)) if t_s else math.nan,
+            "drops": drops, "vehicles": sorted(svc.vehicles), "samples_by_sysid": assemblers,
+            "loop_cpu_fraction": cpu_s / wall_s}
+
+
+def flood_runs(profile, rates=FLOOD_RATES_HZ, duration_s: float = 10.0,
+               frames=FLOOD_FRAMES_PER_DATAGRAM) -> dict[str, Any]:
+    """:func:`flood_record_rate` for each foreign rate and datagram size (a fresh service and sender each)."""
+    return {"rows": [flood_record_rate(profile, r, duration_s, f) for f in frames for r in rates],
+            "duration_s": duration_s}
+
+
+def _rss_kb(pid: int) -> dict[str, int]:
+    """VmRSS and VmHWM (peak) of a process, kB (proc(5))."""
+    out = {}
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith(("VmRSS:", "VmHWM:")):
+            k, v = line.split(":", 1)
+            out[k] = int(v.split()[0])
+    return out
+
+
+def memory_distinct_ids(profile_name: str = "generic-1500", max_vehicles: int | None = None,
+                        n_datagrams: int = MEMORY_DATAGRAMS) -> dict[str, Any]:
+    """RSS of ``powersvc run`` (a subprocess, no Zenoh) before and after ``n_datagrams`` datagrams
+    from distinct (system id, component id) pairs: component ids 1, 2, ... in turn, each over all
+    255 system ids (LOCAL_POSITION_NED: from component 1 a sample, an engine if admitted)."""
+    import subprocess
+    import sys
+
+    from powersvc.adapters.mavlink_decode import new_mavlink
+
+    port = _free_port()
+    argv = [sys.executable, "-m", "powersvc", "--log-level", "INFO", "run", "--mavlink",
+            f"udpin:127.0.0.1:{port}", "--profile", profile_name, "--no-zenoh", "--no-mavlink-out"]
+    if max_vehicles is not None:
+        argv += ["--max-vehicles", str(max_vehicles)]
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        t_end = time.monotonic() + MEMORY_START_TIMEOUT_S
+        started = False
+        while time.monotonic() < t_end and proc.poll() is None and not started:
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+                try:
+                    probe.bind(("127.0.0.1", port))
+                except OSError:
+                    started = True  # the service holds the port
+            time.sleep(0.1)
+        if not started:
+            raise RuntimeError("memory benchmark: powersvc run did not start")
+        time.sleep(MEMORY_SETTLE_S)
+        before = _rss_kb(proc.pid)
+        mav = new_mavlink()
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        t0 = time.perf_counter()
+        for k in range(n_datagrams):
+            mav.srcComponent, mav.srcSystem = 1 + k // 255, 1 + k % 255
+            sock.sendto(mav.local_position_ned_encode(10_000 + k, 0.0, 0.0, -10.0, 0.0, 0.0, 0.0).pack(mav),
+                        ("127.0.0.1", port))
+            time.sleep(max(0.0, t0 + (k + 1) / MEMORY_SEND_RATE_HZ - time.perf_counter()))
+        sock.close()
+        time.sleep(MEMORY_SETTLE_S)
+        after = _rss_kb(proc.pid)
+    finally:
+        proc.terminate()
+        try:
+            _, err = proc.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            _, err = proc.communicate()
+    return {"datagrams": n_datagrams, "pairs": n_datagrams, "system_ids": min(255, n_datagrams),
+            "max_vehicles": max_vehicles, "rss_before_kb": before["VmRSS"], "rss_after_kb": after["VmRSS"],
+            "rss_peak_kb": after["VmHWM"], "rss_growth_kb": after["VmRSS"] - before["VmRSS"],
+            "admitted": err.count(" admitted ("), "engines": err.count(": engine started")}
+
+
+def memory_runs(profile_name: str = "generic-1500") -> dict[str, Any]:
+    """At the default limit, and with every system id admitted (the cost the limit saves)."""
+    from powersvc.config import DEFAULT_MAX_VEHICLES, MAX_VEHICLES_LIMIT
+
+    return {"default": dict(memory_distinct_ids(profile_name), max_vehicles=DEFAULT_MAX_VEHICLES),
+            "all": memory_distinct_ids(profile_name, max_vehicles=MAX_VEHICLES_LIMIT)}
+
+
+def flood_benchmarks(profile, *, duration_s: float = 10.0) -> dict[str, Any]:
+    """The flood rows of docs/BENCHMARKS.md on their own: record rate under foreign traffic, memory."""
+    return {"flood": flood_runs(profile, duration_s=duration_s), "memory_ids": memory_runs()}
 
 
 # ------------------------------------------------------------------------------------------------ fleet
@@ -432,6 +678,8 @@ def run(tlog: Path, profile, *, quick: bool = False) -> dict[str, Any]:
         ("live_fleet", lambda: live_latency_runs(profile, runs=1 if quick else 2, duration_s=3.0 if quick else 60.0,
                                                  rate_hz=10.0, n_vehicles=FLEET_LINK_VEHICLES,
                                                  jitter_s=FLEET_LINK_JITTER_S)),
+        ("flood", lambda: flood_runs(profile, duration_s=3.0 if quick else 10.0)),
+        ("memory_ids", lambda: memory_runs()),
         ("fleet", lambda: vehicles_per_core(tlog, profile, sim_s=5.0 if quick else 20.0)),
         ("sim", lambda: sim_rtf(runs=1 if quick else 3, sim_s=10.0 if quick else 40.0)),
     ]
@@ -452,4 +700,8 @@ if __name__ == "__main__":  # pragma: no cover - manual use
     logging.basicConfig(level=logging.INFO)
     from powersvc.core.profile import load_profile
 
-    print(json.dumps(run(Path(sys.argv[1]), load_profile("generic-1500"), quick=True), indent=1, default=str))
+    if sys.argv[1:2] == ["flood"]:  # python -m benchmarks.speed flood [DURATION_S]: the flood rows alone
+        dur = float(sys.argv[2]) if len(sys.argv) > 2 else 10.0
+        print(json.dumps(flood_benchmarks(load_profile("generic-1500"), duration_s=dur), indent=1, default=str))
+    else:
+        print(json.dumps(run(Path(sys.argv[1]), load_profile("generic-1500"), quick=True), indent=1, default=str))

@@ -13,8 +13,8 @@ from pathlib import Path
 
 from mavlink_feed import TELEMETRY_DT_S, Flood, UdpVehicle, packer
 from powersvc import service as svc_mod
-from powersvc.adapters.live import (LANE_MAX_DATAGRAMS, PARSE_BUDGET, VEHICLE_MAX_DATAGRAMS_S, LiveSource,
-                                    header_sysid)
+from powersvc.adapters.live import (LANE_MAX_DATAGRAMS, PARSE_BUDGET, VEHICLE_BURST_FRAMES, VEHICLE_MAX_FRAMES_S,
+                                    LiveSource, header_sysid)
 from powersvc.config import ServiceConfig
 
 PROFILE = "generic-1500"
@@ -92,7 +92,7 @@ def test_flood_from_another_id_does_not_stop_the_good_vehicle(free_udp_port):
     svc = _service(free_udp_port, outs)
     good = UdpVehicle(free_udp_port, 1)
     # Well above one vehicle's quota: most of it must be refused cheaply, the rest parsed in turn.
-    flood = Flood(free_udp_port, 2, rate_hz=4 * VEHICLE_MAX_DATAGRAMS_S)
+    flood = Flood(free_udp_port, 2, rate_hz=4 * VEHICLE_MAX_FRAMES_S)
     try:
         _run(svc, [good], 1.0)  # the good vehicle is known before the flood starts
         before = len(outs.records.get("1", []))
@@ -106,7 +106,7 @@ def test_flood_from_another_id_does_not_stop_the_good_vehicle(free_udp_port):
         flood.stop()
         good.close()
         svc.close()
-    assert flood.n_sent > 3 * 2 * VEHICLE_MAX_DATAGRAMS_S  # the flood did run, beyond its quota
+    assert flood.n_sent > 3 * 2 * VEHICLE_MAX_FRAMES_S  # the flood did run, beyond its quota
     assert drops.get("over_quota", 0) > 0  # counted, by reason
     # Records kept coming for the good vehicle, on its newest telemetry (t_s moved on with it).
     assert len(during) >= 3
@@ -228,6 +228,42 @@ def test_backlog_is_bounded_per_vehicle(free_udp_port):
             polls += 1
         assert src.n_messages - n0 == LANE_MAX_DATAGRAMS  # every queued datagram parsed, none lost
         assert polls >= LANE_MAX_DATAGRAMS // PARSE_BUDGET  # at most PARSE_BUDGET per poll
+    finally:
+        v.close()
+        src.close()
+
+
+class FrozenClock:
+    """The link's clock, moved by hand: the quota's refill happens only when the test says so."""
+
+    def __init__(self) -> None:
+        self.now = 1000.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def test_quota_counts_the_frames_a_datagram_held(free_udp_port):
+    clock = FrozenClock()
+    src = LiveSource(f"udpin:127.0.0.1:{free_udp_port}", clock=clock)
+    v = UdpVehicle(free_udp_port, 3)
+    try:
+        m = v.mav
+        frames = [m.local_position_ned_encode(10_000 + k, 0.0, 0.0, -1.0, 0, 0, 0).pack(m) for k in range(600)]
+        v.sock.sendto(b"".join(frames), v.addr)  # one datagram, 600 frames (25 kB): more than the burst
+        t_end = time.monotonic() + 2.0
+        while time.monotonic() < t_end and src.n_messages < 600:
+            src.poll(0.02)
+        assert src.n_messages == 600 and src.admitted == [3]  # accepted whole: parsed as one datagram
+        v.sock.sendto(frames[0], v.addr)
+        time.sleep(0.1)
+        src.poll(0.0)
+        assert src.drops.counts.get("over_quota", 0) == 1 and src.n_messages == 600  # 3 paid for 600 frames
+        clock.now += (600 - VEHICLE_BURST_FRAMES + 2) / VEHICLE_MAX_FRAMES_S  # refilled past zero: a token
+        v.sock.sendto(frames[1], v.addr)
+        time.sleep(0.1)
+        src.poll(0.0)
+        assert src.n_messages == 601
     finally:
         v.close()
         src.close()

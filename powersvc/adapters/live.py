@@ -68,16 +68,18 @@ MAVLINK_V1_STX, MAVLINK_V1_SYSID_AT = 0xFE, 3
 UDP_READ_BUDGET = 2048
 #: MAVLink messages read per poll at most on a stream link (tcp, serial): the same bound for bytes.
 STREAM_MSGS_PER_POLL = 256
-#: Datagrams parsed per poll at most (pymavlink's parse and our decode cost ~50-100 us each), taken
-#: one per vehicle in turn, so that a saturated loop still serves every vehicle its share.
+#: Frames parsed per poll at most (a datagram counts the frames it held; pymavlink's parse, our decode
+#: and the engine update cost ~10-200 us per frame), datagrams taken one per vehicle in turn, so that a
+#: saturated loop still serves every vehicle its share.
 PARSE_BUDGET = 64
-#: Per-vehicle quota of datagrams parsed per second (token bucket rate) and its burst. The busiest
+#: Per-vehicle quota of MAVLink frames parsed per second (token bucket: a datagram needs a token to be
+#: queued, and pays for each further frame it held once parsed) and its burst. The busiest
 #: stock stream set, PX4's "onboard" mode (mavlink_main.cpp, MAVLINK_MODE_ONBOARD: ATTITUDE 100 Hz,
 #: HIGHRES_IMU 50, ATTITUDE_QUATERNION 50, LOCAL_POSITION_NED 30, ODOMETRY 30 and some twenty
 #: streams at 10 Hz or less), sends ~400 messages/s: 2.5 x that leaves room for a router merging
 #: streams; what is beyond is not a vehicle's telemetry.
-VEHICLE_MAX_DATAGRAMS_S = 1000.0
-VEHICLE_BURST_DATAGRAMS = 500.0
+VEHICLE_MAX_FRAMES_S = 1000.0
+VEHICLE_BURST_FRAMES = 500.0
 #: Accepted datagrams waiting to be parsed, per vehicle (and for the one lane of not yet admitted
 #: system ids): a quarter second of the quota; beyond it the loop is saturated and they are dropped.
 LANE_MAX_DATAGRAMS = 256
@@ -431,14 +433,21 @@ class LiveSource:
         return self._rxview[:n], addr
 
     def _take_token(self, sysid: int, now: float) -> bool:
-        """Spend one of the vehicle's parse tokens (token bucket, ``VEHICLE_MAX_DATAGRAMS_S``)."""
-        tokens, t = self._tokens.get(sysid, (VEHICLE_BURST_DATAGRAMS, now))
-        tokens = min(VEHICLE_BURST_DATAGRAMS, tokens + (now - t) * VEHICLE_MAX_DATAGRAMS_S)
+        """Spend one of the vehicle's parse tokens (token bucket, ``VEHICLE_MAX_FRAMES_S``)."""
+        tokens, t = self._tokens.get(sysid, (VEHICLE_BURST_FRAMES, now))
+        tokens = min(VEHICLE_BURST_FRAMES, tokens + (now - t) * VEHICLE_MAX_FRAMES_S)
         if tokens < 1.0:
             self._tokens[sysid] = (tokens, now)
             return False
         self._tokens[sysid] = (tokens - 1.0, now)
         return True
+
+    def _charge(self, sysid: int, n: int) -> None:
+        """Spend ``n`` more tokens of the vehicle (frames beyond the first of a datagram: the quota
+        counts frames, a datagram packed with frames costs what it holds). May go below zero: the
+        vehicle's next datagrams wait for the refill."""
+        tokens, t = self._tokens.get(sysid, (VEHICLE_BURST_FRAMES, self.clock()))
+        self._tokens[sysid] = (tokens - n, t)
 
     def _read_datagrams(self) -> None:
         """Read what the socket holds (at most ``UDP_READ_BUDGET``) and queue what may be parsed."""
@@ -468,12 +477,12 @@ class LiveSource:
                     continue
                 lane = self._newcomers
             if not self._take_token(sysid, now):
-                self.drops.drop("over_quota", f"system id {sysid} above {VEHICLE_MAX_DATAGRAMS_S:g} datagrams/s")
+                self.drops.drop("over_quota", f"system id {sysid} above {VEHICLE_MAX_FRAMES_S:g} frames/s")
                 continue
             if len(lane) >= LANE_MAX_DATAGRAMS:
                 self.drops.drop("backlog", f"system id {sysid}: {LANE_MAX_DATAGRAMS} datagrams waiting to be parsed")
                 continue
-            lane.append((bytes(data), addr))
+            lane.append((sysid, bytes(data), addr))
 
     def _parse_datagram(self, data: bytes, addr) -> list:
         """Parse one datagram on its own (as pymavlink's udp recv_msg would, plus its client
@@ -498,7 +507,7 @@ class LiveSource:
         return msgs
 
     def _parse_lanes(self, out: list[TelemetrySample]) -> None:
-        """Parse up to ``PARSE_BUDGET`` queued datagrams, one per lane in turn (round-robin)."""
+        """Parse queued datagrams, one per lane in turn (round-robin), up to ``PARSE_BUDGET`` frames."""
         lanes = [q for q in self._lanes.values() if q]
         if self._newcomers:
             lanes.append(self._newcomers)
@@ -509,7 +518,10 @@ class LiveSource:
             for lane in lanes[k:] + lanes[:k]:
                 if budget <= 0 or self.conn is None:
                     break
-                data, addr = lane.popleft()
+                sysid, data, addr = lane.popleft()
+                if self._tokens.get(sysid, (0.0, 0.0))[0] < 0.0:  # its earlier datagrams held many frames
+                    self.drops.drop("over_quota", f"system id {sysid} above {VEHICLE_MAX_FRAMES_S:g} frames/s")
+                    continue
                 budget -= 1
                 try:
                     msgs = self._parse_datagram(data, addr)
@@ -517,6 +529,9 @@ class LiveSource:
                     self.n_bad_data += 1
                     log.debug("bad data: %s", e)
                     continue
+                if len(msgs) > 1:
+                    self._charge(sysid, len(msgs) - 1)
+                    budget -= len(msgs) - 1
                 for msg in msgs:
                     self._handle(msg, out)
             lanes = [q for q in lanes if q]

@@ -115,6 +115,36 @@ def test_flood_from_another_id_does_not_stop_the_good_vehicle(free_udp_port):
     assert math.isfinite(during[-1].power_measured_w)
 
 
+def test_frames_forged_with_the_good_id_from_elsewhere_do_not_spend_its_quota(free_udp_port):
+    """Refused frames claiming the good vehicle's id from another sender (bad CRC here; unsigned or
+    wrongly signed ones on a signed link fail the same parse) wait in the shared lane with their own
+    quota: the vehicle's own datagrams keep their lane and quota."""
+    outs = Outputs()
+    svc = _service(free_udp_port, outs)
+    good = UdpVehicle(free_udp_port, 1)
+    m = packer(1)
+    frame = bytearray(m.local_position_ned_encode(10_000, 0.0, 0.0, -10.0, 0, 0, 0).pack(m))
+    frame[-1] ^= 0xFF  # CRC broken: refused by the parser
+    flood = Flood(free_udp_port, 1, rate_hz=4 * VEHICLE_MAX_FRAMES_S, payload=bytes(frame))
+    try:
+        _run(svc, [good], 1.0)
+        before = len(outs.records["1"])
+        t_before = outs.records["1"][-1].t_s
+        bad0 = svc.source.n_bad_data
+        flood.start()
+        _run(svc, [good], 3.0)
+        flood.stop()
+        during = outs.records["1"][before:]
+        src = svc.source
+    finally:
+        flood.stop()
+        good.close()
+        svc.close()
+    assert src.n_bad_data - bad0 > VEHICLE_MAX_FRAMES_S  # the forged frames were parsed (and refused) ...
+    assert src.drops.counts.get("over_quota", 0) > 0  # ... up to their own quota
+    assert len(during) >= 3 and during[-1].t_s > t_before + 1.5 and not during[-1].stale
+
+
 def test_allowlist_drops_other_ids_before_parsing(free_udp_port):
     outs = Outputs()
     svc = _service(free_udp_port, outs, allow_sysids=(1,))

@@ -9,11 +9,12 @@ skipped. Stream links (tcp, serial) are re-opened after a loss with exponential 
 
 Input is bounded and shared fairly (docs/service.md, "Load, admission and eviction"): each poll
 reads at most ``UDP_READ_BUDGET`` datagrams (stream links: ``STREAM_MSGS_PER_POLL`` messages) and
-parses at most ``PARSE_BUDGET`` of them, one per vehicle in turn. Before the expensive pymavlink
-parse, a datagram is looked at cheaply (its first MAVLink frame's system id) and dropped when that
-id is refused (``allow_sysids``), new while ``max_vehicles`` ids are served, over its vehicle's
-quota, or when it is not MAVLink at all; ``drops`` counts each reason. A system id is admitted by
-its first frame that parses; ``expire()`` lets go of the ids silent for ``evict_after_s``.
+parses at most ``PARSE_BUDGET`` frames of them, one datagram per source (system id and sender
+address) in turn. Before the expensive pymavlink parse, a datagram is looked at cheaply (its first
+MAVLink frame's system id) and dropped when that id is refused (``allow_sysids``), new while
+``max_vehicles`` ids are served, over its source's quota, or when it is not MAVLink at all;
+``drops`` counts each reason. A system id is admitted by its first frame that parses; ``expire()``
+lets go of the ids silent for ``evict_after_s``.
 
 With ``signing_key`` (MAVLink 2 signing, see :mod:`powersvc.adapters.mavlink_signing`) every frame that is
 not signed with that key is refused before decoding, counted in ``n_rejected_signature`` (by reason in
@@ -83,6 +84,12 @@ VEHICLE_BURST_FRAMES = 500.0
 #: Accepted datagrams waiting to be parsed, per vehicle (and for the one lane of not yet admitted
 #: system ids): a quarter second of the quota; beyond it the loop is saturated and they are dropped.
 LANE_MAX_DATAGRAMS = 256
+#: Sender addresses that get their own queue and quota per system id: a vehicle heard directly,
+#: through a router and through a companion's relay is three; further senders share the lane of
+#: unknown traffic (parsed in their turn, not refused).
+MAX_SOURCES_PER_VEHICLE = 4
+#: Quota key of the datagrams of a system id from no known source (the shared lane).
+_UNKNOWN_SOURCE = "unknown"
 #: Receive buffer asked for a UDP link (bytes): at a 20 000 datagrams/s flood a small datagram takes
 #: ~1 kB of kernel memory (skb truesize), so 4 MiB absorbs ~0.2 s of it while the loop runs a
 #: forward model. Linux caps it at net.core.rmem_max (socket(7)); the value granted is logged.
@@ -306,9 +313,13 @@ class LiveSource:
         self.allow_sysids = frozenset(int(x) for x in allow_sysids) or None
         self.drops = DropCounter(f"mavlink {url}")
         self._admitted: dict[int, float] = {}  # system id -> clock() of its last accepted message
-        self._lanes: dict[int, deque] = {}  # admitted system id -> datagrams waiting to be parsed
-        self._newcomers: deque = deque()  # datagrams of system ids not admitted yet (one shared lane)
-        self._tokens: dict[int, tuple[float, float]] = {}  # system id -> (tokens, clock() of refill)
+        # A source is (system id, sender address) once a message of it parsed and was accepted: its own
+        # queue and quota, so that frames forged with its id from elsewhere (refused by signing, say)
+        # neither fill its queue nor spend its quota. The rest waits in one shared lane.
+        self._lanes: dict[tuple, deque] = {}  # source -> datagrams waiting to be parsed
+        self._n_sources: dict[int, int] = {}  # system id -> its sources
+        self._newcomers: deque = deque()  # datagrams of no known source (new ids, unknown senders)
+        self._tokens: dict[tuple, tuple[float, float]] = {}  # quota key -> (tokens, clock() of refill)
         self._rr = 0  # round-robin start of the parse phase
         self._rxbuf = bytearray(UDP_MAX_PAYLOAD)
         self._rxview = memoryview(self._rxbuf)
@@ -432,22 +443,23 @@ class LiveSource:
             return None
         return self._rxview[:n], addr
 
-    def _take_token(self, sysid: int, now: float) -> bool:
-        """Spend one of the vehicle's parse tokens (token bucket, ``VEHICLE_MAX_FRAMES_S``)."""
-        tokens, t = self._tokens.get(sysid, (VEHICLE_BURST_FRAMES, now))
+    def _take_token(self, key: tuple, now: float) -> bool:
+        """Spend one parse token of a source, or of a system id's unknown senders (token bucket,
+        ``VEHICLE_MAX_FRAMES_S``)."""
+        tokens, t = self._tokens.get(key, (VEHICLE_BURST_FRAMES, now))
         tokens = min(VEHICLE_BURST_FRAMES, tokens + (now - t) * VEHICLE_MAX_FRAMES_S)
         if tokens < 1.0:
-            self._tokens[sysid] = (tokens, now)
+            self._tokens[key] = (tokens, now)
             return False
-        self._tokens[sysid] = (tokens - 1.0, now)
+        self._tokens[key] = (tokens - 1.0, now)
         return True
 
-    def _charge(self, sysid: int, n: int) -> None:
-        """Spend ``n`` more tokens of the vehicle (frames beyond the first of a datagram: the quota
-        counts frames, a datagram packed with frames costs what it holds). May go below zero: the
-        vehicle's next datagrams wait for the refill."""
-        tokens, t = self._tokens.get(sysid, (VEHICLE_BURST_FRAMES, self.clock()))
-        self._tokens[sysid] = (tokens - n, t)
+    def _charge(self, key: tuple, n: int) -> None:
+        """Spend ``n`` more tokens (frames beyond the first of a datagram: the quota counts frames, a
+        datagram packed with frames costs what it holds). May go below zero: the next datagrams of
+        that key wait for the refill."""
+        tokens, t = self._tokens.get(key, (VEHICLE_BURST_FRAMES, self.clock()))
+        self._tokens[key] = (tokens - n, t)
 
     def _read_datagrams(self) -> None:
         """Read what the socket holds (at most ``UDP_READ_BUDGET``) and queue what may be parsed."""
@@ -470,24 +482,25 @@ class LiveSource:
             if allow is not None and sysid not in allow:
                 self.drops.drop("allowlist", f"system id {sysid} not in --allow-sysid")
                 continue
-            lane = lanes.get(sysid)
+            key = (sysid, addr)
+            lane = lanes.get(key)
             if lane is None:
-                if len(self._admitted) >= self.max_vehicles:
+                if sysid not in self._admitted and len(self._admitted) >= self.max_vehicles:
                     self.drops.drop("max_vehicles", f"system id {sysid}: {self.max_vehicles} vehicles served already")
                     continue
-                lane = self._newcomers
-            if not self._take_token(sysid, now):
+                lane, key = self._newcomers, (sysid, _UNKNOWN_SOURCE)
+            if not self._take_token(key, now):
                 self.drops.drop("over_quota", f"system id {sysid} above {VEHICLE_MAX_FRAMES_S:g} frames/s")
                 continue
             if len(lane) >= LANE_MAX_DATAGRAMS:
                 self.drops.drop("backlog", f"system id {sysid}: {LANE_MAX_DATAGRAMS} datagrams waiting to be parsed")
                 continue
-            lane.append((sysid, bytes(data), addr))
+            lane.append((key, bytes(data), addr))
 
-    def _parse_datagram(self, data: bytes, addr) -> list:
-        """Parse one datagram on its own (as pymavlink's udp recv_msg would, plus its client
-        bookkeeping). A MAVLink packet never spans datagrams, so bytes left over from a previous
-        (garbage) datagram are dropped instead of eating the next real packet."""
+    def _parse_datagram(self, data: bytes) -> list:
+        """Parse one datagram on its own (as pymavlink's udp recv_msg would). A MAVLink packet never
+        spans datagrams, so bytes left over from a previous (garbage) datagram are dropped instead
+        of eating the next real packet."""
         conn = self.conn
         mav = conn.mav
         if mav.buf_len() > 0:
@@ -496,12 +509,6 @@ class LiveSource:
             mav.buf_index = 0
             mav.expected_length = mavlink.HEADER_LEN_V1 + 2
         msgs = mav.parse_buffer(data) or []
-        if addr is not None and getattr(conn, "udp_server", False) and (
-                self.signing is None or any(m.get_signed() for m in msgs)):
-            # pymavlink's udpin replies to every client it heard: only senders we accepted count
-            # (with signing: those whose frames carry a valid signature).
-            conn.clients.add(addr)
-            conn.clients_last_alive[addr] = time.time()
         for m in msgs:
             conn.post_message(m)
         return msgs
@@ -518,23 +525,50 @@ class LiveSource:
             for lane in lanes[k:] + lanes[:k]:
                 if budget <= 0 or self.conn is None:
                     break
-                sysid, data, addr = lane.popleft()
-                if self._tokens.get(sysid, (0.0, 0.0))[0] < 0.0:  # its earlier datagrams held many frames
-                    self.drops.drop("over_quota", f"system id {sysid} above {VEHICLE_MAX_FRAMES_S:g} frames/s")
+                key, data, addr = lane.popleft()
+                if self._tokens.get(key, (0.0, 0.0))[0] < 0.0:  # its earlier datagrams held many frames
+                    self.drops.drop("over_quota", f"system id {key[0]} above {VEHICLE_MAX_FRAMES_S:g} frames/s")
                     continue
                 budget -= 1
                 try:
-                    msgs = self._parse_datagram(data, addr)
+                    msgs = self._parse_datagram(data)
                 except mavlink.MAVError as e:  # bad CRC / framing with robust parsing off somewhere
                     self.n_bad_data += 1
                     log.debug("bad data: %s", e)
                     continue
                 if len(msgs) > 1:
-                    self._charge(sysid, len(msgs) - 1)
+                    self._charge(key, len(msgs) - 1)
                     budget -= len(msgs) - 1
+                accepted = False
                 for msg in msgs:
-                    self._handle(msg, out)
+                    if self._handle(msg, out):
+                        accepted = True
+                        if lane is self._newcomers:
+                            self._add_source(msg.get_srcSystem(), addr, key)
+                if accepted:
+                    self._note_client(addr)
             lanes = [q for q in lanes if q]
+
+    def _note_client(self, addr) -> None:
+        """pymavlink's udpin sends what we write to every client it heard (its recv notes them): here
+        only senders of accepted messages count (with signing: validly signed ones), so our requests
+        never go to a flood's address."""
+        conn = self.conn
+        if addr is not None and getattr(conn, "udp_server", False):
+            conn.clients.add(addr)
+            conn.clients_last_alive[addr] = time.time()
+
+    def _add_source(self, sysid: int, addr, key: tuple) -> None:
+        """A message of ``sysid`` from ``addr`` was accepted: give that sender its own lane and quota
+        (what it had spent as an unknown sender comes along), up to ``MAX_SOURCES_PER_VEHICLE``."""
+        src = (sysid, addr)
+        if src in self._lanes or sysid not in self._admitted or \
+                self._n_sources.get(sysid, 0) >= MAX_SOURCES_PER_VEHICLE:
+            return
+        self._lanes[src] = deque()
+        self._n_sources[sysid] = self._n_sources.get(sysid, 0) + 1
+        if key[0] == sysid and key in self._tokens:
+            self._tokens[src] = self._tokens[key]
 
     def backlog(self) -> int:
         """Datagrams read and accepted but not parsed yet."""
@@ -588,7 +622,6 @@ class LiveSource:
             self.drops.drop("max_vehicles", f"system id {sysid}: {self.max_vehicles} vehicles served already")
             return False
         self._admitted[sysid] = now
-        self._lanes[sysid] = deque()
         log.info("%s: system id %d admitted (%d of %d)", self.url, sysid, len(self._admitted), self.max_vehicles)
         return True
 
@@ -604,8 +637,10 @@ class LiveSource:
     def forget(self, sysid: int) -> None:
         """Drop everything kept for ``sysid`` (a later message admits it anew, as a new vehicle)."""
         self._admitted.pop(sysid, None)
-        self._lanes.pop(sysid, None)
-        self._tokens.pop(sysid, None)
+        for table in (self._lanes, self._tokens):
+            for key in [k for k in table if k[0] == sysid]:
+                del table[key]
+        self._n_sources.pop(sysid, None)
         self._last_rx.pop(str(sysid), None)
         self.decoder.forget(sysid)
         dl = self._downloads.pop(sysid, None)
@@ -653,19 +688,20 @@ class LiveSource:
         self.n_rejected_signature += 1
         self.signature_drops.drop(reason, f"system id {header_sysid(frame)}")
 
-    def _handle(self, msg, out: list[TelemetrySample] | None) -> None:
+    def _handle(self, msg, out: list[TelemetrySample] | None) -> bool:
+        """Admit, decode, route one parsed message; False when it was refused (or bad data)."""
         if self._refuse_unsigned(msg):
-            return
+            return False
         if msg.get_type() == "BAD_DATA":
             self.n_bad_data += 1
-            return
+            return False
         try:
             sysid = int(msg.get_srcSystem())
         except (AttributeError, TypeError):
-            return
+            return False
         now = self.clock()
         if not self._admit(sysid, now):
-            return
+            return False
         self.n_messages += 1
         s = self.decoder.decode(msg, now)
         veh = str(sysid)
@@ -677,6 +713,7 @@ class LiveSource:
                 dl.on_message(msg, now)
         if s is not None and out is not None:
             out.append(s)
+        return True
 
     def _tick_downloads(self) -> None:
         if self._downloads:

@@ -554,9 +554,13 @@ class LiveSource:
         only senders of accepted messages count (with signing: validly signed ones), so our requests
         never go to a flood's address."""
         conn = self.conn
-        if addr is not None and getattr(conn, "udp_server", False):
+        if addr is None:
+            return
+        if getattr(conn, "udp_server", False):
             conn.clients.add(addr)
             conn.clients_last_alive[addr] = time.time()
+        elif getattr(conn, "broadcast", False):  # udpbcast: pymavlink answers the last sender heard
+            conn.last_address = addr
 
     def _add_source(self, sysid: int, addr, key: tuple) -> None:
         """A message of ``sysid`` from ``addr`` was accepted: give that sender its own lane and quota

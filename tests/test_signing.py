@@ -18,7 +18,7 @@ import pytest
 import netutil
 
 from powersvc.adapters import mavlink_signing as msig
-from powersvc.adapters.live import VEHICLE_BURST_DATAGRAMS, LiveSource
+from powersvc.adapters.live import VEHICLE_BURST_FRAMES, LiveSource
 from powersvc.adapters.mavlink_decode import mavlink, mavutil, new_mavlink
 from powersvc.config import ServiceConfig
 from powersvc.service import Service
@@ -124,7 +124,7 @@ def test_unsigned_flood_under_the_vehicle_id_costs_it_nothing(free_udp_port):
     signed vehicle still gets in."""
     src = LiveSource(f"udpin:127.0.0.1:{free_udp_port}", signing_key=KEY)
     fake, forger, real = _sender(free_udp_port), _sender(free_udp_port, WRONG_KEY), _sender(free_udp_port, KEY)
-    n_fake = 2 * int(VEHICLE_BURST_DATAGRAMS)             # twice the burst of one vehicle's quota
+    n_fake = 2 * int(VEHICLE_BURST_FRAMES)             # twice the burst of one vehicle's quota
     try:
         for k in range(n_fake):
             fake.mav.local_position_ned_send(k, 0, 0, -5, 0, 0, 0)

@@ -417,7 +417,7 @@ def cmd_demo(args) -> int:
                     duration_s=args.duration * args.speedup if args.duration else None)
     cfg = ServiceConfig(mavlink=f"udpin:127.0.0.1:{udp}", profile=args.profile, rate_hz=args.rate_hz,
                         zenoh=ZenohOptions(mode="peer", listen=(endpoint,), multicast_scouting=False))
-    svc = Service(cfg, profile=profile)
+    svc = Service(cfg, profile=profile, quota_scale=max(1.0, args.speedup))  # N x real time: N x the telemetry
     sub_session = zo.open_session(ZenohOptions(mode="peer", connect=(endpoint,), listen=("tcp/127.0.0.1:0",),
                                                multicast_scouting=False), need_timestamps=False)
     lock = threading.Lock()

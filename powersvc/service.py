@@ -326,7 +326,9 @@ class Service:
 
     def __init__(self, config: ServiceConfig, *, source: Any = None, zenoh_output: Any = None,
                  profile: Any = None, engine_factory: Callable[..., Any] | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, quota_scale: float = 1.0) -> None:
+        """``quota_scale``: the link's per-source quota times this (``LiveSource``): the demo's
+        simulator, sped up N times, sends N times a vehicle's telemetry."""
         from powersvc.core.profile import load_profile
 
         if config.profile is None and profile is None:
@@ -362,7 +364,7 @@ class Service:
                 source = LiveSource(config.mavlink, source_system=config.source_system, dialect=config.dialect,
                                     stale_after_s=config.stale_after_s, reconnect=True,
                                     max_vehicles=config.max_vehicles, evict_after_s=config.evict_after_s,
-                                    allow_sysids=config.allow_sysids, signing_key=key)
+                                    allow_sysids=config.allow_sysids, signing_key=key, quota_scale=quota_scale)
             except (OSError, ValueError) as exc:
                 # pyserial's SerialException is an OSError: a missing device is one line too
                 raise ServiceError(f"cannot open MAVLink link {config.mavlink!r}: {exc}") from exc

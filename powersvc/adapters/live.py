@@ -284,6 +284,7 @@ class LiveSource:
                  dialect: str = md.DIALECT, stale_after_s: float = 2.0, reconnect: bool = True,
                  clock: Callable[[], float] = time.monotonic, max_vehicles: int = DEFAULT_MAX_VEHICLES,
                  evict_after_s: float = DEFAULT_EVICT_AFTER_S, allow_sysids: Iterable[int] = (),
+                 quota_scale: float = 1.0,
                  signing_key: bytes | None = None) -> None:
         self.url = url
         self.source_system = source_system
@@ -312,6 +313,10 @@ class LiveSource:
         self.evict_after_s = float(evict_after_s)
         self.allow_sysids = frozenset(int(x) for x in allow_sysids) or None
         self.drops = DropCounter(f"mavlink {url}")
+        #: Per-source quota (frames/s) and burst: ``VEHICLE_MAX_FRAMES_S`` x ``quota_scale`` (a simulator
+        #: sped up N times sends N times a vehicle's telemetry: the demo scales the quota with it).
+        self.quota_frames_s = VEHICLE_MAX_FRAMES_S * quota_scale
+        self._quota_burst = VEHICLE_BURST_FRAMES * quota_scale
         self._admitted: dict[int, float] = {}  # system id -> clock() of its last accepted message
         # A source is (system id, sender address) once a message of it parsed and was accepted: its own
         # queue and quota, so that frames forged with its id from elsewhere (refused by signing, say)
@@ -445,9 +450,10 @@ class LiveSource:
 
     def _take_token(self, key: tuple, now: float) -> bool:
         """Spend one parse token of a source, or of a system id's unknown senders (token bucket,
-        ``VEHICLE_MAX_FRAMES_S``)."""
-        tokens, t = self._tokens.get(key, (VEHICLE_BURST_FRAMES, now))
-        tokens = min(VEHICLE_BURST_FRAMES, tokens + (now - t) * VEHICLE_MAX_FRAMES_S)
+        ``quota_frames_s``)."""
+        burst = self._quota_burst
+        tokens, t = self._tokens.get(key, (burst, now))
+        tokens = min(burst, tokens + (now - t) * self.quota_frames_s)
         if tokens < 1.0:
             self._tokens[key] = (tokens, now)
             return False
@@ -458,7 +464,7 @@ class LiveSource:
         """Spend ``n`` more tokens (frames beyond the first of a datagram: the quota counts frames, a
         datagram packed with frames costs what it holds). May go below zero: the next datagrams of
         that key wait for the refill."""
-        tokens, t = self._tokens.get(key, (VEHICLE_BURST_FRAMES, self.clock()))
+        tokens, t = self._tokens.get(key, (self._quota_burst, self.clock()))
         self._tokens[key] = (tokens - n, t)
 
     def _read_datagrams(self) -> None:
@@ -490,7 +496,7 @@ class LiveSource:
                     continue
                 lane, key = self._newcomers, (sysid, _UNKNOWN_SOURCE)
             if not self._take_token(key, now):
-                self.drops.drop("over_quota", f"system id {sysid} above {VEHICLE_MAX_FRAMES_S:g} frames/s")
+                self.drops.drop("over_quota", f"system id {sysid} above {self.quota_frames_s:g} frames/s")
                 continue
             if len(lane) >= LANE_MAX_DATAGRAMS:
                 self.drops.drop("backlog", f"system id {sysid}: {LANE_MAX_DATAGRAMS} datagrams waiting to be parsed")
@@ -527,7 +533,7 @@ class LiveSource:
                     break
                 key, data, addr = lane.popleft()
                 if self._tokens.get(key, (0.0, 0.0))[0] < 0.0:  # its earlier datagrams held many frames
-                    self.drops.drop("over_quota", f"system id {key[0]} above {VEHICLE_MAX_FRAMES_S:g} frames/s")
+                    self.drops.drop("over_quota", f"system id {key[0]} above {self.quota_frames_s:g} frames/s")
                     continue
                 budget -= 1
                 try:

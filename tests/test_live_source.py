@@ -67,6 +67,26 @@ def test_two_vehicles_garbage_stale_and_reboot(free_udp_port):
         src.close()
 
 
+def test_a_sender_of_out_of_range_telemetry_only_is_never_heard_from(free_udp_port):
+    """Frames that parse but fail the decoder's range checks (issue 12: rollspeed 1e38, vx 1e38) do not
+    count as telemetry: the vehicle stays unseen and stale, as a silent one would."""
+    src = LiveSource(f"udpin:127.0.0.1:{free_udp_port}", stale_after_s=2.0)
+    tx = _sender(free_udp_port)
+    try:
+        for k in range(5):
+            _send_as(tx, 3, tx.mav.local_position_ned_encode(1000 + 100 * k, 0, 0, 0, 1e38, 0, 0))
+            _send_as(tx, 3, tx.mav.attitude_encode(1000 + 100 * k, 0, 0, 0, 1e38, 0, 0))
+            _send_as(tx, 4, tx.mav.local_position_ned_encode(1000 + 100 * k, 0, 0, 0, 1.0, 0, 0))
+        got = _poll_until(src, lambda g: len([s for s in g if s.vehicle == "4"]) >= 5)
+        assert not [s for s in got if s.vehicle == "3"]
+        assert src.decoder.drops.total >= 10                     # all of vehicle 3's frames were refused
+        assert math.isnan(src.last_seen(3)) and src.stale(3)     # ... and it was never heard from
+        assert not src.stale(4)                                  # the good one was
+    finally:
+        tx.close()
+        src.close()
+
+
 class _MissionResponder(threading.Thread):
     """A tiny vehicle: answers the mission download protocol; drops the first request for item 1."""
 

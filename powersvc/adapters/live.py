@@ -713,10 +713,12 @@ class LiveSource:
         if not self._admit(sysid, now):
             return False
         self.n_messages += 1
+        used_before = self.decoder.n_used(sysid)
         s = self.decoder.decode(msg, now)
-        veh = str(sysid)
-        if type(msg).id in md.USED_MSG_IDS and msg.get_srcComponent() == self.decoder.autopilot_component:
-            self._last_rx[veh] = now
+        if self.decoder.n_used(sysid) > used_before:
+            # Only telemetry the decoder took counts as "heard from": a sender of garbage or of values
+            # out of range goes stale like a silent one.
+            self._last_rx[str(sysid)] = now
         if self._downloads:
             dl = self._downloads.get(msg.get_srcSystem())
             if dl is not None:

@@ -608,6 +608,11 @@ class MavlinkDecoder:
         """Total number of new segments (reboots / clock steps back) over all vehicles."""
         return sum(a.segment for a in self.assemblers.values())
 
+    def n_used(self, sysid: int) -> int:
+        """Messages of ``sysid`` the decoder took (passed its checks), 0 for an unknown id."""
+        a = self.assemblers.get(sysid)
+        return 0 if a is None else a.n_used
+
     def decode(self, msg, log_time_s: float | None = None) -> TelemetrySample | None:
         if msg.get_type() == "BAD_DATA":
             self.n_bad_data += 1

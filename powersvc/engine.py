@@ -195,6 +195,7 @@ class VehicleEngine:
         self.peak_window = pred.PowerWindow(pred.PEAK_WINDOW_S)
         self.measured_window = pred.PowerWindow(self.config.current_window_s)
         self.plan: pred.MissionPlan | None = None
+        self._segment_log = limits.LogThrottle()  # a sender can repeat clock steps at will
         self.counters = {"samples": 0, "dropped_no_time": 0, "reboots": 0, "clock_jumps": 0, "battery_reinit": 0,
                          "model_fallback": 0, "voltage_implausible": 0}
         #: Sample fields refused on the way in (non-finite / outside their physical range), by field.
@@ -345,8 +346,11 @@ class VehicleEngine:
                 keep = self._voltage_continuous(v, i)
             elif self.ekf.initialized:
                 keep = True  # nothing says the pack changed; the next voltage is gated anyway
-            log.warning("vehicle %s: new clock segment (%s, vehicle clock %+.1f s, not integrated); battery filter %s",
-                        self.vehicle, segment_kind, step, "kept" if keep else "re-initialised")
+            held = self._segment_log.ready("segment")
+            if held is not None:
+                log.warning("vehicle %s: new clock segment (%s, vehicle clock %+.1f s, not integrated); battery filter "
+                            "%s%s", self.vehicle, segment_kind, step, "kept" if keep else "re-initialised",
+                            f" ({held} more segments since the last line)" if held else "")
             if not keep:
                 self.ekf.reset()
                 self.counters["battery_reinit"] += 1

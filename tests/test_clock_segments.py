@@ -213,3 +213,19 @@ def test_samples_before_the_first_vehicle_time_end_their_segment():
     assert first.t_s == pytest.approx(5000.0) and first.segment == 0
     assert dec.assemblers[1].segment == 1
     assert e.t_s == pytest.approx(99 * hs.TICK_S, abs=0.3)        # advances with the vehicle clock
+
+
+def test_a_sender_repeating_clock_steps_does_not_flood_the_log(caplog):
+    """A sender stepping its clock back and forth (the flood benchmark's foreign vehicle does) makes a
+    segment per step; the warnings are one per interval, not one per step."""
+    dec = md.MavlinkDecoder()
+    tx = md.new_mavlink()
+    tx.srcSystem, tx.srcComponent = 2, 1
+    rx = md.new_mavlink()
+    with caplog.at_level("WARNING"):
+        for k in range(200):
+            boot_ms = 12_000 if k % 2 == 0 else 10_000      # 2 s back, then forward, ...
+            msg = rx.decode(bytearray(tx.local_position_ned_encode(boot_ms, 0, 0, 0, 0, 0, 0).pack(tx)))
+            dec.decode(msg, 100.0 + 0.01 * k)
+    assert dec.assemblers[2].segment >= 99
+    assert len([r for r in caplog.records if "segment" in r.getMessage()]) <= 2

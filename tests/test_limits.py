@@ -34,3 +34,14 @@ def test_drop_counter_counts_every_drop_and_rate_limits_its_log(caplog):
     assert first_lines == 1                    # the first drop, not a line per drop
     assert len(caplog.records) == 2            # one summary after the interval
     assert "x1000" in caplog.records[-1].getMessage()
+
+
+def test_log_throttle_lets_one_line_per_interval_through_and_counts_the_rest():
+    t = [0.0]
+    th = limits.LogThrottle(interval_s=10.0, clock=lambda: t[0])
+    assert th.ready("segment") == 0           # the first line goes out
+    assert [th.ready("segment") for _ in range(99)] == [None] * 99
+    assert th.ready("other") == 0             # keys are independent
+    t[0] = 10.0
+    assert th.ready("segment") == 99          # the next line says how many were held back
+    assert th.ready("segment") is None

@@ -239,6 +239,7 @@ class SampleAssembler:
         #: Refused messages and fields, by reason (shared by the decoder's assemblers).
         self.drops = drops if drops is not None else DropCounter(f"mavlink vehicle {vehicle}")
         self._clock = SegmentClock()
+        self._segment_log = limits.LogThrottle()  # a sender can repeat clock steps at will
         #: Number of messages from this vehicle used / emitted samples / dropped (whole or in part).
         self.n_used = 0
         self.n_emitted = 0
@@ -317,13 +318,16 @@ class SampleAssembler:
     def _observe_boot_time(self, t_boot: float, log_t: float | None) -> None:
         kind = self._clock.observe(t_boot, math.nan if log_t is None else log_t)
         if kind is not None:
-            if kind == "reboot":
-                log.warning("vehicle %s: clock went back %.3f s -> %.3f s: reboot or new segment %d",
-                            self.vehicle, self._t_boot_max, t_boot, self.segment)
-            else:
-                log.warning("vehicle %s: clock jumped ahead %.3f s -> %.3f s (more than %.0f s beyond what the "
-                            "receive clock allows): new segment %d, the gap is not integrated", self.vehicle,
-                            self._t_boot_max, t_boot, CLOCK_JUMP_S, self.segment)
+            held = self._segment_log.ready("segment")
+            if held is not None:
+                more = f" ({held} more segments since the last line)" if held else ""
+                if kind == "reboot":
+                    log.warning("vehicle %s: clock went back %.3f s -> %.3f s: reboot or new segment %d%s",
+                                self.vehicle, self._t_boot_max, t_boot, self.segment, more)
+                else:
+                    log.warning("vehicle %s: clock jumped ahead %.3f s -> %.3f s (more than %.0f s beyond what the "
+                                "receive clock allows): new segment %d, the gap is not integrated%s", self.vehicle,
+                                self._t_boot_max, t_boot, CLOCK_JUMP_S, self.segment, more)
             self._reset()
         if self._t_boot_max is None:
             # First vehicle time: earlier emissions were on the log/receive clock; the time base

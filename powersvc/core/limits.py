@@ -157,3 +157,24 @@ class DropCounter:
                               ", ".join(f"{k} x{n}" for k, n in sorted(self._since_log.items())))
             self._since_log.clear()
             self._next_log = now + self.interval_s
+
+
+class LogThrottle:
+    """At most one log line per key per interval (an event a sender can repeat at will, such as a clock
+    segment, must not flood the journal); counts the lines it held back."""
+
+    def __init__(self, *, interval_s: float = DROP_LOG_INTERVAL_S, clock: Callable[[], float] = time.monotonic) -> None:
+        self.interval_s = interval_s
+        self._clock = clock
+        self._next: dict[str, float] = {}
+        self._held: dict[str, int] = {}
+
+    def ready(self, key: str) -> int | None:
+        """None: hold this line back (counted). Otherwise log it now, with the returned number of lines
+        held back since the previous one."""
+        now = self._clock()
+        if now < self._next.get(key, -math.inf):
+            self._held[key] = self._held.get(key, 0) + 1
+            return None
+        self._next[key] = now + self.interval_s
+        return self._held.pop(key, 0)

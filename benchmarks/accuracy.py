@@ -45,7 +45,8 @@ log = logging.getLogger(__name__)
 
 ROOT = Path(__file__).resolve().parent.parent
 SUITE_DIR = Path(__file__).resolve().parent / "suite"
-REAL_ULOG = Path("/work/shared/flightdata/px4_quadrotor_local.ulg")
+#: ../shared/flightdata next to the repository (read-only, never copied into it).
+REAL_ULOG = ROOT.parent / "shared" / "flightdata" / "px4_quadrotor_local.ulg"
 
 #: Scoring window: skip the first 60 s after takeoff (every estimator needs load to converge; the brief's rule)
 #: and the last 30 s before the cutoff (there the relative error of any estimate is dominated by 1-2 s of timing;
@@ -513,7 +514,7 @@ def real_log(cache_dir: Path) -> dict[str, Any]:
     from powersvc.core.profile import load_profile
     from powersvc.engine import VehicleEngine
 
-    out: dict[str, Any] = {"path": str(REAL_ULOG)}
+    out: dict[str, Any] = {"path": "../shared/flightdata/" + REAL_ULOG.name}  # as docs name it: relative to the repository
     if not REAL_ULOG.is_file():
         out["error"] = "log not found"
         return out

@@ -10,8 +10,9 @@ import pytest
 import netutil
 
 _REPO = Path(__file__).resolve().parents[1]
-# CI clones the repo next to a copy of shared/; developers have /work/shared.
-_FLIGHTDATA_DIRS = [_REPO.parent / "shared" / "flightdata", Path("/work/shared/flightdata")]
+# The repository sits next to shared/ (here and in CI): ../shared/flightdata. Elsewhere, point
+# POWERSVC_FLIGHTDATA at a copy.
+_FLIGHTDATA_DIRS = [_REPO.parent / "shared" / "flightdata"]
 
 
 def _flightdata(name: str) -> Path:

@@ -146,7 +146,9 @@ def _live_peer(port: int, zenoh_endpoint: str, rate_hz: float, conn, n_vehicles:
         if key[1] is not None and key not in received:
             received[key] = now
 
-    sess = zo.open_session(ZenohOptions(mode="peer", connect=(zenoh_endpoint,), multicast_scouting=False))
+    # loopback only: the subscriber needs no listener reachable from other machines
+    sess = zo.open_session(ZenohOptions(mode="peer", connect=(zenoh_endpoint,), listen=("tcp/127.0.0.1:0",),
+                                        multicast_scouting=False))
     sub = zo.subscribe(sess, "powersvc/*/prediction", on_rec)
     sender = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=1, source_component=1,
                                         dialect="ardupilotmega")

@@ -12,8 +12,8 @@ def test_ranges_refuse_non_finite_and_accept_their_bounds():
     assert limits.finite_in(r.hi, r) and limits.finite_in(r.lo, r)
     for bad in (math.inf, -math.inf, math.nan, 1e38, r.hi * 1.01):
         assert not limits.finite_in(bad, r)
-    assert limits.unknown_or_in(math.nan, r) and not limits.unknown_or_in(math.inf, r)
-    assert limits.all_in((0.0, 1.0, -1.0), r) and not limits.all_in((0.0, math.inf, 0.0), r)
+    assert limits.all_in((0.0, 1.0, -1.0), r)
+    assert not limits.all_in((0.0, math.inf, 0.0), r) and not limits.all_in((math.nan,), r)
 
 
 def test_gyro_range_is_2000_deg_per_s():

@@ -126,20 +126,10 @@ _ESC_BANK_SIZE = 4
 
 
 # --- range checks (each returns a drop reason, or None when the message may be used) ---------
-def _all_in(values, rng: limits.Range) -> bool:
-    """Every value inside ``rng`` (NaN and inf never are: the input ranges are finite). Plain
-    compares: it runs on every message of a log."""
-    lo, hi = rng.lo, rng.hi
-    for v in values:
-        if not lo <= v <= hi:
-            return False
-    return True
-
-
 def _check_attitude(m) -> str | None:
-    if not _all_in((m.roll, m.pitch, m.yaw), limits.ANGLE_RAD):
+    if not limits.all_in((m.roll, m.pitch, m.yaw), limits.ANGLE_RAD):
         return "ATTITUDE.angle"
-    if not _all_in((m.rollspeed, m.pitchspeed, m.yawspeed), limits.BODY_RATE_RAD_S):
+    if not limits.all_in((m.rollspeed, m.pitchspeed, m.yawspeed), limits.BODY_RATE_RAD_S):
         return "ATTITUDE.rate"
     return None
 
@@ -147,15 +137,15 @@ def _check_attitude(m) -> str | None:
 def _check_attitude_quaternion(m) -> str | None:
     if unit_quaternion((m.q1, m.q2, m.q3, m.q4)) is None:
         return "ATTITUDE_QUATERNION.q"
-    if not _all_in((m.rollspeed, m.pitchspeed, m.yawspeed), limits.BODY_RATE_RAD_S):
+    if not limits.all_in((m.rollspeed, m.pitchspeed, m.yawspeed), limits.BODY_RATE_RAD_S):
         return "ATTITUDE_QUATERNION.rate"
     return None
 
 
 def _check_local_position_ned(m) -> str | None:
-    if not _all_in((m.x, m.y, m.z), limits.POSITION_M):
+    if not limits.all_in((m.x, m.y, m.z), limits.POSITION_M):
         return "LOCAL_POSITION_NED.position"
-    if not _all_in((m.vx, m.vy, m.vz), limits.VELOCITY_M_S):
+    if not limits.all_in((m.vx, m.vy, m.vz), limits.VELOCITY_M_S):
         return "LOCAL_POSITION_NED.velocity"
     return None
 
@@ -175,7 +165,7 @@ def _check_global_position_int(m) -> str | None:
         return "GLOBAL_POSITION_INT.alt"
     if not limits.finite_in(mm_to_m(m.relative_alt), limits.HEIGHT_AGL_M):
         return "GLOBAL_POSITION_INT.relative_alt"
-    if not _all_in((cm_to_m(m.vx), cm_to_m(m.vy), cm_to_m(m.vz)), limits.VELOCITY_M_S):
+    if not limits.all_in((cm_to_m(m.vx), cm_to_m(m.vy), cm_to_m(m.vz)), limits.VELOCITY_M_S):
         return "GLOBAL_POSITION_INT.velocity"
     return None
 
@@ -191,11 +181,11 @@ def _check_gps_raw_int(m) -> str | None:
 
 
 def _check_highres_imu(m) -> str | None:
-    return None if _all_in((m.xacc, m.yacc, m.zacc), limits.ACCEL_M_S2) else "HIGHRES_IMU.acc"
+    return None if limits.all_in((m.xacc, m.yacc, m.zacc), limits.ACCEL_M_S2) else "HIGHRES_IMU.acc"
 
 
 def _check_mg_imu(m) -> str | None:
-    if _all_in((mg_to_m_s2(m.xacc), mg_to_m_s2(m.yacc), mg_to_m_s2(m.zacc)), limits.ACCEL_M_S2):
+    if limits.all_in((mg_to_m_s2(m.xacc), mg_to_m_s2(m.yacc), mg_to_m_s2(m.zacc)), limits.ACCEL_M_S2):
         return None
     return f"{m.get_type()}.acc"
 

@@ -112,13 +112,13 @@ def finite_in(value: float, rng: Range) -> bool:
 
 
 def all_in(values: Iterable[float], rng: Range) -> bool:
-    """Every component finite and inside ``rng``."""
-    return all(math.isfinite(v) and v in rng for v in values)
-
-
-def unknown_or_in(value: float, rng: Range) -> bool:
-    """NaN (unknown, allowed) or finite and inside ``rng``; inf and out-of-range values are not."""
-    return math.isnan(value) or (math.isfinite(value) and value in rng)
+    """Every component inside ``rng``. NaN and inf never are (every range here is finite, tested):
+    plain compares, as this runs on every message of a log."""
+    lo, hi = rng.lo, rng.hi
+    for v in values:
+        if not lo <= v <= hi:
+            return False
+    return True
 
 
 class DropCounter:

@@ -245,7 +245,7 @@ class TlogSource(LogSource):
                            "not a MAVLink log")
         # Before decoding: from the records framed back to back (a record found alone in garbage
         # carries a random time stamp), their clock checked as a log's; exact after iterating.
-        self.duration_s = self._span_s(np.asarray(chained, dtype=float) * 1e-6, None)
+        self.duration_s = self._span_s(units.us_to_s(np.asarray(chained, dtype=float)), None)
 
     def iter_messages(self, msg_ids: set[int] | frozenset[int] | None = None) -> Iterator[tuple[float, Any]]:
         """(log time s, decoded pymavlink message) for every record with an id in ``msg_ids``
@@ -332,7 +332,7 @@ class TlogSource(LogSource):
             self.drops.counts[k] = self.drops.counts.get(k, 0) + v
         self._content = (n, seen, vehicles)
         # The log's span over the packets that decoded, its clock checked (never negative).
-        self.duration_s = self._span_s(np.asarray(t_ok, dtype=float) * 1e-6, self.drops)
+        self.duration_s = self._span_s(units.us_to_s(np.asarray(t_ok, dtype=float)), self.drops)
 
     def _compute_capabilities(self) -> SourceCapabilities:
         caps = SourceCapabilities(name=f"tlog {os.path.basename(self.path)}")

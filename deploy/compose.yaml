@@ -6,7 +6,7 @@ services:
   router:
     build: {context: .., dockerfile: deploy/Dockerfile}
     image: powersvc:latest
-    # A Python Zenoh session in router mode (models.md 9); it also prints fleet liveliness.
+    # A Python Zenoh session in router mode (docs/reference.md §9); it also prints fleet liveliness.
     command: ["listen", "-m", "router", "-c", "/etc/powersvc/zenoh/router-fleet.json5",
               "--key", "powersvc/*/alive"]
     ports: ["7447:7447/tcp"]

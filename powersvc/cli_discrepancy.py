@@ -53,7 +53,7 @@ def load_flight(path: str, rate_hz: float, profile: Profile | None = None):
     from powersvc.discrepancy.flight import FlightData, steady_table_flight
 
     if path.lower().endswith(".csv"):
-        # a steady-state table (models.md section 6 format, docs/discrepancy.md)
+        # a steady-state table (docs/reference.md §6 format, docs/discrepancy.md)
         try:
             text = Path(path).read_text(encoding="utf-8")
             return steady_table_flight(text, profile, source=Path(path).name), []

@@ -5,7 +5,7 @@ vector with tilt limit -> attitude (quaternion error, P) -> body-rate PID -> wre
 (``rotor_model.allocation_for``; rotor speeds via ``rotor_model.omega_from_thrust``) with saturation
 handling that keeps collective thrust first, roll/pitch second and gives up yaw first.
 
-Starting point: seed 000's PD controller (models.md section 1): ``u1 = m g + m r3_ddot_cmd`` and the
+Starting point: seed 000's PD controller (docs/reference.md §1): ``u1 = m g + m r3_ddot_cmd`` and the
 small-angle attitude command from ``r_ddot_cmd = r_ddot_des + k_d (r_dot_des - r_dot) + k_p (r_des - r)``.
 Here the same structure is split into PX4's cascade (position P feeding a velocity PID is that PD with
 k_d = K_v and k_p = K_v K_p) and the small-angle map is replaced by the exact thrust-vector attitude

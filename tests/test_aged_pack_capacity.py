@@ -2,7 +2,7 @@
 
 Truth: synthetic flights of tests/test_ekf.py (the core equivalent circuit with a truth pack, noisy samples).
 The aged pack is the usual end-of-life definition, 80 % of rated capacity and twice the internal
-resistance; it starts at 50 % SoC, where the LiPo OCV curve is flattest (models.md / the profile's OCV table:
+resistance; it starts at 50 % SoC, where the LiPo OCV curve is flattest (docs/reference.md / the profile's OCV table:
 3.73-3.82 V/cell over 20-50 %), so the capacity is learned from the coulomb count slowly.
 """
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Autopilot baselines (models.md section 7) on constant-current telemetry."""
+"""Autopilot baselines (docs/reference.md §7) on constant-current telemetry."""
 from __future__ import annotations
 
 import math

@@ -171,7 +171,7 @@ def test_vectorised_batch_equals_loop(pack, f450):
 
 # --------------------------------------------------------------------------------------------
 def test_ideal_endurance_seed001(f450):
-    # models.md section 4: 22.2 Wh / 137.46 W = 9.69 min = 581 s.
+    # docs/reference.md §4: 22.2 Wh / 137.46 W = 9.69 min = 581 s.
     assert f450.battery.usable_energy_wh == pytest.approx(22.2)
     assert en.flight_time_ideal_s(f450.battery, 137.46) == pytest.approx(581.4, rel=0.005)
     assert math.isnan(en.flight_time_ideal_s(f450.battery, 0.0))

@@ -235,7 +235,7 @@ def test_set_toml_value_keeps_comments():
 
 
 # ------------------------------------------------------------------------------------------
-# Steady-state table input: the DJI Air 2 field tests of models.md section 6 (measured totals,
+# Steady-state table input: the DJI Air 2 field tests of docs/reference.md §6 (measured totals,
 # (horizontal, vertical) speeds). The shipped dji-air2 profile uses the static rotor-drag
 # torque and has no parasite drag, so its forward-flight power is flat while the measured power
 # rises to ~300 W at 16 m/s: the workflow must name parasite_drag.

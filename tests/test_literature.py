@@ -1,4 +1,4 @@
-"""Closed-form literature models: reference values of models.md sections 2-4, interface, derivation."""
+"""Closed-form literature models: reference values of docs/reference.md §2-4, interface, derivation."""
 import dataclasses
 import math
 
@@ -9,7 +9,7 @@ from powersvc.core import effects as fx
 from powersvc.core import literature as lit
 from powersvc.core.profile import load_profile, shipped_profile_names
 
-REL = 0.005  # models.md: reproduce within 0.5 %
+REL = 0.005  # docs/reference.md: reproduce within 0.5 %
 
 
 @pytest.fixture(scope="module")
@@ -20,7 +20,7 @@ def profiles():
 def test_momentum_f450_hover_seed001(profiles):
     m = lit.get_model(profiles["f450"], "momentum")
     out = m.power(0.0, 0.0)
-    # models.md section 4: 4.32 N per rotor, 27.49 W ideal, 34.36 W real per rotor, 137.46 W total.
+    # docs/reference.md §4: 4.32 N per rotor, 27.49 W ideal, 34.36 W real per rotor, 137.46 W total.
     assert float(out["total_power_w"]) == pytest.approx(137.46, rel=REL)
     assert float(out["total_power_w"]) / 4 == pytest.approx(34.36, rel=REL)
     assert float(out["total_power_w"]) / 4 * 0.8 == pytest.approx(27.49, rel=REL)
@@ -50,7 +50,7 @@ def test_momentum_climb_formula_and_glauert(profiles):
 def test_zeng_reference_values(profiles):
     z = lit.get_model(profiles["zeng-default"], "zeng")
     out = z.power(np.array([0.0, 10.0, 25.0]), 0.0)["total_power_w"]
-    # models.md section 3 (values from the formula, not the seed's contradicting comments).
+    # docs/reference.md §3 (values from the formula, not the seed's contradicting comments).
     np.testing.assert_allclose(out, [168.49, 126.03, 248.96], rtol=REL)
     v = np.linspace(0.0, 30.0, 3001)
     v_min = v[np.argmin(z.power(v, 0.0)["total_power_w"])]
@@ -73,7 +73,7 @@ def test_zeng_descent_bounded_below(profiles):
 def test_liu_dji_air2_reference_values(profiles):
     liu = lit.get_model(profiles["dji-air2"], "liu")
     out = liu.power(0.0, np.array([0.0, 4.14, -3.02]))["total_power_w"]
-    # models.md section 2: hover 145.35 W, ascend 4.14 m/s 186.18 W, descend 3.02 m/s 131.87 W.
+    # docs/reference.md §2: hover 145.35 W, ascend 4.14 m/s 186.18 W, descend 3.02 m/s 131.87 W.
     np.testing.assert_allclose(out, [145.35, 186.18, 131.87], rtol=REL)
     # Hover is (c1 + c2) (m g)^1.5 exactly.
     assert float(out[0]) == pytest.approx((1.99 + 9.02) * (0.57 * 9.8) ** 1.5, rel=1e-12)

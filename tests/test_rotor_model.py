@@ -1,4 +1,4 @@
-"""The maneuver-aware per-rotor model against seed values (models.md sections 1 and 4)."""
+"""The maneuver-aware per-rotor model against seed values (docs/reference.md §1 and 4)."""
 import math
 
 import numpy as np
@@ -14,7 +14,7 @@ def _hover(p):
 
 
 def test_seed_microquad_hover_thrust_per_rotor():
-    # models.md section 1: hover thrust 0.4405 N per rotor (= m g / 4) within 0.5 %.
+    # docs/reference.md §1: hover thrust 0.4405 N per rotor (= m g / 4) within 0.5 %.
     p = load_profile("seed-microquad")
     mp = _hover(p)
     np.testing.assert_allclose(mp.rotors.thrust_n, 0.4405, rtol=0.005)
@@ -30,7 +30,7 @@ def test_f450_hover_matches_momentum_theory_and_motor_voltage():
     # seed 001: w_d = sqrt(m g / (4 b)) with b = 1.17678e-5.
     w_d = math.sqrt(1.762 * 9.81 / (4 * 1.17678e-5))
     np.testing.assert_allclose(mp.rotors.omega_rad_s, w_d, rtol=1e-9)
-    # Induced power with kappa = 1/FoM = 1.25: 34.36 W shaft per rotor (models.md section 4).
+    # Induced power with kappa = 1/FoM = 1.25: 34.36 W shaft per rotor (docs/reference.md §4).
     np.testing.assert_allclose(mp.rotors.shaft_power_w, 34.36, rtol=0.005)
     # Static drag-torque variant: V = Ke w + (R / Kt) d w^2 (seed 001's voltage for a desired speed).
     q = p.with_effects(enabled=["rotor_drag_torque", "motor_copper_loss"])

@@ -1,4 +1,4 @@
-"""Seed 000's maneuver results with the maneuver-aware per-rotor model (models.md section 1).
+"""Seed 000's maneuver results with the maneuver-aware per-rotor model (docs/reference.md §1).
 
 The seed evaluates RMS rotor power on PD-tracked trajectories of its 0.18 kg plus quad (toy motor
 units). Reproduced here: hover thrust 0.4405 N per rotor; maneuvers cost more than hover; the

@@ -97,7 +97,7 @@ def rig():
 
 # ---- pure functions ---------------------------------------------------------------------------------------
 def test_custom_mode_encoding_matches_px4():
-    # models.md section 8: custom_mode = main << 16 | sub << 24; AUTO = 4 with MISSION 4, LOITER 3 ...
+    # docs/reference.md §8: custom_mode = main << 16 | sub << 24; AUTO = 4 with MISSION 4, LOITER 3 ...
     assert encode_custom_mode(FlightMode.MISSION) == (4 << 16) | (4 << 24)
     assert encode_custom_mode(FlightMode.HOLD) == (4 << 16) | (3 << 24)
     assert encode_custom_mode(FlightMode.OFFBOARD) == 6 << 16

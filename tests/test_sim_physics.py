@@ -58,7 +58,7 @@ def test_hover_power_matches_core_steady_state(hovering):
     assert p_sim == pytest.approx(p_ref, rel=0.01)
     # And it is not trivially the avionics load: the rotors draw > 100 W on this 1.5 kg quad.
     assert p_sim > 100.0
-    # Per-rotor thrust carries the weight (hover thrust = m g / n, seed 001 / models.md 4).
+    # Per-rotor thrust carries the weight (hover thrust = m g / n, seed 001 / docs/reference.md §4).
     w = v.profile.total_mass_kg * v.profile.airframe.g_m_s2 / v.profile.n_rotors
     np.testing.assert_allclose(v.dyn.thrust, w, rtol=0.02)
 

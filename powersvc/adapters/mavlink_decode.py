@@ -29,7 +29,7 @@ servo channel) is unknown on its own. Each drop is counted by reason in the deco
 
 Only messages from the autopilot component (1) are used, and only vehicle heartbeats (not GCS,
 companion, gimbal ...) update ``armed``: a companion's BATTERY_STATUS must not override the
-autopilot's numbers (models.md section 8).
+autopilot's numbers (docs/reference.md §8).
 """
 from __future__ import annotations
 
@@ -67,7 +67,7 @@ BOOT_TIME_USEC_MAX = 1e12
 AUTOPILOT_COMPONENT = mavlink.MAV_COMP_ID_AUTOPILOT1
 #: PWM range used to normalise SERVO_OUTPUT_RAW / RCOU to 0..1 (standard RC PWM, 1000-2000 us).
 
-#: MAV_TYPEs that are not vehicles: their heartbeats never set ``armed`` (models.md section 8).
+#: MAV_TYPEs that are not vehicles: their heartbeats never set ``armed`` (docs/reference.md §8).
 _NON_VEHICLE_TYPE_NAMES = (
     "GCS", "ONBOARD_CONTROLLER", "GIMBAL", "ADSB", "CAMERA", "CHARGING_STATION", "FLARM",
     "SERVO", "ODID", "ANTENNA_TRACKER", "BATTERY", "PARACHUTE", "LOG", "OSD", "IMU", "GPS",

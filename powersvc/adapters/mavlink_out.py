@@ -3,14 +3,14 @@
 For each vehicle the service sends, on the link it reads telemetry from:
 
 * ``HEARTBEAT`` at 1 Hz from (vehicle sysid, component 191 = MAV_COMP_ID_ONBOARD_COMPUTER), type
-  ``MAV_TYPE_ONBOARD_CONTROLLER``, autopilot ``MAV_AUTOPILOT_INVALID`` (models.md section 8: what a
+  ``MAV_TYPE_ONBOARD_CONTROLLER``, autopilot ``MAV_AUTOPILOT_INVALID`` (docs/reference.md §8: what a
   companion is), so a GCS lists it as a component of the vehicle, not as a second vehicle;
 * ``NAMED_VALUE_FLOAT`` per prediction: ``PSV_HOVER``, ``PSV_CUR``, ``PSV_MIS`` (p50 of the hover,
   current and mission time remaining, s), ``PSV_RTLM`` (return margin, s), ``PSV_SOC`` (0..1).
   Unknown is sent as NaN, never 0 (a GCS shows "nan"; a 0 would read as "land now").
 
 It never sends ``BATTERY_STATUS``: a BATTERY_STATUS with the autopilot's battery id from another
-component overwrites the autopilot's numbers in a GCS (models.md section 8).
+component overwrites the autopilot's numbers in a GCS (docs/reference.md §8).
 
 Messages are packed with our own per-vehicle encoder (own sequence numbers, our sysid/compid) and
 written as bytes on the source's connection, so the source's own GCS identity (255/190) used for

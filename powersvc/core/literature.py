@@ -7,9 +7,9 @@ the effect-catalog id the term corresponds to (``induced_w``, ``blade_profile_w`
 ``parasite_drag_w``, ``climb_power_w``, ...), so the terms of different models line up. The terms
 of each model sum to its total. The rotor model also returns ``rotor_power_w`` (..., n_rotors).
 
-* ``liu``      Liu et al. 2017 (ICUAS), coefficients of seed 000 (models.md section 2).
-* ``zeng``     Zeng & Zhang 2017 rotary-wing energy model (seed 002, models.md section 3).
-* ``momentum`` Momentum theory with a figure of merit (seed 001, models.md section 4), Glauert
+* ``liu``      Liu et al. 2017 (ICUAS), coefficients of seed 000 (docs/reference.md §2).
+* ``zeng``     Zeng & Zhang 2017 rotary-wing energy model (seed 002, docs/reference.md §3).
+* ``momentum`` Momentum theory with a figure of merit (seed 001, docs/reference.md §4), Glauert
   in forward flight.
 * ``rotor``    The maneuver-aware per-rotor model (:mod:`powersvc.core.rotor_model`) in trimmed
   steady flight.
@@ -156,7 +156,7 @@ class Liu2017:
     fitted separately from k1/k2) and takes the climb/descent increment from k1, k2; it is
     continuous in v_z and equals c1 T^1.5 in level flight, as in the seed's forward-flight form.
     Note seed 000's fitted c4, c5 are negative: outside the fitted range (V > ~12 m/s) the
-    forward-flight power falls, which the seed's measured rows contradict (models.md section 6).
+    forward-flight power falls, which the seed's measured rows contradict (docs/reference.md §6).
     """
 
     mass_kg: float

@@ -1,4 +1,4 @@
-"""Maneuver-aware per-rotor power model (models.md section 1, seed 000), generalised to any
+"""Maneuver-aware per-rotor power model (docs/reference.md §1, seed 000), generalised to any
 rotor geometry and to the effect catalog.
 
 Two entry points share every formula:

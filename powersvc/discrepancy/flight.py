@@ -432,7 +432,7 @@ __all__ = ["FlightData", "steady_table_flight", "Leg", "rich_legs", "synthetic_t
 
 
 # ------------------------------------------------------------------------------------------
-# Steady-state table input (models.md section 6 format): one row per steady manoeuvre.
+# Steady-state table input (docs/reference.md §6 format): one row per steady manoeuvre.
 #: Body direction of travel -> heading relative to the velocity (north): flying "aft" means the
 #: nose points south while moving north.
 _DIRECTION_YAW_RAD = {"fore": 0.0, "aft": math.pi, "right": -math.pi / 2, "left": math.pi / 2, "none": 0.0}

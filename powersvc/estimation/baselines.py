@@ -1,4 +1,4 @@
-"""What autopilots estimate today (models.md section 7): the baselines our predictor must beat.
+"""What autopilots estimate today (docs/reference.md §7): the baselines our predictor must beat.
 
 Every baseline has ``update(sample)`` and ``time_remaining_s()`` (NaN = no estimate, never 0),
 and ``remaining()`` (0..1, NaN when unknown). They integrate the current themselves

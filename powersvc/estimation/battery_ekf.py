@@ -14,7 +14,7 @@ KP       power-model correction k_p = P_el / P_model random walk
 
 Measurements, each gated on its own and the accepted ones applied in one update:
 
-* terminal voltage ``V = OCV(SoC) - V_rc - R0 I`` (Plett 2015, ch. 2; models.md section 5);
+* terminal voltage ``V = OCV(SoC) - V_rc - R0 I`` (Plett 2015, ch. 2; docs/reference.md §5);
 * pseudo-measurement of the electrical power ``V I = k_p P_model`` when the rotor model has a power.
 
 Capacity is observable through the OCV slope: the coulomb count moves the SoC by ``dAh / Q`` and the
@@ -72,7 +72,7 @@ CURRENT_SIGMA_A = 0.2
 #: coulomb count (a power module calibrated to ~3 %, PX4 BAT1_A_PER_V).
 CURRENT_SCALE_SIGMA = 0.03
 #: Power pseudo-measurement noise relative to the model power: the model is evaluated on
-#: filtered kinematics; single samples scatter ~10 % in maneuvers (models.md section 6, pitch back vs fwd).
+#: filtered kinematics; single samples scatter ~10 % in maneuvers (docs/reference.md §6, pitch back vs fwd).
 POWER_REL_SIGMA = 0.10
 #: Minimum model power for the k_p update, W (below: on the ground / idle, ratio meaningless).
 POWER_MIN_MODEL_W = 1.0

@@ -43,7 +43,7 @@ PACK_STATE_MAX_AGE_S = 300.0
 #: capacity 5 % (capacity fade is a few % per ten cycles and one flight's estimate scatters by a few %,
 #: battery_ekf.CONVERGED_CAPACITY_REL_SIGMA is the looser convergence bound); R0 30 % (R0 of a LiPo
 #: rises by about half from 25 to 10 degC, Plett 2015 ch. 2, and the day's temperature is unknown);
-#: k_p 10 % (payload, wind and air density change between flights; models.md section 6).
+#: k_p 10 % (payload, wind and air density change between flights; docs/reference.md §6).
 PRIOR_CAPACITY_REL_SIGMA_FLOOR = 0.05
 PRIOR_R0_REL_SIGMA_FLOOR = 0.30
 PRIOR_KP_REL_SIGMA_FLOOR = 0.10

@@ -49,7 +49,7 @@ Z_05_95 = 1.6448536269514722
 #: Window of the ``current`` scenario, s. Long enough to average one maneuver cycle (an
 #: acceleration + deceleration between waypoints, a turn: 5-10 s at PX4's default jerk/acceleration
 #: limits), short enough to follow a change of flight phase within seconds, unlike PX4's ~50 s
-#: current filter that users complain adapts in minutes (models.md section 7).
+#: current filter that users complain adapts in minutes (docs/reference.md §7).
 CURRENT_WINDOW_S = 15.0
 #: Default speeds when no mission plan gives them (PX4 defaults): MPC_XY_CRUISE 5 m/s,
 #: MPC_Z_VEL_MAX_UP 3 m/s, MPC_LAND_SPEED 0.7 m/s.

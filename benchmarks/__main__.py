@@ -299,7 +299,7 @@ def markdown(ctx: dict[str, Any]) -> str:
         rp = sp.get("replay", {})
         if "error" not in rp:
             dec = sp.get("replay_decode_only", {})
-            L += [f"* Replay: `service.replay_log` (what `powersvc replay` runs: open_log, the engine fed in blocks "
+            L += [f"* Replay: `replay.replay_log` (what `powersvc replay` runs: open_log, the engine fed in blocks "
                   f"per record, a prediction record at 2 Hz of vehicle time, the summary) {rp['ours_samples_per_s']:.0f} "
                   f"samples/s = {rp['ours_messages_per_s']:.0f} tlog messages/s; pymavlink `recv_match` parse of the "
                   f"same tlog {rp['raw_messages_per_s']:.0f} messages/s; ratio **{rp['ratio']:.2f}** in one process, "

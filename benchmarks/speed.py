@@ -1,6 +1,6 @@
 """Speed benchmarks (all measured in one run, on this machine; medians of repeats where stated).
 
-* replay throughput: ``service.replay_log`` (what ``powersvc replay`` runs: open_log, the engine, a record at
+* replay throughput: ``replay.replay_log`` (what ``powersvc replay`` runs: open_log, the engine, a record at
   2 Hz of vehicle time, the summary) over a suite tlog, vs pymavlink's raw ``recv_match`` parse of every message
   of the same tlog (ratio of messages/s);
 * live latency: a pymavlink sender on loopback UDP -> LiveSource.poll -> engine.update -> prediction() ->
@@ -52,7 +52,7 @@ def replay_throughput(tlog: Path, profile, repeats: int = 3) -> dict[str, Any]:
     from pymavlink import mavutil
 
     from powersvc.adapters.logs import open_log
-    from powersvc.service import replay_log
+    from powersvc.replay import replay_log
 
     ours, ours_j2, raw = [], [], []
     n_samples = n_msgs = n_raw = 0

@@ -119,7 +119,8 @@ def build_service_config(args):
 
 
 def cmd_run(args) -> int:
-    from powersvc.service import PlanError, Service, ServiceError
+    from powersvc.mission import PlanError
+    from powersvc.service import Service, ServiceError
 
     cfg = build_service_config(args)
     if args.print_config:
@@ -192,7 +193,8 @@ def cmd_replay(args) -> int:
 
     from powersvc.adapters.logs import LogAccessError, LogError
     from powersvc.core.profile import load_profile
-    from powersvc.service import JsonlWriter, PlanError, PredictionWorkerError, load_qgc_plan, replay_log
+    from powersvc.mission import PlanError, load_qgc_plan
+    from powersvc.replay import JsonlWriter, PredictionWorkerError, replay_log
 
     try:
         is_file = stat.S_ISREG(os.stat(args.log).st_mode)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from powersvc.adapters import zenoh_out as zo
-from powersvc.service import energy_integral_wh
+from powersvc.replay import energy_integral_wh
 
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "schema.md"
 TIMEOUT_S = 240
@@ -140,9 +140,9 @@ def test_replay_with_a_prediction_worker_gives_the_same_records(tmp_path, ulog_p
 def test_a_failing_prediction_worker_is_reported_not_hidden(monkeypatch):
     """A worker that fails on a job: the replay raises PredictionWorkerError with the worker's reason
     (the CLI prints it in one line and exits 1), and the worker processes are shut down."""
-    from powersvc import service as svc
+    from powersvc import replay_workers as svc
 
-    workers = svc._PredictionWorkers(1)
+    workers = svc.PredictionWorkers(1)
     try:
         bad = object()  # not a PredictionJob: the worker's job handling fails
         k = workers.submit(bad)
@@ -156,9 +156,9 @@ def test_a_failing_prediction_worker_is_reported_not_hidden(monkeypatch):
 def test_automatic_jobs_fall_back_to_this_process_when_the_worker_dies(short_job):
     """--jobs automatic: a worker that dies does not lose the replay: its jobs are computed here,
     with the same result."""
-    from powersvc import service as svc
+    from powersvc import replay_workers as svc
 
-    workers = svc._PredictionWorkers(1, fallback=True)
+    workers = svc.PredictionWorkers(1, fallback=True)
     try:
         workers._started.wait(30)
         for p in workers._procs:

@@ -174,7 +174,7 @@ def test_mission_downloaded_into_the_engine():
 
 
 def test_qgc_plan_conversion(tmp_path):
-    from powersvc.service import PlanError, load_qgc_plan
+    from powersvc.mission import PlanError, load_qgc_plan
 
     home = [47.0, 8.0, 400.0]
     plan = {"fileType": "Plan", "version": 1, "mission": {

@@ -7,7 +7,9 @@ from pathlib import Path
 
 import pytest
 
-import netutil
+pytest.register_assert_rewrite("support")  # the shared helpers' asserts report like the tests' own
+
+from support import network  # noqa: E402
 
 _REPO = Path(__file__).resolve().parents[1]
 # The repository sits next to shared/ (here and in CI): ../shared/flightdata. Elsewhere, point
@@ -39,9 +41,9 @@ def dataflash_path() -> Path:
 @pytest.fixture
 def free_udp_port() -> int:
     """A UDP port on 127.0.0.1 that was free a moment ago."""
-    return netutil.free_port(socket.SOCK_DGRAM)
+    return network.free_port(socket.SOCK_DGRAM)
 
 
 @pytest.fixture
 def free_tcp_port() -> int:
-    return netutil.free_port(socket.SOCK_STREAM)
+    return network.free_port(socket.SOCK_STREAM)

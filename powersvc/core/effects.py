@@ -294,7 +294,7 @@ def _induced_array(vh, vh2, vh4, vpar2, vperp):
 # Glauert's equation is evaluated either on arrays (any batch; the helpers below) or, for a handful of rotor
 # samples, element by element on Python floats (_induced_floats; one telemetry sample has n_rotors
 # elements, where numpy's ~0.3 us per call is most of the cost). Both are IEEE double with the same
-# operations in the same order, so they give the same numbers (tests/test_rotor_model_speed.py checks them
+# operations in the same order, so they give the same numbers (tests/core/test_rotor_model_speed.py checks them
 # bit for bit).
 #: Largest element count evaluated on floats: ~0.7 us per element against ~40 us per array evaluation
 #: (measured on the 2-core CI machine), so one telemetry sample of any airframe and the simulator's
@@ -326,7 +326,7 @@ def _induced_floats(vh_s, vh2_s, vh4_s, vpar2_s, vperp_s) -> list[float]:
     """:func:`induced_velocity_m_s` element by element on floats (raises where numpy would give inf/NaN).
 
     _glauert_start_climb / _glauert_start_descent / _glauert_residual are written out here: a function call
-    per element and iteration would be half of this loop's cost. tests/test_rotor_model_speed.py holds this
+    per element and iteration would be half of this loop's cost. tests/core/test_rotor_model_speed.py holds this
     path and the array path to the same bits."""
     sqrt = math.sqrt
     out = []

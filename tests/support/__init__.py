@@ -1,0 +1,3 @@
+"""Helpers shared by the tests (importable as ``support`` through pytest's ``pythonpath``): synthetic
+flights, scripted and UDP services, MAVLink senders and strategies, log files, a fake vehicle, network and
+process helpers, reference trajectories. Test files import from here, never from one another."""

@@ -541,3 +541,10 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+__all__ = [
+    "ROOT", "SECTIONS", "COLORS", "TARGET_RATIO_PX4", "TARGET_P95", "TARGET_REPLAY_RATIO", "TARGET_P99_MS",
+    "TARGET_VEHICLES", "TARGET_SIM_RTF", "TARGET_FLOOD_RATE_FRACTION", "machine_info", "plots", "markdown",
+    "flood_lines", "accuracy_analysis", "targets", "build_parser", "main"
+]

@@ -589,3 +589,12 @@ def real_log(cache_dir: Path) -> dict[str, Any]:
     out["energy_forecast"] = horizons
     out["series"] = {"t": t.tolist(), "ours": ours_tr.tolist(), "px4": px4_tr.tolist()}
     return out
+
+
+__all__ = [
+    "ROOT", "SUITE_DIR", "REAL_ULOG", "SKIP_START_S", "SKIP_END_S", "SCORE_PERIOD_S", "TLOG_EPOCH_S",
+    "MISSION_UNROLL_S", "QUICK_MAX_SOC", "QUICK_FLIGHTS", "BENCH_VERSION", "PREDICTORS", "LABELS", "BenchFlight",
+    "code_version", "load_suite", "scenario_of", "FlightFiles", "generate", "service_profile", "mission_plan",
+    "FlightResult", "evaluate", "evaluate_all", "rel_errors", "availability", "coverage", "applicable", "summarize",
+    "real_log"
+]

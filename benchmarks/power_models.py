@@ -198,3 +198,8 @@ def run(flights, files) -> dict[str, Any]:
                      "per_flight": per, "n_test_samples": int(len(meas))})
     out["rows"] = rows
     return out
+
+
+__all__ = [
+    "PUBLISHED_ANCHOR", "run"
+]

@@ -27,10 +27,10 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from sim.runner import Runner  # noqa: E402
-from sim.scenario import ScenarioPilot, _check_steps  # noqa: E402
+from sim.scenario import ScenarioPilot, parse_steps  # noqa: E402
 from sim.vehicle import SimVehicle  # noqa: E402
 
-STEPS = _check_steps([
+STEPS = parse_steps([
     {"takeoff": {"alt_m": 10.0}},
     {"goto": {"north_m": 60.0, "east_m": 0.0, "alt_m": 10.0, "speed_m_s": 8.0}},
     {"hover": {"s": 1e6}},
@@ -114,3 +114,8 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+__all__ = [
+    "STEPS", "one_run", "rotor_model_per_call_us", "main"
+]

@@ -707,3 +707,12 @@ if __name__ == "__main__":  # pragma: no cover - manual use
         print(json.dumps(flood_benchmarks(load_profile("generic-1500"), duration_s=dur), indent=1, default=str))
     else:
         print(json.dumps(run(Path(sys.argv[1]), load_profile("generic-1500"), quick=True), indent=1, default=str))
+
+
+__all__ = [
+    "replay_throughput", "replay_decode_only", "FLEET_LINK_VEHICLES", "FLEET_LINK_JITTER_S", "PEER_START_TIMEOUT_S",
+    "live_latency", "live_latency_runs", "FLOOD_RATES_HZ", "FLOOD_GOOD_RATE_HZ", "FLOOD_LEAD_S", "FLOOD_TAIL_S",
+    "FLOOD_SYSID", "FLOOD_RING_DATAGRAMS", "FLOOD_FRAMES_PER_DATAGRAM", "MEMORY_DATAGRAMS", "MEMORY_SEND_RATE_HZ",
+    "MEMORY_START_TIMEOUT_S", "MEMORY_SETTLE_S", "flood_record_rate", "flood_runs", "memory_distinct_ids",
+    "memory_runs", "flood_benchmarks", "vehicles_per_core", "micro_costs", "sim_rtf", "run"
+]

@@ -176,3 +176,8 @@ def _s(v) -> str:
     if isinstance(v, (list, tuple)):
         return "(" + ", ".join(f"{x:.4g}" for x in v) + ")"
     return f"{float(v):.4g}"
+
+
+__all__ = [
+    "configure", "profile_text_and_path", "load_flight", "missing_summary", "run_calibrate", "run_discrepancy"
+]

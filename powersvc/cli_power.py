@@ -349,3 +349,9 @@ def cmd_effects(args) -> int:
             val = f" = {it['values'][n]}" if prof is not None else ""
             print(f"    param {n} [{ps['unit']}]{val} (default {ps['default']}): {ps['doc']}")
     return 0
+
+
+__all__ = [
+    "configure", "power_report", "cmd_power", "endurance_report", "cmd_endurance", "cmd_profile_new",
+    "profile_to_dict", "to_toml", "cmd_profile_show", "cmd_profile_list", "catalog_markdown", "cmd_effects"
+]

@@ -137,3 +137,8 @@ class VehicleLike(Protocol):
     def pop_events(self) -> list[tuple[int, str]]:
         """Events since the last call as (MAV_SEVERITY, text) for STATUSTEXT; mission items reached
         are reported as (-1, str(seq))."""
+
+
+__all__ = [
+    "FlightMode", "LandedState", "MissionItem", "BatteryTruth", "VehicleSnapshot", "CommandResult", "VehicleLike"
+]

@@ -301,3 +301,9 @@ class MissionServer:
     @property
     def upload_in_progress(self) -> bool:
         return self._upload is not None
+
+
+__all__ = [
+    "RETRY_TIMEOUT_S", "PROTOCOL_TIMEOUT_S", "DEG_E7", "MAX_ITEMS", "DEFAULT_ACCEPTANCE_RADIUS_M", "FRAMES_AMSL",
+    "FRAMES_REL", "FRAME_MISSION", "ToNed", "ToGeodetic", "item_from_mavlink", "MissionServer"
+]

@@ -142,3 +142,9 @@ class ParamServer:
             self._send(link, self._value_msg(name, values[name], names.index(name), len(names)))
             return True
         return False
+
+
+__all__ = [
+    "REAL32", "INT32", "PARAM_ID_LEN", "ParamSpec", "PX4_PARAMS", "param_type", "encode_value", "decode_value",
+    "ParamServer"
+]

@@ -132,7 +132,8 @@ def _num(tbl, key, where, default=None, lo=-math.inf, hi=math.inf):
     return float(v)
 
 
-def _check_steps(steps, where: str) -> tuple[dict, ...]:
+def parse_steps(steps, where: str) -> tuple[dict, ...]:
+    """Validate a list of scenario steps (TOML tables of one step kind each); ``where`` names it in errors."""
     if not isinstance(steps, list):
         raise ScenarioError(f"{where}: expected a list of steps")
     out = []
@@ -161,7 +162,7 @@ def _check_steps(steps, where: str) -> tuple[dict, ...]:
             count = int(_num(args, "count", w, 0, 0, MAX_REPEAT_COUNT)) if "count" in args else None
             if until is None and count is None:
                 raise ScenarioError(f"{w}: give until = \"cutoff\" or count = N")
-            inner = _check_steps(args.get("steps"), f"{w}.steps")
+            inner = parse_steps(args.get("steps"), f"{w}.steps")
             if not inner:
                 raise ScenarioError(f"{w}.steps: empty")
             if any("repeat" in s for s in inner):
@@ -212,7 +213,7 @@ def parse_scenario(data: dict, source: str = "") -> Scenario:
         params={str(k): _num(params, k, f"{w}.params") for k in params},
         effect_params={str(k): dict(v) for k, v in eparams.items()},
     )
-    steps = _check_steps(data.get("steps", []), f"{where}.steps")
+    steps = parse_steps(data.get("steps", []), f"{where}.steps")
     if not steps:
         raise ScenarioError(f"{where}: no [[steps]]")
     return Scenario(cfg, steps, source)
@@ -355,3 +356,9 @@ class ScenarioPilot:
             return True
         self._begin(st, t)
         return self.done
+
+
+__all__ = [
+    "MIN_STEP_ALT_M", "STEP_KINDS", "GOTO_ACCEPTANCE_M", "MAX_REPEAT_COUNT", "ScenarioError", "parse_steps", "VehicleConfig",
+    "Scenario", "build_profile", "parse_scenario", "load_scenario", "ScenarioPilot"
+]

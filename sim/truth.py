@@ -145,3 +145,8 @@ def load_truth(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
         arrs = {k: z[k] for k in z.files if k != "metadata"}
         meta = json.loads(str(z["metadata"]))
     return arrs, meta
+
+
+__all__ = [
+    "MODE_CODES", "DEFAULT_TRUTH_HZ", "TruthRecorder", "load_truth"
+]

@@ -79,3 +79,8 @@ class Wind:
         g[2] = a * g[2] + b[2] * n[2]
         m = self.mean
         return (m[0] + g[0], m[1] + g[1], m[2] + g[2])
+
+
+__all__ = [
+    "DEFAULT_GUST_TAU_S", "Wind"
+]

@@ -195,3 +195,11 @@ def regime_stats(fd: FlightData, regimes: Regimes, resid_w: np.ndarray, measured
         })
     out.sort(key=lambda d: (not d["significant"], -abs(d["bias_w"])))
     return out
+
+
+__all__ = [
+    "GROUND_HEIGHT_M", "IDLE_POWER_FRACTION", "SPOOL_POWER_FRACTION", "HOVER_SPEED_M_S", "VERTICAL_SPEED_M_S",
+    "TAKEOFF_HEIGHT_M", "SPEED_BANDS_M_S", "ACCEL_M_S2", "TURN_RATE_DEG_S", "NEAR_GROUND_DIAMETERS",
+    "SIGNIFICANCE_SE", "SIGNIFICANCE_FRACTION", "MIN_REGIME_SAMPLES", "FLAGS", "Regimes", "classify",
+    "lag1_autocorrelation", "MAX_RHO1", "effective_n", "regime_stats"
+]

@@ -392,3 +392,9 @@ def write_plots(rep: DiscrepancyReport, fd: FlightData, out_dir: Path) -> dict[s
         fig.savefig(out["png_regimes"], dpi=110)
         plt.close(fig)
     return out
+
+
+__all__ = [
+    "REPORT_SCHEMA", "set_toml_value", "profile_text_with", "validate_profile_text", "write_profile",
+    "DiscrepancyReport", "analyse", "write_outputs", "markdown", "write_plots"
+]

@@ -225,49 +225,67 @@ def quality(measured, predicted, mask) -> dict:
     }
 
 
-def fit_params(profile: Profile, fd: FlightData, params: list[FreeParam], mask: np.ndarray, *, enable=(),
-               x0=None, kin=None, measured=None, starts: list | None = None) -> FitResult:
-    """Least-squares fit of ``params`` (with ``enable`` switched on) to measured power on ``mask``."""
-    kin = fd.kinematic_state() if kin is None else kin
-    meas = fd.power_w if measured is None else measured
-    m = mask & np.isfinite(meas) & fd.kinematics_valid
+def _start_point(params: list[FreeParam], x0) -> np.ndarray:
+    """The optimiser's start: ``x0``, or the nulls moved off a bound (a null at a bound has a one-sided
+    finite-difference Jacobian)."""
+    if x0 is None:
+        lo = np.array([p.lo for p in params])
+        scale = np.array([p.scale for p in params])
+        x0 = np.array([p.null for p in params], dtype=float)
+        x0 = x0 + np.where(x0 - lo < 0.1 * scale, 0.1 * scale, 0.0)
+    return x0
+
+
+def _best_least_squares(resid, starts: list, params: list[FreeParam]):
+    """``least_squares`` from every start inside the bounds; the lowest cost wins (the first on a tie)."""
     lo = np.array([p.lo for p in params])
     hi = np.array([p.hi for p in params])
     scale = np.array([p.scale for p in params])
-
-    def resid(x):
-        prof = apply_params(profile, params, x, enable)
-        return (meas - model_power_w(prof, fd, kin))[m]
-
-    if x0 is None:
-        x0 = np.array([p.null for p in params], dtype=float)
-        # start off the null (a null at a bound has a one-sided finite-difference Jacobian)
-        x0 = x0 + np.where(x0 - lo < 0.1 * scale, 0.1 * scale, 0.0)
-    x0 = np.clip(np.asarray(x0, dtype=float), lo + 1e-9 * scale, hi - 1e-9 * scale)
     best = None
-    for start in [x0] + list(starts or []):
+    for start in starts:
         start = np.clip(np.asarray(start, dtype=float), lo + 1e-9 * scale, hi - 1e-9 * scale)
         res = least_squares(resid, start, bounds=(lo, hi), x_scale=scale, method="trf", xtol=1e-8, ftol=1e-10, max_nfev=200)
         if best is None or res.cost < best.cost:
             best = res
-    res = best
+    return best
+
+
+def _parameter_stderr(res, n_grid: int, mask: np.ndarray) -> tuple[np.ndarray, float, float, float]:
+    """Standard errors of the optimum (Jacobian covariance scaled by n / n_eff, see the module doc), with
+    n_eff, rho1 and the RSS of the residual ``res.fun`` on ``mask``."""
     r = res.fun
     n = len(r)
-    k = len(params)
-    r_grid = np.full(fd.n, np.nan)
-    r_grid[m] = r
+    k = len(res.x)
+    r_grid = np.full(n_grid, np.nan)
+    r_grid[mask] = r
     rho1 = lag1_autocorrelation(r_grid)
     n_eff = effective_n(r_grid)
     rss = float(r @ r)
     s2 = rss / max(n - k, 1)
     J = res.jac
     cov = np.linalg.pinv(J.T @ J) * s2 * (n / n_eff)
-    se = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    return np.sqrt(np.maximum(np.diag(cov), 0.0)), n_eff, rho1, rss
+
+
+def fit_params(profile: Profile, fd: FlightData, params: list[FreeParam], mask: np.ndarray, *, enable=(),
+               x0=None, kin=None, starts: list | None = None) -> FitResult:
+    """Least-squares fit of ``params`` (with ``enable`` switched on) to measured power on ``mask``, from ``x0``
+    (default: the nulls) and any further ``starts``."""
+    kin = fd.kinematic_state() if kin is None else kin
+    meas = fd.power_w
+    m = mask & np.isfinite(meas) & fd.kinematics_valid
+
+    def resid(x):
+        prof = apply_params(profile, params, x, enable)
+        return (meas - model_power_w(prof, fd, kin))[m]
+
+    res = _best_least_squares(resid, [_start_point(params, x0)] + list(starts or []), params)
+    se, n_eff, rho1, rss = _parameter_stderr(res, fd.n, m)
     prof = apply_params(profile, params, res.x, enable)
     pred = model_power_w(prof, fd, kin)
     q = quality(meas, pred, m)
-    return FitResult(params, res.x, se, res.x - CI_Z * se, res.x + CI_Z * se, prof, pred, rss, n, n_eff, rho1,
-                     q["rmse_w"], q["mape_pct"], q["r2"], bool(res.success), str(res.message), tuple(enable))
+    return FitResult(params, res.x, se, res.x - CI_Z * se, res.x + CI_Z * se, prof, pred, rss, len(res.fun), n_eff,
+                     rho1, q["rmse_w"], q["mape_pct"], q["r2"], bool(res.success), str(res.message), tuple(enable))
 
 
 # --------------------------------------------------------------------------------------------
@@ -487,6 +505,156 @@ class SearchResult:
     regimes: Regimes
 
 
+@dataclass(frozen=True)
+class _SearchData:
+    """What every round of the search evaluates on: the flight, its kinematics and the two parts."""
+
+    fd: FlightData
+    kin: rm.KinematicState
+    meas: np.ndarray
+    fit_m: np.ndarray
+    hold_m: np.ndarray
+
+
+@dataclass
+class _SearchState:
+    """The model as the search has grown it so far."""
+
+    current: Profile
+    found_params: list[FreeParam] = field(default_factory=list)
+    found_x: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    enabled_extra: list[str] = field(default_factory=list)
+    found: list[dict] = field(default_factory=list)
+    rounds: list[dict] = field(default_factory=list)
+    done_ids: set[str] = field(default_factory=set)
+
+
+def _fit_candidate(data: _SearchData, st: _SearchState, c: Candidate, base_pred: np.ndarray,
+                   hold_before: float) -> None:
+    """Fit one candidate jointly with the effects found so far; its held-out figures and CI test."""
+    params = st.found_params + c.params
+    x0 = np.concatenate([st.found_x, [p.null for p in c.params]])
+    own0 = np.array([p.null for p in c.params])
+    lo = np.array([p.lo for p in c.params])
+    sc = np.array([p.scale for p in c.params])
+    own0 = own0 + np.where(own0 - lo < 0.1 * sc, 0.1 * sc, 0.0)
+    x0[len(st.found_x):] = own0
+    starts = []
+    if c.id == "wind":  # power is not convex in the wind direction: try the four quadrants
+        starts = [np.concatenate([st.found_x, [sn * 3.0, se * 3.0]]) for sn in (-1, 1) for se in (-1, 1)]
+    enable = tuple(st.enabled_extra) + ((c.id,) if c.kind == "missing" else ())
+    c.fit = fit_params(st.current, data.fd, params, data.fit_m, enable=enable, x0=x0, kin=data.kin, starts=starts)
+    c.heldout_rmse_before_w = hold_before
+    c.heldout_rmse_after_w = quality(data.meas, c.fit.predicted_w, data.hold_m)["rmse_w"]
+    c.heldout_lr = heldout_likelihood_ratio(data.meas, base_pred, c.fit.predicted_w, data.hold_m)
+    k = len(c.params)
+    lo_ci, hi_ci = c.fit.ci_low[-k:], c.fit.ci_high[-k:]
+    nulls = np.array([p.null for p in c.params])
+    c.excludes_null = bool(np.any((lo_ci > nulls) | (hi_ci < nulls)))
+
+
+def _score_candidates(cands: list[Candidate], rss0: float, n: int, n_eff: float) -> None:
+    """delta BIC against the round's base model (with the prior penalty of a re-fit) and significance."""
+    bic0 = n_eff * math.log(max(rss0, 1e-300) / n)
+    for c in cands:
+        bic = n_eff * math.log(max(c.fit.rss_w2, 1e-300) / n) + len(c.params) * math.log(n_eff)
+        if c.kind == "refit":
+            own = c.fit.x[-len(c.params):]
+            sd = np.array([PRIOR_REL_SD * max(abs(p.null), p.scale) for p in c.params])
+            x_prior = np.array([p.null for p in c.params])
+            c.prior_penalty = float(np.sum(((own - x_prior) / sd) ** 2))
+            bic += c.prior_penalty
+        c.delta_bic = bic0 - bic
+        gain = 1 - c.heldout_rmse_after_w / c.heldout_rmse_before_w if c.heldout_rmse_before_w > 0 else 0.0
+        c.significant = bool(c.delta_bic > MIN_DELTA_BIC and gain > MIN_HELDOUT_GAIN
+                             and c.heldout_lr > MIN_HELDOUT_LR and c.excludes_null)
+
+
+def _rank_candidates(cands: list[Candidate]) -> None:
+    """Sort by delta BIC, the winner first. Candidates the fit part cannot tell apart (within MIN_DELTA_BIC,
+    i.e. not "very strong" evidence against them) compete on the held-out evidence, which saw none of the
+    fitting."""
+    cands.sort(key=lambda c: -c.delta_bic)
+    close = [c for c in cands if cands[0].delta_bic - c.delta_bic < MIN_DELTA_BIC]
+    best_held = max(close, key=lambda c: c.heldout_lr)
+    cands.remove(best_held)
+    cands.insert(0, best_held)
+
+
+def _found_entry(cands: list[Candidate]) -> dict:
+    """The report entry of an accepted winner ``cands[0]``, with its runner-up."""
+    win = cands[0]
+    entry = win.summary()
+    entry["runner_up"] = cands[1].id if len(cands) > 1 else None
+    entry["runner_up_delta_bic"] = float(cands[1].delta_bic) if len(cands) > 1 else None
+    entry["ambiguous_with"] = (cands[1].id if len(cands) > 1 and win.delta_bic - cands[1].delta_bic < AMBIGUOUS_DELTA_BIC
+                               else None)
+    return entry
+
+
+def _accept(data: _SearchData, st: _SearchState, cands: list[Candidate], recalibrate: bool) -> None:
+    """Add the winner ``cands[0]`` to the model (and re-fit every coefficient when ``recalibrate``)."""
+    win = cands[0]
+    st.found.append(_found_entry(cands))
+    st.done_ids.add(win.id)
+    st.found_params = st.found_params + win.params
+    st.found_x = win.fit.x.copy()
+    if win.kind == "missing":
+        st.enabled_extra.append(win.id)
+    st.current = win.fit.profile
+    joint = win.fit
+    if recalibrate:
+        own = [p for p in calibratable_params(st.current) if p.key not in {q.key for q in st.found_params}]
+        allp = st.found_params + own
+        x0 = np.concatenate([st.found_x, [p.null for p in own]])
+        joint = fit_params(st.current, data.fd, allp, data.fit_m, x0=x0, kin=data.kin)
+        st.current = joint.profile
+        st.found_x = joint.x[:len(st.found_params)].copy()
+    _update_found_coefficients(st.found, joint)
+
+
+def _update_found_coefficients(found: list[dict], joint: FitResult) -> None:
+    """Coefficients found earlier were refitted jointly with the winner: update their entries."""
+    off = 0
+    for e in found:
+        k = len(e["params"])
+        xs, los, his = joint.x[off:off + k], joint.ci_low[off:off + k], joint.ci_high[off:off + k]
+        e["coefficient"] = float(xs[0]) if k == 1 else [float(v) for v in xs]
+        e["ci_low"] = float(los[0]) if k == 1 else [float(v) for v in los]
+        e["ci_high"] = float(his[0]) if k == 1 else [float(v) for v in his]
+        off += k
+
+
+def _search_round(data: _SearchData, st: _SearchState, rnd: int, candidate_ids) -> list[Candidate] | None:
+    """One round: fit, score and rank every candidate and record the round; None when there is none."""
+    base_pred = model_power_w(st.current, data.fd, data.kin)
+    r0 = (data.meas - base_pred)[data.fit_m]
+    rss0 = float(r0 @ r0)
+    n = len(r0)
+    hold_before = quality(data.meas, base_pred, data.hold_m)["rmse_w"]
+    cands = [c for c in candidates_for(st.current, exclude=st.done_ids)
+             if candidate_ids is None or c.id in candidate_ids]
+    for c in cands:
+        _fit_candidate(data, st, c, base_pred, hold_before)
+    if not cands:
+        return None
+    best = min(cands, key=lambda c: c.fit.rss_w2)
+    n_eff = best.fit.n_eff  # noise after the best explanation sets the effective sample size
+    _score_candidates(cands, rss0, n, n_eff)
+    _rank_candidates(cands)
+    win = cands[0]
+    st.rounds.append({
+        "round": rnd + 1,
+        "n_fit": n, "n_eff": n_eff, "rho1": best.fit.rho1,
+        "winner": win.summary(),
+        "runner_up": cands[1].summary() if len(cands) > 1 else None,
+        "candidates": [c.summary() for c in cands],
+    })
+    log.info("round %d: winner %s dBIC %.1f held-out %.2f -> %.2f W significant=%s", rnd + 1, win.id, win.delta_bic,
+             win.heldout_rmse_before_w, win.heldout_rmse_after_w, win.significant)
+    return cands
+
+
 def search_effects(profile: Profile, fd: FlightData, *, block_s: float = BLOCK_S, max_rounds: int = MAX_ROUNDS,
                    candidate_ids=None, recalibrate: bool = False) -> SearchResult:
     """Name the missing effects one at a time (see the module doc).
@@ -499,107 +667,21 @@ def search_effects(profile: Profile, fd: FlightData, *, block_s: float = BLOCK_S
     regimes = regimes_for(profile, fd)
     use = fit_mask_for(fd, regimes)
     fit_part, hold_part, b = interleaved_blocks(fd, block_s)
-    fit_m, hold_m = use & fit_part, use & hold_part
-    kin = fd.kinematic_state()
-    meas = fd.power_w
-    current = profile
-    found_params: list[FreeParam] = []
-    found_x = np.zeros(0)
-    enabled_extra: list[str] = []
-    found: list[dict] = []
-    rounds: list[dict] = []
-    done_ids: set[str] = set()
+    data = _SearchData(fd, fd.kinematic_state(), fd.power_w, use & fit_part, use & hold_part)
+    st = _SearchState(profile)
     for rnd in range(max_rounds):
-        base_pred = model_power_w(current, fd, kin)
-        r0 = (meas - base_pred)[fit_m]
-        rss0 = float(r0 @ r0)
-        n = len(r0)
-        hold_before = quality(meas, base_pred, hold_m)["rmse_w"]
-        cands = [c for c in candidates_for(current, exclude=done_ids)
-                 if candidate_ids is None or c.id in candidate_ids]
-        for c in cands:
-            params = found_params + c.params
-            x0 = np.concatenate([found_x, [p.null for p in c.params]])
-            own0 = np.array([p.null for p in c.params])
-            lo = np.array([p.lo for p in c.params])
-            sc = np.array([p.scale for p in c.params])
-            own0 = own0 + np.where(own0 - lo < 0.1 * sc, 0.1 * sc, 0.0)
-            x0[len(found_x):] = own0
-            starts = []
-            if c.id == "wind":  # power is not convex in the wind direction: try the four quadrants
-                starts = [np.concatenate([found_x, [sn * 3.0, se * 3.0]]) for sn in (-1, 1) for se in (-1, 1)]
-            enable = tuple(enabled_extra) + ((c.id,) if c.kind == "missing" else ())
-            c.fit = fit_params(current, fd, params, fit_m, enable=enable, x0=x0, kin=kin, starts=starts)
-            c.heldout_rmse_before_w = hold_before
-            c.heldout_rmse_after_w = quality(meas, c.fit.predicted_w, hold_m)["rmse_w"]
-            c.heldout_lr = heldout_likelihood_ratio(meas, base_pred, c.fit.predicted_w, hold_m)
-            k = len(c.params)
-            lo_ci, hi_ci = c.fit.ci_low[-k:], c.fit.ci_high[-k:]
-            nulls = np.array([p.null for p in c.params])
-            c.excludes_null = bool(np.any((lo_ci > nulls) | (hi_ci < nulls)))
-        if not cands:
+        cands = _search_round(data, st, rnd, candidate_ids)
+        if cands is None or not cands[0].significant:
             break
-        best = min(cands, key=lambda c: c.fit.rss_w2)
-        n_eff = best.fit.n_eff  # noise after the best explanation sets the effective sample size
-        bic0 = n_eff * math.log(max(rss0, 1e-300) / n)
-        for c in cands:
-            bic = n_eff * math.log(max(c.fit.rss_w2, 1e-300) / n) + len(c.params) * math.log(n_eff)
-            if c.kind == "refit":
-                own = c.fit.x[-len(c.params):]
-                sd = np.array([PRIOR_REL_SD * max(abs(p.null), p.scale) for p in c.params])
-                x_prior = np.array([p.null for p in c.params])
-                c.prior_penalty = float(np.sum(((own - x_prior) / sd) ** 2))
-                bic += c.prior_penalty
-            c.delta_bic = bic0 - bic
-            gain = 1 - c.heldout_rmse_after_w / c.heldout_rmse_before_w if c.heldout_rmse_before_w > 0 else 0.0
-            c.significant = bool(c.delta_bic > MIN_DELTA_BIC and gain > MIN_HELDOUT_GAIN
-                                 and c.heldout_lr > MIN_HELDOUT_LR and c.excludes_null)
-        cands.sort(key=lambda c: -c.delta_bic)
-        # Candidates the fit part cannot tell apart (within MIN_DELTA_BIC, i.e. not "very strong"
-        # evidence against them) compete on the held-out evidence, which saw none of the fitting.
-        close = [c for c in cands if cands[0].delta_bic - c.delta_bic < MIN_DELTA_BIC]
-        best_held = max(close, key=lambda c: c.heldout_lr)
-        cands.remove(best_held)
-        cands.insert(0, best_held)
-        win = cands[0]
-        rounds.append({
-            "round": rnd + 1,
-            "n_fit": n, "n_eff": n_eff, "rho1": best.fit.rho1,
-            "winner": win.summary(),
-            "runner_up": cands[1].summary() if len(cands) > 1 else None,
-            "candidates": [c.summary() for c in cands],
-        })
-        log.info("round %d: winner %s dBIC %.1f held-out %.2f -> %.2f W significant=%s", rnd + 1, win.id, win.delta_bic,
-                 win.heldout_rmse_before_w, win.heldout_rmse_after_w, win.significant)
-        if not win.significant:
-            break
-        entry = win.summary()
-        entry["runner_up"] = cands[1].id if len(cands) > 1 else None
-        entry["runner_up_delta_bic"] = float(cands[1].delta_bic) if len(cands) > 1 else None
-        entry["ambiguous_with"] = (cands[1].id if len(cands) > 1 and win.delta_bic - cands[1].delta_bic < AMBIGUOUS_DELTA_BIC
-                                   else None)
-        found.append(entry)
-        done_ids.add(win.id)
-        found_params = found_params + win.params
-        found_x = win.fit.x.copy()
-        if win.kind == "missing":
-            enabled_extra.append(win.id)
-        current = win.fit.profile
-        joint = win.fit
-        if recalibrate:
-            own = [p for p in calibratable_params(current) if p.key not in {q.key for q in found_params}]
-            allp = found_params + own
-            x0 = np.concatenate([found_x, [p.null for p in own]])
-            joint = fit_params(current, fd, allp, fit_m, x0=x0, kin=kin)
-            current = joint.profile
-            found_x = joint.x[:len(found_params)].copy()
-        # coefficients found earlier were refitted jointly with the winner: update their entries
-        off = 0
-        for e in found:
-            k = len(e["params"])
-            xs, los, his = joint.x[off:off + k], joint.ci_low[off:off + k], joint.ci_high[off:off + k]
-            e["coefficient"] = float(xs[0]) if k == 1 else [float(v) for v in xs]
-            e["ci_low"] = float(los[0]) if k == 1 else [float(v) for v in los]
-            e["ci_high"] = float(his[0]) if k == 1 else [float(v) for v in his]
-            off += k
-    return SearchResult(profile, current, found, rounds, fit_m, hold_m, b, regimes)
+        _accept(data, st, cands, recalibrate)
+    return SearchResult(profile, st.current, st.found, st.rounds, data.fit_m, data.hold_m, b, regimes)
+
+
+__all__ = [
+    "CI_Z", "MIN_DELTA_BIC", "MIN_HELDOUT_GAIN", "MIN_HELDOUT_LR", "BLOCK_S", "MIN_BLOCKS_PER_PART",
+    "WIND_BOUND_M_S", "AMBIGUOUS_DELTA_BIC", "MAX_ROUNDS", "NOT_FITTED", "NOT_CANDIDATES", "PARAM_SCALE",
+    "PRIOR_REL_SD", "CAPACITY_FIT_MIN_FRACTION", "FreeParam", "effect_params", "apply_params", "model_power_w",
+    "hover_power_w", "regimes_for", "fit_mask_for", "interleaved_blocks", "FitResult", "quality", "fit_params",
+    "calibratable_params", "CalibrationResult", "calibrate", "predict_voltage_v", "initial_soc_from_voltage",
+    "calibrate_battery", "Candidate", "candidates_for", "heldout_likelihood_ratio", "SearchResult", "search_effects"
+]

@@ -19,6 +19,8 @@ are dropped and counted in ``notes``; of samples within ``SAME_TIME_S`` of each 
 """
 from __future__ import annotations
 
+import csv
+import io
 import logging
 import math
 from dataclasses import dataclass, replace
@@ -27,6 +29,8 @@ from typing import Iterable
 import numpy as np
 from scipy.signal import savgol_filter
 
+from ..core import effects as fx
+from ..core import rotor_model as rm
 from ..core.rotation import quat_to_dcm, rotate_to_body
 from ..core.rotor_model import KinematicState, attitude_for_thrust_direction
 from ..samples import TelemetrySample
@@ -135,9 +139,6 @@ class FlightData:
 
     def trimmed_state(self, profile) -> KinematicState:
         """Kinematic state with the attitude trimmed for ``profile`` (steady tables)."""
-        from ..core import effects as fx
-        from ..core import rotor_model as rm
-
         kin = self.kinematic_state()
         eff = profile.effects
         rho = rm.density_for(profile, np.zeros(self.n))
@@ -168,110 +169,162 @@ class FlightData:
         source: str = "",
     ) -> "FlightData":
         """Resample telemetry onto a uniform grid (see the module doc for gaps and derivatives)."""
-        rows = []
-        notes: list[str] = []
-        t_max = -math.inf
-        dropped = 0
-        replaced = 0
-        for s in samples:
-            t = float(s.t_s)
-            if not math.isfinite(t) or t < t_max:
-                dropped += 1
-                continue
-            if t - t_max < SAME_TIME_S and rows:
-                # Same time stamp twice (two emitting messages in one cycle): the later snapshot
-                # is the more complete merge; keep it.
-                rows.pop()
-                replaced += 1
-            t_max = t
-            rows.append((
-                t, *s.vel_ned_m_s, *s.q_wxyz, *s.rates_frd_rad_s, s.height_agl_m, s.alt_amsl_m,
-                s.voltage_v, s.current_a, math.nan if s.in_air is None else float(s.in_air), s.pos_ned_m[2],
-            ))
-        if dropped:
-            notes.append(f"dropped {dropped} samples whose time went backwards or was not finite")
-            log.warning(notes[-1])
-        if replaced:
-            notes.append(f"{replaced} samples repeated a time stamp: the later snapshot was kept")
-        if len(rows) < 2:
-            raise ValueError(f"need at least 2 time-ordered samples, got {len(rows)}")
-        a = np.array(rows, dtype=float)
+        a, notes = _sample_rows(samples)
         t_raw = a[:, 0]
         dt = 1.0 / rate_hz
-        grid = np.arange(t_raw[0], t_raw[-1] + 0.5 * dt, dt)
-
-        def channel(cols):
-            """Interpolate columns onto the grid; NaN where no finite sample is within max_gap_s."""
-            out = np.full((len(grid), len(cols)), np.nan)
-            for j, c in enumerate(cols):
-                y = a[:, c]
-                ok = np.isfinite(y)
-                if ok.sum() < 2:
-                    continue
-                tt, yy = t_raw[ok], y[ok]
-                v = np.interp(grid, tt, yy)
-                # distance from every grid point to the nearest real sample of this channel
-                idx = np.clip(np.searchsorted(tt, grid), 1, len(tt) - 1)
-                near = np.minimum(np.abs(grid - tt[idx - 1]), np.abs(tt[idx] - grid))
-                # and the bracketing samples must not straddle a gap
-                span = tt[idx] - tt[idx - 1]
-                bad = (near > max_gap_s) | ((span > 2 * max_gap_s) & (grid > tt[0]) & (grid < tt[-1]))
-                v[bad | (grid < tt[0] - max_gap_s) | (grid > tt[-1] + max_gap_s)] = np.nan
-                out[:, j] = v
-            return out
-
-        vel = channel([1, 2, 3])
-        # Quaternion sign continuity before interpolating components (q and -q are one attitude).
-        q = a[:, 4:8].copy()
-        qok = np.all(np.isfinite(q), axis=1)
-        if qok.any():
-            qq = q[qok]
-            flip = np.concatenate([[1.0], np.sign(np.einsum("ij,ij->i", qq[1:], qq[:-1]))])
-            flip[flip == 0] = 1.0
-            q[qok] = qq * np.cumprod(flip)[:, None]
-            a[:, 4:8] = q
-        qg = channel([4, 5, 6, 7])
-        qok_g = np.all(np.isfinite(qg), axis=1) & (np.linalg.norm(np.nan_to_num(qg), axis=1) > 0.5)
-        R = np.full((len(grid), 3, 3), np.nan)
-        if qok_g.any():
-            R[qok_g] = quat_to_dcm(qg[qok_g])
-        rates = channel([8, 9, 10])
-        height = channel([11])[:, 0]
-        alt = channel([12])[:, 0]
-        volt = channel([13])[:, 0]
-        curr = channel([14])[:, 0]
-        in_air = channel([15])[:, 0]
+        rs = _Resampler(a, np.arange(t_raw[0], t_raw[-1] + 0.5 * dt, dt), max_gap_s)
+        vel = rs.channel(_COL_VEL)
+        _make_sign_continuous(a)
+        R = _attitude_from_quaternions(rs.channel(_COL_Q), len(rs.grid))
+        rates = rs.channel(_COL_RATES)
+        height = rs.channel([_COL_HEIGHT])[:, 0]
+        alt = rs.channel([_COL_ALT])[:, 0]
+        volt = rs.channel([_COL_VOLTAGE])[:, 0]
+        curr = rs.channel([_COL_CURRENT])[:, 0]
+        in_air = rs.channel([_COL_IN_AIR])[:, 0]
         if np.all(~np.isfinite(height)):
-            # No height above ground: use the local-frame height above the first position (home),
-            # as PX4 does for landing detection without a rangefinder. Documented in notes.
-            z = channel([16])[:, 0]
-            if np.isfinite(z).any():
-                z0 = z[np.isfinite(z)][0]
-                height = -(z - z0)
-                notes.append("height_agl_m from local position relative to the first sample (no rangefinder/home height)")
+            height = _height_from_local_position(rs.channel([_COL_POS_DOWN])[:, 0], notes)
         win = max(SAVGOL_POLYORDER + 2, int(round(savgol_window_s * rate_hz)) | 1)
         acc = _savgol_derivative(vel, win, dt)
         ang_acc = _savgol_derivative(rates, win, dt)
-        fd = cls(grid, vel, acc, R, rates, ang_acc, height, alt, volt, curr, in_air, tuple(notes), source)
+        fd = cls(rs.grid, vel, acc, R, rates, ang_acc, height, alt, volt, curr, in_air, tuple(notes), source)
         n_bad = int((~fd.valid).sum())
         if n_bad:
             fd = replace(fd, notes=fd.notes + (f"{n_bad} of {fd.n} grid samples lack a kinematic input or V*I (masked)",))
         return fd
 
     @classmethod
-    def from_arrays(cls, t_s, vel_ned_m_s, r_world_from_body, rates_frd_rad_s, height_agl_m, voltage_v, current_a,
-                    *, alt_amsl_m=None, savgol_window_s: float = SAVGOL_WINDOW_S, source: str = "arrays") -> "FlightData":
+    def from_arrays(cls, arrays: "MeasuredArrays", *, savgol_window_s: float = SAVGOL_WINDOW_S,
+                    source: str = "arrays") -> "FlightData":
         """From uniformly sampled arrays (synthetic data); derivatives as in :meth:`from_samples`."""
-        t = np.asarray(t_s, dtype=float)
+        t = np.asarray(arrays.t_s, dtype=float)
         dt = float(np.median(np.diff(t)))
         win = max(SAVGOL_POLYORDER + 2, int(round(savgol_window_s / dt)) | 1)
-        vel = np.asarray(vel_ned_m_s, dtype=float)
-        rates = np.asarray(rates_frd_rad_s, dtype=float)
-        alt = np.zeros(len(t)) if alt_amsl_m is None else np.asarray(alt_amsl_m, dtype=float)
-        return cls(t, vel, _savgol_derivative(vel, win, dt), np.asarray(r_world_from_body, dtype=float), rates,
-                   _savgol_derivative(rates, win, dt), np.asarray(height_agl_m, dtype=float), alt,
-                   np.asarray(voltage_v, dtype=float), np.asarray(current_a, dtype=float),
+        vel = np.asarray(arrays.vel_ned_m_s, dtype=float)
+        rates = np.asarray(arrays.rates_frd_rad_s, dtype=float)
+        alt = np.zeros(len(t)) if arrays.alt_amsl_m is None else np.asarray(arrays.alt_amsl_m, dtype=float)
+        return cls(t, vel, _savgol_derivative(vel, win, dt), np.asarray(arrays.r_world_from_body, dtype=float), rates,
+                   _savgol_derivative(rates, win, dt), np.asarray(arrays.height_agl_m, dtype=float), alt,
+                   np.asarray(arrays.voltage_v, dtype=float), np.asarray(arrays.current_a, dtype=float),
                    np.ones(len(t)), (), source)
+
+
+@dataclass(frozen=True)
+class MeasuredArrays:
+    """One flight as uniformly sampled arrays (sample axis first), the input of :meth:`FlightData.from_arrays`."""
+
+    t_s: np.ndarray                # (N,)
+    vel_ned_m_s: np.ndarray        # (N, 3)
+    r_world_from_body: np.ndarray  # (N, 3, 3)
+    rates_frd_rad_s: np.ndarray    # (N, 3)
+    height_agl_m: np.ndarray       # (N,)
+    voltage_v: np.ndarray          # (N,)
+    current_a: np.ndarray          # (N,)
+    alt_amsl_m: np.ndarray | None = None  # (N,); None: 0
+
+
+# Columns of the sample rows of from_samples (see _sample_rows).
+_COL_VEL = [1, 2, 3]
+_COL_Q = [4, 5, 6, 7]
+_COL_RATES = [8, 9, 10]
+_COL_HEIGHT, _COL_ALT, _COL_VOLTAGE, _COL_CURRENT, _COL_IN_AIR, _COL_POS_DOWN = 11, 12, 13, 14, 15, 16
+
+
+def _sample_rows(samples: Iterable[TelemetrySample]) -> tuple[np.ndarray, list[str]]:
+    """The samples as rows of floats in time order (columns ``_COL_*``, time first), with notes on what was
+    dropped: times going backwards or not finite, and repeated time stamps (the later snapshot is kept)."""
+    rows = []
+    notes: list[str] = []
+    t_max = -math.inf
+    dropped = 0
+    replaced = 0
+    for s in samples:
+        t = float(s.t_s)
+        if not math.isfinite(t) or t < t_max:
+            dropped += 1
+            continue
+        if t - t_max < SAME_TIME_S and rows:
+            # Same time stamp twice (two emitting messages in one cycle): the later snapshot
+            # is the more complete merge; keep it.
+            rows.pop()
+            replaced += 1
+        t_max = t
+        rows.append((
+            t, *s.vel_ned_m_s, *s.q_wxyz, *s.rates_frd_rad_s, s.height_agl_m, s.alt_amsl_m,
+            s.voltage_v, s.current_a, math.nan if s.in_air is None else float(s.in_air), s.pos_ned_m[2],
+        ))
+    if dropped:
+        notes.append(f"dropped {dropped} samples whose time went backwards or was not finite")
+        log.warning(notes[-1])
+    if replaced:
+        notes.append(f"{replaced} samples repeated a time stamp: the later snapshot was kept")
+    if len(rows) < 2:
+        raise ValueError(f"need at least 2 time-ordered samples, got {len(rows)}")
+    return np.array(rows, dtype=float), notes
+
+
+@dataclass(frozen=True)
+class _Resampler:
+    """Sample rows (time in column 0) interpolated onto a uniform grid, channel by channel."""
+
+    rows: np.ndarray
+    grid: np.ndarray
+    max_gap_s: float
+
+    def channel(self, cols) -> np.ndarray:
+        """Interpolate columns onto the grid; NaN where no finite sample is within max_gap_s."""
+        grid, t_raw, max_gap_s = self.grid, self.rows[:, 0], self.max_gap_s
+        out = np.full((len(grid), len(cols)), np.nan)
+        for j, c in enumerate(cols):
+            y = self.rows[:, c]
+            ok = np.isfinite(y)
+            if ok.sum() < 2:
+                continue
+            tt, yy = t_raw[ok], y[ok]
+            v = np.interp(grid, tt, yy)
+            # distance from every grid point to the nearest real sample of this channel
+            idx = np.clip(np.searchsorted(tt, grid), 1, len(tt) - 1)
+            near = np.minimum(np.abs(grid - tt[idx - 1]), np.abs(tt[idx] - grid))
+            # and the bracketing samples must not straddle a gap
+            span = tt[idx] - tt[idx - 1]
+            bad = (near > max_gap_s) | ((span > 2 * max_gap_s) & (grid > tt[0]) & (grid < tt[-1]))
+            v[bad | (grid < tt[0] - max_gap_s) | (grid > tt[-1] + max_gap_s)] = np.nan
+            out[:, j] = v
+        return out
+
+
+def _make_sign_continuous(rows: np.ndarray) -> None:
+    """Flip the quaternion columns of the rows in place so consecutive known attitudes have a positive dot
+    product (q and -q are one attitude; interpolating components needs the continuous sign)."""
+    q = rows[:, _COL_Q[0]:_COL_Q[-1] + 1].copy()
+    qok = np.all(np.isfinite(q), axis=1)
+    if qok.any():
+        qq = q[qok]
+        flip = np.concatenate([[1.0], np.sign(np.einsum("ij,ij->i", qq[1:], qq[:-1]))])
+        flip[flip == 0] = 1.0
+        q[qok] = qq * np.cumprod(flip)[:, None]
+        rows[:, _COL_Q[0]:_COL_Q[-1] + 1] = q
+
+
+def _attitude_from_quaternions(qg: np.ndarray, n: int) -> np.ndarray:
+    """Rotation matrices of the resampled quaternions; NaN where a component is unknown or the norm
+    collapsed (components interpolated across a sign flip)."""
+    qok_g = np.all(np.isfinite(qg), axis=1) & (np.linalg.norm(np.nan_to_num(qg), axis=1) > 0.5)
+    R = np.full((n, 3, 3), np.nan)
+    if qok_g.any():
+        R[qok_g] = quat_to_dcm(qg[qok_g])
+    return R
+
+
+def _height_from_local_position(z: np.ndarray, notes: list[str]) -> np.ndarray:
+    """No height above ground: the local-frame height above the first position (home), as PX4 does for
+    landing detection without a rangefinder; noted. All NaN when the position is unknown too."""
+    height = np.full(len(z), np.nan)
+    if np.isfinite(z).any():
+        z0 = z[np.isfinite(z)][0]
+        height = -(z - z0)
+        notes.append("height_agl_m from local position relative to the first sample (no rangefinder/home height)")
+    return height
 
 
 def _savgol_derivative(x: np.ndarray, window: int, dt: float) -> np.ndarray:
@@ -371,10 +424,19 @@ def synthetic_trajectory(legs: list[Leg] | None = None, rate_hz: float = DEFAULT
     return t, pos, vel, acc, yaw
 
 
+@dataclass(frozen=True)
+class MeasurementNoise:
+    """1-sigma Gaussian noise added to what a synthetic flight "measures" (seeded, see synthetic_flight)."""
+
+    power_noise_w: float = 2.0
+    vel_noise_m_s: float = 0.03
+    att_noise_rad: float = 0.003
+    rate_noise_rad_s: float = 0.01
+
+
 def synthetic_flight(truth_profile, *, legs: list[Leg] | None = None, rate_hz: float = DEFAULT_RATE_HZ,
-                     seed: int = 0, power_noise_w: float = 2.0, vel_noise_m_s: float = 0.03,
-                     att_noise_rad: float = 0.003, rate_noise_rad_s: float = 0.01, voltage_v: float = 15.2):
-    """A flight of ``truth_profile`` along the legs, measured with seeded Gaussian noise.
+                     seed: int = 0, noise: MeasurementNoise = MeasurementNoise(), voltage_v: float = 15.2):
+    """A flight of ``truth_profile`` along the legs, measured with seeded Gaussian ``noise``.
 
     The attitude is what the truth vehicle needs (thrust along mass*(acc - g) minus the truth's
     drag against the truth's wind: differential flatness), so a model missing drag or wind sees
@@ -382,32 +444,36 @@ def synthetic_flight(truth_profile, *, legs: list[Leg] | None = None, rate_hz: f
     the noise-free trajectory; the noise is added afterwards to what is "measured".
     Returns (FlightData, truth_power_w).
     """
-    from ..core import effects as fx
-    from ..core import rotor_model as rm
-
     rng = np.random.default_rng(seed)
     t, pos, vel, acc, yaw = synthetic_trajectory(legs, rate_hz)
     height = np.maximum(-pos[:, 2], 0.0)
-    eff = truth_profile.effects
-    g = truth_profile.airframe.g_m_s2
-    v_air = fx.air_velocity(vel, eff.get("wind", "wind_ned_m_s"), eff.is_on("wind"))
-    rho = rm.density_for(truth_profile, np.zeros(len(t)))
-    f_req = truth_profile.total_mass_kg * (acc - np.array([0.0, 0.0, g]))
-    if eff.is_on("parasite_drag"):
-        f_req = f_req - fx.parasite_drag_force_n(rho, eff.get("parasite_drag", "drag_area_m2"), v_air)
-    R = attitude_for_thrust_direction(f_req, yaw)
+    R = _flat_attitude(truth_profile, vel, acc, yaw)
     rates = body_rates_from_dcm(R, t)
     truth = rm.maneuver_power(truth_profile, KinematicState(vel, acc, R, rates, None, height, np.zeros(len(t)), t))
     p_true = truth.total_power_w
     # measured
-    p_meas = p_true + rng.normal(0.0, power_noise_w, len(t))
-    v_meas = vel + rng.normal(0.0, vel_noise_m_s, vel.shape)
-    dR = _small_rotations(rng.normal(0.0, att_noise_rad, (len(t), 3)))
+    p_meas = p_true + rng.normal(0.0, noise.power_noise_w, len(t))
+    v_meas = vel + rng.normal(0.0, noise.vel_noise_m_s, vel.shape)
+    dR = _small_rotations(rng.normal(0.0, noise.att_noise_rad, (len(t), 3)))
     R_meas = R @ dR
-    rates_meas = rates + rng.normal(0.0, rate_noise_rad_s, rates.shape)
+    rates_meas = rates + rng.normal(0.0, noise.rate_noise_rad_s, rates.shape)
     volt = np.full(len(t), voltage_v)
-    fd = FlightData.from_arrays(t, v_meas, R_meas, rates_meas, height, volt, p_meas / volt, source="synthetic")
+    fd = FlightData.from_arrays(MeasuredArrays(t, v_meas, R_meas, rates_meas, height, volt, p_meas / volt),
+                                source="synthetic")
     return fd, p_true
+
+
+def _flat_attitude(truth_profile, vel: np.ndarray, acc: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """The attitude the truth vehicle flies the trajectory with (differential flatness: thrust along
+    mass*(acc - g) minus the truth's drag against the truth's wind)."""
+    eff = truth_profile.effects
+    g = truth_profile.airframe.g_m_s2
+    v_air = fx.air_velocity(vel, eff.get("wind", "wind_ned_m_s"), eff.is_on("wind"))
+    rho = rm.density_for(truth_profile, np.zeros(len(vel)))
+    f_req = truth_profile.total_mass_kg * (acc - np.array([0.0, 0.0, g]))
+    if eff.is_on("parasite_drag"):
+        f_req = f_req - fx.parasite_drag_force_n(rho, eff.get("parasite_drag", "drag_area_m2"), v_air)
+    return attitude_for_thrust_direction(f_req, yaw)
 
 
 def body_rates_from_dcm(R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -427,7 +493,7 @@ def _small_rotations(rotvec: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * (K @ K)
 
 
-__all__ = ["FlightData", "steady_table_flight", "Leg", "rich_legs", "synthetic_trajectory", "synthetic_flight", "body_rates_from_dcm", "runs",
+__all__ = ["FlightData", "MeasuredArrays", "MeasurementNoise", "steady_table_flight", "Leg", "rich_legs", "synthetic_trajectory", "synthetic_flight", "body_rates_from_dcm", "runs",
            "DEFAULT_RATE_HZ", "DEFAULT_MAX_GAP_S", "SAVGOL_WINDOW_S", "SAVGOL_POLYORDER"]
 
 
@@ -450,8 +516,6 @@ def steady_table_flight(text: str, profile, *, source: str = "steady table") -> 
     ``total_w`` (voltage and current are not in the table: V = 1, I = P, flagged in notes).
     Rows with a non-numeric or missing value are skipped and counted in ``notes``.
     """
-    import csv
-    import io
 
     rows = list(csv.DictReader(io.StringIO(text)))
     if not rows:

@@ -15,7 +15,7 @@ import pytest
 from powersvc.core.profile import load_profile
 from powersvc.core import rotor_model as rm
 from powersvc.discrepancy.fit import MIN_DELTA_BIC, effective_n, interleaved_blocks, search_effects
-from powersvc.discrepancy.flight import FlightData, Leg, synthetic_flight, synthetic_trajectory
+from powersvc.discrepancy.flight import FlightData, Leg, MeasurementNoise, synthetic_flight, synthetic_trajectory
 from powersvc.discrepancy.regimes import classify, lag1_autocorrelation
 from powersvc.discrepancy.report import analyse, set_toml_value
 from powersvc.samples import TelemetrySample
@@ -121,7 +121,8 @@ def test_robust_to_more_noise(eid, seed):
     params, expected = HIDDEN[eid]
     model = model_without(eid)
     truth = with_hidden(model, **{eid: params})
-    fd, _ = synthetic_flight(truth, seed=seed, power_noise_w=8.0, vel_noise_m_s=0.1, rate_noise_rad_s=0.03)
+    fd, _ = synthetic_flight(truth, seed=seed, noise=MeasurementNoise(power_noise_w=8.0, vel_noise_m_s=0.1,
+                                                                      rate_noise_rad_s=0.03))
     res = search_effects(model, fd)
     assert [f["id"] for f in res.found] == [eid]
     np.testing.assert_allclose(np.atleast_1d(res.found[0]["coefficient"]), np.atleast_1d(expected), rtol=0.15)
@@ -211,7 +212,8 @@ def test_interleaved_blocks_put_every_regime_in_both_parts():
 
 def test_regimes_of_the_synthetic_flight():
     legs = [Leg(0, 0, 10, 5, 5), Leg(100, 0, 10, 10, 2), Leg(0, 0, 10, 10, 2), Leg(0, 0, 10, 2, 2, yaw_deg=90)]
-    fd, _ = synthetic_flight(BASE, legs=legs, seed=2, vel_noise_m_s=0.0, att_noise_rad=0.0, rate_noise_rad_s=0.0)
+    fd, _ = synthetic_flight(BASE, legs=legs, seed=2,
+                             noise=MeasurementNoise(vel_noise_m_s=0.0, att_noise_rad=0.0, rate_noise_rad_s=0.0))
     reg = classify(fd, BASE.rotor.radius_m)
     p = reg.primary
     t = fd.t_s

@@ -26,6 +26,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from sim.dynamics import Integration  # noqa: E402
 from sim.runner import Runner  # noqa: E402
 from sim.scenario import ScenarioPilot, parse_steps  # noqa: E402
 from sim.vehicle import SimVehicle  # noqa: E402
@@ -41,8 +42,8 @@ def one_run(n_vehicles: int, sim_s: float, faces_on: bool = True, power_every: i
     from sim.mavlink_face import MavlinkFace
 
     sinks, faces = [], []
-    kw = {} if power_every is None else {"power_every": power_every}
-    vehicles = [SimVehicle("generic-1500", sysid=i + 1, seed=i, **kw) for i in range(n_vehicles)]
+    integration = Integration() if power_every is None else Integration(power_every=power_every)
+    vehicles = [SimVehicle("generic-1500", sysid=i + 1, seed=i, integration=integration) for i in range(n_vehicles)]
     pilots = [ScenarioPilot(v, STEPS) for v in vehicles]
     runner = Runner(vehicles, mode="lockstep", pilots=pilots, duration_s=sim_s)
     try:

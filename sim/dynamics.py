@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import logging
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -67,12 +68,12 @@ CAP_RECOVERY_S = 2.0
 DENSITY_EVERY = 5
 
 
-def _nan_min(a: float, b: float) -> float:
+def nan_min(a: float, b: float) -> float:
     """np.minimum on two floats (NaN if either is NaN)."""
     return a if (a <= b or a != a) else b
 
 
-def _nan_max(a: float, b: float) -> float:
+def nan_max(a: float, b: float) -> float:
     """np.maximum on two floats (NaN if either is NaN)."""
     return a if (a >= b or a != a) else b
 
@@ -86,23 +87,46 @@ def _quat_to_rows(w, x, y, z):
     )
 
 
+@dataclass(frozen=True)
+class Integration:
+    """Rates of the integrator (see the module doc): rigid-body steps per second and physics steps per
+    power/battery block."""
+
+    physics_hz: float = DEFAULT_PHYSICS_HZ
+    power_every: int = DEFAULT_POWER_EVERY
+
+    def __post_init__(self):
+        if not (math.isfinite(self.physics_hz) and self.physics_hz >= MIN_PHYSICS_HZ):
+            raise ValueError(f"physics_hz must be >= {MIN_PHYSICS_HZ:g}, got {self.physics_hz!r}")
+        if int(self.power_every) < 1:
+            raise ValueError("power_every must be >= 1")
+
+
 class Dynamics:
     """State and integrator of one vehicle.
 
     ``step(omega_cmd)`` advances one physics step with the commanded rotor speeds (rad/s, array (n,)).
     """
 
-    def __init__(self, profile: Profile, *, wind: Wind | None = None, physics_hz: float = DEFAULT_PHYSICS_HZ,
-                 power_every: int = DEFAULT_POWER_EVERY, home_alt_amsl_m: float = 0.0, initial_soc: float | None = None):
-        if not (math.isfinite(physics_hz) and physics_hz >= MIN_PHYSICS_HZ):
-            raise ValueError(f"physics_hz must be >= {MIN_PHYSICS_HZ:g}, got {physics_hz!r}")
-        if int(power_every) < 1:
-            raise ValueError("power_every must be >= 1")
+    def __init__(self, profile: Profile, *, wind: Wind | None = None, integration: Integration = Integration(),
+                 home_alt_amsl_m: float = 0.0, initial_soc: float | None = None):
         self.profile = profile
         self.wind = wind if wind is not None else Wind()
-        self.dt_s = 1.0 / float(physics_hz)
-        self.power_every = int(power_every)
+        self.dt_s = 1.0 / float(integration.physics_hz)
+        self.power_every = int(integration.power_every)
         self.home_alt_amsl_m = float(home_alt_amsl_m)
+        self._init_airframe(profile)
+        self._init_rigid_body()
+        self._init_power(profile, initial_soc)
+        self.steps = 0
+        #: Leave full blocks for process_blocks (a swarm evaluates all its vehicles in one call).
+        self.defer_power = False
+        self._pending = False
+        #: Vehicles with equal swarm_key share one profile (set by the runner from profile equality).
+        self.swarm_key = id(profile)
+
+    def _init_airframe(self, profile: Profile) -> None:
+        """Constants of the airframe, rotors and effects the per-step arithmetic uses, as floats."""
         eff = profile.effects
         self._wind_on = eff.is_on("wind") or self.wind.active
         self._gusts = self.wind.turbulent
@@ -117,7 +141,7 @@ class Dynamics:
         self.n = n
         alloc = rm.allocation_for(profile)
         # Roll and pitch rows of the allocation: the moment of thrusts along body -z at the rotor
-        # positions (r x F); yaw comes from the shaft torques, not from k_M/k_F (see _yaw_torque).
+        # positions (r x F); yaw comes from the shaft torques, not from k_M/k_F (see _moments).
         self._m3 = np.ascontiguousarray(alloc.matrix[:3])
         # The same rows as plain floats for the per-step arithmetic (n <= 12 numbers: numpy's per-call cost
         # would exceed the arithmetic).
@@ -131,7 +155,10 @@ class Dynamics:
         self.omega_max_rad_s = float(profile.rotor.max_speed_rad_s)
         self._ke = float(profile.motor.ke_v_s_rad)
         self.p_avionics_w = float(rm.avionics_power_w(profile))
-        # --- state
+
+    def _init_rigid_body(self) -> None:
+        """At rest on the ground at home, level, heading north, motors off."""
+        n = self.n
         self.t_s = 0.0
         self.pos = [0.0, 0.0, 0.0]
         self.vel = [0.0, 0.0, 0.0]
@@ -146,7 +173,13 @@ class Dynamics:
         self.on_ground = True
         self.motors_on = False
         self.wind_now = self.wind.mean
-        # --- power / battery
+        self._omega_prev = [0.0] * n
+        self._spin_omega_prev = 0.0
+        self._yaw_shaft = 0.0
+
+    def _init_power(self, profile: Profile, initial_soc: float | None) -> None:
+        """The battery at ``initial_soc`` and an empty power block."""
+        n = self.n
         self.rho = float(rm.density_for(profile, self.home_alt_amsl_m))
         self.battery_params = profile.battery
         self.battery = bat.initial_state(profile.battery, initial_soc)
@@ -164,22 +197,13 @@ class Dynamics:
         self._cap = [self.omega_max_rad_s] * n  # rotor-speed cap from the battery (see _finish_block)
         self._shaft_torque = [0.0] * n
         self._blk_omega_start = np.zeros(n)
-        self._omega_prev = [0.0] * n
-        self._spin_omega_prev = 0.0
-        self._yaw_shaft = 0.0
         # Per-step records of the current power block: one row of floats per step [thrust (n), omega (n),
         # body air velocity (3), body rates (3), height], one array per block (see _take_block).
         self._rec_rows: list = []
         self._rec_on: list = []
         self._blk_alt_last = self.home_alt_amsl_m
-        self.steps = 0
         self._density_countdown = 0
         self._rho_blk = self.rho
-        #: Leave full blocks for process_blocks (a swarm evaluates all its vehicles in one call).
-        self.defer_power = False
-        self._pending = False
-        #: Vehicles with equal swarm_key share one profile (set by the runner from profile equality).
-        self.swarm_key = id(profile)
 
     # ----------------------------------------------------------------------------------------
     @property
@@ -251,10 +275,34 @@ class Dynamics:
         if self._pending:
             self._power_block()  # a deferred block nobody processed: do it now, alone
         dt = self.dt_s
-        prof = self.profile
         self.motors_on = motors_on
-        # Rotor speed: command capped by the motor limit and by what the battery voltage allows
-        # now (omega_cap), then the first-order lag of ESC + motor + propeller.
+        new, spinning = self._advance_rotors(omega_cmd, motors_on)
+        thrust = rm.thrust_from_omega_floats(self.profile, new, self.rho)
+        self._th = thrust
+        t_total, tx, ty, tz = self._moments(thrust, new, dt)
+        air = self._air_velocity_ned(dt)
+        R = self.R
+        sfx, sfy, sfz = self._specific_force_ned(t_total, air, R)
+        p, q, r = self._integrate_rates(tx, ty, tz, dt)
+        sfz = self._translate(sfx, sfy, sfz, dt)
+        if self.on_ground:
+            p = q = r = 0.0  # the gear levels the airframe (see _translate)
+        self.w = [p, q, r]
+        R2 = self._rotate(p, q, r, dt)
+        # Specific force in body axes (R^T sf).
+        self.specific_force_frd = (
+            R[0] * sfx + R[3] * sfy + R[6] * sfz,
+            R[1] * sfx + R[4] * sfy + R[7] * sfz,
+            R[2] * sfx + R[5] * sfy + R[8] * sfz,
+        )
+        self.t_s += dt
+        self.steps += 1
+        self._record_step(thrust, new, air, R2, spinning)
+
+    def _advance_rotors(self, omega_cmd, motors_on: bool) -> tuple[list, bool]:
+        """Rotor speeds after this step: the command capped by the motor limit and by what the battery voltage
+        allows now (omega_cap), through the first-order lag of ESC + motor + propeller; motors off, the rotors
+        spin down (exactly 0 below MOTOR_STOPPED_RAD_S). Returns (speeds, any rotor still turning)."""
         old = self._om
         lag = self._lag
         if motors_on:
@@ -272,12 +320,14 @@ class Dynamics:
                 new = [0.0] * self.n
         self._omega_prev = old
         self._om = new
-        thrust = rm.thrust_from_omega_floats(prof, new, self.rho)
-        self._th = thrust
+        return new, spinning
+
+    def _moments(self, thrust: list, omega: list, dt: float) -> tuple[float, float, float, float]:
+        """Collective thrust and the body moments (roll, pitch, yaw; FRD, N m) of this step's rotors."""
         # Collective, roll and pitch moments (the allocation's first three rows) and the spin-weighted
         # rotor speed, in one pass (sums from 0.0 in rotor order, as sum() would).
         t_total = roll_m = pitch_m = sw = 0.0
-        for a, b, c, t, w in zip(self._roll_row, self._pitch_row, self._spin_list, thrust, new):
+        for a, b, c, t, w in zip(self._roll_row, self._pitch_row, self._spin_list, thrust, omega):
             t_total += t
             roll_m += a * t
             pitch_m += b * t
@@ -288,12 +338,12 @@ class Dynamics:
         self._spin_omega_prev = sw
         # Gyroscopic moment of the spinning rotors: h = sum(-spin J omega) along body z.
         h_z = -self._j_rot * sw
-        p, q, r = self.w
-        tx = roll_m - q * h_z
-        ty = pitch_m + p * h_z
-        tz = yaw_m
+        p, q, _ = self.w
+        return t_total, roll_m - q * h_z, pitch_m + p * h_z, yaw_m
 
-        # Wind, air velocity, drag (NED). Without gusts the wind is its mean (Wind.step would return it).
+    def _air_velocity_ned(self, dt: float) -> tuple[float, float, float]:
+        """Velocity of the vehicle relative to the air (NED). Without gusts the wind is its mean (Wind.step
+        would return it)."""
         if self._gusts:
             wind = self.wind.step(dt)
             self.wind_now = wind
@@ -301,24 +351,26 @@ class Dynamics:
             wind = self.wind_now
         vx, vy, vz = self.vel
         if self._wind_on:
-            ax_, ay_, az_ = fx.air_velocity_xyz(vx, vy, vz, wind)
-        else:
-            ax_, ay_, az_ = vx, vy, vz
-        R = self.R
+            return fx.air_velocity_xyz(vx, vy, vz, wind)
+        return vx, vy, vz
+
+    def _specific_force_ned(self, t_total: float, air, R) -> tuple[float, float, float]:
+        """Thrust along body -z plus drag, over the mass (NED): what an accelerometer measures, without
+        gravity and before the ground reaction."""
         m = self.mass_kg
         fx_ = -t_total * R[2]
         fy_ = -t_total * R[5]
         fz_ = -t_total * R[8]
         if self._drag_on:
-            d0, d1, d2 = fx.parasite_drag_force_xyz_n(self.rho, self._cda, ax_, ay_, az_)
+            d0, d1, d2 = fx.parasite_drag_force_xyz_n(self.rho, self._cda, air[0], air[1], air[2])
             fx_ += d0
             fy_ += d1
             fz_ += d2
-        # Specific force (what an accelerometer measures) excludes gravity, includes the ground reaction.
-        sfx, sfy, sfz = fx_ / m, fy_ / m, fz_ / m
-        acc = [sfx, sfy, sfz + self.g]
+        return fx_ / m, fy_ / m, fz_ / m
 
-        # Rotational: I w' = tau - w x (I w)
+    def _integrate_rates(self, tx: float, ty: float, tz: float, dt: float) -> tuple[float, float, float]:
+        """Body rates after the step: I w' = tau - w x (I w), explicit in w."""
+        p, q, r = self.w
         I = self._I
         iw0 = I[0][0] * p + I[0][1] * q + I[0][2] * r
         iw1 = I[1][0] * p + I[1][1] * q + I[1][2] * r
@@ -330,23 +382,28 @@ class Dynamics:
         p += (Ii[0][0] * ex + Ii[0][1] * ey + Ii[0][2] * ez) * dt
         q += (Ii[1][0] * ex + Ii[1][1] * ey + Ii[1][2] * ez) * dt
         r += (Ii[2][0] * ex + Ii[2][1] * ey + Ii[2][2] * ez) * dt
+        return p, q, r
 
-        # Translational, semi-implicit.
-        nvx = vx + acc[0] * dt
-        nvy = vy + acc[1] * dt
-        nvz = vz + acc[2] * dt
+    def _translate(self, sfx: float, sfy: float, sfz: float, dt: float) -> float:
+        """Semi-implicit translation with ground contact: sets vel, pos, acc and on_ground; returns the specific
+        force down including the ground reaction.
+
+        Contact: no penetration; when pressed onto the ground (net force down), Coulomb friction on the
+        horizontal velocity and the gear levels the airframe (yaw kept; the caller zeroes the rates)."""
+        vx, vy, vz = self.vel
+        nvx = vx + sfx * dt
+        nvy = vy + sfy * dt
+        nvz = vz + (sfz + self.g) * dt
         px, py, pz = self.pos
         px += nvx * dt
         py += nvy * dt
         pz += nvz * dt
-
-        # Ground contact: no penetration; when pressed onto the ground (net force down), Coulomb
-        # friction on the horizontal velocity and the gear levels the airframe (rates zero, yaw kept).
         on_ground = False
         if pz >= 0.0:
             pz = 0.0
             if nvz > 0.0:
                 nvz = 0.0
+            m = self.mass_kg
             normal_n = m * (self.g + sfz)  # > 0 when thrust and drag do not carry the weight
             if normal_n > 0.0:
                 on_ground = True
@@ -362,14 +419,14 @@ class Dynamics:
                 w0, x0, y0, z0 = self.q
                 yaw = math.atan2(2 * (w0 * z0 + x0 * y0), 1 - 2 * (y0 * y0 + z0 * z0))
                 self.q = [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
-                p = q = r = 0.0
         self.on_ground = on_ground
         self.acc = [(nvx - vx) / dt, (nvy - vy) / dt, (nvz - vz) / dt]
         self.vel = [nvx, nvy, nvz]
         self.pos = [px, py, pz]
-        self.w = [p, q, r]
+        return sfz
 
-        # Attitude: q <- q (x) exp(w dt / 2)
+    def _rotate(self, p: float, q: float, r: float, dt: float) -> tuple:
+        """Attitude: q <- q (x) exp(w dt / 2), renormalised; sets q and R and returns the new R rows."""
         wn = math.sqrt(p * p + q * q + r * r)
         qw, qx, qy, qz = self.q
         if wn > 1e-12:
@@ -386,17 +443,15 @@ class Dynamics:
             qw, qx, qy, qz = qw * nrm, qx * nrm, qy * nrm, qz * nrm
         self.q = [qw, qx, qy, qz]
         self.R = R2 = _quat_to_rows(qw, qx, qy, qz)
-        # Specific force in body axes (R^T sf).
-        self.specific_force_frd = (
-            R[0] * sfx + R[3] * sfy + R[6] * sfz,
-            R[1] * sfx + R[4] * sfy + R[7] * sfz,
-            R[2] * sfx + R[5] * sfy + R[8] * sfz,
-        )
-        self.t_s += dt
-        self.steps += 1
+        return R2
 
-        # Record this step for the power block (air velocity in body axes: R^T v_air).
-        self._rec_rows.append(thrust + new + [
+    def _record_step(self, thrust: list, omega: list, air, R2, spinning: bool) -> None:
+        """Record this step for the power block (air velocity in body axes: R^T v_air) and evaluate the block
+        when it is full (or leave it to the swarm: defer_power)."""
+        ax_, ay_, az_ = air
+        p, q, r = self.w
+        pz = self.pos[2]
+        self._rec_rows.append(thrust + omega + [
             R2[0] * ax_ + R2[3] * ay_ + R2[6] * az_,
             R2[1] * ax_ + R2[4] * ay_ + R2[7] * az_,
             R2[2] * ax_ + R2[5] * ay_ + R2[8] * az_,
@@ -505,11 +560,11 @@ class Dynamics:
             # is what rotor_power's motor voltage adds to the back-EMF).
             # After a power-limited block the cap recovers gradually (an ESC's current limit releases
             # over a fraction of a second), so the rotors do not chatter at the pack's power limit.
-            # Floats, with np.minimum/np.maximum's NaN rule (_nan_min/_nan_max).
+            # Floats, with np.minimum/np.maximum's NaN rule (nan_min/nan_max).
             ke, v_term, w_max = self._ke, self.voltage_v, self.omega_max_rad_s
             recover = w_max * dt_blk / CAP_RECOVERY_S
             self._cap = [
-                _nan_min(_nan_min(_nan_max((v_term - (v - ke * w)) / ke, 0.0), w_max), cap + recover)
+                nan_min(nan_min(nan_max((v_term - (v - ke * w)) / ke, 0.0), w_max), cap + recover)
                 for v, w, cap in zip(rp.voltage_v[-1].tolist(), w_list, self._cap)
             ]
         else:
@@ -615,3 +670,10 @@ def _slice_power(rp, sl):
         shaft_terms_w={k: v[sl] for k, v in rp.shaft_terms_w.items()}, current_a=rp.current_a[sl],
         voltage_v=rp.voltage_v[sl], electrical_power_w=rp.electrical_power_w[sl], copper_loss_w=rp.copper_loss_w[sl],
         idle_floor=rp.idle_floor[sl])
+
+
+__all__ = [
+    "DEFAULT_PHYSICS_HZ", "MIN_PHYSICS_HZ", "DEFAULT_POWER_EVERY", "GROUND_FRICTION_COEFF", "MOTOR_STOPPED_RAD_S",
+    "CUTOFF_FILTER_TAU_S", "CAP_RECOVERY_S", "DENSITY_EVERY", "nan_min", "nan_max", "Integration", "Dynamics",
+    "process_blocks"
+]

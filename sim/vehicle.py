@@ -23,7 +23,7 @@ from sim.api import BatteryTruth, CommandResult, FlightMode, MissionItem, Vehicl
 
 from .commander import DEFAULT_PARAMS, Commander
 from .control import Controller
-from .dynamics import DEFAULT_PHYSICS_HZ, DEFAULT_POWER_EVERY, Dynamics
+from .dynamics import Dynamics, Integration
 from .wind import Wind
 
 log = logging.getLogger(__name__)
@@ -48,8 +48,8 @@ def with_environment(profile: Profile, wind_ned_m_s=(0.0, 0.0, 0.0), turbulence_
 class SimVehicle:
     def __init__(self, profile: Profile | str = "generic-1500", *, sysid: int = 1, seed: int = 0,
                  wind=(0.0, 0.0, 0.0), turbulence: float = 0.0, home=DEFAULT_HOME,
-                 physics_hz: float = DEFAULT_PHYSICS_HZ, power_every: int = DEFAULT_POWER_EVERY,
-                 initial_soc: float | None = None, params: dict[str, float] | None = None):
+                 integration: Integration = Integration(), initial_soc: float | None = None,
+                 params: dict[str, float] | None = None):
         if isinstance(profile, str):
             profile = load_profile(profile)
         if not 1 <= int(sysid) <= 255:
@@ -62,8 +62,8 @@ class SimVehicle:
         rng = np.random.default_rng(seed)
         mean = profile.effects.get("wind", "wind_ned_m_s") if profile.effects.is_on("wind") else (0.0, 0.0, 0.0)
         self.wind = Wind(mean, float(turbulence), rng=rng)
-        self.dyn = Dynamics(profile, wind=self.wind, physics_hz=physics_hz, power_every=power_every,
-                            home_alt_amsl_m=self.home[2], initial_soc=initial_soc)
+        self.dyn = Dynamics(profile, wind=self.wind, integration=integration, home_alt_amsl_m=self.home[2],
+                            initial_soc=initial_soc)
         self.ctrl = Controller(profile, self.dyn.rho)
         self._params = dict(DEFAULT_PARAMS)
         b = profile.battery

@@ -15,7 +15,7 @@ import pytest
 from pymavlink import mavutil
 
 from powersvc.core import rotor_model as rm
-from sim.dynamics import Dynamics, _nan_max, _nan_min
+from sim.dynamics import Dynamics, nan_max, nan_min
 from sim.mavlink_face import MavlinkFace, NoiseConfig
 from sim.vehicle import SimVehicle
 
@@ -52,7 +52,7 @@ def test_nan_helpers_follow_numpy():
     vals = [0.0, -1.0, 2.5, math.nan, math.inf, -math.inf]
     for x in vals:
         for y in vals:
-            for ours, ref in ((_nan_min(x, y), np.minimum(x, y)), (_nan_max(x, y), np.maximum(x, y))):
+            for ours, ref in ((nan_min(x, y), np.minimum(x, y)), (nan_max(x, y), np.maximum(x, y))):
                 assert (math.isnan(ours) and np.isnan(ref)) or ours == ref
 
 

@@ -334,92 +334,128 @@ class Commander:
             self.hold()
         if self.armed and self._phase == "mission_wait_arm":
             self._start_item()
+        sp = self._reset_setpoint()
+        ph = self._phase
+        tn, te, td = self._target
+        dist_xy = math.hypot(tn - pos[0], te - pos[1])
+        if ph in ("takeoff", "mission_takeoff"):
+            self._takeoff_phase(sp, pos, td)
+        elif ph in ("mission_goto",):
+            self._mission_goto_phase(sp, t_s, pos, td, dist_xy)
+        elif ph in ("rtl_climb", "mission_rtl"):
+            self._rtl_climb_phase(sp, pos, td)
+        elif ph == "rtl_return":
+            self._rtl_return_phase(sp, vel, dist_xy)
+        elif ph == "mission_land_approach":
+            self._land_approach_phase(sp, dist_xy)
+        if self._phase == "land" or ph == "land":
+            self._land_descent(sp, pos)
+        if self._phase == "offboard":
+            self._offboard_setpoint(sp)
+        else:
+            sp.yaw_rad = None
+        self._auto_disarm()
+        return sp
+
+    def _reset_setpoint(self) -> Setpoint:
+        """The setpoint with this tick's speed limits, no velocity feed-forward, at the target position."""
         sp = self.sp
         sp.speed_xy_max = self._p("MPC_XY_VEL_MAX")
         sp.speed_up_max = self._p("MPC_Z_VEL_MAX_UP")
         sp.speed_dn_max = self._p("MPC_Z_VEL_MAX_DN")
         sp.vel_n = sp.vel_e = sp.vel_d = 0.0
         sp.speed_ff_floor = 0.0
-        ph = self._phase
-        tn, te, td = self._target
-        sp.pos_n, sp.pos_e, sp.pos_d = tn, te, td
-        dist_xy = math.hypot(tn - pos[0], te - pos[1])
-        if ph in ("takeoff", "mission_takeoff"):
-            sp.speed_up_max = min(self._p("MPC_TKO_SPEED"), sp.speed_up_max)
-            if self._in_air() or self.landed_state == LandedState.TAKEOFF:
-                if abs(pos[2] - td) < TAKEOFF_DONE_M:
-                    self.landed_state = LandedState.IN_AIR
-                    if ph == "takeoff":
-                        self.mode = FlightMode.HOLD
-                        self._phase = "hold"
-                    else:
-                        self._item_reached()
-        elif ph in ("mission_goto",):
-            it = self._item()
-            speed = it.speed_m_s if it is not None and math.isfinite(it.speed_m_s) and it.speed_m_s > 0 else self._cruise()
-            sp.speed_xy_max = min(speed, self._p("MPC_XY_VEL_MAX"))
-            acc_r = it.acceptance_radius_m if it is not None and it.acceptance_radius_m > 0 else self._p("NAV_ACC_RAD")
-            if self._item_hold_until is None:
-                if dist_xy <= acc_r and abs(pos[2] - td) <= self._p("NAV_MC_ALT_RAD"):
-                    hold_s = it.hold_s if it is not None else 0.0
-                    if it is not None and it.command == CMD_LOITER_TIME:
-                        hold_s = max(hold_s, it.params[0])
-                    if it is not None and it.command == CMD_LOITER_UNLIM:
-                        self.events.append((MISSION_REACHED, str(it.seq)))
-                        self._phase = "mission_loiter_unlim"
-                    elif hold_s > 0:
-                        self._item_hold_until = t_s + hold_s
-                    else:
-                        self._item_reached()
-            elif t_s >= self._item_hold_until:
-                self._item_reached()
-        elif ph in ("rtl_climb", "mission_rtl"):
-            sp.pos_n, sp.pos_e = pos[0], pos[1]
-            self._target = (self._target[0], self._target[1], td)
-            if pos[2] - td < self._p("NAV_MC_ALT_RAD"):
-                self._phase = "rtl_return"
-                self._target = (0.0, 0.0, td)
-        elif ph == "rtl_return":
-            sp.speed_xy_max = self._cruise()
-            if dist_xy <= self._p("NAV_ACC_RAD") * 0.5 and math.hypot(vel[0], vel[1]) < 0.5:
-                self._event(SEV_INFO, "RTL: landing at home")
-                self._start_land(0.0, 0.0)
-                self._phase = "land"
-        elif ph == "mission_land_approach":
-            sp.speed_xy_max = self._cruise()
-            if dist_xy <= 0.5:
-                self._phase = "land"
-                self.mode = FlightMode.MISSION
-        if self._phase == "land" or ph == "land":
-            if self.landed_state != LandedState.ON_GROUND:
-                self.landed_state = LandedState.LANDING
-            h = -pos[2]
-            alt1, alt2 = self._p("MPC_LAND_ALT1"), self._p("MPC_LAND_ALT2")
-            v_fast, v_slow = self._p("MPC_Z_VEL_MAX_DN"), self._p("MPC_LAND_SPEED")
-            if h >= alt1:
-                v_dn = v_fast
-            elif h <= alt2:
-                v_dn = v_slow
-            else:
-                v_dn = v_slow + (v_fast - v_slow) * (h - alt2) / (alt1 - alt2)
-            sp.pos_d = None
-            sp.vel_d = v_dn
-            sp.speed_dn_max = max(v_dn, sp.speed_dn_max)
-        if self._phase == "offboard":
-            if self._of_pos is not None:
-                sp.pos_n, sp.pos_e, sp.pos_d = self._of_pos
-            else:
-                sp.pos_n = sp.pos_e = sp.pos_d = None
-            if self._of_vel is not None:
-                sp.vel_n, sp.vel_e, sp.vel_d = self._of_vel
-                if self._of_pos is None:
-                    sp.pos_n = sp.pos_e = sp.pos_d = None
-            if self._of_yaw is not None:
-                sp.yaw_rad = self._of_yaw
-        else:
-            sp.yaw_rad = None
-        self._auto_disarm()
+        sp.pos_n, sp.pos_e, sp.pos_d = self._target
         return sp
+
+    def _takeoff_phase(self, sp: Setpoint, pos, td: float) -> None:
+        """Climb at MPC_TKO_SPEED; at the takeoff altitude hold (takeoff) or go on with the mission."""
+        ph = self._phase
+        sp.speed_up_max = min(self._p("MPC_TKO_SPEED"), sp.speed_up_max)
+        if self._in_air() or self.landed_state == LandedState.TAKEOFF:
+            if abs(pos[2] - td) < TAKEOFF_DONE_M:
+                self.landed_state = LandedState.IN_AIR
+                if ph == "takeoff":
+                    self.mode = FlightMode.HOLD
+                    self._phase = "hold"
+                else:
+                    self._item_reached()
+
+    def _mission_goto_phase(self, sp: Setpoint, t_s: float, pos, td: float, dist_xy: float) -> None:
+        """Fly to the mission item at its speed; inside the acceptance radius hold for its time (or loiter
+        without limit), then the next item."""
+        it = self._item()
+        speed = it.speed_m_s if it is not None and math.isfinite(it.speed_m_s) and it.speed_m_s > 0 else self._cruise()
+        sp.speed_xy_max = min(speed, self._p("MPC_XY_VEL_MAX"))
+        acc_r = it.acceptance_radius_m if it is not None and it.acceptance_radius_m > 0 else self._p("NAV_ACC_RAD")
+        if self._item_hold_until is None:
+            if dist_xy <= acc_r and abs(pos[2] - td) <= self._p("NAV_MC_ALT_RAD"):
+                hold_s = it.hold_s if it is not None else 0.0
+                if it is not None and it.command == CMD_LOITER_TIME:
+                    hold_s = max(hold_s, it.params[0])
+                if it is not None and it.command == CMD_LOITER_UNLIM:
+                    self.events.append((MISSION_REACHED, str(it.seq)))
+                    self._phase = "mission_loiter_unlim"
+                elif hold_s > 0:
+                    self._item_hold_until = t_s + hold_s
+                else:
+                    self._item_reached()
+        elif t_s >= self._item_hold_until:
+            self._item_reached()
+
+    def _rtl_climb_phase(self, sp: Setpoint, pos, td: float) -> None:
+        """Climb in place to the return altitude, then return home."""
+        sp.pos_n, sp.pos_e = pos[0], pos[1]
+        self._target = (self._target[0], self._target[1], td)
+        if pos[2] - td < self._p("NAV_MC_ALT_RAD"):
+            self._phase = "rtl_return"
+            self._target = (0.0, 0.0, td)
+
+    def _rtl_return_phase(self, sp: Setpoint, vel, dist_xy: float) -> None:
+        """Fly home at cruise speed; land once there and nearly still."""
+        sp.speed_xy_max = self._cruise()
+        if dist_xy <= self._p("NAV_ACC_RAD") * 0.5 and math.hypot(vel[0], vel[1]) < 0.5:
+            self._event(SEV_INFO, "RTL: landing at home")
+            self._start_land(0.0, 0.0)
+            self._phase = "land"
+
+    def _land_approach_phase(self, sp: Setpoint, dist_xy: float) -> None:
+        """Fly to the mission's land item at cruise speed, then land."""
+        sp.speed_xy_max = self._cruise()
+        if dist_xy <= 0.5:
+            self._phase = "land"
+            self.mode = FlightMode.MISSION
+
+    def _land_descent(self, sp: Setpoint, pos) -> None:
+        """Descend at PX4's landing speed profile: MPC_Z_VEL_MAX_DN above MPC_LAND_ALT1, MPC_LAND_SPEED below
+        MPC_LAND_ALT2, linear in between."""
+        if self.landed_state != LandedState.ON_GROUND:
+            self.landed_state = LandedState.LANDING
+        h = -pos[2]
+        alt1, alt2 = self._p("MPC_LAND_ALT1"), self._p("MPC_LAND_ALT2")
+        v_fast, v_slow = self._p("MPC_Z_VEL_MAX_DN"), self._p("MPC_LAND_SPEED")
+        if h >= alt1:
+            v_dn = v_fast
+        elif h <= alt2:
+            v_dn = v_slow
+        else:
+            v_dn = v_slow + (v_fast - v_slow) * (h - alt2) / (alt1 - alt2)
+        sp.pos_d = None
+        sp.vel_d = v_dn
+        sp.speed_dn_max = max(v_dn, sp.speed_dn_max)
+
+    def _offboard_setpoint(self, sp: Setpoint) -> None:
+        """The last offboard position / velocity / yaw setpoint (a velocity alone frees the position)."""
+        if self._of_pos is not None:
+            sp.pos_n, sp.pos_e, sp.pos_d = self._of_pos
+        else:
+            sp.pos_n = sp.pos_e = sp.pos_d = None
+        if self._of_vel is not None:
+            sp.vel_n, sp.vel_e, sp.vel_d = self._of_vel
+            if self._of_pos is None:
+                sp.pos_n = sp.pos_e = sp.pos_d = None
+        if self._of_yaw is not None:
+            sp.yaw_rad = self._of_yaw
 
     def _land_detector(self, vel) -> None:
         if not self.armed:
@@ -515,3 +551,10 @@ class Commander:
             self.mode = FlightMode.LAND
             self._start_land()
             self._phase = "land"
+
+
+__all__ = [
+    "SEV_EMERGENCY", "SEV_ALERT", "SEV_CRITICAL", "SEV_ERROR", "SEV_WARNING", "SEV_NOTICE", "SEV_INFO",
+    "MISSION_REACHED", "CMD_WAYPOINT", "CMD_LOITER_UNLIM", "CMD_LOITER_TIME", "CMD_RTL", "CMD_LAND", "CMD_TAKEOFF",
+    "CMD_CHANGE_SPEED", "DEFAULT_PARAMS", "LAND_DETECT_S", "TAKEOFF_DONE_M", "TAKEOFF_IN_AIR_M", "Commander"
+]

@@ -127,9 +127,15 @@ class Controller:
 
     # ----------------------------------------------------------------------------------------
     def update_position(self, dt: float, sp: Setpoint, pos, vel, acc, q) -> None:
-        """Outer loops (PX4 runs them at the estimator rate, ~50-100 Hz)."""
-        g = self.g
-        # Position P -> velocity setpoint, limited.
+        """Outer loops (PX4 runs them at the estimator rate, ~50-100 Hz): position -> velocity -> acceleration
+        setpoint -> thrust vector and attitude setpoint."""
+        vn, ve, vd = self._velocity_setpoint(sp, pos)
+        vn, ve, vd = self._limit_velocity_change(vn, ve, vd, dt)
+        an, ae, tz = self._acceleration_setpoint(vn, ve, vd, vel, acc, dt)
+        self._attitude_setpoint(sp, an, ae, tz, q)
+
+    def _velocity_setpoint(self, sp: Setpoint, pos) -> tuple[float, float, float]:
+        """Position P -> velocity setpoint (NED), limited by the speed limits and the braking curve."""
         vn = sp.vel_n + (MPC_XY_P * (sp.pos_n - pos[0]) if sp.pos_n is not None else 0.0)
         ve = sp.vel_e + (MPC_XY_P * (sp.pos_e - pos[1]) if sp.pos_e is not None else 0.0)
         vd = sp.vel_d + (MPC_Z_P * (sp.pos_d - pos[2]) if sp.pos_d is not None else 0.0)
@@ -151,8 +157,10 @@ class Controller:
             s = vmax_xy / sxy
             vn *= s
             ve *= s
-        vd = _clamp(vd, -up_max, dn_max)
-        # Acceleration limit on the velocity setpoint (PX4's trajectory generator, first order here).
+        return vn, ve, _clamp(vd, -up_max, dn_max)
+
+    def _limit_velocity_change(self, vn: float, ve: float, vd: float, dt: float) -> tuple[float, float, float]:
+        """Acceleration limit on the velocity setpoint (PX4's trajectory generator, first order here)."""
         if self.v_sp_prev is not None:
             pn, pe, pd = self.v_sp_prev
             dn, de = vn - pn, ve - pe
@@ -164,7 +172,13 @@ class Controller:
             dd = _clamp(vd - pd, -MPC_ACC_UP_MAX * dt, MPC_ACC_DOWN_MAX * dt)
             vn, ve, vd = pn + dn, pe + de, pd + dd
         self.v_sp_prev = (vn, ve, vd)
+        return vn, ve, vd
 
+    def _acceleration_setpoint(self, vn: float, ve: float, vd: float, vel, acc, dt: float
+                               ) -> tuple[float, float, float]:
+        """Velocity PID -> thrust per unit mass (north, east, down: a - g) within the tilt and collective limits,
+        with anti-windup."""
+        g = self.g
         # Velocity PID -> acceleration setpoint (D on the measured acceleration, as PX4).
         en, ee, ed = vn - vel[0], ve - vel[1], vd - vel[2]
         vi = self.vi
@@ -194,8 +208,11 @@ class Controller:
             vi[1] = _clamp(vi[1] + MPC_XY_VEL_I_ACC * ee * dt, -int_xy_lim, int_xy_lim)
         if not sat_z or (tz >= tz_max and ed < 0) or (tz <= tz_min and ed > 0):
             vi[2] = _clamp(vi[2] + MPC_Z_VEL_I_ACC * ed * dt, -g, g)
+        return an, ae, tz
 
-        # Attitude setpoint from the thrust direction (body -z along the thrust) and the yaw.
+    def _attitude_setpoint(self, sp: Setpoint, an: float, ae: float, tz: float, q) -> None:
+        """Attitude setpoint from the thrust direction (body -z along the thrust) and the yaw (the setpoint's,
+        else the heading held since it was last given)."""
         if sp.yaw_rad is not None:
             yaw = sp.yaw_rad
         else:
@@ -328,3 +345,12 @@ def _dcm_cols_to_quat(xb, yb, zb):
         s = math.sqrt(1.0 + r22 - r00 - r11) * 2
         out = ((r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s)
     return out if out[0] >= 0 else tuple(-c for c in out)
+
+
+__all__ = [
+    "MPC_XY_P", "MPC_Z_P", "MPC_XY_VEL_P_ACC", "MPC_XY_VEL_I_ACC", "MPC_XY_VEL_D_ACC", "MPC_Z_VEL_P_ACC",
+    "MPC_Z_VEL_I_ACC", "MPC_ACC_HOR", "MPC_ACC_UP_MAX", "MPC_ACC_DOWN_MAX", "MC_ROLL_P", "MC_YAW_P",
+    "MC_ROLLRATE_MAX_RAD_S", "MC_YAWRATE_MAX_RAD_S", "RATE_GAIN_TAU_PRODUCT", "RATE_GAIN_MAX", "RATE_I_FRACTION",
+    "RATE_INT_LIMIT", "COLLECTIVE_MAX_FRACTION", "COLLECTIVE_MIN_FRACTION", "IDLE_SPEED_FRACTION", "BRAKE_FRACTION",
+    "Setpoint", "Controller"
+]

@@ -7,18 +7,22 @@ writes ``--tlog`` / ``--truth``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import math
 import sys
 from pathlib import Path
+
+import numpy as np
 
 from powersvc.adapters.mavlink_signing import read_signing_key
 from powersvc.argtypes import nonneg_float, pos_float
 from powersvc.core import effects as fx
 from powersvc.core.profile import ProfileError, shipped_profile_names
 
+from .mavlink_face import MavlinkFace, NoiseConfig
 from .runner import Runner, offset_url
-from .scenario import ScenarioError, ScenarioPilot, VehicleConfig, build_profile, load_scenario
+from .scenario import Scenario, ScenarioError, ScenarioPilot, VehicleConfig, build_profile, load_scenario
 from .truth import TruthRecorder
 from .vehicle import SimVehicle
 
@@ -112,72 +116,55 @@ def _path_for(base: Path, i: int, n: int, suffix: str) -> Path:
     return base.with_name(f"{base.stem}_{i + 1}{base.suffix or suffix}")
 
 
-def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+def _vehicle_config(args, scenario: Scenario | None) -> VehicleConfig:
+    """The scenario's vehicle (or the default one) with the command-line flags added / overriding."""
+    cfg = scenario.vehicle if scenario else VehicleConfig(profile=args.profile)
+    return VehicleConfig(
+        profile=args.profile if (scenario is None or args.profile != "generic-1500") else cfg.profile,
+        payload_kg=args.payload_kg if args.payload_kg is not None else cfg.payload_kg,
+        avionics_w=args.avionics_w if args.avionics_w is not None else cfg.avionics_w,
+        effects=tuple(cfg.effects) + tuple(args.effect),
+        effects_off=cfg.effects_off,
+        wind_ned_m_s=args.wind if any(args.wind) else cfg.wind_ned_m_s,
+        turbulence=args.turbulence or cfg.turbulence,
+        seed=args.seed or cfg.seed,
+        initial_soc=args.initial_soc if args.initial_soc is not None else cfg.initial_soc,
+        capacity_factor=cfg.capacity_factor, r0_factor=cfg.r0_factor,
+        params=cfg.params, effect_params=cfg.effect_params,
+    )
+
+
+def _build_vehicles(args, cfg: VehicleConfig, profile) -> list[SimVehicle]:
+    """``--vehicles`` vehicles of the profile, sysids 1..N, seeds seed + i."""
+    return [SimVehicle(profile, sysid=i + 1, seed=cfg.seed + i, wind=cfg.wind_ned_m_s,
+                       turbulence=cfg.turbulence, initial_soc=cfg.initial_soc, params=cfg.params)
+            for i in range(args.vehicles)]
+
+
+def _open_faces(args, vehicles: list[SimVehicle], outs: list[str], cfg: VehicleConfig, clock,
+                signing_key: bytes | None) -> list[MavlinkFace]:
+    """One MAVLink face per vehicle on its offset outputs (see offset_url), with the flags' noise, signing
+    and tlog; ``clock`` None: the wall clock. Faces opened before a failure are closed."""
+    noise = NoiseConfig.zero() if args.no_noise else NoiseConfig()
+    if args.current_bias_a:
+        noise = dataclasses.replace(noise, current_bias_a=args.current_bias_a)
+    faces: list[MavlinkFace] = []
     try:
-        scenario = load_scenario(args.scenario) if args.scenario else None
-        cfg = scenario.vehicle if scenario else VehicleConfig(profile=args.profile)
-        # CLI flags add to (override) the scenario's vehicle.
-        cfg = VehicleConfig(
-            profile=args.profile if (scenario is None or args.profile != "generic-1500") else cfg.profile,
-            payload_kg=args.payload_kg if args.payload_kg is not None else cfg.payload_kg,
-            avionics_w=args.avionics_w if args.avionics_w is not None else cfg.avionics_w,
-            effects=tuple(cfg.effects) + tuple(args.effect),
-            effects_off=cfg.effects_off,
-            wind_ned_m_s=args.wind if any(args.wind) else cfg.wind_ned_m_s,
-            turbulence=args.turbulence or cfg.turbulence,
-            seed=args.seed or cfg.seed,
-            initial_soc=args.initial_soc if args.initial_soc is not None else cfg.initial_soc,
-            capacity_factor=cfg.capacity_factor, r0_factor=cfg.r0_factor,
-            params=cfg.params, effect_params=cfg.effect_params,
-        )
-        profile = build_profile(cfg)
-        signing_key = read_signing_key(args.signing_key_file) if args.signing_key_file else None
-        vehicles = [SimVehicle(profile, sysid=i + 1, seed=cfg.seed + i, wind=cfg.wind_ned_m_s,
-                               turbulence=cfg.turbulence, initial_soc=cfg.initial_soc, params=cfg.params)
-                    for i in range(args.vehicles)]
-    except (ProfileError, ScenarioError, ValueError, OSError) as exc:
-        sys.stderr.write(f"powersim: error: {exc}\n")
-        return 2
-
-    if scenario is not None:
-        mode = "speedup" if args.speedup else "lockstep"
-        outs = list(args.out or [])
-    else:
-        mode = "lockstep" if args.lockstep else "speedup"
-        outs = list(args.out or DEFAULT_OUT)
-    speed = args.speedup or 1.0
-    runner_holder: list[Runner] = []
-    faces = []
-    try:
-        if outs or args.tlog:
-            import dataclasses
-
-            import numpy as np
-
-            from .mavlink_face import MavlinkFace, NoiseConfig
-            noise = NoiseConfig.zero() if args.no_noise else NoiseConfig()
-            if args.current_bias_a:
-                noise = dataclasses.replace(noise, current_bias_a=args.current_bias_a)
-            clock = (lambda: runner_holder[0].t_s) if mode == "lockstep" else None
-            for i, v in enumerate(vehicles):
-                kw = {} if clock is None else {"clock": clock}
-                faces.append(MavlinkFace(v, [offset_url(u, i) for u in outs], sysid=v.sysid,
-                                         tlog_path=str(_path_for(args.tlog, i, len(vehicles), ".tlog")) if args.tlog else None,
-                                         rng=np.random.default_rng(cfg.seed + 1000 + i), noise=noise,
-                                         signing_key=signing_key, **kw))
-    except (OSError, ValueError) as exc:
-        sys.stderr.write(f"powersim: error: cannot open MAVLink output: {exc}\n")
+        for i, v in enumerate(vehicles):
+            kw = {} if clock is None else {"clock": clock}
+            faces.append(MavlinkFace(v, [offset_url(u, i) for u in outs], sysid=v.sysid,
+                                     tlog_path=str(_path_for(args.tlog, i, len(vehicles), ".tlog")) if args.tlog else None,
+                                     rng=np.random.default_rng(cfg.seed + 1000 + i), noise=noise,
+                                     signing_key=signing_key, **kw))
+    except (OSError, ValueError):
         for f in faces:
             f.close()
-        return 2
-    truths = [TruthRecorder(v) for v in vehicles] if args.truth else []
-    pilots = [ScenarioPilot(v, scenario.steps, name=f"v{v.sysid}") for v in vehicles] if scenario else []
-    duration = args.duration if args.duration is not None else (SCENARIO_MAX_S if scenario else None)
-    runner = Runner(vehicles, faces, mode=mode, speedup=speed, pilots=pilots, truths=truths, duration_s=duration)
-    runner_holder.append(runner)
+        raise
+    return faces
+
+
+def _run(runner: Runner, faces: list[MavlinkFace], truths: list[TruthRecorder], args) -> None:
+    """Run until the end (or Ctrl-C); close the faces and write the truth records."""
     try:
         runner.run()
     except KeyboardInterrupt:
@@ -188,6 +175,10 @@ def main(argv=None) -> int:
         for i, r in enumerate(truths):
             r.record()
             r.save(_path_for(args.truth, i, len(truths), ".npz"))
+
+
+def _report(vehicles: list[SimVehicle], runner: Runner) -> None:
+    """One line per vehicle and the real-time factor (CLI output)."""
     for v in vehicles:
         s = v.snapshot()
         print(f"vehicle {v.sysid}: t={s.t_s:.1f} s, mode {s.mode.name}, armed {s.armed}, "
@@ -195,6 +186,45 @@ def main(argv=None) -> int:
               f"cutoff at {v.cutoff_time_s if v.cutoff_time_s is not None else '-'} s, "
               f"landed at {v.landing_time_s if v.landing_time_s is not None else '-'} s")
     print(f"simulated {runner.t_s:.1f} s in {runner.wall_s:.1f} s wall ({runner.real_time_factor:.1f} x real time)")
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        scenario = load_scenario(args.scenario) if args.scenario else None
+        cfg = _vehicle_config(args, scenario)
+        profile = build_profile(cfg)
+        signing_key = read_signing_key(args.signing_key_file) if args.signing_key_file else None
+        vehicles = _build_vehicles(args, cfg, profile)
+    except (ProfileError, ScenarioError, ValueError, OSError) as exc:
+        sys.stderr.write(f"powersim: error: {exc}\n")
+        return 2
+
+    if scenario is not None:
+        mode = "speedup" if args.speedup else "lockstep"
+        outs = list(args.out or [])
+    else:
+        mode = "lockstep" if args.lockstep else "speedup"
+        outs = list(args.out or DEFAULT_OUT)
+    runner_holder: list[Runner] = []
+    faces: list[MavlinkFace] = []
+    if outs or args.tlog:
+        clock = (lambda: runner_holder[0].t_s) if mode == "lockstep" else None
+        try:
+            faces = _open_faces(args, vehicles, outs, cfg, clock, signing_key)
+        except (OSError, ValueError) as exc:
+            sys.stderr.write(f"powersim: error: cannot open MAVLink output: {exc}\n")
+            return 2
+    truths = [TruthRecorder(v) for v in vehicles] if args.truth else []
+    pilots = [ScenarioPilot(v, scenario.steps, name=f"v{v.sysid}") for v in vehicles] if scenario else []
+    duration = args.duration if args.duration is not None else (SCENARIO_MAX_S if scenario else None)
+    runner = Runner(vehicles, faces, mode=mode, speedup=args.speedup or 1.0, pilots=pilots, truths=truths,
+                    duration_s=duration)
+    runner_holder.append(runner)
+    _run(runner, faces, truths, args)
+    _report(vehicles, runner)
     if pilots and not all(p.done for p in pilots):
         sys.stderr.write("powersim: scenario did not finish within the duration\n")
         return 1
@@ -203,3 +233,8 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+__all__ = [
+    "DEFAULT_OUT", "SCENARIO_MAX_S", "build_parser", "main"
+]

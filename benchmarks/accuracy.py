@@ -162,25 +162,26 @@ class FlightFiles:
 def _fly(flight: BenchFlight, out_dir: Path) -> FlightFiles:
     """Fly one scenario in lockstep, write tlog, truth and the pilot's step log."""
     from sim.cli import SCENARIO_MAX_S
-    from sim.mavlink_face import MavlinkFace
-    from sim.runner import Runner
+    from sim.mavlink_face import MavlinkFace, TlogOutput
+    from sim.runner import Pacing, Runner
     from sim.scenario import ScenarioPilot, build_profile
     from sim.truth import TruthRecorder
-    from sim.vehicle import SimVehicle
+    from sim.vehicle import Environment, SimVehicle
 
     sc = scenario_of(flight)
     cfg = sc.vehicle
     profile = build_profile(cfg)
-    v = SimVehicle(profile, sysid=1, seed=cfg.seed, wind=cfg.wind_ned_m_s, turbulence=cfg.turbulence,
+    v = SimVehicle(profile, sysid=1, seed=cfg.seed, environment=Environment(cfg.wind_ned_m_s, cfg.turbulence),
                    initial_soc=cfg.initial_soc, params=cfg.params)
     out_dir.mkdir(parents=True, exist_ok=True)
     tlog = out_dir / "flight.tlog"
     holder: list[Runner] = []
-    face = MavlinkFace(v, [], sysid=1, tlog_path=str(tlog), tlog_epoch_s=TLOG_EPOCH_S,
+    face = MavlinkFace(v, [], sysid=1, tlog=TlogOutput(str(tlog), TLOG_EPOCH_S),
                        rng=np.random.default_rng(cfg.seed + 1000), clock=lambda: holder[0].t_s)
     truth = TruthRecorder(v)
     pilot = ScenarioPilot(v, sc.steps, name=flight.name)
-    runner = Runner([v], [face], mode="lockstep", pilots=[pilot], truths=[truth], duration_s=SCENARIO_MAX_S)
+    runner = Runner([v], [face], pacing=Pacing("lockstep"), pilots=[pilot], truths=[truth],
+                    duration_s=SCENARIO_MAX_S)
     holder.append(runner)
     t0 = time.perf_counter()
     try:

@@ -27,7 +27,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from sim.dynamics import Integration  # noqa: E402
-from sim.runner import Runner  # noqa: E402
+from sim.runner import Pacing, Runner  # noqa: E402
 from sim.scenario import ScenarioPilot, parse_steps  # noqa: E402
 from sim.vehicle import SimVehicle  # noqa: E402
 
@@ -45,7 +45,7 @@ def one_run(n_vehicles: int, sim_s: float, faces_on: bool = True, power_every: i
     integration = Integration() if power_every is None else Integration(power_every=power_every)
     vehicles = [SimVehicle("generic-1500", sysid=i + 1, seed=i, integration=integration) for i in range(n_vehicles)]
     pilots = [ScenarioPilot(v, STEPS) for v in vehicles]
-    runner = Runner(vehicles, mode="lockstep", pilots=pilots, duration_s=sim_s)
+    runner = Runner(vehicles, pacing=Pacing("lockstep"), pilots=pilots, duration_s=sim_s)
     try:
         if faces_on:
             for v in vehicles:

@@ -404,7 +404,7 @@ def cmd_demo(args) -> int:
     from powersvc.core.profile import load_profile
     from powersvc.service import Service
     from sim.mavlink_face import MavlinkFace
-    from sim.runner import Runner
+    from sim.runner import Pacing, Runner
     from sim.vehicle import SimVehicle
 
     profile = load_profile(args.profile)
@@ -415,7 +415,7 @@ def cmd_demo(args) -> int:
     vehicle.set_mission(demo_mission())
     face = MavlinkFace(vehicle, [f"udpout:127.0.0.1:{udp}"], sysid=1)
     pilot = DemoPilot(vehicle)
-    runner = Runner([vehicle], [face], mode="speedup", speedup=args.speedup, pilots=[pilot],
+    runner = Runner([vehicle], [face], pacing=Pacing("speedup", args.speedup), pilots=[pilot],
                     duration_s=args.duration * args.speedup if args.duration else None)
     cfg = ServiceConfig(mavlink=f"udpin:127.0.0.1:{udp}", profile=args.profile, rate_hz=args.rate_hz,
                         zenoh=ZenohOptions(mode="peer", listen=(endpoint,), multicast_scouting=False))

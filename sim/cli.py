@@ -20,11 +20,11 @@ from powersvc.argtypes import nonneg_float, pos_float
 from powersvc.core import effects as fx
 from powersvc.core.profile import ProfileError, shipped_profile_names
 
-from .mavlink_face import MavlinkFace, NoiseConfig
-from .runner import Runner, offset_url
+from .mavlink_face import MavlinkFace, NoiseConfig, TelemetryConfig, TlogOutput
+from .runner import Pacing, Runner, offset_url
 from .scenario import Scenario, ScenarioError, ScenarioPilot, VehicleConfig, build_profile, load_scenario
 from .truth import TruthRecorder
-from .vehicle import SimVehicle
+from .vehicle import Environment, SimVehicle
 
 log = logging.getLogger("powersim")
 
@@ -136,8 +136,9 @@ def _vehicle_config(args, scenario: Scenario | None) -> VehicleConfig:
 
 def _build_vehicles(args, cfg: VehicleConfig, profile) -> list[SimVehicle]:
     """``--vehicles`` vehicles of the profile, sysids 1..N, seeds seed + i."""
-    return [SimVehicle(profile, sysid=i + 1, seed=cfg.seed + i, wind=cfg.wind_ned_m_s,
-                       turbulence=cfg.turbulence, initial_soc=cfg.initial_soc, params=cfg.params)
+    environment = Environment(cfg.wind_ned_m_s, cfg.turbulence)
+    return [SimVehicle(profile, sysid=i + 1, seed=cfg.seed + i, environment=environment,
+                       initial_soc=cfg.initial_soc, params=cfg.params)
             for i in range(args.vehicles)]
 
 
@@ -152,10 +153,10 @@ def _open_faces(args, vehicles: list[SimVehicle], outs: list[str], cfg: VehicleC
     try:
         for i, v in enumerate(vehicles):
             kw = {} if clock is None else {"clock": clock}
-            faces.append(MavlinkFace(v, [offset_url(u, i) for u in outs], sysid=v.sysid,
-                                     tlog_path=str(_path_for(args.tlog, i, len(vehicles), ".tlog")) if args.tlog else None,
-                                     rng=np.random.default_rng(cfg.seed + 1000 + i), noise=noise,
-                                     signing_key=signing_key, **kw))
+            tlog = TlogOutput(str(_path_for(args.tlog, i, len(vehicles), ".tlog"))) if args.tlog else None
+            faces.append(MavlinkFace(v, [offset_url(u, i) for u in outs], sysid=v.sysid, tlog=tlog,
+                                     rng=np.random.default_rng(cfg.seed + 1000 + i),
+                                     telemetry=TelemetryConfig(noise=noise), signing_key=signing_key, **kw))
     except (OSError, ValueError):
         for f in faces:
             f.close()
@@ -220,7 +221,7 @@ def main(argv=None) -> int:
     truths = [TruthRecorder(v) for v in vehicles] if args.truth else []
     pilots = [ScenarioPilot(v, scenario.steps, name=f"v{v.sysid}") for v in vehicles] if scenario else []
     duration = args.duration if args.duration is not None else (SCENARIO_MAX_S if scenario else None)
-    runner = Runner(vehicles, faces, mode=mode, speedup=args.speedup or 1.0, pilots=pilots, truths=truths,
+    runner = Runner(vehicles, faces, pacing=Pacing(mode, args.speedup or 1.0), pilots=pilots, truths=truths,
                     duration_s=duration)
     runner_holder.append(runner)
     _run(runner, faces, truths, args)

@@ -43,7 +43,7 @@ from sim.mission_protocol import MissionServer  # noqa: E402
 from sim.params import ParamServer  # noqa: E402
 from sim.px4_modes import MODE_TO_PX4, decode_custom_mode, encode_custom_mode  # noqa: E402
 from sim.telemetry_streams import (DEFAULT_RATES_HZ, NS_PER_S, US_PER_S, NoiseConfig, StreamSchedule,  # noqa: E402
-                                   TelemetryEncoder, battery_cell_fields)
+                                   TelemetryConfig, TelemetryEncoder, battery_cell_fields)
 
 log = logging.getLogger(__name__)
 
@@ -65,37 +65,45 @@ class _Link:
     conn: object
 
 
+@dataclass(frozen=True)
+class TlogOutput:
+    """A .tlog of everything the face sends and receives. Records carry UNIX time (mavutil's convention; readers
+    reject anything else): simulation time offset by ``epoch_s``, by default the wall clock at start."""
+
+    path: str
+    epoch_s: float | None = None
+
+
 class MavlinkFace:
     """PX4-like MAVLink endpoint for one simulated vehicle (see module docstring and docs/sim_mavlink.md).
 
     Optional vehicle methods: see :class:`sim.face_commands.CommandServer`.
     """
 
+    #: The face is the vehicle's autopilot component (common.xml MAV_COMP_ID_AUTOPILOT1).
+    compid = mavlink2.MAV_COMP_ID_AUTOPILOT1
+
     def __init__(self, vehicle: VehicleLike, outputs: Sequence[str] | None = None, *, sysid: int | None = None,
-                 compid: int = mavlink2.MAV_COMP_ID_AUTOPILOT1, rates_hz: dict[str, float] | None = None,
-                 signing_key: bytes | None = None, tlog_path: str | None = None,
-                 tlog_epoch_s: float | None = None,
-                 rng: np.random.Generator | None = None, noise: NoiseConfig | None = None,
+                 telemetry: TelemetryConfig = TelemetryConfig(), signing_key: bytes | None = None,
+                 tlog: TlogOutput | None = None, rng: np.random.Generator | None = None,
                  clock: Callable[[], float] = time.monotonic):
         self.vehicle = vehicle
         self.sysid = int(sysid if sysid is not None else vehicle.sysid)
-        self.compid = int(compid)
-        if not (1 <= self.sysid <= 255 and 0 <= self.compid <= 255):
-            raise ValueError(f"invalid sysid/compid {self.sysid}/{self.compid}")
+        if not 1 <= self.sysid <= 255:
+            raise ValueError(f"invalid sysid {self.sysid}")
         self._clock = clock
         self._mav = mavlink2.MAVLink(None, srcSystem=self.sysid, srcComponent=self.compid)
-        self.streams = StreamSchedule(rates_hz)
+        self.streams = StreamSchedule(telemetry.rates_hz)
         self._links = self._open_links(outputs, signing_key)
-        self._tlog = open(tlog_path, "wb") if tlog_path else None
-        # .tlog records carry UNIX time (mavutil's convention; readers reject anything else):
-        # simulation time offset by the wall clock at start, unless a fixed epoch is given.
-        self._tlog_epoch_us = int(round((time.time() if tlog_epoch_s is None else tlog_epoch_s) * US_PER_S))
+        self._tlog = open(tlog.path, "wb") if tlog is not None else None
+        epoch_s = time.time() if tlog is None or tlog.epoch_s is None else tlog.epoch_s
+        self._tlog_epoch_us = int(round(epoch_s * US_PER_S))
 
         self.params = ParamServer(vehicle, self._mav, self._send)
         self.mission = MissionServer(vehicle, self._mav, self._send, clock, geodetic_to_ned, ned_to_geodetic,
                                      self._home)
         self.telemetry = TelemetryEncoder(self._mav, self.sysid, self.mission,
-                                          noise=noise if noise is not None else NoiseConfig(),
+                                          noise=telemetry.noise,
                                           rng=rng if rng is not None else np.random.default_rng(0), clock=clock)
         #: Counters for tests and diagnostics.
         self.stats = {"rx": 0, "tx": 0, "rejected_signature": 0, "bad_data": 0, "handler_errors": 0,
@@ -326,7 +334,7 @@ class MavlinkFace:
 
 
 __all__ = [
-    "MavlinkFace", "NoiseConfig", "ned_to_geodetic", "geodetic_to_ned", "EARTH_RADIUS_M", "encode_custom_mode",
+    "MavlinkFace", "TlogOutput", "TelemetryConfig", "NoiseConfig", "ned_to_geodetic", "geodetic_to_ned", "EARTH_RADIUS_M", "encode_custom_mode",
     "decode_custom_mode", "battery_cell_fields", "DEFAULT_RATES_HZ", "DEFAULT_OUTPUTS", "MODE_TO_PX4",
     "DEFAULT_HOME_LAT_DEG", "DEFAULT_HOME_LON_DEG", "DEFAULT_HOME_ALT_AMSL_M", "LandedState",
 ]

@@ -23,7 +23,8 @@ import logging
 import math
 import threading
 import time
-from typing import Sequence
+from dataclasses import dataclass
+from typing import Callable, Sequence
 
 from .dynamics import Dynamics, process_blocks
 
@@ -35,14 +36,27 @@ DEFAULT_TICK_S = 0.02
 LATE_WARN_S = 0.5
 
 
+@dataclass(frozen=True)
+class Pacing:
+    """How simulation time follows wall time (see the module doc): ``mode`` realtime, speedup (``speedup`` x real
+    time) or lockstep (no sleeping), with the wall ``clock`` and ``sleep`` it paces by."""
+
+    mode: str = "lockstep"
+    speedup: float = 1.0
+    clock: Callable[[], float] = time.monotonic
+    sleep: Callable[[float], None] = time.sleep
+
+    def __post_init__(self):
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if not (math.isfinite(self.speedup) and self.speedup > 0):
+            raise ValueError(f"speedup must be > 0, got {self.speedup!r}")
+
+
 class Runner:
-    def __init__(self, vehicles: Sequence, faces: Sequence = (), *, mode: str = "lockstep", speedup: float = 1.0,
+    def __init__(self, vehicles: Sequence, faces: Sequence = (), *, pacing: Pacing = Pacing(),
                  tick_s: float = DEFAULT_TICK_S, pilots: Sequence = (), truths: Sequence = (),
-                 duration_s: float | None = None, clock=time.monotonic, sleep=time.sleep):
-        if mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-        if not (math.isfinite(speedup) and speedup > 0):
-            raise ValueError(f"speedup must be > 0, got {speedup!r}")
+                 duration_s: float | None = None):
         if not (math.isfinite(tick_s) and tick_s > 0):
             raise ValueError(f"tick_s must be > 0, got {tick_s!r}")
         if duration_s is not None and not (duration_s > 0):
@@ -51,37 +65,43 @@ class Runner:
         self.faces = list(faces)
         self.pilots = list(pilots)
         self.truths = list(truths)
-        self.mode = mode
-        self.speed = 1.0 if mode == "realtime" else float(speedup)
+        self.mode = pacing.mode
+        self.speed = 1.0 if pacing.mode == "realtime" else float(pacing.speedup)
         self.tick_s = float(tick_s)
         self.duration_s = duration_s
         self.t_s = 0.0
         self.ticks = 0
-        self._clock = clock
-        self._sleep = sleep
+        self._clock = pacing.clock
+        self._sleep = pacing.sleep
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.wall_s = 0.0
         self.error: BaseException | None = None
         # A swarm of simulated vehicles evaluates its power blocks in one vectorised call per tick (same
         # results, sim.dynamics.process_blocks); a tick of whole blocks keeps the feedback timing unchanged.
-        self._swarm = []
+        self._swarm = self._batched_swarm()
+
+    def _batched_swarm(self) -> list[Dynamics]:
+        """The vehicles' dynamics, set to defer their power blocks to one call per tick, when there are several
+        simulated vehicles and a tick holds whole power blocks of each; else none (each evaluates its own)."""
         dyns = [getattr(v, "dyn", None) for v in self.vehicles]
-        if len(dyns) > 1 and all(isinstance(d, Dynamics) for d in dyns):
-            steps = self.tick_s / dyns[0].dt_s
-            if all(abs(self.tick_s / d.dt_s / d.power_every - round(steps / d.power_every)) < 1e-6
+        if not (len(dyns) > 1 and all(isinstance(d, Dynamics) for d in dyns)):
+            return []
+        steps = self.tick_s / dyns[0].dt_s
+        if not all(abs(self.tick_s / d.dt_s / d.power_every - round(steps / d.power_every)) < 1e-6
                    and round(steps / d.power_every) >= 1 for d in dyns):
-                reps: list = []
-                for d in dyns:
-                    d.defer_power = True
-                    # Group equal profiles (each SimVehicle loads its own copy): one core call per group.
-                    for key, prof in reps:
-                        if prof == d.profile:
-                            d.swarm_key = key
-                            break
-                    else:
-                        reps.append((d.swarm_key, d.profile))
-                self._swarm = dyns
+            return []
+        reps: list = []
+        for d in dyns:
+            d.defer_power = True
+            # Group equal profiles (each SimVehicle loads its own copy): one core call per group.
+            for key, prof in reps:
+                if prof == d.profile:
+                    d.swarm_key = key
+                    break
+            else:
+                reps.append((d.swarm_key, d.profile))
+        return dyns
 
     def sim_clock(self) -> float:
         """Simulation time, for faces that need a clock in lockstep."""
@@ -164,3 +184,8 @@ def offset_url(url: str, index: int, *, keep_ports=(14550,)) -> str:
     if not sep or not port.isdigit() or int(port) in keep_ports:
         return url
     return f"{head}:{int(port) + index}"
+
+
+__all__ = [
+    "MODES", "DEFAULT_TICK_S", "LATE_WARN_S", "Pacing", "Runner", "offset_url"
+]

@@ -73,6 +73,14 @@ class NoiseConfig:
 # ---------------------------------------------------------------------------------------------------------------
 # Streams
 # ---------------------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class TelemetryConfig:
+    """What the face reports: stream rates that differ from DEFAULT_RATES_HZ (Hz, 0 = off) and the sensor noise."""
+
+    rates_hz: dict[str, float] | None = None
+    noise: NoiseConfig = NoiseConfig()
+
+
 #: Default rates (Hz, simulation time), close to PX4 SITL's "normal"/"onboard" MAVLink modes
 #: (PX4 src/modules/mavlink/mavlink_main.cpp configure_streams_to_default).
 DEFAULT_RATES_HZ: dict[str, float] = {
@@ -517,7 +525,7 @@ class TelemetryEncoder:
 
 
 __all__ = [
-    "NoiseConfig", "StreamSchedule", "TelemetryEncoder", "battery_cell_fields", "DEFAULT_RATES_HZ",
+    "NoiseConfig", "TelemetryConfig", "StreamSchedule", "TelemetryEncoder", "battery_cell_fields", "DEFAULT_RATES_HZ",
     "ON_REQUEST_STREAMS", "MESSAGE_NAMES", "US_PER_S", "MS_PER_S", "NS_PER_S", "UINT16_MAX", "INT16_MAX",
     "INT16_MIN", "UINT32_MASK", "BAT_LOW_THR", "BAT_CRIT_THR", "BAT_EMERGEN_THR", "TIME_REMAINING_STALE_S",
     "MAG_FIELD_NED_GAUSS", "ISA_P0_HPA", "ISA_T0_K", "ISA_LAPSE_K_M", "ISA_EXP", "KELVIN_OFFSET", "HIGHRES_FIELDS",

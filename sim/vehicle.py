@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import math
+from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
@@ -45,23 +46,32 @@ def with_environment(profile: Profile, wind_ned_m_s=(0.0, 0.0, 0.0), turbulence_
     return profile
 
 
+@dataclass(frozen=True)
+class Environment:
+    """Where and in which air a simulated vehicle flies: mean wind (NED, m/s), gust sigma (m/s, see sim.wind) and
+    home (lat deg, lon deg, alt AMSL m)."""
+
+    wind_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    turbulence_m_s: float = 0.0
+    home: tuple[float, float, float] = DEFAULT_HOME
+
+
 class SimVehicle:
     def __init__(self, profile: Profile | str = "generic-1500", *, sysid: int = 1, seed: int = 0,
-                 wind=(0.0, 0.0, 0.0), turbulence: float = 0.0, home=DEFAULT_HOME,
-                 integration: Integration = Integration(), initial_soc: float | None = None,
-                 params: dict[str, float] | None = None):
+                 environment: Environment = Environment(), integration: Integration = Integration(),
+                 initial_soc: float | None = None, params: dict[str, float] | None = None):
         if isinstance(profile, str):
             profile = load_profile(profile)
         if not 1 <= int(sysid) <= 255:
             raise ValueError(f"sysid must be 1..255, got {sysid}")
-        profile = with_environment(profile, wind, turbulence)
+        profile = with_environment(profile, environment.wind_ned_m_s, environment.turbulence_m_s)
         self.profile = profile
         self.sysid = int(sysid)
         self.seed = int(seed)
-        self.home = tuple(float(x) for x in home)
+        self.home = tuple(float(x) for x in environment.home)
         rng = np.random.default_rng(seed)
         mean = profile.effects.get("wind", "wind_ned_m_s") if profile.effects.is_on("wind") else (0.0, 0.0, 0.0)
-        self.wind = Wind(mean, float(turbulence), rng=rng)
+        self.wind = Wind(mean, float(environment.turbulence_m_s), rng=rng)
         self.dyn = Dynamics(profile, wind=self.wind, integration=integration, home_alt_amsl_m=self.home[2],
                             initial_soc=initial_soc)
         self.ctrl = Controller(profile, self.dyn.rho)
@@ -303,3 +313,8 @@ class SimVehicle:
     @property
     def landing_time_s(self) -> float | None:
         return self.cmd.landing_time_s
+
+
+__all__ = [
+    "DEFAULT_HOME", "POSITION_LOOP_HZ", "with_environment", "Environment", "SimVehicle"
+]

@@ -159,12 +159,13 @@ class PacedSim:
     change while it runs (``speed``; the pacing is re-anchored, the simulated clock goes on)."""
 
     def __init__(self, relay_port: int, *, initial_soc: float, seed: int, speed: float) -> None:
-        from sim.mavlink_face import MavlinkFace
+        from sim.mavlink_face import MavlinkFace, TelemetryConfig
         from sim.runner import Runner
         from sim.vehicle import SimVehicle
 
         veh = SimVehicle(PROFILE, sysid=1, seed=seed, initial_soc=initial_soc)
-        self.face = MavlinkFace(veh, [f"udpout:127.0.0.1:{relay_port}"], sysid=1, rates_hz=QUIET_STREAMS)
+        self.face = MavlinkFace(veh, [f"udpout:127.0.0.1:{relay_port}"], sysid=1,
+                                telemetry=TelemetryConfig(rates_hz=QUIET_STREAMS))
         veh.arm()
         veh.takeoff(10.0)
         self.runner = Runner([veh], [self.face])

@@ -127,7 +127,7 @@ def test_mission_downloaded_into_the_engine():
     from powersvc.cli_service import demo_mission
     from powersvc.service import Service
     from sim.mavlink_face import MavlinkFace
-    from sim.runner import Runner
+    from sim.runner import Pacing, Runner
     from sim.vehicle import SimVehicle
 
     udp = network.free_port(socket.SOCK_DGRAM)
@@ -135,7 +135,7 @@ def test_mission_downloaded_into_the_engine():
     items = demo_mission(alt_m=20.0, legs=2, leg_m=100.0, spacing_m=30.0)
     veh.set_mission(items)
     face = MavlinkFace(veh, [f"udpout:127.0.0.1:{udp}"], sysid=1)
-    runner = Runner([veh], [face], mode="speedup", speedup=1.0, duration_s=120.0)
+    runner = Runner([veh], [face], pacing=Pacing("speedup", 1.0), duration_s=120.0)
     svc = Service(ServiceConfig(mavlink=f"udpin:127.0.0.1:{udp}", profile="generic-1500", zenoh_enabled=False,
                                 mavlink_out=False))
     runner.start()

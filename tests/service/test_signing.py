@@ -264,14 +264,14 @@ def test_refresh_timestamp_follows_the_clock_and_never_goes_back():
 def _sim_with_mission(udp: int, key: bytes | None):
     from powersvc.cli_service import demo_mission
     from sim.mavlink_face import MavlinkFace
-    from sim.runner import Runner
+    from sim.runner import Pacing, Runner
     from sim.vehicle import SimVehicle
 
     veh = SimVehicle("generic-1500", sysid=1, seed=1)
     items = demo_mission(alt_m=20.0, legs=2, leg_m=100.0, spacing_m=30.0)
     veh.set_mission(items)
     face = MavlinkFace(veh, [f"udpout:127.0.0.1:{udp}"], sysid=1, signing_key=key)
-    runner = Runner([veh], [face], mode="speedup", speedup=1.0, duration_s=120.0)
+    runner = Runner([veh], [face], pacing=Pacing("speedup", 1.0), duration_s=120.0)
     return items, face, runner
 
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from sim.api import FlightMode
-from sim.runner import Runner
+from sim.runner import Pacing, Runner
 from sim.vehicle import SimVehicle
 from support import network
 
@@ -33,8 +33,8 @@ def test_mavsdk_flies_a_mission_and_rtl_on_the_physics_simulator():
     port = network.free_port(socket.SOCK_DGRAM)
     vehicle = SimVehicle("generic-1500", seed=11, params={"RTL_RETURN_ALT": 8.0})
     face = face_mod.MavlinkFace(vehicle, [f"udpout:127.0.0.1:{port}"], rng=np.random.default_rng(2),
-                                noise=face_mod.NoiseConfig.zero())
-    runner = Runner([vehicle], [face], mode="speedup", speedup=SPEEDUP, duration_s=600.0)
+                                telemetry=face_mod.TelemetryConfig(noise=face_mod.NoiseConfig.zero()))
+    runner = Runner([vehicle], [face], pacing=Pacing("speedup", SPEEDUP), duration_s=600.0)
     runner.start()
     reached = []
 

@@ -16,7 +16,7 @@ from pymavlink import mavutil
 
 from powersvc.core import rotor_model as rm
 from sim.dynamics import Dynamics, nan_max, nan_min
-from sim.mavlink_face import MavlinkFace, NoiseConfig
+from sim.mavlink_face import MavlinkFace, NoiseConfig, TelemetryConfig
 from sim.vehicle import SimVehicle
 
 from support.fake_vehicle import FakeVehicle
@@ -77,7 +77,8 @@ def test_stream_rates_hold_with_the_due_time_shortcut():
                                         dialect="ardupilotmega")
     port = client.port.getsockname()[1]
     vehicle = FakeVehicle()
-    face = MavlinkFace(vehicle, [f"udpout:127.0.0.1:{port}"], rng=np.random.default_rng(3), noise=NoiseConfig.zero())
+    face = MavlinkFace(vehicle, [f"udpout:127.0.0.1:{port}"], rng=np.random.default_rng(3),
+                       telemetry=TelemetryConfig(noise=NoiseConfig.zero()))
     counts: dict[str, int] = {}
     try:
         t, dt = 0.0, 0.02

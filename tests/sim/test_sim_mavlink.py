@@ -15,8 +15,9 @@ import numpy as np
 import pytest
 
 from sim.api import FlightMode, LandedState
-from sim.mavlink_face import (DEFAULT_RATES_HZ, EARTH_RADIUS_M, MavlinkFace, NoiseConfig, battery_cell_fields,
-                              decode_custom_mode, encode_custom_mode, geodetic_to_ned, ned_to_geodetic)
+from sim.mavlink_face import (DEFAULT_RATES_HZ, EARTH_RADIUS_M, MavlinkFace, NoiseConfig, TelemetryConfig, TlogOutput,
+                              battery_cell_fields, decode_custom_mode, encode_custom_mode, geodetic_to_ned,
+                              ned_to_geodetic)
 from sim.params import decode_value, encode_value
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
@@ -43,9 +44,9 @@ class Rig:
             def clock():  # protocol timeouts follow simulation time (lockstep tests run far faster than real time)
                 return self.t
         self.face = MavlinkFace(self.vehicle, [f"udpout:127.0.0.1:{port}"], rng=np.random.default_rng(7),
-                                noise=noise if noise is not None else NoiseConfig.zero(),
-                                signing_key=signing_key, tlog_path=tlog_path, rates_hz=rates_hz, clock=clock,
-                                tlog_epoch_s=tlog_epoch_s)
+                                telemetry=TelemetryConfig(rates_hz, noise if noise is not None else NoiseConfig.zero()),
+                                signing_key=signing_key, clock=clock,
+                                tlog=TlogOutput(tlog_path, tlog_epoch_s) if tlog_path else None)
         self.t = 0.0
         self.rx: list[tuple[float, object]] = []
         self.run(0.1)  # first heartbeat lets the udpin client learn the face's address

@@ -18,7 +18,7 @@ from sim.api import FlightMode, LandedState
 from sim.control import Controller, Setpoint
 from sim.dynamics import Dynamics
 from sim.truth import TruthRecorder
-from sim.vehicle import SimVehicle
+from sim.vehicle import Environment, SimVehicle
 from sim.wind import Wind
 
 pytestmark = pytest.mark.filterwarnings("ignore::RuntimeWarning")
@@ -167,7 +167,7 @@ def test_octocopter_hover_power_and_thrust_split():
 
 
 def test_wind_makes_the_vehicle_tilt_into_it():
-    v = SimVehicle("generic-1500", seed=8, wind=(6.0, 0.0, 0.0))  # air moving north at 6 m/s
+    v = SimVehicle("generic-1500", seed=8, environment=Environment((6.0, 0.0, 0.0)))  # air moving north at 6 m/s
     fly_to_hover(v, 10.0, settle_s=10.0)
     s = v.snapshot()
     R = v.dyn.R
@@ -215,23 +215,24 @@ def test_step_rejects_bad_time():
 
 
 def test_swarm_batched_power_equals_per_vehicle():
-    from sim.runner import Runner
+    from sim.runner import Pacing, Runner
 
     def make():
-        vs = [SimVehicle("generic-1500", sysid=i + 1, seed=i, wind=(2.0, 0.0, 0.0), turbulence=0.5) for i in range(3)]
+        vs = [SimVehicle("generic-1500", sysid=i + 1, seed=i, environment=Environment((2.0, 0.0, 0.0), 0.5))
+              for i in range(3)]
         for v in vs:
             v.arm()
             v.takeoff(3.0 + v.sysid)
         return vs
 
     swarm = make()
-    r = Runner(swarm, mode="lockstep", duration_s=8.0)
+    r = Runner(swarm, pacing=Pacing("lockstep"), duration_s=8.0)
     assert r._swarm, "batched path not active"
     assert len({v.dyn.swarm_key for v in swarm}) == 1  # one rotor_power call for the three
     r.run()
     alone = make()
     for v in alone:
-        Runner([v], mode="lockstep", duration_s=8.0).run()
+        Runner([v], pacing=Pacing("lockstep"), duration_s=8.0).run()
     for a, b in zip(swarm, alone):
         sa, sb = a.snapshot(), b.snapshot()
         assert sa.battery.consumed_wh == pytest.approx(sb.battery.consumed_wh, rel=1e-9)

@@ -9,7 +9,7 @@ import pytest
 
 from powersvc.core.profile import ProfileError
 from sim import cli
-from sim.runner import Runner, offset_url
+from sim.runner import Pacing, Runner, offset_url
 from sim.scenario import ScenarioError, VehicleConfig, build_profile, load_scenario, parse_scenario
 from sim.truth import load_truth
 
@@ -85,9 +85,9 @@ def test_offset_url_follows_px4_multi_vehicle_ports():
 
 def test_runner_rejects_bad_arguments():
     with pytest.raises(ValueError):
-        Runner([], mode="warp")
+        Runner([], pacing=Pacing(mode="warp"))
     with pytest.raises(ValueError):
-        Runner([], speedup=0.0)
+        Runner([], pacing=Pacing(speedup=0.0))
     with pytest.raises(ValueError):
         Runner([], tick_s=math.nan)
 

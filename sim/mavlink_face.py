@@ -100,8 +100,7 @@ class MavlinkFace:
         self._tlog_epoch_us = int(round(epoch_s * US_PER_S))
 
         self.params = ParamServer(vehicle, self._mav, self._send)
-        self.mission = MissionServer(vehicle, self._mav, self._send, clock, geodetic_to_ned, ned_to_geodetic,
-                                     self._home)
+        self.mission = MissionServer(vehicle, self._mav, self._send, clock, self._home)
         self.telemetry = TelemetryEncoder(self._mav, self.sysid, self.mission,
                                           noise=telemetry.noise,
                                           rng=rng if rng is not None else np.random.default_rng(0), clock=clock)
@@ -334,7 +333,8 @@ class MavlinkFace:
 
 
 __all__ = [
-    "MavlinkFace", "TlogOutput", "TelemetryConfig", "NoiseConfig", "ned_to_geodetic", "geodetic_to_ned", "EARTH_RADIUS_M", "encode_custom_mode",
-    "decode_custom_mode", "battery_cell_fields", "DEFAULT_RATES_HZ", "DEFAULT_OUTPUTS", "MODE_TO_PX4",
-    "DEFAULT_HOME_LAT_DEG", "DEFAULT_HOME_LON_DEG", "DEFAULT_HOME_ALT_AMSL_M", "LandedState",
+    "MavlinkFace", "TlogOutput", "TelemetryConfig", "NoiseConfig", "ned_to_geodetic", "geodetic_to_ned",
+    "EARTH_RADIUS_M", "encode_custom_mode", "decode_custom_mode", "battery_cell_fields", "DEFAULT_RATES_HZ",
+    "DEFAULT_OUTPUTS", "MODE_TO_PX4", "DEFAULT_HOME_LAT_DEG", "DEFAULT_HOME_LON_DEG", "DEFAULT_HOME_ALT_AMSL_M",
+    "LandedState",
 ]

@@ -6,8 +6,8 @@ download (MISSION_REQUEST_LIST -> MISSION_COUNT -> MISSION_REQUEST_INT* -> MISSI
 MISSION_CLEAR_ALL, MISSION_SET_CURRENT and MISSION_CURRENT. Only MAV_MISSION_TYPE_MISSION is stored; fence and
 rally plans are answered as empty so clients do not wait for a timeout.
 
-Items are converted to :class:`sim.api.MissionItem` in the vehicle's local frame with the face's one flat-earth
-conversion (injected here as ``to_ned`` / ``to_geodetic`` to avoid an import cycle).
+Items are converted to :class:`sim.api.MissionItem` in the vehicle's local frame with the one flat-earth
+conversion (:mod:`powersvc.core.geo`).
 """
 from __future__ import annotations
 
@@ -18,6 +18,7 @@ from typing import Callable, Sequence
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
+from powersvc.core.geo import geodetic_to_ned, ned_to_geodetic
 from sim.api import FlightMode, MissionItem, VehicleSnapshot
 
 log = logging.getLogger(__name__)
@@ -40,15 +41,11 @@ FRAME_MISSION = mavlink2.MAV_FRAME_MISSION
 _POSITION_OPTIONAL = frozenset({mavlink2.MAV_CMD_NAV_TAKEOFF, mavlink2.MAV_CMD_NAV_LAND,
                                 mavlink2.MAV_CMD_NAV_RETURN_TO_LAUNCH})
 
-ToNed = Callable[..., tuple]
-ToGeodetic = Callable[..., tuple]
-
-
 def _f(v: float) -> float:
     return float(v)
 
 
-def item_from_mavlink(msg, home: tuple[float, float, float], to_ned: ToNed) -> MissionItem | int:
+def item_from_mavlink(msg, home: tuple[float, float, float]) -> MissionItem | int:
     """MISSION_ITEM_INT (or legacy MISSION_ITEM) -> MissionItem, or a MAV_MISSION_RESULT error code."""
     is_int = msg.get_type() == "MISSION_ITEM_INT"
     frame = int(msg.frame)
@@ -66,7 +63,7 @@ def item_from_mavlink(msg, home: tuple[float, float, float], to_ned: ToNed) -> M
         if command in _POSITION_OPTIONAL and lat == 0.0 and lon == 0.0:
             pass  # "at the current position": NaN north/east, the vehicle decides
         else:
-            n, e, _ = to_ned(lat, lon, home[2], *home)
+            n, e, _ = geodetic_to_ned(lat, lon, home[2], *home)
             north, east = float(n), float(e)
         if command == mavlink2.MAV_CMD_NAV_RETURN_TO_LAUNCH:
             north = east = math.nan
@@ -125,14 +122,11 @@ class MissionServer:
     """
 
     def __init__(self, vehicle, mav: mavlink2.MAVLink, send: Callable[[object, object], None],
-                 clock: Callable[[], float], to_ned: ToNed, to_geodetic: ToGeodetic,
-                 home: Callable[[], tuple[float, float, float]]):
+                 clock: Callable[[], float], home: Callable[[], tuple[float, float, float]]):
         self._vehicle = vehicle
         self._mav = mav
         self._send = send
         self._clock = clock
-        self._to_ned = to_ned
-        self._to_geodetic = to_geodetic
         self._home = home
         self._upload: _Upload | None = None
         #: Raw (x, y, z) of uploaded items by item, so a download returns exactly what was uploaded.
@@ -174,7 +168,7 @@ class MissionServer:
         elif frame in FRAMES_AMSL or frame in FRAMES_REL:
             home = self._home()
             if math.isfinite(item.north_m) and math.isfinite(item.east_m):
-                lat, lon, _ = self._to_geodetic(item.north_m, item.east_m, 0.0, *home)
+                lat, lon, _ = ned_to_geodetic(item.north_m, item.east_m, 0.0, *home)
                 x, y = int(round(float(lat) * DEG_E7)), int(round(float(lon) * DEG_E7))
             else:
                 x = y = 0
@@ -262,7 +256,7 @@ class MissionServer:
         home = self._home()
         items, raw = [], {}
         for m in up.items:
-            item = item_from_mavlink(m, home, self._to_ned)
+            item = item_from_mavlink(m, home)
             if isinstance(item, int):
                 log.warning("mission item %d refused: MAV_MISSION_RESULT %d", m.seq, item)
                 self._ack(up.link, up.peer, item, up.mission_type)
@@ -305,5 +299,5 @@ class MissionServer:
 
 __all__ = [
     "RETRY_TIMEOUT_S", "PROTOCOL_TIMEOUT_S", "DEG_E7", "MAX_ITEMS", "DEFAULT_ACCEPTANCE_RADIUS_M", "FRAMES_AMSL",
-    "FRAMES_REL", "FRAME_MISSION", "ToNed", "ToGeodetic", "item_from_mavlink", "MissionServer"
+    "FRAMES_REL", "FRAME_MISSION", "item_from_mavlink", "MissionServer"
 ]

@@ -9,6 +9,12 @@ import enum
 from dataclasses import dataclass, field
 from typing import Protocol, Sequence
 
+#: PX4 SITL default home (PX4_HOME_LAT / PX4_HOME_LON / PX4_HOME_ALT in Tools/simulation: Zurich airfield, as PX4's
+#: gazebo worlds).
+DEFAULT_HOME_LAT_DEG = 47.397742
+DEFAULT_HOME_LON_DEG = 8.545594
+DEFAULT_HOME_ALT_AMSL_M = 488.0
+
 
 class FlightMode(enum.Enum):
     """Commander modes, named as PX4 names them. PX4 custom_mode encoding lives in the MAVLink face."""
@@ -140,5 +146,5 @@ class VehicleLike(Protocol):
 
 
 __all__ = [
-    "FlightMode", "LandedState", "MissionItem", "BatteryTruth", "VehicleSnapshot", "CommandResult", "VehicleLike"
+    "DEFAULT_HOME_LAT_DEG", "DEFAULT_HOME_LON_DEG", "DEFAULT_HOME_ALT_AMSL_M", "FlightMode", "LandedState", "MissionItem", "BatteryTruth", "VehicleSnapshot", "CommandResult", "VehicleLike"
 ]

@@ -37,7 +37,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
 
 # The flat-earth conversion lives in the core (one copy); re-exported for the face and its tests.
 from powersvc.core.geo import EARTH_RADIUS_M, geodetic_to_ned, ned_to_geodetic  # noqa: E402
-from sim.api import LandedState, VehicleLike, VehicleSnapshot  # noqa: E402
+from sim.api import (DEFAULT_HOME_ALT_AMSL_M, DEFAULT_HOME_LAT_DEG, DEFAULT_HOME_LON_DEG, LandedState,  # noqa: E402
+                     VehicleLike, VehicleSnapshot)
 from sim.face_commands import CommandServer  # noqa: E402
 from sim.mission_protocol import MissionServer  # noqa: E402
 from sim.params import ParamServer  # noqa: E402
@@ -46,11 +47,6 @@ from sim.telemetry_streams import (DEFAULT_RATES_HZ, NS_PER_S, US_PER_S, NoiseCo
                                    TelemetryConfig, TelemetryEncoder, battery_cell_fields)
 
 log = logging.getLogger(__name__)
-
-#: PX4 SITL default home (PX4_HOME_LAT / PX4_HOME_LON / PX4_HOME_ALT in Tools/simulation).
-DEFAULT_HOME_LAT_DEG = 47.397742
-DEFAULT_HOME_LON_DEG = 8.545594
-DEFAULT_HOME_ALT_AMSL_M = 488.0
 
 DEFAULT_OUTPUTS = ("udpout:127.0.0.1:14550", "udpout:127.0.0.1:14540", "udpout:127.0.0.1:14580")
 #: STATUSTEXT.text is char[50] (common.xml).

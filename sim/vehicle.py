@@ -20,7 +20,8 @@ import numpy as np
 from powersvc.core import battery as bat
 from powersvc.core.profile import Profile, load_profile
 from powersvc.core.units import ah_to_mah
-from sim.api import BatteryTruth, CommandResult, FlightMode, MissionItem, VehicleSnapshot
+from sim.api import (DEFAULT_HOME_ALT_AMSL_M, DEFAULT_HOME_LAT_DEG, DEFAULT_HOME_LON_DEG, BatteryTruth, CommandResult,
+                     FlightMode, MissionItem, VehicleSnapshot)
 
 from .commander import DEFAULT_PARAMS, Commander
 from .control import Controller
@@ -29,8 +30,8 @@ from .wind import Wind
 
 log = logging.getLogger(__name__)
 
-#: PX4 SITL default home (Zurich airfield, as PX4's gazebo worlds), lat/lon deg, alt AMSL m.
-DEFAULT_HOME = (47.397742, 8.545594, 488.0)
+#: PX4 SITL default home (sim.api), lat/lon deg, alt AMSL m.
+DEFAULT_HOME = (DEFAULT_HOME_LAT_DEG, DEFAULT_HOME_LON_DEG, DEFAULT_HOME_ALT_AMSL_M)
 POSITION_LOOP_HZ = 50.0
 #: Parameters that may be set but only echo (the truth battery is the profile's).
 _BATTERY_INFO_PARAMS = ("BAT1_N_CELLS", "BAT1_CAPACITY", "BAT1_V_EMPTY", "BAT1_V_CHARGED")

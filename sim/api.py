@@ -146,5 +146,6 @@ class VehicleLike(Protocol):
 
 
 __all__ = [
-    "DEFAULT_HOME_LAT_DEG", "DEFAULT_HOME_LON_DEG", "DEFAULT_HOME_ALT_AMSL_M", "FlightMode", "LandedState", "MissionItem", "BatteryTruth", "VehicleSnapshot", "CommandResult", "VehicleLike"
+    "DEFAULT_HOME_LAT_DEG", "DEFAULT_HOME_LON_DEG", "DEFAULT_HOME_ALT_AMSL_M", "FlightMode", "LandedState",
+    "MissionItem", "BatteryTruth", "VehicleSnapshot", "CommandResult", "VehicleLike",
 ]

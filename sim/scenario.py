@@ -359,6 +359,6 @@ class ScenarioPilot:
 
 
 __all__ = [
-    "MIN_STEP_ALT_M", "STEP_KINDS", "GOTO_ACCEPTANCE_M", "MAX_REPEAT_COUNT", "ScenarioError", "parse_steps", "VehicleConfig",
-    "Scenario", "build_profile", "parse_scenario", "load_scenario", "ScenarioPilot"
+    "MIN_STEP_ALT_M", "STEP_KINDS", "GOTO_ACCEPTANCE_M", "MAX_REPEAT_COUNT", "ScenarioError", "parse_steps",
+    "VehicleConfig", "Scenario", "build_profile", "parse_scenario", "load_scenario", "ScenarioPilot",
 ]

@@ -133,7 +133,6 @@ _SENSORS = (mavlink2.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink2.MAV_SYS_STATUS_SEN
 GPS_EPH, GPS_EPV, GPS_SATELLITES = 70, 100, 12
 
 
-
 def _clip_int(v: float, lo: int, hi: int, unknown: int) -> int:
     if not math.isfinite(v):
         return unknown
@@ -306,7 +305,6 @@ class TelemetryEncoder:
         if len(self._esc_mah) != len(cur):
             self._esc_mah = [0.0] * len(cur)
         self._esc_mah = [m + c * dt * _MAH_PER_AH / units.S_PER_H for m, c in zip(self._esc_mah, cur)]
-
 
     def _estimate(self, snap: VehicleSnapshot) -> _Estimate:
         if self._est is not None:
@@ -521,7 +519,6 @@ class TelemetryEncoder:
         uid = (0x5053494D << 32) | self.sysid  # "PSIM" + sysid: stable and unique per simulated vehicle
         return [self._mav.autopilot_version_encode(CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8,
                                                    [0] * 8, 0, 0, uid, [0] * 18)]
-
 
 
 __all__ = [

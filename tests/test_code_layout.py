@@ -35,13 +35,6 @@ LONG_FUNCTIONS: dict[str, str] = {
     "powersvc.engine.VehicleEngine.prediction_job": "being split (engineer engine)",
     "powersvc.adapters.logs.DataFlashSource._build": "being split (engineer adapters)",
     "powersvc.adapters.logs.ULogSource._build": "being split (engineer adapters)",
-    "powersvc.discrepancy.fit.search_effects": "being split (engineer simdisc)",
-    "powersvc.discrepancy.flight.FlightData.from_samples": "being split (engineer simdisc)",
-    "sim.dynamics.Dynamics.step": "being split (engineer simdisc)",
-    "sim.dynamics.Dynamics.__init__": "being split (engineer simdisc)",
-    "sim.commander.Commander.update": "being split (engineer simdisc)",
-    "sim.cli.main": "being split (engineer simdisc)",
-    "sim.control.Controller.update_position": "being split (engineer simdisc)",
 }
 
 #: Functions with more than MAX_PARAMETERS parameters: qualified name -> reason.
@@ -56,12 +49,6 @@ MANY_PARAMETERS: dict[str, str] = {
     "powersvc.prediction.predictor.predict_scenarios": "being split (engineer engine)",
     "powersvc.adapters.live.LiveSource.__init__": "being split (engineer adapters)",
     "powersvc.adapters.live.MissionDownload.__init__": "being split (engineer adapters)",
-    "powersvc.discrepancy.flight.FlightData.from_arrays": "being split (engineer simdisc)",
-    "powersvc.discrepancy.flight.synthetic_flight": "being split (engineer simdisc)",
-    "powersvc.discrepancy.fit.fit_params": "being split (engineer simdisc)",
-    "sim.mavlink_face.MavlinkFace.__init__": "being split (engineer simdisc)",
-    "sim.vehicle.SimVehicle.__init__": "being split (engineer simdisc)",
-    "sim.runner.Runner.__init__": "being split (engineer simdisc)",
 }
 
 #: Import cycles (strongly connected components, their modules sorted and joined by " <-> ") -> reason.
@@ -80,8 +67,6 @@ MISSING_ALL: dict[str, str] = dict.fromkeys((
     "powersvc.adapters.zenoh_out",
     "powersvc.argtypes",
     "powersvc.cli",
-    "powersvc.cli_discrepancy",
-    "powersvc.cli_power",
     "powersvc.cli_service",
     "powersvc.config",
     "powersvc.core.battery",
@@ -95,9 +80,6 @@ MISSING_ALL: dict[str, str] = dict.fromkeys((
     "powersvc.core.rotation",
     "powersvc.core.rotor_model",
     "powersvc.core.units",
-    "powersvc.discrepancy.fit",
-    "powersvc.discrepancy.regimes",
-    "powersvc.discrepancy.report",
     "powersvc.engine",
     "powersvc.estimation.baselines",
     "powersvc.estimation.battery_ekf",
@@ -106,18 +88,6 @@ MISSING_ALL: dict[str, str] = dict.fromkeys((
     "powersvc.prediction.predictor",
     "powersvc.prediction.record",
     "powersvc.samples",
-    "sim.api",
-    "sim.cli",
-    "sim.commander",
-    "sim.control",
-    "sim.dynamics",
-    "sim.mission_protocol",
-    "sim.params",
-    "sim.runner",
-    "sim.scenario",
-    "sim.truth",
-    "sim.vehicle",
-    "sim.wind",
 ), "being added (each module's owner)")
 
 

@@ -130,6 +130,19 @@ class SourceCapabilities:
         return ". ".join(parts)
 
 
+@dataclass(frozen=True, slots=True)
+class MissionProgress:
+    """Where a vehicle is in its mission, as its autopilot reports it (MAVLink MISSION_CURRENT),
+    decoded by the source: the service reads it to notice a changed mission."""
+
+    #: Index of the mission item the vehicle is flying to (MISSION_CURRENT.seq).
+    seq: int
+    #: Mission items the autopilot holds (MISSION_CURRENT.total): the last non-zero value reported,
+    #: None while none was (0 = "not supported", also a message without the extension, common.xml).
+    #: 65535 (UINT16_MAX) = no mission. ArduPilot leaves home out of it, PX4 does not.
+    total: int | None
+
+
 class SegmentClock:
     """The one detector of vehicle-clock discontinuities (used by the MAVLink decoder per vehicle,
     and by the engine for sources that do not track segments).

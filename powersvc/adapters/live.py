@@ -36,10 +36,11 @@ from typing import Callable, Iterable
 from powersvc.adapters import mavlink_decode as md
 from powersvc.adapters import mavlink_signing as msig
 from powersvc.adapters.mavlink_decode import mavlink, mavutil
+from powersvc.adapters.source import MissionDownloader, OutputLink
 from powersvc.config import DEFAULT_EVICT_AFTER_S, DEFAULT_MAX_VEHICLES
 from powersvc.core import units
 from powersvc.core.limits import DropCounter
-from powersvc.samples import TelemetrySample
+from powersvc.samples import MissionProgress, TelemetrySample
 
 log = logging.getLogger(__name__)
 
@@ -277,8 +278,28 @@ class MissionDownload:
         return list(self._items)
 
 
+class LiveLink:
+    """The connection of a ``LiveSource`` as an ``OutputLink``: what the companion outputs write
+    goes out on whichever connection is open (a reconnect keeps it), signed with its state."""
+
+    def __init__(self, source: "LiveSource") -> None:
+        self._source = source
+
+    @property
+    def signing(self):
+        """The pymavlink signing state of the link (None: unsigned)."""
+        return self._source.signing
+
+    def write(self, buf: bytes) -> None:
+        conn = self._source.conn
+        if conn is None:
+            raise ConnectionError("link down")
+        conn.write(buf)
+
+
 class LiveSource:
-    """Telemetry from a live MAVLink link, decoded per vehicle (system id)."""
+    """Telemetry from a live MAVLink link, decoded per vehicle (system id); a ``Source``
+    (:mod:`powersvc.adapters.source`) with a link, mission downloads and admission."""
 
     def __init__(self, url: str, *, source_system: int = 255, source_component: int = GCS_COMPONENT,
                  dialect: str = md.DIALECT, stale_after_s: float = 2.0, reconnect: bool = True,
@@ -331,7 +352,45 @@ class LiveSource:
         self._sock: socket.socket | None = None
         self.conn = None
         self._datagram = not _is_stream_url(url)
+        self._link = LiveLink(self)
         self._open()
+
+    # ------------------------------------------------------------------ Source capabilities
+    @property
+    def link(self) -> OutputLink:
+        """The connection as an output link (companion outputs)."""
+        return self._link
+
+    @property
+    def missions(self) -> MissionDownloader:
+        """This source runs the mission downloads (``start_mission_download``)."""
+        return self
+
+    @property
+    def length(self) -> None:
+        """A live link has no known length."""
+        return None
+
+    @property
+    def skipped_bytes(self) -> int:
+        """Garbage is counted by datagram or frame (``n_bad_data``), not by byte."""
+        return 0
+
+    def _assembler(self, vehicle: str | int) -> md.SampleAssembler | None:
+        try:
+            return self.decoder.assemblers.get(int(vehicle))
+        except ValueError:  # not a system id
+            return None
+
+    def mission_progress(self, vehicle: str | int) -> MissionProgress | None:
+        """The vehicle's last MISSION_CURRENT (its total: the last one reported), None before any."""
+        a = self._assembler(vehicle)
+        return a.mission_progress if a is not None else None
+
+    def decode_drops(self, vehicle: str | int) -> dict[str, int]:
+        """What the decoder refused from ``vehicle`` (by message and reason) before any sample was made."""
+        a = self._assembler(vehicle)
+        return dict(a.drop_counts) if a is not None else {}
 
     # ------------------------------------------------------------------ connection
     def _open(self) -> None:
@@ -635,17 +694,23 @@ class LiveSource:
         log.info("%s: system id %d admitted (%d of %d)", self.url, sysid, len(self._admitted), self.max_vehicles)
         return True
 
-    def expire(self) -> list[int]:
+    def expire(self) -> list[str]:
         """Let go of the system ids silent for ``evict_after_s``: their slot, queue, quota, decoder
-        state and mission download are dropped. Returns them (the service evicts their vehicles)."""
+        state and mission download are dropped. Returns them as vehicle ids (the service evicts
+        their vehicles)."""
         now = self.clock()
         gone = [sid for sid, t in self._admitted.items() if now - t > self.evict_after_s]
         for sid in gone:
             self.forget(sid)
-        return gone
+        return [str(sid) for sid in gone]
 
-    def forget(self, sysid: int) -> None:
-        """Drop everything kept for ``sysid`` (a later message admits it anew, as a new vehicle)."""
+    def forget(self, vehicle: str | int) -> None:
+        """Drop everything kept for system id ``vehicle`` (a later message admits it anew, as a new
+        vehicle); nothing for an id that is not a system id."""
+        try:
+            sysid = int(vehicle)
+        except ValueError:
+            return
         self._admitted.pop(sysid, None)
         for table in (self._lanes, self._tokens):
             for key in [k for k in table if k[0] == sysid]:

@@ -31,10 +31,11 @@ import numpy as np
 
 from powersvc.adapters import mavlink_decode as md
 from powersvc.adapters.mavlink_decode import mavlink
+from powersvc.adapters.source import SourceBase
 from powersvc.core import limits, units
 from powersvc.core.limits import DropCounter
 from powersvc import samples
-from powersvc.samples import CLOCK_JUMP_S, SourceCapabilities, TelemetrySample
+from powersvc.samples import CLOCK_JUMP_S, MissionProgress, SourceCapabilities, TelemetrySample
 
 log = logging.getLogger(__name__)
 
@@ -65,6 +66,9 @@ COUNTED_CHARGE_MIN_FRACTION = 0.5
 HOVER_OUTPUT_RANGE = (0.25, 0.85)
 #: Minimum rest period used to read a rest voltage, s.
 REST_WINDOW_S = 2.0
+#: Samples a log's ``poll()`` returns at most: a batch spares a call per sample, and is small
+#: enough (a second or so of a 100-200 Hz log) that a consumer's per-batch work stays fine-grained.
+LOG_POLL_BATCH = 256
 
 
 class LogError(Exception):
@@ -85,8 +89,9 @@ class ReadError:
 
 
 # ============================================================================================
-class LogSource:
-    """Base class: a finite, time-ordered stream of TelemetrySample."""
+class LogSource(SourceBase):
+    """Base class: a finite, time-ordered stream of TelemetrySample (iterate it, or ``poll`` it as
+    a ``Source``: the same samples in the same order, in batches)."""
 
     kind = "log"
 
@@ -100,9 +105,33 @@ class LogSource:
         self.drops = DropCounter(f"log {os.path.basename(self.path)}", logger=log)
         self.duration_s = math.nan
         self._capabilities: SourceCapabilities | None = None
+        self._reader: Iterator[TelemetrySample] | None = None  # the pass ``poll`` reads
+        self._lookahead: TelemetrySample | None = None  # its next sample (None: at the end)
 
     def __iter__(self) -> Iterator[TelemetrySample]:  # pragma: no cover - abstract
         raise NotImplementedError
+
+    def _poll_reader(self) -> Iterator[TelemetrySample]:
+        if self._reader is None:
+            self._reader = iter(self)
+            self._lookahead = next(self._reader, None)
+        return self._reader
+
+    def poll(self, timeout_s: float = 0.0) -> list[TelemetrySample]:
+        """The next ``LOG_POLL_BATCH`` samples in log order (fewer at the end, none after it); a log
+        never waits (``timeout_s`` is not used). The pass ends, and its counts are final, when the
+        last sample has been returned."""
+        reader = self._poll_reader()
+        out: list[TelemetrySample] = []
+        while self._lookahead is not None and len(out) < LOG_POLL_BATCH:
+            out.append(self._lookahead)
+            self._lookahead = next(reader, None)
+        return out
+
+    def pending(self) -> bool:
+        """True while ``poll`` has samples left."""
+        self._poll_reader()
+        return self._lookahead is not None
 
     @property
     def capabilities(self) -> SourceCapabilities:
@@ -163,6 +192,17 @@ class TlogSource(LogSource):
         self._decoder_stats: dict[str, int] = {}
         #: (samples, fields present, vehicles) of the last complete iteration.
         self._content: tuple[int, set[str], set[str]] | None = None
+        self._decoder: md.MavlinkDecoder | None = None  # of the latest pass
+
+    @property
+    def decoder(self) -> md.MavlinkDecoder | None:
+        """The MAVLink decoder of the latest pass over the log (None before the first)."""
+        return self._decoder
+
+    def mission_progress(self, vehicle: str) -> MissionProgress | None:
+        """The vehicle's last MISSION_CURRENT read so far in the latest pass."""
+        a = self._decoder.assemblers.get(int(vehicle)) if self._decoder is not None and vehicle.isdigit() else None
+        return a.mission_progress if a is not None else None
 
     def _frames(self, errors: list[ReadError] | None) -> Iterator[tuple[int, int, int, int]]:
         """Walk the records: yields (record offset, packet length, msgid, t_us); no decoding.
@@ -295,7 +335,7 @@ class TlogSource(LogSource):
 
     def __iter__(self) -> Iterator[TelemetrySample]:
         mav = md.new_mavlink()
-        dec = md.MavlinkDecoder()
+        dec = self._decoder = md.MavlinkDecoder()
         t_ok: list[int] = []  # log times of the packets that decoded (CRC good)
         self.drops = DropCounter(f"log {os.path.basename(self.path)}", logger=log)  # counts of this pass
         buf = self._buf
@@ -537,6 +577,11 @@ class _ColumnarSource(LogSource):
         self._notes: list[str] = []
 
     def __len__(self) -> int:
+        return len(self.t_s)
+
+    @property
+    def length(self) -> int | None:
+        """One sample per battery record: all known after opening."""
         return len(self.t_s)
 
     def __iter__(self) -> Iterator[TelemetrySample]:

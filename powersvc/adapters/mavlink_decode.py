@@ -49,7 +49,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 from powersvc.core import limits, units  # noqa: E402
 from powersvc.core.limits import DropCounter  # noqa: E402
 from powersvc.samples import (  # noqa: E402
-    CLOCK_JUMP_S, REBOOT_BACKSTEP_S, SegmentClock, TelemetrySample, unit_quaternion,
+    CLOCK_JUMP_S, REBOOT_BACKSTEP_S, MissionProgress, SegmentClock, TelemetrySample, unit_quaternion,
 )
 
 log = logging.getLogger(__name__)
@@ -236,6 +236,8 @@ class SampleAssembler:
         self.n_dropped = 0
         #: This vehicle's drops by reason (the shared ``drops`` counts all vehicles together).
         self.drop_counts: dict[str, int] = {}
+        #: The last MISSION_CURRENT of this vehicle (None before the first).
+        self.mission_progress: MissionProgress | None = None
         self._handlers: dict[int, Callable[[Any], bool]] = {
             mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
             mavlink.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
@@ -549,6 +551,12 @@ class SampleAssembler:
 
     def _mission_current(self, m) -> bool:
         self._v["mission_seq"] = int(m.seq)
+        # total is a MAVLink 2 extension: 0 when not supported or not sent (common.xml); only a
+        # reported total replaces the last one. Kept across reboots: it describes the mission.
+        total = int(getattr(m, "total", 0) or 0)
+        last = self.mission_progress
+        self.mission_progress = MissionProgress(seq=int(m.seq),
+                                                total=total if total else (last.total if last else None))
         return False
 
     def _vfr_hud(self, m) -> bool:

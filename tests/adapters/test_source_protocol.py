@@ -8,8 +8,6 @@ import struct
 
 import pytest
 
-from logfiles import T0_US, tlog_bytes
-from netutil import wait_for
 from powersvc.adapters import mavlink_decode as md
 from powersvc.adapters.live import LiveSource
 from powersvc.adapters.logs import DataFlashSource, TlogSource, ULogSource, open_log
@@ -17,6 +15,8 @@ from powersvc.adapters.mavlink_decode import mavutil
 from powersvc.adapters.source import MissionDownloader, OutputLink, Source, SourceBase
 from powersvc.core.limits import DropCounter
 from powersvc.samples import MissionProgress
+from support.logfiles import T0_US, tlog_bytes
+from support.network import wait_for
 
 UINT16_MAX = 0xFFFF
 

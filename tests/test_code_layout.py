@@ -319,3 +319,11 @@ def test_test_file_basenames_are_unique():
     for p in _test_files():
         by_name[p.name].append(str(p.relative_to(REPO)))
     assert not {k: v for k, v in by_name.items() if len(v) > 1}
+
+
+def test_test_files_live_in_a_subject_folder():
+    """tests/<subject>/test_*.py (core, estimation, prediction, service, adapters, cli, sim, discrepancy,
+    benchmarks); only this file, about the whole repository, sits at the top."""
+    top = sorted(p.name for p in TESTS.glob("test_*.py") if p != Path(__file__).resolve())
+    assert not top, f"move into the subfolder of their subject: {top}"
+    assert not sorted(str(p.relative_to(REPO)) for p in (TESTS / "support").rglob("test_*.py"))

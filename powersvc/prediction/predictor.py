@@ -42,6 +42,16 @@ from ..core.profile import BatteryParams, Profile
 from ..core.units import S_PER_H
 from .record import Band
 
+__all__ = [
+    "Z_05_95", "CURRENT_WINDOW_S", "DEFAULT_CRUISE_M_S", "DEFAULT_CLIMB_M_S", "DEFAULT_LAND_M_S", "TARGET_STEPS",
+    "MIN_DT_S", "MAX_DT_S", "BLOCK_STEPS", "BLOCK_GROWTH", "PREDICTION_CURRENT_RTOL", "PEAK_SMOOTH_S",
+    "PEAK_PERCENTILE", "PEAK_WINDOW_S", "MAX_HORIZON_S", "MIN_LEG_M", "LEG_SPEED_QUANTUM_M_S", "LEG_YAW_QUANTUM_RAD",
+    "LEG_ALT_QUANTUM_M", "LEG_CACHE_SIZE", "Waypoint", "MissionPlan", "Legs", "mission_legs", "return_legs",
+    "legs_model_power_w", "LegPowerCache", "hover_model_power_w", "quantile_linear", "PowerWindow", "Scenario",
+    "ScenarioResult", "sigma_offsets", "bands_from_runs", "band_from_runs", "WarmStart", "RunOptions",
+    "predict_scenarios",
+]
+
 log = logging.getLogger(__name__)
 
 #: 5 % / 95 % quantile of the standard normal distribution.
@@ -469,15 +479,25 @@ class WarmStart:
         self.key, self.t_s, self.dt_s, self.voltage_v = key, t_s, dt_s, voltage_v
 
 
+@dataclass(frozen=True)
+class RunOptions:
+    """How a forward-model run is made: the band's quantile, the time step and the horizon."""
+
+    #: Sigma-point offset in standard deviations (the 5/95 % normal quantile).
+    z: float = Z_05_95
+    #: Fixed time step, s (None: adaptive, ~``TARGET_STEPS`` steps per run).
+    dt_s: float | None = None
+    #: Simulation horizon, s.
+    max_s: float = MAX_HORIZON_S
+
+
 def predict_scenarios(
     params: BatteryParams,
     x: np.ndarray,
     P: np.ndarray,
     scenarios: Sequence[Scenario],
     *,
-    z: float = Z_05_95,
-    dt_s: float | None = None,
-    max_s: float = MAX_HORIZON_S,
+    options: RunOptions = RunOptions(),
     warm: WarmStart | None = None,
     t_s: float = math.nan,
 ) -> tuple[dict[str, ScenarioResult], float]:
@@ -489,7 +509,8 @@ def predict_scenarios(
     ``x``/``P``: battery filter mean (5,) and covariance (5, 5), order (SoC, V_rc, R0, Q, k_p).
     Returns per-scenario results and the time step used.
     """
-    soc, v_rc, r0, q, kp = _members(params, np.asarray(x, dtype=float), np.asarray(P, dtype=float), z)
+    dt_s, max_s = options.dt_s, options.max_s
+    soc, v_rc, r0, q, kp = _members(params, np.asarray(x, dtype=float), np.asarray(P, dtype=float), options.z)
     m = len(soc)
     s = len(scenarios)
     # Batch layout (scenario, member), flattened scenario-major.

@@ -1,7 +1,10 @@
-"""The prediction record: the same on Zenoh, in replay output (.jsonl) and in tests.
+"""The records of a vehicle: prediction, power and state; the same on Zenoh, in replay output
+(.jsonl) and in tests.
 
-Schema ``powersvc/prediction/v1`` (documented in docs/schema.md). Unknown values are ``None``
-in JSON (NaN in Python), never 0.
+Schemas ``powersvc/prediction/v1``, ``powersvc/power/v1``, ``powersvc/state/v1`` (documented in
+docs/schema.md). Unknown values are ``None`` in JSON (NaN in Python), never 0. ``Prediction.to_json``
+is the JSON record; ``PowerRecord.as_dict`` / ``StateRecord.as_dict`` are the plain mappings the
+Zenoh publisher makes self-describing (``zenoh_out.envelope``: NaN -> ``None``).
 
 Before a record goes out its figures are checked against their plausible ranges (``checked``,
 ``OutputLimits``): one outside is unknown, with a reason and the flag ``implausible_output``.
@@ -12,10 +15,16 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Mapping
 
 from ..core import limits
 from ..core.limits import Range
+
+__all__ = [
+    "PREDICTION_SCHEMA", "POWER_SCHEMA", "STATE_SCHEMA", "SCENARIOS", "Band", "UNKNOWN", "IMPLAUSIBLE_FLAG",
+    "STALE_FLAG", "Prediction", "RotorPower", "PowerRecord", "KinematicsState", "PackRestore", "StateRecord",
+    "OutputLimits", "implausible", "implausible_reason", "checked", "checked_power",
+]
 
 PREDICTION_SCHEMA = "powersvc/prediction/v1"
 POWER_SCHEMA = "powersvc/power/v1"
@@ -129,6 +138,98 @@ class Prediction:
         }
 
 
+# ------------------------------------------------------------------ power and state records
+@dataclass(frozen=True)
+class RotorPower:
+    """One rotor's model power, current, voltage and speed, and its ESC telemetry (NaN: not reported)."""
+
+    index: int
+    model_w: float
+    model_current_a: float
+    model_voltage_v: float
+    model_omega_rad_s: float
+    esc_current_a: float
+    esc_voltage_v: float
+    esc_power_w: float
+    esc_rpm: float
+
+    def as_dict(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+
+@dataclass(frozen=True)
+class PowerRecord:
+    """Measured vs model power, per rotor (``powersvc/power/v1``, docs/schema.md)."""
+
+    t_s: float
+    vehicle: str
+    measured_w: float
+    model_w: float
+    model_corrected_w: float
+    k_p: float
+    #: Which model produced ``model_w`` ("maneuver", "steady_state_fallback", "on_ground", "none").
+    model_source: str
+    window_model_w: float
+    window_measured_w: float
+    rotors: tuple[RotorPower, ...]
+    #: Implausible figure (dotted path, e.g. ``rotors.2.model_w``) -> why it is unknown; empty: none.
+    reasons: Mapping[str, str] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        out = {"schema": POWER_SCHEMA, "t_s": self.t_s, "vehicle": self.vehicle, "measured_w": self.measured_w,
+               "model_w": self.model_w, "model_corrected_w": self.model_corrected_w, "k_p": self.k_p,
+               "model_source": self.model_source, "window_model_w": self.window_model_w,
+               "window_measured_w": self.window_measured_w, "rotors": [r.as_dict() for r in self.rotors]}
+        if self.reasons:
+            out["reasons"] = dict(self.reasons)
+        return out
+
+
+@dataclass(frozen=True)
+class KinematicsState:
+    """The kinematic filter's estimate: NED velocity and acceleration, its flags and resets."""
+
+    vel_ned_m_s: tuple[float, ...]
+    acc_ned_m_s2: tuple[float, ...]
+    flags: tuple[str, ...]
+    resets: int
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"vel_ned_m_s": list(self.vel_ned_m_s), "acc_ned_m_s2": list(self.acc_ned_m_s2),
+                "flags": list(self.flags), "resets": self.resets}
+
+
+@dataclass(frozen=True)
+class PackRestore:
+    """What the restore of a saved pack state took (``pack_state.RestoreKind``) and why."""
+
+    restored: str
+    reason: str
+
+
+@dataclass(frozen=True)
+class StateRecord:
+    """Filter state, covariance, sigmas and counters (``powersvc/state/v1``, docs/schema.md)."""
+
+    t_s: float
+    vehicle: str
+    #: The battery filter's snapshot (``BatteryEKF.snapshot``: state, sigmas, covariance, statistics).
+    battery: Mapping[str, Any]
+    kinematics: KinematicsState
+    counters: Mapping[str, int]
+    #: Refused on the way in, by reason -> count.
+    drops: Mapping[str, int]
+    pack_state: PackRestore
+    #: Waypoints of the mission plan in use (None: no plan).
+    mission_waypoints: int | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"schema": STATE_SCHEMA, "t_s": self.t_s, "vehicle": self.vehicle, "battery": self.battery,
+                "kinematics": self.kinematics.as_dict(), "counters": dict(self.counters), "drops": dict(self.drops),
+                "pack_state": {"restored": self.pack_state.restored, "reason": self.pack_state.reason},
+                "mission": None if self.mission_waypoints is None else {"waypoints": self.mission_waypoints}}
+
+
 # ------------------------------------------------------------------ plausibility of the outputs
 @dataclass(frozen=True)
 class OutputLimits:
@@ -213,3 +314,25 @@ def checked(p: Prediction, lim: OutputLimits) -> Prediction:
         return p
     flags = tuple(p.flags) + (() if IMPLAUSIBLE_FLAG in p.flags else (IMPLAUSIBLE_FLAG,))
     return dataclasses.replace(p, reasons={**p.reasons, **reasons}, flags=flags, **changes)
+
+
+def checked_power(p: PowerRecord, lim: OutputLimits) -> PowerRecord:
+    """``p`` with every figure outside its plausible range unknown (NaN) and why, under ``reasons``
+    (the same plausible ranges as the prediction record). A plausible record comes back as the same object."""
+    reasons: dict[str, str] = {}
+
+    def check(x: float, rng: Range, path: str) -> float:
+        if implausible(x, rng):
+            reasons[path] = implausible_reason(x, rng)
+            return math.nan
+        return x
+
+    top = {key: check(getattr(p, key), limits.OUTPUT_MEASURED_POWER_W, key) for key in ("measured_w", "window_measured_w")}
+    top |= {key: check(getattr(p, key), lim.model_power_w, key) for key in ("model_w", "model_corrected_w", "window_model_w")}
+    rotors = tuple(dataclasses.replace(
+        r, model_w=check(r.model_w, lim.rotor_power_w, f"rotors.{r.index}.model_w"),
+        esc_power_w=check(r.esc_power_w, limits.OUTPUT_MEASURED_POWER_W, f"rotors.{r.index}.esc_power_w"))
+        for r in p.rotors)
+    if not reasons:
+        return p
+    return dataclasses.replace(p, rotors=rotors, reasons={**p.reasons, **reasons}, **top)

@@ -603,7 +603,7 @@ def vehicles_per_core(tlog: Path, profile, sim_s: float = 20.0, max_n: int = 400
                 e.update(s)
                 if k % every == 0:
                     e.refresh()
-                    e.prediction_from_run()
+                    e.prediction()
         return time.perf_counter() - t0
 
     probe = 5
@@ -651,7 +651,8 @@ def micro_costs(tlog: Path, profile, n_ekf: int = 2000, n_pred: int = 60) -> dic
     preds = []
     for _ in range(n_pred):
         a = time.perf_counter()
-        eng.prediction(force=True)
+        eng.refresh()
+        eng.prediction()
         preds.append(time.perf_counter() - a)
     return {"ekf_step_us": float(np.median(costs) * 1e6), "engine_update_us": float(np.median(upd) * 1e6),
             "prediction_ms": float(np.median(preds) * 1e3), "n_ekf": n_ekf, "n_pred": n_pred,

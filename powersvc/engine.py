@@ -1,14 +1,21 @@
-"""Per-vehicle engine: typed samples in, predictions out. Pure numerics (no MAVLink, no Zenoh).
+"""Per-vehicle engine: typed samples in, records out. Pure numerics (no MAVLink, no Zenoh).
 
-``update(sample)`` runs the cheap part at the sample rate: kinematic filter -> maneuver-aware
-rotor model power -> battery EKF (voltage + power pseudo-measurement) -> power window.
-``prediction()`` runs the expensive part (sigma-point propagation of four scenarios through the
-battery model) at most ``rate_hz`` times per second of vehicle time and caches the record.
+One way in, one way to refresh the forward model, one way out:
 
-The live service splits the two further, so that a record goes out within a few milliseconds of
-the message it reflects: ``refresh()`` runs the forward model on the present state when the link is
-idle, and ``prediction_from_run()`` builds a record of the newest state (time, SoC, power, flags)
-with the time figures of that run (``predicted_from_t_s`` says from which state).
+* ``update(sample)`` (``update_many`` for a block) runs the cheap part at the sample rate:
+  kinematic filter -> maneuver-aware rotor model power -> battery EKF (voltage + power
+  pseudo-measurement) -> power windows.
+* ``refresh()`` runs the expensive part, the battery forward model (sigma-point propagation of the
+  scenarios through the battery model, ``prediction/job.py``), on the present state and keeps it.
+* ``prediction()`` is the record of the present state (time, SoC, power, flags) with the time
+  figures of the kept run (``predicted_from_t_s`` says from which state). The live service refreshes
+  when its link is idle, so that a record goes out within a few milliseconds of the message it
+  reflects (``run_is_current()`` tells it whether the next record needs a run). An engine nobody
+  refreshes runs the model itself at most ``rate_hz`` times per second of vehicle time.
+
+``prediction_job()`` is the same record as a picklable ``PredictionJob`` whose forward model may run
+in another process (a replay's workers): ``job.finish(job.run(warm))``. ``power()`` and ``state()``
+are the typed power and state records (``prediction/record.py``).
 
 Robustness:
 
@@ -40,19 +47,25 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from .config import ServiceConfig
 from .core import limits
 from .core import rotor_model as rm
-from .core.limits import DropCounter, Range
+from .core.limits import DropCounter
 from .core.profile import Profile
 from .core.units import S_PER_H
 from .estimation import pack_state as ps
 from .estimation.battery_ekf import KP, MAX_GAP_S, BatteryEKF
 from .estimation.kinematics import KinematicFilter, states_from_rows
 from .prediction import predictor as pred
-from .prediction.record import (POWER_SCHEMA, STATE_SCHEMA, Band, OutputLimits, Prediction, checked, implausible,
-                                implausible_reason)
-from . import samples as samples_mod  # its REBOOT_BACKSTEP_S, CLOCK_JUMP_S: the one clock detector
+from .prediction.job import (POWER_MODEL_REL_SIGMA, BatteryFigures, ForwardModelInput, ForwardRun, PowerDemand,
+                             PredictionJob, RecordContext, ReturnRoute, Whereabouts, band_covariance, build_scenarios)
+from .prediction.record import (KinematicsState, OutputLimits, PackRestore, PowerRecord, Prediction, RotorPower,
+                                StateRecord, checked_power)
+from . import samples as samples_mod  # its REBOOT_BACKSTEP_S, CLOCK_JUMP_S: the one clock detector's bounds
 from .samples import SegmentClock, TelemetrySample, validated_sample
+
+__all__ = ["REBOOT_VOLTAGE_GATE_SIGMA", "PACK_MIN_V_PER_CELL", "PACK_FULL_MARGIN", "KP_AIRBORNE_SETTLE_S",
+           "KP_MIN_HOVER_POWER_FRACTION", "POWER_MODEL_REL_SIGMA", "EngineConfig", "PredictionJob", "VehicleEngine"]
 
 log = logging.getLogger(__name__)
 
@@ -69,17 +82,15 @@ KP_AIRBORNE_SETTLE_S = 5.0
 #: Without a landed state (some logs), hover-like measured power marks a vehicle carrying itself:
 #: at least this fraction of the model's hover power.
 KP_MIN_HOVER_POWER_FRACTION = 0.6
-#: Relative error of the power model that k_p's variance does not hold: k_p is learned from
-#: samples whose model errors are correlated (one regime at a time), so its sigma shrinks far below
-#: the regime-to-regime error of the model. 6 %: the discrepancy workflow's held-out floor on a
-#: simulator flight with no missing effect (9.3 W RMS at ~160 W, docs/discrepancy.md). Added to the
-#: k_p variance for the prediction bands only (the filter keeps its own).
-POWER_MODEL_REL_SIGMA = 0.06
+#: Pack voltage above full charge the profile still describes: 3 % (sensor tolerance, see PACK_MIN_V_PER_CELL).
 PACK_FULL_MARGIN = 1.03
 
 
 @dataclass(frozen=True)
 class EngineConfig:
+    """The engine's settings (validated on construction; the service's come from its
+    ``ServiceConfig``: ``EngineConfig.of_service``)."""
+
     #: Maximum prediction recompute rate, Hz of vehicle time (the service publishes at 2 Hz).
     rate_hz: float = 2.0
     #: Wall-clock silence after which the record is stale, s.
@@ -87,6 +98,7 @@ class EngineConfig:
     #: Capacity prior when not configured, Ah (None: from the airframe mass, see battery_ekf.capacity_prior).
     capacity_prior_ah: float | None = None
     current_window_s: float = pred.CURRENT_WINDOW_S
+    #: The return's speeds, altitude and home without a mission plan (a plan brings its own).
     cruise_speed_m_s: float = pred.DEFAULT_CRUISE_M_S
     climb_speed_m_s: float = pred.DEFAULT_CLIMB_M_S
     land_speed_m_s: float = pred.DEFAULT_LAND_M_S
@@ -95,15 +107,32 @@ class EngineConfig:
     #: Fixed prediction time step, s (None: adaptive, ~predictor.TARGET_STEPS steps per run).
     prediction_dt_s: float | None = None
 
+    def __post_init__(self) -> None:
+        positive = {"rate_hz": self.rate_hz, "current_window_s": self.current_window_s,
+                    "cruise_speed_m_s": self.cruise_speed_m_s, "climb_speed_m_s": self.climb_speed_m_s,
+                    "land_speed_m_s": self.land_speed_m_s}
+        if self.capacity_prior_ah is not None:
+            positive["capacity_prior_ah"] = self.capacity_prior_ah
+        if self.prediction_dt_s is not None:
+            positive["prediction_dt_s"] = self.prediction_dt_s
+        for name, v in positive.items():
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"EngineConfig.{name} must be finite and > 0, got {v!r}")
+        if not self.stale_after_s >= 0:
+            raise ValueError(f"EngineConfig.stale_after_s must be >= 0, got {self.stale_after_s!r}")
+        if len(self.home_ned_m) != 3 or not all(math.isfinite(c) for c in self.home_ned_m):
+            raise ValueError(f"EngineConfig.home_ned_m must be three finite coordinates, got {self.home_ned_m!r}")
+
     @classmethod
-    def from_any(cls, config: Any) -> "EngineConfig":
-        """Accept an EngineConfig, None, or any object with matching attributes (ServiceConfig)."""
-        if config is None:
-            return cls()
-        if isinstance(config, cls):
-            return config
-        kw = {f.name: getattr(config, f.name) for f in dataclasses.fields(cls) if hasattr(config, f.name)}
-        return cls(**kw)
+    def of_service(cls, config: ServiceConfig) -> "EngineConfig":
+        """The service's engine settings: its record rate and stale time, the rest at their defaults."""
+        return cls(rate_hz=config.rate_hz, stale_after_s=config.stale_after_s)
+
+    def return_route(self) -> ReturnRoute:
+        """The return without a mission plan: to ``home_ned_m`` (its ground) at these speeds."""
+        return ReturnRoute(home_ned_m=self.home_ned_m, ground_down_m=self.home_ned_m[2], return_alt_m=self.return_alt_m,
+                           cruise_speed_m_s=self.cruise_speed_m_s, climb_speed_m_s=self.climb_speed_m_s,
+                           land_speed_m_s=self.land_speed_m_s)
 
 
 def _tuple(x, n=None) -> np.ndarray:
@@ -115,76 +144,13 @@ def _tuple(x, n=None) -> np.ndarray:
 _HOVER_LEG = pred.Legs(np.ones(1), np.zeros(1), np.zeros(1), np.zeros(1))
 
 
-@dataclass(frozen=True)
-class PredictionJob:
-    """The battery forward-model run of one prediction (see ``VehicleEngine.prediction_job``):
-    picklable, so it can run in another process."""
-
-    vehicle: str
-    params: Any
-    x: np.ndarray
-    P: np.ndarray
-    scenarios: tuple
-    dt_s: float | None
-    t_s: float
-    ctx: dict
-
-    def run(self, warm: "pred.WarmStart | None" = None) -> dict:
-        return pred.predict_scenarios(self.params, self.x, self.P, list(self.scenarios), dt_s=self.dt_s, warm=warm,
-                                      t_s=self.t_s)[0]
-
-    def finish(self, results: dict, run_t_s: float | None = None) -> Prediction:
-        """The Prediction from the results of ``predict_scenarios``: on this job, or (``run_t_s``: the
-        engine time of its state) on an earlier job of the same vehicle. Then only the scenarios this
-        job has are reported (a mission completed since has none), and one the run lacked is unknown."""
-        c = self.ctx
-        reasons, flags, converged, kp, common = dict(c["reasons"]), list(c["flags"]), c["converged"], c["kp"], c["common"]
-        if run_t_s is None:
-            run_t_s = self.t_s
-        else:
-            names = {sc.name for sc in self.scenarios}
-            for name in names - results.keys():
-                reasons[name] = "not computed yet (in the next prediction)"
-            results = {k: r for k, r in results.items() if k in names}
-        bands: dict[str, Band] = {}
-        for name in ("hover", "current", "mission"):
-            if name in results:
-                bands[name] = results[name].time_to_cutoff
-                if not bands[name].known and results[name].reason == "max_time":
-                    reasons[name] = f"beyond the prediction horizon ({pred.MAX_HORIZON_S / 3600:.0f} h)"
-        ret_s = ret_wh = math.nan
-        if "return" in results:
-            r = results["return"]
-            bands["return"] = r.after_end_s
-            ret_s = r.after_end_s.p50
-            ret_wh = r.energy_left_at_end_wh.p50
-            if r.after_end_s.p05 < 0:
-                flags.append("return_at_risk" if ret_s >= 0 else "return_infeasible")
-        m_end = m_left = m_after = math.nan
-        if "mission" in results:
-            r = results["mission"]
-            m_end, m_left, m_after = r.end_s, r.energy_left_at_end_wh.p50, r.after_end_s.p50
-            if m_after < 0:
-                flags.append("mission_infeasible")
-        energy = results["current"].energy_to_cutoff_wh.p50
-        if not c["capacity_configured"] and not converged:
-            energy = math.nan
-            reasons["energy_remaining_wh"] = "capacity not configured and not yet estimated"
-        return checked(Prediction(
-            converged=converged, soc=c["soc"], soc_sigma=c["soc_sigma"], energy_remaining_wh=energy,
-            time_remaining_s=bands, return_margin_s=ret_s, return_margin_wh=ret_wh,
-            mission_end_s=m_end, mission_energy_left_wh=m_left, reasons=reasons, flags=tuple(flags),
-            power_model_corrected_w=kp * c["model_w"], k_p=kp, capacity_ah=c["capacity_ah"],
-            capacity_sigma_ah=c["capacity_sigma_ah"], r0_ohm=c["r0_ohm"], mission_after_end_s=m_after,
-            predicted_from_t_s=run_t_s, **common), c["limits"])
-
-
 class VehicleEngine:
-    def __init__(self, profile: Profile, *, vehicle: str = "1", capacity_configured: bool = True, config: Any = None):
+    def __init__(self, profile: Profile, *, vehicle: str = "1", capacity_configured: bool = True,
+                 config: EngineConfig | None = None):
         self.profile = profile
         self.vehicle = str(vehicle)
         self.capacity_configured = capacity_configured
-        self.config = EngineConfig.from_any(config)
+        self.config = config if config is not None else EngineConfig()
         eff = profile.effects
         r0_scale = eff.get("battery_resistance", "r0_scale") if eff.is_on("battery_resistance") else 1.0
         self.ekf = BatteryEKF(profile.battery, capacity_configured=capacity_configured,
@@ -225,15 +191,16 @@ class VehicleEngine:
         self._rotor_omega = np.zeros(0)
         self._saturated = False
         self._model_source = "none"
-        self._cache: Prediction | None = None
+        self._cache: Prediction | None = None   # the record of the engine's own runs (no refresh(): at rate_hz)
         self._cache_t = -math.inf
         self._leg_power = pred.LegPowerCache(profile)
         self._warm = pred.WarmStart()
         self._warned_nonfinite = False
-        self._run: dict | None = None      # results of the last refresh() (None: none, or nothing to run)
-        self._run_t = math.nan             # engine time of the state it ran from
+        self._run: ForwardRun | None = None  # the kept run of the last refresh() (None: none, or nothing to run)
+        self._run_t = math.nan             # engine time of the state it ran from (NaN: no refresh() kept)
         self._state_gen = 0                # +1 per sample consumed, reboot, mission change
         self._run_gen = -1                 # _state_gen of the state the kept run is from
+        self._record_gen = -1              # _state_gen of the last record (prediction())
         # Pack state across restarts (offer_pack_state): the candidate waits for the first plausible voltage.
         self._pack_candidate: ps.PackState | None = None
         self._pack_candidate_age_s = math.nan
@@ -256,8 +223,7 @@ class VehicleEngine:
         if self._run is not None:
             # another plan's: "not computed yet" until the next run (the return legs use the plan's home,
             # ground, return altitude and speeds too)
-            self._run.pop("mission", None)
-            self._run.pop("return", None)
+            self._run = self._run.without(("mission", "return"))
         self._state_gen += 1                # and the kept run is no longer on the present state
 
     def _new_segment(self, sample: TelemetrySample, t_vehicle: float) -> str | None:
@@ -465,145 +431,46 @@ class VehicleEngine:
     def _stale(self) -> bool:
         return math.isfinite(self._wall_last) and (time.monotonic() - self._wall_last) > self.config.stale_after_s
 
-    def prediction(self, *, force: bool = False) -> Prediction:
-        """The latest prediction; recomputed at most ``rate_hz`` per second of vehicle time."""
+    def refresh(self) -> None:
+        """Run the battery forward model on the present state now and keep its results for the
+        records that follow (``prediction()``). The live service calls it when its link is idle;
+        ``refresh()`` then ``prediction()`` is a record computed on its own state."""
+        job = self.prediction_job()
+        self._run_t, self._run_gen = self._t_engine, self._state_gen
+        self._run = job.run(self._warm)  # None: nothing to run (no battery data)
+
+    def prediction(self) -> Prediction:
+        """The record of the present state (t_s, SoC, measured and model power, flags).
+
+        Its forward-model figures (time remaining, energy remaining, return, mission) come from the
+        last ``refresh()``, which may be from an earlier state (``predicted_from_t_s`` says which);
+        without a usable one (none kept, or one on an earlier state that ``predicted_from_t_s`` could
+        not tell from this one) the model runs first and that run is kept. An engine nobody refreshes
+        (no ``refresh()`` since the start or the last clock segment) runs the model itself, at most
+        ``rate_hz`` times per second of vehicle time, and gives the same record in between."""
         stale = self._stale()
-        if (not force and self._cache is not None and math.isfinite(self._t_engine)
-                and self._t_engine - self._cache_t < 1.0 / self.config.rate_hz):
-            return self._cache if self._cache.stale == stale else dataclasses.replace(self._cache, stale=stale)
-        p = self._compute_prediction(stale)
-        self._cache = p
-        self._cache_t = self._t_engine
+        p = self._record_from_run(stale) if math.isfinite(self._run_t) else self._record_at_rate(stale)
+        self._record_gen = self._state_gen
         return p
 
-    def _compute_prediction(self, stale: bool) -> Prediction:
+    def _record_from_run(self, stale: bool) -> Prediction:
         job = self.prediction_job(stale)
-        if isinstance(job, Prediction):
-            return job
-        return self.finish_prediction(job, job.run(self._warm))
+        if not job.needs_run:
+            return job.finish()
+        if self._run is None or (self._run_gen != self._state_gen and not self._run_t < job.t_s):
+            # no run, or one on an earlier state that predicted_from_t_s could not tell from this one
+            self._run, self._run_t, self._run_gen = job.run(self._warm), job.t_s, self._state_gen
+        return job.finish(self._run)
 
-    def prediction_job(self, stale: bool | None = None) -> "Prediction | PredictionJob":
-        """The prediction up to the battery forward model: a finished Prediction when there is
-        nothing to run (no battery data yet), else the job for ``predictor.predict_scenarios`` with
-        everything ``finish_prediction`` needs captured now (the engine may move on meanwhile: a
-        replay runs the jobs in another process). ``prediction()`` is job + run + finish."""
-        if stale is None:
-            stale = self._stale()
-        s = self._last
-        t = self._t_engine if math.isfinite(self._t_engine) else math.nan
-        reasons: dict[str, str] = {}
-        flags: list[str] = []
-        p_meas = s.power_w if s is not None else math.nan
-        if not math.isfinite(p_meas):
-            reasons["power_w.measured"] = "no voltage or current reported"
-        if not math.isfinite(self._model_w):
-            reasons["power_w.model"] = self._model_source if self._model_source != "none" else "no sample yet"
-        if self._model_source == "steady_state_fallback":
-            flags.append("model_power_from_hover_no_velocity")
-        if self._saturated:
-            flags.append("rotor_saturation")
-        flags.extend(sorted(f"kinematics:{f}" for f in self._last_kin_flags))
-        ekf = self.ekf
-        common = dict(t_s=t, vehicle=self.vehicle, power_measured_w=p_meas, power_model_w=self._model_w,
-                      rotor_power_w=tuple(float(x) for x in self._rotor_w), stale=stale)
-        if not ekf.initialized:
-            reasons["time_remaining_s"] = "no battery voltage yet"
-            if math.isfinite(self._implausible_v):
-                lo, hi = self._pack_v_range
-                b = self.profile.battery
-                reasons["time_remaining_s"] = (f"voltage {self._implausible_v:.1f} V does not fit the profile's "
-                                               f"{b.cells_series}S {b.chemistry} pack ({lo:.1f}-{hi:.1f} V): "
-                                               "wrong profile or cell count")
-                flags.append("pack_voltage_mismatch")
-            return checked(Prediction(converged=False, soc=math.nan, soc_sigma=math.nan, energy_remaining_wh=math.nan,
-                                      time_remaining_s={}, reasons=reasons, flags=tuple(flags + ["not_converged"]),
-                                      **common), self.output_limits)
-        converged = ekf.converged
-        if not converged:
-            flags.append("not_converged")
-        if self.pack_restore == ps.RestoreKind.FULL:
-            flags.append("pack_state_restored")
-        elif self.pack_restore == ps.RestoreKind.PRIOR:
-            flags.append("pack_prior_restored")
-        if not self.capacity_configured:
-            flags.append("capacity_estimated")
-        x = ekf.x
-        P = ekf.P
-        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(P))):
-            # A numerical failure of the filter: no prediction from it (unknown, not a made-up time).
-            if not self._warned_nonfinite:
-                log.warning("vehicle %s: battery filter state is not finite; no time remaining until it recovers",
-                            self.vehicle)
-                self._warned_nonfinite = True
-            reasons["time_remaining_s"] = "battery filter state is not finite"
-            return checked(Prediction(
-                converged=False, soc=math.nan, soc_sigma=math.nan, energy_remaining_wh=math.nan,
-                time_remaining_s={}, reasons=reasons,
-                flags=tuple(flags + ["filter_not_finite"] + [f for f in ("not_converged",) if f not in flags]),
-                **common), self.output_limits)
-        self._warned_nonfinite = False
-        kp = float(x[4])
-        alt = s.alt_amsl_m if s is not None else math.nan
-        hover_w = self._hover_model_w(alt)
+    def _record_at_rate(self, stale: bool) -> Prediction:
+        c = self._cache
+        if c is not None and math.isfinite(self._t_engine) and self._t_engine - self._cache_t < 1.0 / self.config.rate_hz:
+            return c if c.stale == stale else dataclasses.replace(c, stale=stale)
+        job = self.prediction_job(stale)
+        self._cache, self._cache_t = job.finish(job.run(self._warm)), self._t_engine
+        return self._cache
 
-        # current: window mean of the maneuver-aware model power; else measured power / k_p.
-        cur_w = self.model_window.mean_w
-        if not math.isfinite(cur_w):
-            m = self.measured_window.mean_w
-            if math.isfinite(m) and m > 0:
-                cur_w = m / kp
-                flags.append("current_from_measured_power")
-            else:
-                cur_w = hover_w
-                flags.append("current_from_hover_power")
-        cur_peak_w = self.peak_window.sustained_peak_w() / kp if len(self.peak_window) else math.nan
-        scenarios = [pred.Scenario("hover", np.zeros(0), np.zeros(0), hover_w),
-                     pred.Scenario("current", np.zeros(0), np.zeros(0), cur_w, cur_peak_w)]
-
-        pos = np.asarray(s.pos_ned_m, dtype=float) if s is not None else np.full(3, np.nan)
-        cfg = self.config
-        plan = self.plan
-        if plan is None:
-            reasons["mission"] = "no mission"
-        elif not np.all(np.isfinite(pos)):
-            reasons["mission"] = "position unknown"
-        else:
-            legs = pred.mission_legs(plan, pos, s.mission_seq)
-            if len(legs.duration_s) == 0:
-                reasons["mission"] = "mission complete"
-            else:
-                pw = self._leg_power.power_w(legs, alt)
-                scenarios.append(pred.Scenario("mission", legs.duration_s, pw, cur_w))
-        if not np.all(np.isfinite(pos)):
-            reasons["return"] = "position unknown"
-        else:
-            src = plan if plan is not None else cfg
-            home = plan.home_ned_m if plan is not None else cfg.home_ned_m
-            ground = plan.ground_down_m if plan is not None else home[2]
-            ret_alt = plan.return_alt_m if plan is not None else cfg.return_alt_m
-            cruise = getattr(src, "cruise_speed_m_s")
-            legs = pred.return_legs(pos, home_ned_m=home, ground_down_m=ground, cruise_m_s=cruise,
-                                    climb_m_s=getattr(src, "climb_speed_m_s"), land_m_s=getattr(src, "land_speed_m_s"),
-                                    return_alt_m=ret_alt)
-            if len(legs.duration_s) == 0:
-                legs = pred.Legs(np.array([1e-3]), np.zeros(1), np.zeros(1), np.zeros(1))  # at home, on the ground
-            pw = self._leg_power.power_w(legs, alt)
-            scenarios.append(pred.Scenario("return", legs.duration_s, pw, hover_w))
-
-        P = P.copy()
-        P[KP, KP] += (POWER_MODEL_REL_SIGMA * kp) ** 2
-        ctx = dict(reasons=reasons, flags=flags, converged=converged, kp=kp, common=common, soc=ekf.soc,
-                   soc_sigma=ekf.soc_sigma, capacity_ah=ekf.capacity_ah, capacity_sigma_ah=ekf.sigma(3),
-                   r0_ohm=ekf.r0_ohm, model_w=self._model_w, capacity_configured=self.capacity_configured,
-                   limits=self.output_limits)
-        return PredictionJob(self.vehicle, ekf.params, np.array(x, dtype=float), P, tuple(scenarios),
-                             cfg.prediction_dt_s, t, ctx)
-
-    def finish_prediction(self, job: "PredictionJob", results: dict) -> Prediction:
-        """The Prediction of a job from the results of ``predict_scenarios`` on it."""
-        return job.finish(results)
-
-    # ------------------------------------------------------------------ pipelined output (live service)
+    # ------------------------------------------------------------------ the kept run
     @property
     def state_gen(self) -> int:
         """Generation of the present state: +1 per sample consumed and per mission change (engine time
@@ -620,97 +487,134 @@ class VehicleEngine:
         """Engine time of the state the last ``refresh()`` ran from (NaN before the first)."""
         return self._run_t
 
-    def refresh(self) -> None:
-        """Run the battery forward model on the present state now and keep its results, for the
-        records ``prediction_from_run()`` builds. The service calls it when its link is idle."""
-        job = self.prediction_job()
-        self._run_t, self._run_gen = self._t_engine, self._state_gen
-        self._run = None if isinstance(job, Prediction) else job.run(self._warm)
+    def run_is_current(self) -> bool:
+        """Whether the next record needs no run of its own: the kept run was made since the last
+        record (``prediction()``) on an earlier state it can be told from, or on the present state."""
+        g = self.run_gen
+        return g >= 0 and (g == self._state_gen or (g > self._record_gen and self._run_t < self._t_engine))
 
-    def prediction_from_run(self, stale: bool | None = None) -> Prediction:
-        """A record of the present state (t_s, SoC, measured and model power, flags) with the time
-        figures (time remaining, energy remaining, return, mission) of the last ``refresh()``, which
-        may be from an earlier state: ``predicted_from_t_s`` says which. Without a usable run (none
-        yet, or the last had no battery data) it runs the forward model first."""
-        job = self.prediction_job(stale)
-        if isinstance(job, Prediction):
-            return job
-        if self._run is None or (self._run_gen != self._state_gen and not self._run_t < job.t_s):
-            # no run, or one on an earlier state that predicted_from_t_s could not tell from this one
-            self._run, self._run_t, self._run_gen = job.run(self._warm), job.t_s, self._state_gen
-        return job.finish(self._run, run_t_s=self._run_t)
+    # ------------------------------------------------------------------ the job of a record
+    def prediction_job(self, stale: bool | None = None) -> PredictionJob:
+        """The record of the present state up to the battery forward model, everything it needs
+        captured now (the engine may move on meanwhile: a replay runs the jobs in other processes):
+        ``job.finish(job.run(warm))`` is the record ``refresh()`` then ``prediction()`` would give."""
+        if stale is None:
+            stale = self._stale()
+        reasons, flags = self._power_notes()
+        context = RecordContext(
+            t_s=self._t_engine, vehicle=self.vehicle, power_measured_w=self._measured_w(), power_model_w=self._model_w,
+            rotor_power_w=tuple(float(x) for x in self._rotor_w), stale=stale, limits=self.output_limits)
+        ekf = self.ekf
+        if not ekf.initialized:
+            return PredictionJob(self._no_battery_context(context, reasons, flags))
+        flags.extend(self._battery_flags())
+        x, P = ekf.x, ekf.P
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(P))):
+            return PredictionJob(self._filter_not_finite_context(context, reasons, flags))
+        self._warned_nonfinite = False
+        kp = float(x[KP])
+        s = self._last
+        where = Whereabouts(np.asarray(s.pos_ned_m, dtype=float) if s is not None else np.full(3, np.nan),
+                            alt_amsl_m=s.alt_amsl_m if s is not None else math.nan,
+                            mission_seq=s.mission_seq if s is not None else -1)
+        demand = PowerDemand.from_windows(hover_w=self._hover_model_w(where.alt_amsl_m), model_window=self.model_window,
+                                          measured_window=self.measured_window, peak_window=self.peak_window, k_p=kp)
+        if demand.fallback_flag is not None:
+            flags.append(demand.fallback_flag)
+        route = ReturnRoute.of_plan(self.plan) if self.plan is not None else self.config.return_route()
+        built = build_scenarios(demand, where, self.plan, route, self._leg_power)
+        reasons.update(built.reasons)
+        battery = BatteryFigures(converged=ekf.converged, k_p=kp, soc=ekf.soc, soc_sigma=ekf.soc_sigma,
+                                 capacity_ah=ekf.capacity_ah, capacity_sigma_ah=ekf.sigma(3), r0_ohm=ekf.r0_ohm,
+                                 capacity_configured=self.capacity_configured)
+        forward = ForwardModelInput(ekf.params, np.array(x, dtype=float), band_covariance(P, kp), built.scenarios,
+                                    pred.RunOptions(dt_s=self.config.prediction_dt_s), self._t_engine)
+        return PredictionJob(dataclasses.replace(context, reasons=reasons, flags=tuple(flags), battery=battery), forward)
 
-    def power(self) -> dict:
+    def _measured_w(self) -> float:
+        return self._last.power_w if self._last is not None else math.nan
+
+    def _power_notes(self) -> tuple[dict[str, str], list[str]]:
+        """Reasons and flags of the power figures and the kinematics, in the record's order."""
+        reasons: dict[str, str] = {}
+        flags: list[str] = []
+        if not math.isfinite(self._measured_w()):
+            reasons["power_w.measured"] = "no voltage or current reported"
+        if not math.isfinite(self._model_w):
+            reasons["power_w.model"] = self._model_source if self._model_source != "none" else "no sample yet"
+        if self._model_source == "steady_state_fallback":
+            flags.append("model_power_from_hover_no_velocity")
+        if self._saturated:
+            flags.append("rotor_saturation")
+        flags.extend(sorted(f"kinematics:{f}" for f in self._last_kin_flags))
+        return reasons, flags
+
+    def _battery_flags(self) -> list[str]:
+        flags = [] if self.ekf.converged else ["not_converged"]
+        if self.pack_restore == ps.RestoreKind.FULL:
+            flags.append("pack_state_restored")
+        elif self.pack_restore == ps.RestoreKind.PRIOR:
+            flags.append("pack_prior_restored")
+        if not self.capacity_configured:
+            flags.append("capacity_estimated")
+        return flags
+
+    def _no_battery_context(self, context: RecordContext, reasons: dict[str, str], flags: list[str]) -> RecordContext:
+        """No battery voltage yet (or none this pack can have): no SoC, no time remaining, and why."""
+        reasons["time_remaining_s"] = "no battery voltage yet"
+        if math.isfinite(self._implausible_v):
+            lo, hi = self._pack_v_range
+            b = self.profile.battery
+            reasons["time_remaining_s"] = (f"voltage {self._implausible_v:.1f} V does not fit the profile's "
+                                           f"{b.cells_series}S {b.chemistry} pack ({lo:.1f}-{hi:.1f} V): "
+                                           "wrong profile or cell count")
+            flags.append("pack_voltage_mismatch")
+        return dataclasses.replace(context, reasons=reasons, flags=tuple(flags + ["not_converged"]))
+
+    def _filter_not_finite_context(self, context: RecordContext, reasons: dict[str, str],
+                                   flags: list[str]) -> RecordContext:
+        """A numerical failure of the battery filter: no prediction from it (unknown, not a made-up time)."""
+        if not self._warned_nonfinite:
+            log.warning("vehicle %s: battery filter state is not finite; no time remaining until it recovers",
+                        self.vehicle)
+            self._warned_nonfinite = True
+        reasons["time_remaining_s"] = "battery filter state is not finite"
+        flags = flags + ["filter_not_finite"] + [f for f in ("not_converged",) if f not in flags]
+        return dataclasses.replace(context, reasons=reasons, flags=tuple(flags))
+
+    # ------------------------------------------------------------------ power and state records
+    def power(self) -> PowerRecord:
         """Measured vs model power, per rotor, with ESC telemetry side by side where reported."""
         s = self._last
         n = self.profile.n_rotors
         esc_i = _tuple(s.esc_current_a, n) if s is not None and len(s.esc_current_a) == n else np.full(n, np.nan)
         esc_v = _tuple(s.esc_voltage_v, n) if s is not None and len(s.esc_voltage_v) == n else np.full(n, np.nan)
         esc_rpm = _tuple(s.esc_rpm, n) if s is not None and len(s.esc_rpm) == n else np.full(n, np.nan)
+
+        def at(a: np.ndarray, k: int) -> float:
+            return float(a[k]) if k < len(a) else math.nan
+
+        rotors = tuple(RotorPower(
+            index=k, model_w=at(self._rotor_w, k), model_current_a=at(self._rotor_current_a, k),
+            model_voltage_v=at(self._rotor_voltage_v, k), model_omega_rad_s=at(self._rotor_omega, k),
+            esc_current_a=float(esc_i[k]), esc_voltage_v=float(esc_v[k]), esc_power_w=float(esc_i[k] * esc_v[k]),
+            esc_rpm=float(esc_rpm[k])) for k in range(n))
         kp = self.ekf.k_p
-        rotors = []
-        for k in range(n):
-            def at(a, k=k):
-                return float(a[k]) if k < len(a) else math.nan
-            rotors.append({
-                "index": k,
-                "model_w": at(self._rotor_w),
-                "model_current_a": at(self._rotor_current_a),
-                "model_voltage_v": at(self._rotor_voltage_v),
-                "model_omega_rad_s": at(self._rotor_omega),
-                "esc_current_a": float(esc_i[k]),
-                "esc_voltage_v": float(esc_v[k]),
-                "esc_power_w": float(esc_i[k] * esc_v[k]),
-                "esc_rpm": float(esc_rpm[k]),
-            })
-        out = {
-            "schema": POWER_SCHEMA,
-            "t_s": self._t_engine,
-            "vehicle": self.vehicle,
-            "measured_w": s.power_w if s is not None else math.nan,
-            "model_w": self._model_w,
-            "model_corrected_w": kp * self._model_w,
-            "k_p": kp,
-            "model_source": self._model_source,
-            "window_model_w": self.model_window.mean_w,
-            "window_measured_w": self.measured_window.mean_w,
-            "rotors": rotors,
-        }
-        return self._checked_power(out)
+        return checked_power(PowerRecord(
+            t_s=self._t_engine, vehicle=self.vehicle, measured_w=self._measured_w(), model_w=self._model_w,
+            model_corrected_w=kp * self._model_w, k_p=kp, model_source=self._model_source,
+            window_model_w=self.model_window.mean_w, window_measured_w=self.measured_window.mean_w,
+            rotors=rotors), self.output_limits)
 
-    def _checked_power(self, out: dict) -> dict:
-        """The power record with implausible figures unknown (NaN) and why, under ``reasons``
-        (the same plausible ranges as the prediction record)."""
-        lim = self.output_limits
-        reasons: dict[str, str] = {}
-
-        def check(d: dict, key: str, rng: Range, path: str) -> None:
-            if implausible(d[key], rng):
-                reasons[path] = implausible_reason(d[key], rng)
-                d[key] = math.nan
-
-        for key in ("measured_w", "window_measured_w"):
-            check(out, key, limits.OUTPUT_MEASURED_POWER_W, key)
-        for key in ("model_w", "model_corrected_w", "window_model_w"):
-            check(out, key, lim.model_power_w, key)
-        for r in out["rotors"]:
-            check(r, "model_w", lim.rotor_power_w, f"rotors.{r['index']}.model_w")
-            check(r, "esc_power_w", limits.OUTPUT_MEASURED_POWER_W, f"rotors.{r['index']}.esc_power_w")
-        if reasons:
-            out["reasons"] = reasons
-        return out
-
-    def state(self) -> dict:
+    def state(self) -> StateRecord:
         """Filter state, covariance, sigmas and counters."""
-        out = {"schema": STATE_SCHEMA, "t_s": self._t_engine, "vehicle": self.vehicle,
-               "battery": self.ekf.snapshot(),
-               "kinematics": {"vel_ned_m_s": self.kin.vel_ned_m_s.tolist(), "acc_ned_m_s2": self.kin.acc_ned_m_s2.tolist(),
-                              "flags": sorted(self._last_kin_flags), "resets": self.kin.resets},
-               "counters": dict(self.counters),
-               "drops": dict(self.drops.counts),
-               "pack_state": {"restored": self.pack_restore, "reason": self.pack_restore_reason},
-               "mission": None if self.plan is None else {"waypoints": len(self.plan.waypoints)}}
-        return out
+        kin = KinematicsState(vel_ned_m_s=tuple(self.kin.vel_ned_m_s.tolist()),
+                              acc_ned_m_s2=tuple(self.kin.acc_ned_m_s2.tolist()),
+                              flags=tuple(sorted(self._last_kin_flags)), resets=self.kin.resets)
+        return StateRecord(t_s=self._t_engine, vehicle=self.vehicle, battery=self.ekf.snapshot(), kinematics=kin,
+                           counters=dict(self.counters), drops=dict(self.drops.counts),
+                           pack_state=PackRestore(self.pack_restore, self.pack_restore_reason),
+                           mission_waypoints=None if self.plan is None else len(self.plan.waypoints))
 
     # ------------------------------------------------------------------ pack state across restarts
     def _voltage_continuous(self, voltage_v: float, current_a: float) -> bool:

@@ -132,7 +132,9 @@ def test_forged_time_is_a_segment_and_the_battery_filter_survives_it(counting_en
 
     ref = engine_mod.VehicleEngine(load_profile(PROFILE))
     ref.update_many(clean)
-    p, q = e.prediction(force=True), ref.prediction(force=True)
+    e.refresh()
+    ref.refresh()
+    p, q = e.prediction(), ref.prediction()
     assert p.soc == pytest.approx(q.soc, abs=0.01)     # the good vehicle's SoC is not lost
     hover, hover_ref = p.time_remaining_s["hover"].p50, q.time_remaining_s["hover"].p50
     assert hover > 300.0 and hover == pytest.approx(hover_ref, rel=0.05)

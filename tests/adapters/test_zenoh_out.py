@@ -37,7 +37,8 @@ def wait_for(cond, timeout_s: float = WAIT_S, step_s: float = 0.02) -> bool:
 
 
 def engine_records(vehicle: str = "7"):
-    """(power, state) dicts from a real VehicleEngine fed a steady hover (not hand-made dicts)."""
+    """(power, state) dicts (``as_dict``: what the service publishes) from a real VehicleEngine fed a steady
+    hover (not hand-made dicts)."""
     from powersvc.engine import VehicleEngine
     from powersvc.samples import TelemetrySample
 
@@ -45,7 +46,7 @@ def engine_records(vehicle: str = "7"):
     for i in range(30):
         eng.update(TelemetrySample(t_s=0.1 * i, vehicle=vehicle, voltage_v=16.2, current_a=12.0, vel_ned_m_s=(0, 0, 0),
                                    q_wxyz=(1.0, 0.0, 0.0, 0.0), armed=True, in_air=True))
-    return eng.power(), eng.state()
+    return eng.power().as_dict(), eng.state().as_dict()
 
 
 def make_prediction(t_s: float = 12.5, vehicle: str = "1", **kw) -> Prediction:

@@ -106,9 +106,10 @@ def test_restart_mid_flight_restores_everything_and_goes_on(flight, saved):
     assert abs(e.ekf.soc - flight.soc[CUT + 99]) < 3 * e.ekf.soc_sigma + 0.01
     # t_s goes on from the saved engine time (same vehicle clock), not from 0
     assert e.t_s == pytest.approx(ref.t_s)
-    p = e.prediction(force=True)
+    e.refresh()
+    p = e.prediction()
     assert "pack_state_restored" in p.flags and p.converged == ref.ekf.converged
-    assert e.state()["pack_state"]["restored"] == "full"
+    assert e.state().pack_state.restored == "full"
 
 
 def test_a_new_full_pack_after_a_reboot_is_not_the_old_one(saved):
@@ -127,7 +128,8 @@ def test_a_new_full_pack_after_a_reboot_is_not_the_old_one(saved):
     assert e.ekf.r0_ohm == fresh.ekf.r0_ohm
     assert e.ekf.k_p == pytest.approx(st.k_p)
     assert e.t_s == pytest.approx(0.1)               # another boot: the engine clock starts again
-    p = e.prediction(force=True)
+    e.refresh()
+    p = e.prediction()
     assert "pack_prior_restored" in p.flags and "pack_state_restored" not in p.flags
 
 

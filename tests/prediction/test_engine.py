@@ -64,7 +64,8 @@ def test_all_nan_samples_give_unknown_with_reasons():
     e = engine()
     for k in range(20):
         e.update(TelemetrySample(t_s=k * 0.1))
-    p = e.prediction(force=True)
+    e.refresh()
+    p = e.prediction()
     assert p.converged is False
     assert math.isnan(p.soc) and not p.time_remaining_s
     assert "time_remaining_s" in p.reasons and "power_w.measured" in p.reasons
@@ -84,9 +85,10 @@ def test_no_velocity_falls_back_to_hover_power_with_flag(short_flight):
     e = engine()
     for s in short_flight.samples[:300]:
         e.update(dataclasses.replace(s, vel_ned_m_s=(math.nan,) * 3))
-    p = e.prediction(force=True)
+    e.refresh()
+    p = e.prediction()
     assert "model_power_from_hover_no_velocity" in p.flags
-    assert p.power_model_w == pytest.approx(e.power()["model_w"])
+    assert p.power_model_w == pytest.approx(e.power().model_w)
     assert p.time_remaining_s["hover"].known
 
 
@@ -134,13 +136,13 @@ def test_power_side_by_side_with_esc(short_flight):
     for s in short_flight.samples[:100]:
         e.update(s)
     pw = e.power()
-    assert len(pw["rotors"]) == 4 and all(math.isnan(r["esc_current_a"]) for r in pw["rotors"])
+    assert len(pw.rotors) == 4 and all(math.isnan(r.esc_current_a) for r in pw.rotors)
     s = dataclasses.replace(short_flight.samples[100], esc_current_a=(2.0, 2.1, 2.2, 2.3), esc_voltage_v=(15.0,) * 4)
     e.update(s)
     pw = e.power()
-    assert pw["rotors"][1]["esc_power_w"] == pytest.approx(2.1 * 15.0)
-    assert sum(r["model_w"] for r in pw["rotors"]) == pytest.approx(pw["model_w"], rel=1e-9)
-    assert pw["measured_w"] == pytest.approx(s.voltage_v * s.current_a)
+    assert pw.rotors[1].esc_power_w == pytest.approx(2.1 * 15.0)
+    assert sum(r.model_w for r in pw.rotors) == pytest.approx(pw.model_w, rel=1e-9)
+    assert pw.measured_w == pytest.approx(s.voltage_v * s.current_a)
 
 
 def test_state_dict_has_covariance(short_flight):
@@ -148,12 +150,13 @@ def test_state_dict_has_covariance(short_flight):
     for s in short_flight.samples[:200]:
         e.update(s)
     st = e.state()
-    b = st["battery"]
+    b = st.battery
     P = np.array(b["covariance"])
     assert P.shape == (5, 5) and np.allclose(P, P.T)
     assert b["capacity_configured"] is False and b["capacity_ah_sigma"] > 0
-    assert st["counters"]["samples"] == 200
-    p = e.prediction(force=True)
+    assert st.counters["samples"] == 200
+    e.refresh()
+    p = e.prediction()
     assert "capacity_estimated" in p.flags
 
 
@@ -161,8 +164,9 @@ def test_on_ground_has_no_model_power(short_flight):
     e = engine()
     for s in short_flight.samples[:20]:   # first 5 s are disarmed on the ground
         e.update(s)
-    assert math.isnan(e.power()["model_w"])
-    assert e.prediction(force=True).reasons["power_w.model"] == "on_ground"
+    assert math.isnan(e.power().model_w)
+    e.refresh()
+    assert e.prediction().reasons["power_w.model"] == "on_ground"
 
 
 def test_garbage_values_do_not_crash():
@@ -183,8 +187,10 @@ def test_stale_flag_from_wall_clock(short_flight):
     for e in (fresh, stale):
         for x in short_flight.samples[:50]:
             e.update(x)
-    assert fresh.prediction(force=True).stale is False
-    assert stale.prediction(force=True).stale is True
+    fresh.refresh()
+    assert fresh.prediction().stale is False
+    stale.refresh()
+    assert stale.prediction().stale is True
 
 
 def test_pack_voltage_of_another_cell_count_is_reported_not_filtered():
@@ -192,7 +198,8 @@ def test_pack_voltage_of_another_cell_count_is_reported_not_filtered():
     eng = VehicleEngine(load_profile("generic-1500"), vehicle="1")
     for k in range(50):
         eng.update(TelemetrySample(t_s=0.2 * k, voltage_v=30.5 - 0.01 * k, current_a=18.0))
-    p = eng.prediction(force=True)
+    eng.refresh()
+    p = eng.prediction()
     assert "pack_voltage_mismatch" in p.flags
     assert "4S" in p.reasons["time_remaining_s"] and "30." in p.reasons["time_remaining_s"]
     assert math.isnan(p.soc)
@@ -259,8 +266,10 @@ def test_update_many_equals_update_one_by_one(short_flight):
     assert one.counters == many.counters and one.counters["reboots"] == 1
     np.testing.assert_allclose(one.ekf.P, many.ekf.P, rtol=1e-10, atol=1e-18)
     # Batched and single-sample numpy paths may differ in the last bit (summation order): 1e-12.
-    np.testing.assert_allclose([r["model_w"] for r in one.power()["rotors"]],
-                               [r["model_w"] for r in many.power()["rotors"]], rtol=1e-12)
+    np.testing.assert_allclose([r.model_w for r in one.power().rotors],
+                               [r.model_w for r in many.power().rotors], rtol=1e-12)
     np.testing.assert_allclose(one.ekf.x, many.ekf.x, rtol=1e-12)
-    a, b = one.prediction(force=True).to_json(), many.prediction(force=True).to_json()
+    one.refresh()
+    many.refresh()
+    a, b = one.prediction().to_json(), many.prediction().to_json()
     assert json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)

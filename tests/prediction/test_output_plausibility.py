@@ -56,7 +56,7 @@ def test_engine_stale_record_has_the_flag(hover_samples):
     e = VehicleEngine(load_profile(PROFILE))
     e.update_many(hover_samples)
     p = e.prediction_job(stale=True)
-    p = p if isinstance(p, Prediction) else e.finish_prediction(p, p.run())
+    p = p.finish(p.run())
     assert p.stale and "stale" in p.flags
 
 
@@ -107,10 +107,11 @@ def test_engine_never_publishes_an_absurd_model_power(hover_samples):
     e = VehicleEngine(load_profile(PROFILE))
     e.update_many(hover_samples)
     e._model_w = 1e100                                   # whatever went wrong upstream
-    j = e.prediction(force=True).to_json()
+    e.refresh()
+    j = e.prediction().to_json()
     assert j["power_w"]["model"] is None and "implausible" in j["reasons"]["power_w.model"]
     pw = e.power()
-    assert math.isnan(pw["model_w"]) and "model_w" in pw["reasons"]
+    assert math.isnan(pw.model_w) and "model_w" in pw.reasons
 
 
 # ---------------------------------------------------------------------------- engine input
@@ -122,12 +123,13 @@ def test_engine_refuses_absurd_inputs_and_counts_them(hover_samples):
     e.update(bad)
     assert not e.ekf.initialized                         # 1e38 V did not initialise the battery filter
     st = e.state()
-    assert st["drops"] == {"sample.voltage_v": 1, "sample.current_a": 1, "sample.vel_ned_m_s": 1,
+    assert st.drops == {"sample.voltage_v": 1, "sample.current_a": 1, "sample.vel_ned_m_s": 1,
                            "sample.rates_frd_rad_s": 1, "sample.q_wxyz": 1, "sample.esc_rpm": 1}
     e.update(dataclasses.replace(hover_samples[1], t_s=math.inf))
     assert e.counters["dropped_no_time"] == 1 and e.drops.counts["t_s"] == 1
     e.update_many(hover_samples[2:])
-    j = e.prediction(force=True).to_json()
+    e.refresh()
+    j = e.prediction().to_json()
     assert 0.0 <= j["soc"] <= 1.0 and j["time_remaining_s"]["hover"]["p50"] > 300.0
 
 

@@ -21,7 +21,8 @@ def fly(flight, engine, every=PREDICT_EVERY):
     for k, s in enumerate(flight.samples):
         engine.update(s)
         if k % every == 0 and s.in_air:
-            out.append((k, engine.prediction(force=True)))
+            engine.refresh()
+            out.append((k, engine.prediction()))
     return out
 
 
@@ -149,13 +150,14 @@ def test_beyond_the_horizon_is_unknown_not_the_horizon():
     x = np.array([0.8, 0.1, 0.03, 1.5, 1.0])
     P = np.diag([1e-4, 1e-4, 1e-6, 1e-3, 1e-3])
     idle = [pred.Scenario("current", np.zeros(0), np.zeros(0), 0.5)]  # 0.5 W: ~30 h on 17 Wh
-    res, _ = pred.predict_scenarios(prof.battery, x, P, idle, dt_s=10.0, max_s=3600.0)
+    res, _ = pred.predict_scenarios(prof.battery, x, P, idle, options=pred.RunOptions(dt_s=10.0, max_s=3600.0))
     band = res["current"].time_to_cutoff
     assert res["current"].reason == "max_time"
     assert not band.known and math.isnan(band.p95) and math.isnan(band.p05)
     # Only the optimistic side beyond the horizon: p50 known, p95 unknown.
     edge = [pred.Scenario("current", np.zeros(0), np.zeros(0), 18.0)]  # ~3500 s mean, members either side of 1 h
-    res, _ = pred.predict_scenarios(prof.battery, x, np.diag([4e-3, 1e-4, 1e-6, 1e-2, 1e-3]), edge, dt_s=5.0, max_s=3600.0)
+    res, _ = pred.predict_scenarios(prof.battery, x, np.diag([4e-3, 1e-4, 1e-6, 1e-2, 1e-3]), edge,
+                                    options=pred.RunOptions(dt_s=5.0, max_s=3600.0))
     b = res["current"].time_to_cutoff
     assert b.known and b.p50 < 3600.0 and math.isnan(b.p95)
 
@@ -188,7 +190,8 @@ def test_unknown_position_gives_nan_with_reason():
     import dataclasses
     for s in f.samples:
         eng.update(dataclasses.replace(s, pos_ned_m=(math.nan, math.nan, math.nan)))
-    p = eng.prediction(force=True)
+    eng.refresh()
+    p = eng.prediction()
     assert not p.time_remaining_s.get("return", pred.Band()).known
     assert math.isnan(p.return_margin_s)
     assert "position" in p.reasons["return"] and "position" in p.reasons["mission"]
@@ -203,7 +206,8 @@ def test_peak_floor_brings_the_cutoff_forward_only_through_the_voltage():
     steady = pred.Scenario("current", np.zeros(0), np.zeros(0), 160.0)
     peaky = pred.Scenario("current", np.zeros(0), np.zeros(0), 160.0, peak_floor_w=450.0)
     below = pred.Scenario("current", np.zeros(0), np.zeros(0), 160.0, peak_floor_w=100.0)  # a "peak" under the mean
-    (a, _), (b, _), (c, _) = (pred.predict_scenarios(prof.battery, x, P, [s], dt_s=1.0) for s in (steady, peaky, below))
+    (a, _), (b, _), (c, _) = (pred.predict_scenarios(prof.battery, x, P, [s], options=pred.RunOptions(dt_s=1.0))
+                              for s in (steady, peaky, below))
     assert b["current"].time_to_cutoff.p50 < 0.95 * a["current"].time_to_cutoff.p50
     assert c["current"].time_to_cutoff.p50 == pytest.approx(a["current"].time_to_cutoff.p50)
 
@@ -274,7 +278,7 @@ def test_predictor_nan_state_is_unknown_not_a_confident_cutoff():
     x = np.array([0.8, np.nan, 0.03, 1.5, 1.0])
     P = np.diag([1e-4, 1e-4, 1e-6, 1e-3, 1e-3])
     sc = [pred.Scenario("mission", np.array([125.0, 60.0]), np.array([200.0, 150.0]), 150.0)]
-    res, _ = pred.predict_scenarios(b, x, P, sc, dt_s=10.0)
+    res, _ = pred.predict_scenarios(b, x, P, sc, options=pred.RunOptions(dt_s=10.0))
     assert res["mission"].reason != "cutoff_voltage"
     assert not res["mission"].time_to_cutoff.known
 
@@ -286,13 +290,16 @@ def test_non_finite_filter_state_gives_no_time_remaining_with_a_reason():
     eng = VehicleEngine(load_profile("f450"))
     for s in f.samples:
         eng.update(s)
-    assert eng.prediction(force=True).time_remaining_s["hover"].known
+    eng.refresh()
+    assert eng.prediction().time_remaining_s["hover"].known
     good = eng.ekf.kf.x.copy()
     eng.ekf.kf.x[1, 0] = math.nan
-    p = eng.prediction(force=True)
+    eng.refresh()
+    p = eng.prediction()
     assert p.time_remaining_s == {} and "not finite" in p.reasons["time_remaining_s"]
     assert "filter_not_finite" in p.flags and p.flags.count("not_converged") == 1
     j = p.to_json()
     assert all(j["time_remaining_s"][k]["p50"] is None for k in SCENARIOS)
     eng.ekf.kf.x[:] = good
-    assert eng.prediction(force=True).time_remaining_s["hover"].known
+    eng.refresh()
+    assert eng.prediction().time_remaining_s["hover"].known

@@ -35,10 +35,10 @@ def test_changed_plan_return_band_is_the_new_plans_or_unknown():
         ref.update(s)
     eng.refresh()
     ref.refresh()
-    truth_far = ref.prediction_from_run().return_margin_s    # far home, from the state the run is on
+    truth_far = ref.prediction().return_margin_s    # far home, from the state the run is on
     eng.set_mission(far)
     eng.update(fl.samples[-1])
-    p = eng.prediction_from_run()
+    p = eng.prediction()
     assert p.predicted_from_t_s < p.t_s                   # the pipelined path: the kept run is reused
     assert (not math.isfinite(p.return_margin_s) and "return" in p.reasons) or \
         p.return_margin_s == pytest.approx(truth_far, abs=5.0), \
@@ -160,5 +160,5 @@ def test_reboot_inside_a_block_clears_the_run_and_counts_every_sample():
     eng.update_many(fl.samples[50:52] + back)          # 2 samples, then a reboot and 5 more, one block
     assert eng.state_gen == g0 + 7
     assert eng.run_gen == -1                             # the old segment's run is gone
-    p = eng.prediction_from_run()
+    p = eng.prediction()
     assert p.predicted_from_t_s == p.t_s                 # the record ran on its own state

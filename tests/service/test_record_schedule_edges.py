@@ -1,4 +1,4 @@
-"""The live service's record schedule and the engine's refresh / prediction_from_run split: edge cases.
+"""The live service's record schedule and the engine's refresh / prediction split: edge cases.
 """
 from __future__ import annotations
 
@@ -40,10 +40,12 @@ def test_reboot_on_new_pack_resets_the_battery_filter(low_and_full):
     """Precondition of the next test: the reboot really re-initialises the battery filter."""
     low, full = low_and_full
     eng = _engine_after(low.samples)
-    soc_before = eng.prediction(force=True).soc
+    eng.refresh()
+    soc_before = eng.prediction().soc
     eng.update(_reboot_sample(low, full))
     assert eng.counters["reboots"] == 1 and eng.counters["battery_reinit"] == 1
-    assert eng.prediction(force=True).soc > soc_before + 0.3
+    eng.refresh()
+    assert eng.prediction().soc > soc_before + 0.3
 
 
 class _NoSource:
@@ -83,7 +85,8 @@ def test_record_after_reboot_does_not_use_the_old_packs_run(low_and_full):
     v.engine.update(_reboot_sample(low, full))      # the deadline's message: reboot on a full pack
     svc.publish(v)
     p = rec.records[-1][1]
-    ref = v.engine.prediction(force=True)           # what the present state says
+    v.engine.refresh()
+    ref = v.engine.prediction()           # what the present state says
     assert p.soc == pytest.approx(ref.soc) and p.soc > 0.9
     # the record's time remaining must be the new pack's (whatever predicted_from_t_s says)
     assert p.time_remaining_s["hover"].p50 == pytest.approx(ref.time_remaining_s["hover"].p50, rel=0.05), \
@@ -99,13 +102,14 @@ def test_same_time_battery_sample_after_the_run_is_not_taken_as_run_on_it():
     last = fl.samples[-1]
     v.engine.update(last)                           # the position message at t
     v.engine.refresh()                              # idle run right after it
-    soc_run = v.engine.prediction_from_run().soc
+    soc_run = v.engine.prediction().soc
     # the battery message after it: same t_s (BATTERY_STATUS has no time field; the decoder gives it
     # the previous timed message's), 0.1 V lower: the battery filter takes it (SoC moves)
     v.engine.update(dataclasses.replace(last, voltage_v=last.voltage_v - 0.1))
     svc.publish(v)                                  # it is the first message after the deadline
     p = rec.records[-1][1]
-    ref = v.engine.prediction(force=True)
+    v.engine.refresh()
+    ref = v.engine.prediction()
     assert ref.soc < soc_run - 1e-4                 # the state did change
     assert p.soc == pytest.approx(ref.soc)
     _assert_figures_match_claim(p, ref)
@@ -204,7 +208,8 @@ def test_replay_records_have_figures_from_their_own_state(tmp_path):
 
     fl = synth_flight(pattern="hover", duration_s=20.0, seed=2)
     eng = _engine_after(fl.samples)
-    p = eng.prediction(force=True)
+    eng.refresh()
+    p = eng.prediction()
     assert isinstance(p, Prediction) and p.predicted_from_t_s == p.t_s
     job = eng.prediction_job()
     q = job.finish(job.run())
@@ -213,5 +218,5 @@ def test_replay_records_have_figures_from_their_own_state(tmp_path):
     # no battery data: no figures, predicted_from_t_s unknown (null)
     e2 = VehicleEngine(load_profile(PROFILE))
     e2.update(dataclasses.replace(fl.samples[0], voltage_v=math.nan, current_a=math.nan))
-    r = e2.prediction_from_run()
+    r = e2.prediction()
     assert r.to_json()["predicted_from_t_s"] is None

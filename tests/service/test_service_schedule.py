@@ -10,7 +10,7 @@ import pytest
 from powersvc import service as svc_mod
 from powersvc.config import ServiceConfig
 from powersvc.core.profile import load_profile
-from powersvc.engine import VehicleEngine
+from powersvc.engine import EngineConfig, VehicleEngine
 from powersvc.prediction.record import SCENARIOS
 from support.scripted import Clock, Recorder, ScriptedSource, run_service
 from support.synthetic import PROFILE, synth_flight
@@ -65,13 +65,14 @@ def test_figures_are_those_of_the_state_they_say(flight):
     svc, rec, _ = _run(flight)
     t0 = flight.samples[0].t_s
     picks = {round(p.predicted_from_t_s, 6): p for _, p in rec.records[10::20]}
-    eng = VehicleEngine(svc.profile, vehicle="1", config=svc.config)
+    eng = VehicleEngine(svc.profile, vehicle="1", config=EngineConfig.of_service(svc.config))
     checked = 0
     for s in flight.samples:
         eng.update(s)
         t = round(s.t_s - t0, 6)
         if t in picks:
-            ref = eng.prediction(force=True)
+            eng.refresh()
+            ref = eng.prediction()
             p = picks[t]
             for name in SCENARIOS:
                 a, b = p.time_remaining_s.get(name), ref.time_remaining_s.get(name)
@@ -119,18 +120,18 @@ def test_scenario_added_since_the_run_is_unknown_until_the_next():
     for s in fl.samples[:-1]:
         eng.update(s)
     eng.refresh()
-    assert "mission" not in eng.prediction_from_run().time_remaining_s
+    assert "mission" not in eng.prediction().time_remaining_s
     eng.update(fl.samples[-1])
     eng.set_mission(plan)
-    p = eng.prediction_from_run()
+    p = eng.prediction()
     assert p.predicted_from_t_s < p.t_s
     assert "mission" not in p.time_remaining_s and "not computed yet" in p.reasons["mission"]
     eng.refresh()
-    p = eng.prediction_from_run()
+    p = eng.prediction()
     assert p.time_remaining_s["mission"].known and "mission" not in p.reasons
     # a changed plan on the same state: not the old plan's band, the new one's, computed for this record
     eng.set_mission(pred.MissionPlan((pred.Waypoint((300.0, 0.0, -20.0)), pred.Waypoint((0.0, 0.0, -20.0)))))
-    q = eng.prediction_from_run()
+    q = eng.prediction()
     assert q.predicted_from_t_s == q.t_s
     assert q.mission_end_s > p.mission_end_s + 10.0          # 400 m more to fly
 

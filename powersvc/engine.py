@@ -201,6 +201,7 @@ class VehicleEngine:
         self._state_gen = 0                # +1 per sample consumed, reboot, mission change
         self._run_gen = -1                 # _state_gen of the state the kept run is from
         self._record_gen = -1              # _state_gen of the last record (prediction())
+        self._run_job: PredictionJob | None = None  # the job of the kept run (on the state _run_gen)
         # Pack state across restarts (offer_pack_state): the candidate waits for the first plausible voltage.
         self._pack_candidate: ps.PackState | None = None
         self._pack_candidate_age_s = math.nan
@@ -438,6 +439,7 @@ class VehicleEngine:
         job = self.prediction_job()
         self._run_t, self._run_gen = self._t_engine, self._state_gen
         self._run = job.run(self._warm)  # None: nothing to run (no battery data)
+        self._run_job = job              # the record of this state needs no second job
 
     def prediction(self) -> Prediction:
         """The record of the present state (t_s, SoC, measured and model power, flags).
@@ -453,13 +455,23 @@ class VehicleEngine:
         self._record_gen = self._state_gen
         return p
 
+    def _present_job(self, stale: bool) -> PredictionJob:
+        """The job of the present state: the kept run's when that is on this state (a ``refresh()``
+        just before: the same job), else a new one."""
+        job = self._run_job
+        if job is None or self._run_gen != self._state_gen:
+            return self.prediction_job(stale)
+        if job.context.stale != stale:
+            return dataclasses.replace(job, context=dataclasses.replace(job.context, stale=stale))
+        return job
+
     def _record_from_run(self, stale: bool) -> Prediction:
-        job = self.prediction_job(stale)
+        job = self._present_job(stale)
         if not job.needs_run:
             return job.finish()
         if self._run is None or (self._run_gen != self._state_gen and not self._run_t < job.t_s):
             # no run, or one on an earlier state that predicted_from_t_s could not tell from this one
-            self._run, self._run_t, self._run_gen = job.run(self._warm), job.t_s, self._state_gen
+            self._run, self._run_t, self._run_gen, self._run_job = job.run(self._warm), job.t_s, self._state_gen, job
         return job.finish(self._run)
 
     def _record_at_rate(self, stale: bool) -> Prediction:

@@ -21,6 +21,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from powersvc.core import units
+from powersvc.engine import EngineConfig
 from powersvc.prediction import predictor as pred
 from powersvc.prediction.record import Prediction
 from powersvc.replay_workers import PredictionWorkerError, PredictionWorkers
@@ -204,7 +205,7 @@ def replay_log(path: str | Path, profile: Any, *, rate_hz: float = 2.0, outputs:
 
         total = len(src) if hasattr(src, "__len__") else None
         bar = tqdm(total=total, unit="sample", desc=Path(path).name, leave=False, dynamic_ncols=True)
-    cfg = dataclasses.replace(_engine_config(), rate_hz=rate_hz)
+    cfg = EngineConfig(rate_hz=rate_hz)
 
     def emit(vehicle: str, p: Prediction, extras) -> None:
         for out in outputs:
@@ -226,7 +227,7 @@ def replay_log(path: str | Path, profile: Any, *, rate_hz: float = 2.0, outputs:
     def drain(*, block_until: bool, everything: bool = False) -> None:
         while inflight and (everything or block_until or inflight[0][3] is None or pool.ready(inflight[0][3])):
             vehicle, job, extras, k = inflight.popleft()
-            emit(vehicle, job if k is None else pool.result(k, job), extras)
+            emit(vehicle, job.finish() if k is None else pool.result(k, job), extras)
             block_until = False
 
     try:
@@ -275,16 +276,17 @@ def replay_log(path: str | Path, profile: Any, *, rate_hz: float = 2.0, outputs:
                     next_pub[s.vehicle] = due + period if s.t_s - due < period else s.t_s + period
                     eng.update_many(block)
                     block.clear()
-                    extras = (eng.power(), eng.state()) if s.vehicle in zpubs else None
+                    extras = (eng.power().as_dict(), eng.state().as_dict()) if s.vehicle in zpubs else None
                     if pool is None:
-                        # Computed at its instant (force): the engine's own rate limit counts engine time,
+                        # Computed at its instant (refresh): the engine's own rate limit counts engine time,
                         # which jitters against the due instants and would repeat the previous record.
-                        emit(s.vehicle, eng.prediction(force=True), extras)
+                        eng.refresh()
+                        emit(s.vehicle, eng.prediction(), extras)
                     else:
                         job = eng.prediction_job()
                         if len(inflight) >= DRAIN_EVERY_JOBS:  # collect in batches: a pipe poll per record costs
                             drain(block_until=len(inflight) >= MAX_JOBS_IN_FLIGHT)
-                        inflight.append((s.vehicle, job, extras, None if isinstance(job, Prediction) else pool.submit(job)))
+                        inflight.append((s.vehicle, job, extras, pool.submit(job) if job.needs_run else None))
         drain(block_until=True, everything=True)
     finally:
         if bar is not None:
@@ -294,7 +296,8 @@ def replay_log(path: str | Path, profile: Any, *, rate_hz: float = 2.0, outputs:
     # the last state of the log gets a final record (the summary's "final predictions")
     for veh, eng in engines.items():
         eng.update_many(pending.get(veh, ()))
-        p = eng.prediction(force=True)
+        eng.refresh()
+        p = eng.prediction()
         summary.final[veh] = p.to_json()
     caps = src.capabilities
     summary.lacks = dict(caps.lacks)
@@ -328,9 +331,3 @@ def replay_log(path: str | Path, profile: Any, *, rate_hz: float = 2.0, outputs:
     if hasattr(src, "close"):
         src.close()
     return summary
-
-
-def _engine_config():
-    from powersvc.engine import EngineConfig
-
-    return EngineConfig()

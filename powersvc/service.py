@@ -8,7 +8,7 @@
         engine[vehicle].update_many(its samples)  # per vehicle, in order (rotor model vectorised)
         for each vehicle whose record is due (every 1/rate_hz s of wall clock):
             right after its next message:         # the record reflects it and goes out at once
-                prediction = engine.prediction_from_run()
+                prediction = engine.prediction()
                 publisher.publish(prediction)     # Zenoh, MAVLink; power and state too
         if the link is idle: engine.refresh()     # the forward model, for the record due next
 
@@ -47,8 +47,10 @@ from typing import Any, Callable
 
 from powersvc.config import ServiceConfig
 from powersvc.core.limits import DropCounter
+from powersvc.engine import EngineConfig
 from powersvc.mission import GeoOrigin, items_from_records, load_qgc_plan, mission_plan_from_items
 from powersvc.prediction import predictor as pred
+from powersvc.prediction.record import StateRecord
 
 __all__ = [
     "BURST_S", "EVICT_CHECK_S", "INTERVAL_EWMA_ALPHA", "MISSION_RETRY_S", "MISSION_TIMEOUT_S",
@@ -105,7 +107,6 @@ class _Vehicle:
     origin: GeoOrigin | None = None
     n_published: int = 0
     next_publish: float = 0.0                       # wall clock the next record is due at
-    published_gen: int = -1                         # engine state generation of the last record
     last_rx: float = math.nan                       # wall clock of the last poll that brought samples
     interval_s: float = math.nan                    # telemetry interval (EWMA, bursts merged)
     n_idle_runs: int = 0                            # forward-model runs in idle time ...
@@ -119,12 +120,6 @@ class _Vehicle:
                 self.interval_s = gap if not math.isfinite(self.interval_s) else \
                     self.interval_s + INTERVAL_EWMA_ALPHA * (gap - self.interval_s)
         self.last_rx = now
-
-    def run_is_current(self) -> bool:
-        """A forward-model run made since the last record, or on the newest state."""
-        e = self.engine
-        g = e.run_gen
-        return g >= 0 and (g == e.state_gen or (g > self.published_gen and e.run_t_s < e.t_s))
 
 
 class Service:
@@ -234,8 +229,8 @@ class Service:
     def vehicle(self, vehicle: str) -> _Vehicle:
         v = self.vehicles.get(vehicle)
         if v is None:
-            eng = self._engine_factory(self.profile, vehicle=vehicle,
-                                       capacity_configured=self.config.capacity_configured, config=self.config)
+            eng = self._engine_factory(self.profile, vehicle=vehicle, capacity_configured=self.config.capacity_configured,
+                                       config=EngineConfig.of_service(self.config))
             if self.plan is not None:
                 eng.set_mission(self.plan)
             v = self.vehicles[vehicle] = _Vehicle(vehicle, eng, next_publish=self._clock())  # first record at once
@@ -478,7 +473,7 @@ class Service:
         due = []
         for v in self.vehicles.values():
             lead = min(REFRESH_LEAD_INTERVALS * v.interval_s, 0.5 * period) if math.isfinite(v.interval_s) else 0.0
-            if now >= v.next_publish - lead and not v.run_is_current():
+            if now >= v.next_publish - lead and not v.engine.run_is_current():
                 due.append(v)
         if due:
             v = min(due, key=lambda x: x.next_publish)
@@ -491,28 +486,27 @@ class Service:
 
     def publish(self, v: _Vehicle) -> None:
         """Publish one record of vehicle ``v`` (and its power and state) now."""
-        if not v.run_is_current():
+        if not v.engine.run_is_current():
             v.engine.refresh()
             v.n_inline_runs += 1
-        p = v.engine.prediction_from_run()
+        p = v.engine.prediction()
         if not p.stale and hasattr(self.source, "stale") and self.source.stale(v.vehicle):
             p = dataclasses.replace(p, stale=True)  # the record adds the "stale" flag (Prediction.__post_init__)
         for out in v.outputs:
             out.publish(p)
         if v.zenoh is not None:
-            v.zenoh.publish_power(v.engine.power())
-            v.zenoh.publish_state(self._state_record(v))
-        v.published_gen = v.engine.state_gen
+            v.zenoh.publish_power(v.engine.power().as_dict())
+            v.zenoh.publish_state(self._state_record(v).as_dict())
         v.n_published += 1
 
-    def _state_record(self, v: _Vehicle) -> dict:
+    def _state_record(self, v: _Vehicle) -> StateRecord:
         """The engine's state record, its ``drops`` completed with what the MAVLink decoder refused
         from this vehicle (by message and reason) before any sample was made."""
         st = v.engine.state()
         dec = getattr(self.source, "decoder", None)
         a = dec.assemblers.get(int(v.vehicle)) if dec is not None and v.vehicle.isdigit() else None
-        if a is not None and a.drop_counts and isinstance(st.get("drops"), dict):
-            st["drops"] = {**a.drop_counts, **st["drops"]}
+        if a is not None and a.drop_counts:
+            st = dataclasses.replace(st, drops={**a.drop_counts, **st.drops})
         return st
 
     def publish_all(self) -> None:

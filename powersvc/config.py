@@ -39,12 +39,20 @@ the file's directory, so a unit file can point at ``/etc/powersvc/powersvc.toml`
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
 import os
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
+
+__all__ = [
+    "DEFAULT_MAVLINK_URL", "DEFAULT_RATE_HZ", "MAX_RATE_HZ", "DEFAULT_STALE_AFTER_S", "DEFAULT_SOURCE_SYSTEM",
+    "DEFAULT_DIALECT", "DEFAULT_MAX_VEHICLES", "DEFAULT_EVICT_AFTER_S", "STATE_DIRECTORY_ENV", "MAX_VEHICLES_LIMIT",
+    "ZENOH_MODES", "LOG_LEVELS", "ZENOH_PROTOCOLS", "ConfigError", "ZenohOptions", "ServiceConfig", "read_toml",
+    "zenoh_options", "default_state_dir", "build_config",
+]
 
 #: Where the built-in simulator sends its companion-computer MAVLink stream (sim default), and
 #: PX4's convention of a second "onboard" UDP link on 14580 (PX4 mavlink start -o 14580 in px4-rc.mavlink).
@@ -176,8 +184,6 @@ _PATH_KEYS = ("plan", "signing_key_file", "state_dir")
 
 
 def _close_match(key: str, known) -> str:
-    import difflib
-
     m = difflib.get_close_matches(key, list(known), n=1)
     return f" (did you mean {m[0]!r}?)" if m else ""
 

@@ -145,6 +145,27 @@ def test_power_side_by_side_with_esc(short_flight):
     assert pw.measured_w == pytest.approx(s.voltage_v * s.current_a)
 
 
+def test_power_and_state_records_keep_the_published_field_order(short_flight):
+    """The typed records serialise to the bodies docs/schema.md describes, in the order the Zenoh
+    payloads have always had (a consumer diffing payloads sees no change)."""
+    e = engine()
+    for s in short_flight.samples[:100]:
+        e.update(s)
+    pw = e.power().as_dict()
+    assert list(pw) == ["schema", "t_s", "vehicle", "measured_w", "model_w", "model_corrected_w", "k_p",
+                        "model_source", "window_model_w", "window_measured_w", "rotors"]
+    assert [list(r) for r in pw["rotors"]] == [["index", "model_w", "model_current_a", "model_voltage_v",
+                                                "model_omega_rad_s", "esc_current_a", "esc_voltage_v",
+                                                "esc_power_w", "esc_rpm"]] * 4
+    st = e.state().as_dict()
+    assert list(st) == ["schema", "t_s", "vehicle", "battery", "kinematics", "counters", "drops", "pack_state",
+                        "mission"]
+    assert list(st["kinematics"]) == ["vel_ned_m_s", "acc_ned_m_s2", "flags", "resets"]
+    assert st["pack_state"] == {"restored": "none", "reason": "no saved state offered"} and st["mission"] is None
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        e.power().model_w = 0.0  # type: ignore[misc]
+
+
 def test_state_dict_has_covariance(short_flight):
     e = engine(capacity_configured=False, config=EngineConfig(capacity_prior_ah=1.0))
     for s in short_flight.samples[:200]:

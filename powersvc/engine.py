@@ -43,7 +43,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Sequence
 
 import numpy as np
 
@@ -55,7 +55,7 @@ from .core.profile import Profile
 from .core.units import S_PER_H
 from .estimation import pack_state as ps
 from .estimation.battery_ekf import KP, MAX_GAP_S, BatteryEKF
-from .estimation.kinematics import KinematicFilter, states_from_rows
+from .estimation.kinematics import KinematicEstimate, KinematicFilter, states_from_rows
 from .prediction import predictor as pred
 from .prediction.job import (POWER_MODEL_REL_SIGMA, BatteryFigures, ForwardModelInput, ForwardRun, PowerDemand,
                              PredictionJob, RecordContext, ReturnRoute, Whereabouts, band_covariance, build_scenarios)
@@ -139,6 +139,10 @@ def _tuple(x, n=None) -> np.ndarray:
     a = np.asarray(x, dtype=float)
     return a if n is None or a.shape == (n,) else np.full(n, np.nan)
 
+
+#: One sample through the clock and the kinematic filter: engine time, the sample, the filter's
+#: estimate (None: the kinematics repeated those of the previous sample), on the ground.
+_KinematicStep = tuple[float, TelemetrySample, KinematicEstimate | None, bool]
 
 #: Hover as a steady leg (no speed, no climb, heading north) for the leg-power cache.
 _HOVER_LEG = pred.Legs(np.ones(1), np.zeros(1), np.zeros(1), np.zeros(1))
@@ -276,7 +280,7 @@ class VehicleEngine:
         """Consume samples in order; the same result as ``update`` on each, but the rotor model
         runs once for the whole block (vectorised over samples). Replay and a service that polls
         several samples at once use it."""
-        block: list[tuple[float, TelemetrySample, Any, bool]] = []
+        block: list[_KinematicStep] = []
         for sample in samples:
             valid = validated_sample(sample, self.drops)
             if valid is None:  # no usable time (counted in drops too)
@@ -294,7 +298,7 @@ class VehicleEngine:
             self._finish_block(block)
 
     def _update_kinematics(self, sample: TelemetrySample, t_v: float,
-                           segment_kind: str | None) -> tuple[float, TelemetrySample, Any, bool]:
+                           segment_kind: str | None) -> _KinematicStep:
         """Clock, segment handling and the kinematic filter of one sample; the model comes after."""
         self.counters["samples"] += 1
         step = t_v - self._t_last_vehicle if math.isfinite(self._t_last_vehicle) else 0.0
@@ -342,7 +346,7 @@ class VehicleEngine:
                                   alt_amsl_m=sample.alt_amsl_m)
         return t, sample, est, on_ground
 
-    def _finish_block(self, block: list[tuple[float, TelemetrySample, Any, bool]]) -> None:
+    def _finish_block(self, block: list[_KinematicStep]) -> None:
         """Rotor model of every new kinematic state of the block in one call, then the battery
         filter and the windows sample by sample."""
         rows = [est.row for _t, _s, est, on_ground in block if est is not None and not on_ground and est.row is not None]

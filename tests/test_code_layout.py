@@ -32,7 +32,6 @@ LONG_FUNCTIONS: dict[str, str] = {
     "powersvc.core.profile_new.generate_profile_toml": "being split (engineer core)",
     "powersvc.core.profile.profile_from_dict": "being split (engineer core)",
     "powersvc.replay.replay_log": "being split (engineer service)",
-    "powersvc.engine.VehicleEngine.prediction_job": "being split (engineer engine)",
     "powersvc.adapters.logs.DataFlashSource._build": "being split (engineer adapters)",
     "powersvc.adapters.logs.ULogSource._build": "being split (engineer adapters)",
 }
@@ -46,7 +45,6 @@ MANY_PARAMETERS: dict[str, str] = {
     "powersvc.core.rotor_model._rotor_power": "being split (engineer core)",
     "powersvc.core.rotor_model.rotor_power": "being split (engineer core)",
     "powersvc.replay.replay_log": "being split (engineer service)",
-    "powersvc.prediction.predictor.predict_scenarios": "being split (engineer engine)",
     "powersvc.adapters.live.LiveSource.__init__": "being split (engineer adapters)",
     "powersvc.adapters.live.MissionDownload.__init__": "being split (engineer adapters)",
 }
@@ -68,7 +66,6 @@ MISSING_ALL: dict[str, str] = dict.fromkeys((
     "powersvc.argtypes",
     "powersvc.cli",
     "powersvc.cli_service",
-    "powersvc.config",
     "powersvc.core.battery",
     "powersvc.core.effects",
     "powersvc.core.endurance",
@@ -80,13 +77,10 @@ MISSING_ALL: dict[str, str] = dict.fromkeys((
     "powersvc.core.rotation",
     "powersvc.core.rotor_model",
     "powersvc.core.units",
-    "powersvc.engine",
     "powersvc.estimation.baselines",
     "powersvc.estimation.battery_ekf",
     "powersvc.estimation.kinematics",
     "powersvc.estimation.pack_state",
-    "powersvc.prediction.predictor",
-    "powersvc.prediction.record",
     "powersvc.samples",
 ), "being added (each module's owner)")
 

@@ -18,12 +18,19 @@ from __future__ import annotations
 import bisect
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
-from .profile import OCV_TABLES_V_PER_CELL, BatteryParams, EffectConfig
+from .effects import EffectConfig
+from .profile import OCV_TABLES_V_PER_CELL, BatteryParams
 from .units import S_PER_H
+
+__all__ = [
+    "R0_MIN_OHM", "CHARGE_TOLERANCE_AH", "BatteryState", "initial_state", "ocv_v", "docv_dsoc_v",
+    "root_current_a", "solve_current", "Circuit", "effective_circuit", "rc_decay", "step", "step_current",
+    "terminal_voltage_v", "cutoff_reached", "remaining_charge_ah", "reserve_reached", "remaining_fraction",
+]
 
 #: Below this pack resistance the quadratic is replaced by its R0 -> 0 limit I = P / E (the
 #: rationalised root used below is exact at R0 = 0 anyway; this only guards the max-power point).
@@ -150,18 +157,27 @@ def solve_current(ocv_v, v_rc_v, r0_ohm, power_w):
     return current, voltage, feasible | nan
 
 
-def _circuit(params: BatteryParams, effects: EffectConfig | None):
-    """(R0, R1, C1, rc_on) after the ``battery_resistance`` effect.
+class Circuit(NamedTuple):
+    """The equivalent circuit in force: R0, the RC pair (R1, C1) and whether the pair is modelled."""
+
+    r0_ohm: Any
+    r1_ohm: Any
+    c1_f: Any
+    rc_on: bool
+
+
+def effective_circuit(params: BatteryParams, effects: EffectConfig | None) -> Circuit:
+    """The circuit of ``params`` after the ``battery_resistance`` effect (the catalog term, see the module doc).
 
     ``effects=None`` means the full circuit as parameterised (R0 scale 1); a config with
     ``battery_resistance`` off means an ideal source (R0 = 0, no RC pair).
     """
     if effects is None:
-        return np.asarray(params.r0_ohm, dtype=float), params.rc_r1_ohm, params.rc_c1_f, True
+        return Circuit(np.asarray(params.r0_ohm, dtype=float), params.rc_r1_ohm, params.rc_c1_f, True)
     if not effects.is_on("battery_resistance"):
-        return np.asarray(0.0), 0.0, params.rc_c1_f, False
+        return Circuit(np.asarray(0.0), 0.0, params.rc_c1_f, False)
     scale = effects.get("battery_resistance", "r0_scale")
-    return np.asarray(params.r0_ohm, dtype=float) * scale, params.rc_r1_ohm, params.rc_c1_f, True
+    return Circuit(np.asarray(params.r0_ohm, dtype=float) * scale, params.rc_r1_ohm, params.rc_c1_f, True)
 
 
 def rc_decay(r1_ohm, c1_f, dt_s: float):
@@ -174,26 +190,34 @@ def rc_decay(r1_ohm, c1_f, dt_s: float):
         return np.where(r1 > 0, np.exp(-dt_s / (r1 * np.asarray(c1_f, dtype=float))), 0.0)
 
 
-def _advance(params: BatteryParams, soc, v_rc, consumed_ah, consumed_wh, current, voltage, dt_s, r1, c1, rc_on):
-    """Exact zero-order-hold update for one step of length ``dt_s`` at constant ``current``."""
+def _advance(params: BatteryParams, state: BatteryState, current, voltage, dt_s, circuit: Circuit) -> BatteryState:
+    """Exact zero-order-hold update of ``state`` for one step of length ``dt_s`` at constant ``current``
+    (``voltage``: the terminal voltage at the step's start)."""
     cap_ah = np.asarray(params.capacity_ah, dtype=float)
     dq_ah = current * dt_s / S_PER_H
-    soc_new = soc - dq_ah / cap_ah
-    if rc_on:
-        r1 = np.asarray(r1, dtype=float)
-        decay = rc_decay(r1, c1, dt_s)
-        v_rc_new = v_rc * decay + r1 * current * (1.0 - decay)
+    soc_new = state.soc - dq_ah / cap_ah
+    if circuit.rc_on:
+        r1 = np.asarray(circuit.r1_ohm, dtype=float)
+        decay = rc_decay(r1, circuit.c1_f, dt_s)
+        v_rc_new = state.v_rc_v * decay + r1 * current * (1.0 - decay)
     else:
-        v_rc_new = np.zeros_like(v_rc)
+        v_rc_new = np.zeros_like(state.v_rc_v)
     # Energy at the terminals: V I dt. V is the terminal voltage at the start of the step; over
     # the step V drifts with SoC and V_rc (second order in dt), see docs/physics.md.
-    return soc_new, v_rc_new, consumed_ah + dq_ah, consumed_wh + voltage * current * dt_s / S_PER_H
+    return BatteryState(soc_new, v_rc_new, state.consumed_ah + dq_ah, state.consumed_wh + voltage * current * dt_s / S_PER_H)
 
 
-def _step_float(params: BatteryParams, state: BatteryState, power_w: float, dt_s: float, r0: float, r1: float,
-                c1: float, rc_on: bool):
+def _rc_voltage_v(state: BatteryState, rc_on: bool) -> np.ndarray:
+    """The RC pair's voltage as an array, zero where the circuit has no RC pair."""
+    v_rc = np.asarray(state.v_rc_v, dtype=float)
+    return v_rc if rc_on else np.zeros_like(v_rc)
+
+
+def _step_float(params: BatteryParams, state: BatteryState, power_w: float, dt_s: float, circuit: Circuit):
     """:func:`step` of one pack on floats: the same equations in the same order (the simulator steps
-    one pack at 50 Hz, where numpy's per-call cost would dominate). Tested equal to the array path."""
+    one pack at 50 Hz, where numpy's per-call cost would dominate). Tested equal to the array path.
+    ``circuit``: :func:`effective_circuit` on floats."""
+    r0, r1, c1, rc_on = circuit
     soc, v_rc = float(state.soc), float(state.v_rc_v) if rc_on else 0.0
     e = _ocv_float(params.chemistry, float(params.cells_series), soc) - v_rc
     p = float(power_w)
@@ -227,31 +251,30 @@ def step(params: BatteryParams, state: BatteryState, power_w, dt_s: float, *, ef
     The current is solved from P = V I at the start of the step and held over the step. Where the
     power is infeasible the pack delivers its maximum power (current at the max-power point).
     """
-    r0, r1, c1, rc_on = _circuit(params, effects)
+    circuit = effective_circuit(params, effects)
+    r0, r1, c1, rc_on = circuit
     if _is_scalar(state.soc, state.v_rc_v, state.consumed_ah, state.consumed_wh, power_w, r0, r1, c1,
                   params.capacity_ah, params.cells_series) and params.capacity_ah > 0:  # degenerate packs: numpy's rules
-        return _step_float(params, state, power_w, float(dt_s), float(r0), float(r1), float(c1), rc_on)
-    v_rc = np.asarray(state.v_rc_v, dtype=float) if rc_on else np.zeros_like(np.asarray(state.v_rc_v, dtype=float))
+        return _step_float(params, state, power_w, float(dt_s), Circuit(float(r0), float(r1), float(c1), rc_on))
+    v_rc = _rc_voltage_v(state, rc_on)
     current, voltage, feasible = solve_current(ocv_v(params, state.soc), v_rc, r0, power_w)
-    soc, v_rc_new, q, e = _advance(params, np.asarray(state.soc, dtype=float), v_rc, state.consumed_ah, state.consumed_wh,
-                                   current, voltage, dt_s, r1, c1, rc_on)
-    return BatteryState(soc, v_rc_new, q, e), current, voltage, feasible
+    start = BatteryState(np.asarray(state.soc, dtype=float), v_rc, state.consumed_ah, state.consumed_wh)
+    return _advance(params, start, current, voltage, dt_s, circuit), current, voltage, feasible
 
 
 def step_current(params: BatteryParams, state: BatteryState, current_a, dt_s: float, *, effects: EffectConfig | None = None):
     """Draw ``current_a`` for ``dt_s``. Returns (new_state, voltage_v at the start of the step)."""
-    r0, r1, c1, rc_on = _circuit(params, effects)
-    v_rc = np.asarray(state.v_rc_v, dtype=float) if rc_on else np.zeros_like(np.asarray(state.v_rc_v, dtype=float))
+    circuit = effective_circuit(params, effects)
+    v_rc = _rc_voltage_v(state, circuit.rc_on)
     current = np.asarray(current_a, dtype=float)
-    voltage = ocv_v(params, state.soc) - v_rc - r0 * current
-    soc, v_rc_new, q, e = _advance(params, np.asarray(state.soc, dtype=float), v_rc, state.consumed_ah, state.consumed_wh,
-                                   current, voltage, dt_s, r1, c1, rc_on)
-    return BatteryState(soc, v_rc_new, q, e), voltage
+    voltage = ocv_v(params, state.soc) - v_rc - circuit.r0_ohm * current
+    start = BatteryState(np.asarray(state.soc, dtype=float), v_rc, state.consumed_ah, state.consumed_wh)
+    return _advance(params, start, current, voltage, dt_s, circuit), voltage
 
 
 def terminal_voltage_v(params: BatteryParams, state: BatteryState, current_a, *, effects: EffectConfig | None = None):
     """Terminal voltage [V] of the pack in ``state`` while ``current_a`` flows."""
-    r0, _, _, rc_on = _circuit(params, effects)
+    r0, _, _, rc_on = effective_circuit(params, effects)
     v_rc = np.asarray(state.v_rc_v, dtype=float) if rc_on else 0.0
     return ocv_v(params, state.soc) - v_rc - r0 * np.asarray(current_a, dtype=float)
 

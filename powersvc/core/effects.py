@@ -17,6 +17,17 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from .errors import ProfileError
+
+__all__ = [
+    "ISA_RHO0_KG_M3", "ISA_T0_K", "ISA_LAPSE_K_M", "ISA_DENSITY_EXPONENT", "GROUND_EFFECT_MIN_HEIGHT_RADII",
+    "INDUCED_NEWTON_ITERATIONS", "ParamSpec", "EffectSpec", "CATALOG", "EFFECT_IDS", "EffectConfig",
+    "build_effect_config", "air_density_kg_m3", "air_velocity", "air_velocity_xyz", "parasite_drag_force_n",
+    "parasite_drag_force_xyz_n", "parasite_drag_force_and_speed", "hover_induced_velocity_m_s",
+    "induced_velocity_m_s", "INDUCED_FLOAT_MAX_ELEMENTS", "ground_effect_factor", "blade_profile_power_w",
+    "blade_profile_power_from_coeff_w", "payload_mass_kg",
+]
+
 # ISA troposphere (ICAO Doc 7488): sea-level density, lapse rate, exponent g/(R L) - 1.
 ISA_RHO0_KG_M3 = 1.225
 ISA_T0_K = 288.15
@@ -150,10 +161,23 @@ CATALOG: Mapping[str, EffectSpec] = MappingProxyType({
 EFFECT_IDS = tuple(CATALOG)
 
 
+@dataclass(frozen=True)
+class EffectConfig:
+    """Which catalog terms are on, and the coefficients of every term (on or off)."""
+
+    enabled: tuple[str, ...]
+    #: id -> {parameter name -> value}; filled with the catalog defaults for every effect.
+    params: Mapping[str, Mapping[str, Any]]
+
+    def is_on(self, effect_id: str) -> bool:
+        return effect_id in self.enabled
+
+    def get(self, effect_id: str, name: str) -> Any:
+        return self.params[effect_id][name]
+
+
 def build_effect_config(enabled, overrides: Mapping[str, Mapping[str, Any]], *, where: str = "effects"):
     """Validate ids and parameters and fill in catalog defaults."""
-    from .profile import EffectConfig, ProfileError
-
     enabled = tuple(dict.fromkeys(enabled))  # keep order, drop duplicates
     for eid in enabled:
         if eid not in CATALOG:

@@ -17,7 +17,9 @@ import numpy as np
 from scipy.signal import lfilter  # the RC pair's linear recurrence along a block, in C
 
 from . import battery as bat
-from .profile import BatteryParams, EffectConfig, Profile
+from .effects import EffectConfig
+from .literature import get_model
+from .profile import BatteryParams, Profile
 from .units import S_PER_H
 
 #: Default simulation horizon: no battery multirotor flies 24 h; members still flying then end
@@ -94,7 +96,7 @@ def simulate_to_cutoff(
     peak_fn = peak_power_w if callable(peak_power_w) else None
     peak_const = None if (peak_fn is not None or peak_power_w is None) else np.asarray(peak_power_w, dtype=float)
 
-    r0, r1, c1, rc_on = bat._circuit(params, effects)
+    r0, r1, c1, rc_on = bat.effective_circuit(params, effects)
     cap = np.asarray(params.capacity_ah, dtype=float)
     v_cut = np.asarray(params.cutoff_voltage_v, dtype=float)
     reserve = np.asarray(params.reserve_ah, dtype=float)
@@ -580,7 +582,7 @@ def simulate_piecewise_to_cutoff(
         raise ValueError(f"peak_power_w must have the shape of power_w {pw.shape}, got {pk.shape}")
     nb = pw.shape[0]
     st = bat.initial_state(params) if state is None else state
-    r0, r1, c1, rc_on = bat._circuit(params, effects)
+    r0, r1, c1, rc_on = bat.effective_circuit(params, effects)
     if np.ndim(r1) or np.ndim(c1):
         raise ValueError("simulate_piecewise_to_cutoff needs one scalar RC pair (R1, C1) for the batch")
     r1 = float(r1) if rc_on else 0.0
@@ -867,8 +869,6 @@ def endurance(profile: Profile, model_id: str, speed_h_m_s: float = 0.0, climb_m
     The power is the model's total power (the rotor model includes the profile's avionics load,
     the closed-form models are propulsion only, as published).
     """
-    from .literature import get_model
-
     model = get_model(profile, model_id)
     p = float(np.asarray(model.power(speed_h_m_s, climb_m_s)["total_power_w"]))
     res = simulate_to_cutoff(profile.battery, p, dt_s, effects=profile.effects, record_trace=False)

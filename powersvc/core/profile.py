@@ -22,14 +22,19 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from . import effects as catalog
+from .effects import EffectConfig
+from .errors import ProfileError
 from .units import STANDARD_GRAVITY_M_S2, kv_rpm_per_v_to_ke_v_s_rad
+
+__all__ = [
+    "ProfileError", "EffectConfig", "SCHEMA_VERSION", "PROFILE_PACKAGE", "OCV_TABLES_V_PER_CELL",
+    "NOMINAL_V_PER_CELL", "CHEMISTRY_ALIASES", "Rotor", "Airframe", "RotorParams", "MotorParams",
+    "BatteryParams", "Profile", "layout_rotors", "profile_from_dict", "shipped_profile_names", "load_profile",
+]
 
 SCHEMA_VERSION = 1
 PROFILE_PACKAGE = "powersvc.core.profiles"
-
-
-class ProfileError(ValueError):
-    """A profile is missing a field, has a wrong type, or is physically inconsistent."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -179,21 +184,6 @@ class BatteryParams:
 
 
 @dataclass(frozen=True)
-class EffectConfig:
-    """Which catalog terms are on, and the coefficients of every term (on or off)."""
-
-    enabled: tuple[str, ...]
-    #: id -> {parameter name -> value}; filled with the catalog defaults for every effect.
-    params: Mapping[str, Mapping[str, Any]]
-
-    def is_on(self, effect_id: str) -> bool:
-        return effect_id in self.enabled
-
-    def get(self, effect_id: str, name: str) -> Any:
-        return self.params[effect_id][name]
-
-
-@dataclass(frozen=True)
 class Profile:
     name: str
     description: str
@@ -235,8 +225,6 @@ class Profile:
 
         ``params`` maps effect id -> {name: value}. Validated like a loaded profile.
         """
-        from . import effects as catalog
-
         new_enabled = tuple(self.effects.enabled if enabled is None else enabled)
         merged = {k: dict(v) for k, v in self.effects.params.items()}
         for eid, values in params.items():
@@ -337,8 +325,6 @@ def _inertia(tbl: Mapping[str, Any], where: str) -> tuple[tuple[float, float, fl
 
 def profile_from_dict(data: Mapping[str, Any], *, name: str | None = None, source: str = "") -> Profile:
     """Build and validate a profile from a parsed TOML document."""
-    from . import effects as catalog
-
     where = name or str(data.get("name", "profile"))
     ver = data.get("schema_version", SCHEMA_VERSION)
     if ver != SCHEMA_VERSION:

@@ -301,7 +301,7 @@ def test_block_solver_rc_closed_form_equals_the_filter(scheme, monkeypatch):
     bp, st, breaks, pw, pk = _piecewise_case(6)
     st = dataclasses.replace(st, v_rc_v=np.full(len(pw), 0.05))  # a polarised start: the initial term counts
     got = en.simulate_piecewise_to_cutoff(bp, breaks, pw, 20.0, peak_power_w=pk, state=st, scheme=scheme)
-    monkeypatch.setattr(en, "RC_SCALED_MAX_EXPONENT", 0.0)
+    monkeypatch.setattr(en.block, "RC_SCALED_MAX_EXPONENT", 0.0)  # the block solver reads it there
     ref = en.simulate_piecewise_to_cutoff(bp, breaks, pw, 20.0, peak_power_w=pk, state=st, scheme=scheme)
     assert list(got.reason) == list(ref.reason)
     np.testing.assert_allclose(got.time_s, ref.time_s, rtol=1e-9)
@@ -416,7 +416,7 @@ def test_trapezoid_reserve_before_a_cutoff_in_the_same_step(reserve_frac, dt):
 
 def _step_power_reference(breaks, power_w, peak_w, t_k, dt_s):
     """The step demand by brute force over (B, K + 1, L + 1): the time spent in every leg before
-    every edge (the formulation _step_power replaced by a sorted search)."""
+    every edge (the formulation step_power replaced by a sorted search)."""
     b = breaks.shape[0]
     starts = np.concatenate([np.zeros((b, 1)), breaks], axis=1)
     ends = np.concatenate([breaks, np.full((b, 1), np.inf)], axis=1)
@@ -457,12 +457,12 @@ def test_step_power_equals_the_brute_force_on_adversarial_breaks():
         pw[rng.random(pw.shape) < 0.1] = 0.0
         pk = np.fmax(pw * 1.3, pw)
         with np.errstate(invalid="ignore"):  # inf - inf of padded breaks (the solver holds this errstate)
-            got = en._step_power(brk, pw, pk, t_k, dt)
+            got = en.step_power(brk, pw, pk, t_k, dt)
         ref = _step_power_reference(brk, pw, pk, t_k, dt)
         for g, r in zip(got, ref):
             np.testing.assert_allclose(np.asarray(g), r, rtol=1e-9, atol=1e-9, equal_nan=True)
     # L = 0: read-only broadcast views (nothing may write into them).
-    mean, start, end = en._step_power(np.zeros((2, 0)), np.array([[5.0], [7.0]]), np.array([[6.0], [8.0]]),
+    mean, start, end = en.step_power(np.zeros((2, 0)), np.array([[5.0], [7.0]]), np.array([[6.0], [8.0]]),
                                       np.arange(3.0), 1.0)
     assert not mean.flags.writeable and mean.shape == start.shape == end.shape == (2, 3)
     np.testing.assert_array_equal(start, [[6.0] * 3, [8.0] * 3])
@@ -504,7 +504,7 @@ def test_block_solver_rc_closed_form_near_its_threshold(scheme, monkeypatch):
     pw[::3, 1] = -80.0  # charging
     kw = dict(peak_power_w=np.maximum(pk, pw), state=st, scheme=scheme, max_s=kb * h)
     got = en.simulate_piecewise_to_cutoff(bp, breaks, pw, h, **kw)
-    monkeypatch.setattr(en, "RC_SCALED_MAX_EXPONENT", 0.0)
+    monkeypatch.setattr(en.block, "RC_SCALED_MAX_EXPONENT", 0.0)  # the block solver reads it there
     ref = en.simulate_piecewise_to_cutoff(bp, breaks, pw, h, **kw)
     assert list(got.reason) == list(ref.reason)
     np.testing.assert_allclose(got.time_s, ref.time_s, rtol=1e-9)

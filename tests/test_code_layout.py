@@ -26,9 +26,6 @@ MAX_PARAMETERS = 8
 
 #: Functions over MAX_FUNCTION_LINES lines: qualified name -> reason.
 LONG_FUNCTIONS: dict[str, str] = {
-    "powersvc.core.endurance.simulate_piecewise_to_cutoff": "being split (engineer core)",
-    "powersvc.core.endurance.simulate_to_cutoff": "being split (engineer core)",
-    "powersvc.core.endurance._trapezoid_events": "being split (engineer core)",
     "powersvc.core.profile_new.generate_profile_toml": "being split (engineer core)",
     "powersvc.core.profile.profile_from_dict": "being split (engineer core)",
     "powersvc.replay.replay_log": "being split (engineer service)",
@@ -38,10 +35,6 @@ LONG_FUNCTIONS: dict[str, str] = {
 
 #: Functions with more than MAX_PARAMETERS parameters: qualified name -> reason.
 MANY_PARAMETERS: dict[str, str] = {
-    "powersvc.core.endurance._trapezoid_events": "being split (engineer core)",
-    "powersvc.core.endurance.simulate_piecewise_to_cutoff": "being split (engineer core)",
-    "powersvc.core.endurance._crossing_in_step": "being split (engineer core)",
-    "powersvc.core.battery._advance": "being split (engineer core)",
     "powersvc.core.rotor_model._rotor_power": "being split (engineer core)",
     "powersvc.core.rotor_model.rotor_power": "being split (engineer core)",
     "powersvc.replay.replay_log": "being split (engineer service)",
@@ -51,7 +44,6 @@ MANY_PARAMETERS: dict[str, str] = {
 
 #: Import cycles (strongly connected components, their modules sorted and joined by " <-> ") -> reason.
 IMPORT_CYCLES: dict[str, str] = {
-    "powersvc.core.effects <-> powersvc.core.profile": "being removed (engineer core)",
 }
 
 #: Modules without ``__all__`` -> reason.
@@ -66,13 +58,9 @@ MISSING_ALL: dict[str, str] = dict.fromkeys((
     "powersvc.argtypes",
     "powersvc.cli",
     "powersvc.cli_service",
-    "powersvc.core.battery",
-    "powersvc.core.effects",
-    "powersvc.core.endurance",
     "powersvc.core.geo",
     "powersvc.core.limits",
     "powersvc.core.literature",
-    "powersvc.core.profile",
     "powersvc.core.profile_new",
     "powersvc.core.rotation",
     "powersvc.core.rotor_model",

@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 from powersvc.core import limits
 from powersvc.core.limits import DropCounter, Range
@@ -112,6 +113,17 @@ class TelemetrySample:
     def power_w(self) -> float:
         """Measured electrical power V*I (NaN when either is unknown)."""
         return self.voltage_v * self.current_a
+
+
+#: The unknown value of every measured field of a TelemetrySample (all but its time, vehicle and clock
+#: segment: what a source fills in), in field order.
+MEASURED_FIELD_DEFAULTS: dict[str, Any] = {
+    fd.name: (fd.default_factory() if fd.default is dataclasses.MISSING else fd.default)
+    for fd in dataclasses.fields(TelemetrySample)
+    if fd.name not in ("t_s", "vehicle", "segment")
+}
+#: The measured fields of a TelemetrySample, in field order.
+MEASURED_FIELDS: tuple[str, ...] = tuple(MEASURED_FIELD_DEFAULTS)
 
 
 @dataclass

@@ -29,8 +29,6 @@ LONG_FUNCTIONS: dict[str, str] = {
     "powersvc.core.profile_new.generate_profile_toml": "being split (engineer core)",
     "powersvc.core.profile.profile_from_dict": "being split (engineer core)",
     "powersvc.replay.replay_log": "being split (engineer service)",
-    "powersvc.adapters.logs.DataFlashSource._build": "being split (engineer adapters)",
-    "powersvc.adapters.logs.ULogSource._build": "being split (engineer adapters)",
 }
 
 #: Functions with more than MAX_PARAMETERS parameters: qualified name -> reason.
@@ -49,7 +47,6 @@ IMPORT_CYCLES: dict[str, str] = {
 #: Modules without ``__all__`` -> reason.
 MISSING_ALL: dict[str, str] = dict.fromkeys((
     "powersvc.adapters.live",
-    "powersvc.adapters.logs",
     "powersvc.adapters.mavlink_decode",
     "powersvc.adapters.mavlink_out",
     "powersvc.adapters.mavlink_signing",

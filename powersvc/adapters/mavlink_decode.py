@@ -36,7 +36,6 @@ from __future__ import annotations
 import logging
 import math
 import os
-from dataclasses import MISSING, fields as dc_fields
 from typing import Any, Callable
 
 # The dialect must be chosen before mavutil is first imported (it reads the environment once).
@@ -49,7 +48,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 from powersvc.core import limits, units  # noqa: E402
 from powersvc.core.limits import DropCounter  # noqa: E402
 from powersvc.samples import (  # noqa: E402
-    CLOCK_JUMP_S, REBOOT_BACKSTEP_S, MissionProgress, SegmentClock, TelemetrySample, unit_quaternion,
+    CLOCK_JUMP_S, MEASURED_FIELD_DEFAULTS, REBOOT_BACKSTEP_S, MissionProgress, SegmentClock, TelemetrySample,
+    unit_quaternion,
 )
 
 log = logging.getLogger(__name__)
@@ -117,11 +117,6 @@ def _f(x) -> float:
     return float(x)
 
 
-_SAMPLE_DEFAULTS: dict[str, Any] = {
-    fd.name: (fd.default_factory() if fd.default is MISSING else fd.default)
-    for fd in dc_fields(TelemetrySample)
-    if fd.name not in ("t_s", "vehicle", "segment")
-}
 _ESC_BANK_SIZE = 4
 
 
@@ -288,7 +283,7 @@ class SampleAssembler:
 
     # ------------------------------------------------------------------ state
     def _reset(self) -> None:
-        self._v: dict[str, Any] = dict(_SAMPLE_DEFAULTS)
+        self._v: dict[str, Any] = dict(MEASURED_FIELD_DEFAULTS)
         self._t_boot_max: float | None = None
         self._offset_s: float | None = None  # boot time - log time, from the last timed message
         self._t_last: float | None = None

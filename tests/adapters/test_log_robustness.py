@@ -192,13 +192,13 @@ def test_a_corrupted_time_stamp_is_dropped_not_integrated(tmp_path, bin_full):
 ])
 def test_time_checks_of_one_topic(t, kept):
     d = DropCounter("t")
-    keep = logs._time_keep_mask(np.array(t), d, "topic", periodic=True)
+    keep = logs.time_keep_mask(np.array(t), d, "topic", periodic=True)
     assert keep.astype(int).tolist() == kept
     assert d.total == kept.count(0)
 
 
 def test_range_checks_make_each_bad_value_unknown():
-    src = logs._ColumnarSource("x.bin")
+    src = logs.ColumnarSource("x.bin")
     src.t_s = np.arange(5.0)
     src.cols = {
         "voltage_v": np.array([12.0, 1e30, math.inf, math.nan, -5.0]),
@@ -207,7 +207,7 @@ def test_range_checks_make_each_bad_value_unknown():
         "armed": np.array([1.0, 0.0, 7.0, math.nan, 1.0]),
         "motor_outputs": np.array([[0.5, 0.5], [0.5, 3.0], [math.nan, 0.2], [0.0, 1.0], [-0.5, 0.1]]),
     }
-    src._check_ranges()
+    src.check_ranges()
     c = src.cols
     np.testing.assert_array_equal(c["voltage_v"], [12.0, np.nan, np.nan, np.nan, np.nan])
     assert np.isnan(c["vel_ned_m_s"][[1, 3, 4]]).all() and not np.isnan(c["vel_ned_m_s"][[0, 2]]).any()

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 from powersvc import cli
 from powersvc.adapters import mavlink_decode as md
-from powersvc.adapters.logs import ULOG_HEADER_LEN, _DataFlashScan
+from powersvc.adapters.logs import ULOG_HEADER_LEN, DataFlashScan
 from powersvc.adapters.mavlink_decode import mavlink
 
 #: A plausible tlog wall-clock origin (2023-11-14), microseconds.
@@ -41,13 +41,13 @@ def tlog_bytes(n_ticks: int = 100, *, sysid: int = 1, dt_us: int = 100_000) -> b
 
 def dataflash_record_offsets(data: bytes, name: str) -> list[int]:
     """File offsets of the records named ``name`` in a binary DataFlash log."""
-    scan = _DataFlashScan(data)
+    scan = DataFlashScan(data)
     return [o for f, offs in scan.groups if f.name == name for o in offs]
 
 
 def dataflash_boundary(data: bytes, at: int) -> int:
     """The first record boundary at or after byte ``at`` of a binary DataFlash log."""
-    scan = _DataFlashScan(data)
+    scan = DataFlashScan(data)
     return min(o for _, offs in scan.groups for o in offs if o >= at)
 
 

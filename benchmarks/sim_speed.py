@@ -79,8 +79,8 @@ def rotor_model_per_call_us(profile_name: str = "generic-1500") -> tuple[float, 
                             quat_to_dcm(np.array([0.99, 0.05, -0.03, 0.1]))[None], np.array([[0.1, 0.0, 0.05]]),
                             np.array([[0.0, 0.2, 0.0]]), np.array([5.0]), np.array([500.0]), None)
     n_rot = p.n_rotors
-    block = (np.full((8, n_rot), 5.0), np.full((8, n_rot), 400.0), 1.2, np.ones((8, n_rot)),
-             np.full((8, n_rot), 0.1), np.full(8, 3.0), np.zeros((8, n_rot)))
+    block = (np.full((8, n_rot), 5.0), np.full((8, n_rot), 400.0), 1.2,
+             rm.RotorInflow(np.ones((8, n_rot)), np.full((8, n_rot), 0.1)), np.full(8, 3.0), np.zeros((8, n_rot)))
     calls = 2000
     mp = min(timeit.repeat(lambda: rm.maneuver_power(p, kin), number=calls, repeat=5)) / calls
     rp = min(timeit.repeat(lambda: rm.rotor_power(p, *block), number=calls, repeat=5)) / calls

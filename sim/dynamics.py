@@ -514,8 +514,8 @@ class Dynamics:
         prof = self.profile
         self._pending = False
         rho, omega_dot = self._block_inputs()
-        v_par, v_perp = rm.rotor_inflow(prof, self._blk_vair, self._blk_rates)
-        rp = rm.rotor_power(prof, self._blk_thrust, self._blk_omega, rho, v_par, v_perp, self._blk_height, omega_dot)
+        inflow = rm.rotor_inflow(prof, self._blk_vair, self._blk_rates)
+        rp = rm.rotor_power(prof, self._blk_thrust, self._blk_omega, rho, inflow, self._blk_height, omega_dot)
         p_mean = self._block_power_w(rp)
         dt_blk = self.power_every * self.dt_s
         state, current, voltage, feasible = bat.step(prof.battery, self.battery, p_mean, dt_blk, effects=prof.effects)
@@ -645,9 +645,9 @@ def process_blocks(dyns) -> int:
         rho = np.repeat(np.array(rhos), k)
         vair = np.concatenate([d._blk_vair for d in group])
         rates = np.concatenate([d._blk_rates for d in group])
-        v_par, v_perp = rm.rotor_inflow(prof, vair, rates)
+        inflow = rm.rotor_inflow(prof, vair, rates)
         rp = rm.rotor_power(prof, np.concatenate([d._blk_thrust for d in group]),
-                            np.concatenate([d._blk_omega for d in group]), rho, v_par, v_perp,
+                            np.concatenate([d._blk_omega for d in group]), rho, inflow,
                             np.concatenate([d._blk_height for d in group]), np.concatenate(odots))
         parts = [_slice_power(rp, slice(i * k, (i + 1) * k)) for i in range(m)]
         p_means = np.array([d._block_power_w(part) for d, part in zip(group, parts)])

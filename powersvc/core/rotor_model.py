@@ -19,12 +19,20 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from functools import lru_cache
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from . import effects as fx
 from .profile import Profile
 from .rotation import rotate_to_body
+
+__all__ = [
+    "MIN_SHAFT_POWER_W", "Allocation", "allocation_for", "RotorPower", "density_for", "thrust_from_omega",
+    "thrust_from_omega_floats", "omega_from_thrust", "omega_from_thrust_floats", "RotorInflow", "rotor_power",
+    "rotor_inflow", "avionics_power_w", "KinematicState", "ManeuverPower", "maneuver_power", "steady_state",
+    "attitude_for_thrust_direction",
+]
 
 # A rotor cannot regenerate through a standard ESC: shaft power is bounded below by zero
 # (seed 002: "descent bounded below, motors idle").
@@ -225,32 +233,54 @@ def omega_from_thrust_floats(profile: Profile, thrust_n, rho: float) -> list[flo
     return [math.sqrt((t if (t >= 0.0 or t != t) else 0.0) / k) for t in thrust_n]
 
 
+class RotorInflow(NamedTuple):
+    """The air at every rotor hub (..., n): in-plane speed, and axial inflow (> 0 when air flows down
+    through the disc)."""
+
+    v_par_m_s: np.ndarray
+    v_perp_m_s: np.ndarray
+
+
+class _RotorArrays(NamedTuple):
+    """:func:`rotor_power`'s inputs as float arrays: the thrust, its positive part max(T, 0), the speed
+    |omega|, the density with a rotor axis (..., 1), the inflow, the height above ground."""
+
+    thrust_n: np.ndarray
+    thrust_pos_n: np.ndarray
+    omega_rad_s: np.ndarray
+    rho_r_kg_m3: np.ndarray
+    v_par_m_s: np.ndarray
+    v_perp_m_s: np.ndarray
+    height_m: Any
+
+
 def rotor_power(
     profile: Profile,
     thrust_n,
     omega_rad_s,
     rho,
-    v_par_m_s,
-    v_perp_m_s,
+    inflow: RotorInflow,
     height_m=np.nan,
     omega_dot_rad_s2=0.0,
     current_dot_a_s=0.0,
 ) -> RotorPower:
     """Shaft power by term and DC-motor electrical power of every rotor.
 
-    ``rho`` and ``height_m`` have the sample shape (...); the rotor arrays (..., n).
-    ``omega_dot`` is the rotor acceleration (J w' term), ``current_dot`` dI/dt (L term).
+    ``rho`` and ``height_m`` have the sample shape (...); the rotor arrays (..., n); ``inflow`` as
+    :func:`rotor_inflow` gives it. ``omega_dot`` is the rotor acceleration (J w' term), ``current_dot``
+    dI/dt (L term).
     """
     T = np.asarray(thrust_n, dtype=float)
-    return _rotor_power(
-        _constants(profile), T, np.maximum(T, _ZERO), np.abs(np.asarray(omega_rad_s, dtype=float)),
-        np.asarray(rho, dtype=float)[..., None], np.asarray(v_par_m_s, dtype=float),
-        np.asarray(v_perp_m_s, dtype=float), height_m, omega_dot_rad_s2, current_dot_a_s,
-    )
+    v_par, v_perp = inflow
+    rotors = _RotorArrays(T, np.maximum(T, _ZERO), np.abs(np.asarray(omega_rad_s, dtype=float)),
+                          np.asarray(rho, dtype=float)[..., None], np.asarray(v_par, dtype=float),
+                          np.asarray(v_perp, dtype=float), height_m)
+    return _rotor_power(_constants(profile), rotors, omega_dot_rad_s2, current_dot_a_s)
 
 
-def _rotor_power(c: _Constants, T, t_pos, w, rho_r, vpar, vperp, height_m, omega_dot, current_dot) -> RotorPower:
-    """rotor_power on arrays already converted: ``t_pos`` = max(T, 0), ``w`` = |omega|, ``rho_r`` (..., 1)."""
+def _rotor_power(c: _Constants, rotors: _RotorArrays, omega_dot, current_dot) -> RotorPower:
+    """rotor_power on arrays already converted."""
+    T, t_pos, w, rho_r, vpar, vperp, height_m = rotors
     terms: dict[str, np.ndarray] = {}
     if c.drag_torque_on:
         terms["rotor_drag_torque"] = c.k_m * (rho_r / c.rho_ref) * w**3
@@ -300,7 +330,7 @@ def _rotor_power(c: _Constants, T, t_pos, w, rho_r, vpar, vperp, height_m, omega
 def rotor_inflow(profile: Profile, v_air_frd_m_s, rates_frd_rad_s=None):
     """In-plane speed and axial inflow at every rotor hub (rotor axes along body -z).
 
-    Returns (v_par (..., n), v_perp (..., n)); v_perp > 0 when air flows down through the disc.
+    Returns :class:`RotorInflow` (v_par (..., n), v_perp (..., n)); v_perp > 0 when air flows down through the disc.
     """
     v = np.asarray(v_air_frd_m_s, dtype=float)
     if rates_frd_rad_s is None:
@@ -322,7 +352,7 @@ def rotor_inflow(profile: Profile, v_air_frd_m_s, rates_frd_rad_s=None):
             vx = v[..., 0:1] + (w1 * rz - w2 * ry)
             vy = v[..., 1:2] + (w2 * rx - w0 * rz)
             vz = v[..., 2:3] + (w0 * ry - w1 * rx)
-    return np.sqrt(vx * vx + vy * vy), -vz
+    return RotorInflow(np.sqrt(vx * vx + vy * vy), -vz)
 
 
 def avionics_power_w(profile: Profile) -> float:
@@ -420,10 +450,11 @@ def maneuver_power(profile: Profile, kin: KinematicState) -> ManeuverPower:
     t_pos = np.maximum(thrust, _ZERO)
     omega = np.sqrt(t_pos / (c.k_f * (rho_r / c.rho_ref)))  # omega_from_thrust
     omega_dot = 0.0 if kin.t_s is None else _time_derivative(omega, kin.t_s, axis=-2)
-    first = _rotor_power(c, thrust, t_pos, omega, rho_r, v_par, v_perp, height, omega_dot, 0.0)
+    arrays = _RotorArrays(thrust, t_pos, omega, rho_r, v_par, v_perp, height)
+    first = _rotor_power(c, arrays, omega_dot, 0.0)
     if kin.t_s is not None and c.inductive:
         i_dot = _time_derivative(first.current_a, kin.t_s, axis=-2)
-        rotors = _rotor_power(c, thrust, t_pos, omega, rho_r, v_par, v_perp, height, omega_dot, i_dot)
+        rotors = _rotor_power(c, arrays, omega_dot, i_dot)
     else:
         rotors = first
 

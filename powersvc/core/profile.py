@@ -323,43 +323,36 @@ def _inertia(tbl: Mapping[str, Any], where: str) -> tuple[tuple[float, float, fl
     return tuple(tuple(float(x) for x in row) for row in m)
 
 
-def profile_from_dict(data: Mapping[str, Any], *, name: str | None = None, source: str = "") -> Profile:
-    """Build and validate a profile from a parsed TOML document."""
-    where = name or str(data.get("name", "profile"))
-    ver = data.get("schema_version", SCHEMA_VERSION)
-    if ver != SCHEMA_VERSION:
-        raise ProfileError(f"{where}: schema_version {ver!r} not supported (expected {SCHEMA_VERSION})")
-    for section in ("airframe", "geometry", "rotor", "motor", "battery"):
-        if not isinstance(data.get(section), dict):
-            raise ProfileError(f"{where}: missing section [{section}]")
-
-    af = data["airframe"]
-    airframe = Airframe(
-        mass_kg=_num(af, "mass_kg", f"{where}.airframe", positive=True),
-        inertia_kg_m2=_inertia(af, f"{where}.airframe"),
-        g_m_s2=_num(af, "g_m_s2", f"{where}.airframe", STANDARD_GRAVITY_M_S2, positive=True),
-        max_tilt_deg=_num(af, "max_tilt_deg", f"{where}.airframe", 35.0, positive=True),
+def _airframe_from(af: Mapping[str, Any], where: str) -> Airframe:
+    return Airframe(
+        mass_kg=_num(af, "mass_kg", where, positive=True),
+        inertia_kg_m2=_inertia(af, where),
+        g_m_s2=_num(af, "g_m_s2", where, STANDARD_GRAVITY_M_S2, positive=True),
+        max_tilt_deg=_num(af, "max_tilt_deg", where, 35.0, positive=True),
     )
 
-    geo = data["geometry"]
+
+def _rotors_from(geo: Mapping[str, Any], where: str) -> tuple[Rotor, ...]:
+    """Rotor positions and spins: listed one by one (``[[geometry.rotors]]``) or a layout and an arm length."""
     if "rotors" in geo:
         rotors = []
         for i, r in enumerate(geo["rotors"]):
-            w = f"{where}.geometry.rotors[{i}]"
+            w = f"{where}.rotors[{i}]"
             d = str(_req(r, "direction", w)).lower()
             if d not in _SPIN:
                 raise ProfileError(f"{w}.direction: expected 'ccw' or 'cw', got {d!r}")
             rotors.append(Rotor(_num(r, "x_m", w), _num(r, "y_m", w), _num(r, "z_m", w, 0.0), _SPIN[d]))
         rotors = tuple(rotors)
     else:
-        layout = str(_req(geo, "layout", f"{where}.geometry"))
-        rotors = layout_rotors(layout, _num(geo, "arm_m", f"{where}.geometry", positive=True))
+        layout = str(_req(geo, "layout", where))
+        rotors = layout_rotors(layout, _num(geo, "arm_m", where, positive=True))
     if len(rotors) < 3:
-        raise ProfileError(f"{where}.geometry: need at least 3 rotors, got {len(rotors)}")
+        raise ProfileError(f"{where}: need at least 3 rotors, got {len(rotors)}")
+    return rotors
 
-    ro = data["rotor"]
-    w = f"{where}.rotor"
-    rotor = RotorParams(
+
+def _rotor_params_from(ro: Mapping[str, Any], w: str) -> RotorParams:
+    return RotorParams(
         radius_m=_num(ro, "radius_m", w, positive=True),
         thrust_coeff_n_s2=_num(ro, "thrust_coeff_n_s2", w, positive=True),
         torque_coeff_n_m_s2=_num(ro, "torque_coeff_n_m_s2", w, positive=True),
@@ -371,8 +364,8 @@ def profile_from_dict(data: Mapping[str, Any], *, name: str | None = None, sourc
         chord_m=_num(ro, "chord_m", w, 0.0, nonneg=True),
     )
 
-    mo = data["motor"]
-    w = f"{where}.motor"
+
+def _motor_from(mo: Mapping[str, Any], w: str) -> MotorParams:
     if ("kv_rpm_per_v" in mo) == ("ke_v_s_rad" in mo):
         raise ProfileError(f"{w}: give exactly one of 'kv_rpm_per_v' or 'ke_v_s_rad'")
     ke = (
@@ -380,7 +373,7 @@ def profile_from_dict(data: Mapping[str, Any], *, name: str | None = None, sourc
         if "kv_rpm_per_v" in mo
         else _num(mo, "ke_v_s_rad", w, positive=True)
     )
-    motor = MotorParams(
+    return MotorParams(
         ke_v_s_rad=ke,
         resistance_ohm=_num(mo, "resistance_ohm", w, nonneg=True),
         inductance_h=_num(mo, "inductance_h", w, 0.0, nonneg=True),
@@ -389,12 +382,12 @@ def profile_from_dict(data: Mapping[str, Any], *, name: str | None = None, sourc
         esc_efficiency=_num(mo, "esc_efficiency", w, 1.0, positive=True),
     )
 
-    ba = data["battery"]
-    w = f"{where}.battery"
+
+def _battery_from(ba: Mapping[str, Any], w: str) -> BatteryParams:
     chem = CHEMISTRY_ALIASES.get(str(ba.get("chemistry", "lipo")).lower())
     if chem is None:
         raise ProfileError(f"{w}.chemistry: expected one of {sorted(set(CHEMISTRY_ALIASES))}, got {ba.get('chemistry')!r}")
-    battery = BatteryParams(
+    return BatteryParams(
         chemistry=chem,
         cells_series=int(_num(ba, "cells_series", w, positive=True)),
         capacity_ah=_num(ba, "capacity_ah", w, positive=True),
@@ -407,18 +400,35 @@ def profile_from_dict(data: Mapping[str, Any], *, name: str | None = None, sourc
         initial_soc=_num(ba, "initial_soc", w, 1.0, positive=True),
     )
 
-    eff = data.get("effects", {})
+
+def _effects_from(eff: Any, where: str) -> EffectConfig:
+    """The ``[effects]`` table: the ids switched on and per-effect parameter tables (the catalog validates)."""
     if not isinstance(eff, dict):
         raise ProfileError(f"{where}: [effects] must be a table")
     enabled = eff.get("enabled", [])
     if not isinstance(enabled, list) or not all(isinstance(e, str) for e in enabled):
         raise ProfileError(f"{where}.effects.enabled: expected a list of effect ids")
     overrides = {k: v for k, v in eff.items() if k != "enabled"}
-    effects_cfg = catalog.build_effect_config(tuple(enabled), overrides, where=f"{where}.effects")
+    return catalog.build_effect_config(tuple(enabled), overrides, where=f"{where}.effects")
 
+
+def profile_from_dict(data: Mapping[str, Any], *, name: str | None = None, source: str = "") -> Profile:
+    """Build and validate a profile from a parsed TOML document."""
+    where = name or str(data.get("name", "profile"))
+    ver = data.get("schema_version", SCHEMA_VERSION)
+    if ver != SCHEMA_VERSION:
+        raise ProfileError(f"{where}: schema_version {ver!r} not supported (expected {SCHEMA_VERSION})")
+    for section in ("airframe", "geometry", "rotor", "motor", "battery"):
+        if not isinstance(data.get(section), dict):
+            raise ProfileError(f"{where}: missing section [{section}]")
+    airframe = _airframe_from(data["airframe"], f"{where}.airframe")
+    rotors = _rotors_from(data["geometry"], f"{where}.geometry")
+    rotor = _rotor_params_from(data["rotor"], f"{where}.rotor")
+    motor = _motor_from(data["motor"], f"{where}.motor")
+    battery = _battery_from(data["battery"], f"{where}.battery")
+    effects_cfg = _effects_from(data.get("effects", {}), where)
     lit = data.get("literature", {})
     literature = {str(k): {kk: float(vv) for kk, vv in v.items()} for k, v in lit.items()}
-
     prof = Profile(
         name=str(data.get("name", name or "profile")),
         description=str(data.get("description", "")),

@@ -11,9 +11,19 @@ import logging
 import math
 import re
 import tomllib
+from dataclasses import dataclass
 
 from .profile import CHEMISTRY_ALIASES, NOMINAL_V_PER_CELL, Profile, ProfileError, profile_from_dict
 from .units import STANDARD_GRAVITY_M_S2, rpm_to_rad_s
+
+__all__ = [
+    "PROP_CT_STATIC", "PROP_CP_STATIC", "PROP_SOLIDITY", "PROP_CD0", "RHO_REF_KG_M3", "THRUST_TO_WEIGHT",
+    "LOADED_SPEED_FRACTION", "HOVER_COPPER_LOSS_FRACTION", "ESC_EFFICIENCY", "TIP_MASS_FRACTION",
+    "ROTOR_INERTIA_REF_KG_M2", "ROTOR_INERTIA_REF_RADIUS_M", "ROTOR_TIME_CONSTANT_S", "DRAG_AREA_PER_KG23_M2",
+    "CELL_R0_OHM_AH", "PACK_LEADS_OHM", "RC_R1_OVER_R0", "RC_TIME_CONSTANT_S", "CUTOFF_V_PER_CELL",
+    "propeller_coefficients", "figure_of_merit", "induced_power_factor", "ProfileRequest",
+    "generate_profile_toml", "check_profile_text",
+]
 
 log = logging.getLogger(__name__)
 
@@ -104,11 +114,23 @@ def induced_power_factor() -> float:
     return (PROP_CP_STATIC - cp0) / (PROP_CT_STATIC**1.5 / math.sqrt(math.pi / 2.0))
 
 
-def generate_profile_toml(
-    *, mass_kg: float, rotors: int, rotor_radius_m: float, arm_m: float, cells: int, capacity_ah: float,
-    chemistry: str = "lipo", name: str | None = None,
-) -> str:
-    """A complete, commented TOML profile; validated (raises ProfileError) before it is returned."""
+@dataclass(frozen=True)
+class ProfileRequest:
+    """The numbers a generated profile is built from, validated (:func:`generate_profile_toml`)."""
+
+    mass_kg: float
+    rotors: int
+    rotor_radius_m: float
+    arm_m: float
+    cells: int
+    capacity_ah: float
+    #: Canonical chemistry id (a key of NOMINAL_V_PER_CELL).
+    chemistry: str
+    name: str
+
+
+def _request(*, mass_kg, rotors, rotor_radius_m, arm_m, cells, capacity_ah, chemistry, name) -> ProfileRequest:
+    """Validate the given numbers (ProfileError) and name the profile if no name is given."""
     mass_kg = _positive("mass_kg", mass_kg)
     radius = _positive("rotor_radius_m", rotor_radius_m)
     arm = _positive("arm_m", arm_m)
@@ -127,11 +149,39 @@ def generate_profile_toml(
     spacing = 2.0 * arm * math.sin(math.pi / rotors)
     if 2.0 * radius > spacing:
         log.warning("propeller discs overlap: diameter %.3f m > rotor spacing %.3f m", 2 * radius, spacing)
+    return ProfileRequest(mass_kg, rotors, radius, arm, cells, capacity, chem, name)
 
+
+@dataclass(frozen=True)
+class _Derived:
+    """Every number of the profile derived from the request by the constants above."""
+
+    k_f: float
+    k_m: float
+    w_hover: float
+    w_max: float
+    v_nom: float
+    kv: float
+    i_hover: float
+    r_motor: float
+    chord: float
+    j_rotor: float
+    i_xx: float
+    i_zz: float
+    r0: float
+    r1: float
+    c1: float
+    cda: float
+    fom: float
+    kappa: float
+
+
+def _derive(req: ProfileRequest) -> _Derived:
+    mass_kg, radius, arm, cells, chem = req.mass_kg, req.rotor_radius_m, req.arm_m, req.cells, req.chemistry
     g = STANDARD_GRAVITY_M_S2
     k_f, k_m = propeller_coefficients(radius)
-    w_hover = math.sqrt(mass_kg * g / (rotors * k_f))
-    w_max = math.sqrt(THRUST_TO_WEIGHT * mass_kg * g / (rotors * k_f))
+    w_hover = math.sqrt(mass_kg * g / (req.rotors * k_f))
+    w_max = math.sqrt(THRUST_TO_WEIGHT * mass_kg * g / (req.rotors * k_f))
     v_nom = NOMINAL_V_PER_CELL[chem] * cells
     ke = LOADED_SPEED_FRACTION * v_nom / w_max
     kv = 1.0 / (ke * float(rpm_to_rad_s(1.0)))
@@ -146,67 +196,79 @@ def generate_profile_toml(
     # Tip masses on a ring of radius arm: sum y_i^2 = n arm^2 / 2 for evenly spaced rotors.
     i_xx = m_tip * arm**2 / 2.0 + m_body * r_body**2 / 4.0
     i_zz = m_tip * arm**2 + m_body * r_body**2 / 2.0
-    r0 = cells * CELL_R0_OHM_AH[chem] / capacity + PACK_LEADS_OHM
+    r0 = cells * CELL_R0_OHM_AH[chem] / req.capacity_ah + PACK_LEADS_OHM
     r1 = RC_R1_OVER_R0 * r0
     c1 = RC_TIME_CONSTANT_S / r1
     cda = DRAG_AREA_PER_KG23_M2 * mass_kg ** (2.0 / 3.0)
-    fom = figure_of_merit()
-    kappa = induced_power_factor()
+    return _Derived(k_f, k_m, w_hover, w_max, v_nom, kv, i_hover, r_motor, chord, j_rotor, i_xx, i_zz, r0, r1, c1,
+                    cda, figure_of_merit(), induced_power_factor())
 
+
+def _geometry_toml(req: ProfileRequest) -> str:
+    rotors, arm = req.rotors, req.arm_m
     if rotors in _LAYOUTS:
-        geometry = (f'layout = "{_LAYOUTS[rotors]}"                  # rotors evenly spaced, alternating spin (PX4 numbering)\n'
-                    f"arm_m = {_fmt(arm)}                         # given: hub to motor axis")
-    else:
-        lines = ["# rotors evenly spaced from front-right at half spacing, alternating spin"]
-        for k in range(rotors):
-            a = math.pi / rotors + 2 * math.pi * k / rotors
-            lines.append(f'[[geometry.rotors]]\nx_m = {_fmt(arm * math.cos(a))}\ny_m = {_fmt(arm * math.sin(a))}\n'
-                         f'direction = "{"ccw" if k % 2 == 0 else "cw"}"')
-        geometry = "\n".join(lines)
+        return (f'layout = "{_LAYOUTS[rotors]}"                  # rotors evenly spaced, alternating spin (PX4 numbering)\n'
+                f"arm_m = {_fmt(arm)}                         # given: hub to motor axis")
+    lines = ["# rotors evenly spaced from front-right at half spacing, alternating spin"]
+    for k in range(rotors):
+        a = math.pi / rotors + 2 * math.pi * k / rotors
+        lines.append(f'[[geometry.rotors]]\nx_m = {_fmt(arm * math.cos(a))}\ny_m = {_fmt(arm * math.sin(a))}\n'
+                     f'direction = "{"ccw" if k % 2 == 0 else "cw"}"')
+    return "\n".join(lines)
 
-    text = f"""# Generated by `powersvc profile new`: given mass, rotors, radius, arm, cells, capacity; every
+
+def _frame_toml(req: ProfileRequest, d: _Derived) -> str:
+    """Header, [airframe], [geometry] and [rotor]."""
+    radius = req.rotor_radius_m
+    return f"""# Generated by `powersvc profile new`: given mass, rotors, radius, arm, cells, capacity; every
 # other number is a default assumption of powersvc/core/profile_new.py (source per line). Calibrate
 # against flight logs before trusting absolute figures.
 schema_version = 1
-name = "{name}"
-description = "{rotors}-rotor, {mass_kg:g} kg, {2 * radius / 0.0254:.1f} in props, {cells}S {capacity:g} Ah {chem} (generated)"
+name = "{req.name}"
+description = "{req.rotors}-rotor, {req.mass_kg:g} kg, {2 * radius / 0.0254:.1f} in props, {req.cells}S {req.capacity_ah:g} Ah {req.chemistry} (generated)"
 
 [airframe]
-mass_kg = {_fmt(mass_kg)}                        # given: all-up mass
+mass_kg = {_fmt(req.mass_kg)}                        # given: all-up mass
 # {TIP_MASS_FRACTION:g} of the mass at the arm tips, the rest a uniform disc of radius arm/2
-inertia_diag_kg_m2 = [{_fmt(i_xx)}, {_fmt(i_xx)}, {_fmt(i_zz)}]
+inertia_diag_kg_m2 = [{_fmt(d.i_xx)}, {_fmt(d.i_xx)}, {_fmt(d.i_zz)}]
 max_tilt_deg = 35.0
 
 [geometry]
-{geometry}
+{_geometry_toml(req)}
 
 [rotor]
 radius_m = {_fmt(radius)}                       # given
 # UIUC static C_T {PROP_CT_STATIC:g}, C_P {PROP_CP_STATIC:g}: k_F = C_T rho D^4/(2 pi)^2, k_M = C_P rho D^5/(2 pi)^3
-thrust_coeff_n_s2 = {_fmt(k_f)}
-torque_coeff_n_m_s2 = {_fmt(k_m)}
+thrust_coeff_n_s2 = {_fmt(d.k_f)}
+torque_coeff_n_m_s2 = {_fmt(d.k_m)}
 reference_density_kg_m3 = {_fmt(RHO_REF_KG_M3)}
-inertia_kg_m2 = {_fmt(j_rotor)}               # 4e-5 kg m^2 for a 10" prop + 2212 motor, scaled with R^4
-# thrust-to-weight {THRUST_TO_WEIGHT:g}: hover at {w_hover:.0f} rad/s
-max_speed_rad_s = {_fmt(w_max)}
+inertia_kg_m2 = {_fmt(d.j_rotor)}               # 4e-5 kg m^2 for a 10" prop + 2212 motor, scaled with R^4
+# thrust-to-weight {THRUST_TO_WEIGHT:g}: hover at {d.w_hover:.0f} rad/s
+max_speed_rad_s = {_fmt(d.w_max)}
 time_constant_s = {_fmt(ROTOR_TIME_CONSTANT_S)}
 blades = 2
-chord_m = {_fmt(chord)}                   # solidity {PROP_SOLIDITY:g}
+chord_m = {_fmt(d.chord)}                   # solidity {PROP_SOLIDITY:g}
+"""
 
+
+def _power_toml(req: ProfileRequest, d: _Derived) -> str:
+    """[motor], [battery], the effects and the literature coefficients."""
+    chem = req.chemistry
+    return f"""
 [motor]
-# sized so that the loaded full-throttle speed ({LOADED_SPEED_FRACTION:g} x Kv x {v_nom:g} V) is max_speed_rad_s
-kv_rpm_per_v = {_fmt(round(kv, 1))}
-# copper loss {HOVER_COPPER_LOSS_FRACTION:g} of the hover shaft power at {i_hover:.2f} A
-resistance_ohm = {_fmt(r_motor)}
+# sized so that the loaded full-throttle speed ({LOADED_SPEED_FRACTION:g} x Kv x {d.v_nom:g} V) is max_speed_rad_s
+kv_rpm_per_v = {_fmt(round(d.kv, 1))}
+# copper loss {HOVER_COPPER_LOSS_FRACTION:g} of the hover shaft power at {d.i_hover:.2f} A
+resistance_ohm = {_fmt(d.r_motor)}
 esc_efficiency = {_fmt(ESC_EFFICIENCY)}
 
 [battery]
 chemistry = "{chem}"
-cells_series = {cells}                      # given
-capacity_ah = {_fmt(capacity)}                   # given
-r0_ohm = {_fmt(r0)}                  # {CELL_R0_OHM_AH[chem]:g} ohm Ah per cell / capacity + {PACK_LEADS_OHM:g} ohm leads
-rc_r1_ohm = {_fmt(r1)}               # 0.6 R0
-rc_c1_f = {_fmt(c1)}                   # R1 C1 = {RC_TIME_CONSTANT_S:g} s
+cells_series = {req.cells}                      # given
+capacity_ah = {_fmt(req.capacity_ah)}                   # given
+r0_ohm = {_fmt(d.r0)}                  # {CELL_R0_OHM_AH[chem]:g} ohm Ah per cell / capacity + {PACK_LEADS_OHM:g} ohm leads
+rc_r1_ohm = {_fmt(d.r1)}               # 0.6 R0
+rc_c1_f = {_fmt(d.c1)}                   # R1 C1 = {RC_TIME_CONSTANT_S:g} s
 cutoff_v_per_cell = {_fmt(CUTOFF_V_PER_CELL[chem])}
 reserve_ah = 0.0                      # set your landing reserve
 
@@ -215,18 +277,29 @@ enabled = ["induced", "blade_profile", "climb_power", "parasite_drag", "motor_co
            "battery_resistance", "air_density"]
 
 [effects.induced]
-induced_power_factor = {_fmt(kappa)}        # with blade_profile, reproduces C_P (FoM {fom:.3f})
+induced_power_factor = {_fmt(d.kappa)}        # with blade_profile, reproduces C_P (FoM {d.fom:.3f})
 
 [effects.blade_profile]
 cd0 = {_fmt(PROP_CD0)}                          # Leishman (2006): 0.01-0.02
 
 [effects.parasite_drag]
-drag_area_m2 = {_fmt(cda)}               # 0.03 m^2 x (m / 1 kg)^(2/3)
+drag_area_m2 = {_fmt(d.cda)}               # 0.03 m^2 x (m / 1 kg)^(2/3)
 
 [literature.momentum]
-figure_of_merit = {_fmt(fom)}            # C_T^1.5 / (sqrt(pi/2) C_P)
+figure_of_merit = {_fmt(d.fom)}            # C_T^1.5 / (sqrt(pi/2) C_P)
 density_kg_m3 = {_fmt(RHO_REF_KG_M3)}
 """
+
+
+def generate_profile_toml(
+    *, mass_kg: float, rotors: int, rotor_radius_m: float, arm_m: float, cells: int, capacity_ah: float,
+    chemistry: str = "lipo", name: str | None = None,
+) -> str:
+    """A complete, commented TOML profile; validated (raises ProfileError) before it is returned."""
+    req = _request(mass_kg=mass_kg, rotors=rotors, rotor_radius_m=rotor_radius_m, arm_m=arm_m, cells=cells,
+                   capacity_ah=capacity_ah, chemistry=chemistry, name=name)
+    d = _derive(req)
+    text = _frame_toml(req, d) + _power_toml(req, d)
     check_profile_text(text)
     return text
 

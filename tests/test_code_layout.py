@@ -26,15 +26,11 @@ MAX_PARAMETERS = 8
 
 #: Functions over MAX_FUNCTION_LINES lines: qualified name -> reason.
 LONG_FUNCTIONS: dict[str, str] = {
-    "powersvc.core.profile_new.generate_profile_toml": "being split (engineer core)",
-    "powersvc.core.profile.profile_from_dict": "being split (engineer core)",
     "powersvc.replay.replay_log": "being split (engineer service)",
 }
 
 #: Functions with more than MAX_PARAMETERS parameters: qualified name -> reason.
 MANY_PARAMETERS: dict[str, str] = {
-    "powersvc.core.rotor_model._rotor_power": "being split (engineer core)",
-    "powersvc.core.rotor_model.rotor_power": "being split (engineer core)",
     "powersvc.replay.replay_log": "being split (engineer service)",
     "powersvc.adapters.live.LiveSource.__init__": "being split (engineer adapters)",
     "powersvc.adapters.live.MissionDownload.__init__": "being split (engineer adapters)",
@@ -55,17 +51,6 @@ MISSING_ALL: dict[str, str] = dict.fromkeys((
     "powersvc.argtypes",
     "powersvc.cli",
     "powersvc.cli_service",
-    "powersvc.core.geo",
-    "powersvc.core.limits",
-    "powersvc.core.literature",
-    "powersvc.core.profile_new",
-    "powersvc.core.rotation",
-    "powersvc.core.rotor_model",
-    "powersvc.core.units",
-    "powersvc.estimation.baselines",
-    "powersvc.estimation.battery_ekf",
-    "powersvc.estimation.kinematics",
-    "powersvc.estimation.pack_state",
     "powersvc.samples",
 ), "being added (each module's owner)")
 

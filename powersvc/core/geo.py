@@ -10,6 +10,8 @@ import numpy as np
 
 from . import units
 
+__all__ = ["EARTH_RADIUS_M", "ned_to_geodetic", "geodetic_to_ned"]
+
 #: PX4 src/lib/geo/geo.h CONSTANTS_RADIUS_OF_EARTH (m), the sphere PX4's map projection uses.
 EARTH_RADIUS_M = 6371000.0
 

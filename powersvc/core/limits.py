@@ -17,6 +17,15 @@ import time
 from dataclasses import dataclass
 from typing import Callable, Iterable
 
+__all__ = [
+    "Range", "ANGLE_RAD", "BODY_RATE_RAD_S", "VELOCITY_M_S", "POSITION_M", "LATITUDE_DEG", "LONGITUDE_DEG",
+    "ALTITUDE_AMSL_M", "HEIGHT_AGL_M", "VOLTAGE_V", "CURRENT_A", "ESC_CURRENT_A", "ACCEL_M_S2", "RPM",
+    "AIRSPEED_M_S", "MOTOR_OUTPUT", "QUAT_NORM", "CONSUMED_AH", "CONSUMED_WH", "REMAINING_FRACTION",
+    "AUTOPILOT_TIME_REMAINING_S", "SERVO_PWM_US", "VEHICLE_TIME_S", "MISSION_SEQ", "OUTPUT_SOC",
+    "OUTPUT_SOC_SIGMA", "OUTPUT_ENERGY_WH", "OUTPUT_CAPACITY_AH", "OUTPUT_MEASURED_POWER_W", "OUTPUT_TIME_S",
+    "OUTPUT_POWER_MARGIN", "DROP_LOG_INTERVAL_S", "finite_in", "all_in", "DropCounter", "LogThrottle",
+]
+
 log = logging.getLogger(__name__)
 
 

@@ -31,6 +31,11 @@ from . import effects as fx
 from . import rotor_model as rm
 from .profile import Profile, ProfileError
 
+__all__ = [
+    "ZENG_IDLE_POWER_FRACTION", "MODEL_IDS", "ModelUnavailable", "LiteratureModel", "RotorCoefficients",
+    "derived_rotor_coefficients", "Liu2017", "ZengZhang", "MomentumTheory", "RotorModel", "get_model",
+]
+
 #: Zeng & Zhang's descent term m g v_z may cancel at most this much of the level-flight power at
 #: the same horizontal speed: below it the motors sit at idle and power does not fall further
 #: (seed 002: "descent bounded below, motors idle"). 0.15 is ArduPilot's MOT_SPIN_MIN default,

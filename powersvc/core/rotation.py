@@ -3,6 +3,11 @@ from __future__ import annotations
 
 import numpy as np
 
+__all__ = [
+    "quat_to_dcm", "dcm_to_quat", "euler_zyx_to_dcm", "dcm_to_euler_zyx", "quat_multiply", "rotate_to_body",
+    "rotate_to_world",
+]
+
 
 def quat_to_dcm(q_wxyz):
     """Rotation matrix R (world_from_body) for quaternions (..., 4)."""

@@ -8,6 +8,15 @@ import math
 
 import numpy as np
 
+__all__ = [
+    "STANDARD_GRAVITY_M_S2", "S_PER_H", "J_PER_WH", "RAD_S_PER_RPM", "rpm_to_rad_s", "rad_s_to_rpm",
+    "kv_rpm_per_v_to_ke_v_s_rad", "mah_to_ah", "ah_to_mah", "wh_to_j", "j_to_wh", "deg_to_rad", "rad_to_deg",
+    "cdeg_to_deg", "mv_to_v", "ca_to_a", "degE7_to_deg", "hj_to_wh", "wh_to_hj", "v_to_mv", "a_to_ca",
+    "v_to_cv", "cv_to_v", "deg_to_degE7", "m_to_mm", "mm_to_m", "m_s_to_cm_s", "cm_s_to_m_s", "mg_to_m_s2",
+    "cm_to_m", "mrad_to_rad", "ms_to_s", "us_to_s", "s_to_us", "percent_to_fraction", "PWM_MIN_US",
+    "PWM_MAX_US", "pwm_us_to_unit", "unit_to_pwm_us",
+]
+
 #: Standard gravity, m/s^2 (ISO 80000-3 / CGPM 1901).
 STANDARD_GRAVITY_M_S2 = 9.80665
 #: Seconds per hour.

@@ -23,6 +23,12 @@ from ..core.profile import BatteryParams
 from ..core.units import S_PER_H
 from ..samples import TelemetrySample
 
+__all__ = [
+    "PX4_CURRENT_AVERAGE_TAU_S", "PX4_V_CHARGED_PER_CELL", "PX4_VOLTAGE_WEIGHT_PER_S", "PX4_RLS_LAMBDA",
+    "PX4_R_INIT_OHM_PER_CELL", "PX4_RLS_P0", "MIN_CURRENT_A", "MAX_GAP_S", "LINEAR_WINDOW_S",
+    "LINEAR_MIN_SPAN_S", "PX4Baseline", "ArduPilotBaseline", "LinearSoCBaseline", "BASELINES",
+]
+
 #: PX4 battery.cpp: _current_average_filter_a time constant, s.
 PX4_CURRENT_AVERAGE_TAU_S = 50.0
 #: PX4 BAT1_V_CHARGED default, V per cell (BAT1_V_EMPTY comes from the profile's cutoff).

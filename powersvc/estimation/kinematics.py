@@ -33,6 +33,12 @@ from ..core.rotation import quat_to_dcm
 from ..core.rotor_model import KinematicState, attitude_for_thrust_direction
 from ..samples import unit_quaternion
 
+__all__ = [
+    "VEL", "ACC", "RATE", "ANG_ACC", "MAX_DT_S", "VEL_JERK_PSD", "VEL_MEAS_SIGMA_M_S", "ACC_MEAS_SIGMA_M_S2",
+    "RATE_JERK_PSD", "RATE_MEAS_SIGMA_RAD_S", "ACC_INIT_SIGMA", "ANG_ACC_INIT_SIGMA", "KinematicRow",
+    "states_from_rows", "KinematicEstimate", "KinematicFilter",
+]
+
 log = logging.getLogger(__name__)
 
 #: Longest gap bridged by prediction; beyond it the state is stale and the filters restart.

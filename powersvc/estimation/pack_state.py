@@ -32,6 +32,12 @@ import numpy as np
 
 from .battery_ekf import DIM_X, STATE_NAMES
 
+__all__ = [
+    "PACK_STATE_SCHEMA", "PACK_STATE_MAX_AGE_S", "PRIOR_CAPACITY_REL_SIGMA_FLOOR", "PRIOR_R0_REL_SIGMA_FLOOR",
+    "PRIOR_KP_REL_SIGMA_FLOOR", "NOMINAL_CAPACITY_REL_TOL", "PackStateError", "RestoreKind", "PackState",
+    "identity_mismatch", "serials_differ", "serials_match", "newest", "PriorFromState", "prior_from_state",
+]
+
 PACK_STATE_SCHEMA = "powersvc/pack_state/v1"
 
 #: Longest age (s, wall clock) of a saved state restored in full (SoC included). A service restart

@@ -42,9 +42,10 @@ BLOCK_MAX_ITERS = BLOCK_STEPS + 1
 SCHEMES = ("zoh", "trapezoid")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class BlockOptions:
-    """How :func:`simulate_piecewise_to_cutoff` solves (see its doc for each field)."""
+    """How :func:`simulate_piecewise_to_cutoff` solves (see its doc for each field; compared by identity: it
+    may hold an array)."""
 
     max_s: float = DEFAULT_MAX_S
     #: (B, k) terminal voltage guess at the first block's steps (a warm start), or None.

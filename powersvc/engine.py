@@ -380,27 +380,46 @@ class VehicleEngine:
             self._after_model(t, sample, float(sample.voltage_v), float(sample.current_a))
 
     def _after_model(self, t: float, sample: TelemetrySample, v: float, i: float) -> None:
+        """The battery side of one sample, after its model power: the voltage's plausibility, whether
+        the vehicle carries its weight, the battery filter step, the power windows."""
+        v = self._plausible_voltage(v)
+        carrying = self._carrying_weight(t, sample, v * i)
+        self._battery_step(t, sample, v, i, carrying)
+        self.model_window.add(t, self._model_w)
+        # Peaks from the measured power (what pulls the voltage down; the model's derived accelerations
+        # are noisier), once the vehicle carries itself (no spool-up transients), in model watts.
+        self.peak_window.add(t, float(sample.voltage_v) * i if carrying else math.nan)
+        self.measured_window.add(t, float(sample.voltage_v) * i)  # measured V*I holds whatever the profile
+
+    def _plausible_voltage(self, v: float) -> float:
+        """``v``, or NaN when it is not a voltage this pack can have: kept out of the filter (unknown,
+        not wrong), counted, and said why once."""
         if math.isfinite(v) and not self._pack_v_range[0] <= v <= self._pack_v_range[1]:
-            # Not a voltage this pack can have: keep it out of the filter (unknown, not wrong), say why.
             if self.counters["voltage_implausible"] == 0:
                 log.warning("vehicle %s: %.2f V outside %.1f-%.1f V of the profile's %dS %s pack: wrong profile?",
                             self.vehicle, v, *self._pack_v_range, self.profile.battery.cells_series,
                             self.profile.battery.chemistry)
             self.counters["voltage_implausible"] += 1
             self._implausible_v = v
-            v = math.nan
+            return math.nan
+        return v
+
+    def _carrying_weight(self, t: float, sample: TelemetrySample, power_w: float) -> bool:
+        """The vehicle carries its weight (k_p may learn): airborne for ``KP_AIRBORNE_SETTLE_S``, or,
+        without a landed state, drawing hover-like power (``KP_MIN_HOVER_POWER_FRACTION``)."""
         if sample.in_air is True:
             if not math.isfinite(self._airborne_since):
                 self._airborne_since = t
         else:
             self._airborne_since = math.nan
         if sample.in_air is None:
-            p_meas = v * i
-            carrying = math.isfinite(p_meas) and p_meas >= KP_MIN_HOVER_POWER_FRACTION * self._hover_model_w(sample.alt_amsl_m)
-        else:
-            carrying = sample.in_air is True and t - self._airborne_since >= KP_AIRBORNE_SETTLE_S
-        # A battery measurement repeated by a sample of another message is fused once (the filter
-        # would otherwise count it as several independent measurements and grow overconfident).
+            return math.isfinite(power_w) and power_w >= KP_MIN_HOVER_POWER_FRACTION * self._hover_model_w(sample.alt_amsl_m)
+        return sample.in_air is True and t - self._airborne_since >= KP_AIRBORNE_SETTLE_S
+
+    def _battery_step(self, t: float, sample: TelemetrySample, v: float, i: float, carrying: bool) -> None:
+        """One battery filter step (or the restore of an offered pack state) per battery measurement:
+        one repeated by a sample of another message is fused once (the filter would otherwise count it
+        as several independent measurements and grow overconfident)."""
         bt = float(sample.battery_t_s)
         self._note_battery_serial(sample.battery_serial)
         if not (math.isfinite(bt) and bt == self._last_battery_t):
@@ -413,11 +432,6 @@ class VehicleEngine:
                 self.ekf.step(t, v, i, self._model_w if carrying else math.nan)
             self._battery_vehicle_t = float(sample.t_s)  # the vehicle clock of the filter's last step
         self._last_battery_t = bt
-        self.model_window.add(t, self._model_w)
-        # Peaks from the measured power (what pulls the voltage down; the model's derived accelerations
-        # are noisier), once the vehicle carries itself (no spool-up transients), in model watts.
-        self.peak_window.add(t, float(sample.voltage_v) * i if carrying else math.nan)
-        self.measured_window.add(t, float(sample.voltage_v) * i)  # measured V*I holds whatever the profile
 
     def _set_model_none(self, why: str) -> None:
         self._model_w = math.nan

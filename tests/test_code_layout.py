@@ -32,8 +32,6 @@ LONG_FUNCTIONS: dict[str, str] = {
 #: Functions with more than MAX_PARAMETERS parameters: qualified name -> reason.
 MANY_PARAMETERS: dict[str, str] = {
     "powersvc.replay.replay_log": "being split (engineer service)",
-    "powersvc.adapters.live.LiveSource.__init__": "being split (engineer adapters)",
-    "powersvc.adapters.live.MissionDownload.__init__": "being split (engineer adapters)",
 }
 
 #: Import cycles (strongly connected components, their modules sorted and joined by " <-> ") -> reason.
@@ -42,7 +40,6 @@ IMPORT_CYCLES: dict[str, str] = {
 
 #: Modules without ``__all__`` -> reason.
 MISSING_ALL: dict[str, str] = dict.fromkeys((
-    "powersvc.adapters.live",
     "powersvc.adapters.mavlink_decode",
     "powersvc.adapters.mavlink_out",
     "powersvc.adapters.mavlink_signing",

@@ -5,7 +5,8 @@
 non-blocking beyond ``timeout_s`` and returns the samples emitted meanwhile (any vehicle on the
 link, ``sample.vehicle`` = system id). Garbage on the link is counted (``n_bad_data``) and
 skipped. Stream links (tcp, serial) are re-opened after a loss with exponential backoff when
-``reconnect`` is set. ``download_mission`` runs the MAVLink mission download protocol.
+``reconnect`` is set. ``download_mission`` runs the MAVLink mission download protocol
+(:mod:`powersvc.adapters.mission_download`). The options are one frozen ``LiveOptions``.
 
 Input is bounded and shared fairly (docs/service.md, "Load, admission and eviction"): each poll
 reads at most ``UDP_READ_BUDGET`` datagrams (stream links: ``STREAM_MSGS_PER_POLL`` messages) and
@@ -14,7 +15,8 @@ address) in turn. Before the expensive pymavlink parse, a datagram is looked at 
 MAVLink frame's system id) and dropped when that id is refused (``allow_sysids``), new while
 ``max_vehicles`` ids are served, over its source's quota, or when it is not MAVLink at all;
 ``drops`` counts each reason. A system id is admitted by its first frame that parses; ``expire()``
-lets go of the ids silent for ``evict_after_s``.
+lets go of the ids silent for ``evict_after_s``. The lanes and quotas are
+:mod:`powersvc.adapters.udp_input`, the admission :mod:`powersvc.adapters.admission`.
 
 With ``signing_key`` (MAVLink 2 signing, see :mod:`powersvc.adapters.mavlink_signing`) every frame that is
 not signed with that key is refused before decoding, counted in ``n_rejected_signature`` (by reason in
@@ -23,91 +25,71 @@ reconnect (``signing``, shared with the companion output).
 """
 from __future__ import annotations
 
+import dataclasses
 import errno
 import logging
 import math
 import select
 import socket
 import time
-from collections import deque
 from dataclasses import dataclass
-from typing import Callable, Iterable
+from typing import Any, Callable
 
 from powersvc.adapters import mavlink_decode as md
 from powersvc.adapters import mavlink_signing as msig
+from powersvc.adapters.admission import VehicleAdmission
 from powersvc.adapters.mavlink_decode import mavlink, mavutil
+from powersvc.adapters.mission_download import (
+    MISSION_RETRY_S, MavlinkAddress, MissionDownload, MissionDownloadError, MissionItemRecord, MissionRequest,
+)
 from powersvc.adapters.source import MissionDownloader, OutputLink
-from powersvc.config import DEFAULT_EVICT_AFTER_S, DEFAULT_MAX_VEHICLES
-from powersvc.core import units
+from powersvc.adapters.udp_input import (
+    LANE_MAX_DATAGRAMS, MAX_SOURCES_PER_VEHICLE, PARSE_BUDGET, UDP_MAX_PAYLOAD, UDP_RCVBUF_BYTES, UDP_READ_BUDGET,
+    VEHICLE_BURST_FRAMES, VEHICLE_MAX_FRAMES_S, DatagramLanes, header_sysid,
+)
+from powersvc.config import DEFAULT_EVICT_AFTER_S, DEFAULT_MAX_VEHICLES, ServiceConfig
 from powersvc.core.limits import DropCounter
 from powersvc.samples import MissionProgress, TelemetrySample
+
+__all__ = [
+    # this module
+    "GCS_COMPONENT",
+    "RECONNECT_BACKOFF_MAX_S",
+    "RECONNECT_BACKOFF_MIN_S",
+    "STREAM_MSGS_PER_POLL",
+    "LinkInUseError",
+    "LiveLink",
+    "LiveOptions",
+    "LiveSource",
+    # re-exported: the mission download, the UDP lanes and quotas (callers import them from here)
+    "LANE_MAX_DATAGRAMS",
+    "MAX_SOURCES_PER_VEHICLE",
+    "MISSION_RETRY_S",
+    "PARSE_BUDGET",
+    "UDP_MAX_PAYLOAD",
+    "UDP_RCVBUF_BYTES",
+    "UDP_READ_BUDGET",
+    "VEHICLE_BURST_FRAMES",
+    "VEHICLE_MAX_FRAMES_S",
+    "MavlinkAddress",
+    "MissionDownload",
+    "MissionDownloadError",
+    "MissionItemRecord",
+    "MissionRequest",
+    "header_sysid",
+]
 
 log = logging.getLogger(__name__)
 
 #: Reconnect backoff: first retry after this, doubling up to the maximum (s).
 RECONNECT_BACKOFF_MIN_S = 0.5
 RECONNECT_BACKOFF_MAX_S = 10.0
-#: Mission protocol: resend a request after this long without an answer (MAVLink mission
-#: protocol default timeout is 1.5 s for items; shorter here since we retry).
-MISSION_RETRY_S = 0.5
 #: MAV_COMP_ID_MISSIONPLANNER: the component a ground-side reader identifies as by default.
 GCS_COMPONENT = mavlink.MAV_COMP_ID_MISSIONPLANNER
-#: Frames whose x/y are latitude/longitude (MAV_FRAME, common.xml).
-_GLOBAL_FRAMES = frozenset(getattr(mavlink, n) for n in (
-    "MAV_FRAME_GLOBAL", "MAV_FRAME_GLOBAL_RELATIVE_ALT", "MAV_FRAME_GLOBAL_INT",
-    "MAV_FRAME_GLOBAL_RELATIVE_ALT_INT", "MAV_FRAME_GLOBAL_TERRAIN_ALT", "MAV_FRAME_GLOBAL_TERRAIN_ALT_INT")
-    if hasattr(mavlink, n))
 
 # --- load bounds (docs/service.md, "Load, admission and eviction") -------------------------------
-#: MAVLink start bytes and the offset of the system id in each header (MAVLink serialization:
-#: v2 frame STX 0xFD, len, incompat, compat, seq, sysid; v1 frame STX 0xFE, len, seq, sysid).
-MAVLINK_V2_STX, MAVLINK_V2_SYSID_AT = 0xFD, 5
-MAVLINK_V1_STX, MAVLINK_V1_SYSID_AT = 0xFE, 3
-#: Datagrams read from a UDP socket per poll at most. Reading and dropping one costs ~1-2 us; the
-#: bound keeps one loop step short under any flood (at 20 000 datagrams/s and a ~5 ms step there
-#: are ~100 waiting), while reading far faster than any flood arrives keeps the kernel's buffer
-#: from overflowing and dropping the good vehicle's datagrams with the rest.
-UDP_READ_BUDGET = 2048
 #: MAVLink messages read per poll at most on a stream link (tcp, serial): the same bound for bytes.
 STREAM_MSGS_PER_POLL = 256
-#: Frames parsed per poll at most (a datagram counts the frames it held; pymavlink's parse, our decode
-#: and the engine update cost ~10-200 us per frame), datagrams taken one per vehicle in turn, so that a
-#: saturated loop still serves every vehicle its share.
-PARSE_BUDGET = 64
-#: Per-vehicle quota of MAVLink frames parsed per second (token bucket: a datagram needs a token to be
-#: queued, and pays for each further frame it held once parsed) and its burst. The busiest
-#: stock stream set, PX4's "onboard" mode (mavlink_main.cpp, MAVLINK_MODE_ONBOARD: ATTITUDE 100 Hz,
-#: HIGHRES_IMU 50, ATTITUDE_QUATERNION 50, LOCAL_POSITION_NED 30, ODOMETRY 30 and some twenty
-#: streams at 10 Hz or less), sends ~400 messages/s: 2.5 x that leaves room for a router merging
-#: streams; what is beyond is not a vehicle's telemetry.
-VEHICLE_MAX_FRAMES_S = 1000.0
-VEHICLE_BURST_FRAMES = 500.0
-#: Accepted datagrams waiting to be parsed, per vehicle (and for the one lane of not yet admitted
-#: system ids): a quarter second of the quota; beyond it the loop is saturated and they are dropped.
-LANE_MAX_DATAGRAMS = 256
-#: Sender addresses that get their own queue and quota per system id: a vehicle heard directly,
-#: through a router and through a companion's relay is three; further senders share the lane of
-#: unknown traffic (parsed in their turn, not refused).
-MAX_SOURCES_PER_VEHICLE = 4
-#: Quota key of the datagrams of a system id from no known source (the shared lane).
-_UNKNOWN_SOURCE = "unknown"
-#: Receive buffer asked for a UDP link (bytes): at a 20 000 datagrams/s flood a small datagram takes
-#: ~1 kB of kernel memory (skb truesize), so 4 MiB absorbs ~0.2 s of it while the loop runs a
-#: forward model. Linux caps it at net.core.rmem_max (socket(7)); the value granted is logged.
-UDP_RCVBUF_BYTES = 4 * 1024 * 1024
-#: Largest UDP payload (IPv4: 65535 - 8 UDP - 20 IP header bytes).
-UDP_MAX_PAYLOAD = 65507
-
-
-def header_sysid(buf) -> int | None:
-    """The system id of the MAVLink frame at the start of ``buf`` (bytes-like), or None when ``buf``
-    does not start with a MAVLink v1/v2 header. Only a look at the header: no CRC, no signature."""
-    n = len(buf)
-    if n > MAVLINK_V2_SYSID_AT and buf[0] == MAVLINK_V2_STX:
-        return buf[MAVLINK_V2_SYSID_AT]
-    if n > MAVLINK_V1_SYSID_AT and buf[0] == MAVLINK_V1_STX:
-        return buf[MAVLINK_V1_SYSID_AT]
-    return None
 
 
 class LinkInUseError(OSError):
@@ -143,139 +125,50 @@ def _check_port_free(host: str, port: int) -> None:
         probe.close()
 
 
-class MissionDownloadError(RuntimeError):
-    """The vehicle did not complete the mission download in time (or refused it)."""
-
-
-@dataclass(frozen=True, slots=True)
-class MissionItemRecord:
-    """One mission item. lat/lon NaN for non-global frames (x/y then local, see x_m/y_m)."""
-
-    seq: int
-    command: int
-    frame: int
-    lat_deg: float
-    lon_deg: float
-    alt_m: float
-    params: tuple[float, float, float, float] = (math.nan, math.nan, math.nan, math.nan)
-    #: Local-frame x/y in m (MISSION_ITEM_INT: x/y * 1e-4 for local frames), NaN for global frames.
-    x_m: float = math.nan
-    y_m: float = math.nan
-
-    @classmethod
-    def from_message(cls, m) -> "MissionItemRecord":
-        """From MISSION_ITEM_INT (x/y int: degE7 global, m*1e4 local) or MISSION_ITEM (float)."""
-        is_int = type(m).id == mavlink.MAVLINK_MSG_ID_MISSION_ITEM_INT
-        glob = m.frame in _GLOBAL_FRAMES
-        if glob:
-            lat = float(units.degE7_to_deg(m.x)) if is_int else float(m.x)
-            lon = float(units.degE7_to_deg(m.y)) if is_int else float(m.y)
-            x_m = y_m = math.nan
-        else:
-            lat = lon = math.nan
-            # MISSION_ITEM_INT local frames: "x position in meters * 1e4" (common.xml).
-            x_m = m.x * 1e-4 if is_int else float(m.x)
-            y_m = m.y * 1e-4 if is_int else float(m.y)
-        return cls(seq=int(m.seq), command=int(m.command), frame=int(m.frame), lat_deg=lat, lon_deg=lon,
-                   alt_m=float(m.z), params=(float(m.param1), float(m.param2), float(m.param3), float(m.param4)),
-                   x_m=x_m, y_m=y_m)
-
-
 def _is_stream_url(url: str) -> bool:
     """tcp / serial links can be lost and re-opened; udp is connectionless."""
     return not url.startswith(("udp", "udpin", "udpout", "udpbcast", "mcast"))
 
 
-class MissionDownload:
-    """One mission download, advanced by the source's poll loop (it never blocks that loop):
-    MISSION_REQUEST_LIST -> MISSION_COUNT -> (MISSION_REQUEST_INT -> MISSION_ITEM_INT)* -> MISSION_ACK.
-    A request without an answer is re-sent every ``MISSION_RETRY_S``; the download fails when the
-    vehicle has not answered for ``timeout_s`` (each answer restarts it, so a long mission on a slow
-    radio still completes) or aborts it with a MISSION_ACK. ``finished`` tells when
-    ``result()`` has the items (or raises ``MissionDownloadError``)."""
+@dataclass(frozen=True)
+class LiveOptions:
+    """How a ``LiveSource`` talks on its link and whom it serves (``powersvc run`` builds it from the
+    service configuration: ``from_service_config``)."""
 
-    def __init__(self, send: Callable[[object], None], mav, sysid: int, compid: int, mission_type: int,
-                 timeout_s: float, now: float, *, own_system: int = 0, own_component: int = 0) -> None:
-        self._send, self._mav = send, mav
-        self.sysid, self.compid, self.mission_type = sysid, compid, mission_type
-        # Answers addressed to another ground station on the link (its own transfer) are not ours;
-        # 0 = broadcast (and "not known" for own ids) is accepted.
-        self._own = (own_system, own_component)
-        self.timeout_s = timeout_s
-        self._deadline = now + timeout_s
-        self._count: int | None = None
-        self._items: list[MissionItemRecord] = []
-        self._error: str | None = None
-        self.finished = False
-        self._request(now)
+    # --- who we are on the link
+    source_system: int = 255
+    source_component: int = GCS_COMPONENT
+    dialect: str = md.DIALECT
+    #: Re-open a stream link (tcp, serial) after a loss, with backoff.
+    reconnect: bool = True
+    # --- admission and eviction (adapters.admission)
+    #: A vehicle without telemetry the decoder took for this long is stale (s).
+    stale_after_s: float = 2.0
+    max_vehicles: int = DEFAULT_MAX_VEHICLES
+    #: An admitted system id without an accepted message for this long is let go (s).
+    evict_after_s: float = DEFAULT_EVICT_AFTER_S
+    #: The system ids that may be admitted; empty: all.
+    allow_sysids: frozenset[int] = frozenset()
+    # --- quotas (adapters.udp_input)
+    #: The per-source frame quota and burst times this (a simulator sped up N times sends N times a
+    #: vehicle's telemetry: the demo scales the quota with it).
+    quota_scale: float = 1.0
+    # --- signing
+    #: MAVLink 2 signing key (adapters.mavlink_signing); None: unsigned link.
+    signing_key: bytes | None = None
 
-    def _request(self, now: float) -> None:
-        if self._count is None:
-            msg = self._mav.mission_request_list_encode(self.sysid, self.compid, self.mission_type)
-        else:
-            msg = self._mav.mission_request_int_encode(self.sysid, self.compid, len(self._items), self.mission_type)
-        self._next_send = now + MISSION_RETRY_S
-        try:
-            self._send(msg)
-        except (ConnectionError, OSError) as exc:  # link down for now: the next retry or the timeout decides
-            log.debug("vehicle %d: mission request not sent (%s)", self.sysid, exc)
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "allow_sysids", frozenset(int(x) for x in self.allow_sysids))
 
-    def _done(self, error: str | None = None) -> None:
-        self._error, self.finished = error, True
-        if error is None:
-            try:
-                self._send(self._mav.mission_ack_encode(self.sysid, self.compid, mavlink.MAV_MISSION_ACCEPTED,
-                                                        self.mission_type))
-            except (ConnectionError, OSError) as exc:  # the items are ours; the vehicle times out on its side
-                log.debug("vehicle %d: mission ACK not sent (%s)", self.sysid, exc)
-
-    def on_message(self, msg, now: float) -> None:
-        if self.finished or msg.get_srcSystem() != self.sysid or msg.get_srcComponent() != self.compid \
-                or getattr(msg, "mission_type", 0) != self.mission_type:
-            return
-        for target, own in ((getattr(msg, "target_system", 0), self._own[0]),
-                            (getattr(msg, "target_component", 0), self._own[1])):
-            if target and own and target != own:
-                return
-        typ = msg.get_type()
-        if typ == "MISSION_COUNT" and self._count is None:
-            self._deadline = now + self.timeout_s
-            self._count = int(msg.count)
-            if self._count == 0:
-                self._done()
-            else:
-                self._request(now)
-        elif typ == "MISSION_ITEM_INT" and self._count is not None and msg.seq == len(self._items):
-            self._deadline = now + self.timeout_s
-            self._items.append(MissionItemRecord.from_message(msg))
-            if len(self._items) == self._count:
-                self._done()
-            else:
-                self._request(now)
-        elif typ == "MISSION_ACK":  # an error answer to the list request too (e.g. MAV_MISSION_UNSUPPORTED)
-            self._done(f"vehicle {self.sysid}: download aborted by MISSION_ACK type {msg.type}")
-
-    def cancel(self, reason: str) -> None:
-        """End the download now with ``reason`` as its error (no ACK is sent)."""
-        if not self.finished:
-            self._error, self.finished = reason, True
-
-    def tick(self, now: float) -> None:
-        if self.finished:
-            return
-        if now >= self._deadline:
-            self._done(f"vehicle {self.sysid}: no MISSION_COUNT within {self.timeout_s} s" if self._count is None
-                       else f"vehicle {self.sysid}: item {len(self._items)}/{self._count} not received within "
-                            f"{self.timeout_s} s of the previous answer")
-        elif now >= self._next_send:
-            self._request(now)
-
-    def result(self) -> list[MissionItemRecord]:
-        if not self.finished:
-            raise MissionDownloadError(f"vehicle {self.sysid}: download still in progress")
-        if self._error is not None:
-            raise MissionDownloadError(self._error)
-        return list(self._items)
+    @classmethod
+    def from_service_config(cls, config: ServiceConfig, *, signing_key: bytes | None = None,
+                            quota_scale: float = 1.0) -> "LiveOptions":
+        """The options of the service's link (``--source-system``, ``--dialect``, ``--stale-after-s``,
+        ``--max-vehicles``, ``--evict-after-s``, ``--allow-sysid``; the key read from ``--signing-key-file``)."""
+        return cls(source_system=config.source_system, dialect=config.dialect, stale_after_s=config.stale_after_s,
+                   reconnect=True, max_vehicles=config.max_vehicles, evict_after_s=config.evict_after_s,
+                   allow_sysids=frozenset(config.allow_sysids or ()), quota_scale=quota_scale,
+                   signing_key=signing_key)
 
 
 class LiveLink:
@@ -301,25 +194,24 @@ class LiveSource:
     """Telemetry from a live MAVLink link, decoded per vehicle (system id); a ``Source``
     (:mod:`powersvc.adapters.source`) with a link, mission downloads and admission."""
 
-    def __init__(self, url: str, *, source_system: int = 255, source_component: int = GCS_COMPONENT,
-                 dialect: str = md.DIALECT, stale_after_s: float = 2.0, reconnect: bool = True,
-                 clock: Callable[[], float] = time.monotonic, max_vehicles: int = DEFAULT_MAX_VEHICLES,
-                 evict_after_s: float = DEFAULT_EVICT_AFTER_S, allow_sysids: Iterable[int] = (),
-                 quota_scale: float = 1.0,
-                 signing_key: bytes | None = None) -> None:
+    def __init__(self, url: str, options: LiveOptions | None = None, *,
+                 clock: Callable[[], float] = time.monotonic, **overrides: Any) -> None:
+        """``overrides``: fields of ``LiveOptions`` by name, on top of ``options`` (the defaults when None)."""
+        opts = dataclasses.replace(options or LiveOptions(), **overrides)
+        self.options = opts
         self.url = url
-        self.source_system = source_system
-        self.source_component = source_component
-        self.dialect = dialect
-        self.stale_after_s = stale_after_s
-        self.reconnect = reconnect
+        self.source_system = opts.source_system
+        self.source_component = opts.source_component
+        self.dialect = opts.dialect
+        self.stale_after_s = opts.stale_after_s
+        self.reconnect = opts.reconnect
         self.clock = clock
         self.decoder = md.MavlinkDecoder()
         self.n_bad_data = 0
         self.n_messages = 0
         self.n_reconnects = 0
         #: MAVLink 2 signing: the key, the pymavlink signing state (None: unsigned link), frames refused.
-        self._signing_key = signing_key
+        self._signing_key = opts.signing_key
         self.signing = None
         self.n_rejected_signature = 0
         self.signature_drops = DropCounter(f"{url}: MAVLink signing", clock=clock, logger=log)
@@ -330,23 +222,10 @@ class LiveSource:
         self._backoff_s = RECONNECT_BACKOFF_MIN_S
         self._next_attempt = 0.0
         # Admission and fairness (module docstring): what was refused, by reason.
-        self.max_vehicles = int(max_vehicles)
-        self.evict_after_s = float(evict_after_s)
-        self.allow_sysids = frozenset(int(x) for x in allow_sysids) or None
         self.drops = DropCounter(f"mavlink {url}")
-        #: Per-source quota (frames/s) and burst: ``VEHICLE_MAX_FRAMES_S`` x ``quota_scale`` (a simulator
-        #: sped up N times sends N times a vehicle's telemetry: the demo scales the quota with it).
-        self.quota_frames_s = VEHICLE_MAX_FRAMES_S * quota_scale
-        self._quota_burst = VEHICLE_BURST_FRAMES * quota_scale
-        self._admitted: dict[int, float] = {}  # system id -> clock() of its last accepted message
-        # A source is (system id, sender address) once a message of it parsed and was accepted: its own
-        # queue and quota, so that frames forged with its id from elsewhere (refused by signing, say)
-        # neither fill its queue nor spend its quota. The rest waits in one shared lane.
-        self._lanes: dict[tuple, deque] = {}  # source -> datagrams waiting to be parsed
-        self._n_sources: dict[int, int] = {}  # system id -> its sources
-        self._newcomers: deque = deque()  # datagrams of no known source (new ids, unknown senders)
-        self._tokens: dict[tuple, tuple[float, float]] = {}  # quota key -> (tokens, clock() of refill)
-        self._rr = 0  # round-robin start of the parse phase
+        self.admission = VehicleAdmission(max_vehicles=opts.max_vehicles, evict_after_s=opts.evict_after_s,
+                                          allow_sysids=opts.allow_sysids, drops=self.drops, where=url)
+        self._lanes = DatagramLanes(opts.quota_scale)
         self._rxbuf = bytearray(UDP_MAX_PAYLOAD)
         self._rxview = memoryview(self._rxbuf)
         self._sock: socket.socket | None = None
@@ -354,6 +233,24 @@ class LiveSource:
         self._datagram = not _is_stream_url(url)
         self._link = LiveLink(self)
         self._open()
+
+    @property
+    def max_vehicles(self) -> int:
+        return self.admission.max_vehicles
+
+    @property
+    def evict_after_s(self) -> float:
+        return self.admission.evict_after_s
+
+    @property
+    def allow_sysids(self) -> frozenset[int] | None:
+        """The system ids that may be admitted; None: all."""
+        return self.admission.allow_sysids
+
+    @property
+    def quota_frames_s(self) -> float:
+        """Per-source quota of parsed frames per second (``VEHICLE_MAX_FRAMES_S`` x ``quota_scale``)."""
+        return self._lanes.quota_frames_s
 
     # ------------------------------------------------------------------ Source capabilities
     @property
@@ -507,30 +404,10 @@ class LiveSource:
             return None
         return self._rxview[:n], addr
 
-    def _take_token(self, key: tuple, now: float) -> bool:
-        """Spend one parse token of a source, or of a system id's unknown senders (token bucket,
-        ``quota_frames_s``)."""
-        burst = self._quota_burst
-        tokens, t = self._tokens.get(key, (burst, now))
-        tokens = min(burst, tokens + (now - t) * self.quota_frames_s)
-        if tokens < 1.0:
-            self._tokens[key] = (tokens, now)
-            return False
-        self._tokens[key] = (tokens - 1.0, now)
-        return True
-
-    def _charge(self, key: tuple, n: int) -> None:
-        """Spend ``n`` more tokens (frames beyond the first of a datagram: the quota counts frames, a
-        datagram packed with frames costs what it holds). May go below zero: the next datagrams of
-        that key wait for the refill."""
-        tokens, t = self._tokens.get(key, (self._quota_burst, self.clock()))
-        self._tokens[key] = (tokens - n, t)
-
     def _read_datagrams(self) -> None:
         """Read what the socket holds (at most ``UDP_READ_BUDGET``) and queue what may be parsed."""
         now = self.clock()
-        allow = self.allow_sysids
-        lanes = self._lanes
+        admission, lanes = self.admission, self._lanes
         for _ in range(UDP_READ_BUDGET):
             got = self._read_datagram()
             if got is None:
@@ -544,23 +421,17 @@ class LiveSource:
             if self.signing is not None and msig.unsigned_frame(data):
                 self._count_refused(data)  # before any quota: an unsigned flood under a real id costs it nothing
                 continue
-            if allow is not None and sysid not in allow:
+            if not admission.allows(sysid):
                 self.drops.drop("allowlist", f"system id {sysid} not in --allow-sysid")
                 continue
-            key = (sysid, addr)
-            lane = lanes.get(key)
-            if lane is None:
-                if sysid not in self._admitted and len(self._admitted) >= self.max_vehicles:
-                    self.drops.drop("max_vehicles", f"system id {sysid}: {self.max_vehicles} vehicles served already")
-                    continue
-                lane, key = self._newcomers, (sysid, _UNKNOWN_SOURCE)
-            if not self._take_token(key, now):
-                self.drops.drop("over_quota", f"system id {sysid} above {self.quota_frames_s:g} frames/s")
+            if not lanes.knows(sysid, addr) and admission.full_for(sysid):
+                self.drops.drop("max_vehicles", f"system id {sysid}: {admission.max_vehicles} vehicles served already")
                 continue
-            if len(lane) >= LANE_MAX_DATAGRAMS:
+            refused = lanes.offer(sysid, addr, bytes(data), now)
+            if refused == "over_quota":
+                self.drops.drop("over_quota", f"system id {sysid} above {lanes.quota_frames_s:g} frames/s")
+            elif refused == "backlog":
                 self.drops.drop("backlog", f"system id {sysid}: {LANE_MAX_DATAGRAMS} datagrams waiting to be parsed")
-                continue
-            lane.append((key, bytes(data), addr))
 
     def _parse_datagram(self, data: bytes) -> list:
         """Parse one datagram on its own (as pymavlink's udp recv_msg would). A MAVLink packet never
@@ -580,39 +451,41 @@ class LiveSource:
 
     def _parse_lanes(self, out: list[TelemetrySample]) -> None:
         """Parse queued datagrams, one per lane in turn (round-robin), up to ``PARSE_BUDGET`` frames."""
-        lanes = [q for q in self._lanes.values() if q]
-        if self._newcomers:
-            lanes.append(self._newcomers)
         budget = PARSE_BUDGET
-        while lanes and budget > 0 and self.conn is not None:
-            k = self._rr % len(lanes)
-            self._rr += 1
-            for lane in lanes[k:] + lanes[:k]:
-                if budget <= 0 or self.conn is None:
-                    break
-                key, data, addr = lane.popleft()
-                if self._tokens.get(key, (0.0, 0.0))[0] < 0.0:  # its earlier datagrams held many frames
-                    self.drops.drop("over_quota", f"system id {key[0]} above {self.quota_frames_s:g} frames/s")
-                    continue
-                budget -= 1
-                try:
-                    msgs = self._parse_datagram(data)
-                except mavlink.MAVError as e:  # bad CRC / framing with robust parsing off somewhere
-                    self.n_bad_data += 1
-                    log.debug("bad data: %s", e)
-                    continue
+        if budget <= 0 or self.conn is None:
+            return
+        lanes = self._lanes
+        for key, data, addr, newcomer in lanes.in_turn():
+            if lanes.overdrawn(key):  # its earlier datagrams held many frames
+                self.drops.drop("over_quota", f"system id {key[0]} above {lanes.quota_frames_s:g} frames/s")
+                continue
+            budget -= 1
+            try:
+                msgs = self._parse_datagram(data)
+            except mavlink.MAVError as e:  # bad CRC / framing with robust parsing off somewhere
+                self.n_bad_data += 1
+                log.debug("bad data: %s", e)
+            else:
                 if len(msgs) > 1:
-                    self._charge(key, len(msgs) - 1)
+                    lanes.charge(key, len(msgs) - 1, self.clock())
                     budget -= len(msgs) - 1
-                accepted = False
-                for msg in msgs:
-                    if self._handle(msg, out):
-                        accepted = True
-                        if lane is self._newcomers:
-                            self._add_source(msg.get_srcSystem(), addr, key)
-                if accepted:
-                    self._note_client(addr)
-            lanes = [q for q in lanes if q]
+                self._route_datagram(msgs, key, addr, newcomer, out)
+            if budget <= 0 or self.conn is None:
+                return
+
+    def _route_datagram(self, msgs: list, key: tuple, addr, newcomer: bool, out: list[TelemetrySample]) -> None:
+        """Handle the messages of one datagram; a sender of accepted ones (from the shared lane: a new
+        source of an admitted id) is noted."""
+        accepted = False
+        for msg in msgs:
+            if self._handle(msg, out):
+                accepted = True
+                if newcomer:
+                    sysid = msg.get_srcSystem()
+                    if sysid in self.admission:
+                        self._lanes.add_source(sysid, addr, key)
+        if accepted:
+            self._note_client(addr)
 
     def _note_client(self, addr) -> None:
         """pymavlink's udpin sends what we write to every client it heard (its recv notes them): here
@@ -627,21 +500,9 @@ class LiveSource:
         elif getattr(conn, "broadcast", False):  # udpbcast: pymavlink answers the last sender heard
             conn.last_address = addr
 
-    def _add_source(self, sysid: int, addr, key: tuple) -> None:
-        """A message of ``sysid`` from ``addr`` was accepted: give that sender its own lane and quota
-        (what it had spent as an unknown sender comes along), up to ``MAX_SOURCES_PER_VEHICLE``."""
-        src = (sysid, addr)
-        if src in self._lanes or sysid not in self._admitted or \
-                self._n_sources.get(sysid, 0) >= MAX_SOURCES_PER_VEHICLE:
-            return
-        self._lanes[src] = deque()
-        self._n_sources[sysid] = self._n_sources.get(sysid, 0) + 1
-        if key[0] == sysid and key in self._tokens:
-            self._tokens[src] = self._tokens[key]
-
     def backlog(self) -> int:
         """Datagrams read and accepted but not parsed yet."""
-        return sum(len(q) for q in self._lanes.values()) + len(self._newcomers)
+        return self._lanes.backlog()
 
     def _drain_datagrams(self, out: list[TelemetrySample]) -> None:
         try:
@@ -679,27 +540,11 @@ class LiveSource:
             self._drain_stream(out)
 
     # --- admission ----------------------------------------------------------------------------------
-    def _admit(self, sysid: int, now: float) -> bool:
-        """Whether a parsed message of ``sysid`` is accepted; admits a new id while there is room."""
-        if sysid in self._admitted:
-            self._admitted[sysid] = now
-            return True
-        if self.allow_sysids is not None and sysid not in self.allow_sysids:
-            self.drops.drop("allowlist", f"system id {sysid} not in --allow-sysid")
-            return False
-        if len(self._admitted) >= self.max_vehicles:
-            self.drops.drop("max_vehicles", f"system id {sysid}: {self.max_vehicles} vehicles served already")
-            return False
-        self._admitted[sysid] = now
-        log.info("%s: system id %d admitted (%d of %d)", self.url, sysid, len(self._admitted), self.max_vehicles)
-        return True
-
     def expire(self) -> list[str]:
         """Let go of the system ids silent for ``evict_after_s``: their slot, queue, quota, decoder
         state and mission download are dropped. Returns them as vehicle ids (the service evicts
         their vehicles)."""
-        now = self.clock()
-        gone = [sid for sid, t in self._admitted.items() if now - t > self.evict_after_s]
+        gone = self.admission.silent(self.clock())
         for sid in gone:
             self.forget(sid)
         return [str(sid) for sid in gone]
@@ -711,11 +556,8 @@ class LiveSource:
             sysid = int(vehicle)
         except ValueError:
             return
-        self._admitted.pop(sysid, None)
-        for table in (self._lanes, self._tokens):
-            for key in [k for k in table if k[0] == sysid]:
-                del table[key]
-        self._n_sources.pop(sysid, None)
+        self.admission.forget(sysid)
+        self._lanes.forget(sysid)
         self._last_rx.pop(str(sysid), None)
         self.decoder.forget(sysid)
         dl = self._downloads.pop(sysid, None)
@@ -725,7 +567,7 @@ class LiveSource:
     @property
     def admitted(self) -> list[int]:
         """System ids admitted now."""
-        return sorted(self._admitted)
+        return self.admission.admitted
 
     def _refuse_unsigned(self, msg) -> bool:
         """Signing on: count and drop a frame refused for its signature, and an unsigned one that pymavlink
@@ -775,7 +617,7 @@ class LiveSource:
         except (AttributeError, TypeError):
             return False
         now = self.clock()
-        if not self._admit(sysid, now):
+        if not self.admission.admit(sysid, now):
             return False
         self.n_messages += 1
         used_before = self.decoder.n_used(sysid)
@@ -876,8 +718,8 @@ class LiveSource:
         old = self._downloads.pop(sysid, None)
         if old is not None:
             old.cancel(f"vehicle {sysid}: replaced by a new download")
-        dl = MissionDownload(self.send, self.mav, sysid, compid, mission_type, timeout_s, self.clock(),
-                             own_system=self.source_system, own_component=self.source_component)
+        dl = MissionDownload(self.send, self.mav, MissionRequest(sysid, compid, mission_type, timeout_s), self.clock(),
+                             own=MavlinkAddress(self.source_system, self.source_component))
         if not dl.finished:
             self._downloads[sysid] = dl
         return dl

@@ -179,10 +179,11 @@ def _from_vehicle(msg, sysid: int = 1, compid: int = 1):
 
 
 def _download(timeout_s: float = 2.0):
-    from powersvc.adapters.live import MissionDownload
+    from powersvc.adapters.live import MissionDownload, MissionRequest
 
     sent = []
-    dl = MissionDownload(sent.append, new_mavlink(), 1, 1, mavlink.MAV_MISSION_TYPE_MISSION, timeout_s, now=0.0)
+    dl = MissionDownload(sent.append, new_mavlink(), MissionRequest(1, 1, mavlink.MAV_MISSION_TYPE_MISSION, timeout_s),
+                         now=0.0)
     return dl, sent
 
 
@@ -241,9 +242,9 @@ def test_mission_download_state_machine_failures():
     def down(_msg):
         raise ConnectionError("link down")
 
-    from powersvc.adapters.live import MissionDownload
+    from powersvc.adapters.live import MissionDownload, MissionRequest
 
-    dl = MissionDownload(down, new_mavlink(), 1, 1, mavlink.MAV_MISSION_TYPE_MISSION, 1.0, now=0.0)
+    dl = MissionDownload(down, new_mavlink(), MissionRequest(1, 1, mavlink.MAV_MISSION_TYPE_MISSION, 1.0), now=0.0)
     dl.tick(0.6)
     dl.tick(1.1)
     with pytest.raises(MissionDownloadError):

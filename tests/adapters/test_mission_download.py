@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from powersvc.adapters.live import LiveSource, MissionDownload, MissionDownloadError
+from powersvc.adapters.live import LiveSource, MavlinkAddress, MissionDownload, MissionDownloadError, MissionRequest
 from powersvc.adapters.mavlink_decode import mavlink, new_mavlink
 from support.network import tcp_listener
 
@@ -26,8 +26,8 @@ def _from_vehicle(msg, sysid: int = 1, compid: int = 1):
 
 def _download(timeout_s: float = 5.0):
     sent: list = []
-    dl = MissionDownload(sent.append, new_mavlink(), 1, 1, mavlink.MAV_MISSION_TYPE_MISSION, timeout_s, now=0.0,
-                         own_system=OUR_SYSID, own_component=190)
+    dl = MissionDownload(sent.append, new_mavlink(), MissionRequest(1, 1, mavlink.MAV_MISSION_TYPE_MISSION, timeout_s),
+                         now=0.0, own=MavlinkAddress(OUR_SYSID, 190))
     return dl, sent
 
 

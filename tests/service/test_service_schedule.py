@@ -168,11 +168,11 @@ class SilentMissionSource(ScriptedSource):
         self.requests = []
 
     def start_mission_download(self, sysid, timeout_s=10.0):
-        from powersvc.adapters.live import MissionDownload
+        from powersvc.adapters.live import MissionDownload, MissionRequest
         from powersvc.adapters.mavlink_decode import mavlink, new_mavlink
 
-        dl = MissionDownload(self.requests.append, new_mavlink(), sysid, 1, mavlink.MAV_MISSION_TYPE_MISSION,
-                             timeout_s, self._clock.now)
+        dl = MissionDownload(self.requests.append, new_mavlink(),
+                             MissionRequest(sysid, 1, mavlink.MAV_MISSION_TYPE_MISSION, timeout_s), self._clock.now)
         self.downloads.append(dl)
         return dl
 

@@ -14,10 +14,10 @@ from typing import Any
 import numpy as np
 
 from powersvc.adapters import mavlink_decode as md
-from powersvc.adapters.live import MissionItemRecord
 from powersvc.adapters.logs.base import MAX_LISTED_SKIPS, LogError, ReadError
 from powersvc.adapters.logs.columnar import MAX_KINEMATIC_AGE_S, ColumnarSource, Topic, asof
 from powersvc.adapters.logs.plausibility import outside
+from powersvc.adapters.mission_download import MissionItemRecord
 from powersvc.core import limits, units
 
 __all__ = [
@@ -453,7 +453,7 @@ class DataFlashSource(ColumnarSource):
         self.t_s = t
         c = self.cols
         bc = {k: v[order] for k, v in bat.cols.items()}
-        c["voltage_v"] = np.asarray(self._unit_scale(bat_typ, "Volt", md.cv_to_v)(bc["Volt"]), dtype=float)
+        c["voltage_v"] = np.asarray(self._unit_scale(bat_typ, "Volt", units.cv_to_v)(bc["Volt"]), dtype=float)
         c["voltage_v"][c["voltage_v"] <= 0] = np.nan  # 0 V = no voltage monitor
         if "Curr" in bc:
             c["current_a"] = np.asarray(self._unit_scale(bat_typ, "Curr", units.ca_to_a)(bc["Curr"]), dtype=float)
@@ -557,7 +557,7 @@ class DataFlashSource(ColumnarSource):
         bad = (pwm != 0) & outside(pwm, limits.SERVO_PWM_US)
         self.drops.drop("RCOU pwm out of range", f"[{limits.SERVO_PWM_US.lo:g}, {limits.SERVO_PWM_US.hi:g}] us",
                         int(bad.sum()))
-        self.cols["motor_outputs"] = np.where((pwm > 0) & ~bad, md.pwm_us_to_unit(np.nan_to_num(pwm)), np.nan)
+        self.cols["motor_outputs"] = np.where((pwm > 0) & ~bad, units.pwm_us_to_unit(np.nan_to_num(pwm)), np.nan)
 
 
     def _events(self, t: np.ndarray) -> None:

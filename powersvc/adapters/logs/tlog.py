@@ -12,10 +12,10 @@ from typing import Any, Iterator
 import numpy as np
 
 from powersvc.adapters import mavlink_decode as md
-from powersvc.adapters.live import MissionItemRecord
 from powersvc.adapters.logs.base import SAMPLE_FIELDS, LogError, LogSource, ReadError, field_present
 from powersvc.adapters.logs.plausibility import time_keep_mask
 from powersvc.adapters.mavlink_decode import mavlink
+from powersvc.adapters.mission_download import MissionItemRecord
 from powersvc.core import units
 from powersvc.core.limits import DropCounter
 from powersvc.samples import MissionProgress, SourceCapabilities, TelemetrySample

@@ -19,6 +19,25 @@ from typing import Any
 from powersvc.core import limits
 from powersvc.core.limits import DropCounter, Range
 
+__all__ = [
+    "CLOCK_JUMP_S",
+    "CLOCK_RATE_MAX",
+    "MEASURED_FIELDS",
+    "MEASURED_FIELD_DEFAULTS",
+    "NAN",
+    "PER_MOTOR_RANGES",
+    "REBOOT_BACKSTEP_S",
+    "SCALAR_RANGES",
+    "UNIT_NORM_TOL",
+    "VECTOR_RANGES",
+    "MissionProgress",
+    "SegmentClock",
+    "SourceCapabilities",
+    "TelemetrySample",
+    "unit_quaternion",
+    "validated_sample",
+]
+
 NAN = math.nan
 
 # --- clock segments ----------------------------------------------------------------------------

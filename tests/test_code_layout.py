@@ -40,15 +40,9 @@ IMPORT_CYCLES: dict[str, str] = {
 
 #: Modules without ``__all__`` -> reason.
 MISSING_ALL: dict[str, str] = dict.fromkeys((
-    "powersvc.adapters.mavlink_decode",
-    "powersvc.adapters.mavlink_out",
-    "powersvc.adapters.mavlink_signing",
-    "powersvc.adapters.state_store",
-    "powersvc.adapters.zenoh_out",
     "powersvc.argtypes",
     "powersvc.cli",
     "powersvc.cli_service",
-    "powersvc.samples",
 ), "being added (each module's owner)")
 
 

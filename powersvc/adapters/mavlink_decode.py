@@ -52,6 +52,26 @@ from powersvc.samples import (  # noqa: E402
     unit_quaternion,
 )
 
+__all__ = [
+    "AUTOPILOT_COMPONENT",
+    "BOOT_TIME_USEC_MAX",
+    "DIALECT",
+    "INT16_MAX",
+    "INT32_MAX",
+    "NON_VEHICLE_MAV_TYPES",
+    "ONLY_FIELDS_OF_MSG_ID",
+    "REBOOT_BACKSTEP_S",
+    "UINT16_MAX",
+    "USED_MSG_IDS",
+    "MavlinkDecoder",
+    "SampleAssembler",
+    "euler_zyx_to_quat_wxyz",
+    "euler_zyx_to_quat_wxyz_array",
+    "mavlink",
+    "mavutil",
+    "new_mavlink",
+]
+
 log = logging.getLogger(__name__)
 
 DIALECT = "ardupilotmega"

@@ -34,6 +34,17 @@ from powersvc.adapters import mavlink_signing as msig
 from powersvc.adapters.mavlink_decode import mavlink
 from powersvc.prediction.record import Prediction
 
+__all__ = [
+    "COMPANION_COMPONENT",
+    "HEARTBEAT_PERIOD_S",
+    "NAMED_VALUES",
+    "NAME_MAX_CHARS",
+    "CompanionOutput",
+    "CompanionOutputs",
+    "PredictionFeed",
+    "follow_predictions",
+]
+
 log = logging.getLogger(__name__)
 
 #: MAV_COMP_ID_ONBOARD_COMPUTER (common.xml) = 191.

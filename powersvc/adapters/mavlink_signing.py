@@ -19,6 +19,20 @@ from typing import Callable
 
 from powersvc.adapters.mavlink_decode import mavlink
 
+__all__ = [
+    "MAVLINK_SIGNING_EPOCH_UNIX_S",
+    "MAVLINK_V2_INCOMPAT_FLAGS_AT",
+    "SIGNING_KEY_BYTES",
+    "SIGNING_TICKS_PER_S",
+    "enable",
+    "is_signature_refusal",
+    "read_signing_key",
+    "refresh_timestamp",
+    "refuse_unsigned",
+    "signing_timestamp",
+    "unsigned_frame",
+]
+
 #: MAVLink 2 signing keys are 32 bytes (message_signing.html, "Secret Key Management").
 SIGNING_KEY_BYTES = 32
 #: Start of the signing timestamp's epoch, 2015-01-01 00:00:00 UTC, as a UNIX time (s) (message_signing.html,

@@ -28,6 +28,17 @@ from pathlib import Path
 
 from powersvc.estimation.pack_state import PackState, PackStateError
 
+__all__ = [
+    "PREFIX",
+    "SUFFIX",
+    "TMP_SUFFIX",
+    "StateStore",
+    "StateStoreError",
+    "file_name",
+    "read_state",
+    "write_atomic",
+]
+
 log = logging.getLogger(__name__)
 
 PREFIX = "pack-"

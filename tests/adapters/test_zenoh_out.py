@@ -22,6 +22,7 @@ from powersvc.config import ZenohOptions  # noqa: E402
 from powersvc.core.profile import load_profile  # noqa: E402
 from powersvc.prediction.record import PREDICTION_SCHEMA, Band, Prediction  # noqa: E402
 from support import network
+from support.schema import schemas_from_markdown, validate_json
 
 DOCS = Path(__file__).resolve().parents[2] / "docs" / "schema.md"
 #: Upper bound for an event to arrive on loopback; only a deadline for waiting, not an assertion on time.
@@ -62,7 +63,7 @@ def make_prediction(t_s: float = 12.5, vehicle: str = "1", **kw) -> Prediction:
 
 @pytest.fixture(scope="module")
 def schemas():
-    s = zo.schemas_from_markdown(DOCS.read_text(encoding="utf-8"))
+    s = schemas_from_markdown(DOCS.read_text(encoding="utf-8"))
     assert {"powersvc/prediction/v1", "powersvc/power/v1", "powersvc/state/v1", "powersvc/profile/v1"} <= set(s)
     return s
 
@@ -85,18 +86,18 @@ def sessions():
 def test_validator_rejects_what_it_should(schemas):
     sch = schemas["powersvc/prediction/v1"]
     good = make_prediction().to_json()
-    assert zo.validate_json(good, sch) == []
+    assert validate_json(good, sch) == []
     bad = json.loads(json.dumps(good))
     bad["time_remaining_s"]["hover"]["p50"] = "760"
     del bad["flags"]
     bad["schema"] = "powersvc/prediction/v0"
-    errs = zo.validate_json(bad, sch)
+    errs = validate_json(bad, sch)
     assert any("hover.p50" in e for e in errs)
     assert any("'flags'" in e for e in errs)
     assert any("schema" in e for e in errs)
     # a boolean is not a number, NaN is not JSON
-    assert zo.validate_json(True, {"type": "number"})
-    assert zo.validate_json(math.nan, {"type": ["number", "null"]})
+    assert validate_json(True, {"type": "number"})
+    assert validate_json(math.nan, {"type": ["number", "null"]})
 
 
 def test_unknown_values_are_null_not_zero(schemas):
@@ -104,14 +105,14 @@ def test_unknown_values_are_null_not_zero(schemas):
     rec = p.to_json()
     assert rec["soc"] is None and rec["energy_remaining_wh"] is None and rec["power_w"]["measured"] is None
     assert rec["time_remaining_s"]["mission"] == {"p05": None, "p50": None, "p95": None}
-    assert zo.validate_json(rec, schemas[PREDICTION_SCHEMA]) == []
+    assert validate_json(rec, schemas[PREDICTION_SCHEMA]) == []
     # the power/state envelope maps NaN (and numpy NaN) to null too
     import numpy as np
 
     env = zo.envelope("powersvc/power/v1", "3", {"t_s": 1.0, "measured_w": np.float64("nan"), "model_w": 3.0,
                                                  "rotors": [{"index": 0, "model_w": np.float64("nan")}]})
     assert env["measured_w"] is None and env["rotors"][0]["model_w"] is None and env["vehicle"] == "3"
-    assert zo.validate_json(env, schemas["powersvc/power/v1"]) == []
+    assert validate_json(env, schemas["powersvc/power/v1"]) == []
     with pytest.raises(ValueError):
         zo.dumps({"x": math.nan})
 
@@ -148,14 +149,14 @@ def test_publish_subscribe_encoding_and_schema(sessions, schemas):
     pred = by_key["powersvc/7/prediction"]
     assert pred.encoding == "application/json;powersvc/prediction/v1"
     assert pred.record["schema"] == pred.schema == PREDICTION_SCHEMA
-    assert zo.validate_json(pred.record, schemas[PREDICTION_SCHEMA]) == []
+    assert validate_json(pred.record, schemas[PREDICTION_SCHEMA]) == []
     assert pred.record["time_remaining_s"]["hover"]["p50"] == 760.0
     assert len(by_key["powersvc/7/power"].record["rotors"]) == 4
     assert by_key["powersvc/7/power"].record["measured_w"] == pytest.approx(16.2 * 12.0)
     for topic in ("power", "state"):
         r = by_key[f"powersvc/7/{topic}"]
         assert r.schema == f"powersvc/{topic}/v1" == r.record["schema"]
-        assert zo.validate_json(r.record, schemas[f"powersvc/{topic}/v1"]) == [], topic
+        assert validate_json(r.record, schemas[f"powersvc/{topic}/v1"]) == [], topic
     # no internal @adv keys leak into powersvc/**
     assert all("@" not in r.key for r in got)
 
@@ -197,7 +198,7 @@ def test_queryables_profile_and_latest_state(sessions, schemas):
         assert len(replies) == 1
         rec = replies[0].record
         assert replies[0].schema == "powersvc/profile/v1"
-        assert zo.validate_json(rec, schemas["powersvc/profile/v1"]) == []
+        assert validate_json(rec, schemas["powersvc/profile/v1"]) == []
         assert rec["profile"]["name"] == prof.name
         assert rec["derived"]["n_rotors"] == prof.n_rotors
         assert rec["profile"]["airframe"]["mass_kg"] == pytest.approx(prof.airframe.mass_kg)
@@ -208,7 +209,7 @@ def test_queryables_profile_and_latest_state(sessions, schemas):
         states = zo.query(b, "powersvc/2/state", timeout_s=2.0)
         assert [s.record["t_s"] for s in states] == [2.0]
         assert states[0].record["battery"]["soc"] == pytest.approx(0.7)
-        assert zo.validate_json(states[0].record, schemas["powersvc/state/v1"]) == []
+        assert validate_json(states[0].record, schemas["powersvc/state/v1"]) == []
         assert states[0].schema == "powersvc/state/v1"
     finally:
         pub.close()

@@ -27,6 +27,7 @@ from powersvc.service import Service
 from support import hover_stream as hs
 from support import network
 from support.mavlink_strategies import ANY_USED_MESSAGE
+from support.schema import schemas_from_markdown, validate_json
 
 PROFILE = "generic-1500"
 DOCS = Path(__file__).resolve().parents[2] / "docs" / "schema.md"
@@ -160,12 +161,12 @@ class Sender:
 
 @pytest.fixture(scope="module")
 def schemas():
-    return zo.schemas_from_markdown(DOCS.read_text(encoding="utf-8"))
+    return schemas_from_markdown(DOCS.read_text(encoding="utf-8"))
 
 
 def _assert_sane(p, lim: OutputLimits, schemas) -> None:
     j = p.to_json()
-    assert zo.validate_json(j, schemas["powersvc/prediction/v1"]) == []
+    assert validate_json(j, schemas["powersvc/prediction/v1"]) == []
     zo.dumps(j)                                                     # no NaN/inf left
     if j["soc"] is not None:
         assert j["soc"] in limits.OUTPUT_SOC
@@ -223,12 +224,12 @@ def test_service_survives_fuzz_and_keeps_publishing_the_good_vehicle(fuzz, schem
     for p in rec.predictions:                                      # every vehicle's, not only the good one's
         _assert_sane(p, lim, schemas)
     for r in rec.power:
-        assert zo.validate_json(r, schemas["powersvc/power/v1"]) == []
+        assert validate_json(r, schemas["powersvc/power/v1"]) == []
         zo.dumps(r)
         for key in ("model_w", "model_corrected_w"):
             assert r[key] is None or r[key] in lim.model_power_w
     for r in rec.state:
-        assert zo.validate_json(r, schemas["powersvc/state/v1"]) == []
+        assert validate_json(r, schemas["powersvc/state/v1"]) == []
         zo.dumps(r)
     # what the decoder refused from the good vehicle is reported in its state record
     drops = [r for r in rec.state if r["vehicle"] == "1"][-1]["drops"]

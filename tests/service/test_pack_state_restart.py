@@ -31,6 +31,7 @@ from powersvc.config import ZenohOptions
 from powersvc.estimation.battery_ekf import CAPACITY_UNCONFIGURED_REL_SIGMA, SOC_LOADED_SIGMA
 from support import network
 from support.processes import stop_process
+from support.schema import schemas_from_markdown, validate_json
 
 PROFILE = "generic-1500"
 #: Simulated seconds per wall second while the filter learns: a minute of hover in ~6 s. The restarts
@@ -192,7 +193,7 @@ class PacedSim:
 
 
 def test_kill_mid_flight_restart_standby_takeover_and_new_pack(tmp_path):
-    schemas = zo.schemas_from_markdown(DOCS.read_text(encoding="utf-8"))
+    schemas = schemas_from_markdown(DOCS.read_text(encoding="utf-8"))
     test_ep = ep_port()
     session = zo.open_session(ZenohOptions(mode="peer", listen=(test_ep,), multicast_scouting=False))
     records = Records(session)
@@ -218,7 +219,7 @@ def test_kill_mid_flight_restart_standby_takeover_and_new_pack(tmp_path):
         assert wait_for(lambda: any(learned(r) for r in records.of("pack_state"))), err("primary")
         assert wait_for(lambda: (state_a / "pack-1.json").exists())
         for rec in records.of("pack_state"):
-            assert zo.validate_json(rec, schemas["powersvc/pack_state/v1"]) == []
+            assert validate_json(rec, schemas["powersvc/pack_state/v1"]) == []
         # the torn file and the other profile's record were ignored with a warning, the service ran on
         log_primary = (tmp_path / "primary.err").read_text()
         assert "pack state" in log_primary and "ignored" in log_primary and "profile 'f450'" in log_primary

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from powersvc.adapters import zenoh_out as zo
 from powersvc.replay import energy_integral_wh
+from support.schema import schemas_from_markdown, validate_json
 
 DOCS = Path(__file__).resolve().parents[2] / "docs" / "schema.md"
 TIMEOUT_S = 240
@@ -24,7 +24,7 @@ def powersvc(*args, timeout=TIMEOUT_S) -> subprocess.CompletedProcess:
 
 @pytest.fixture(scope="module")
 def prediction_schema():
-    return zo.schemas_from_markdown(DOCS.read_text(encoding="utf-8"))["powersvc/prediction/v1"]
+    return schemas_from_markdown(DOCS.read_text(encoding="utf-8"))["powersvc/prediction/v1"]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -68,7 +68,7 @@ def test_replay_ulog(tmp_path, ulog_path, prediction_schema):
     assert len(lines) == summary["n_predictions"] > 0
     recs = [json.loads(x) for x in lines]
     for rec in recs[:: max(1, len(recs) // 20)]:
-        assert zo.validate_json(rec, prediction_schema) == []
+        assert validate_json(rec, prediction_schema) == []
     assert {rec["vehicle"] for rec in recs} == set(summary["vehicles"])
     ts = [rec["t_s"] for rec in recs]
     assert ts == sorted(ts)
@@ -101,7 +101,7 @@ def test_replay_dataflash_says_current_unusable(dataflash_path, prediction_schem
     assert "lat_deg" in s["lacks"]           # no GPS in this log (README)
     assert 300.0 < s["duration_s"] < 420.0   # 362 s (README)
     for rec in s["final"].values():
-        assert zo.validate_json(rec, prediction_schema) == []
+        assert validate_json(rec, prediction_schema) == []
         assert rec["power_w"]["measured"] is None   # unknown stays unknown, not 0
 
 

@@ -23,6 +23,7 @@ from powersvc.adapters import zenoh_out as zo  # noqa: E402
 from powersvc.config import ServiceConfig, ZenohOptions  # noqa: E402
 from support import network  # noqa: E402
 from support.processes import stop_process  # noqa: E402
+from support.schema import schemas_from_markdown, validate_json  # noqa: E402
 
 DOCS = Path(__file__).resolve().parents[2] / "docs" / "schema.md"
 WAIT_S = 30.0
@@ -61,7 +62,7 @@ def sim_and_service(tmp_path):
 
 def test_run_publishes_at_rate_with_schema_and_liveliness(sim_and_service):
     svc, sim, ep, tmp = sim_and_service
-    schemas = zo.schemas_from_markdown(DOCS.read_text(encoding="utf-8"))
+    schemas = schemas_from_markdown(DOCS.read_text(encoding="utf-8"))
     s = zo.open_session(ZenohOptions(mode="peer", connect=(ep,), multicast_scouting=False))
     got: list[tuple[float, zo.Received]] = []
     alive: list[tuple[str, bool]] = []
@@ -87,7 +88,7 @@ def test_run_publishes_at_rate_with_schema_and_liveliness(sim_and_service):
         assert 12 / 4.0 * 0.5 < span < 12 / 4.0 * 3.0, span
         for _, r in p:
             assert r.encoding == "application/json;powersvc/prediction/v1"
-            assert zo.validate_json(r.record, schemas["powersvc/prediction/v1"]) == []
+            assert validate_json(r.record, schemas["powersvc/prediction/v1"]) == []
             assert r.record["vehicle"] == "1"
         # the simulated battery is reported: measured power known, voltage-based SoC in range
         last = p[-1][1].record
@@ -98,7 +99,7 @@ def test_run_publishes_at_rate_with_schema_and_liveliness(sim_and_service):
         with lock:
             for _, r in got:
                 if r.key in ("powersvc/1/power", "powersvc/1/state"):
-                    assert zo.validate_json(r.record, schemas[r.schema]) == [], r.key
+                    assert validate_json(r.record, schemas[r.schema]) == [], r.key
         # queryables answer
         prof = zo.query(s, "powersvc/1/profile")
         assert prof and prof[0].record["profile"]["name"] == "generic-1500"

@@ -16,6 +16,7 @@ from powersvc.adapters.live import (LANE_MAX_DATAGRAMS, PARSE_BUDGET, VEHICLE_BU
                                     LiveSource, header_sysid)
 from support.mavlink_feed import Flood, UdpVehicle, packer
 from support.udp_service import Outputs, run_vehicles, udp_service
+from support.schema import schemas_from_markdown, validate_json
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -274,8 +275,8 @@ def test_gone_record_and_liveliness_on_zenoh(free_udp_port, free_tcp_port, monke
     g = gone[0]
     assert g["stale"] is True and g["soc"] is None and g["time_remaining_s"]["current"]["p50"] is None
     assert g["power_w"]["measured"] is None and "gone" in g["reasons"]
-    schema = zo.schemas_from_markdown((REPO / "docs" / "schema.md").read_text(encoding="utf-8"))
-    assert zo.validate_json(g, schema["powersvc/prediction/v1"]) == []
+    schema = schemas_from_markdown((REPO / "docs" / "schema.md").read_text(encoding="utf-8"))
+    assert validate_json(g, schema["powersvc/prediction/v1"]) == []
     assert alive[0] is True and alive[-1] is False
     assert "4" not in out.vehicles
 

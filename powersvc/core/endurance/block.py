@@ -20,7 +20,8 @@ from .state import MemberState, PackArrays
 
 __all__ = [
     "BLOCK_STEPS", "RC_SCALED_MAX_EXPONENT", "BLOCK_CURRENT_RTOL", "BLOCK_CURRENT_ATOL_A", "BLOCK_MAX_ITERS",
-    "SCHEMES", "BlockOptions", "BlockModel", "BlockClock", "Block", "BlockSolution", "open_block", "solve_block",
+    "SCHEMES", "STEPS_LEFT_ROUNDING", "BlockOptions", "BlockModel", "BlockClock", "Block", "BlockSolution",
+    "open_block", "solve_block",
 ]
 
 #: Steps solved together by :func:`simulate_piecewise_to_cutoff` (one block of the time grid; members
@@ -40,6 +41,9 @@ BLOCK_CURRENT_ATOL_A = 1e-9
 BLOCK_MAX_ITERS = BLOCK_STEPS + 1
 #: "zoh" holds a step's start current over the step; "trapezoid" the mean of its start and end currents.
 SCHEMES = ("zoh", "trapezoid")
+#: Steps left to the horizon after a block: (horizon - t) / step rounded up, less this slack so that a
+#: quotient a rounding error above an integer does not add a step.
+STEPS_LEFT_ROUNDING = 1e-9
 
 
 @dataclass(frozen=True, eq=False)
@@ -136,7 +140,8 @@ class BlockClock:
         self.t0_s += kb * self.h_s
         # Later blocks hold the members that fly longest (the band's far side): longer steps.
         growth, max_s = options.block_growth, options.max_s
-        self.n_left = int(math.ceil((max_s - self.t0_s) / (self.h_s * growth) - 1e-9)) if self.t0_s < max_s else 0
+        self.n_left = (int(math.ceil((max_s - self.t0_s) / (self.h_s * growth) - STEPS_LEFT_ROUNDING))
+                       if self.t0_s < max_s else 0)
         self.h_s *= growth
 
 

@@ -3,7 +3,7 @@ dropped (the message or the field) and counted, and nothing non-finite or absurd
 
 The reproducers of issue 12 (ATTITUDE roll = inf, rollspeed / LOCAL_POSITION_NED.vx = 1e38) are
 here; the same frames through the UDP socket into a running service are in
-test_live_service_fuzz.py.
+tests/service/test_live_service_fuzz.py.
 """
 from __future__ import annotations
 

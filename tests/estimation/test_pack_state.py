@@ -1,7 +1,7 @@
 """The learned pack state across restarts: the record, what the engine restores from it, and the files.
 
 The restart through the real service (kill -9 of `powersvc run` mid-flight) is in
-test_pack_state_restart.py; here the engine and the store are driven directly.
+tests/service/test_pack_state_restart.py; here the engine and the store are driven directly.
 """
 from __future__ import annotations
 

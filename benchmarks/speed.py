@@ -52,7 +52,7 @@ def replay_throughput(tlog: Path, profile, repeats: int = 3) -> dict[str, Any]:
     from pymavlink import mavutil
 
     from powersvc.adapters.logs import open_log
-    from powersvc.replay import replay_log
+    from powersvc.replay import ReplayOptions, replay_log
 
     ours, ours_j2, raw = [], [], []
     n_samples = n_msgs = n_raw = 0
@@ -62,11 +62,11 @@ def replay_throughput(tlog: Path, profile, repeats: int = 3) -> dict[str, Any]:
         # samples in blocks per record, a prediction record at 2 Hz of vehicle time, the summary;
         # once in one process, once with --jobs 2 (the forward model in a worker process).
         t0 = time.perf_counter()
-        summary = replay_log(tlog, profile, rate_hz=2.0, progress=False)
+        summary = replay_log(tlog, profile, ReplayOptions(rate_hz=2.0, progress=False))
         ours.append(time.perf_counter() - t0)
         n_samples = summary.n_samples
         t0 = time.perf_counter()
-        replay_log(tlog, profile, rate_hz=2.0, progress=False, jobs=2)
+        replay_log(tlog, profile, ReplayOptions(rate_hz=2.0, progress=False, jobs=2))
         ours_j2.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         conn = mavutil.mavlink_connection(str(tlog), dialect="ardupilotmega")

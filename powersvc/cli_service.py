@@ -194,7 +194,7 @@ def cmd_replay(args) -> int:
     from powersvc.adapters.logs import LogAccessError, LogError
     from powersvc.core.profile import load_profile
     from powersvc.mission import PlanError, load_qgc_plan
-    from powersvc.replay import JsonlWriter, PredictionWorkerError, replay_log
+    from powersvc.replay import JsonlWriter, PredictionWorkerError, ReplayOptions, replay_log
 
     try:
         is_file = stat.S_ISREG(os.stat(args.log).st_mode)
@@ -227,9 +227,9 @@ def cmd_replay(args) -> int:
             except ZenohOutputError as exc:
                 raise UsageError(str(exc)) from exc
         try:
-            summary = replay_log(args.log, profile, rate_hz=args.rate_hz, outputs=outputs, zenoh_output=zout,
-                                 speed=args.speed, capacity_configured=not args.capacity_unknown, plan=plan,
-                                 progress=not args.no_progress, jobs=args.jobs)
+            options = ReplayOptions(rate_hz=args.rate_hz, speed=args.speed, plan=plan, jobs=args.jobs,
+                                    capacity_configured=not args.capacity_unknown, progress=not args.no_progress)
+            summary = replay_log(args.log, profile, options, outputs=outputs, zenoh_output=zout)
         except LogAccessError as exc:  # the file exists but cannot be read: the user's to fix (exit 2)
             raise UsageError(str(exc)) from exc
         except LogError as exc:

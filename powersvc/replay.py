@@ -21,15 +21,16 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from powersvc.core import units
-from powersvc.engine import EngineConfig
+from powersvc.engine import EngineConfig, VehicleEngine
 from powersvc.prediction import predictor as pred
 from powersvc.prediction.record import Prediction
 from powersvc.replay_workers import PredictionWorkerError, PredictionWorkers
+from powersvc.vehicle_state import VehicleState
 
 __all__ = [
     "AUTO_JOBS_MIN_LOG_S", "DRAIN_EVERY_JOBS", "ENERGY_MAX_GAP_S", "ESC_FIELDS", "JsonlWriter", "MAX_JOBS_IN_FLIGHT",
-    "MAX_LISTED_ERRORS", "PredictionWorkerError", "REPLAY_UNREAD_FIELDS", "ReplaySummary", "energy_integral_wh",
-    "replay_log",
+    "MAX_LISTED_ERRORS", "PredictionWorkerError", "REPLAY_UNREAD_FIELDS", "ReplayOptions", "ReplaySummary",
+    "energy_integral_wh", "replay_log",
 ]
 
 #: Largest gap between two samples the replay energy integral bridges (s); longer gaps are reported.
@@ -164,170 +165,263 @@ def energy_integral_wh(t_s: np.ndarray, power_w: np.ndarray, *, max_gap_s: float
     return float(units.j_to_wh(e_j)), float(np.sum(dt[~bridge]))
 
 
-def replay_log(path: str | Path, profile: Any, *, rate_hz: float = 2.0, outputs: Sequence[Any] = (),
-               zenoh_output: Any = None, speed: float | None = None, capacity_configured: bool = True,
-               plan: pred.MissionPlan | None = None, progress: bool = False,
-               sleep: Callable[[float], None] = time.sleep, jobs: int | None = 1) -> ReplaySummary:
-    """Replay a log through one engine per vehicle; predictions at ``rate_hz`` of log time.
+@dataclass(frozen=True)
+class ReplayOptions:
+    """How a log is replayed (the ``powersvc replay`` flags; docs/service.md "Replay").
 
-    ``speed`` None = as fast as possible, N = N x real time. ``outputs``: objects with
-    ``publish(prediction)`` (e.g. JsonlWriter). Raises ``LogError`` when the file cannot be read at all.
+    ``speed`` None = as fast as possible, N = N x real time (``sleep`` waits for the log's time).
     ``jobs`` > 1 (as fast as possible only): the battery forward model of the records runs in
     ``jobs - 1`` worker processes while this one reads the log and updates the engines; records
     come out in the same order with the same content. ``jobs=None``: automatic, 2 for a log of at
     least ``AUTO_JOBS_MIN_LOG_S`` on a machine with 2 or more cores, else 1 (starting a worker costs
     ~1 s); if the worker cannot start or dies, the records are computed here (with a warning). The
-    workers import the caller's ``__main__`` module (multiprocessing's rule): a script calling this
-    with ``jobs`` != 1 needs the ``if __name__ == "__main__":`` guard; the ``powersvc`` command has it.
+    workers import the caller's ``__main__`` module (multiprocessing's rule): a script calling
+    ``replay_log`` with ``jobs`` != 1 needs the ``if __name__ == "__main__":`` guard; the ``powersvc``
+    command has it.
     """
-    from powersvc.adapters.logs import open_log
-    from powersvc.engine import VehicleEngine
 
-    wall0 = time.monotonic()
-    # Fields neither the engine nor the records read (ESC telemetry: the Zenoh power record does).
-    skip = REPLAY_UNREAD_FIELDS | (ESC_FIELDS if zenoh_output is None else frozenset())
-    src = open_log(str(path), skip_fields=skip)
-    summary = ReplaySummary(path=str(path), fmt=type(src).__name__)
-    period = 1.0 / rate_hz
-    engines: dict[str, Any] = {}
-    zpubs: dict[str, Any] = {}
-    next_pub: dict[str, float] = {}
-    last_t: dict[str, float] = {}
-    segment_of: dict[str, int | None] = {}
-    pending: dict[str, list] = {}
-    t_list: list[float] = []
-    p_list: list[float] = []
-    consumed = math.nan
-    t_first = math.nan
-    bar = None
-    if progress:
-        from tqdm import tqdm
+    rate_hz: float = 2.0
+    speed: float | None = None
+    capacity_configured: bool = True
+    plan: pred.MissionPlan | None = None
+    progress: bool = False
+    jobs: int | None = 1
+    sleep: Callable[[float], None] = time.sleep
 
-        total = len(src) if hasattr(src, "__len__") else None
-        bar = tqdm(total=total, unit="sample", desc=Path(path).name, leave=False, dynamic_ncols=True)
-    cfg = EngineConfig(rate_hz=rate_hz)
 
-    def emit(vehicle: str, p: Prediction, extras) -> None:
-        for out in outputs:
-            out.publish(p)
-        if extras is not None:
-            zpubs[vehicle].publish(p)
-            zpubs[vehicle].publish_power(extras[0])
-            zpubs[vehicle].publish_state(extras[1])
-        summary.n_predictions += 1  # (summary.final: the forced last record of each vehicle, below)
+def replay_log(path: str | Path, profile: Any, options: ReplayOptions = ReplayOptions(), *,
+               outputs: Sequence[Any] = (), zenoh_output: Any = None) -> ReplaySummary:
+    """Replay a log through one engine per vehicle; predictions at ``options.rate_hz`` of log time.
 
-    # Records in file order: the oldest job is finished and emitted first.
-    inflight: deque = deque()
-    auto = jobs is None
-    if auto:
-        jobs = 2 if (os.cpu_count() or 1) >= 2 and src.duration_s >= AUTO_JOBS_MIN_LOG_S else 1
-    pool = PredictionWorkers(jobs - 1, fallback=auto) if jobs > 1 and speed is None else None
-    summary.jobs = jobs if pool is not None else 1
+    ``outputs``: objects with ``publish(prediction)`` (e.g. JsonlWriter); ``zenoh_output``: a
+    ``ZenohOutput`` (records, power and state per vehicle). Raises ``LogError`` when the file cannot
+    be read at all, ``PredictionWorkerError`` when a worker fails (``options.jobs`` > 1).
+    """
+    return _LogReplay(path, profile, options, outputs=outputs, zenoh_output=zenoh_output).run()
 
-    def drain(*, block_until: bool, everything: bool = False) -> None:
-        while inflight and (everything or block_until or inflight[0][3] is None or pool.ready(inflight[0][3])):
-            vehicle, job, extras, k = inflight.popleft()
-            emit(vehicle, job.finish() if k is None else pool.result(k, job), extras)
+
+@dataclass
+class _Pacing:
+    """Replay at ``speed`` x real time: each sample waits until its log time is due on the wall clock."""
+
+    speed: float
+    wall0_s: float
+    sleep: Callable[[float], None]
+    t_first_s: float = math.nan
+
+    def restart(self, t_s: float) -> None:
+        """A new clock segment: paced on from now (a forged far-future time must not hold the replay)."""
+        if math.isfinite(self.t_first_s):
+            self.t_first_s = t_s - (time.monotonic() - self.wall0_s) * self.speed
+
+    def wait_until(self, t_s: float) -> None:
+        if not math.isfinite(self.t_first_s):
+            self.t_first_s = t_s
+        ahead = self.wall0_s + (t_s - self.t_first_s) / self.speed - time.monotonic()
+        if ahead > 0:
+            self.sleep(ahead)
+
+
+@dataclass
+class _LogEnergy:
+    """What the log itself says about the energy used: V*I samples and the autopilot's charge counter."""
+
+    t_s: list[float] = field(default_factory=list)
+    power_w: list[float] = field(default_factory=list)
+    consumed_ah: float = math.nan
+
+    def add(self, s) -> None:
+        if math.isfinite(s.voltage_v) and math.isfinite(s.current_a) and math.isfinite(s.t_s):
+            self.t_s.append(s.t_s)
+            self.power_w.append(s.voltage_v * s.current_a)
+        if math.isfinite(s.consumed_ah):
+            self.consumed_ah = s.consumed_ah
+
+    def summarise(self, summary: ReplaySummary, lacks: dict[str, str]) -> None:
+        summary.consumed_ah_log = self.consumed_ah
+        if "current_a" in lacks:
+            summary.energy_note = f"current unusable: {lacks['current_a']}"
+        elif "voltage_v" in lacks:
+            summary.energy_note = f"voltage unusable: {lacks['voltage_v']}"
+        else:
+            e_wh, gaps = energy_integral_wh(np.array(self.t_s), np.array(self.power_w))
+            summary.energy_used_wh = e_wh
+            if not math.isfinite(e_wh):
+                summary.energy_note = "fewer than two samples with both voltage and current"
+            elif gaps > 0:
+                summary.energy_note = f"{gaps:.1f} s of gaps > {ENERGY_MAX_GAP_S:g} s without V*I not integrated"
+
+
+class _RecordQueue:
+    """The records in file order: computed here at once, or (with workers) as jobs whose oldest is
+    finished and emitted first."""
+
+    def __init__(self, pool: PredictionWorkers | None, emit: Callable[[VehicleState, Prediction, Any], None]) -> None:
+        self.pool = pool
+        self._emit = emit
+        self._inflight: deque = deque()  # (vehicle, job, extras, worker index or None: finished here)
+
+    def put(self, v: VehicleState, extras: Any) -> None:
+        """The vehicle's record at its engine's current state (``extras``: its power and state records)."""
+        if self.pool is None:
+            # Computed at its instant (refresh): the engine's own rate limit counts engine time,
+            # which jitters against the due instants and would repeat the previous record.
+            v.engine.refresh()
+            self._emit(v, v.engine.prediction(), extras)
+            return
+        job = v.engine.prediction_job()
+        if len(self._inflight) >= DRAIN_EVERY_JOBS:  # collect in batches: a pipe poll per record costs
+            self.drain(block_until=len(self._inflight) >= MAX_JOBS_IN_FLIGHT)
+        k = self.pool.submit(job) if job.needs_run else None
+        self._inflight.append((v, job, extras, k))
+
+    def drain(self, *, block_until: bool, everything: bool = False) -> None:
+        """Emit the finished records (``block_until``: wait for the oldest; ``everything``: for all)."""
+        q, pool = self._inflight, self.pool
+        while q and (everything or block_until or q[0][3] is None or pool.ready(q[0][3])):
+            v, job, extras, k = q.popleft()
+            self._emit(v, job.finish() if k is None else pool.result(k, job), extras)
             block_until = False
 
-    try:
-        for s in src:
-            summary.n_samples += 1
-            if bar is not None:
-                bar.update(1)
-            eng = engines.get(s.vehicle)
-            if eng is None:
-                eng = engines[s.vehicle] = VehicleEngine(profile, vehicle=s.vehicle,
-                                                         capacity_configured=capacity_configured, config=cfg)
-                if plan is not None:
-                    eng.set_mission(plan)
-                if zenoh_output is not None:
-                    zpubs[s.vehicle] = zenoh_output.for_vehicle(s.vehicle, profile=profile)
-                summary.vehicles.append(s.vehicle)
-            if math.isfinite(s.t_s) and segment_of.setdefault(s.vehicle, s.segment) != s.segment:
-                # A new clock segment (reboot, forged or corrupted time): the vehicle's schedule and the
-                # pacing restart on its clock (a forged far-future time must not hold both forever).
-                segment_of[s.vehicle] = s.segment
-                next_pub.pop(s.vehicle, None)
-                if speed is not None and math.isfinite(t_first):
-                    t_first = s.t_s - (time.monotonic() - wall0) * speed  # paced on from now
-            if speed is not None and math.isfinite(s.t_s):
-                if not math.isfinite(t_first):
-                    t_first = s.t_s
-                ahead = wall0 + (s.t_s - t_first) / speed - time.monotonic()
-                if ahead > 0:
-                    sleep(ahead)
-            # Samples wait until the vehicle's next record is due, then go through the engine as one
-            # block (same result as one by one, the rotor model vectorised over the block).
-            block = pending.setdefault(s.vehicle, [])
-            block.append(s)
-            if speed is not None:
-                eng.update_many(block)
-                block.clear()
-            if math.isfinite(s.voltage_v) and math.isfinite(s.current_a) and math.isfinite(s.t_s):
-                t_list.append(s.t_s)
-                p_list.append(s.voltage_v * s.current_a)
-            if math.isfinite(s.consumed_ah):
-                consumed = s.consumed_ah
-            if math.isfinite(s.t_s):
-                last_t[s.vehicle] = s.t_s
-                due = next_pub.get(s.vehicle, s.t_s)
-                if s.t_s >= due:
-                    next_pub[s.vehicle] = due + period if s.t_s - due < period else s.t_s + period
-                    eng.update_many(block)
-                    block.clear()
-                    extras = (eng.power().as_dict(), eng.state().as_dict()) if s.vehicle in zpubs else None
-                    if pool is None:
-                        # Computed at its instant (refresh): the engine's own rate limit counts engine time,
-                        # which jitters against the due instants and would repeat the previous record.
-                        eng.refresh()
-                        emit(s.vehicle, eng.prediction(), extras)
-                    else:
-                        job = eng.prediction_job()
-                        if len(inflight) >= DRAIN_EVERY_JOBS:  # collect in batches: a pipe poll per record costs
-                            drain(block_until=len(inflight) >= MAX_JOBS_IN_FLIGHT)
-                        inflight.append((s.vehicle, job, extras, pool.submit(job) if job.needs_run else None))
-        drain(block_until=True, everything=True)
-    finally:
-        if bar is not None:
-            bar.close()
-        if pool is not None:
-            pool.close()
-    # the last state of the log gets a final record (the summary's "final predictions")
-    for veh, eng in engines.items():
-        eng.update_many(pending.get(veh, ()))
-        eng.refresh()
-        p = eng.prediction()
-        summary.final[veh] = p.to_json()
-    caps = src.capabilities
-    summary.lacks = dict(caps.lacks)
-    summary.notes = list(caps.notes)
-    summary.n_errors = len(src.errors)
-    summary.errors = [e.reason for e in src.errors[:MAX_LISTED_ERRORS]]
-    summary.skipped_bytes = int(getattr(src, "skipped_bytes", 0))
-    drops = getattr(src, "drops", None)
-    summary.dropped = dict(drops.counts) if drops is not None else {}
-    for eng in engines.values():  # what the engine's own checks refused after the reader's
-        for k, v in getattr(getattr(eng, "drops", None), "counts", {}).items():
-            summary.dropped[f"engine: {k}"] = summary.dropped.get(f"engine: {k}", 0) + v
-    duration = float(src.duration_s)
-    # A span is never negative; one that is not known is said so, not made up.
-    summary.duration_s = duration if math.isfinite(duration) and duration >= 0.0 else math.nan
-    if not math.isfinite(summary.duration_s):
-        summary.notes.append("duration unknown: no record time in the log passed the time checks")
-    summary.consumed_ah_log = consumed
-    if "current_a" in caps.lacks:
-        summary.energy_note = f"current unusable: {caps.lacks['current_a']}"
-    elif "voltage_v" in caps.lacks:
-        summary.energy_note = f"voltage unusable: {caps.lacks['voltage_v']}"
-    else:
-        e_wh, gaps = energy_integral_wh(np.array(t_list), np.array(p_list))
-        summary.energy_used_wh = e_wh
-        if not math.isfinite(e_wh):
-            summary.energy_note = "fewer than two samples with both voltage and current"
-        elif gaps > 0:
-            summary.energy_note = f"{gaps:.1f} s of gaps > {ENERGY_MAX_GAP_S:g} s without V*I not integrated"
-    summary.wall_s = time.monotonic() - wall0
-    if hasattr(src, "close"):
-        src.close()
-    return summary
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.close()
+
+
+class _LogReplay:
+    """One replay (``replay_log``): the log's samples, one ``VehicleState`` per vehicle (the live
+    service's per-vehicle state), a record every ``1/rate_hz`` s of each vehicle's log time."""
+
+    def __init__(self, path: str | Path, profile: Any, options: ReplayOptions, *, outputs: Sequence[Any],
+                 zenoh_output: Any) -> None:
+        from powersvc.adapters.logs import open_log
+
+        self.wall0_s = time.monotonic()
+        self.profile, self.options = profile, options
+        self.outputs, self.zenoh_output = tuple(outputs), zenoh_output
+        # Fields neither the engine nor the records read (ESC telemetry: the Zenoh power record does).
+        skip = REPLAY_UNREAD_FIELDS | (ESC_FIELDS if zenoh_output is None else frozenset())
+        self.src = open_log(str(path), skip_fields=skip)
+        self.summary = ReplaySummary(path=str(path), fmt=type(self.src).__name__)
+        self.period_s = 1.0 / options.rate_hz
+        self.vehicles: dict[str, VehicleState] = {}
+        self.energy = _LogEnergy()
+        self.pacing = _Pacing(options.speed, self.wall0_s, options.sleep) if options.speed is not None else None
+        self.bar = self._progress_bar(path) if options.progress else None
+        self.engine_config = EngineConfig(rate_hz=options.rate_hz)
+        self.records = _RecordQueue(self._worker_pool(), self._emit)
+
+    def _progress_bar(self, path: str | Path):
+        from tqdm import tqdm
+
+        total = len(self.src) if hasattr(self.src, "__len__") else None
+        return tqdm(total=total, unit="sample", desc=Path(path).name, leave=False, dynamic_ncols=True)
+
+    def _worker_pool(self) -> PredictionWorkers | None:
+        """The prediction workers of ``options.jobs`` (automatic when None); None: records computed here."""
+        jobs = self.options.jobs
+        auto = jobs is None
+        if auto:
+            jobs = 2 if (os.cpu_count() or 1) >= 2 and self.src.duration_s >= AUTO_JOBS_MIN_LOG_S else 1
+        pool = PredictionWorkers(jobs - 1, fallback=auto) if jobs > 1 and self.options.speed is None else None
+        self.summary.jobs = jobs if pool is not None else 1
+        return pool
+
+    def _vehicle(self, vehicle: str) -> VehicleState:
+        v = self.vehicles.get(vehicle)
+        if v is None:
+            eng = VehicleEngine(self.profile, vehicle=vehicle, capacity_configured=self.options.capacity_configured,
+                                config=self.engine_config)
+            if self.options.plan is not None:
+                eng.set_mission(self.options.plan)
+            # the first record at the vehicle's first timed sample
+            v = self.vehicles[vehicle] = VehicleState(vehicle, eng, outputs=list(self.outputs), next_publish=math.nan)
+            if self.zenoh_output is not None:
+                v.zenoh = self.zenoh_output.for_vehicle(vehicle, profile=self.profile)
+                v.outputs.append(v.zenoh)
+            self.summary.vehicles.append(vehicle)
+        return v
+
+    def _emit(self, v: VehicleState, p: Prediction, extras: Any) -> None:
+        v.publish_record(p)
+        if extras is not None:
+            v.publish_power_state(*extras)
+        self.summary.n_predictions += 1  # (summary.final: the forced last record of each vehicle, below)
+
+    def _record_due(self, v: VehicleState, t_s: float) -> bool:
+        """Whether the vehicle's record is due at log time ``t_s``; if so, the next one is scheduled
+        one period on (from the due instant: no drift; after a gap of more than a period, from now)."""
+        due = v.next_publish if math.isfinite(v.next_publish) else t_s
+        if t_s < due:
+            return False
+        v.next_publish = due + self.period_s if t_s - due < self.period_s else t_s + self.period_s
+        return True
+
+    def _take(self, s) -> None:
+        """One sample of the log: to its vehicle's block, and the vehicle's record when it is due."""
+        self.summary.n_samples += 1
+        if self.bar is not None:
+            self.bar.update(1)
+        v = self._vehicle(s.vehicle)
+        timed = math.isfinite(s.t_s)
+        if timed and v.enter_segment(s.segment):
+            # A new clock segment (reboot, forged or corrupted time): the vehicle's schedule and the
+            # pacing restart on its clock (a forged far-future time must not hold both forever).
+            v.next_publish = math.nan
+            if self.pacing is not None:
+                self.pacing.restart(s.t_s)
+        if self.pacing is not None and timed:
+            self.pacing.wait_until(s.t_s)
+        # Samples wait until the vehicle's next record is due, then go through the engine as one
+        # block (same result as one by one, the rotor model vectorised over the block).
+        v.pending.append(s)
+        if self.pacing is not None:
+            v.engine.update_many(v.pending)
+            v.pending.clear()
+        self.energy.add(s)
+        if timed and self._record_due(v, s.t_s):
+            v.engine.update_many(v.pending)
+            v.pending.clear()
+            extras = (v.engine.power().as_dict(), v.engine.state().as_dict()) if v.zenoh is not None else None
+            self.records.put(v, extras)
+
+    def run(self) -> ReplaySummary:
+        try:
+            for s in self.src:
+                self._take(s)
+            self.records.drain(block_until=True, everything=True)
+        finally:
+            if self.bar is not None:
+                self.bar.close()
+            self.records.close()
+        # the last state of the log gets a final record (the summary's "final predictions")
+        for veh, v in self.vehicles.items():
+            v.engine.update_many(v.pending)
+            v.engine.refresh()
+            self.summary.final[veh] = v.engine.prediction().to_json()
+        self._summarise_source()
+        self.energy.summarise(self.summary, self.summary.lacks)
+        self.summary.wall_s = time.monotonic() - self.wall0_s
+        if hasattr(self.src, "close"):
+            self.src.close()
+        return self.summary
+
+    def _summarise_source(self) -> None:
+        """What the reader said about the log: what it lacked, its errors, what it skipped and refused."""
+        src, summary = self.src, self.summary
+        caps = src.capabilities
+        summary.lacks = dict(caps.lacks)
+        summary.notes = list(caps.notes)
+        summary.n_errors = len(src.errors)
+        summary.errors = [e.reason for e in src.errors[:MAX_LISTED_ERRORS]]
+        summary.skipped_bytes = int(getattr(src, "skipped_bytes", 0))
+        drops = getattr(src, "drops", None)
+        summary.dropped = dict(drops.counts) if drops is not None else {}
+        for v in self.vehicles.values():  # what the engine's own checks refused after the reader's
+            for k, n in getattr(getattr(v.engine, "drops", None), "counts", {}).items():
+                summary.dropped[f"engine: {k}"] = summary.dropped.get(f"engine: {k}", 0) + n
+        duration = float(src.duration_s)
+        # A span is never negative; one that is not known is said so, not made up.
+        summary.duration_s = duration if math.isfinite(duration) and duration >= 0.0 else math.nan
+        if not math.isfinite(summary.duration_s):
+            summary.notes.append("duration unknown: no record time in the log passed the time checks")

@@ -42,7 +42,6 @@ import math
 import signal
 import threading
 import time
-from dataclasses import dataclass, field
 from typing import Any, Callable
 
 from powersvc.config import ServiceConfig
@@ -51,9 +50,10 @@ from powersvc.engine import EngineConfig
 from powersvc.mission import GeoOrigin, items_from_records, load_qgc_plan, mission_plan_from_items
 from powersvc.prediction import predictor as pred
 from powersvc.prediction.record import StateRecord
+from powersvc.vehicle_state import VehicleState
 
 __all__ = [
-    "BURST_S", "EVICT_CHECK_S", "INTERVAL_EWMA_ALPHA", "MISSION_RETRY_S", "MISSION_TIMEOUT_S",
+    "EVICT_CHECK_S", "MISSION_RETRY_S", "MISSION_TIMEOUT_S",
     "PACK_STATE_SAVE_INTERVAL_S", "POLL_MAX_S", "PUBLISH_WAIT_MAX_S", "REFRESH_LEAD_INTERVALS", "Service",
     "ServiceError", "freeze_startup_heap",
 ]
@@ -71,11 +71,6 @@ PUBLISH_WAIT_MAX_S = 0.25
 #: before its record is due: two, so that jitter of the arrival times still leaves one message in
 #: the window, and the figures come from the state one or two messages before the record's.
 REFRESH_LEAD_INTERVALS = 2.0
-#: Arrivals closer than this (s) belong to one telemetry burst (an autopilot sends a stream group
-#: back to back, within about a millisecond) and do not count as a telemetry interval.
-BURST_S = 0.005
-#: Smoothing factor of the per-vehicle telemetry interval estimate (exponential moving average).
-INTERVAL_EWMA_ALPHA = 0.1
 #: Wall-clock interval between two saves of a vehicle's pack state (disk and Zenoh ``pack_state``), s.
 #: What a crash loses is bridged on restart (the autopilot's charge counter covers the SoC); the learned
 #: capacity and R0 move by far less than their sigma in 15 s (battery_ekf random walks). ~2 KB per
@@ -91,35 +86,6 @@ EVICT_CHECK_S = 1.0
 
 class ServiceError(RuntimeError):
     """The service cannot start (link or Zenoh cannot be opened, profile or plan invalid)."""
-
-
-@dataclass
-class _Vehicle:
-    vehicle: str
-    engine: Any
-    outputs: list = field(default_factory=list)     # objects with .publish(prediction)
-    zenoh: Any = None                               # VehiclePublisher (also power/state)
-    mission_total: int | None = None                # MISSION_CURRENT.total the last download answers
-    mission_loaded_total: int | None = None
-    next_mission_try: float = 0.0
-    mission_download: Any = None                    # a live MissionDownload in progress
-    mission_failures: int = 0                       # failed downloads in a row
-    origin: GeoOrigin | None = None
-    n_published: int = 0
-    next_publish: float = 0.0                       # wall clock the next record is due at
-    last_rx: float = math.nan                       # wall clock of the last poll that brought samples
-    interval_s: float = math.nan                    # telemetry interval (EWMA, bursts merged)
-    n_idle_runs: int = 0                            # forward-model runs in idle time ...
-    n_inline_runs: int = 0                          # ... and on the publish path (none idle since the last)
-    next_pack_save: float = 0.0                     # wall clock the pack state is saved next at
-
-    def note_arrival(self, now: float) -> None:
-        if math.isfinite(self.last_rx):
-            gap = now - self.last_rx
-            if gap >= BURST_S:
-                self.interval_s = gap if not math.isfinite(self.interval_s) else \
-                    self.interval_s + INTERVAL_EWMA_ALPHA * (gap - self.interval_s)
-        self.last_rx = now
 
 
 class Service:
@@ -138,7 +104,7 @@ class Service:
         self.profile = profile if profile is not None else load_profile(config.profile)
         self._clock = clock
         self._stop = threading.Event()
-        self.vehicles: dict[str, _Vehicle] = {}
+        self.vehicles: dict[str, VehicleState] = {}
         self.plan: pred.MissionPlan | None = None
         if config.plan:
             plan, notes = load_qgc_plan(config.plan)
@@ -226,14 +192,14 @@ class Service:
             self.source.close()
 
     # ------------------------------------------------------------------ vehicles
-    def vehicle(self, vehicle: str) -> _Vehicle:
+    def vehicle(self, vehicle: str) -> VehicleState:
         v = self.vehicles.get(vehicle)
         if v is None:
             eng = self._engine_factory(self.profile, vehicle=vehicle, capacity_configured=self.config.capacity_configured,
                                        config=EngineConfig.of_service(self.config))
             if self.plan is not None:
                 eng.set_mission(self.plan)
-            v = self.vehicles[vehicle] = _Vehicle(vehicle, eng, next_publish=self._clock())  # first record at once
+            v = self.vehicles[vehicle] = VehicleState(vehicle, eng, next_publish=self._clock())  # first record at once
             if self.zenoh is not None:
                 v.zenoh = self.zenoh.for_vehicle(vehicle, profile=self.profile)
                 v.outputs.append(v.zenoh)
@@ -261,7 +227,7 @@ class Service:
         feed = self.zenoh.pack_state_feed() if hasattr(self.zenoh, "pack_state_feed") else None
         return store, feed
 
-    def _offer_pack_state(self, v: _Vehicle) -> None:
+    def _offer_pack_state(self, v: VehicleState) -> None:
         """Give a new vehicle's engine the newest saved pack state (disk or another instance on Zenoh);
         the engine decides with the telemetry what it restores."""
         v.next_pack_save = self._clock() + PACK_STATE_SAVE_INTERVAL_S
@@ -280,7 +246,7 @@ class Service:
         if best is not None:
             v.engine.offer_pack_state(best, age_s=self._unix_clock() - best.saved_unix_s)
 
-    def save_pack_state(self, v: _Vehicle) -> None:
+    def save_pack_state(self, v: VehicleState) -> None:
         """Save the vehicle's pack state now: to disk (background write) and on Zenoh. Called every
         ``PACK_STATE_SAVE_INTERVAL_S`` and at ``close()``; a vehicle that is dropped (evicted) must be
         saved with it first, so that it is restored when it comes back."""
@@ -300,57 +266,57 @@ class Service:
                 v.next_pack_save = now + PACK_STATE_SAVE_INTERVAL_S
                 self.save_pack_state(v)
 
-    def _maybe_download_mission(self, v: _Vehicle, now: float) -> None:
+    def _maybe_download_mission(self, v: VehicleState, now: float) -> None:
         """Start, or collect, the vehicle's mission download (it runs inside the source's poll: the
         loop never waits for the vehicle)."""
         if self.plan is not None or not hasattr(self.source, "start_mission_download"):
             return
         from powersvc.adapters.live import MissionDownloadError
 
-        dl = v.mission_download
+        dl = v.mission.download
         if dl is not None:
             if not dl.finished:
                 return
-            v.mission_download = None
+            v.mission.download = None
             try:
                 records = dl.result()
             except MissionDownloadError as exc:
-                v.mission_failures += 1
+                v.mission.failures += 1
                 # said once; a vehicle without the mission protocol would otherwise log it every 15 s
-                (log.warning if v.mission_failures == 1 else log.debug)(
+                (log.warning if v.mission.failures == 1 else log.debug)(
                     "vehicle %s: mission download failed (%s); retrying every %.0f s", v.vehicle, exc, MISSION_RETRY_S)
-                v.next_mission_try = now + MISSION_RETRY_S
+                v.mission.next_try = now + MISSION_RETRY_S
                 return
-            v.mission_failures = 0
+            v.mission.failures = 0
             self._set_downloaded_mission(v, records, now)
             return
         total = self._mission_totals.get(v.vehicle)
-        first = v.mission_loaded_total is None
-        if v.mission_total is None and not first:
-            v.mission_total = total  # the first total seen after a download that started without one
-        changed = total is not None and total != v.mission_total
-        if not (first or changed) or now < v.next_mission_try:
+        first = v.mission.loaded_total is None
+        if v.mission.total is None and not first:
+            v.mission.total = total  # the first total seen after a download that started without one
+        changed = total is not None and total != v.mission.total
+        if not (first or changed) or now < v.mission.next_try:
             return
         try:
             sysid = int(v.vehicle)
         except ValueError:
             return
         try:
-            v.mission_download = self.source.start_mission_download(sysid, timeout_s=MISSION_TIMEOUT_S)
-            v.mission_total = total  # the total this download answers: a later change starts another
+            v.mission.download = self.source.start_mission_download(sysid, timeout_s=MISSION_TIMEOUT_S)
+            v.mission.total = total  # the total this download answers: a later change starts another
         except (ConnectionError, OSError) as exc:
             log.warning("vehicle %s: mission download not started (%s); retry in %.0f s", v.vehicle, exc,
                         MISSION_RETRY_S)
-            v.next_mission_try = now + MISSION_RETRY_S
+            v.mission.next_try = now + MISSION_RETRY_S
 
-    def _set_downloaded_mission(self, v: _Vehicle, records: list, now: float) -> None:
+    def _set_downloaded_mission(self, v: VehicleState, records: list, now: float) -> None:
         plan, notes = mission_plan_from_items(items_from_records(records), v.origin,
                                               cruise_speed_m_s=self.config_cruise())
         if plan is None and records and v.origin is None:
             # global items before the first position fix: try again once the origin is known
-            v.next_mission_try = now + 1.0
+            v.mission.next_try = now + 1.0
             return
-        v.mission_loaded_total = len(records)
+        v.mission.loaded_total = len(records)
         v.engine.set_mission(plan)
         log.info("vehicle %s: mission of %d items downloaded -> %s%s", v.vehicle, len(records),
                  f"{len(plan.waypoints)} waypoints" if plan else "no plan",
@@ -426,15 +392,15 @@ class Service:
             if v is not None:
                 self._evict(v, f"no telemetry for {self.config.evict_after_s:g} s")
 
-    def _evict(self, v: _Vehicle, reason: str) -> None:
+    def _evict(self, v: VehicleState, reason: str) -> None:
         """The one place a vehicle leaves the running service: published once as gone (a record with
         the flag ``gone`` and every figure null), its liveliness token undeclared, its engine, outputs
         and mission state dropped. A later message of the same id starts a new vehicle."""
         self.save_pack_state(v)  # first, while its publisher is there: restored if it comes back
         self.vehicles.pop(v.vehicle, None)
         self._mission_totals.pop(v.vehicle, None)
-        if v.mission_download is not None:
-            v.mission_download.cancel(f"vehicle {v.vehicle}: evicted")
+        if v.mission.download is not None:
+            v.mission.download.cancel(f"vehicle {v.vehicle}: evicted")
         if v.zenoh is not None:
             v.zenoh.publish_gone(getattr(v.engine, "t_s", math.nan), reason)
             drop = getattr(self.zenoh, "drop_vehicle", None)
@@ -484,7 +450,7 @@ class Service:
             v.engine.refresh()
             v.n_idle_runs += 1
 
-    def publish(self, v: _Vehicle) -> None:
+    def publish(self, v: VehicleState) -> None:
         """Publish one record of vehicle ``v`` (and its power and state) now."""
         if not v.engine.run_is_current():
             v.engine.refresh()
@@ -492,14 +458,11 @@ class Service:
         p = v.engine.prediction()
         if not p.stale and hasattr(self.source, "stale") and self.source.stale(v.vehicle):
             p = dataclasses.replace(p, stale=True)  # the record adds the "stale" flag (Prediction.__post_init__)
-        for out in v.outputs:
-            out.publish(p)
+        v.publish_record(p)
         if v.zenoh is not None:
-            v.zenoh.publish_power(v.engine.power().as_dict())
-            v.zenoh.publish_state(self._state_record(v).as_dict())
-        v.n_published += 1
+            v.publish_power_state(v.engine.power().as_dict(), self._state_record(v).as_dict())
 
-    def _state_record(self, v: _Vehicle) -> StateRecord:
+    def _state_record(self, v: VehicleState) -> StateRecord:
         """The engine's state record, its ``drops`` completed with what the MAVLink decoder refused
         from this vehicle (by message and reason) before any sample was made."""
         st = v.engine.state()

@@ -171,7 +171,7 @@ def test_replay_reports_what_the_engine_refused(monkeypatch, hover_samples):
             return iter(plain)
 
     monkeypatch.setattr(logs, "open_log", lambda path, **kw: Reader())
-    summary = replay.replay_log("stand-in.bin", load_profile(PROFILE), jobs=1)
+    summary = replay.replay_log("stand-in.bin", load_profile(PROFILE), replay.ReplayOptions(jobs=1))
     assert summary.dropped["engine: sample.vel_ned_m_s"] == 1 and summary.dropped["engine: sample.voltage_v"] == 1
     final = summary.final["log"]
     assert 0.0 <= final["soc"] <= 1.0 and final["time_remaining_s"]["hover"]["p50"] > 300.0

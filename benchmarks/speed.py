@@ -205,8 +205,20 @@ class _TimedPublisher:
         self._pub.publish(p)
         self._done.setdefault((p.vehicle, p.t_s), (time.perf_counter(), p.predicted_from_t_s))
 
-    def __getattr__(self, name):  # publish_power, publish_state, close: the real publisher's
-        return getattr(self._pub, name)
+    def publish_power(self, rec) -> None:
+        self._pub.publish_power(rec)
+
+    def publish_state(self, rec) -> None:
+        self._pub.publish_state(rec)
+
+    def publish_gone(self, t_s: float, reason: str) -> None:
+        self._pub.publish_gone(t_s, reason)
+
+    def publish_pack_state(self, record) -> None:
+        self._pub.publish_pack_state(record)
+
+    def close(self) -> None:
+        self._pub.close()
 
 
 class _TimedOutput:
@@ -217,6 +229,12 @@ class _TimedOutput:
 
     def for_vehicle(self, vehicle: str, profile=None):
         return _TimedPublisher(self._out.for_vehicle(vehicle, profile=profile), self.done)
+
+    def drop_vehicle(self, vehicle: str) -> None:
+        self._out.drop_vehicle(vehicle)
+
+    def pack_state_feed(self):
+        return self._out.pack_state_feed()
 
     def close(self) -> None:
         self._out.close()
@@ -429,6 +447,15 @@ class _CountingOutput:
 
     def publish_gone(self, _t_s, _reason) -> None:
         pass
+
+    def publish_pack_state(self, _record) -> None:
+        pass
+
+    def drop_vehicle(self, _vehicle: str) -> None:
+        pass
+
+    def pack_state_feed(self):
+        return None
 
     def close(self) -> None:
         pass

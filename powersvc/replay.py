@@ -22,6 +22,7 @@ import numpy as np
 
 from powersvc.core import units
 from powersvc.engine import EngineConfig, VehicleEngine
+from powersvc.outputs import Publisher, RecordOutput
 from powersvc.prediction import predictor as pred
 from powersvc.prediction.record import Prediction
 from powersvc.replay_workers import PredictionWorkerError, PredictionWorkers
@@ -190,7 +191,7 @@ class ReplayOptions:
 
 
 def replay_log(path: str | Path, profile: Any, options: ReplayOptions = ReplayOptions(), *,
-               outputs: Sequence[Any] = (), zenoh_output: Any = None) -> ReplaySummary:
+               outputs: Sequence[RecordOutput] = (), zenoh_output: Publisher | None = None) -> ReplaySummary:
     """Replay a log through one engine per vehicle; predictions at ``options.rate_hz`` of log time.
 
     ``outputs``: objects with ``publish(prediction)`` (e.g. JsonlWriter); ``zenoh_output``: a
@@ -292,8 +293,8 @@ class _LogReplay:
     """One replay (``replay_log``): the log's samples, one ``VehicleState`` per vehicle (the live
     service's per-vehicle state), a record every ``1/rate_hz`` s of each vehicle's log time."""
 
-    def __init__(self, path: str | Path, profile: Any, options: ReplayOptions, *, outputs: Sequence[Any],
-                 zenoh_output: Any) -> None:
+    def __init__(self, path: str | Path, profile: Any, options: ReplayOptions, *, outputs: Sequence[RecordOutput],
+                 zenoh_output: Publisher | None) -> None:
         from powersvc.adapters.logs import open_log
 
         self.wall0_s = time.monotonic()
@@ -418,7 +419,7 @@ class _LogReplay:
         drops = getattr(src, "drops", None)
         summary.dropped = dict(drops.counts) if drops is not None else {}
         for v in self.vehicles.values():  # what the engine's own checks refused after the reader's
-            for k, n in getattr(getattr(v.engine, "drops", None), "counts", {}).items():
+            for k, n in v.engine.drops.counts.items():
                 summary.dropped[f"engine: {k}"] = summary.dropped.get(f"engine: {k}", 0) + n
         duration = float(src.duration_s)
         # A span is never negative; one that is not known is said so, not made up.

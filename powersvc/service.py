@@ -46,8 +46,9 @@ from typing import Any, Callable
 
 from powersvc.config import ServiceConfig
 from powersvc.core.limits import DropCounter
-from powersvc.engine import EngineConfig
+from powersvc.engine import EngineConfig, VehicleEngine
 from powersvc.mission import GeoOrigin, items_from_records, load_qgc_plan, mission_plan_from_items
+from powersvc.outputs import Publisher
 from powersvc.prediction import predictor as pred
 from powersvc.prediction.record import StateRecord
 from powersvc.vehicle_state import VehicleState
@@ -91,8 +92,8 @@ class ServiceError(RuntimeError):
 class Service:
     """The online service (see module docstring). ``run()`` blocks until ``stop()`` or a signal."""
 
-    def __init__(self, config: ServiceConfig, *, source: Any = None, zenoh_output: Any = None,
-                 profile: Any = None, engine_factory: Callable[..., Any] | None = None,
+    def __init__(self, config: ServiceConfig, *, source: Any = None, zenoh_output: Publisher | None = None,
+                 profile: Any = None, engine_factory: Callable[..., VehicleEngine] | None = None,
                  clock: Callable[[], float] = time.monotonic, quota_scale: float = 1.0) -> None:
         """``quota_scale``: the link's per-source quota times this (``LiveSource``): the demo's
         simulator, sped up N times, sends N times a vehicle's telemetry."""
@@ -113,11 +114,7 @@ class Service:
             if plan is None:
                 raise ServiceError(f"plan {config.plan}: nothing flyable ({'; '.join(notes)})")
             self.plan = plan
-        if engine_factory is None:
-            from powersvc.engine import VehicleEngine
-
-            engine_factory = VehicleEngine
-        self._engine_factory = engine_factory
+        self._engine_factory = engine_factory if engine_factory is not None else VehicleEngine
         self._own_source = source is None
         if source is None:
             from powersvc.adapters.live import LiveSource
@@ -224,14 +221,14 @@ class Service:
         except StateStoreError as exc:
             log.warning("pack state not kept on disk: %s", exc)
             store = None
-        feed = self.zenoh.pack_state_feed() if hasattr(self.zenoh, "pack_state_feed") else None
+        feed = self.zenoh.pack_state_feed() if self.zenoh is not None else None
         return store, feed
 
     def _offer_pack_state(self, v: VehicleState) -> None:
         """Give a new vehicle's engine the newest saved pack state (disk or another instance on Zenoh);
         the engine decides with the telemetry what it restores."""
         v.next_pack_save = self._clock() + PACK_STATE_SAVE_INTERVAL_S
-        if not hasattr(v.engine, "offer_pack_state") or (self.state_store is None and self.pack_feed is None):
+        if self.state_store is None and self.pack_feed is None:
             return
         from powersvc.estimation.pack_state import PackState, PackStateError, newest
 
@@ -250,15 +247,13 @@ class Service:
         """Save the vehicle's pack state now: to disk (background write) and on Zenoh. Called every
         ``PACK_STATE_SAVE_INTERVAL_S`` and at ``close()``; a vehicle that is dropped (evicted) must be
         saved with it first, so that it is restored when it comes back."""
-        export = getattr(v.engine, "export_pack_state", None)
-        state = export(unix_s=self._unix_clock()) if export is not None else None
+        state = v.engine.export_pack_state(unix_s=self._unix_clock())
         if state is None:
             return
         if self.state_store is not None:
             self.state_store.save_later(state)
-        publish = getattr(v.zenoh, "publish_pack_state", None)  # (a test's stand-in publisher may lack it)
-        if publish is not None:
-            publish(state.to_json())
+        if v.zenoh is not None:
+            v.zenoh.publish_pack_state(state.to_json())
 
     def _save_pack_states_due(self, now: float) -> None:
         for v in self.vehicles.values():
@@ -402,12 +397,8 @@ class Service:
         if v.mission.download is not None:
             v.mission.download.cancel(f"vehicle {v.vehicle}: evicted")
         if v.zenoh is not None:
-            v.zenoh.publish_gone(getattr(v.engine, "t_s", math.nan), reason)
-            drop = getattr(self.zenoh, "drop_vehicle", None)
-            if drop is not None:
-                drop(v.vehicle)
-            else:
-                v.zenoh.close()
+            v.zenoh.publish_gone(v.engine.t_s, reason)
+            self.zenoh.drop_vehicle(v.vehicle)
         if self.companion is not None:
             self.companion.vehicles.pop(v.vehicle, None)  # its companion HEARTBEAT stops too
         forget = getattr(self.source, "forget", None)

@@ -12,7 +12,9 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from powersvc.engine import VehicleEngine
 from powersvc.mission import GeoOrigin
+from powersvc.outputs import RecordOutput, VehicleOutput
 from powersvc.prediction.record import Prediction
 
 __all__ = ["BURST_S", "INTERVAL_EWMA_ALPHA", "MissionSync", "VehicleState"]
@@ -41,9 +43,9 @@ class VehicleState:
     Zenoh publisher among them when there is one; ``zenoh`` also gets the power and state records."""
 
     vehicle: str
-    engine: Any
-    outputs: list = field(default_factory=list)
-    zenoh: Any = None                               # VehiclePublisher (also power/state)
+    engine: VehicleEngine
+    outputs: list[RecordOutput] = field(default_factory=list)
+    zenoh: VehicleOutput | None = None              # e.g. zenoh_out.VehiclePublisher (also power/state)
     next_publish: float = 0.0                       # the next record is due at (live: wall clock; replay: log time)
     n_published: int = 0
     # ---- replay: the clock segment the schedule runs on, the samples waiting for the next record

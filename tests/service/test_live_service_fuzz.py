@@ -62,7 +62,8 @@ _FUZZ = st.one_of(
 
 
 class Recorder:
-    """The service's output: every record of every vehicle (prediction, power, state)."""
+    """The service's output (a ``powersvc.outputs.Publisher``): every record of every vehicle
+    (prediction, power, state); no other instances' pack states."""
 
     def __init__(self) -> None:
         self.lock = threading.Lock()
@@ -72,6 +73,12 @@ class Recorder:
 
     def for_vehicle(self, vehicle, profile=None):
         return _VehicleRecorder(self, vehicle)
+
+    def drop_vehicle(self, _vehicle) -> None:
+        pass
+
+    def pack_state_feed(self):
+        return None
 
     def close(self) -> None:
         pass
@@ -92,6 +99,12 @@ class _VehicleRecorder:
     def publish_state(self, rec) -> None:
         with self.parent.lock:
             self.parent.state.append(zo.envelope("powersvc/state/v1", self.vehicle, rec))
+
+    def publish_gone(self, _t_s, _reason) -> None:
+        pass
+
+    def publish_pack_state(self, _record) -> None:
+        pass
 
     def close(self) -> None:
         pass

@@ -53,6 +53,9 @@ class ScriptedSource:
 
 
 class Recorder:
+    """A ``powersvc.outputs.Publisher`` and the ``VehicleOutput`` of every vehicle: keeps each prediction
+    record with the wall clock it went out at; no other instances' pack states."""
+
     def __init__(self, clock: Clock) -> None:
         self.clock = clock
         self.records: list[tuple[float, object]] = []   # (wall clock at publish, Prediction)
@@ -68,6 +71,18 @@ class Recorder:
 
     def publish_state(self, _rec) -> None:
         pass
+
+    def publish_gone(self, _t_s, _reason) -> None:
+        pass
+
+    def publish_pack_state(self, _record) -> None:
+        pass
+
+    def drop_vehicle(self, _vehicle) -> None:
+        pass
+
+    def pack_state_feed(self):
+        return None
 
     def close(self) -> None:
         pass

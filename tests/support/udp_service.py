@@ -14,11 +14,13 @@ PROFILE = "generic-1500"
 
 
 class Outputs:
-    """A ZenohOutput stand-in: records every publish per vehicle, the gone records and the drops."""
+    """A ZenohOutput stand-in (a ``powersvc.outputs.Publisher``): records every publish per vehicle,
+    the gone records, the pack states and the drops; no other instances' pack states."""
 
     def __init__(self) -> None:
         self.records: dict[str, list] = {}
         self.gone: list[tuple[str, float, str]] = []
+        self.pack_states: list[tuple[str, dict]] = []
         self.dropped: list[str] = []
 
     def for_vehicle(self, vehicle, profile=None):
@@ -26,6 +28,9 @@ class Outputs:
 
     def drop_vehicle(self, vehicle) -> None:
         self.dropped.append(vehicle)
+
+    def pack_state_feed(self):
+        return None
 
     def close(self) -> None:
         pass
@@ -46,6 +51,9 @@ class _VehicleOut:
 
     def publish_gone(self, t_s, reason) -> None:
         self.outs.gone.append((self.vehicle, t_s, reason))
+
+    def publish_pack_state(self, record) -> None:
+        self.outs.pack_states.append((self.vehicle, record))
 
     def close(self) -> None:
         pass

@@ -17,6 +17,8 @@ import importlib
 import logging
 import sys
 
+__all__ = ["COMMANDS", "EXIT_USAGE", "UsageError", "build_parser", "main"]
+
 #: name -> (module, help). One line per subcommand; modules are imported lazily.
 COMMANDS: dict[str, tuple[str, str]] = {
     "power": ("powersvc.cli_power", "steady-flight power of a profile with one of the models"),

@@ -20,6 +20,12 @@ from typing import Any
 from powersvc.argtypes import pos_float, pos_int
 from powersvc.cli import UsageError
 
+__all__ = [
+    "DEMO_ALT_M", "DEMO_LEGS", "DEMO_LEG_M", "DEMO_PROFILE", "DEMO_RATE_HZ", "DEMO_SPACING_M", "DEMO_SPEEDUP",
+    "DEMO_SPEED_M_S", "DemoPilot", "add_zenoh_flags", "build_service_config", "cmd_demo", "cmd_listen", "cmd_replay",
+    "cmd_run", "configure", "demo_mission", "format_prediction", "zenoh_flags", "zenoh_options_from_args",
+]
+
 log = logging.getLogger(__name__)
 
 #: Demo defaults: 10x real time shows a ~8 min survey flight in well under a minute of wall time.

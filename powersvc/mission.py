@@ -10,15 +10,15 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Iterable, Protocol, Sequence
 
 from powersvc.core.geo import geodetic_to_ned, ned_to_geodetic
 from powersvc.prediction import predictor as pred
 
 __all__ = [
     "CMD_DO_CHANGE_SPEED", "CMD_LAND", "CMD_LOITER_TIME", "CMD_LOITER_TURNS", "CMD_LOITER_UNLIM", "CMD_RTL",
-    "CMD_TAKEOFF", "CMD_WAYPOINT", "FRAMES_AMSL", "FRAMES_LOCAL", "FRAMES_REL_ALT", "GeoOrigin", "PlanError",
-    "RawItem", "items_from_records", "load_qgc_plan", "mission_plan_from_items",
+    "CMD_TAKEOFF", "CMD_WAYPOINT", "FRAMES_AMSL", "FRAMES_LOCAL", "FRAMES_REL_ALT", "GeoOrigin", "MissionItemLike",
+    "PlanError", "RawItem", "items_from_records", "load_qgc_plan", "mission_plan_from_items",
 ]
 
 #: MAV_CMD ids (common.xml) the mission conversion understands.
@@ -76,14 +76,29 @@ class RawItem:
     y_m: float = math.nan
 
 
-def items_from_records(records: Iterable[Any]) -> list[RawItem]:
-    """LiveSource/LogSource MissionItemRecord -> RawItem."""
+class MissionItemLike(Protocol):
+    """A downloaded mission item (``adapters.live.MissionItemRecord``): lat/lon NaN for local frames,
+    whose position is ``x_m``/``y_m``."""
+
+    seq: int
+    command: int
+    frame: int
+    lat_deg: float
+    lon_deg: float
+    alt_m: float
+    params: tuple[float, float, float, float]
+    x_m: float
+    y_m: float
+
+
+def items_from_records(records: Iterable[MissionItemLike]) -> list[RawItem]:
+    """Downloaded mission items (``MissionItemRecord``) -> RawItem."""
     out = []
     for r in records:
         out.append(RawItem(seq=int(r.seq), command=int(r.command), frame=int(r.frame),
                            params=tuple(float(p) for p in r.params), lat_deg=float(r.lat_deg),
                            lon_deg=float(r.lon_deg), alt_m=float(r.alt_m),
-                           x_m=float(getattr(r, "x_m", math.nan)), y_m=float(getattr(r, "y_m", math.nan))))
+                           x_m=float(r.x_m), y_m=float(r.y_m)))
     return out
 
 

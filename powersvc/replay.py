@@ -20,6 +20,8 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from powersvc.adapters import logs as log_files
+from powersvc.adapters.logs import LogSource
 from powersvc.core import units
 from powersvc.engine import EngineConfig, VehicleEngine
 from powersvc.outputs import Publisher, RecordOutput
@@ -295,14 +297,12 @@ class _LogReplay:
 
     def __init__(self, path: str | Path, profile: Any, options: ReplayOptions, *, outputs: Sequence[RecordOutput],
                  zenoh_output: Publisher | None) -> None:
-        from powersvc.adapters.logs import open_log
-
         self.wall0_s = time.monotonic()
         self.profile, self.options = profile, options
         self.outputs, self.zenoh_output = tuple(outputs), zenoh_output
         # Fields neither the engine nor the records read (ESC telemetry: the Zenoh power record does).
         skip = REPLAY_UNREAD_FIELDS | (ESC_FIELDS if zenoh_output is None else frozenset())
-        self.src = open_log(str(path), skip_fields=skip)
+        self.src: LogSource = log_files.open_log(str(path), skip_fields=skip)
         self.summary = ReplaySummary(path=str(path), fmt=type(self.src).__name__)
         self.period_s = 1.0 / options.rate_hz
         self.vehicles: dict[str, VehicleState] = {}
@@ -315,8 +315,7 @@ class _LogReplay:
     def _progress_bar(self, path: str | Path):
         from tqdm import tqdm
 
-        total = len(self.src) if hasattr(self.src, "__len__") else None
-        return tqdm(total=total, unit="sample", desc=Path(path).name, leave=False, dynamic_ncols=True)
+        return tqdm(total=self.src.length, unit="sample", desc=Path(path).name, leave=False, dynamic_ncols=True)
 
     def _worker_pool(self) -> PredictionWorkers | None:
         """The prediction workers of ``options.jobs`` (automatic when None); None: records computed here."""
@@ -388,8 +387,9 @@ class _LogReplay:
 
     def run(self) -> ReplaySummary:
         try:
-            for s in self.src:
-                self._take(s)
+            while batch := self.src.poll():
+                for s in batch:
+                    self._take(s)
             self.records.drain(block_until=True, everything=True)
         finally:
             if self.bar is not None:
@@ -403,8 +403,7 @@ class _LogReplay:
         self._summarise_source()
         self.energy.summarise(self.summary, self.summary.lacks)
         self.summary.wall_s = time.monotonic() - self.wall0_s
-        if hasattr(self.src, "close"):
-            self.src.close()
+        self.src.close()
         return self.summary
 
     def _summarise_source(self) -> None:
@@ -415,9 +414,8 @@ class _LogReplay:
         summary.notes = list(caps.notes)
         summary.n_errors = len(src.errors)
         summary.errors = [e.reason for e in src.errors[:MAX_LISTED_ERRORS]]
-        summary.skipped_bytes = int(getattr(src, "skipped_bytes", 0))
-        drops = getattr(src, "drops", None)
-        summary.dropped = dict(drops.counts) if drops is not None else {}
+        summary.skipped_bytes = int(src.skipped_bytes)
+        summary.dropped = dict(src.drops.counts)
         for v in self.vehicles.values():  # what the engine's own checks refused after the reader's
             for k, n in v.engine.drops.counts.items():
                 summary.dropped[f"engine: {k}"] = summary.dropped.get(f"engine: {k}", 0) + n

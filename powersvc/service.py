@@ -42,21 +42,25 @@ import math
 import signal
 import threading
 import time
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
+from powersvc.adapters.source import Source
 from powersvc.config import ServiceConfig
 from powersvc.core.limits import DropCounter
 from powersvc.engine import EngineConfig, VehicleEngine
 from powersvc.mission import GeoOrigin, items_from_records, load_qgc_plan, mission_plan_from_items
-from powersvc.outputs import Publisher
+from powersvc.outputs import PackStateFeed, Publisher
 from powersvc.prediction import predictor as pred
 from powersvc.prediction.record import StateRecord
 from powersvc.vehicle_state import VehicleState
 
+if TYPE_CHECKING:
+    from powersvc.adapters.state_store import StateStore
+
 __all__ = [
     "EVICT_CHECK_S", "MISSION_RETRY_S", "MISSION_TIMEOUT_S",
     "PACK_STATE_SAVE_INTERVAL_S", "POLL_MAX_S", "PUBLISH_WAIT_MAX_S", "REFRESH_LEAD_INTERVALS", "Service",
-    "ServiceError", "freeze_startup_heap",
+    "ServiceError", "freeze_startup_heap", "open_live_source",
 ]
 
 log = logging.getLogger(__name__)
@@ -89,10 +93,30 @@ class ServiceError(RuntimeError):
     """The service cannot start (link or Zenoh cannot be opened, profile or plan invalid)."""
 
 
+def open_live_source(config: ServiceConfig, *, quota_scale: float = 1.0) -> Source:
+    """The MAVLink link of ``config`` as a ``LiveSource`` (reconnecting, signing key read here).
+    ``quota_scale``: the link's per-source quota times this (the demo's sped-up simulator)."""
+    from powersvc.adapters.live import LiveSource
+    from powersvc.adapters.mavlink_signing import read_signing_key
+
+    try:
+        key = read_signing_key(config.signing_key_file) if config.signing_key_file else None
+    except (OSError, ValueError) as exc:
+        raise ServiceError(f"signing key: {exc}") from exc
+    try:
+        return LiveSource(config.mavlink, source_system=config.source_system, dialect=config.dialect,
+                          stale_after_s=config.stale_after_s, reconnect=True,
+                          max_vehicles=config.max_vehicles, evict_after_s=config.evict_after_s,
+                          allow_sysids=config.allow_sysids, signing_key=key, quota_scale=quota_scale)
+    except (OSError, ValueError) as exc:
+        # pyserial's SerialException is an OSError: a missing device is one line too
+        raise ServiceError(f"cannot open MAVLink link {config.mavlink!r}: {exc}") from exc
+
+
 class Service:
     """The online service (see module docstring). ``run()`` blocks until ``stop()`` or a signal."""
 
-    def __init__(self, config: ServiceConfig, *, source: Any = None, zenoh_output: Publisher | None = None,
+    def __init__(self, config: ServiceConfig, *, source: Source | None = None, zenoh_output: Publisher | None = None,
                  profile: Any = None, engine_factory: Callable[..., VehicleEngine] | None = None,
                  clock: Callable[[], float] = time.monotonic, quota_scale: float = 1.0) -> None:
         """``quota_scale``: the link's per-source quota times this (``LiveSource``): the demo's
@@ -116,23 +140,7 @@ class Service:
             self.plan = plan
         self._engine_factory = engine_factory if engine_factory is not None else VehicleEngine
         self._own_source = source is None
-        if source is None:
-            from powersvc.adapters.live import LiveSource
-            from powersvc.adapters.mavlink_signing import read_signing_key
-
-            try:
-                key = read_signing_key(config.signing_key_file) if config.signing_key_file else None
-            except (OSError, ValueError) as exc:
-                raise ServiceError(f"signing key: {exc}") from exc
-            try:
-                source = LiveSource(config.mavlink, source_system=config.source_system, dialect=config.dialect,
-                                    stale_after_s=config.stale_after_s, reconnect=True,
-                                    max_vehicles=config.max_vehicles, evict_after_s=config.evict_after_s,
-                                    allow_sysids=config.allow_sysids, signing_key=key, quota_scale=quota_scale)
-            except (OSError, ValueError) as exc:
-                # pyserial's SerialException is an OSError: a missing device is one line too
-                raise ServiceError(f"cannot open MAVLink link {config.mavlink!r}: {exc}") from exc
-        self.source = source
+        self.source: Source = source if source is not None else open_live_source(config, quota_scale=quota_scale)
         self._own_zenoh = zenoh_output is None and config.zenoh_enabled
         if zenoh_output is None and config.zenoh_enabled:
             from powersvc.adapters.zenoh_out import ZenohOutput, ZenohOutputError
@@ -144,12 +152,11 @@ class Service:
                 raise ServiceError(str(exc)) from exc
         self.zenoh = zenoh_output
         self.companion = None
-        if config.mavlink_out and hasattr(source, "conn"):
+        link = self.source.link
+        if config.mavlink_out and link is not None:
             from powersvc.adapters.mavlink_out import CompanionOutputs
 
-            self.companion = CompanionOutputs(self._write_link, clock=clock, signing=getattr(source, "signing", None))
-        self._hooked_conn = None
-        self._mission_totals: dict[str, int] = {}
+            self.companion = CompanionOutputs(link.write, clock=clock, signing=link.signing)
         self._unix_clock: Callable[[], float] = time.time  # stamps and ages of saved pack states
         self.state_store, self.pack_feed = self._open_pack_state(config)
         self.n_samples = 0
@@ -160,32 +167,8 @@ class Service:
         #: Samples of vehicles beyond ``max_vehicles`` (a source that does not bound them itself).
         self.drops = DropCounter("service")
 
-    # ------------------------------------------------------------------ link helpers
-    def _write_link(self, buf: bytes) -> None:
-        conn = getattr(self.source, "conn", None)
-        if conn is None:
-            raise ConnectionError("link down")
-        conn.write(buf)
-
-    def _install_mission_hook(self) -> None:
-        """Watch MISSION_CURRENT.total on the live connection (re-installed after a reconnect)."""
-        conn = getattr(self.source, "conn", None)
-        if conn is None or conn is self._hooked_conn or not hasattr(conn, "message_hooks"):
-            return
-
-        def hook(_conn, msg) -> None:
-            if msg.get_type() == "MISSION_CURRENT" and msg.get_srcComponent() == 1:
-                total = getattr(msg, "total", None)
-                # common.xml: 0 = not supported (also a message without the extension), UINT16_MAX = no
-                # mission. Only its changes matter: ArduPilot leaves home out of it, PX4 does not.
-                if total:
-                    self._mission_totals[str(msg.get_srcSystem())] = int(total)
-
-        conn.message_hooks.append(hook)
-        self._hooked_conn = conn
-
     def _close_source(self) -> None:
-        if self._own_source and hasattr(self.source, "close"):
+        if self._own_source:
             self.source.close()
 
     # ------------------------------------------------------------------ vehicles
@@ -209,7 +192,7 @@ class Service:
         return v
 
     # ------------------------------------------------------------------ pack state across restarts
-    def _open_pack_state(self, config: ServiceConfig) -> tuple[Any, Any]:
+    def _open_pack_state(self, config: ServiceConfig) -> tuple["StateStore | None", PackStateFeed | None]:
         """The state store (``--state-dir``) and, with Zenoh, the feed of other instances' pack states.
         Without a state directory neither (``--no-state``); the pack state is still published on Zenoh."""
         if config.state_dir is None:
@@ -264,7 +247,8 @@ class Service:
     def _maybe_download_mission(self, v: VehicleState, now: float) -> None:
         """Start, or collect, the vehicle's mission download (it runs inside the source's poll: the
         loop never waits for the vehicle)."""
-        if self.plan is not None or not hasattr(self.source, "start_mission_download"):
+        missions = self.source.missions
+        if self.plan is not None or missions is None:
             return
         from powersvc.adapters.live import MissionDownloadError
 
@@ -285,7 +269,8 @@ class Service:
             v.mission.failures = 0
             self._set_downloaded_mission(v, records, now)
             return
-        total = self._mission_totals.get(v.vehicle)
+        progress = self.source.mission_progress(v.vehicle)  # MISSION_CURRENT, decoded by the source
+        total = progress.total if progress is not None else None
         first = v.mission.loaded_total is None
         if v.mission.total is None and not first:
             v.mission.total = total  # the first total seen after a download that started without one
@@ -297,7 +282,7 @@ class Service:
         except ValueError:
             return
         try:
-            v.mission.download = self.source.start_mission_download(sysid, timeout_s=MISSION_TIMEOUT_S)
+            v.mission.download = missions.start_mission_download(sysid, timeout_s=MISSION_TIMEOUT_S)
             v.mission.total = total  # the total this download answers: a later change starts another
         except (ConnectionError, OSError) as exc:
             log.warning("vehicle %s: mission download not started (%s); retry in %.0f s", v.vehicle, exc,
@@ -324,7 +309,6 @@ class Service:
     def step(self, timeout_s: float = 0.05) -> int:
         """One loop iteration: poll, update engines, publish what is due, then (link idle) run the
         forward model of the vehicle whose record is due next. Returns samples consumed."""
-        self._install_mission_hook()
         samples = self.source.poll(timeout_s)
         now = self._clock()
         by_vehicle: dict[str, list] = {}
@@ -342,7 +326,6 @@ class Service:
         self.n_samples += len(samples)
         period = self.config.period_s
         wait = min(PUBLISH_WAIT_MAX_S, 0.5 * period)
-        stale = getattr(self.source, "stale", None)
         published = False
         for v in list(self.vehicles.values()):
             if now < v.next_publish:
@@ -351,7 +334,7 @@ class Service:
             # can come within the wait (the next one is expected later, or the vehicle is stale).
             if (v.vehicle in by_vehicle or now >= v.next_publish + wait
                     or (math.isfinite(v.interval_s) and v.last_rx + v.interval_s > v.next_publish + wait)
-                    or (stale is not None and stale(v.vehicle))):
+                    or self.source.stale(v.vehicle)):
                 # Scheduled from the previous deadline (no drift); after a long stall restart from now.
                 v.next_publish = max(v.next_publish + period, now)
                 self.publish(v)
@@ -376,10 +359,8 @@ class Service:
         if now < self._next_evict_check:
             return
         self._next_evict_check = now + EVICT_CHECK_S
-        expire = getattr(self.source, "expire", None)
-        if expire is not None:
-            silent = [str(sysid) for sysid in expire()]
-        else:
+        silent = self.source.expire()
+        if silent is None:  # the source keeps no admission: silence judged from the samples
             silent = [vid for vid, v in self.vehicles.items()
                       if math.isfinite(v.last_rx) and now - v.last_rx > self.config.evict_after_s]
         for vid in silent:
@@ -393,7 +374,6 @@ class Service:
         and mission state dropped. A later message of the same id starts a new vehicle."""
         self.save_pack_state(v)  # first, while its publisher is there: restored if it comes back
         self.vehicles.pop(v.vehicle, None)
-        self._mission_totals.pop(v.vehicle, None)
         if v.mission.download is not None:
             v.mission.download.cancel(f"vehicle {v.vehicle}: evicted")
         if v.zenoh is not None:
@@ -401,12 +381,7 @@ class Service:
             self.zenoh.drop_vehicle(v.vehicle)
         if self.companion is not None:
             self.companion.vehicles.pop(v.vehicle, None)  # its companion HEARTBEAT stops too
-        forget = getattr(self.source, "forget", None)
-        if forget is not None:
-            try:
-                forget(int(v.vehicle))
-            except ValueError:
-                pass  # not a system id: nothing kept for it by the link
+        self.source.forget(v.vehicle)  # its decoder state and reported mission progress too
         self.n_evicted += 1
         log.info("vehicle %s: evicted (%s), %d records published", v.vehicle, reason, v.n_published)
 
@@ -423,8 +398,7 @@ class Service:
 
     def _refresh_when_idle(self, now: float) -> None:
         """Run one vehicle's forward model, if the link is idle and a record is due soon."""
-        pending = getattr(self.source, "pending", None)
-        if pending is not None and pending():
+        if self.source.pending():
             return
         period = self.config.period_s
         due = []
@@ -447,7 +421,7 @@ class Service:
             v.engine.refresh()
             v.n_inline_runs += 1
         p = v.engine.prediction()
-        if not p.stale and hasattr(self.source, "stale") and self.source.stale(v.vehicle):
+        if not p.stale and self.source.stale(v.vehicle):
             p = dataclasses.replace(p, stale=True)  # the record adds the "stale" flag (Prediction.__post_init__)
         v.publish_record(p)
         if v.zenoh is not None:
@@ -457,10 +431,9 @@ class Service:
         """The engine's state record, its ``drops`` completed with what the MAVLink decoder refused
         from this vehicle (by message and reason) before any sample was made."""
         st = v.engine.state()
-        dec = getattr(self.source, "decoder", None)
-        a = dec.assemblers.get(int(v.vehicle)) if dec is not None and v.vehicle.isdigit() else None
-        if a is not None and a.drop_counts:
-            st = dataclasses.replace(st, drops={**a.drop_counts, **st.drops})
+        refused = self.source.decode_drops(v.vehicle)
+        if refused:
+            st = dataclasses.replace(st, drops={**refused, **st.drops})
         return st
 
     def publish_all(self) -> None:

@@ -156,19 +156,28 @@ def test_replay_reports_what_the_engine_refused(monkeypatch, hover_samples):
     its figures are sane, and its summary says what the engine refused."""
     from powersvc import replay
     from powersvc.adapters import logs
+    from powersvc.adapters.source import SourceBase
+    from powersvc.core.limits import DropCounter
     from powersvc.samples import SourceCapabilities
 
     plain = [dataclasses.replace(s, segment=None, vehicle="log") for s in hover_samples]
     plain[50] = dataclasses.replace(plain[50], vel_ned_m_s=(1e38, 0.0, 0.0))
     plain[60] = dataclasses.replace(plain[60], voltage_v=math.inf)
 
-    class Reader:
+    class Reader(SourceBase):
+        """A log reader's stand-in (a ``Source`` with a log's errors, span and capabilities)."""
+
         errors: list = []
         duration_s = plain[-1].t_s - plain[0].t_s
         capabilities = SourceCapabilities(name="stand-in")
+        drops = DropCounter("stand-in")
 
-        def __iter__(self):
-            return iter(plain)
+        def __init__(self) -> None:
+            self._left = list(plain)
+
+        def poll(self, timeout_s: float = 0.0):
+            out, self._left = self._left, []
+            return out
 
     monkeypatch.setattr(logs, "open_log", lambda path, **kw: Reader())
     summary = replay.replay_log("stand-in.bin", load_profile(PROFILE), replay.ReplayOptions(jobs=1))

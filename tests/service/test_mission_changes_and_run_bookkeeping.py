@@ -10,7 +10,7 @@ import pytest
 
 from powersvc import service as svc_mod
 from powersvc.adapters.live import MissionItemRecord
-from powersvc.adapters.mavlink_decode import mavlink, new_mavlink
+from powersvc.adapters.mavlink_decode import MavlinkDecoder, mavlink, new_mavlink
 from powersvc.config import ServiceConfig
 from powersvc.core.profile import load_profile
 from powersvc.engine import VehicleEngine
@@ -46,19 +46,26 @@ def test_changed_plan_return_band_is_the_new_plans_or_unknown():
 
 
 # ------------------------------------------------------------------ mission re-download on MISSION_CURRENT.total
-class _Conn:
-    def __init__(self) -> None:
-        self.message_hooks: list = []
-
-
 class AnsweringMissionSource(ScriptedSource):
-    """A vehicle whose mission download always completes at once with ``records``."""
+    """A vehicle whose mission download always completes at once with ``records``; the MISSION_CURRENT
+    it streams (``hear``) goes through the MAVLink decoder, as on the live link."""
 
     def __init__(self, records, *a, **kw) -> None:
         super().__init__(*a, **kw)
         self.records = records
-        self.conn = _Conn()
         self.n_downloads = 0
+        self._decoder = MavlinkDecoder()
+
+    @property
+    def missions(self):
+        return self
+
+    def hear(self, msg) -> None:
+        self._decoder.decode(msg)
+
+    def mission_progress(self, vehicle):
+        a = self._decoder.assemblers.get(int(vehicle))
+        return a.mission_progress if a is not None else None
 
     def start_mission_download(self, sysid, timeout_s=10.0):
         self.n_downloads += 1
@@ -95,8 +102,7 @@ def _downloads_with_total(total: int | None, n_items: int = 3, span_s: float = 4
     while not src.exhausted:
         svc.step(0.05)
         if total is not None:
-            for hook in src.conn.message_hooks:   # the vehicle streams MISSION_CURRENT
-                hook(src.conn, _mission_current(total))
+            src.hear(_mission_current(total))     # the vehicle streams MISSION_CURRENT
     return src, svc
 
 
@@ -131,8 +137,7 @@ def test_cleared_mission_is_noticed():
         if n == 20:
             src.records = []                       # the vehicle's mission was cleared ...
         total = 3 if n < 20 else UINT16_MAX        # ... and MISSION_CURRENT says so
-        for hook in src.conn.message_hooks:
-            hook(src.conn, _mission_current(total))
+        src.hear(_mission_current(total))
     assert svc.vehicles["1"].engine.plan is None
 
 

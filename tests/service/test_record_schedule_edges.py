@@ -8,6 +8,7 @@ import math
 import pytest
 
 from powersvc import service as svc_mod
+from powersvc.adapters.source import SourceBase
 from powersvc.config import ServiceConfig
 from powersvc.core.profile import load_profile
 from powersvc.engine import VehicleEngine
@@ -48,7 +49,9 @@ def test_reboot_on_new_pack_resets_the_battery_filter(low_and_full):
     assert eng.prediction().soc > soc_before + 0.3
 
 
-class _NoSource:
+class _NoSource(SourceBase):
+    """A ``Source`` that brings nothing."""
+
     def poll(self, timeout_s: float = 0.0):
         return []
 

@@ -167,6 +167,10 @@ class SilentMissionSource(ScriptedSource):
         self.downloads = []
         self.requests = []
 
+    @property
+    def missions(self):
+        return self
+
     def start_mission_download(self, sysid, timeout_s=10.0):
         from powersvc.adapters.live import MissionDownload, MissionRequest
         from powersvc.adapters.mavlink_decode import mavlink, new_mavlink

@@ -5,7 +5,9 @@ from __future__ import annotations
 import math
 
 from powersvc import service as svc_mod
+from powersvc.adapters.source import SourceBase
 from powersvc.config import ServiceConfig
+from powersvc.core.limits import DropCounter
 from support.synthetic import PROFILE
 
 __all__ = ["Clock", "ScriptedSource", "Recorder", "run_service"]
@@ -19,8 +21,8 @@ class Clock:
         return self.now
 
 
-class ScriptedSource:
-    """Samples arrive at ``arrival_s`` (wall clock); poll() waits on the shared clock."""
+class ScriptedSource(SourceBase):
+    """A ``Source``: samples arrive at ``arrival_s`` (wall clock); poll() waits on the shared clock."""
 
     def __init__(self, samples, arrival_s, clock: Clock, *, always_pending: bool = False,
                  stale_after_s: float = 3.0) -> None:
@@ -29,6 +31,7 @@ class ScriptedSource:
         self._always_pending = always_pending
         self._stale_after_s = stale_after_s
         self._last_rx = -math.inf
+        self.drops = DropCounter("scripted source")
 
     def poll(self, timeout_s: float = 0.0):
         if not self._queue:

@@ -1,7 +1,8 @@
 """The online service: a live source -> one engine per vehicle -> publishers.
 
-``Service(config)`` owns the MAVLink source (``LiveSource``), one ``VehicleEngine`` per vehicle id
-(several vehicles on one link, by system id), and the outputs (Zenoh, MAVLink companion). Its loop::
+``Service(config)`` owns the MAVLink source (``LiveSource``, or any ``adapters.source.Source``
+given), one ``VehicleEngine`` per vehicle id in a ``VehicleState`` (several vehicles on one link, by
+system id), and the outputs (Zenoh or another ``outputs.Publisher``, MAVLink companion). Its loop::
 
     while running:
         samples = source.poll(timeout)            # reconnecting is the source's job

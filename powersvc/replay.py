@@ -23,11 +23,13 @@ import numpy as np
 from powersvc.adapters import logs as log_files
 from powersvc.adapters.logs import LogSource
 from powersvc.core import units
+from powersvc.core.profile import Profile
 from powersvc.engine import EngineConfig, VehicleEngine
 from powersvc.outputs import Publisher, RecordOutput
 from powersvc.prediction import predictor as pred
 from powersvc.prediction.record import Prediction
 from powersvc.replay_workers import PredictionWorkerError, PredictionWorkers
+from powersvc.samples import TelemetrySample
 from powersvc.vehicle_state import VehicleState
 
 __all__ = [
@@ -192,7 +194,7 @@ class ReplayOptions:
     sleep: Callable[[float], None] = time.sleep
 
 
-def replay_log(path: str | Path, profile: Any, options: ReplayOptions = ReplayOptions(), *,
+def replay_log(path: str | Path, profile: Profile, options: ReplayOptions = ReplayOptions(), *,
                outputs: Sequence[RecordOutput] = (), zenoh_output: Publisher | None = None) -> ReplaySummary:
     """Replay a log through one engine per vehicle; predictions at ``options.rate_hz`` of log time.
 
@@ -233,7 +235,7 @@ class _LogEnergy:
     power_w: list[float] = field(default_factory=list)
     consumed_ah: float = math.nan
 
-    def add(self, s) -> None:
+    def add(self, s: TelemetrySample) -> None:
         if math.isfinite(s.voltage_v) and math.isfinite(s.current_a) and math.isfinite(s.t_s):
             self.t_s.append(s.t_s)
             self.power_w.append(s.voltage_v * s.current_a)
@@ -295,7 +297,7 @@ class _LogReplay:
     """One replay (``replay_log``): the log's samples, one ``VehicleState`` per vehicle (the live
     service's per-vehicle state), a record every ``1/rate_hz`` s of each vehicle's log time."""
 
-    def __init__(self, path: str | Path, profile: Any, options: ReplayOptions, *, outputs: Sequence[RecordOutput],
+    def __init__(self, path: str | Path, profile: Profile, options: ReplayOptions, *, outputs: Sequence[RecordOutput],
                  zenoh_output: Publisher | None) -> None:
         self.wall0_s = time.monotonic()
         self.profile, self.options = profile, options
@@ -357,7 +359,7 @@ class _LogReplay:
         v.next_publish = due + self.period_s if t_s - due < self.period_s else t_s + self.period_s
         return True
 
-    def _take(self, s) -> None:
+    def _take(self, s: TelemetrySample) -> None:
         """One sample of the log: to its vehicle's block, and the vehicle's record when it is due."""
         self.summary.n_samples += 1
         if self.bar is not None:

@@ -43,11 +43,12 @@ import math
 import signal
 import threading
 import time
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Callable
 
 from powersvc.adapters.source import Source
 from powersvc.config import ServiceConfig
 from powersvc.core.limits import DropCounter
+from powersvc.core.profile import Profile, load_profile
 from powersvc.engine import EngineConfig, VehicleEngine
 from powersvc.mission import GeoOrigin, items_from_records, load_qgc_plan, mission_plan_from_items
 from powersvc.outputs import PackStateFeed, Publisher
@@ -118,12 +119,10 @@ class Service:
     """The online service (see module docstring). ``run()`` blocks until ``stop()`` or a signal."""
 
     def __init__(self, config: ServiceConfig, *, source: Source | None = None, zenoh_output: Publisher | None = None,
-                 profile: Any = None, engine_factory: Callable[..., VehicleEngine] | None = None,
+                 profile: Profile | None = None, engine_factory: Callable[..., VehicleEngine] | None = None,
                  clock: Callable[[], float] = time.monotonic, quota_scale: float = 1.0) -> None:
         """``quota_scale``: the link's per-source quota times this (``LiveSource``): the demo's
         simulator, sped up N times, sends N times a vehicle's telemetry."""
-        from powersvc.core.profile import load_profile
-
         if config.profile is None and profile is None:
             raise ServiceError("no profile: give --profile NAME (or 'profile' in the --service-config file)")
         self.config = config

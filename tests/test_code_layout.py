@@ -26,12 +26,10 @@ MAX_PARAMETERS = 8
 
 #: Functions over MAX_FUNCTION_LINES lines: qualified name -> reason.
 LONG_FUNCTIONS: dict[str, str] = {
-    "powersvc.replay.replay_log": "being split (engineer service)",
 }
 
 #: Functions with more than MAX_PARAMETERS parameters: qualified name -> reason.
 MANY_PARAMETERS: dict[str, str] = {
-    "powersvc.replay.replay_log": "being split (engineer service)",
 }
 
 #: Import cycles (strongly connected components, their modules sorted and joined by " <-> ") -> reason.
@@ -41,8 +39,6 @@ IMPORT_CYCLES: dict[str, str] = {
 #: Modules without ``__all__`` -> reason.
 MISSING_ALL: dict[str, str] = dict.fromkeys((
     "powersvc.argtypes",
-    "powersvc.cli",
-    "powersvc.cli_service",
 ), "being added (each module's owner)")
 
 

@@ -98,7 +98,7 @@ class ServiceError(RuntimeError):
 def open_live_source(config: ServiceConfig, *, quota_scale: float = 1.0) -> Source:
     """The MAVLink link of ``config`` as a ``LiveSource`` (reconnecting, signing key read here).
     ``quota_scale``: the link's per-source quota times this (the demo's sped-up simulator)."""
-    from powersvc.adapters.live import LiveSource
+    from powersvc.adapters.live import LiveOptions, LiveSource
     from powersvc.adapters.mavlink_signing import read_signing_key
 
     try:
@@ -106,10 +106,8 @@ def open_live_source(config: ServiceConfig, *, quota_scale: float = 1.0) -> Sour
     except (OSError, ValueError) as exc:
         raise ServiceError(f"signing key: {exc}") from exc
     try:
-        return LiveSource(config.mavlink, source_system=config.source_system, dialect=config.dialect,
-                          stale_after_s=config.stale_after_s, reconnect=True,
-                          max_vehicles=config.max_vehicles, evict_after_s=config.evict_after_s,
-                          allow_sysids=config.allow_sysids, signing_key=key, quota_scale=quota_scale)
+        options = LiveOptions.from_service_config(config, signing_key=key, quota_scale=quota_scale)
+        return LiveSource(config.mavlink, options)
     except (OSError, ValueError) as exc:
         # pyserial's SerialException is an OSError: a missing device is one line too
         raise ServiceError(f"cannot open MAVLink link {config.mavlink!r}: {exc}") from exc

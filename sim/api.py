@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass, field
-from typing import Protocol, Sequence
+from typing import Protocol, Sequence, runtime_checkable
 
 #: PX4 SITL default home (PX4_HOME_LAT / PX4_HOME_LON / PX4_HOME_ALT in Tools/simulation: Zurich airfield, as PX4's
 #: gazebo worlds).
@@ -145,7 +145,23 @@ class VehicleLike(Protocol):
         are reported as (-1, str(seq))."""
 
 
+@runtime_checkable
+class SupportsSetMode(Protocol):
+    """A vehicle with manual modes: the face maps PX4 POSCTL / MANUAL requests to ``set_mode`` (without it POSCTL
+    is ``hold()`` and MANUAL is UNSUPPORTED)."""
+
+    def set_mode(self, mode: FlightMode) -> CommandResult: ...
+
+
+@runtime_checkable
+class SupportsSetSpeed(Protocol):
+    """A vehicle whose cruise speed can be changed (MAV_CMD_DO_CHANGE_SPEED; UNSUPPORTED without it)."""
+
+    def set_speed(self, speed_m_s: float) -> CommandResult: ...
+
+
 __all__ = [
     "DEFAULT_HOME_LAT_DEG", "DEFAULT_HOME_LON_DEG", "DEFAULT_HOME_ALT_AMSL_M", "FlightMode", "LandedState",
     "MissionItem", "BatteryTruth", "VehicleSnapshot", "CommandResult", "VehicleLike",
+    "SupportsSetMode", "SupportsSetSpeed",
 ]

@@ -29,6 +29,8 @@ import numpy as np
 from powersvc.core import rotor_model as rm
 from powersvc.core.profile import Profile
 
+from .attitude import dcm_cols_to_quat, yaw_of_quat
+
 #: PX4 v1.15 defaults (docs.px4.io parameter reference).
 MPC_XY_P = 0.95
 MPC_Z_P = 1.0
@@ -217,8 +219,7 @@ class Controller:
             yaw = sp.yaw_rad
         else:
             if self.yaw_hold is None:
-                w, x, y, z = q
-                self.yaw_hold = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+                self.yaw_hold = yaw_of_quat(*q)
             yaw = self.yaw_hold
         norm = math.sqrt(an * an + ae * ae + tz * tz)
         zb = (-an / norm, -ae / norm, -tz / norm)
@@ -227,7 +228,7 @@ class Controller:
         ny = math.sqrt(yb[0] ** 2 + yb[1] ** 2 + yb[2] ** 2)
         yb = (yb[0] / ny, yb[1] / ny, yb[2] / ny)
         xb = (yb[1] * zb[2] - yb[2] * zb[1], yb[2] * zb[0] - yb[0] * zb[2], yb[0] * zb[1] - yb[1] * zb[0])
-        self.q_sp = _dcm_cols_to_quat(xb, yb, zb)
+        self.q_sp = dcm_cols_to_quat(xb, yb, zb)
         self.thrust_vec = (an * self.mass_kg, ae * self.mass_kg, tz * self.mass_kg)
 
     # ----------------------------------------------------------------------------------------
@@ -324,27 +325,6 @@ def _max_scale(base, delta, t_max: float) -> float:
         if lim < s:
             s = lim
     return s if s > 0.0 else 0.0
-
-
-def _dcm_cols_to_quat(xb, yb, zb):
-    """Quaternion (w, x, y, z) of the rotation whose columns are xb, yb, zb (Shepperd)."""
-    r00, r10, r20 = xb
-    r01, r11, r21 = yb
-    r02, r12, r22 = zb
-    tr = r00 + r11 + r22
-    if tr > 0:
-        s = math.sqrt(tr + 1.0) * 2
-        return (0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s)
-    if r00 > r11 and r00 > r22:
-        s = math.sqrt(1.0 + r00 - r11 - r22) * 2
-        out = ((r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s)
-    elif r11 > r22:
-        s = math.sqrt(1.0 + r11 - r00 - r22) * 2
-        out = ((r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s)
-    else:
-        s = math.sqrt(1.0 + r22 - r00 - r11) * 2
-        out = ((r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s)
-    return out if out[0] >= 0 else tuple(-c for c in out)
 
 
 __all__ = [

@@ -43,6 +43,7 @@ from powersvc.core import rotor_model as rm
 from powersvc.core.profile import Profile
 from powersvc.core.units import S_PER_H
 
+from .attitude import quat_to_rows, yaw_of_quat
 from .wind import Wind
 
 log = logging.getLogger(__name__)
@@ -76,15 +77,6 @@ def nan_min(a: float, b: float) -> float:
 def nan_max(a: float, b: float) -> float:
     """np.maximum on two floats (NaN if either is NaN)."""
     return a if (a >= b or a != a) else b
-
-
-def _quat_to_rows(w, x, y, z):
-    """Rotation matrix world_from_body as nine floats (row-major), unit quaternion assumed."""
-    return (
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    )
 
 
 @dataclass(frozen=True)
@@ -165,7 +157,7 @@ class Dynamics:
         self.acc = [0.0, 0.0, 0.0]
         self.q = [1.0, 0.0, 0.0, 0.0]
         self.w = [0.0, 0.0, 0.0]
-        self.R = _quat_to_rows(1.0, 0.0, 0.0, 0.0)
+        self.R = quat_to_rows(1.0, 0.0, 0.0, 0.0)
         self.specific_force_frd = (0.0, 0.0, -self.g)
         # Rotor speeds and thrusts as lists of floats (see the properties omega / thrust for arrays).
         self._om = [0.0] * n
@@ -231,7 +223,7 @@ class Dynamics:
         self.vel = [0.0, 0.0, 0.0]
         self.w = [0.0, 0.0, 0.0]
         self.q = [math.cos(yaw_rad / 2), 0.0, 0.0, math.sin(yaw_rad / 2)]
-        self.R = _quat_to_rows(*self.q)
+        self.R = quat_to_rows(*self.q)
         self.on_ground = self.pos[2] >= 0.0
 
     def set_hover_state(self) -> None:
@@ -417,7 +409,7 @@ class Dynamics:
                     nvx *= s
                     nvy *= s
                 w0, x0, y0, z0 = self.q
-                yaw = math.atan2(2 * (w0 * z0 + x0 * y0), 1 - 2 * (y0 * y0 + z0 * z0))
+                yaw = yaw_of_quat(w0, x0, y0, z0)
                 self.q = [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
         self.on_ground = on_ground
         self.acc = [(nvx - vx) / dt, (nvy - vy) / dt, (nvz - vz) / dt]
@@ -442,7 +434,7 @@ class Dynamics:
             nrm = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
             qw, qx, qy, qz = qw * nrm, qx * nrm, qy * nrm, qz * nrm
         self.q = [qw, qx, qy, qz]
-        self.R = R2 = _quat_to_rows(qw, qx, qy, qz)
+        self.R = R2 = quat_to_rows(qw, qx, qy, qz)
         return R2
 
     def _record_step(self, thrust: list, omega: list, air, R2, spinning: bool) -> None:

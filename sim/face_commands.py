@@ -9,7 +9,7 @@ from typing import Callable
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from sim.api import CommandResult, FlightMode, VehicleLike, VehicleSnapshot
+from sim.api import CommandResult, FlightMode, SupportsSetMode, SupportsSetSpeed, VehicleLike, VehicleSnapshot
 from sim.params import PX4_PARAMS
 from sim.px4_modes import (PX4_MAIN_AUTO, PX4_MAIN_MANUAL, PX4_MAIN_OFFBOARD, PX4_MAIN_POSCTL, PX4_SUB_AUTO_LAND,
                            PX4_SUB_AUTO_LOITER, PX4_SUB_AUTO_MISSION, PX4_SUB_AUTO_RTL, PX4_SUB_AUTO_TAKEOFF,
@@ -32,10 +32,9 @@ class CommandServer:
     """Answers the commands and setpoints of one vehicle's face.
 
     ``send(link, msg)`` replies on the link a command came from; ``snapshot()`` is the face's snapshot of this
-    tick; ``stats`` the face's counters ("commands", "handler_errors"). Optional vehicle methods discovered with
-    ``getattr`` (not in sim.api.VehicleLike): ``set_mode(mode: FlightMode) -> CommandResult`` (POSCTL / MANUAL
-    requests; without it POSCTL maps to ``hold()`` and MANUAL is UNSUPPORTED) and
-    ``set_speed(speed_m_s: float) -> CommandResult`` (MAV_CMD_DO_CHANGE_SPEED; UNSUPPORTED without it).
+    tick; ``stats`` the face's counters ("commands", "handler_errors"). Optional vehicle methods beyond
+    sim.api.VehicleLike: sim.api.SupportsSetMode (POSCTL / MANUAL requests) and sim.api.SupportsSetSpeed
+    (MAV_CMD_DO_CHANGE_SPEED).
     """
 
     def __init__(self, vehicle: VehicleLike, mav: mavlink2.MAVLink, send: Callable[[object, object], None], *,
@@ -137,11 +136,11 @@ class CommandServer:
                 return CommandResult.DENIED
             self._offboard_lost_reported = False
             return v.set_offboard(True)
-        set_mode = getattr(v, "set_mode", None)
+        has_modes = isinstance(v, SupportsSetMode)
         if main == PX4_MAIN_POSCTL:
-            return set_mode(FlightMode.POSCTL) if set_mode else v.hold()
+            return v.set_mode(FlightMode.POSCTL) if has_modes else v.hold()
         if main == PX4_MAIN_MANUAL:
-            return set_mode(FlightMode.MANUAL) if set_mode else CommandResult.UNSUPPORTED
+            return v.set_mode(FlightMode.MANUAL) if has_modes else CommandResult.UNSUPPORTED
         return CommandResult.UNSUPPORTED if main in PX4_UNSIMULATED_MAIN else CommandResult.DENIED
 
     def on_set_mode(self, msg) -> None:
@@ -213,10 +212,9 @@ class CommandServer:
             return CommandResult.ACCEPTED, []  # "no change" / "return to default" markers
         if speed <= 0:
             return CommandResult.DENIED, []
-        set_speed = getattr(self.vehicle, "set_speed", None)
-        if set_speed is None:
+        if not isinstance(self.vehicle, SupportsSetSpeed):
             return CommandResult.UNSUPPORTED, []
-        return set_speed(speed), []
+        return self.vehicle.set_speed(speed), []
 
     _COMMANDS: dict[int, Callable] = {
         mavlink2.MAV_CMD_COMPONENT_ARM_DISARM: _cmd_arm,

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from typing import Callable, Sequence
 
 from .dynamics import Dynamics, process_blocks
+from .vehicle import SimVehicle
 
 log = logging.getLogger(__name__)
 
@@ -84,9 +85,9 @@ class Runner:
     def _batched_swarm(self) -> list[Dynamics]:
         """The vehicles' dynamics, set to defer their power blocks to one call per tick, when there are several
         simulated vehicles and a tick holds whole power blocks of each; else none (each evaluates its own)."""
-        dyns = [getattr(v, "dyn", None) for v in self.vehicles]
-        if not (len(dyns) > 1 and all(isinstance(d, Dynamics) for d in dyns)):
+        if not (len(self.vehicles) > 1 and all(isinstance(v, SimVehicle) for v in self.vehicles)):
             return []
+        dyns = [v.dyn for v in self.vehicles]
         steps = self.tick_s / dyns[0].dt_s
         if not all(abs(self.tick_s / d.dt_s / d.power_every - round(steps / d.power_every)) < 1e-6
                    and round(steps / d.power_every) >= 1 for d in dyns):

@@ -14,6 +14,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from powersvc.core import units
 from powersvc.core.geo import ned_to_geodetic
 from sim.api import VehicleSnapshot
+from sim.attitude import euler_to_quat, quat_to_euler, quat_to_rows
 from sim.mission_protocol import MissionServer
 from sim.px4_modes import encode_custom_mode
 
@@ -137,30 +138,6 @@ def _clip_int(v: float, lo: int, hi: int, unknown: int) -> int:
     if not math.isfinite(v):
         return unknown
     return int(min(max(round(v), lo), hi))
-
-
-def _quat_to_euler(q) -> tuple[float, float, float]:
-    w, x, y, z = q
-    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
-    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return (roll, pitch, yaw)
-
-
-def _euler_to_quat(e) -> tuple[float, float, float, float]:
-    cr, sr = math.cos(e[0] / 2), math.sin(e[0] / 2)
-    cp, sp = math.cos(e[1] / 2), math.sin(e[1] / 2)
-    cy, sy = math.cos(e[2] / 2), math.sin(e[2] / 2)
-    return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy)
-
-
-def _dcm_body_to_ned_rows(q) -> tuple:
-    """Rotation matrix body FRD -> NED of a unit quaternion (w, x, y, z) as nine floats, row-major."""
-    w, x, y, z = q
-    return (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
 
 
 _MAG_FIELD_NED_TUPLE = tuple(float(x) for x in MAG_FIELD_NED_GAUSS)
@@ -320,7 +297,7 @@ class TelemetryEncoder:
                 np.full(n_motors, n.rpm_sigma_rpm), np.full(n_motors, n.esc_current_sigma_a)])
         e = (sig * self._rng.standard_normal(sig.size)).tolist()
         # Plain floats from here (a few dozen numbers per tick; the same sums numpy would form).
-        roll, pitch, yaw = _quat_to_euler(snap.q_wxyz)
+        roll, pitch, yaw = quat_to_euler(snap.q_wxyz)
         euler = (roll + e[6], pitch + e[7], (yaw + e[8] + math.pi) % (2 * math.pi) - math.pi)
         k = 17
         rpm = units.rad_s_to_rpm(np.asarray(snap.rotor_speed_rad_s, dtype=float)).tolist()
@@ -328,7 +305,7 @@ class TelemetryEncoder:
         self._est = _Estimate(
             pos=(p[0] + e[0], p[1] + e[1], p[2] + e[2]),
             vel=(v[0] + e[3], v[1] + e[4], v[2] + e[5]),
-            euler=euler, q=_euler_to_quat(euler),
+            euler=euler, q=euler_to_quat(euler),
             rates=(w[0] + e[9], w[1] + e[10], w[2] + e[11]),
             accel=(a[0] + e[12], a[1] + e[13], a[2] + e[14]),
             voltage_v=snap.battery.voltage_v + n.voltage_bias_v + e[15],
@@ -462,8 +439,8 @@ class TelemetryEncoder:
     def _msg_highres_imu(self, snap):
         e = self._estimate(snap)
         _, _, alt = self._geodetic(e, snap)
-        # R^T m with R = _dcm_body_to_ned_rows(q), on floats (three numbers at 20 Hz).
-        r = _dcm_body_to_ned_rows(snap.q_wxyz)
+        # R^T m with R = quat_to_rows(q), on floats (three numbers at 20 Hz).
+        r = quat_to_rows(*snap.q_wxyz)
         mx, my, mz = _MAG_FIELD_NED_TUPLE
         mag_body = (r[0] * mx + r[3] * my + r[6] * mz, r[1] * mx + r[4] * my + r[7] * mz,
                     r[2] * mx + r[5] * my + r[8] * mz)

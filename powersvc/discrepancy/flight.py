@@ -331,21 +331,17 @@ def _savgol_derivative(x: np.ndarray, window: int, dt: float) -> np.ndarray:
     """d/dt of (N, k) columns, by Savitzky-Golay on each finite run >= window; NaN elsewhere."""
     out = np.full_like(x, np.nan, dtype=float)
     ok = np.all(np.isfinite(x), axis=1)
-    for start, stop in _runs(ok):
+    for start, stop in runs(ok):
         if stop - start >= window:
             out[start:stop] = savgol_filter(x[start:stop], window, SAVGOL_POLYORDER, deriv=1, delta=dt, axis=0, mode="interp")
     return out
 
 
-def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+def runs(mask: np.ndarray) -> list[tuple[int, int]]:
     """[start, stop) index ranges where ``mask`` is true."""
     m = np.concatenate([[False], np.asarray(mask, dtype=bool), [False]])
     d = np.diff(m.astype(np.int8))
     return list(zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1)))
-
-
-def runs(mask: np.ndarray) -> list[tuple[int, int]]:
-    return _runs(mask)
 
 
 # ------------------------------------------------------------------------------------------

@@ -1,6 +1,6 @@
 """The one place that turns MAVLink messages into ``TelemetrySample``s.
 
-Used by the live link (``live.py``) and the ``.tlog`` reader (``logs.py``). A
+Used by the live link (``live.py``) and the ``.tlog`` reader (``logs/tlog.py``). A
 ``SampleAssembler`` per vehicle (MAVLink system id) keeps the latest value of every field and
 emits a sample when a "clock" message arrives.
 

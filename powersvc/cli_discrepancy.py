@@ -67,7 +67,7 @@ def load_flight(path: str, rate_hz: float, profile: Profile | None = None):
         fd = FlightData.from_samples(src, rate_hz=rate_hz, source=Path(path).name)
     except ValueError as exc:
         raise UsageError(f"{path}: {exc}") from exc
-    notes = [f"{path}: {e.reason}" for e in getattr(src, "errors", [])]
+    notes = [f"{path}: {e.reason}" for e in src.errors]
     if not fd.valid.any():
         raise UsageError(f"{path}: no sample has all the kinematics and V*I the model needs; unknown in "
                          f"{missing_summary(fd)}")

@@ -251,7 +251,7 @@ def live_latency(profile, duration_s: float = 8.0, rate_hz: float = 20.0, n_vehi
     import multiprocessing as mp
 
     from powersvc.adapters import zenoh_out as zo
-    from powersvc.adapters.live import LiveSource
+    from powersvc.adapters.live import LiveOptions, LiveSource
     from powersvc.config import ServiceConfig, ZenohOptions
     from powersvc.engine import VehicleEngine
     from powersvc.service import Service, freeze_startup_heap
@@ -268,7 +268,7 @@ def live_latency(profile, duration_s: float = 8.0, rate_hz: float = 20.0, n_vehi
             run_s.append(time.perf_counter() - a)
 
     cfg = ServiceConfig(mavlink=f"udpin:127.0.0.1:{port}", profile=profile.name, mavlink_out=False)
-    src = LiveSource(cfg.mavlink, stale_after_s=cfg.stale_after_s, reconnect=True)
+    src = LiveSource(cfg.mavlink, LiveOptions(stale_after_s=cfg.stale_after_s, reconnect=True))
     out = _TimedOutput(zo.ZenohOutput(ZenohOptions(mode="peer", listen=(ep,), multicast_scouting=False)))
     svc = Service(cfg, source=src, zenoh_output=out, profile=profile, engine_factory=TimedEngine)
     ctx = mp.get_context("spawn")

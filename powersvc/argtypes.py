@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import math
 
+__all__ = ["pos_float", "nonneg_float", "pos_int"]
+
 
 def _finite(text: str) -> float:
     try:

@@ -512,11 +512,6 @@ class VehicleEngine:
         """``state_gen`` of the state the kept run is from (-1: none)."""
         return self._run_gen if math.isfinite(self._run_t) else -1
 
-    @property
-    def run_t_s(self) -> float:
-        """Engine time of the state the last ``refresh()`` ran from (NaN before the first)."""
-        return self._run_t
-
     def run_is_current(self) -> bool:
         """Whether the next record needs no run of its own: the kept run was made since the last
         record (``prediction()``) on an earlier state it can be told from, or on the present state."""

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from typing import Any, Mapping, Protocol, runtime_checkable
 
+from powersvc.core.profile import Profile
 from powersvc.prediction.record import Prediction
 
 __all__ = ["PackStateFeed", "Publisher", "RecordOutput", "VehicleOutput"]
@@ -27,10 +28,10 @@ class RecordOutput(Protocol):
 class VehicleOutput(RecordOutput, Protocol):
     """Everything one vehicle publishes (``adapters.zenoh_out.VehiclePublisher``)."""
 
-    def publish_power(self, power: Any) -> Any:
+    def publish_power(self, power: Mapping[str, Any]) -> Any:
         """The power record that goes with a prediction record."""
 
-    def publish_state(self, state: Any) -> Any:
+    def publish_state(self, state: Mapping[str, Any]) -> Any:
         """The state record that goes with a prediction record."""
 
     def publish_gone(self, t_s: float, reason: str) -> Any:
@@ -58,7 +59,7 @@ class PackStateFeed(Protocol):
 class Publisher(Protocol):
     """One ``VehicleOutput`` per vehicle (``adapters.zenoh_out.ZenohOutput``)."""
 
-    def for_vehicle(self, vehicle: str, *, profile: Any = None) -> VehicleOutput:
+    def for_vehicle(self, vehicle: str, *, profile: Profile | None = None) -> VehicleOutput:
         """The vehicle's output (made on first use)."""
 
     def drop_vehicle(self, vehicle: str) -> None:

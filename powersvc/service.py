@@ -45,7 +45,7 @@ import threading
 import time
 from typing import TYPE_CHECKING, Callable
 
-from powersvc.adapters.source import Source
+from powersvc.adapters.source import MissionDownloadError, Source
 from powersvc.config import ServiceConfig
 from powersvc.core.limits import DropCounter
 from powersvc.core.profile import Profile, load_profile
@@ -248,8 +248,6 @@ class Service:
         missions = self.source.missions
         if self.plan is not None or missions is None:
             return
-        from powersvc.adapters.live import MissionDownloadError
-
         dl = v.mission.download
         if dl is not None:
             if not dl.finished:

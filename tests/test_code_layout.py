@@ -37,9 +37,7 @@ IMPORT_CYCLES: dict[str, str] = {
 }
 
 #: Modules without ``__all__`` -> reason.
-MISSING_ALL: dict[str, str] = dict.fromkeys((
-    "powersvc.argtypes",
-), "being added (each module's owner)")
+MISSING_ALL: dict[str, str] = {}
 
 
 # ------------------------------------------------------------------------------------------ the source

@@ -25,7 +25,6 @@ reconnect (``signing``, shared with the companion output).
 """
 from __future__ import annotations
 
-import dataclasses
 import errno
 import logging
 import math
@@ -33,7 +32,7 @@ import select
 import socket
 import time
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Callable
 
 from powersvc.adapters import mavlink_decode as md
 from powersvc.adapters import mavlink_signing as msig
@@ -195,9 +194,9 @@ class LiveSource:
     (:mod:`powersvc.adapters.source`) with a link, mission downloads and admission."""
 
     def __init__(self, url: str, options: LiveOptions | None = None, *,
-                 clock: Callable[[], float] = time.monotonic, **overrides: Any) -> None:
-        """``overrides``: fields of ``LiveOptions`` by name, on top of ``options`` (the defaults when None)."""
-        opts = dataclasses.replace(options or LiveOptions(), **overrides)
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        """``options``: the link's options (``LiveOptions()``, the defaults, when None)."""
+        opts = options or LiveOptions()
         self.options = opts
         self.url = url
         self.source_system = opts.source_system

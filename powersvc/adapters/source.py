@@ -20,10 +20,12 @@ from __future__ import annotations
 from typing import Any, Protocol, runtime_checkable
 
 from powersvc.adapters.mavlink_decode import MavlinkDecoder
+from powersvc.adapters.mission_download import MissionDownloadError
 from powersvc.core.limits import DropCounter
 from powersvc.samples import MissionProgress, TelemetrySample
 
 __all__ = [
+    "MissionDownloadError",
     "MissionDownloadHandle",
     "MissionDownloader",
     "MissionProgress",

@@ -37,6 +37,7 @@ import zenoh
 import zenoh.ext
 
 from powersvc.config import MAX_VEHICLES_LIMIT, ZenohOptions
+from powersvc.core.profile import Profile
 from powersvc.estimation.pack_state import PACK_STATE_SCHEMA
 from powersvc.prediction.record import POWER_SCHEMA, PREDICTION_SCHEMA, STATE_SCHEMA, Prediction
 
@@ -416,7 +417,7 @@ class ZenohOutput:
         self.vehicles: dict[str, VehiclePublisher] = {}
         self._closed = False
 
-    def for_vehicle(self, vehicle: str, *, profile: Any = None) -> VehiclePublisher:
+    def for_vehicle(self, vehicle: str, *, profile: Profile | None = None) -> VehiclePublisher:
         pub = self.vehicles.get(vehicle)
         if pub is None:
             if profile is None and self._profile_for is not None:

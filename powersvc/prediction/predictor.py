@@ -543,10 +543,11 @@ def predict_scenarios(
     # The last column of ``ends`` is the open end (inf): breaks are the leg ends before it.
     key = (tuple(sc.name for sc in scenarios), m)
     guess = warm.guess(key, t_s, dt_s) if warm is not None else None
+    solver = endurance.BlockOptions(max_s=max_s, voltage_guess_v=guess, scheme="trapezoid", block_steps=BLOCK_STEPS,
+                                    block_growth=BLOCK_GROWTH, current_rtol=PREDICTION_CURRENT_RTOL)
     res = endurance.simulate_piecewise_to_cutoff(bp, ends_b[:, :n_leg], kp_b[:, None] * pw_b, dt_s, state=state0,
-                                                 max_s=max_s, peak_power_w=kp_b[:, None] * pk_b if has_peaks else None,
-                                                 voltage_guess_v=guess, scheme="trapezoid", block_steps=BLOCK_STEPS,
-                                                 block_growth=BLOCK_GROWTH, current_rtol=PREDICTION_CURRENT_RTOL)
+                                                 peak_power_w=kp_b[:, None] * pk_b if has_peaks else None,
+                                                 options=solver)
     if warm is not None:
         warm.remember(key, t_s, dt_s, res.block_voltage_v)
     t = np.asarray(res.time_s, dtype=float).reshape(s, m)

@@ -20,12 +20,12 @@ def test_options_from_the_service_configuration():
 
 
 def test_source_takes_options_and_field_overrides(free_udp_port):
-    src = LiveSource(f"udpin:127.0.0.1:{free_udp_port}", LiveOptions(max_vehicles=3, allow_sysids=[2, 5]),
-                     stale_after_s=7.0, quota_scale=2.0)
+    opts = dataclasses.replace(LiveOptions(max_vehicles=3, allow_sysids=[2, 5]), stale_after_s=7.0, quota_scale=2.0)
+    src = LiveSource(f"udpin:127.0.0.1:{free_udp_port}", opts)
     try:
         assert (src.max_vehicles, src.allow_sysids, src.stale_after_s) == (3, frozenset({2, 5}), 7.0)
         assert src.options.quota_scale == 2.0 and src.quota_frames_s == 2.0 * VEHICLE_MAX_FRAMES_S
     finally:
         src.close()
     with pytest.raises(TypeError):
-        LiveSource(f"udpin:127.0.0.1:{free_udp_port}", no_such_option=1)
+        LiveOptions(no_such_option=1)

@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from powersvc.adapters.live import LiveSource, MissionItemRecord
+from powersvc.adapters.live import LiveOptions, LiveSource, MissionItemRecord
 from powersvc.adapters.mavlink_decode import mavlink, mavutil, new_mavlink
 from support.network import tcp_listener
 
@@ -33,7 +33,7 @@ def _poll_until(src: LiveSource, pred, timeout_s: float = 5.0) -> list:
 
 
 def test_two_vehicles_garbage_stale_and_reboot(free_udp_port):
-    src = LiveSource(f"udpin:127.0.0.1:{free_udp_port}", stale_after_s=2.0)
+    src = LiveSource(f"udpin:127.0.0.1:{free_udp_port}", LiveOptions(stale_after_s=2.0))
     tx = _sender(free_udp_port)
     try:
         for k in range(5):
@@ -70,7 +70,7 @@ def test_two_vehicles_garbage_stale_and_reboot(free_udp_port):
 def test_a_sender_of_out_of_range_telemetry_only_is_never_heard_from(free_udp_port):
     """Frames that parse but fail the decoder's range checks (issue 12: rollspeed 1e38, vx 1e38) do not
     count as telemetry: the vehicle stays unseen and stale, as a silent one would."""
-    src = LiveSource(f"udpin:127.0.0.1:{free_udp_port}", stale_after_s=2.0)
+    src = LiveSource(f"udpin:127.0.0.1:{free_udp_port}", LiveOptions(stale_after_s=2.0))
     tx = _sender(free_udp_port)
     try:
         for k in range(5):
@@ -148,7 +148,7 @@ def test_tcp_reconnect_after_link_loss(free_tcp_port):
     def pos(ms):
         return mav.local_position_ned_encode(ms, 0, 0, 0, 0, 0, 0).pack(mav)
 
-    src = LiveSource(f"tcp:127.0.0.1:{free_tcp_port}", reconnect=True)
+    src = LiveSource(f"tcp:127.0.0.1:{free_tcp_port}", LiveOptions(reconnect=True))
     try:
         c1, _ = srv.accept()
         # Stream garbage without MAVLink magic bytes (a fake header would swallow the next packet).

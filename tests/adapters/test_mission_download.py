@@ -11,7 +11,8 @@ import time
 
 import pytest
 
-from powersvc.adapters.live import LiveSource, MavlinkAddress, MissionDownload, MissionDownloadError, MissionRequest
+from powersvc.adapters.live import (LiveOptions, LiveSource, MavlinkAddress, MissionDownload, MissionDownloadError,
+                                    MissionRequest)
 from powersvc.adapters.mavlink_decode import mavlink, new_mavlink
 from support.network import tcp_listener
 
@@ -120,7 +121,7 @@ def test_download_survives_a_tcp_reconnect(free_tcp_port):
     srv = tcp_listener(free_tcp_port)
     veh = new_mavlink()
     veh.srcSystem, veh.srcComponent = 1, 1
-    src = LiveSource(f"tcp:127.0.0.1:{free_tcp_port}", reconnect=True)
+    src = LiveSource(f"tcp:127.0.0.1:{free_tcp_port}", LiveOptions(reconnect=True))
     conns = []
     try:
         c1, _ = srv.accept()

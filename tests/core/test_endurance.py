@@ -58,7 +58,8 @@ def test_ideal_pack_at_constant_power_reaches_the_cutoff_at_its_energy_over_the_
     assert step.charge_ah == pytest.approx((1.0 - s_cut) * pack.capacity_ah, rel=1e-4)
     for scheme, dt in (("zoh", 0.1), ("trapezoid", 5.0)):
         blk = en.simulate_piecewise_to_cutoff(pack, np.zeros((1, 0)), np.array([[P_SEED001_W]]), dt,
-                                              effects=ideal_effects, scheme=scheme)
+                                              effects=ideal_effects,
+                                              options=en.BlockOptions(scheme=scheme))
         assert blk.reason[0] == "cutoff_voltage"
         assert blk.time_s[0] == pytest.approx(t_ref, rel=1e-4), scheme
         assert blk.energy_wh[0] == pytest.approx(e_wh, rel=1e-4), scheme
@@ -76,7 +77,7 @@ def test_ideal_pack_piecewise_schedule_uses_the_energy_leg_by_leg(f450, ideal_ef
     e_wh = _ocv_energy_wh(pack, pack.reserve_ah / pack.capacity_ah)
     t_ref = t1 + (e_wh * 3600.0 - p1 * t1) / p2
     r = en.simulate_piecewise_to_cutoff(pack, np.array([[t1]]), np.array([[p1, p2]]), dt, effects=ideal_effects,
-                                        scheme=scheme)
+                                        options=en.BlockOptions(scheme=scheme))
     assert r.reason[0] == "reserve" and r.time_s[0] > t1
     assert r.charge_ah[0] == pytest.approx(pack.capacity_ah - pack.reserve_ah, rel=1e-9)
     assert r.time_s[0] == pytest.approx(t_ref, rel=2e-4)
@@ -111,7 +112,8 @@ def test_a_cutoff_inside_a_step_is_placed_where_the_voltage_reaches_it(f450, sch
     terminal voltage at the cutoff under the demand."""
     pack, p = f450.battery, 200.0
     fine = en.simulate_to_cutoff(pack, p, 0.02, record_trace=False)
-    r = en.simulate_piecewise_to_cutoff(pack, np.zeros((1, 0)), np.array([[p]]), dt, scheme=scheme)
+    r = en.simulate_piecewise_to_cutoff(pack, np.zeros((1, 0)), np.array([[p]]), dt,
+                                        options=en.BlockOptions(scheme=scheme))
     t = float(r.time_s[0])
     assert r.reason[0] == fine.reason == "cutoff_voltage"
     assert 0.01 < (t / dt) % 1.0 < 0.99  # inside a step, not on its edges
@@ -129,7 +131,7 @@ def test_trapezoid_is_second_order_and_zoh_first_order_on_an_ideal_pack(f450, id
 
     def err(scheme, dt):
         r = en.simulate_piecewise_to_cutoff(pack, np.zeros((1, 0)), np.array([[P_SEED001_W]]), dt,
-                                            effects=ideal_effects, scheme=scheme)
+                                            effects=ideal_effects, options=en.BlockOptions(scheme=scheme))
         return abs(float(r.time_s[0]) - t_ref)
 
     assert 3.0 < err("trapezoid", 20.0) / err("trapezoid", 10.0) < 6.0
@@ -148,15 +150,16 @@ def test_brownout_at_the_pack_maximum_power_and_when_the_leg_demanding_more_star
     assert under.reason == "cutoff_voltage" and under.time_s == 0.0  # feasible, but at E/2 < the cutoff
     for scheme in ("zoh", "trapezoid"):
         r = en.simulate_piecewise_to_cutoff(pack, np.array([[100.0]]), np.array([[150.0, 2.0 * p_max]]), 10.0,
-                                            scheme=scheme)
+                                            options=en.BlockOptions(scheme=scheme))
         assert r.reason[0] == "brownout" and r.time_s[0] == 100.0, scheme
         assert r.energy_wh[0] == pytest.approx(150.0 * 100.0 / 3600.0, rel=1e-12)
 
 
 def test_unknown_demand_gives_unknown_time_not_a_cutoff(f450):
     pack = f450.battery
-    r = en.simulate_piecewise_to_cutoff(pack, np.array([[50.0], [np.inf]]), np.array([[150.0, np.nan], [150.0, 150.0]]),
-                                        5.0, scheme="trapezoid")
+    r = en.simulate_piecewise_to_cutoff(pack, np.array([[50.0], [np.inf]]), np.array([[150.0, np.nan], [150.0,
+                                        150.0]]), 5.0,
+                                        options=en.BlockOptions(scheme="trapezoid"))
     assert r.reason.tolist() == ["unknown_power", "cutoff_voltage"]
     assert np.isnan(r.time_s[0]) and r.time_s[1] > 50.0
     assert r.energy_wh[0] == pytest.approx(150.0 * 50.0 / 3600.0, rel=1e-12)  # drawn until the unknown leg
@@ -282,7 +285,8 @@ def test_block_solver_equals_the_step_by_step_simulation(seed, dt, max_s, peaks)
     pw[6, :] = 5000.0  # beyond the pack's maximum power: brownout
     st = dataclasses.replace(st, soc=np.where(np.arange(len(pw)) == 7, 0.1, st.soc))  # below the reserve
     ref = _stepwise(bp, st, breaks, pw, pk if peaks else None, dt, max_s)
-    got = en.simulate_piecewise_to_cutoff(bp, breaks, pw, dt, peak_power_w=pk if peaks else None, state=st, max_s=max_s)
+    got = en.simulate_piecewise_to_cutoff(bp, breaks, pw, dt, peak_power_w=pk if peaks else None, state=st,
+                                          options=en.BlockOptions(max_s=max_s))
     assert list(got.reason) == list(ref.reason)
     expected = {"cutoff_voltage", "brownout", "reserve"} | ({"max_time"} if max_s < 3600 else {"unknown_power"})
     assert expected <= set(ref.reason)
@@ -301,9 +305,11 @@ def test_block_solver_rc_closed_form_equals_the_filter(scheme, monkeypatch):
     block spans more than RC_SCALED_MAX_EXPONENT time constants) are the same recurrence."""
     bp, st, breaks, pw, pk = _piecewise_case(6)
     st = dataclasses.replace(st, v_rc_v=np.full(len(pw), 0.05))  # a polarised start: the initial term counts
-    got = en.simulate_piecewise_to_cutoff(bp, breaks, pw, 20.0, peak_power_w=pk, state=st, scheme=scheme)
+    got = en.simulate_piecewise_to_cutoff(bp, breaks, pw, 20.0, peak_power_w=pk, state=st,
+                                          options=en.BlockOptions(scheme=scheme))
     monkeypatch.setattr(en.block, "RC_SCALED_MAX_EXPONENT", 0.0)  # the block solver reads it there
-    ref = en.simulate_piecewise_to_cutoff(bp, breaks, pw, 20.0, peak_power_w=pk, state=st, scheme=scheme)
+    ref = en.simulate_piecewise_to_cutoff(bp, breaks, pw, 20.0, peak_power_w=pk, state=st,
+                                          options=en.BlockOptions(scheme=scheme))
     assert list(got.reason) == list(ref.reason)
     np.testing.assert_allclose(got.time_s, ref.time_s, rtol=1e-9)
     np.testing.assert_allclose(got.final_state.v_rc_v, ref.final_state.v_rc_v, rtol=1e-9, atol=1e-12)
@@ -327,7 +333,8 @@ def test_block_solver_trapezoid_converges_to_the_fine_step_solution():
     pk = pw.copy()  # peaks equal to the mean: a short high leg cannot hide inside a step (docs/estimation.md)
     ref = _stepwise(bp, st, breaks, pw, pk, 0.05, 6 * 3600.0)
     dt = 20.0
-    trap = en.simulate_piecewise_to_cutoff(bp, breaks, pw, dt, peak_power_w=pk, state=st, scheme="trapezoid")
+    trap = en.simulate_piecewise_to_cutoff(bp, breaks, pw, dt, peak_power_w=pk, state=st,
+                                           options=en.BlockOptions(scheme="trapezoid"))
     zoh = en.simulate_piecewise_to_cutoff(bp, breaks, pw, dt, peak_power_w=pk, state=st)
     assert list(trap.reason) == list(ref.reason)
     long = ref.time_s > 10 * dt
@@ -340,7 +347,7 @@ def test_block_solver_trapezoid_converges_to_the_fine_step_solution():
     # within the time error times the demand (0.5 % of a 10 min flight ~ the 0.6 % here at 380 W).
     np.testing.assert_allclose(trap.energy_wh[long], ref.energy_wh[long], rtol=1e-2)
     with pytest.raises(ValueError, match="scheme"):
-        en.simulate_piecewise_to_cutoff(bp, breaks, pw, dt, scheme="rk4")
+        en.simulate_piecewise_to_cutoff(bp, breaks, pw, dt, options=en.BlockOptions(scheme="rk4"))
 
 
 def test_block_solver_growing_blocks_reach_far_members_accurately():
@@ -350,13 +357,14 @@ def test_block_solver_growing_blocks_reach_far_members_accurately():
     bp = dataclasses.replace(bp, reserve_ah=0.0)
     breaks[:] = np.inf  # constant demand: growth is for the long, steady tail of a run
     ref = _stepwise(bp, st, breaks, pw, None, 0.05, 6 * 3600.0)
-    got = en.simulate_piecewise_to_cutoff(bp, breaks, pw, 10.0, state=st, scheme="trapezoid", block_steps=8,
-                                          block_growth=2.0)
+    got = en.simulate_piecewise_to_cutoff(bp, breaks, pw, 10.0, state=st,
+                                          options=en.BlockOptions(scheme="trapezoid", block_steps=8, block_growth=2.0))
     far = ref.time_s > 8 * 10.0 * 3  # beyond the first two blocks
     assert far.sum() >= 10
     np.testing.assert_allclose(got.time_s[far], ref.time_s[far], rtol=5e-3)
     with pytest.raises(ValueError, match="block_growth"):
-        en.simulate_piecewise_to_cutoff(bp, breaks, pw, 10.0, state=st, block_growth=2.0)  # zoh: no growth
+        en.simulate_piecewise_to_cutoff(bp, breaks, pw, 10.0, state=st,
+                                        options=en.BlockOptions(block_growth=2.0))  # zoh: no growth
 
 
 @pytest.mark.parametrize("dt", [20.0, 60.0])
@@ -370,7 +378,7 @@ def test_trapezoid_finds_a_cutoff_before_a_demand_step_down(dt):
     for off in (2.0, 5.0):
         brk, pw = np.array([[t_cut + off]]), np.array([[600.0, 100.0]])
         ref = _stepwise(b, st, brk, pw, None, 0.05, 6 * 3600.0)
-        got = en.simulate_piecewise_to_cutoff(b, brk, pw, dt, state=st, scheme="trapezoid")
+        got = en.simulate_piecewise_to_cutoff(b, brk, pw, dt, state=st, options=en.BlockOptions(scheme="trapezoid"))
         assert got.reason[0] == ref.reason[0] == "cutoff_voltage"
         # Within 2 % of a step (a ~110 s flight is only two 60 s steps; before: ~1470 s, 13x too long).
         assert abs(got.time_s[0] - ref.time_s[0]) <= 0.02 * dt
@@ -385,7 +393,7 @@ def test_trapezoid_reserve_before_a_cutoff_in_the_same_step(reserve_frac, dt):
     st = bat.BatteryState(np.array([1.0]), np.zeros(1), np.zeros(1), np.zeros(1))
     brk, pw = np.zeros((1, 0)), np.array([[300.0]])
     ref = _stepwise(b, st, np.full((1, 0), np.inf), pw, None, 0.05, 6 * 3600.0)
-    got = en.simulate_piecewise_to_cutoff(b, brk, pw, dt, state=st, scheme="trapezoid")
+    got = en.simulate_piecewise_to_cutoff(b, brk, pw, dt, state=st, options=en.BlockOptions(scheme="trapezoid"))
     assert ref.reason[0] == got.reason[0] == "reserve"
     assert abs(got.time_s[0] - ref.time_s[0]) <= 0.02 * dt
 
@@ -451,8 +459,9 @@ def test_block_solver_one_leg_equals_an_all_inf_break(scheme):
     bp, st, _, pw, pk = _piecewise_case(8, n=12)
     n = len(pw)
     guess = np.random.default_rng(8).uniform(13.0, 16.5, (n, 20))
-    kw = dict(state=st, scheme=scheme, block_steps=8, block_growth=4.0 if scheme == "trapezoid" else 1.0,
-              voltage_guess_v=guess)
+    opts = en.BlockOptions(scheme=scheme, block_steps=8, block_growth=4.0 if scheme == "trapezoid" else 1.0,
+                           voltage_guess_v=guess)
+    kw = dict(state=st, options=opts)
     one = en.simulate_piecewise_to_cutoff(bp, np.zeros((n, 0)), pw[:, :1], 15.0, peak_power_w=pk[:, :1], **kw)
     inf = en.simulate_piecewise_to_cutoff(bp, np.full((n, 1), np.inf), pw[:, :2], 15.0, peak_power_w=pk[:, :2], **kw)
     assert list(one.reason) == list(inf.reason)
@@ -461,7 +470,7 @@ def test_block_solver_one_leg_equals_an_all_inf_break(scheme):
     b1 = dataclasses.replace(bp, capacity_ah=bp.capacity_ah[:1], r0_ohm=bp.r0_ohm[:1])
     s1 = bat.BatteryState(st.soc[:1], st.v_rc_v[:1], st.consumed_ah[:1], st.consumed_wh[:1])
     single = en.simulate_piecewise_to_cutoff(b1, np.zeros((1, 0)), pw[:1, :1], 15.0, peak_power_w=pk[:1, :1],
-                                             **{**kw, "state": s1, "voltage_guess_v": guess[:1]})
+                                             state=s1, options=dataclasses.replace(opts, voltage_guess_v=guess[:1]))
     assert single.reason[0] == one.reason[0]
     # (The batch iterates until its slowest member converges: the same fixed point to its tolerance.)
     np.testing.assert_allclose(single.time_s[0], one.time_s[0], rtol=1e-5)
@@ -478,7 +487,7 @@ def test_block_solver_rc_closed_form_near_its_threshold(scheme, monkeypatch):
     st = dataclasses.replace(st, v_rc_v=np.linspace(-0.2, 0.4, len(pw)))
     pw = pw.copy()
     pw[::3, 1] = -80.0  # charging
-    kw = dict(peak_power_w=np.maximum(pk, pw), state=st, scheme=scheme, max_s=kb * h)
+    kw = dict(peak_power_w=np.maximum(pk, pw), state=st, options=en.BlockOptions(scheme=scheme, max_s=kb * h))
     got = en.simulate_piecewise_to_cutoff(bp, breaks, pw, h, **kw)
     monkeypatch.setattr(en.block, "RC_SCALED_MAX_EXPONENT", 0.0)  # the block solver reads it there
     ref = en.simulate_piecewise_to_cutoff(bp, breaks, pw, h, **kw)
@@ -496,7 +505,8 @@ def test_trapezoid_nan_state_is_not_a_cutoff_at_a_leg_break(field):
     bp = dataclasses.replace(b, r0_ohm=np.array([np.nan if field == "r0_ohm" else b.r0_ohm]))
     st = bat.BatteryState(np.array([np.nan if field == "soc" else 0.9]),
                           np.array([np.nan if field == "v_rc_v" else 0.0]), np.zeros(1), np.zeros(1))
-    kw = dict(power_w=np.array([[200.0, 100.0]]), dt_s=10.0, state=st, scheme="trapezoid", max_s=3600.0)
+    kw = dict(power_w=np.array([[200.0, 100.0]]), dt_s=10.0, state=st,
+              options=en.BlockOptions(scheme="trapezoid", max_s=3600.0))
     on_edge = en.simulate_piecewise_to_cutoff(bp, np.array([[90.0]]), **kw)
     inside = en.simulate_piecewise_to_cutoff(bp, np.array([[95.0]]), **kw)
     assert on_edge.reason[0] == "max_time"

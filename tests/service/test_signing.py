@@ -16,7 +16,7 @@ import time
 import pytest
 
 from powersvc.adapters import mavlink_signing as msig
-from powersvc.adapters.live import VEHICLE_BURST_FRAMES, LiveSource
+from powersvc.adapters.live import VEHICLE_BURST_FRAMES, LiveOptions, LiveSource
 from powersvc.adapters.mavlink_decode import mavlink, mavutil, new_mavlink
 from powersvc.config import ServiceConfig
 from powersvc.service import Service
@@ -93,7 +93,7 @@ def test_unsigned_or_wrongly_signed_feed_never_reaches_an_engine(tmp_path, sende
 def test_replayed_signed_frame_and_unknown_message_id_are_refused(free_udp_port):
     """A captured signed frame sent again (same timestamp) is refused; so is a frame flagged signed with a
     message id unknown to the dialect, which pymavlink returns without checking its signature."""
-    src = LiveSource(f"udpin:127.0.0.1:{free_udp_port}", signing_key=KEY)
+    src = LiveSource(f"udpin:127.0.0.1:{free_udp_port}", LiveOptions(signing_key=KEY))
     tx = _sender(free_udp_port)
     enc = new_mavlink()
     enc.srcSystem, enc.srcComponent = 1, 1
@@ -121,7 +121,7 @@ def test_unsigned_flood_under_the_vehicle_id_costs_it_nothing(free_udp_port):
     """Unsigned datagrams claiming the real vehicle's system id are refused before its parse quota; neither
     their sender nor a wrongly signing one becomes a udpin client (nothing of ours is sent to them); the
     signed vehicle still gets in."""
-    src = LiveSource(f"udpin:127.0.0.1:{free_udp_port}", signing_key=KEY)
+    src = LiveSource(f"udpin:127.0.0.1:{free_udp_port}", LiveOptions(signing_key=KEY))
     fake, forger, real = _sender(free_udp_port), _sender(free_udp_port, WRONG_KEY), _sender(free_udp_port, KEY)
     n_fake = 2 * int(VEHICLE_BURST_FRAMES)             # twice the burst of one vehicle's quota
     try:
@@ -186,7 +186,7 @@ def test_signing_is_kept_across_a_tcp_reconnect(free_tcp_port):
     def pos(mav, ms):
         return mav.local_position_ned_encode(ms, 0, 0, 0, 0, 0, 0).pack(mav)
 
-    src = LiveSource(f"tcp:127.0.0.1:{free_tcp_port}", reconnect=True, signing_key=KEY)
+    src = LiveSource(f"tcp:127.0.0.1:{free_tcp_port}", LiveOptions(reconnect=True, signing_key=KEY))
     state = src.signing
     try:
         c1, _ = srv.accept()

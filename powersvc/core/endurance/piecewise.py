@@ -26,12 +26,12 @@ def simulate_piecewise_to_cutoff(
     peak_power_w: np.ndarray | None = None,
     state: bat.BatteryState | None = None,
     effects: EffectConfig | None = None,
-    **options,
+    options: BlockOptions = BlockOptions(),
 ) -> EnduranceResult:
     """:func:`simulate_to_cutoff` for a batch of piecewise-constant demands, solved a block of steps at once.
 
-    ``options``: the fields of :class:`BlockOptions` (``max_s``, ``voltage_guess_v``, ``scheme``,
-    ``block_steps``, ``block_growth``, ``current_rtol``); an unknown name is a TypeError.
+    ``options``: how it solves, a :class:`BlockOptions` (``max_s``, ``voltage_guess_v``, ``scheme``,
+    ``block_steps``, ``block_growth``, ``current_rtol``; each explained below).
 
     ``voltage_guess_v`` (B, k): a first guess of the terminal voltage at the first block's steps
     (e.g. the solution of a similar problem, ``block_voltage_v`` of its result), from which the
@@ -70,10 +70,8 @@ def simulate_piecewise_to_cutoff(
     (fraction of the charge drawn in the block) x (dOCV/dSoC) / (terminal voltage), ~0.2 for a whole
     discharge, so 6-10 iterations reach ``BLOCK_CURRENT_RTOL``.
     """
-    opts = BlockOptions(**options)
-    check_step_s(dt_s)
     return solve_piecewise(params, PiecewiseDemand.of(breaks_s, power_w, peak_power_w), dt_s,
-                           state=state, effects=effects, options=opts)
+                           state=state, effects=effects, options=options)
 
 
 def solve_piecewise(params: BatteryParams, demand: PiecewiseDemand, dt_s: float, *,

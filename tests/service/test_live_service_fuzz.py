@@ -27,6 +27,7 @@ from powersvc.service import Service
 from support import hover_stream as hs
 from support import network
 from support.mavlink_strategies import ANY_USED_MESSAGE
+from support.null_outputs import NullPublisher, NullVehicleOutput
 from support.schema import schemas_from_markdown, validate_json
 
 PROFILE = "generic-1500"
@@ -61,7 +62,7 @@ _FUZZ = st.one_of(
 )
 
 
-class Recorder:
+class Recorder(NullPublisher):
     """The service's output (a ``powersvc.outputs.Publisher``): every record of every vehicle
     (prediction, power, state); no other instances' pack states."""
 
@@ -74,17 +75,8 @@ class Recorder:
     def for_vehicle(self, vehicle, profile=None):
         return _VehicleRecorder(self, vehicle)
 
-    def drop_vehicle(self, _vehicle) -> None:
-        pass
 
-    def pack_state_feed(self):
-        return None
-
-    def close(self) -> None:
-        pass
-
-
-class _VehicleRecorder:
+class _VehicleRecorder(NullVehicleOutput):
     def __init__(self, parent: Recorder, vehicle: str) -> None:
         self.parent, self.vehicle = parent, vehicle
 
@@ -99,15 +91,6 @@ class _VehicleRecorder:
     def publish_state(self, rec) -> None:
         with self.parent.lock:
             self.parent.state.append(zo.envelope("powersvc/state/v1", self.vehicle, rec))
-
-    def publish_gone(self, _t_s, _reason) -> None:
-        pass
-
-    def publish_pack_state(self, _record) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
 
 
 class Sender:

@@ -8,6 +8,7 @@ from powersvc import service as svc_mod
 from powersvc.adapters.source import SourceBase
 from powersvc.config import ServiceConfig
 from powersvc.core.limits import DropCounter
+from support.null_outputs import NullPublisher, NullVehicleOutput
 from support.synthetic import PROFILE
 
 __all__ = ["Clock", "ScriptedSource", "Recorder", "run_service"]
@@ -55,7 +56,7 @@ class ScriptedSource(SourceBase):
         return not self._queue
 
 
-class Recorder:
+class Recorder(NullPublisher, NullVehicleOutput):
     """A ``powersvc.outputs.Publisher`` and the ``VehicleOutput`` of every vehicle: keeps each prediction
     record with the wall clock it went out at; no other instances' pack states."""
 
@@ -68,27 +69,6 @@ class Recorder:
 
     def publish(self, p) -> None:
         self.records.append((self.clock.now, p))
-
-    def publish_power(self, _rec) -> None:
-        pass
-
-    def publish_state(self, _rec) -> None:
-        pass
-
-    def publish_gone(self, _t_s, _reason) -> None:
-        pass
-
-    def publish_pack_state(self, _record) -> None:
-        pass
-
-    def drop_vehicle(self, _vehicle) -> None:
-        pass
-
-    def pack_state_feed(self):
-        return None
-
-    def close(self) -> None:
-        pass
 
 
 def run_service(samples, arrival, *, always_pending=False, extra_s=0.0, rate_hz=2.0):

@@ -7,13 +7,14 @@ import time
 from powersvc import service as svc_mod
 from powersvc.config import ServiceConfig
 from support.mavlink_feed import TELEMETRY_DT_S
+from support.null_outputs import NullPublisher, NullVehicleOutput
 
 __all__ = ["PROFILE", "Outputs", "udp_service", "run_vehicles"]
 
 PROFILE = "generic-1500"
 
 
-class Outputs:
+class Outputs(NullPublisher):
     """A ZenohOutput stand-in (a ``powersvc.outputs.Publisher``): records every publish per vehicle,
     the gone records, the pack states and the drops; no other instances' pack states."""
 
@@ -29,34 +30,19 @@ class Outputs:
     def drop_vehicle(self, vehicle) -> None:
         self.dropped.append(vehicle)
 
-    def pack_state_feed(self):
-        return None
 
-    def close(self) -> None:
-        pass
-
-
-class _VehicleOut:
+class _VehicleOut(NullVehicleOutput):
     def __init__(self, outs: Outputs, vehicle: str) -> None:
         self.outs, self.vehicle = outs, vehicle
 
     def publish(self, p) -> None:
         self.outs.records.setdefault(self.vehicle, []).append(p)
 
-    def publish_power(self, _rec) -> None:
-        pass
-
-    def publish_state(self, _rec) -> None:
-        pass
-
     def publish_gone(self, t_s, reason) -> None:
         self.outs.gone.append((self.vehicle, t_s, reason))
 
     def publish_pack_state(self, record) -> None:
         self.outs.pack_states.append((self.vehicle, record))
-
-    def close(self) -> None:
-        pass
 
 
 def udp_service(port: int, outs, **cfg) -> svc_mod.Service:

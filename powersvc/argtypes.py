@@ -5,7 +5,10 @@ from __future__ import annotations
 import argparse
 import math
 
-__all__ = ["pos_float", "nonneg_float", "pos_int", "soc_fraction"]
+__all__ = ["AS_FAST_AS_POSSIBLE", "pos_float", "nonneg_float", "pos_int", "replay_speed", "soc_fraction"]
+
+#: ``replay_speed``'s value for "as fast as possible" (``0`` or ``max`` on the command line).
+AS_FAST_AS_POSSIBLE = math.inf
 
 
 def _finite(text: str) -> float:
@@ -48,3 +51,14 @@ def pos_int(text: str) -> int:
     if v < 1:
         raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}")
     return v
+
+
+def replay_speed(text: str) -> float:
+    """A replay speed, x real time: a number > 0, or ``0`` / ``max`` for as fast as possible
+    (``AS_FAST_AS_POSSIBLE``)."""
+    if text.strip().lower() == "max":
+        return AS_FAST_AS_POSSIBLE
+    v = _finite(text)
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected a speed > 0, or 0 / 'max' for as fast as possible, got {text!r}")
+    return AS_FAST_AS_POSSIBLE if v == 0 else v

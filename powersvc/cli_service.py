@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from powersvc.argtypes import nonneg_float, pos_float, pos_int, soc_fraction
+from powersvc.argtypes import nonneg_float, pos_float, pos_int, replay_speed, soc_fraction
 from powersvc.cli import UsageError
 
 __all__ = [
@@ -219,24 +219,28 @@ def _configure_run(p: argparse.ArgumentParser) -> None:
 
 # ------------------------------------------------------------------------------------------------
 # replay
-def cmd_replay(args) -> int:
+def _check_log_file(path: str) -> None:
+    """Bad usage (one line, exit 2) when the log is missing, not a regular file or not readable."""
     import os
     import stat
 
-    from powersvc.adapters.logs import LogAccessError, LogError
+    try:
+        is_file = stat.S_ISREG(os.stat(path).st_mode)
+    except FileNotFoundError as exc:
+        raise UsageError(f"log file not found: {path}") from exc
+    except OSError as exc:  # e.g. a folder on the way without search permission
+        raise UsageError(f"cannot read log file {path}: {exc.strerror or exc}") from exc
+    if not is_file:
+        raise UsageError(f"log is not a regular file: {path}")
+
+
+def _replay_options(args):
+    """The profile and the ``ReplayOptions`` of the flags (bad usage before any output)."""
     from powersvc.config import ConfigError, LimitOverrides
     from powersvc.core.profile import load_profile
     from powersvc.mission import PlanError, load_qgc_plan
-    from powersvc.replay import JsonlWriter, PredictionWorkerError, ReplayOptions, replay_log
+    from powersvc.replay import ReplayOptions
 
-    try:
-        is_file = stat.S_ISREG(os.stat(args.log).st_mode)
-    except FileNotFoundError as exc:
-        raise UsageError(f"log file not found: {args.log}") from exc
-    except OSError as exc:  # e.g. a folder on the way without search permission
-        raise UsageError(f"cannot read log file {args.log}: {exc.strerror or exc}") from exc
-    if not is_file:
-        raise UsageError(f"log is not a regular file: {args.log}")
     try:
         limits = LimitOverrides(**limit_flags(args))
     except ConfigError as exc:
@@ -249,26 +253,53 @@ def cmd_replay(args) -> int:
             plan, _ = load_qgc_plan(args.plan)
         except PlanError as exc:
             raise UsageError(str(exc)) from exc
-    outputs = []
-    zout = None
-    try:
-        if args.out:
-            try:
-                outputs.append(JsonlWriter(args.out))
-            except OSError as exc:
-                raise UsageError(f"cannot write {args.out}: {exc}") from exc
-        if args.zenoh:
-            from powersvc.adapters.zenoh_out import ZenohOutput, ZenohOutputError
+    return profile, ReplayOptions(rate_hz=args.rate_hz, speed=_replay_speed(args), plan=plan, jobs=args.jobs,
+                                  capacity_configured=not args.capacity_unknown, progress=not args.no_progress,
+                                  limits=limits)
 
-            try:
-                zout = ZenohOutput(zenoh_options_from_args(args))
-            except ZenohOutputError as exc:
-                raise UsageError(str(exc)) from exc
+
+def _open_replay_outputs(args, outputs: list) -> tuple[Any, Any]:
+    """Append the --out and --report outputs to ``outputs``; the Zenoh output (--publish/--zenoh) and
+    the report collector, None when not asked for."""
+    from powersvc.replay import JsonlWriter
+
+    zout = report = None
+    if args.out:
         try:
-            options = ReplayOptions(rate_hz=args.rate_hz, speed=args.speed, plan=plan, jobs=args.jobs,
-                                    capacity_configured=not args.capacity_unknown, progress=not args.no_progress,
-                                    limits=limits)
-            summary = replay_log(args.log, profile, options, outputs=outputs, zenoh_output=zout)
+            outputs.append(JsonlWriter(args.out))
+        except OSError as exc:
+            raise UsageError(f"cannot write {args.out}: {exc}") from exc
+    if args.report:
+        from powersvc.report import ReportCollector, ReportError
+
+        try:
+            report = ReportCollector.for_replay(args.report)
+        except ReportError as exc:
+            raise UsageError(str(exc)) from exc
+        outputs.append(report)
+    if args.zenoh or args.publish:
+        from powersvc.adapters.zenoh_out import ZenohOutput, ZenohOutputError
+
+        try:
+            zout = ZenohOutput(zenoh_options_from_args(args))
+        except ZenohOutputError as exc:
+            raise UsageError(str(exc)) from exc
+    return zout, report
+
+
+def cmd_replay(args) -> int:
+    from powersvc.adapters.logs import LogAccessError, LogError
+    from powersvc.replay import PredictionWorkerError, replay_log
+
+    _check_log_file(args.log)
+    profile, options = _replay_options(args)
+    outputs: list = []
+    zout = report = None
+    try:
+        zout, report = _open_replay_outputs(args, outputs)
+        try:
+            summary = replay_log(args.log, profile, options, outputs=outputs, zenoh_output=zout,
+                                 observers=[report] if report is not None else ())
         except LogAccessError as exc:  # the file exists but cannot be read: the user's to fix (exit 2)
             raise UsageError(str(exc)) from exc
         except LogError as exc:
@@ -282,25 +313,61 @@ def cmd_replay(args) -> int:
             o.close()
         if zout is not None:
             zout.close()
+    return _finish_replay(args, summary, report)
+
+
+def _finish_replay(args, summary, report) -> int:
+    """The report (--report), the summary on stdout, the exit code."""
+    written = None
+    if report is not None and summary.usable:
+        from powersvc.report import ReportError
+
+        try:
+            written = report.write(summary)
+        except ReportError as exc:
+            print(f"powersvc replay: {exc}", file=sys.stderr)
+            return 1
     if args.json:
         print(json.dumps(summary.to_json(), indent=2))
     else:
         print("\n".join(summary.lines()))
         if args.out:
             print(f"wrote {summary.n_predictions} records to {args.out}")
+        if written is not None:
+            print(f"wrote the report to {written}")
     if not summary.usable:
         print(f"powersvc replay: nothing usable in {args.log} (no samples / predictions)", file=sys.stderr)
         return 1
     return 0
 
 
+def _replay_speed(args) -> float | None:
+    """The replay's pace, x real time (None: as fast as possible): --speed, else 1 with --publish."""
+    from powersvc.argtypes import AS_FAST_AS_POSSIBLE
+
+    if args.speed is None:
+        return 1.0 if args.publish else None
+    return None if args.speed == AS_FAST_AS_POSSIBLE else args.speed
+
+
 def _configure_replay(p: argparse.ArgumentParser) -> None:
     p.add_argument("log", metavar="LOG", help="flight log: PX4 .ulg, ArduPilot DataFlash .bin, MAVLink .tlog")
     p.add_argument("--profile", required=True, metavar="NAME", help="vehicle profile name or TOML path")
     p.add_argument("--out", default=None, metavar="FILE", help="write prediction records as JSON lines")
-    p.add_argument("--zenoh", action="store_true", help="also publish on Zenoh (keys powersvc/<log name>/...)")
-    p.add_argument("--speed", type=pos_float, default=None, metavar="N",
-                   help="N x real time (default: as fast as possible)")
+    p.add_argument("--publish", action="store_true",
+                   help="put the records on Zenoh as 'powersvc run' does (keys powersvc/<vehicle>/prediction, "
+                        "power, state, the same encoding; <vehicle> is the tlog's system id, else the log's file "
+                        "name), paced by the log's timestamps at --speed (default 1 = flight pace), so "
+                        "'powersvc overlay' or 'powersvc listen' shows a past flight")
+    p.add_argument("--zenoh", action="store_true",
+                   help="also publish on Zenoh like --publish, but as fast as possible unless --speed is given")
+    p.add_argument("--speed", type=replay_speed, default=None, metavar="X",
+                   help="X x real time, paced by the log's timestamps (X > 1: faster than the flight); "
+                        "0 or 'max': as fast as possible. Default: 1 with --publish, else as fast as possible")
+    p.add_argument("--report", default=None, metavar="DIR",
+                   help="write a self-contained report to DIR: PNG figures and index.md (predicted time left "
+                        "per scenario against the true time to landing, measured vs model power, SoC, flags); "
+                        "needs matplotlib (pip install 'powersvc[plots]')")
     p.add_argument("--rate", "--rate-hz", dest="rate_hz", type=pos_float, default=2.0, metavar="HZ",
                    help="predictions per second of log time (default 2)")
     p.add_argument("--plan", default=None, metavar="FILE", help="QGroundControl .plan flown in the log")

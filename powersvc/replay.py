@@ -16,7 +16,7 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
@@ -36,7 +36,7 @@ from powersvc.vehicle_state import VehicleState
 __all__ = [
     "AUTO_JOBS_MIN_LOG_S", "DRAIN_EVERY_JOBS", "ENERGY_MAX_GAP_S", "ESC_FIELDS", "JsonlWriter", "MAX_JOBS_IN_FLIGHT",
     "MAX_LISTED_ERRORS", "PredictionWorkerError", "REPLAY_UNREAD_FIELDS", "ReplayOptions", "ReplaySummary",
-    "energy_integral_wh", "replay_log",
+    "SampleObserver", "energy_integral_wh", "replay_log",
 ]
 
 #: Largest gap between two samples the replay energy integral bridges (s); longer gaps are reported.
@@ -75,6 +75,15 @@ class JsonlWriter:
     def close(self) -> None:
         if not self._f.closed:
             self._f.close()
+
+
+@runtime_checkable
+class SampleObserver(Protocol):
+    """Sees every sample of the log in file order, before the engine does (e.g. the ``--report``
+    collector: the log's own armed/landed state and V*I)."""
+
+    def observe(self, sample: TelemetrySample) -> None:
+        """One sample of the log."""
 
 
 @dataclass
@@ -199,14 +208,17 @@ class ReplayOptions:
 
 
 def replay_log(path: str | Path, profile: Profile, options: ReplayOptions = ReplayOptions(), *,
-               outputs: Sequence[RecordOutput] = (), zenoh_output: Publisher | None = None) -> ReplaySummary:
+               outputs: Sequence[RecordOutput] = (), zenoh_output: Publisher | None = None,
+               observers: Sequence[SampleObserver] = ()) -> ReplaySummary:
     """Replay a log through one engine per vehicle; predictions at ``options.rate_hz`` of log time.
 
     ``outputs``: objects with ``publish(prediction)`` (e.g. JsonlWriter); ``zenoh_output``: a
-    ``ZenohOutput`` (records, power and state per vehicle). Raises ``LogError`` when the file cannot
-    be read at all, ``PredictionWorkerError`` when a worker fails (``options.jobs`` > 1).
+    ``ZenohOutput`` (records, power and state per vehicle); ``observers``: see every sample
+    (``SampleObserver``). Raises ``LogError`` when the file cannot be read at all,
+    ``PredictionWorkerError`` when a worker fails (``options.jobs`` > 1).
     """
-    return _LogReplay(path, profile, options, outputs=outputs, zenoh_output=zenoh_output).run()
+    return _LogReplay(path, profile, options, outputs=outputs, zenoh_output=zenoh_output,
+                      observers=observers).run()
 
 
 @dataclass
@@ -225,7 +237,8 @@ class _Pacing:
 
     def wait_until(self, t_s: float) -> None:
         if not math.isfinite(self.t_first_s):
-            self.t_first_s = t_s
+            # paced from the first timed sample (opening the log and the Zenoh session took time already)
+            self.t_first_s, self.wall0_s = t_s, time.monotonic()
         ahead = self.wall0_s + (t_s - self.t_first_s) / self.speed - time.monotonic()
         if ahead > 0:
             self.sleep(ahead)
@@ -302,8 +315,9 @@ class _LogReplay:
     service's per-vehicle state), a record every ``1/rate_hz`` s of each vehicle's log time."""
 
     def __init__(self, path: str | Path, profile: Profile, options: ReplayOptions, *, outputs: Sequence[RecordOutput],
-                 zenoh_output: Publisher | None) -> None:
+                 zenoh_output: Publisher | None, observers: Sequence[SampleObserver] = ()) -> None:
         self.wall0_s = time.monotonic()
+        self.observers = tuple(observers)
         # The replay's limits over the profile's (ProfileError when they do not fit the pack).
         self.profile, self.options = options.limits.apply(profile), options
         self.outputs, self.zenoh_output = tuple(outputs), zenoh_output
@@ -367,6 +381,8 @@ class _LogReplay:
     def _take(self, s: TelemetrySample) -> None:
         """One sample of the log: to its vehicle's block, and the vehicle's record when it is due."""
         self.summary.n_samples += 1
+        for o in self.observers:
+            o.observe(s)
         if self.bar is not None:
             self.bar.update(1)
         v = self._vehicle(s.vehicle)

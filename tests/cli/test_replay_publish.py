@@ -1,0 +1,92 @@
+"""``powersvc replay LOG --publish [--speed X]``: a past flight on Zenoh at flight pace or faster,
+through the real command line (a subprocess) to a subscriber on loopback."""
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from powersvc import cli
+from powersvc.adapters import zenoh_out as zo
+from powersvc.argtypes import AS_FAST_AS_POSSIBLE, replay_speed
+from powersvc.config import ZenohOptions
+from support.logfiles import tlog_bytes
+from support.network import free_port, wait_for
+from support.processes import stop_process
+
+#: The synthetic log: 10 Hz ticks for 20 s of log time (tlog_bytes' default tick is 0.1 s).
+N_TICKS = 200
+SPEED = 10.0
+#: Pacing tolerance on the wall time between the first and the last record: the replay sleeps until each
+#: record's log time is due (never early), so lateness is the scheduler's and the subscriber's (a loaded
+#: 2-core machine wakes a sleeper within tens of ms); 0.5 s is a quarter of the 2 s expected.
+PACE_TOLERANCE_S = 0.5
+
+
+def test_speed_parses_max_and_zero_as_fast_as_possible():
+    assert replay_speed("max") == AS_FAST_AS_POSSIBLE
+    assert replay_speed("0") == AS_FAST_AS_POSSIBLE
+    assert replay_speed("2.5") == 2.5
+    with pytest.raises(Exception):
+        replay_speed("-1")
+
+
+def test_negative_speed_is_one_line_usage_error(tmp_path, capsys):
+    log = tmp_path / "f.tlog"
+    log.write_bytes(tlog_bytes(20))
+    with pytest.raises(SystemExit) as e:
+        cli.main(["replay", str(log), "--profile", "generic-1500", "--publish", "--speed", "-2"])
+    assert e.value.code == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+def test_help_says_the_default_pace_and_as_fast_as_possible(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["replay", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "--publish" in text and "0 or 'max': as fast as possible" in text
+    assert "Default: 1 with --publish" in text
+
+
+def test_publish_puts_the_records_on_zenoh_in_order_at_the_asked_pace(tmp_path):
+    log = tmp_path / "flight.tlog"
+    log.write_bytes(tlog_bytes(N_TICKS))
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    got: list[tuple[float, zo.Received]] = []
+    lock = threading.Lock()
+
+    def on_record(r: zo.Received) -> None:
+        with lock:
+            got.append((time.monotonic(), r))
+
+    session = zo.open_session(ZenohOptions(mode="peer", listen=(ep,), multicast_scouting=False),
+                              need_timestamps=False)
+    sub = zo.subscribe(session, "powersvc/**", on_record)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "powersvc", "replay", str(log), "--profile", "generic-1500", "--no-progress",
+         "--publish", "--speed", f"{SPEED:g}", "--json", "-m", "peer", "-e", ep, "-l", "tcp/127.0.0.1:0",
+         "--no-multicast-scouting"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        out, err = proc.communicate(timeout=60)
+        assert proc.returncode == 0, err
+        # the last records may still be on their way
+        wait_for(lambda: any(r.record.get("t_s", 0) >= 19.0 for _, r in list(got)
+                             if r.schema == "powersvc/prediction/v1"), 3.0)
+    finally:
+        stop_process(proc)
+        sub.undeclare()
+        session.close()
+    preds = [(w, r) for w, r in got if r.schema == "powersvc/prediction/v1"]
+    # the same keys and encoding as `powersvc run`: powersvc/<system id>/<topic>, JSON with its schema
+    assert {r.key for _, r in got} >= {"powersvc/1/prediction", "powersvc/1/power", "powersvc/1/state"}
+    assert all(r.encoding.startswith("application/json;powersvc/") for _, r in got)
+    t_log = [r.record["t_s"] for _, r in preds]
+    assert len(t_log) >= 35, f"expected ~40 records at 2 Hz over 20 s of log, got {len(t_log)}"
+    assert t_log == sorted(t_log) and len(set(t_log)) == len(t_log)
+    wall = preds[-1][0] - preds[0][0]
+    expected = (t_log[-1] - t_log[0]) / SPEED
+    assert abs(wall - expected) <= PACE_TOLERANCE_S, f"{wall:.2f} s wall for {expected:.2f} s expected"

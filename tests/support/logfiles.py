@@ -18,8 +18,11 @@ from powersvc.adapters.mavlink_decode import mavlink
 T0_US = 1_700_000_000_000_000
 
 
-def tlog_bytes(n_ticks: int = 100, *, sysid: int = 1, dt_us: int = 100_000) -> bytes:
-    """10 Hz ticks of HEARTBEAT, ATTITUDE, LOCAL_POSITION_NED, BATTERY_STATUS, as a GCS logs them."""
+def tlog_bytes(n_ticks: int = 100, *, sysid: int = 1, dt_us: int = 100_000, land_at_tick: int | None = None) -> bytes:
+    """10 Hz ticks of HEARTBEAT, ATTITUDE, LOCAL_POSITION_NED, BATTERY_STATUS, as a GCS logs them.
+
+    ``land_at_tick``: from that tick on the vehicle is on the ground and disarmed (EXTENDED_SYS_STATE
+    landed_state ON_GROUND, HEARTBEAT without the armed flag); before it in the air and armed."""
     m = md.new_mavlink()
     m.srcSystem, m.srcComponent = sysid, 1
     out = io.BytesIO()
@@ -29,9 +32,13 @@ def tlog_bytes(n_ticks: int = 100, *, sysid: int = 1, dt_us: int = 100_000) -> b
 
     for k in range(n_ticks):
         boot_ms, t = 5000 + 100 * k, T0_US + dt_us * k
-        if k % 10 == 0:
+        landed = land_at_tick is not None and k >= land_at_tick
+        if k % 10 == 0 or k == land_at_tick:
             rec(m.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4,
-                                   mavlink.MAV_MODE_FLAG_SAFETY_ARMED, 0, 4), t)
+                                   0 if landed else mavlink.MAV_MODE_FLAG_SAFETY_ARMED, 0, 3 if landed else 4), t)
+        if land_at_tick is not None:
+            rec(m.extended_sys_state_encode(0, mavlink.MAV_LANDED_STATE_ON_GROUND if landed
+                                            else mavlink.MAV_LANDED_STATE_IN_AIR), t)
         rec(m.attitude_encode(boot_ms, 0.01, -0.02, 1.0, 0.0, 0.0, 0.1), t)
         rec(m.local_position_ned_encode(boot_ms, 0.5 * k, 0.0, -5.0, 5.0, 0.0, 0.0), t)
         rec(m.battery_status_encode(0, 0, 0, 2500, [3950] * 4 + [65535] * 6, 1500 + 10 * k, 100 + k, 50 + k,

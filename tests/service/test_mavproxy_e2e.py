@@ -75,6 +75,14 @@ def _companion_messages(tlog: Path) -> tuple[collections.Counter, dict[str, list
     return seen, values
 
 
+def _drain(listener, seen: collections.Counter, timeout_s: float = 0.0) -> None:
+    """Count what reached the GCS side by (type, source component, name): everything waiting, and what
+    comes within ``timeout_s``."""
+    while (m := listener.recv_match(blocking=timeout_s > 0, timeout=timeout_s or None)) is not None:
+        seen[(m.get_type(), m.get_srcComponent(), m.to_dict().get("name", ""))] += 1
+        timeout_s = 0.0
+
+
 @pytest.fixture()
 def chain(tmp_path):
     udp = socket.SOCK_DGRAM
@@ -109,19 +117,20 @@ def test_telemetry_fans_out_through_mavproxy_and_powersvc_values_go_to_the_vehic
     gcs_seen: collections.Counter = collections.Counter()
     deadline = time.monotonic() + WAIT_S
     while time.monotonic() < deadline:
-        m = listener.recv_match(blocking=True, timeout=0.5)
-        if m is not None:
-            gcs_seen[(m.get_type(), m.get_srcComponent(), m.to_dict().get("name", ""))] += 1
+        _drain(listener, gcs_seen, timeout_s=0.5)
         if gcs_seen[("BATTERY_STATUS", AUTOPILOT_COMPONENT, "")] >= 10 and sum(gcs_seen.values()) > 500:
             break
     # powersvc has the same telemetry (the other --out): wait for a few rounds of its values in MAVProxy's log
     tlog = state / "mav.tlog"
 
     def enough() -> bool:
+        _drain(listener, gcs_seen)   # the GCS side goes on listening while powersvc sends
         counts, _ = _companion_messages(tlog) if tlog.exists() else (collections.Counter(), {})
         return counts[("HEARTBEAT", "")] >= 2 and all(counts[("NAMED_VALUE_FLOAT", n)] >= 3 for n in PSV_NAMES)
 
     wait_for(enough, max(1.0, deadline - time.monotonic()), step_s=0.5)
+    time.sleep(0.5)
+    _drain(listener, gcs_seen)
     _stop_group(mavproxy)   # flushes MAVProxy's own log of what it forwarded
     assert tlog.exists(), (tmp / "mavproxy.out").read_text()[-2000:]
     companion, values = _companion_messages(tlog)
@@ -134,6 +143,7 @@ def test_telemetry_fans_out_through_mavproxy_and_powersvc_values_go_to_the_vehic
     assert {n for (t, n) in companion if t == "NAMED_VALUE_FLOAT"} == PSV_NAMES
     assert min(companion[("NAMED_VALUE_FLOAT", n)] for n in PSV_NAMES) >= 3
     # 3. MAVProxy sends them to the vehicle link only: a GCS on another --out does not see them
+    assert sum(gcs_seen.values()) > 1000   # the GCS side was listening all the while
     assert not any(c == COMPANION_COMPONENT for (_, c, _) in gcs_seen), dict(gcs_seen)
     # 4. what a GCS would show: PSV_SOC a fraction; a time left a positive number or NaN, never a 0 placeholder
     soc = [v for v in values["PSV_SOC"] if math.isfinite(v)]

@@ -5,11 +5,14 @@ import importlib.util
 import math
 import re
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from powersvc.prediction.record import Prediction
 from powersvc.report.series import RecordSeries, SampleSeries, VehicleReport
 from powersvc.samples import TelemetrySample
+
+if TYPE_CHECKING:  # the replay imports the engine and the log readers; the collector needs only the type
+    from powersvc.replay import ReplaySummary
 
 __all__ = ["ReportCollector", "ReportError"]
 
@@ -64,7 +67,7 @@ class ReportCollector:
         return [VehicleReport(v, RecordSeries.of(recs), self._samples.get(v, SampleSeries()).landing())
                 for v, recs in self._records.items()]
 
-    def write(self, summary: Any) -> Path:
+    def write(self, summary: "ReplaySummary") -> Path:
         """Write the figures, the series, ``report.json`` and ``index.md``; returns the index's path.
         ``summary``: the ``ReplaySummary`` (its path names the report, its lines close it)."""
         from powersvc.report import figures as fg

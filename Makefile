@@ -5,7 +5,7 @@ VENV   ?= .venv
 BIN     = $(VENV)/bin
 STAMP   = $(VENV)/.installed
 
-.PHONY: demo test bench clean
+.PHONY: demo test bench clean chromium
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -16,10 +16,24 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/powersvc demo
 
-test: $(STAMP)
+test: $(STAMP) chromium
 	$(BIN)/python -m pytest -q
 
-bench: $(STAMP)
+# The overlay's browser test (tests/overlay) and benchmark drive Debian's chromium through Playwright (never a
+# browser download): installed from Debian's packages when missing, as root or with sudo.
+CHROMIUM = /usr/bin/chromium
+APT_CHROMIUM = apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null
+chromium:
+	@if [ ! -x $(CHROMIUM) ]; then \
+	  echo "installing Debian's chromium for the browser test"; \
+	  if ! command -v apt-get >/dev/null; then \
+	    echo "make: $(CHROMIUM) is missing and there is no apt-get: install Chromium at $(CHROMIUM) (the browser test fails in CI without it)" >&2; \
+	  elif [ "$$(id -u)" = 0 ]; then sh -c '$(APT_CHROMIUM)'; \
+	  elif command -v sudo >/dev/null && sudo -n true 2>/dev/null; then sudo sh -c '$(APT_CHROMIUM)'; \
+	  else echo "make: $(CHROMIUM) is missing and neither root nor sudo can install it: run 'sudo apt-get install chromium' (the browser test fails in CI without it)" >&2; fi; \
+	fi
+
+bench: $(STAMP) chromium
 	$(BIN)/python -m benchmarks
 
 clean:

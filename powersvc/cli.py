@@ -31,6 +31,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "replay": ("powersvc.cli_service", "replay a flight log (.ulg, .bin, .tlog) through the engine, faster than real time"),
     "demo": ("powersvc.cli_service", "simulator on a mission + the service + a live Zenoh subscriber, all on loopback"),
     "listen": ("powersvc.cli_service", "print the records published on Zenoh (powersvc/**)"),
+    "overlay": ("powersvc.cli_overlay", "the ground-station page: every vehicle's time left, live from Zenoh, on HTTP"),
 }
 
 EXIT_USAGE = 2

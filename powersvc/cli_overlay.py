@@ -1,0 +1,116 @@
+"""``powersvc overlay``: the ground-station page, fed from Zenoh (docs/overlay.md).
+
+Zenoh flags are the other commands' (``-m/-e/-l/-c``, ``--no-multicast-scouting``): behind the ground
+router, ``-e tcp/<router>:7447``; with TLS and access control, ``-c`` the ground's client config
+(deploy/README.md).
+"""
+from __future__ import annotations
+
+import argparse
+import signal
+import threading
+import time
+
+from powersvc.argtypes import pos_float
+from powersvc.cli import UsageError
+from powersvc.cli_service import add_zenoh_flags, zenoh_options_from_args
+
+__all__ = ["DEFAULT_BIND", "DEFAULT_PORT", "Overlay", "cmd_overlay", "configure", "port_number", "start_overlay"]
+
+#: The page's port and address: loopback unless told otherwise (a field laptop's page is for its user).
+DEFAULT_PORT = 8080
+DEFAULT_BIND = "127.0.0.1"
+
+
+def port_number(text: str) -> int:
+    try:
+        port = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"port out of range 0..65535: {port}")
+    return port
+
+
+class Overlay:
+    """The running overlay: the store, the web server and the Zenoh feed; :meth:`close` stops all."""
+
+    def __init__(self, server, feed) -> None:
+        self.server = server
+        self.feed = feed
+
+    @property
+    def url(self) -> str:
+        return self.server.url
+
+    def close(self) -> None:
+        self.feed.close()
+        self.server.close()
+
+
+def start_overlay(options, *, bind: str = DEFAULT_BIND, port: int = DEFAULT_PORT, stale_after_s: float | None = None,
+                  session=None) -> Overlay:
+    """Start the web server, then subscribe (on ``session``, or one opened from the ZenohOptions ``options``).
+    Raises OverlayServerError (port) or ZenohOutputError (session)."""
+    from powersvc.overlay.feed import OverlayFeed
+    from powersvc.overlay.fleet import Fleet
+    from powersvc.overlay.server import OverlayServer
+    from powersvc.overlay.view import OVERLAY_STALE_AFTER_S
+
+    fleet = Fleet(stale_after_s=OVERLAY_STALE_AFTER_S if stale_after_s is None else stale_after_s)
+    server = OverlayServer(fleet, bind, port)
+    server.start()
+    try:
+        feed = OverlayFeed(fleet, server.notify, options=options, session=session)
+    except BaseException:
+        server.close()
+        raise
+    return Overlay(server, feed)
+
+
+def cmd_overlay(args) -> int:
+    from powersvc.adapters.zenoh_out import ZenohOutputError
+    from powersvc.overlay.server import OverlayServerError
+
+    opts = zenoh_options_from_args(args)
+    try:
+        overlay = start_overlay(opts, bind=args.bind, port=args.port, stale_after_s=args.stale_after_s)
+    except (OverlayServerError, ZenohOutputError) as exc:
+        raise UsageError(str(exc)) from exc
+    print(f"overlay: {overlay.url} (Ctrl-C stops)", flush=True)
+    stop = threading.Event()
+    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        t_end = None if args.duration is None else time.monotonic() + args.duration
+        while not stop.is_set() and (t_end is None or time.monotonic() < t_end):
+            stop.wait(0.2)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        overlay.close()
+    return 0
+
+
+def configure(name: str, p: argparse.ArgumentParser) -> None:
+    """powersvc.cli entry point."""
+    from powersvc.overlay.view import OVERLAY_STALE_AFTER_S
+
+    p.add_argument("--port", type=port_number, default=DEFAULT_PORT, metavar="PORT",
+                   help=f"HTTP port of the page (default {DEFAULT_PORT}; 0: a free one, printed)")
+    p.add_argument("--bind", default=DEFAULT_BIND, metavar="ADDRESS",
+                   help=f"address to serve on (default {DEFAULT_BIND}, this machine only; 0.0.0.0 for a tablet "
+                        "on the network: anyone who reaches it sees the fleet)")
+    p.add_argument("--stale-after-s", type=pos_float, default=OVERLAY_STALE_AFTER_S, metavar="S",
+                   help=f"no record for S seconds and the page says stale itself (default {OVERLAY_STALE_AFTER_S:g}: "
+                        "ten periods of the service's default 2 Hz)")
+    p.add_argument("--duration", type=pos_float, default=None, metavar="S", help="stop after S seconds")
+    add_zenoh_flags(p)
+    p.set_defaults(func=cmd_overlay)
+
+    def one_line_error(message: str):  # bad usage: one clear line on stderr, exit 2
+        import sys
+
+        sys.stderr.write(f"{p.prog}: error: {message} (see {p.prog} --help)\n")
+        sys.exit(2)
+
+    p.error = one_line_error

@@ -1,0 +1,127 @@
+"""The overlay in a real browser: powersim -> `powersvc run` -> `powersvc overlay` -> headless Chromium.
+
+Asserts what a person sees on the page: the vehicle's card, a time left (m:ss) that goes down as the vehicle
+hovers, its 5-95 % band, the warning state of a flight forced short (a tiny pack far from home), and the
+stale state once the simulator stops. Without a browser the test skips on a developer's machine and fails
+in CI (CI=true): `make test` installs Debian's chromium first.
+"""
+from __future__ import annotations
+
+import os
+import re
+import time
+from pathlib import Path
+
+import pytest
+
+from support import network
+from support.overlay_stack import BrowserMissing, browser_available, chromium_page, start_stack, tiny_pack_profile
+
+HERE = Path(__file__).resolve().parent
+#: A displayed duration: m:ss or h:mm:ss (the page's format, docs/overlay.md).
+DURATION = re.compile(r"^(\d+:)?\d{1,2}:\d{2}$")
+WAIT_S = 40.0
+#: Vehicle time (s) by which hover.toml's takeoff to 10 m is over.
+HOVERING_AFTER_T_S = 20.0
+
+
+@pytest.fixture(scope="module")
+def page():
+    try:
+        browser_available()
+    except BrowserMissing as exc:
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(f"CI without a browser: {exc}")
+        pytest.skip(str(exc))
+    with chromium_page() as pg:
+        yield pg
+
+
+def _seconds(text: str) -> float:
+    parts = [int(p) for p in text.replace("\u2212", "-").split(":")]
+    s = 0
+    for p in parts:
+        s = s * 60 + p
+    return float(s)
+
+
+def card_state(page) -> dict | None:
+    """What the first card shows (visible text, and the level attribute the colours follow)."""
+    return page.evaluate("""() => {
+        const c = document.querySelector('.card');
+        if (!c) return null;
+        const t = (r) => { const e = c.querySelector(`[data-role="${r}"]`); return e ? e.innerText.trim() : null; };
+        return {vehicle: c.querySelector('.vid').innerText, level: c.dataset.level, headline: c.dataset.headline,
+                status: t('status'), time_left: t('time-left'), band: t('band'), ret: t('return'),
+                return_state: c.querySelector('[data-role="return"]').dataset.state, alerts: t('alerts'),
+                foot: t('foot'), soc: t('soc'), visible: c.offsetParent !== null,
+                t_s: c.dataset.tS === '' ? null : Number(c.dataset.tS)};
+    }""")
+
+
+def wait_card(page, cond, timeout_s: float = WAIT_S) -> dict:
+    last = [None]
+
+    def check():
+        last[0] = card_state(page)
+        return last[0] is not None and cond(last[0])
+
+    assert network.wait_for(check, timeout_s, 0.25), f"page never showed it; last card: {last[0]}"
+    return last[0]
+
+
+@pytest.fixture()
+def stack_for(tmp_path):
+    stacks = []
+
+    def make(scenario: Path, profile: str = "generic-1500"):
+        st = start_stack(tmp_path, scenario, profile=profile)
+        stacks.append(st)
+        return st
+
+    yield make
+    for st in stacks:
+        st.close()
+
+
+def test_card_time_left_decreases_with_band_then_stale(page, stack_for):
+    st = stack_for(HERE / "hover.toml")
+    assert network.wait_for(lambda: _loads(page, st.url), 20.0, 0.5), st.logs()
+    # past the takeoff (10 m at the simulator's climb rate: well within 20 s), hovering
+    first = wait_card(page, lambda c: (c["t_s"] or 0) > HOVERING_AFTER_T_S and DURATION.match(c["time_left"] or ""))
+    assert first["visible"] and first["vehicle"] == "Vehicle 1"
+    # early in the flight the battery filter may still be learning: said in words, not hidden
+    assert (first["level"], first["status"]) == ("ok", "OK") or (
+        first["level"] == "caution" and first["status"].startswith("NOT CONVERGED")), first
+    # the band: "lo – hi (5–95 %)" around the big number
+    lo, hi = re.match(r"^(\S+) \u2013 (\S+) \(5\u201395 %\)$", first["band"]).groups()
+    assert _seconds(lo) <= _seconds(first["time_left"]) <= _seconds(hi), first
+    # hovering at 5x real time: 6 s on the wall are 30 s of flight; the displayed time left goes down
+    t0 = time.monotonic()
+    later = wait_card(page, lambda c: time.monotonic() - t0 > 6.0 and DURATION.match(c["time_left"] or ""))
+    assert _seconds(later["time_left"]) < _seconds(first["time_left"]), (first, later)
+    # the simulator stops: the card says STALE with the reason, the number struck through (not 0, not gone)
+    st.stop("sim")
+    stale = wait_card(page, lambda c: c["level"] == "stale", timeout_s=20.0)
+    assert stale["status"] == "STALE" and "telemetry stopped" in stale["foot"], stale
+    assert DURATION.match(stale["time_left"]), stale  # the last figure, marked stale, never blanked to 0
+    assert page.evaluate("getComputedStyle(document.querySelector('.big')).textDecorationLine") == "line-through"
+
+
+def test_tiny_pack_far_out_shows_the_warning_state(page, stack_for, tmp_path):
+    profile = tiny_pack_profile(tmp_path)
+    st = stack_for(HERE / "tiny_pack.toml", profile=str(profile))
+    assert network.wait_for(lambda: _loads(page, st.url), 20.0, 0.5), st.logs()
+    warn = wait_card(page, lambda c: c["level"] in ("warning", "danger"), timeout_s=60.0)
+    # what the pilot reads: a return that is at risk or impossible, or a low battery, in words
+    assert warn["status"] != "OK" and re.search(r"RETURN|BATTERY", warn["status"] + " " + warn["ret"]), warn
+    colour = page.evaluate("getComputedStyle(document.querySelector('.card .status')).backgroundColor")
+    assert colour in ("rgb(255, 179, 0)", "rgb(192, 0, 0)"), colour  # the warning amber / danger red
+
+
+def _loads(page, url: str) -> bool:
+    try:
+        page.goto(url, timeout=3000)
+    except Exception:  # noqa: BLE001 - the overlay is still starting: try again (playwright's own error type)
+        return False
+    return page.locator("#connection").get_attribute("data-state") in ("open", "connecting")

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import signal
+import sys
 import threading
 import time
 
@@ -15,11 +16,7 @@ from powersvc.argtypes import pos_float
 from powersvc.cli import UsageError
 from powersvc.cli_service import add_zenoh_flags, zenoh_options_from_args
 
-__all__ = ["DEFAULT_BIND", "DEFAULT_PORT", "Overlay", "cmd_overlay", "configure", "port_number", "start_overlay"]
-
-#: The page's port and address: loopback unless told otherwise (a field laptop's page is for its user).
-DEFAULT_PORT = 8080
-DEFAULT_BIND = "127.0.0.1"
+__all__ = ["cmd_overlay", "configure", "port_number"]
 
 
 def port_number(text: str) -> int:
@@ -32,44 +29,9 @@ def port_number(text: str) -> int:
     return port
 
 
-class Overlay:
-    """The running overlay: the store, the web server and the Zenoh feed; :meth:`close` stops all."""
-
-    def __init__(self, server, feed) -> None:
-        self.server = server
-        self.feed = feed
-
-    @property
-    def url(self) -> str:
-        return self.server.url
-
-    def close(self) -> None:
-        self.feed.close()
-        self.server.close()
-
-
-def start_overlay(options, *, bind: str = DEFAULT_BIND, port: int = DEFAULT_PORT, stale_after_s: float | None = None,
-                  session=None) -> Overlay:
-    """Start the web server, then subscribe (on ``session``, or one opened from the ZenohOptions ``options``).
-    Raises OverlayServerError (port) or ZenohOutputError (session)."""
-    from powersvc.overlay.feed import OverlayFeed
-    from powersvc.overlay.fleet import Fleet
-    from powersvc.overlay.server import OverlayServer
-    from powersvc.overlay.view import OVERLAY_STALE_AFTER_S
-
-    fleet = Fleet(stale_after_s=OVERLAY_STALE_AFTER_S if stale_after_s is None else stale_after_s)
-    server = OverlayServer(fleet, bind, port)
-    server.start()
-    try:
-        feed = OverlayFeed(fleet, server.notify, options=options, session=session)
-    except BaseException:
-        server.close()
-        raise
-    return Overlay(server, feed)
-
-
 def cmd_overlay(args) -> int:
     from powersvc.adapters.zenoh_out import ZenohOutputError
+    from powersvc.overlay.run import start_overlay
     from powersvc.overlay.server import OverlayServerError
 
     opts = zenoh_options_from_args(args)
@@ -93,6 +55,7 @@ def cmd_overlay(args) -> int:
 
 def configure(name: str, p: argparse.ArgumentParser) -> None:
     """powersvc.cli entry point."""
+    from powersvc.overlay.run import DEFAULT_BIND, DEFAULT_PORT
     from powersvc.overlay.view import OVERLAY_STALE_AFTER_S
 
     p.add_argument("--port", type=port_number, default=DEFAULT_PORT, metavar="PORT",
@@ -108,8 +71,6 @@ def configure(name: str, p: argparse.ArgumentParser) -> None:
     p.set_defaults(func=cmd_overlay)
 
     def one_line_error(message: str):  # bad usage: one clear line on stderr, exit 2
-        import sys
-
         sys.stderr.write(f"{p.prog}: error: {message} (see {p.prog} --help)\n")
         sys.exit(2)
 

@@ -507,6 +507,7 @@ class DemoPilot:
 def cmd_demo(args) -> int:
     from powersvc.adapters import zenoh_out as zo
     from powersvc.adapters.mavlink_out import follow_predictions
+    from powersvc.overlay.run import demo_overlay
     from powersvc.config import ServiceConfig, ZenohOptions
     from powersvc.core.profile import load_profile
     from powersvc.service import Service
@@ -539,8 +540,11 @@ def cmd_demo(args) -> int:
     sub = zo.subscribe(sub_session, "powersvc/*/prediction", on_record)
     # the simulator's own BATTERY_STATUS.time_remaining follows the service (closed loop)
     feed = follow_predictions(1, face.set_time_remaining_s, scenario="recent", session=sub_session)
+    overlay = None if args.no_overlay else demo_overlay(sub_session, args.overlay_port)
     print(f"demo: simulator at {args.speedup:g}x real time -> MAVLink udp 127.0.0.1:{udp} -> powersvc -> "
           f"Zenoh {endpoint} (peer, no multicast) -> this subscriber. Ctrl-C stops.", flush=True)
+    if overlay is not None:
+        print(f"demo: the overlay page: {overlay.url}", flush=True)
     stop = threading.Event()
     old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     runner.start()
@@ -559,6 +563,8 @@ def cmd_demo(args) -> int:
         except Exception as exc:  # noqa: BLE001 - the runner's own failure, reported once, then cleanup
             log.error("simulator failed: %s", exc)
         feed.close()
+        if overlay is not None:
+            overlay.close()
         sub.undeclare()
         svc.close()
         sub_session.close()
@@ -578,6 +584,10 @@ def _configure_demo(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate", "--rate-hz", dest="rate_hz", type=pos_float, default=DEMO_RATE_HZ, metavar="HZ",
                    help=f"publish rate, wall clock (default {DEMO_RATE_HZ:g} Hz)")
     p.add_argument("--seed", type=int, default=0, help="simulator seed")
+    p.add_argument("--overlay-port", type=int, default=8080, metavar="PORT",
+                   help="HTTP port of the overlay page on 127.0.0.1 (default 8080; when taken, a free one; the "
+                        "address is printed)")
+    p.add_argument("--no-overlay", action="store_true", help="do not serve the overlay page")
     p.set_defaults(func=cmd_demo)
 
 

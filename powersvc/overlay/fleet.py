@@ -116,6 +116,12 @@ class Fleet:
             if slot is not None:
                 slot.max_rotor_speed_rad_s = speed_rad_s
 
+    def max_rotor_speed(self, vehicle: str) -> float | None:
+        """The profile's rotor top speed the overlay learned for ``vehicle`` (None: not known)."""
+        with self._lock:
+            slot = self._vehicles.get(vehicle)
+            return None if slot is None else slot.max_rotor_speed_rad_s
+
     def vehicles(self) -> list[str]:
         with self._lock:
             return sorted(self._vehicles)

@@ -15,7 +15,8 @@ from pathlib import Path
 import pytest
 
 from support import network
-from support.overlay_stack import BrowserMissing, browser_available, chromium_page, start_stack, tiny_pack_profile
+from powersvc.overlay.headless import BrowserMissing, browser_available, chromium_page
+from support.overlay_stack import start_stack, tiny_pack_profile
 
 HERE = Path(__file__).resolve().parent
 #: A displayed duration: m:ss or h:mm:ss (the page's format, docs/overlay.md).

@@ -79,3 +79,15 @@ def test_busy_port_is_one_line_and_exit_2():
     assert proc.returncode == 2, proc.stderr
     lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and f"127.0.0.1:{port}" in lines[0], proc.stderr
+
+
+def test_demo_prints_the_page_and_survives_a_busy_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen(1)
+        port = s.getsockname()[1]
+        proc = subprocess.run([sys.executable, "-m", "powersvc", "demo", "--duration", "3", "--overlay-port", str(port)],
+                              cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    m = re.search(r"^demo: the overlay page: http://127\.0\.0\.1:(\d+)/$", proc.stdout, re.M)
+    assert m and int(m.group(1)) not in (0, port), proc.stdout[-2000:]

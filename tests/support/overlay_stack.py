@@ -2,37 +2,24 @@
 
 Every process on loopback with ports chosen at run time, Zenoh with multicast scouting off and explicit
 endpoints; :meth:`Stack.close` stops each process it started. The browser is Debian's ``chromium``
-(``/usr/bin/chromium``) driven by Playwright (never ``playwright install``): :func:`chromium_page`.
-Used by tests/overlay and scripts/overlay_screenshots.py.
+(``/usr/bin/chromium``) driven by Playwright: ``powersvc.overlay.headless``. Used by tests/overlay and
+scripts/overlay_screenshots.py.
 """
 from __future__ import annotations
 
-import contextlib
 import os
-import shutil
 import socket
 import subprocess
 import sys
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator
 
 from support import network
 from support.processes import stop_process
 
-__all__ = ["CHROMIUM", "CHROMIUM_FLAGS", "REPO", "BrowserMissing", "Stack", "browser_available", "chromium_page", "start_stack",
-           "tiny_pack_profile"]
+__all__ = ["REPO", "Stack", "start_stack", "tiny_pack_profile"]
 
 REPO = Path(__file__).resolve().parents[2]
-CHROMIUM = "/usr/bin/chromium"
-#: Flags of a quiet, offline headless Chromium (no sandbox: CI runs as root).
-CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                  "--disable-background-networking", "--disable-component-update", "--disable-sync")
-
-
-class BrowserMissing(RuntimeError):
-    """No Chromium at /usr/bin/chromium, or Playwright not installed."""
 
 
 @dataclass
@@ -91,32 +78,3 @@ def start_stack(tmp: Path, scenario: Path, *, profile: str = "generic-1500", spe
         stack.close()
         raise
     return stack
-
-
-def browser_available() -> None:
-    if not Path(CHROMIUM).exists() and shutil.which("chromium") is None:
-        raise BrowserMissing(f"no Chromium at {CHROMIUM}: `make test` installs Debian's chromium package")
-    try:
-        import playwright.sync_api  # noqa: F401
-    except ImportError as exc:
-        raise BrowserMissing("Playwright for Python is not installed (pip install -e '.[test]')") from exc
-
-
-@contextlib.contextmanager
-def chromium_page(width: int = 1100, height: int = 900) -> Iterator:
-    """A Playwright page in a fresh headless Chromium profile (removed afterwards)."""
-    browser_available()
-    from playwright.sync_api import sync_playwright
-
-    profile_dir = tempfile.mkdtemp(prefix="powersvc-chromium-")
-    try:
-        with sync_playwright() as pw:
-            ctx = pw.chromium.launch_persistent_context(
-                profile_dir, executable_path=CHROMIUM, headless=True, args=list(CHROMIUM_FLAGS),
-                viewport={"width": width, "height": height})
-            try:
-                yield ctx.pages[0] if ctx.pages else ctx.new_page()
-            finally:
-                ctx.close()
-    finally:
-        shutil.rmtree(profile_dir, ignore_errors=True)

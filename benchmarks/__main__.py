@@ -4,6 +4,7 @@
     python -m benchmarks --quick            # smoke run: 4 flights started at <= 30 % SoC, short speed runs
     python -m benchmarks --flights 01_hover_new --initial-soc 0.15 --sections accuracy --out /tmp/B.md
     python -m benchmarks --sections foreign --out /tmp/B.md   # the foreign suite alone (benchmarks/foreign)
+    python -m benchmarks --sections overlay --out /tmp/O.md   # the overlay page's update latency (headless Chromium)
 """
 from __future__ import annotations
 
@@ -27,7 +28,7 @@ if str(ROOT) not in sys.path:
 from benchmarks import accuracy as acc  # noqa: E402
 
 log = logging.getLogger("benchmarks")
-SECTIONS = ("foreign", "accuracy", "reallog", "power", "speed")
+SECTIONS = ("foreign", "accuracy", "reallog", "power", "speed", "overlay")
 #: One colour per predictor in every panel.
 COLORS = {"ours_current": "tab:blue", "ours_hover": "tab:orange", "ours_mission": "tab:cyan", "px4": "tab:green",
           "ardupilot": "tab:red", "linear_soc": "tab:purple"}
@@ -373,6 +374,10 @@ def markdown(ctx: dict[str, Any]) -> str:
         L += [""]
         if sp.get("analysis"):
             L += sp["analysis"] + [""]
+    if "overlay" in ctx:
+        from benchmarks import overlay_latency
+
+        L += overlay_latency.markdown_lines(ctx["overlay"])
     L += ["## Reproduce", "", "```", "make bench            # = .venv/bin/python -m benchmarks",
           "python -m benchmarks --quick   # smoke run", "```", "",
           "Flights are cached under `.bench-cache/` keyed by a hash of the scenario file and of the simulator/core "
@@ -566,6 +571,11 @@ def main(argv=None) -> int:
         if cand:
             ctx["speed"] = speed.run(files[cand[0].name].tlog, acc.service_profile(cand[0]), quick=args.quick)
         print("speed: done")
+    if "overlay" in args.sections:
+        from benchmarks import overlay_latency
+
+        ctx["overlay"] = overlay_latency.run(quick=args.quick)
+        print("overlay: done")
     ctx["wall_s"] = time.perf_counter() - t0
     ctx["targets"] = targets(ctx)
     args.out.parent.mkdir(parents=True, exist_ok=True)

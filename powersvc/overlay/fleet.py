@@ -36,6 +36,8 @@ class _Vehicle:
     alive: bool | None = None
     max_rotor_speed_rad_s: float | None = None
     history: deque = field(default_factory=lambda: deque(maxlen=HISTORY_POINTS))
+    #: The view as of the last change (records, liveliness, profile) or the last fresh look.
+    view: VehicleView | None = None
 
 
 @dataclass(frozen=True)
@@ -85,6 +87,7 @@ class Fleet:
                 return None
             if topic == "power":
                 slot.power = record
+                self._view(vehicle, slot)
                 return Ingested(vehicle)
             slot.prediction, slot.received_s = record, self._clock()
             return self._add_point(vehicle, slot)
@@ -108,6 +111,7 @@ class Fleet:
             if slot is None:
                 return False
             slot.alive = alive
+            self._view(vehicle, slot)
             return True
 
     def set_max_rotor_speed(self, vehicle: str, speed_rad_s: float | None) -> None:
@@ -115,6 +119,7 @@ class Fleet:
             slot = self._vehicles.get(vehicle)
             if slot is not None:
                 slot.max_rotor_speed_rad_s = speed_rad_s
+                self._view(vehicle, slot)
 
     def max_rotor_speed(self, vehicle: str) -> float | None:
         """The profile's rotor top speed the overlay learned for ``vehicle`` (None: not known)."""
@@ -127,19 +132,23 @@ class Fleet:
             return sorted(self._vehicles)
 
     def _view(self, vehicle: str, slot: _Vehicle) -> VehicleView:
+        """The view now (and kept as the slot's)."""
         age = None if slot.received_s is None else max(0.0, self._clock() - slot.received_s)
-        return vehicle_view(VehicleInputs(vehicle, slot.prediction, slot.power, age, slot.alive,
-                                          slot.max_rotor_speed_rad_s, self.stale_after_s))
+        slot.view = vehicle_view(VehicleInputs(vehicle, slot.prediction, slot.power, age, slot.alive,
+                                               slot.max_rotor_speed_rad_s, self.stale_after_s))
+        return slot.view
 
     def view(self, vehicle: str) -> VehicleView | None:
+        """The vehicle's view now (its age and the overlay's own staleness as of this call)."""
         with self._lock:
             slot = self._vehicles.get(vehicle)
             return None if slot is None else self._view(vehicle, slot)
 
-    def views(self) -> list[VehicleView]:
-        """Every vehicle's view, worst first."""
+    def views(self, *, fresh: bool = True) -> list[VehicleView]:
+        """Every vehicle's view, worst first: computed now (``fresh``), or as of each vehicle's last change
+        (cheap: what a record changed is pushed at once, ages and silence move with the fresh look once a second)."""
         with self._lock:
-            views = [self._view(v, s) for v, s in self._vehicles.items()]
+            views = [self._view(v, s) if fresh or s.view is None else s.view for v, s in self._vehicles.items()]
         return fleet_order(views)
 
     def history(self, vehicle: str) -> list[HistoryPoint]:

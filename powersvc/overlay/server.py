@@ -43,14 +43,20 @@ class OverlayServerError(RuntimeError):
     """The server could not start (port in use, address not available)."""
 
 
-def view_json(view: Any) -> dict[str, Any]:
-    return dataclasses.asdict(view)
+def view_json(view: Any) -> Any:
+    """A view (or a history point) as JSON types: dataclasses to objects, tuples to lists. Levels are str enums,
+    which ``json`` writes as their value. (``dataclasses.asdict`` does the same with a deep copy, 5x slower.)"""
+    if dataclasses.is_dataclass(view):
+        return {name: view_json(getattr(view, name)) for name in view.__dataclass_fields__}
+    if isinstance(view, (tuple, list)):
+        return [view_json(x) for x in view]
+    return view
 
 
 def fleet_snapshot(fleet: Fleet) -> dict[str, Any]:
     views = fleet.views()
     return {"type": "snapshot", "vehicles": [view_json(v) for v in views],
-            "history": {v.vehicle: [dataclasses.asdict(p) for p in fleet.history(v.vehicle)] for v in views}}
+            "history": {v.vehicle: [view_json(p) for p in fleet.history(v.vehicle)] for v in views}}
 
 
 class OverlayServer:
@@ -69,6 +75,7 @@ class OverlayServer:
         self._points: dict[str, list[dict]] = {}
         self._resets: set[str] = set()
         self._flush_scheduled = False
+        self._json_cache: dict[str, tuple[Any, dict[str, Any]]] = {}
         self._stopped = asyncio.Event()
         self._started = threading.Event()
         self._error: BaseException | None = None
@@ -122,7 +129,7 @@ class OverlayServer:
             self._resets.add(ingested.vehicle)
             self._points[ingested.vehicle] = []
         if ingested.point is not None:
-            self._points.setdefault(ingested.vehicle, []).append(dataclasses.asdict(ingested.point))
+            self._points.setdefault(ingested.vehicle, []).append(view_json(ingested.point))
         if not self._flush_scheduled:
             self._flush_scheduled = True
             self._loop.call_soon(lambda: asyncio.ensure_future(self._flush()))
@@ -131,10 +138,17 @@ class OverlayServer:
         self._flush_scheduled = False
         changed, points, resets = set(self._pending), self._points, self._resets
         self._pending, self._points, self._resets = {}, {}, set()
-        views = self.fleet.views()
-        msg = {"type": "update", "vehicles": [view_json(v) for v in views if all_vehicles or v.vehicle in changed],
+        views = self.fleet.views(fresh=all_vehicles)
+        msg = {"type": "update", "vehicles": [self._json(v) for v in views if all_vehicles or v.vehicle in changed],
                "points": points, "reset": sorted(resets), "order": [v.vehicle for v in views]}
         await self._broadcast(json.dumps(msg))
+
+    def _json(self, view) -> dict[str, Any]:
+        """A view as JSON, converted once per view object (a view is immutable)."""
+        cached = self._json_cache.get(view.vehicle)
+        if cached is None or cached[0] is not view:
+            cached = self._json_cache[view.vehicle] = (view, view_json(view))
+        return cached[1]
 
     async def _broadcast(self, text: str) -> None:
         for ws in list(self._sockets):

@@ -9,7 +9,8 @@
   const connEl = document.getElementById("connection");
   const template = document.getElementById("card-template");
   const cards = new Map();   // vehicle -> {el, chart, data: [t, p50, p05, p95, ideal], maxRotorW}
-  // Render log for diagnostics and the latency benchmark: [vehicle, t_s, rendered unix ms], bounded.
+  // Render log for diagnostics and the latency benchmark: [vehicle, t_s, rendered unix ms, message received
+  // unix ms], bounded.
   const RENDER_LOG_MAX = 5000;
   const renders = [];
   window.powersvcOverlay = { renders: renders, cards: cards };
@@ -83,9 +84,22 @@
     entry.anchor = null;
     entry.data = [[], [], [], [], []];
   }
+  // Charts are redrawn at most every CHART_REDRAW_MS (all dirty ones together): the numbers above them are
+  // written at once, the strip chart does not need every 2 Hz record of 20 vehicles drawn separately.
+  const CHART_REDRAW_MS = 250;
+  const dirtyCharts = new Set();
+  let chartTimer = null;
+  function redrawDirty() {
+    chartTimer = null;
+    for (const entry of dirtyCharts) {
+      if (!entry.chart) makeChart(entry);
+      else entry.chart.setData(entry.data);
+    }
+    dirtyCharts.clear();
+  }
   function redrawChart(entry) {
-    if (!entry.chart) makeChart(entry);
-    else entry.chart.setData(entry.data);
+    dirtyCharts.add(entry);
+    if (chartTimer === null) chartTimer = setTimeout(redrawDirty, CHART_REDRAW_MS);
   }
 
   // ------------------------------------------------------------------------------------- cards
@@ -195,7 +209,7 @@
     const age = v.age_s === null ? "no record yet" : `last record ${v.age_s.toFixed(0)} s ago`;
     role(el, "foot").textContent = `t = ${t} \u00b7 ${age}` + (v.stale_reason ? ` \u00b7 ${v.stale_reason}` : "");
   }
-  function render(v) {
+  function render(v, receivedMs) {
     const entry = card(v.vehicle);
     const el = entry.el;
     el.dataset.level = v.level;
@@ -209,7 +223,7 @@
     const now = Date.now();
     el.dataset.tS = v.t_s === null ? "" : String(v.t_s);
     el.dataset.renderedUnixMs = String(now);
-    renders.push([v.vehicle, v.t_s, now]);
+    renders.push([v.vehicle, v.t_s, now, receivedMs]);
     if (renders.length > RENDER_LOG_MAX) renders.splice(0, renders.length - RENDER_LOG_MAX);
   }
   function reorder(order) {
@@ -220,19 +234,19 @@
   }
 
   // ------------------------------------------------------------------------------------- messages
-  function onSnapshot(msg) {
+  function onSnapshot(msg, rx) {
     for (const v of msg.vehicles) {
       const entry = card(v.vehicle);
       resetPoints(entry);
       addPoints(entry, (msg.history || {})[v.vehicle] || []);
-      render(v);
+      render(v, rx);
       redrawChart(entry);
     }
     reorder(msg.vehicles.map((v) => v.vehicle));
   }
-  function onUpdate(msg) {
+  function onUpdate(msg, rx) {
     for (const vid of msg.reset || []) { const e = cards.get(vid); if (e) resetPoints(e); }
-    for (const v of msg.vehicles) render(v);
+    for (const v of msg.vehicles) render(v, rx);
     for (const [vid, pts] of Object.entries(msg.points || {})) {
       const entry = card(vid);
       addPoints(entry, pts);
@@ -245,9 +259,10 @@
     const ws = new WebSocket(`${proto}//${location.host}/ws`);
     ws.onopen = () => { connEl.dataset.state = "open"; connEl.textContent = "live"; };
     ws.onmessage = (ev) => {
+      const rx = Date.now();
       const msg = JSON.parse(ev.data);
-      if (msg.type === "snapshot") onSnapshot(msg);
-      else if (msg.type === "update") onUpdate(msg);
+      if (msg.type === "snapshot") onSnapshot(msg, rx);
+      else if (msg.type === "update") onUpdate(msg, rx);
     };
     ws.onclose = () => {
       connEl.dataset.state = "closed";

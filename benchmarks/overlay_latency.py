@@ -172,10 +172,12 @@ def run(quick: bool = False) -> dict[str, Any]:
     except BrowserMissing as exc:
         return {"error": str(exc)}
     run_s = QUICK_RUN_S if quick else RUN_S
+    started = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    load = " / ".join(f"{x:.1f}" for x in os.getloadavg())
     rows = [_one(chromium_page, n, run_s) for n in VEHICLE_COUNTS]
     for r in rows:
         log.info("overlay latency: %s", json.dumps(r))
-    return {"rows": rows, "publish_hz": PUBLISH_HZ}
+    return {"rows": rows, "publish_hz": PUBLISH_HZ, "started": started, "load_at_start": load}
 
 
 def markdown_lines(ov: dict[str, Any]) -> list[str]:
@@ -187,7 +189,11 @@ def markdown_lines(ov: dict[str, Any]) -> list[str]:
           "Zenoh peer on loopback TCP) -> WebSocket -> the page in Debian's headless Chromium. Latency = the time the "
           "page's script had written the card (`Date.now()`) - the record's publish time (wall clock of the same "
           "machine), first render of each record; the paint after it is not included. *In the page*: from the WebSocket "
-          "message's arrival to the card written (the strip charts are redrawn apart, at most 4 times a second).", "",
+          "message's arrival to the card written (the strip charts are redrawn apart, at most 4 times a second). "
+          f"Run of {ov.get('started', '?')}, load average at its start {ov.get('load_at_start', '?')} on this "
+          "machine's cores: the overlay needs a few per cent of a core (last column), so on a loaded machine the "
+          "latency is mostly waiting for a CPU at each of the hops (publisher, the overlay's Zenoh and web threads, "
+          "Chromium's processes), more of it the busier the processes are (20 vehicles: 40 records/s).", "",
           "| vehicles | records published | rendered | p50 | p99 | max | of which in the page (p50 / p99) | "
           "overlay process CPU |", "|---|---|---|---|---|---|---|---|"]
     for r in ov["rows"]:

@@ -21,7 +21,10 @@ from support.overlay_stack import start_stack, tiny_pack_profile
 HERE = Path(__file__).resolve().parent
 #: A displayed duration: m:ss or h:mm:ss (the page's format, docs/overlay.md).
 DURATION = re.compile(r"^(\d+:)?\d{1,2}:\d{2}$")
-WAIT_S = 40.0
+#: Generous bounds: a loaded machine (a shared 2-core box, a busy CI runner) starts Python processes slowly; on
+#: an idle one each wait below ends within seconds.
+WAIT_S = 60.0
+PAGE_WAIT_S = 60.0
 #: Vehicle time (s) by which hover.toml's takeoff to 10 m is over.
 HOVERING_AFTER_T_S = 20.0
 
@@ -87,7 +90,7 @@ def stack_for(tmp_path):
 
 def test_card_time_left_decreases_with_band_then_stale(page, stack_for):
     st = stack_for(HERE / "hover.toml")
-    assert network.wait_for(lambda: _loads(page, st.url), 20.0, 0.5), st.logs()
+    assert network.wait_for(lambda: _loads(page, st.url), PAGE_WAIT_S, 0.5), st.logs()
     # past the takeoff (10 m at the simulator's climb rate: well within 20 s), hovering
     first = wait_card(page, lambda c: (c["t_s"] or 0) > HOVERING_AFTER_T_S and DURATION.match(c["time_left"] or ""))
     assert first["visible"] and first["vehicle"] == "Vehicle 1"
@@ -103,7 +106,7 @@ def test_card_time_left_decreases_with_band_then_stale(page, stack_for):
     assert _seconds(later["time_left"]) < _seconds(first["time_left"]), (first, later)
     # the simulator stops: the card says STALE with the reason, the number struck through (not 0, not gone)
     st.stop("sim")
-    stale = wait_card(page, lambda c: c["level"] == "stale", timeout_s=20.0)
+    stale = wait_card(page, lambda c: c["level"] == "stale", timeout_s=WAIT_S)
     assert stale["status"] == "STALE" and "telemetry stopped" in stale["foot"], stale
     assert DURATION.match(stale["time_left"]), stale  # the last figure, marked stale, never blanked to 0
     assert page.evaluate("getComputedStyle(document.querySelector('.big')).textDecorationLine") == "line-through"
@@ -112,8 +115,8 @@ def test_card_time_left_decreases_with_band_then_stale(page, stack_for):
 def test_tiny_pack_far_out_shows_the_warning_state(page, stack_for, tmp_path):
     profile = tiny_pack_profile(tmp_path)
     st = stack_for(HERE / "tiny_pack.toml", profile=str(profile))
-    assert network.wait_for(lambda: _loads(page, st.url), 20.0, 0.5), st.logs()
-    warn = wait_card(page, lambda c: c["level"] in ("warning", "danger"), timeout_s=60.0)
+    assert network.wait_for(lambda: _loads(page, st.url), PAGE_WAIT_S, 0.5), st.logs()
+    warn = wait_card(page, lambda c: c["level"] in ("warning", "danger"), timeout_s=90.0)
     # what the pilot reads: a return that is at risk or impossible, or a low battery, in words
     assert warn["status"] != "OK" and re.search(r"RETURN|BATTERY", warn["status"] + " " + warn["ret"]), warn
     colour = page.evaluate("getComputedStyle(document.querySelector('.card .status')).backgroundColor")

@@ -170,8 +170,12 @@ def _num(x: Any) -> float | None:
     return float(x) if math.isfinite(x) else None
 
 
+#: Key of the reason for every figure of a vehicle that has sent no prediction record yet.
+_NO_RECORD = "*"
+
+
 def _reason(reasons: Mapping[str, str], *paths: str) -> str:
-    for p in paths:
+    for p in (*paths, _NO_RECORD):
         if p in reasons:
             return str(reasons[p])
     return _UNKNOWN
@@ -276,10 +280,9 @@ def _staleness(rec: Mapping[str, Any] | None, inp: VehicleInputs) -> tuple[Level
 
 
 def _status(alerts: list[Alert], stale_level: Level | None, stale_reason: str | None) -> tuple[Level, str]:
+    """A stale (or gone) vehicle is that first: its figures, alerts included, are the last ones known."""
     if stale_level is not None:
-        worst = stale_level if stale_level is Level.GONE or not alerts else min(
-            (stale_level, alerts[0].level), key=lambda lv: lv.rank)
-        return worst, ("GONE" if stale_level is Level.GONE else "STALE") + f": {stale_reason}"
+        return stale_level, ("GONE" if stale_level is Level.GONE else "STALE") + f": {stale_reason}"
     if not alerts:
         return Level.OK, "OK"
     return alerts[0].level, alerts[0].text
@@ -289,11 +292,13 @@ def vehicle_view(inp: VehicleInputs) -> VehicleView:
     """The view of one vehicle (see the module docstring)."""
     rec: Mapping[str, Any] = inp.prediction or {}
     reasons = {str(k): str(v) for k, v in (rec.get("reasons") or {}).items()}
-    if inp.prediction is None:
-        reasons.setdefault("soc", "no prediction record yet")
     flags = set(rec.get("flags") or ())
-    alerts = sorted(_return_alerts(rec, flags) + _battery_alerts(rec, flags) + _quality_alerts(rec, flags),
-                    key=lambda a: a.level.rank)
+    if inp.prediction is None:  # only the liveliness token (or a power record) so far
+        reasons[_NO_RECORD] = "no prediction record yet"
+        alerts = [Alert(Level.CAUTION, "no_record", "WAITING for the first prediction record")]
+    else:
+        alerts = sorted(_return_alerts(rec, flags) + _battery_alerts(rec, flags) + _quality_alerts(rec, flags),
+                        key=lambda a: a.level.rank)
     stale_level, stale_reason = _staleness(inp.prediction, inp)
     level, status_text = _status(alerts, stale_level, stale_reason)
     headline, note = _headline(rec, reasons)

@@ -95,8 +95,17 @@ def test_stale_by_the_service_by_silence_and_gone():
     assert token_gone.level is Level.STALE and "liveliness" in token_gone.stale_reason
     gone = view(record(stale=True, flags=["stale", "gone"], reasons={"gone": "no telemetry for 60 s"}))
     assert gone.level is Level.GONE and "no telemetry for 60 s" in gone.status_text
-    # stale keeps the last figures (marked), it does not blank them
+    # stale keeps the last figures (marked), it does not blank them; a stale danger is stale first
     assert by_service.headline.band.p50 == 600.0
+    stale_danger = view(record(stale=True, flags=["stale", "return_infeasible"]))
+    assert stale_danger.level is Level.STALE and stale_danger.alerts[0].code == "return_infeasible"
+
+
+def test_a_vehicle_without_a_record_yet_is_waiting_not_ok():
+    v = vehicle_view(VehicleInputs("9", None, alive=True))
+    assert v.level is Level.CAUTION and v.status_text.startswith("WAITING")
+    assert v.headline.band.p50 is None and v.headline.band.reason == "no prediction record yet"
+    assert v.soc.reason == "no prediction record yet"
 
 
 def test_saturated_rotor_from_the_flag_and_the_profile_speed():

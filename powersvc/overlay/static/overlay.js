@@ -68,20 +68,25 @@
     };
     entry.chart = new uPlot(opts, entry.data, host);
   }
-  function idealAt(entry, t) {
-    // The ideal countdown from the first point: one second of flight takes one second of time left.
-    const a = entry.anchor;
-    return a ? a.p50 - (t - a.t_s) : null;
-  }
+  // The ideal countdown: one second of flight takes one second of time left, from the first point of the
+  // scenario shown now (the first "keep flying" point once it is known; "this maneuver" before).
+  function idealAt(a, t) { return a ? a.p50 - (t - a.t_s) : null; }
   function addPoints(entry, points) {
     for (const p of points) {
-      if (!entry.anchor) entry.anchor = p;
-      entry.data[0].push(p.t_s); entry.data[1].push(p.p50); entry.data[2].push(p.p05);
-      entry.data[3].push(p.p95); entry.data[4].push(idealAt(entry, p.t_s));
+      if (!entry.anchors[p.scenario]) entry.anchors[p.scenario] = p;
+      const a = entry.anchors[p.scenario];
+      entry.data[0].push(p.t_s); entry.data[1].push(p.p50); entry.data[2].push(p.p05); entry.data[3].push(p.p95);
+      if (a !== entry.anchor) {  // the scenario shown changed: the whole line from its own first point
+        entry.anchor = a;
+        entry.data[4] = entry.data[0].map((t) => (t >= a.t_s ? idealAt(a, t) : null));
+      } else {
+        entry.data[4].push(idealAt(a, p.t_s));
+      }
     }
   }
   function resetPoints(entry) {
     entry.anchor = null;
+    entry.anchors = {};
     entry.data = [[], [], [], [], []];
   }
   // Charts are redrawn at most every CHART_REDRAW_MS (all dirty ones together): the numbers above them are
@@ -110,7 +115,8 @@
       el.dataset.vehicle = vehicle;
       el.querySelector(".vid").textContent = `Vehicle ${vehicle}`;
       fleetEl.appendChild(el);
-      entry = { el: el, chart: null, data: [[], [], [], [], []], anchor: null, maxRotorW: 1, maxPowerW: 1 };
+      entry = { el: el, chart: null, data: [[], [], [], [], []], anchor: null, anchors: {}, maxRotorW: 1,
+                maxPowerW: 1 };
       cards.set(vehicle, entry);
       emptyEl.hidden = true;
     }

@@ -29,7 +29,7 @@ from .units import STANDARD_GRAVITY_M_S2, kv_rpm_per_v_to_ke_v_s_rad
 
 __all__ = [
     "ProfileError", "EffectConfig", "SCHEMA_VERSION", "PROFILE_PACKAGE", "OCV_TABLES_V_PER_CELL",
-    "NOMINAL_V_PER_CELL", "CHEMISTRY_ALIASES", "KELVIN_AT_0_C", "R0_REFERENCE_C", "validate_ocv_curve", "validate_esc_curve", "Rotor", "Airframe", "RotorParams", "MotorParams",
+    "NOMINAL_V_PER_CELL", "CHEMISTRY_ALIASES", "KELVIN_AT_0_C", "R0_REFERENCE_C", "R0_LOW_SOC_SCALE_DEFAULT", "validate_ocv_curve", "validate_esc_curve", "Rotor", "Airframe", "RotorParams", "MotorParams",
     "BatteryParams", "Profile", "layout_rotors", "profile_from_dict", "shipped_profile_names", "load_profile",
 ]
 
@@ -73,6 +73,9 @@ CHEMISTRY_ALIASES = {"lipo": "lipo", "li-po": "lipo", "lipoly": "lipo", "liion":
 KELVIN_AT_0_C = 273.15
 #: Temperature at which ``BatteryParams.r0_ohm`` is given: 25 degC, the datasheet convention (IEC 61960).
 R0_REFERENCE_C = 25.0
+#: SoC over which R0's rise near empty decays (e-folding) when the profile gives none: 0.1, the last tenth
+#: of the charge, where the fuel-gauge resistance tables of powersvc/estimation/prior_cells.toml rise.
+R0_LOW_SOC_SCALE_DEFAULT = 0.1
 
 
 def validate_ocv_curve(soc_points, v_per_cell, *, where: str) -> tuple[tuple[float, ...], tuple[float, ...]]:
@@ -225,7 +228,7 @@ class BatteryParams:
     #: docs/physics.md "Resistance near empty and in the cold"). Gain 0: no rise (today's pack).
     r0_low_soc_gain: float = 0.0
     #: SoC over which the rise near empty decays (e-folding), 0..1.
-    r0_low_soc_scale: float = 0.1
+    r0_low_soc_scale: float = R0_LOW_SOC_SCALE_DEFAULT
     #: Arrhenius activation temperature Ea / R [K] of R0: R0 x exp(k (1/T - 1/T_ref)). 0: no
     #: temperature dependence. ~2260 K doubles R0 from 25 degC to 0 degC (docs/physics.md).
     r0_arrhenius_k: float = 0.0
@@ -519,7 +522,7 @@ def _battery_from(ba: Mapping[str, Any], w: str) -> BatteryParams:
         ocv_soc=curve[0],
         ocv_v_per_cell=curve[1],
         r0_low_soc_gain=_num(ba, "r0_low_soc_gain", w, 0.0, nonneg=True),
-        r0_low_soc_scale=_num(ba, "r0_low_soc_scale", w, 0.1, positive=True),
+        r0_low_soc_scale=_num(ba, "r0_low_soc_scale", w, R0_LOW_SOC_SCALE_DEFAULT, positive=True),
         r0_arrhenius_k=_num(ba, "r0_arrhenius_k", w, 0.0, nonneg=True),
         r0_reference_c=_num(ba, "r0_reference_c", w, R0_REFERENCE_C),
         reserve_soc=_num(ba, "reserve_soc", w, 0.0, nonneg=True),

@@ -31,29 +31,31 @@ __all__ = [
 #: the flight is decided) and near full (the first few percent of a charge fall fast on some cells), every
 #: 0.1 on the plateau.
 OCV_NODES_SOC = (0.0, 0.03, 0.06, 0.10, 0.15, 0.20, 0.30, 0.40, 0.50, 0.60, 0.70, 0.80, 0.90, 0.95, 1.0)
-#: Prior 1-sigma of the local part of the correction at each node, V per cell. The published rest curves of
-#: one chemistry (docs/estimation.md "Learned pack", the curves of benchmarks/foreign/ocv_curves.toml against
-#: the chemistry tables) differ from the table, besides an offset of the whole curve, by up to ~0.05 V on the
-#: plateau and 0.1-0.6 V below 6 % (the knee: 2.5-3.3 V at empty).
-OCV_NODE_SIGMA_V_PER_CELL = (0.30, 0.20, 0.12, 0.08, 0.05, 0.04, 0.04, 0.04, 0.04, 0.04, 0.04, 0.04, 0.04, 0.04, 0.04)
+#: Prior 1-sigma of the local part of the correction at each node, V per cell: derived from published rest
+#: curves that the benchmark does not use (``prior_derivation``, ``prior_cells.toml``: four LiPo, three LiHV,
+#: two Li-ion 18650 cells from fuel-gauge tables and a cell measurement; docs/estimation.md "Where the priors
+#: come from"). Each curve minus its chemistry's table, less its offset and tilt over the plateau; at each
+#: node the 90 % upper confidence bound of the sigma of those rests (``PRIOR_SIGMA_CONFIDENCE``), rounded up
+#: to 10 mV: 0.28 V at empty (the knee: fuel gauges put empty at 3.0-3.3 V), 0.01-0.03 V on the plateau,
+#: 0.06-0.11 V near full (Li-ion cells topping at 4.12-4.18 V).
+OCV_NODE_SIGMA_V_PER_CELL = (0.28, 0.13, 0.08, 0.05, 0.03, 0.03, 0.01, 0.02, 0.02, 0.01, 0.02, 0.03, 0.06, 0.10, 0.11)
 #: Correlation length of the local part, in SoC: curves bend over 10-20 % of SoC.
 OCV_CORRELATION_SOC = 0.1
-#: Prior 1-sigma of an offset of the whole curve, V per cell: a curve measured at a low discharge rate sits
-#: below the rest curve as a whole (Panasonic NCR18650BF: 0.11-0.17 V below the Li-ion table over the
-#: plateau), and a voltage divider's offset (+-0.1 V on a pack) adds to it.
-OCV_OFFSET_SIGMA_V_PER_CELL = 0.06
+#: Prior 1-sigma of an offset of the whole curve, V per cell (``prior_derivation``: the held-out curves' plateau
+#: offsets from their tables, -0.03..+0.14 V, root mean square 0.055 V, its 90 % upper bound, up to 10 mV).
+OCV_OFFSET_SIGMA_V_PER_CELL = 0.09
 #: Prior 1-sigma of a tilt of the whole curve about full charge, relative to the base curve's mean slope between
-#: 20 and 70 % SoC (its plateau): the plateau slopes of published curves of one chemistry differ by ~20 % (LG M50
-#: 21700 0.95 V/unit against the Li-ion table's 0.78; LiPo Chen 2006 0.33 and AN4189 0.39 against the LiPo
-#: table's 0.40; benchmarks/foreign/ocv_curves.toml). A steeper curve and a smaller pack look alike on the
-#: plateau, so this sets how much the plateau says about the capacity; the knee near empty, which no smooth
-#: correction makes, says more.
+#: 20 and 70 % SoC (its plateau): the held-out curves' relative plateau slopes against their tables (-7 % ..
+#: +29 %, root mean square 13 %; its 90 % upper bound, up to 0.05; ``prior_derivation``). A steeper curve and a
+#: smaller pack look alike on the plateau, so this sets how much the plateau says about the capacity; the knee
+#: near empty, which no smooth correction makes, says more.
 OCV_TILT_REL_SIGMA = 0.2
 #: The plateau over which the base curve's mean slope is taken.
 PLATEAU_SOC = (0.2, 0.7)
 #: Scale of the whole prior when the profile gives the pack's own curve (``ocv_soc``: measured, or learned by
 #: ``powersvc calibrate`` from a log of the pack) rather than its chemistry's table: what is left to learn is
-#: hysteresis and ageing, ~10 mV per cell (Plett 2015 ch. 2.7), a quarter of the plateau's 0.04 V.
+#: hysteresis and ageing, ~10 mV per cell (Plett 2015 ch. 2.7): a quarter of the prior (its offset's 0.09 V
+#: becomes 22 mV, its plateau's 0.01-0.03 V 3-8 mV).
 OWN_CURVE_PRIOR_SCALE = 0.25
 #: Spacing of the fine grid added to the learned table (the table is exact anyway; the grid keeps it
 #: readable for a ground station and the calibrate output).

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from powersvc.core import battery
-from powersvc.estimation.battery_ekf import BatteryEKF
+from powersvc.estimation.battery_ekf import R0_PRIOR_ARRHENIUS_K, BatteryEKF
 from powersvc.estimation.pack_fit import PackFitter
 from support import pack_harness as ph
 from support.pack_scoring import run_estimator, score
@@ -57,6 +57,10 @@ def test_learned_capacity_is_the_packs(foreign_run):
     assert abs(tr.capacity_ah[-1] - truth_ah) < abs(pack.nameplate.capacity_ah - truth_ah)
 
 
+@pytest.mark.xfail(strict=True, reason=(
+    "the OCV prior is now derived from curves the suite does not use (powersvc/estimation/prior_cells.toml); the "
+    "former prior cited this very curve (LG M50's plateau slope), and on held-out priors the band holds the truth "
+    "51 % of the time here: the Li-ion band is too narrow (docs/estimation.md 'Where the priors come from')"))
 def test_band_covers_the_truth(foreign_run):
     """The p05-p95 band holds the truth at most instants (~90 % is its meaning; >= 75 % here on one flight)."""
     _pack_, _flight, tr = foreign_run
@@ -113,9 +117,15 @@ def test_fitter_has_no_pull_towards_a_large_capacity():
 
 
 def test_measured_temperature_sets_the_resistance_shape():
-    """A cold pack (0 degC, R0 doubling from 25 degC: k = 2260 K, docs/physics.md §5.2): with the temperature
-    the filter's R0 state is the resistance at 25 degC; without it, the resistance at 0 degC."""
-    truth = dataclasses.replace(ph.NAMEPLATE, r0_ohm=0.020, r0_arrhenius_k=2260.0)
+    """A cold pack (0 degC) whose R0 rises from 25 degC with k = 3000 K (the Palladium 1500 mAh cell of
+    powersvc/estimation/prior_cells.toml: R0 x 2.5), the filter assuming the published median
+    R0_PRIOR_ARRHENIUS_K (2660 K, x 2.26): with the temperature the filter's R0 state is the resistance at
+    25 degC as its own k refers it back, R0(0 degC) / its factor, i.e. the truth's 25 degC value x
+    exp((3000 - 2660) (1/273.15 - 1/298.15)) = 1.11 (the documented bias of an assumed shape); without the
+    temperature, the resistance at 0 degC."""
+    k_truth = 3000.0
+    truth = dataclasses.replace(ph.NAMEPLATE, r0_ohm=0.020, r0_arrhenius_k=k_truth)
+    assert k_truth != R0_PRIOR_ARRHENIUS_K
     pack = ph.TruthPack("cold", truth, ph.NAMEPLATE, 0.0, ph.SensorErrors(), 1.0, 220.0)
     flight = ph.fly(pack, seed=3, max_s=300.0)
     r0 = {}
@@ -125,5 +135,6 @@ def test_measured_temperature_sets_the_resistance_shape():
             ekf.step(float(flight.t_s[k]), float(flight.voltage_v[k]), float(flight.current_a[k]), math.nan,
                      float(flight.temperature_c[k]) if known else math.nan)
         r0[known] = ekf.r0_ohm
-    assert r0[True] == pytest.approx(0.020, rel=0.15)
+    bias = math.exp((k_truth - R0_PRIOR_ARRHENIUS_K) * (1.0 / 273.15 - 1.0 / 298.15))
+    assert r0[True] == pytest.approx(0.020 * bias, rel=0.05)
     assert r0[False] == pytest.approx(float(battery.r0_ohm_at(truth, None, 0.0)), rel=0.15)

@@ -36,6 +36,9 @@ from scipy.signal import lfilter
 from ..core import battery as bat
 from ..core.profile import BatteryParams, Profile
 from ..core.units import S_PER_H
+from ..core.profile import KELVIN_AT_0_C
+from ..core.profile_new import RC_TIME_CONSTANT_S
+from ..estimation.battery_ekf import R0_PUBLISHED_ARRHENIUS_K, R0_PUBLISHED_LOW_SOC_GAIN, r0_shape_params
 from ..estimation.ocv_learning import hat_matrix
 from ..samples import TelemetrySample
 
@@ -47,11 +50,12 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 #: Largest charge fraction below the lowest rest voltage reached that the profile's curve may supply:
-#: 0.15 = the log reached SoC 0.15 by that curve. Published rest curves of one chemistry differ by
-#: up to ~0.03-0.07 in SoC at a given voltage below 15 % (docs/discrepancy.md "The pack's curve": the
-#: curves of benchmarks/foreign against the chemistry tables), so the usable charge is then known to
-#: ~5 %.
-MAX_UNSEEN_SOC = 0.15
+#: 0.2 = the log reached SoC 0.2 by that curve. Derived from published curves the benchmark does not use
+#: (``powersvc.estimation.prior_derivation.derive_max_unseen_soc``: the usable charge read through the
+#: chemistry's table instead of the cell's own curve is off by 3-5 % (root mean square over the held-out
+#: curves) up to SoC 0.25 and 8.7 % at 0.3; the largest 0.05 step within the 5 % tolerance,
+#: ``CALIBRATE_CAPACITY_REL_TOLERANCE``; docs/discrepancy.md "The pack's curve").
+MAX_UNSEEN_SOC = 0.2
 #: OCV nodes: one every this fraction of the charge drawn (41 nodes over the log; at 0.05 the curve's
 #: kinks between nodes leaked into the RC pair of a truth pack: tau 49 s for 36 s, at 0.025 38 s).
 NODE_SPACING = 0.025
@@ -280,10 +284,13 @@ def _solve_linear(base: BatteryParams, data: _Data, soc: np.ndarray, theta: np.n
 
 
 def _fit_shape(base: BatteryParams, data: _Data, soc: np.ndarray, start: _Shape | None) -> _Shape:
-    """The outer least squares over (gain, scale, k, tau); k held at 0 without a temperature to learn it."""
+    """The outer least squares over (gain, scale, k, tau); k held at 0 without a temperature to learn it. Started
+    at the published cells' shape (``battery_ekf.R0_PUBLISHED_*``: a gain > 0, at which the scale has a gradient)
+    and the profile's RC time constant, else the typical pack's (``profile_new.RC_TIME_CONSTANT_S``)."""
     names = ("gain", "scale", "arrhenius_k", "tau_s")
-    x0 = np.array([0.5, base.r0_low_soc_scale, 2000.0 if data.temperature_c is not None else 0.0,
-                   base.rc_r1_ohm * base.rc_c1_f if base.rc_r1_ohm > 0 else 30.0]) if start is None else \
+    x0 = np.array([R0_PUBLISHED_LOW_SOC_GAIN, base.r0_low_soc_scale,
+                   R0_PUBLISHED_ARRHENIUS_K if data.temperature_c is not None else 0.0,
+                   base.rc_r1_ohm * base.rc_c1_f if base.rc_r1_ohm > 0 else RC_TIME_CONSTANT_S]) if start is None else \
         np.array([start.gain, start.scale, start.arrhenius_k, start.tau_s])
     free = [n != "arrhenius_k" or data.temperature_c is not None for n in names]
     lo = np.array([FIT_BOUNDS[n][0] for n in names])
@@ -382,13 +389,32 @@ def learn_pack_curve(profile: Profile, plog: PackLog, *, start_soc: float = 1.0)
     soc = start_soc - data.q_ah / cap_ah
     notes = [] if learn_t else [f"{plog.source}: R0's temperature dependence not learned (the log's temperature "
                                 f"{'is unknown' if not known_t.size else f'spans {float(np.ptp(known_t)):.1f} degC'})"]
+    r0_ref_ohm, k_out = _r0_at_reference(base, shape, known_t, learn_t)
     curve = _curve_table(base, shape, data.nodes_ah, q_low, start_soc, s_low)
     fit = PackCurveFit(
-        ocv_soc=curve[0], ocv_v_per_cell=curve[1], capacity_ah=cap_ah, r0_ohm=shape.r0_ohm, r0_low_soc_gain=shape.gain,
-        r0_low_soc_scale=shape.scale, r0_arrhenius_k=shape.arrhenius_k if learn_t else None,
+        ocv_soc=curve[0], ocv_v_per_cell=curve[1], capacity_ah=cap_ah, r0_ohm=r0_ref_ohm, r0_low_soc_gain=shape.gain,
+        r0_low_soc_scale=shape.scale, r0_arrhenius_k=k_out,
         rc_r1_ohm=shape.r1_ohm, rc_tau_s=shape.tau_s, drawn_ah=drawn, lowest_v_per_cell=v_low, lowest_soc=s_low,
         voltage_rmse_before_v=_voltage_rmse_v(base, data_log, start_soc - data.q_ah / base.capacity_ah, data.temperature_c),
         voltage_rmse_after_v=math.nan, charge_nodes_ah=tuple(data.nodes_ah.tolist()),
         ocv_nodes_v_per_cell=tuple((shape.nodes_v / base.cells_series).tolist()), notes=tuple(notes))
     learned = fit.battery(base)
-    return dataclasses.replace(fit, voltage_rmse_after_v=_voltage_rmse_v(learned, data_log, soc, data.temperature_c))
+    temp_rmse = data.temperature_c if learn_t or not known_t.size else \
+        np.where(np.isfinite(data_log.temperature_c), data_log.temperature_c, float(np.median(known_t)))
+    return dataclasses.replace(fit, voltage_rmse_after_v=_voltage_rmse_v(learned, data_log, soc, temp_rmse))
+
+
+def _r0_at_reference(base: BatteryParams, shape: _Shape, known_t: np.ndarray, learn_t: bool) -> tuple[float, float | None]:
+    """R0 at the reference temperature and the Arrhenius temperature to write. Learned: the fit's. A log with a
+    temperature that spans too little to learn k was fitted at its own temperature (k held at 0): that R0 is
+    referred back to ``r0_reference_c`` with the k the filter assumes (the profile's, else
+    ``R0_PRIOR_ARRHENIUS_K``), at the log's median temperature, and that k is written (so the cold is neither lost
+    nor counted twice). No temperature at all: the fit's R0 as it is, k not learned (None)."""
+    if learn_t:
+        return shape.r0_ohm, shape.arrhenius_k
+    if not known_t.size:
+        return shape.r0_ohm, None
+    k = float(r0_shape_params(base).r0_arrhenius_k)
+    t_log_k = float(np.median(known_t)) + KELVIN_AT_0_C
+    factor = math.exp(k * (1.0 / t_log_k - 1.0 / (base.r0_reference_c + KELVIN_AT_0_C)))
+    return shape.r0_ohm / factor, k

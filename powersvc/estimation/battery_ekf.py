@@ -61,7 +61,7 @@ __all__ = [
     "REJECTION_INFLATION", "VOLTAGE_SIGMA_V_PER_CELL", "CURRENT_SIGMA_A", "CURRENT_SCALE_SIGMA",
     "POWER_REL_SIGMA", "POWER_MIN_MODEL_W", "SOC_RW_PER_SQRT_S", "VRC_RW_V_PER_SQRT_S_PER_CELL",
     "R0_REL_RW_PER_SQRT_S", "Q_REL_RW_PER_SQRT_S", "KP_RW_PER_SQRT_S", "CAPACITY_CONFIGURED_REL_SIGMA",
-    "CAPACITY_UNCONFIGURED_REL_SIGMA", "R0_PRIOR_REL_SIGMA", "R0_PRIOR_LOW_SOC_GAIN", "R0_PRIOR_ARRHENIUS_K", "VRC_PRIOR_SIGMA_V_PER_CELL", "KP_PRIOR",
+    "CAPACITY_UNCONFIGURED_REL_SIGMA", "R0_PRIOR_REL_SIGMA", "R0_PUBLISHED_LOW_SOC_GAIN", "R0_PUBLISHED_ARRHENIUS_K", "R0_PRIOR_LOW_SOC_GAIN", "R0_PRIOR_ARRHENIUS_K", "VRC_PRIOR_SIGMA_V_PER_CELL", "KP_PRIOR",
     "KP_PRIOR_SIGMA", "SOC_REST_SIGMA", "SOC_LOADED_SIGMA", "REST_CURRENT_C", "LOADED_CURRENT_C",
     "PACK_FIT_INTERVAL_S", "CONVERGED_SOC_SIGMA", "CONVERGED_MIN_LOADED_S", "CONVERGED_CAPACITY_REL_SIGMA", "MAX_DT_S", "MAX_GAP_S",
     "TYPICAL_PACK_WH_PER_KG", "TYPICAL_BATTERY_MASS_FRACTION", "Q_MIN_REL", "EIG_FLOOR_SCALED",
@@ -124,11 +124,22 @@ KP_RW_PER_SQRT_S = 2e-3
 CAPACITY_CONFIGURED_REL_SIGMA = 0.20
 CAPACITY_UNCONFIGURED_REL_SIGMA = 0.5  # see capacity_prior
 R0_PRIOR_REL_SIGMA = 0.5
-#: Shape of R0(SoC, T) assumed for a profile that gives none (docs/physics.md §5.2): no rise near empty (g = 0: a
-#: prior rise made predictions early on packs without one; the rise is left to a future filter state), and the
-#: Arrhenius temperature that doubles R0 from 25 to 0 degC (k = 2260 K, the same section).
+#: Shape of R0(SoC, T) of published cells that the benchmark does not use (``prior_derivation``,
+#: ``prior_cells.toml``: the Qualcomm MSM rbatt_sf tables of a Palladium 1500 mAh and a QRD 4.2 V 1300 mAh
+#: cell; docs/estimation.md "Where the priors come from"), the median of the two:
+#: - the rise near empty, R0 (1 + g exp(-SoC / 0.1)), fitted at room temperature down to SoC 0.05
+#:   (PX4's BAT_EMERGEN_THR): g = 0.10 and 0.35, so 0.25 (1.15 x at 5 %, 1.09 x at 10 %);
+#: - the Arrhenius temperature k from R0 at 0 degC over 20/25 degC on the plateau: 3000 K and 2320 K, so
+#:   2660 K (R0 x 2.3 from 25 to 0 degC).
+R0_PUBLISHED_LOW_SOC_GAIN = 0.25
+R0_PUBLISHED_ARRHENIUS_K = 2660.0
+#: What the filter assumes for a coefficient the profile does not give (``r0_shape_params``). The cold: the
+#: published k. The rise near empty: none while it is not a learned state. A fixed rise biases R0 on a pack
+#: without one, and through the flat plateau the SoC (the published 0.25 on a pack with none: remaining
+#: charge 13 % off at half charge, tests/estimation/test_aged_pack_capacity.py; 0.25 is the prior mean for
+#: a learned rise).
 R0_PRIOR_LOW_SOC_GAIN = 0.0
-R0_PRIOR_ARRHENIUS_K = 2260.0
+R0_PRIOR_ARRHENIUS_K = R0_PUBLISHED_ARRHENIUS_K
 VRC_PRIOR_SIGMA_V_PER_CELL = 0.02
 KP_PRIOR = 1.0
 KP_PRIOR_SIGMA = 0.25
@@ -168,12 +179,15 @@ EIG_FLOOR_SCALED = 1e-12
 
 
 def r0_shape_params(params: BatteryParams) -> BatteryParams:
-    """``params`` with the shape of R0(SoC, T) the filter assumes: the profile's coefficients, or, where the
-    profile gives none (gain and activation temperature both 0, the defaults), the typical pack's:
-    ``R0_PRIOR_LOW_SOC_GAIN`` and ``R0_PRIOR_ARRHENIUS_K``."""
-    if params.r0_low_soc_gain != 0.0 or params.r0_arrhenius_k != 0.0:
+    """``params`` with the shape of R0(SoC, T) the filter assumes: each coefficient the profile gives, and for
+    each it leaves at 0 (the default: not given) the typical pack's, ``R0_PRIOR_LOW_SOC_GAIN`` for the rise near
+    empty, ``R0_PRIOR_ARRHENIUS_K`` for the cold, each on its own (a profile that gives a rise but no
+    temperature dependence still gets the cold's)."""
+    gain = params.r0_low_soc_gain if params.r0_low_soc_gain != 0.0 else R0_PRIOR_LOW_SOC_GAIN
+    k = params.r0_arrhenius_k if params.r0_arrhenius_k != 0.0 else R0_PRIOR_ARRHENIUS_K
+    if gain == params.r0_low_soc_gain and k == params.r0_arrhenius_k:
         return params
-    return dataclasses.replace(params, r0_low_soc_gain=R0_PRIOR_LOW_SOC_GAIN, r0_arrhenius_k=R0_PRIOR_ARRHENIUS_K)
+    return dataclasses.replace(params, r0_low_soc_gain=gain, r0_arrhenius_k=k)
 
 
 def capacity_prior(params: BatteryParams, *, capacity_configured: bool, mass_kg: float | None = None,
@@ -310,6 +324,15 @@ class BatteryEKF:
         """Take a learned OCV curve (per cell) as the measurement model's from now on."""
         self.params = dataclasses.replace(self.params, ocv_soc=ocv_soc, ocv_v_per_cell=ocv_v_per_cell)
         self._ocv_grid = np.maximum.accumulate(np.asarray(battery.ocv_v(self.params, self._soc_grid), dtype=float))
+
+    @property
+    def learned_curve(self) -> tuple[tuple[float, ...], tuple[float, ...]] | None:
+        """The OCV curve (per cell) the measurement model runs on when it is not the profile's (a taken fit's or
+        a restored one), else None: what a saved pack state keeps (``pack_state``)."""
+        p, q = self.params, self._profile_params
+        if p.ocv_soc == q.ocv_soc and p.ocv_v_per_cell == q.ocv_v_per_cell:
+            return None
+        return p.ocv_soc, p.ocv_v_per_cell
 
     def take_pack_fit(self, soc: float, capacity_ah: float, cov_soc_q: np.ndarray) -> None:
         """Take the pack fitter's SoC and capacity (mean, 2x2 covariance) as the filter's: their cross-covariances

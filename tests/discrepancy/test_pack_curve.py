@@ -158,3 +158,22 @@ def test_a_start_soc_that_leaves_too_little_span_is_refused():
     plog = truth_discharge(truth_pack(prof, AN4189_LIPO), end_soc=0.06, plan=PLAN, seed=10)
     with pytest.raises(ValueError, match="spans too little"):
         learn_pack_curve(prof, plog, start_soc=0.3)
+
+
+def test_a_steady_cold_log_keeps_r0s_cold_rise_once():
+    """A log at a steady 2 degC (span < MIN_TEMPERATURE_SPAN_C: k not learnable) is fitted at its own
+    temperature; the written pack refers that R0 back to 25 degC with the k the filter assumes
+    (R0_PRIOR_ARRHENIUS_K for a nameplate without one) and carries that k, so R0 at 2 degC is the truth's
+    again (its rise neither lost nor counted twice) and the 25 degC value is below it by that factor."""
+    from powersvc.estimation.battery_ekf import R0_PRIOR_ARRHENIUS_K
+    prof = nameplate("lipo")
+    assert prof.battery.r0_arrhenius_k == 0.0
+    truth = truth_pack(prof, AN4189_LIPO)
+    plog = truth_discharge(truth, end_soc=0.06, plan=PLAN, seed=9, temp_start_c=2.0, temp_end_c=2.0)
+    fit = learn_pack_curve(prof, plog)
+    assert fit.r0_arrhenius_k == R0_PRIOR_ARRHENIUS_K
+    b = fit.battery(prof.battery)
+    r0_cold = float(bat.r0_ohm_at(b, 0.5, 2.0))
+    assert r0_cold == pytest.approx(float(bat.r0_ohm_at(truth, 0.5, 2.0)), rel=0.12)
+    factor = np.exp(R0_PRIOR_ARRHENIUS_K * (1.0 / 275.15 - 1.0 / 298.15))
+    assert fit.r0_ohm == pytest.approx(r0_cold / factor, rel=0.02)

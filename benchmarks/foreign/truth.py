@@ -26,7 +26,9 @@ __all__ = [
 ]
 
 #: The throttle (rotor speed / maximum speed, docs/physics.md) at which the draws' low-load ESC/motor
-#: efficiency is given (draws.py); the efficiency is linear from there to full throttle.
+#: efficiency is given (draws.py); the efficiency is linear from there to full throttle. 0.2: the lowest
+#: throttle a multirotor flies at, just above ArduPilot's MOT_SPIN_MIN default 0.15 (the minimum in-flight
+#: output; AP_MotorsMulticopter parameters), below hover (MOT_THST_HOVER default 0.35).
 ESC_LOW_THROTTLE = 0.2
 #: Pack mass from its energy: LiPo / Li-ion drone packs hold 150-250 Wh/kg (e.g. Tattu, Molicel P42A pack
 #: datasheets); 180 Wh/kg.
@@ -91,15 +93,16 @@ def nameplate_profile(af: Airframe):
 
 def r0_shape(pk: PackDraw) -> dict[str, float]:
     """The draws' R0 ratios as the coefficients of powersvc.core.battery.r0_ohm_at (the one formula):
-    R0(0.05)/R0(0.5) = r0_low_soc_factor at the default scale, R0(0 C)/R0(25 C) = r0_cold_factor_0c."""
-    from powersvc.core.profile import BatteryParams, KELVIN_AT_0_C, R0_REFERENCE_C
+    R0(0.05)/R0(0.5) = r0_low_soc_factor at the default scale (``R0_LOW_SOC_SCALE_DEFAULT``, passed on
+    explicitly), R0(0 C)/R0(25 C) = r0_cold_factor_0c."""
+    from powersvc.core.profile import KELVIN_AT_0_C, R0_LOW_SOC_SCALE_DEFAULT, R0_REFERENCE_C
 
-    scale = BatteryParams.__dataclass_fields__["r0_low_soc_scale"].default
+    scale = R0_LOW_SOC_SCALE_DEFAULT
     a, b = math.exp(-R0_LOW_SOC_AT / scale), math.exp(-R0_MID_SOC / scale)
     f = pk.r0_low_soc_factor
     gain = (f - 1.0) / (a - f * b)
     inv = 1.0 / KELVIN_AT_0_C - 1.0 / (R0_REFERENCE_C + KELVIN_AT_0_C)
-    return {"r0_low_soc_gain": gain, "r0_arrhenius_k": math.log(pk.r0_cold_factor_0c) / inv}
+    return {"r0_low_soc_gain": gain, "r0_low_soc_scale": scale, "r0_arrhenius_k": math.log(pk.r0_cold_factor_0c) / inv}
 
 
 def pack_truth(fd: FlightDraw, nameplate):

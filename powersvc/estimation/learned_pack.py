@@ -84,8 +84,8 @@ def learned_pack(ekf: BatteryEKF, power_w: float) -> LearnedPack:
     x, P = ekf.x, ekf.P
     s_end = end_soc(ekf, power_w)
     # The reserves (critical SoC, Ah, Wh) as a SoC: where one lies above the voltage cutoff's SoC it ends the
-    # flight, and the curve does not decide the end.
-    reserve_soc = max(ekf.params.reserve_soc, ekf.params.reserve_ah / max(float(x[Q]), 1e-9),
+    # flight, and the curve does not decide the end. (Q > 0: the filter clamps it to Q_MIN_REL of its prior.)
+    reserve_soc = max(ekf.params.reserve_soc, ekf.params.reserve_ah / float(x[Q]),
                       float(soc_at_energy_left(ekf.params, ekf.params.reserve_wh, float(x[Q])))
                       if ekf.params.reserve_wh > 0 else 0.0)
     if math.isfinite(s_end) and s_end > reserve_soc:

@@ -39,7 +39,7 @@ EXACT_CURVE_PRIOR_SCALE = 0.05
 __all__ = [
     "EXACT_CURVE_PRIOR_SCALE", "BIN_CAPACITY_FRACTION", "POINT_MODEL_SIGMA_V_PER_CELL", "POINT_NOISE_SIGMA_V_PER_CELL", "MIN_FIT_BINS",
     "CAPACITY_GRID_REL", "SOC0_GRID_SIGMAS", "SOC0_GRID_MAX_HALF_WIDTH", "SOC0_GRID_POINTS", "FINE_GRID_POINTS",
-    "FINE_GRID_HALF_STEPS", "FINE_GRID_MIN_WEIGHT", "PackFit", "PackFitter",
+    "FINE_GRID_HALF_STEPS", "FINE_GRID_MIN_WEIGHT", "SOC0_SIGMA_FLOOR", "PackFit", "PackFitter",
 ]
 
 #: Width of a charge bin, relative to the prior capacity: 2 % (50 bins over a full discharge).
@@ -64,7 +64,12 @@ SOC0_GRID_POINTS = 15
 #: (narrower than the coarse grid: a SoC_0 step of 0.03 is 10 mV on the LiPo plateau, as much as hysteresis).
 FINE_GRID_POINTS = 13
 FINE_GRID_HALF_STEPS = 1.5
+#: 0.3: the coarse posterior is then concentrated (a spread one puts at most 1/15 on a point along SoC_0 and
+#: less along Q; a third means a peak a step wide at most), so the fine grid around it is where the mass is.
 FINE_GRID_MIN_WEIGHT = 0.3
+#: Floor of the SoC_0 prior sigma: the filter's SoC sigma can collapse to ~0 on a long rest; 1e-3 (0.1 % of
+#: SoC, ~0.4 mV on the LiPo plateau, far below hysteresis) keeps the grid's width and its Gaussian finite.
+SOC0_SIGMA_FLOOR = 1e-3
 
 
 @dataclass(frozen=True)
@@ -89,7 +94,7 @@ class PackFitter:
 
     def __init__(self, params: BatteryParams, *, soc0: float, soc0_sigma: float, q0_ah: float, q0_sigma_ah: float):
         self.curve = OcvCorrection.for_params(params)
-        self.soc0, self.soc0_sigma = float(soc0), max(float(soc0_sigma), 1e-3)
+        self.soc0, self.soc0_sigma = float(soc0), max(float(soc0_sigma), SOC0_SIGMA_FLOOR)
         self.q0_ah, self.q0_sigma_ah = float(q0_ah), float(q0_sigma_ah)
         self.bin_ah = BIN_CAPACITY_FRACTION * self.q0_ah
         self._sum_c: dict[int, float] = {}

@@ -780,6 +780,8 @@ class VehicleEngine:
             why = "no current to check the voltage against"
         else:
             self.ekf.import_state(c.x, c.P, t_s=t - gap, last_current_a=c.last_current_a, loaded_s=c.loaded_s)
+            if c.ocv_soc:  # the state's SoC is on the pack's learned curve: the voltage is checked on it too
+                self.ekf.set_curve(c.ocv_soc, c.ocv_v_per_cell)
             self.ekf.bridge_gap(t, i_gap)
             if self._voltage_continuous(v, i):
                 self.pack_restore = ps.RestoreKind.FULL
@@ -823,8 +825,10 @@ class VehicleEngine:
             return None  # nothing learned yet, or a numerical failure that must not outlive a restart
         s = self._last
         b = self.profile.battery
+        curve = self.ekf.learned_curve or ((), ())
         return ps.PackState(vehicle=self.vehicle, profile=self.profile.name, cells_series=b.cells_series,
                             chemistry=b.chemistry, nominal_capacity_ah=b.capacity_ah,
                             battery_serial=self._battery_serial, saved_unix_s=float(unix_s), t_s=e["t_s"],
                             vehicle_t_s=self._battery_vehicle_t, consumed_ah=float(s.consumed_ah) if s is not None else math.nan,
-                            last_current_a=e["last_current_a"], loaded_s=e["loaded_s"], x=e["x"], P=e["P"])
+                            last_current_a=e["last_current_a"], loaded_s=e["loaded_s"], x=e["x"], P=e["P"],
+                            ocv_soc=curve[0], ocv_v_per_cell=curve[1])

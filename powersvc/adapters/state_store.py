@@ -2,7 +2,7 @@
 
 File names: ``pack-<vehicle>.json`` for a pack without a serial number, ``pack-<vehicle>-sn-<serial>.json``
 for one with (characters outside ``[A-Za-z0-9._-]`` hex-encoded). The content is the
-``powersvc/pack_state/v1`` record itself (``PackState.to_json()``), the same JSON as on Zenoh.
+``powersvc/pack_state/v2`` record itself (``PackState.to_json()``), the same JSON as on Zenoh.
 
 Writes are atomic and survive power loss mid-write: the record goes to a temporary file in the same
 directory, is flushed and ``fsync``-ed, ``os.replace``-d over the old file (atomic on POSIX), and the

@@ -7,7 +7,7 @@ Key expressions, for vehicle ``<v>`` (MAVLink system id, or a log's name):
 * ``powersvc/<v>/power`` - measured and model power, per rotor (``powersvc/power/v1``), same;
 * ``powersvc/<v>/state`` - filter state and uncertainty (``powersvc/state/v1``), same, and a queryable
   answering ``get`` with the latest state;
-* ``powersvc/<v>/pack_state`` - the learned pack state (``powersvc/pack_state/v1``), same, published at
+* ``powersvc/<v>/pack_state`` - the learned pack state (``powersvc/pack_state/v2``), same, published at
   each save of it (docs/service.md "Pack state across restarts"); a standby instance subscribes to it
   (:class:`PackStateFeed`);
 * ``powersvc/<v>/profile`` - queryable answering with the vehicle profile (``powersvc/profile/v1``);

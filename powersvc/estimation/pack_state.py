@@ -7,8 +7,10 @@ the telemetry (docs/service.md, "Pack state across restarts").
 
 What the battery filter learns is its state vector and covariance (``battery_ekf.STATE_NAMES``):
 SoC, the RC polarisation voltage V_rc, the ohmic resistance R0, the capacity Q and the power-model
-correction k_p. The filter has no OCV correction state (the OCV table is the profile's), so there is
-none to keep.
+correction k_p; and the pack's own OCV curve once the pack fitter has taken one (``ocv_soc`` /
+``ocv_v_per_cell``, per cell; empty while the filter runs on the profile's curve). Schema
+``powersvc/pack_state/v2`` adds the curve; a ``v1`` record (no curve) still loads, as one on the
+profile's curve.
 
 Restore policy (``RestoreKind``), decided in the engine at the vehicle's first plausible voltage:
 
@@ -18,7 +20,8 @@ Restore policy (``RestoreKind``), decided in the engine at the vehicle's first p
 * ``prior``: otherwise (older state, or a voltage that does not fit: a new or recharged pack) the SoC
   comes from the new voltage as on a first start, and only what belongs to what is known to be the same
   thing comes back, as a prior with a floored sigma: k_p (the airframe's, not the pack's) whenever the
-  vehicle and profile match, capacity and R0 only when the battery serial matches.
+  vehicle and profile match, capacity and R0 only when the battery serial matches. The learned curve
+  comes back with a ``full`` restore only (its SoC is on that curve).
 * ``none``: a record of another vehicle, profile or pack configuration (cells, chemistry, nominal
   capacity), or of another battery serial with nothing else to take.
 """
@@ -30,15 +33,18 @@ from typing import Any, Iterable, Mapping
 
 import numpy as np
 
+from ..core.profile import ProfileError, validate_ocv_curve
 from .battery_ekf import DIM_X, STATE_NAMES
 
 __all__ = [
-    "PACK_STATE_SCHEMA", "PACK_STATE_MAX_AGE_S", "PRIOR_CAPACITY_REL_SIGMA_FLOOR", "PRIOR_R0_REL_SIGMA_FLOOR",
+    "PACK_STATE_SCHEMA", "PACK_STATE_SCHEMAS_READ", "PACK_STATE_MAX_AGE_S", "PRIOR_CAPACITY_REL_SIGMA_FLOOR", "PRIOR_R0_REL_SIGMA_FLOOR",
     "PRIOR_KP_REL_SIGMA_FLOOR", "NOMINAL_CAPACITY_REL_TOL", "PackStateError", "RestoreKind", "PackState",
     "identity_mismatch", "serials_differ", "serials_match", "newest", "PriorFromState", "prior_from_state",
 ]
 
-PACK_STATE_SCHEMA = "powersvc/pack_state/v1"
+PACK_STATE_SCHEMA = "powersvc/pack_state/v2"
+#: Earlier schemas that still load (fields are only added: v1 has no learned curve).
+PACK_STATE_SCHEMAS_READ = ("powersvc/pack_state/v1", PACK_STATE_SCHEMA)
 
 #: Longest age (s, wall clock) of a saved state restored in full (SoC included). A service restart
 #: (systemd Restart=on-failure, RestartSec=2 in deploy/powersvc.service, ~3 s to import) or a companion
@@ -86,7 +92,7 @@ def _json_num(x: float) -> float | None:
 
 @dataclass(frozen=True)
 class PackState:
-    """One vehicle's learned pack state at one instant (schema ``powersvc/pack_state/v1``)."""
+    """One vehicle's learned pack state at one instant (schema ``powersvc/pack_state/v2``)."""
 
     vehicle: str
     #: Profile name and the pack configuration it describes: a record of another one is not restored.
@@ -110,6 +116,9 @@ class PackState:
     #: State vector (order ``STATE_NAMES``) and its covariance.
     x: tuple[float, ...]
     P: tuple[tuple[float, ...], ...]
+    #: The learned OCV curve the filter ran on (SoC 0..1 ascending, V per cell); empty: the profile's.
+    ocv_soc: tuple[float, ...] = ()
+    ocv_v_per_cell: tuple[float, ...] = ()
 
     # ------------------------------------------------------------------ accessors
     def value(self, name: str) -> float:
@@ -156,6 +165,8 @@ class PackState:
             "x": list(self.x),
             "sigma": [self.sigma(n) for n in STATE_NAMES],
             "covariance": [list(row) for row in self.P],
+            "ocv_soc": list(self.ocv_soc),
+            "ocv_v_per_cell": list(self.ocv_v_per_cell),
         }
 
     @classmethod
@@ -163,8 +174,8 @@ class PackState:
         """Parse and check a record; ``PackStateError`` says what is wrong."""
         if not isinstance(d, Mapping):
             raise PackStateError(f"not a JSON object ({type(d).__name__})")
-        if d.get("schema") != PACK_STATE_SCHEMA:
-            raise PackStateError(f"schema {d.get('schema')!r} is not {PACK_STATE_SCHEMA!r}")
+        if d.get("schema") not in PACK_STATE_SCHEMAS_READ:
+            raise PackStateError(f"schema {d.get('schema')!r} is not one of {list(PACK_STATE_SCHEMAS_READ)!r}")
         for k in ("vehicle", "profile", "chemistry"):
             if not isinstance(d.get(k), str) or not d[k]:
                 raise PackStateError(f"{k}: expected a non-empty string")
@@ -194,10 +205,24 @@ class PackState:
                  consumed_ah=_num_or_nan(d.get("consumed_ah"), "consumed_ah"),
                  last_current_a=_num_or_nan(d.get("last_current_a"), "last_current_a"),
                  loaded_s=_finite(d.get("loaded_s", 0.0), "loaded_s"), x=x,
-                 P=tuple(tuple(float(v) for v in row) for row in P))
+                 P=tuple(tuple(float(v) for v in row) for row in P), **_curve_of(d))
         if not (st.capacity_ah > 0 and st.r0_ohm >= 0 and st.k_p > 0):
             raise PackStateError("capacity, R0 or k_p out of range")
         return st
+
+
+def _curve_of(d: Mapping) -> dict[str, tuple[float, ...]]:
+    """The record's learned curve (absent in v1, empty: the profile's), checked as a profile's curve is."""
+    soc, v = d.get("ocv_soc") or [], d.get("ocv_v_per_cell") or []
+    if not isinstance(soc, list) or not isinstance(v, list):
+        raise PackStateError("ocv_soc / ocv_v_per_cell: expected two lists of numbers")
+    if not soc and not v:
+        return {}
+    try:
+        curve = validate_ocv_curve(soc, v, where="pack_state")
+    except ProfileError as exc:
+        raise PackStateError(str(exc)) from exc
+    return {"ocv_soc": curve[0], "ocv_v_per_cell": curve[1]}
 
 
 # ---------------------------------------------------------------------------------------------

@@ -368,3 +368,48 @@ def test_a_first_sample_on_the_receive_clock_does_not_hide_the_same_boot(flight,
     assert e.pack_restore == RestoreKind.FULL, e.pack_restore_reason
     assert e.t_s == pytest.approx(st.t_s + (flight.samples[CUT + 99].t_s - st.vehicle_t_s))
     assert abs(e.ekf.capacity_ah - st.capacity_ah) < st.sigma("capacity_ah")
+
+
+# ------------------------------------------------------------------ the learned OCV curve across restarts
+def _shifted_table(e, dv: float) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """The profile's curve shifted by ``dv`` per cell: a learned curve close enough to the flown one that the
+    restarted filter's voltage check still holds."""
+    soc, v = e.profile.battery.ocv_curve_v_per_cell
+    return tuple(float(s) for s in soc), tuple(float(x) + dv for x in v)
+
+
+def test_the_learned_curve_is_saved_and_restored_across_a_restart(flight, saved):
+    assert saved[0].ekf.learned_curve is None and saved[1].ocv_soc == ()  # on the profile's curve: nothing kept
+    e_before = new_engine()
+    for s in flight.samples[:CUT]:
+        e_before.update(s)
+    curve = _shifted_table(e_before, 0.004)
+    e_before.ekf.set_curve(*curve)  # as a taken pack fit does
+    st = e_before.export_pack_state(unix_s=1.0e9)
+    assert (st.ocv_soc, st.ocv_v_per_cell) == curve
+    d = json.loads(json.dumps(st.to_json(), allow_nan=False))
+    assert d["schema"] == "powersvc/pack_state/v2" and d["ocv_v_per_cell"] == list(curve[1])
+    back = PackState.from_json(d)
+    assert back == st
+    e = new_engine()
+    assert e.offer_pack_state(back, age_s=5.0)
+    for s in flight.samples[CUT + 20:CUT + 100]:
+        e.update(s)
+    assert e.pack_restore == RestoreKind.FULL, e.pack_restore_reason
+    assert e.ekf.learned_curve == curve
+    assert e.export_pack_state(unix_s=1.0e9 + 10).ocv_v_per_cell == curve[1]
+
+
+def test_a_v1_record_without_a_curve_still_loads(saved):
+    d = json.loads(json.dumps(saved[1].to_json()))
+    d["schema"] = "powersvc/pack_state/v1"
+    del d["ocv_soc"], d["ocv_v_per_cell"]
+    back = PackState.from_json(d)
+    assert back.ocv_soc == () and back.ocv_v_per_cell == () and back.x == saved[1].x
+
+
+def test_a_malformed_curve_is_refused(saved):
+    d = json.loads(json.dumps(saved[1].to_json()))
+    d["ocv_soc"], d["ocv_v_per_cell"] = [0.0, 0.6, 0.5, 1.0], [3.3, 3.7, 3.8, 4.2]
+    with pytest.raises(PackStateError, match="ocv_soc"):
+        PackState.from_json(d)

@@ -219,7 +219,7 @@ def test_kill_mid_flight_restart_standby_takeover_and_new_pack(tmp_path):
         assert wait_for(lambda: any(learned(r) for r in records.of("pack_state"))), err("primary")
         assert wait_for(lambda: (state_a / "pack-1.json").exists())
         for rec in records.of("pack_state"):
-            assert validate_json(rec, schemas["powersvc/pack_state/v1"]) == []
+            assert validate_json(rec, schemas["powersvc/pack_state/v2"]) == []
         # the torn file and the other profile's record were ignored with a warning, the service ran on
         log_primary = (tmp_path / "primary.err").read_text()
         assert "pack state" in log_primary and "ignored" in log_primary and "profile 'f450'" in log_primary

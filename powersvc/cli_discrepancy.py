@@ -81,7 +81,7 @@ def load_flight(path: str, rate_hz: float, profile: Profile | None = None):
         except (OSError, UnicodeDecodeError, ValueError) as exc:
             raise UsageError(f"{path}: {exc}") from exc
     try:
-        src = open_log(path)
+        src = open_log(path, chemistry=profile.battery.chemistry if profile is not None else None)
     except LogError as exc:
         raise UsageError(str(exc)) from exc
     try:

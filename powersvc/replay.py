@@ -323,7 +323,7 @@ class _LogReplay:
         self.outputs, self.zenoh_output = tuple(outputs), zenoh_output
         # Fields neither the engine nor the records read (ESC telemetry: the Zenoh power record does).
         skip = REPLAY_UNREAD_FIELDS | (ESC_FIELDS if zenoh_output is None else frozenset())
-        self.src: LogSource = log_files.open_log(str(path), skip_fields=skip)
+        self.src: LogSource = log_files.open_log(str(path), skip_fields=skip, chemistry=self.profile.battery.chemistry)
         self.summary = ReplaySummary(path=str(path), fmt=type(self.src).__name__)
         self.period_s = 1.0 / options.rate_hz
         self.vehicles: dict[str, VehicleState] = {}

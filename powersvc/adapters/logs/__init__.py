@@ -74,13 +74,15 @@ def _sniff(path: str) -> str:
     return {".tlog": "tlog", ".bin": "dataflash", ".log": "dataflash", ".ulg": "ulog"}.get(ext, "unknown")
 
 
-def open_log(path: str | os.PathLike, *, skip_fields: frozenset[str] | set[str] = frozenset()) -> LogSource:
+def open_log(path: str | os.PathLike, *, skip_fields: frozenset[str] | set[str] = frozenset(),
+             chemistry: str | None = None) -> LogSource:
     """Open a flight log by content (magic bytes), extension as fallback. Raises LogError if unusable.
 
     ``skip_fields``: sample fields the consumer does not read; a .tlog reader then leaves the
     messages that feed only those fields undecoded (``mavlink_decode.ONLY_FIELDS_OF_MSG_ID``; their
     sample values stay unknown, the capabilities still list them as present). The columnar
-    readers read their topics anyway."""
+    readers read their topics anyway. ``chemistry``: the pack's (the profile's), for the columnar readers'
+    current check (``plausibility.check_current_plausibility``: the cell count from its full voltage)."""
     path = os.fspath(path)
     if not os.path.exists(path):
         raise LogAccessError(f"{path}: no such file")
@@ -89,9 +91,9 @@ def open_log(path: str | os.PathLike, *, skip_fields: frozenset[str] | set[str] 
     try:
         kind = _sniff(path)
         if kind == "ulog":
-            src: LogSource = ULogSource(path)
+            src: LogSource = ULogSource(path, chemistry=chemistry)
         elif kind == "dataflash":
-            src = DataFlashSource(path)
+            src = DataFlashSource(path, chemistry=chemistry)
         elif kind == "tlog":
             src = TlogSource(path, skip_fields=frozenset(skip_fields))
         else:

@@ -61,8 +61,10 @@ class ColumnarSource(LogSource):
     record times), ``cols``, ``_lacks`` and ``_notes``, then runs ``check_ranges`` and, with a pack
     capacity, ``check_current_plausibility``."""
 
-    def __init__(self, path: str) -> None:
+    def __init__(self, path: str, *, chemistry: str | None = None) -> None:
         super().__init__(path)
+        #: The pack's chemistry where the caller knows it (the profile's): the current check's cell count.
+        self.chemistry = chemistry
         self.t_s = np.zeros(0)
         self.cols: dict[str, np.ndarray] = {}
         self.vehicle = os.path.splitext(os.path.basename(self.path))[0]
@@ -139,9 +141,10 @@ class ColumnarSource(LogSource):
         """Every field column against its physical range (``plausibility.check_ranges``)."""
         check_ranges(self.cols, self.drops)
 
-    def check_current_plausibility(self, capacity_ah: float) -> None:
+    def check_current_plausibility(self, capacity_ah: float, cells: int | None = None) -> None:
         """Flag a current channel that counts far less charge than the voltage drop demands
         (``plausibility.check_current_plausibility``): its notes and the fields made unknown."""
-        found = check_current_plausibility(self.t_s, self.cols, capacity_ah, self.path)
+        found = check_current_plausibility(self.t_s, self.cols, capacity_ah, self.path, chemistry=self.chemistry,
+                                           cells=cells)
         self._notes.extend(found.notes)
         self._lacks.update(found.lacks)

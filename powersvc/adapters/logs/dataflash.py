@@ -263,8 +263,8 @@ class DataFlashScan:
 class DataFlashSource(ColumnarSource):
     kind = "dataflash"
 
-    def __init__(self, path: str) -> None:
-        super().__init__(path)
+    def __init__(self, path: str, *, chemistry: str | None = None) -> None:
+        super().__init__(path, chemistry=chemistry)
         self._params: dict[str, float] = {}
         self._cmds: list[dict] = []
         self._fmt_info: dict[str, dict[str, tuple[str, float | None]]] = {}

@@ -15,9 +15,11 @@ from powersvc import samples
 from powersvc.adapters.logs.base import BOOL_FIELDS, VECTOR_FIELDS
 from powersvc.core import limits, units
 from powersvc.core.limits import DropCounter
+from powersvc.core.profile import OCV_TABLES_V_PER_CELL
 from powersvc.samples import CLOCK_JUMP_S
 
 __all__ = [
+    "CELL_FULL_MARGIN_V",
     "COUNTED_CHARGE_MIN_FRACTION",
     "CurrentCheck",
     "FIELD_RANGES",
@@ -28,8 +30,10 @@ __all__ = [
     "PERIODIC_MIN_ROWS",
     "REST_RECOVERY_MARGIN_V_PER_CELL",
     "REST_WINDOW_S",
+    "cell_full_v",
     "check_current_plausibility",
     "check_ranges",
+    "ocv_slope_max_v_per_soc",
     "longest_nondecreasing",
     "outside",
     "time_keep_mask",
@@ -156,8 +160,11 @@ def check_ranges(cols: dict[str, np.ndarray], drops: DropCounter) -> None:
 
 
 # --- current plausibility check (DataFlash/ULog with a configured pack capacity) -------------
-#: Fully charged LiPo cell voltage, V (used to count cells from the first rest voltage).
+#: Fully charged LiPo cell voltage, V: the cell count from the highest voltage when the log's chemistry is not
+#: known (a profile's chemistry gives its own full voltage, ``cell_full_v``: LiHV 4.35 V).
 LIPO_CELL_FULL_V = 4.2
+#: Margin over the full cell voltage in that count (a charger's tolerance, ~50 mV per cell).
+CELL_FULL_MARGIN_V = 0.05
 #: Steepest average open-circuit-voltage slope of a LiPo cell over its usable range: 4.2 V full to
 #: 3.0 V empty = 1.2 V per 100 % state of charge. The curve is flatter than that in the middle
 #: (3.7-4.05 V), so dividing a rest-voltage drop by this slope gives a LOWER bound of charge used.
@@ -171,6 +178,24 @@ COUNTED_CHARGE_MIN_FRACTION = 0.5
 HOVER_OUTPUT_RANGE = (0.25, 0.85)
 #: Minimum rest period used to read a rest voltage, s.
 REST_WINDOW_S = 2.0
+
+
+def cell_full_v(chemistry: str | None) -> float:
+    """Full (rest) cell voltage of ``chemistry``: its OCV table's top (LiPo 4.20, LiHV 4.35, Li-ion 4.20 V);
+    unknown chemistry (None): ``LIPO_CELL_FULL_V``."""
+    if chemistry is None:
+        return LIPO_CELL_FULL_V
+    return float(OCV_TABLES_V_PER_CELL[chemistry][1][-1])
+
+
+def ocv_slope_max_v_per_soc(chemistry: str | None) -> float:
+    """The steepest average OCV slope the charge bound divides by: the LiPo bound, or the chemistry's table from
+    full to empty where that is steeper (Li-ion 4.20 to 2.75 V: 1.45 V per unit SoC), so the bound stays a
+    lower bound."""
+    if chemistry is None:
+        return LIPO_OCV_SLOPE_MAX_V_PER_SOC
+    v = OCV_TABLES_V_PER_CELL[chemistry][1]
+    return max(LIPO_OCV_SLOPE_MAX_V_PER_SOC, float(v[-1] - v[0]))
 
 
 @dataclass
@@ -203,14 +228,16 @@ def _hover_summary(V: np.ndarray, I: np.ndarray, mean_out: np.ndarray, in_air: n
 
 
 def check_current_plausibility(t: np.ndarray, cols: dict[str, np.ndarray], capacity_ah: float,
-                               where: str) -> CurrentCheck:
+                               where: str, *, chemistry: str | None = None, cells: int | None = None) -> CurrentCheck:
     """Flag a current channel that counts far less charge than the voltage drop demands.
 
     The rest voltage (low output, on the ground) at the start and at the end of the log gives a
     minimum charge drawn (OCV slope bound, see constants); a current channel that integrates to
     less than COUNTED_CHARGE_MIN_FRACTION of it is uncalibrated: current_a (and the charge and
     energy counted from it) become NaN in ``cols``, with the reason in the result's ``lacks``. Also
-    reports mean current/power at hover-like output. ``where`` names the log in the warning.
+    reports mean current/power at hover-like output. ``where`` names the log in the warning. ``cells``: the
+    cell count where the log gives it (PX4's BAT1_N_CELLS), else counted from the highest voltage and the
+    ``chemistry``'s full cell voltage (None: LiPo's).
     """
     out = CurrentCheck()
     V = cols.get("voltage_v")
@@ -235,13 +262,13 @@ def check_current_plausibility(t: np.ndarray, cols: dict[str, np.ndarray], capac
     tr = t[rest]
     v_start = float(np.median(V[rest][tr <= tr[0] + REST_WINDOW_S]))
     v_end = float(np.median(V[rest][tr >= tr[-1] - REST_WINDOW_S]))
-    n_cells = max(1, int(math.ceil(np.nanmax(V) / (LIPO_CELL_FULL_V + 0.05))))
+    n_cells = cells if cells else max(1, int(math.ceil(np.nanmax(V) / (cell_full_v(chemistry) + CELL_FULL_MARGIN_V))))
     drop_cell = (v_start - v_end) / n_cells - REST_RECOVERY_MARGIN_V_PER_CELL
     if drop_cell <= 0:
         out.notes.append(f"current plausibility: rest voltage drop too small to check "
                          f"({v_start:.2f} -> {v_end:.2f} V)")
         return out
-    min_ah = drop_cell / LIPO_OCV_SLOPE_MAX_V_PER_SOC * capacity_ah
+    min_ah = drop_cell / ocv_slope_max_v_per_soc(chemistry) * capacity_ah
     finite = np.isfinite(I)
     counted_ah = float(np.trapezoid(np.where(finite, I, 0.0), t)) / units.S_PER_H
     figures = (f"rest voltage {v_start:.2f} -> {v_end:.2f} V ({n_cells}S, {1000 * capacity_ah:.0f} mAh pack) "

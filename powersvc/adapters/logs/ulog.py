@@ -89,8 +89,8 @@ def _ulog_resync(data: bytes, start: int, n: int) -> int:
 class ULogSource(ColumnarSource):
     kind = "ulog"
 
-    def __init__(self, path: str) -> None:
-        super().__init__(path)
+    def __init__(self, path: str, *, chemistry: str | None = None) -> None:
+        super().__init__(path, chemistry=chemistry)
         self._ulog = self._parse()
         self.n_messages = sum(len(d.data["timestamp"]) for d in self._ulog.data_list)
         topics: dict[str, Topic] = {}
@@ -232,7 +232,8 @@ class ULogSource(ColumnarSource):
         self._lacks["mission_seq"] = "not mapped from ULog"
         self.check_ranges()
         cap = float(u.initial_parameters.get("BAT1_CAPACITY", -1.0))
-        self.check_current_plausibility(float(units.mah_to_ah(cap)) if cap > 0 else math.nan)
+        cells = int(u.initial_parameters.get("BAT1_N_CELLS", 0) or 0)
+        self.check_current_plausibility(float(units.mah_to_ah(cap)) if cap > 0 else math.nan, cells if cells > 0 else None)
 
     def _merge_battery(self, bat: Topic) -> np.ndarray:
         """Voltage, current, charge, remaining and time remaining from battery_status (time order);

@@ -75,8 +75,9 @@ UNIFORM_DT_RTOL = 1e-6
 #: constant is tens of seconds and R0 shows at every step of the current, which 1 s keeps).
 BIN_S = 1.0
 #: R0's temperature dependence is learned only when the logged temperature spans this much: below
-#: it the Arrhenius factor changes R0 by < 15 % (k = 2260 K, docs/physics.md) and is not separable
-#: from the SoC dependence on one flight.
+#: it the Arrhenius factor changes R0 by < 20 % (k = 2660 K, ``battery_ekf.R0_PRIOR_ARRHENIUS_K``) and is
+#: not separable from the SoC dependence on one flight; such a log's R0 is referred back to 25 degC
+#: with that k (``_r0_at_reference``).
 MIN_TEMPERATURE_SPAN_C = 5.0
 #: SoC spacing of the learned curve written into the profile.
 CURVE_STEP_SOC = 0.025

@@ -85,6 +85,9 @@ class RecentMix:
 
     power_w: float = math.nan
     spread: pred.PowerSpread | None = None
+    #: The mix's sustained peak in model watts, checked against the cutoff (NaN: steady, checked at the mean):
+    #: the measured power's (``MixStats.peak_w``, what pulls the voltage down) over k_p, else the model power's.
+    peak_w: float = math.nan
     #: ``RECENT_MEASURED_FLAG`` when the power is the measured mix's, else None.
     flag: str | None = None
     #: Why there is no ``recent`` (None: there is).
@@ -93,11 +96,13 @@ class RecentMix:
     @classmethod
     def of_windows(cls, model: pred.MixStats, measured: pred.MixStats, k_p: float,
                    min_s: float = pred.RECENT_MIN_S) -> "RecentMix":
-        """The model power's mix once it covers ``min_s`` of flight, else the measured power's."""
+        """The model power's mix once it covers ``min_s`` of flight, else the measured power's; the peak from
+        the measured power's window where it has one."""
+        peak_w = measured.peak_w / k_p if math.isfinite(measured.peak_w) and k_p > 0 else model.peak_w
         if model.span_s >= min_s and math.isfinite(model.mean_w):
-            return cls(model.mean_w, model.spread(), None, None)
+            return cls(model.mean_w, model.spread(), peak_w, None, None)
         if measured.span_s >= min_s and measured.mean_w > 0 and k_p > 0:
-            return cls(measured.mean_w / k_p, measured.spread(measured=True), RECENT_MEASURED_FLAG, None)
+            return cls(measured.mean_w / k_p, measured.spread(measured=True), peak_w, RECENT_MEASURED_FLAG, None)
         span = max(model.span_s, measured.span_s)
         return cls(reason=f"{span:.0f} s of flight in the recent mix, {min_s:.0f} s needed")
 
@@ -163,9 +168,8 @@ def build_scenarios(demand: PowerDemand, where: Whereabouts, plan: pred.MissionP
     reasons: dict[str, str] = {}
     mix = demand.recent
     if mix.reason is None:
-        # The mix's peaks pull the voltage down as the present maneuver's do: the same sustained peak.
-        scenarios.append(pred.Scenario("recent", np.zeros(0), np.zeros(0), mix.power_w, demand.current_peak_w,
-                                       spread=mix.spread))
+        # The mix's own sustained peak (its window's, not the present maneuver's: a dash does not set it).
+        scenarios.append(pred.Scenario("recent", np.zeros(0), np.zeros(0), mix.power_w, mix.peak_w, spread=mix.spread))
     else:
         reasons["recent"] = mix.reason
     if plan is None:

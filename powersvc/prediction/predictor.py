@@ -57,7 +57,7 @@ __all__ = [
     "LEG_ALT_QUANTUM_M", "LEG_CACHE_SIZE", "Waypoint", "MissionPlan", "Legs", "mission_legs", "return_legs",
     "legs_model_power_w", "LegPowerCache", "hover_model_power_w", "quantile_linear", "PowerWindow", "RECENT_WINDOW_S",
     "RECENT_BLOCK_S", "RECENT_MIN_S", "RECENT_CLIMB_SKIP_S", "RECENT_MAX_HOLD_S", "RECENT_LANDED_S",
-    "RECENT_MAX_BLOCK_CORR", "MixStats", "MixWindow", "PowerSpread", "FORECAST_REVERSION_S", "LEVEL_WINDOW_S", "mean_reverting_power_w",
+    "RECENT_MAX_BLOCK_CORR", "RECENT_PEAK_HOLD_S", "RECENT_PEAK_PERCENTILE", "weighted_percentile", "SustainedLevels", "MixStats", "MixWindow", "PowerSpread", "FORECAST_REVERSION_S", "LEVEL_WINDOW_S", "mean_reverting_power_w",
     "Scenario",
     "ScenarioResult", "sigma_offsets", "bands_from_runs", "band_from_runs", "WarmStart", "RunOptions",
     "predict_scenarios",
@@ -96,6 +96,14 @@ RECENT_MAX_HOLD_S = 20.0
 #: Shorter stretches (a fast descent below the hover-power test of a log without a landed state)
 #: continue the mix.
 RECENT_LANDED_S = 10.0
+#: Sustained peak of the recent mix, for the cutoff check of ``recent``: the level of the power averaged over
+#: ``PEAK_SMOOTH_S`` (the autopilot's voltage filter, as for ``current``) that the mix's window exceeds for two of its
+#: blocks (2 x 15 s of 240 s: the 87.5th percentile of its air time). A maneuver flown once for less than two
+#: maneuver cycles (a 20 s dash) interrupts the mix and is not its peak; one the mix repeats, or holds longer, is.
+#: (``current``'s 95th percentile of the last 120 s is its peak for the present maneuver: it would hold a single
+#: dash for two minutes, docs/estimation.md "The recent scenario".)
+RECENT_PEAK_HOLD_S = 2.0 * RECENT_BLOCK_S
+RECENT_PEAK_PERCENTILE = 100.0 * (1.0 - RECENT_PEAK_HOLD_S / RECENT_WINDOW_S)
 #: Largest lag-1 correlation of the block means taken from the data: at 0.8 the 16 blocks of a full
 #: window hold under two independent ones ((1 - 0.8) / (1 + 0.8) x 16), the most the window can say.
 RECENT_MAX_BLOCK_CORR = 0.8
@@ -414,6 +422,9 @@ class MixStats:
     block_sigma_w: float = math.nan
     #: Lag-1 correlation of consecutive block means, in [0, RECENT_MAX_BLOCK_CORR] (0: fewer than 4 blocks).
     block_corr: float = 0.0
+    #: The window's sustained peak (W): ``RECENT_PEAK_PERCENTILE`` of its air time of the power averaged over
+    #: ``PEAK_SMOOTH_S`` (NaN: no complete average yet).
+    peak_w: float = math.nan
 
     def spread(self, *, measured: bool = False) -> "PowerSpread":
         """The relative uncertainty of this mix's mean as a forecast of the power to come: the
@@ -427,6 +438,51 @@ class MixStats:
         return PowerSpread(rel_sigma=window_rel, block_rel_sigma=block_rel, block_s=self.block_s, measured=measured)
 
 
+def weighted_percentile(values: np.ndarray, weights: np.ndarray, q_percent: float) -> float:
+    """The ``q_percent`` percentile of ``values`` each standing for ``weights`` (time): the smallest value at
+    or below which ``q_percent`` of the total weight lies (NaN: no weight)."""
+    total = float(np.sum(weights))
+    if not total > 0:
+        return math.nan
+    order = np.argsort(values, kind="stable")
+    cum = np.cumsum(weights[order])
+    k = int(np.searchsorted(cum, q_percent / 100.0 * total, side="left"))
+    return float(values[order[min(k, len(order) - 1)]])
+
+
+class SustainedLevels:
+    """The power averaged over ``smooth_s`` of air time, kept for the last ``window_s`` of air time: the
+    sustained levels a mix held (what pulls an autopilot's filtered voltage down), for its peak."""
+
+    def __init__(self, window_s: float, smooth_s: float = PEAK_SMOOTH_S):
+        self.window_s, self.smooth_s = float(window_s), float(smooth_s)
+        self.clear()
+
+    def clear(self) -> None:
+        #: Complete averages, oldest first: (mean power W, air time s).
+        self._levels: deque[tuple[float, float]] = deque()
+        self._levels_s = 0.0
+        self._open_ws = self._open_s = 0.0
+
+    def add(self, power_w: float, weight_s: float) -> None:
+        """``power_w`` held for ``weight_s`` of air time (both finite, the weight > 0)."""
+        self._open_ws += power_w * weight_s
+        self._open_s += weight_s
+        if self._open_s >= self.smooth_s:
+            self._levels.append((self._open_ws / self._open_s, self._open_s))
+            self._levels_s += self._open_s
+            self._open_ws = self._open_s = 0.0
+            while self._levels and self._levels_s - self._levels[0][1] >= self.window_s:
+                self._levels_s -= self._levels.popleft()[1]
+
+    def percentile_w(self, q_percent: float) -> float:
+        """The level below which ``q_percent`` of the window's air time lies (NaN: no complete average)."""
+        if not self._levels:
+            return math.nan
+        a = np.array(self._levels, dtype=float)
+        return weighted_percentile(a[:, 0], a[:, 1], q_percent)
+
+
 class MixWindow:
     """Time-weighted mean of a power series over the last ``window_s`` of air time, kept in blocks of
     ``block_s`` (the spread of the block means measures how well the window's mean
@@ -435,7 +491,8 @@ class MixWindow:
     Samples count only while the vehicle carries its weight (``airborne``) and from ``skip_s`` after
     it started to (the takeoff transient); each weighs the time since the sample before it (at most
     ``max_hold_s``). Ground time does not age the window: it holds the last minutes of flight. The
-    oldest block counts with the part of it still inside the window. O(1) per sample."""
+    oldest block counts with the part of it still inside the window. Its sustained peak
+    (``MixStats.peak_w``) is from the same air time (:class:`SustainedLevels`). O(1) per sample."""
 
     def __init__(self, window_s: float = RECENT_WINDOW_S, block_s: float = RECENT_BLOCK_S, *,
                  skip_s: float = RECENT_CLIMB_SKIP_S, max_hold_s: float = RECENT_MAX_HOLD_S,
@@ -454,6 +511,7 @@ class MixWindow:
         self._t_prev = math.nan
         self._segment_start_s = math.nan
         self._not_carrying_since_s = math.nan
+        self._levels = SustainedLevels(self.window_s)
 
     def add(self, t_s: float, power_w: float, airborne: bool) -> None:
         dt = t_s - self._t_prev if math.isfinite(self._t_prev) else 0.0
@@ -470,6 +528,7 @@ class MixWindow:
             return
         self._open_ws += power_w * w
         self._open_s += w
+        self._levels.add(power_w, w)
         if self._open_s >= self.block_s:
             self._blocks.append((self._open_ws, self._open_s))
             self._blocks_s += self._open_s
@@ -499,7 +558,7 @@ class MixWindow:
         if len(full) >= 4 and sigma > 0:
             d = full - full.mean()
             corr = float(min(max(np.sum(d[1:] * d[:-1]) / np.sum(d * d), 0.0), RECENT_MAX_BLOCK_CORR))
-        return MixStats(mean_w, self.span_s, self.block_s, sigma, corr)
+        return MixStats(mean_w, self.span_s, self.block_s, sigma, corr, self._levels.percentile_w(RECENT_PEAK_PERCENTILE))
 
 
 @dataclass(frozen=True)

@@ -21,6 +21,8 @@ from support.synthetic import Dash, synth_flight
 DOCS = Path(__file__).resolve().parents[2] / "docs" / "schema.md"
 #: Flight time of the dash (s after takeoff): the middle of the flight, the mix window full.
 DASH_START_S = 250.0
+#: The dash lasts 20 s at 20 m/s: ~1.7x the mix's power on the f450.
+DASH_S = 20.0
 
 
 def feed(w: pred.MixWindow, t0: float, duration_s: float, dt_s: float, power_w: float, airborne: bool = True) -> float:
@@ -129,10 +131,35 @@ def test_future_spread_widens_the_band_in_quadrature():
     assert t0 - b.p05 == pytest.approx(math.hypot(t0 - a.p05, extra), rel=0.15)
 
 
+def test_mix_peak_is_a_level_the_mix_holds_not_a_single_dash():
+    w = pred.MixWindow(window_s=240.0, block_s=15.0, skip_s=0.0)
+    t = feed(w, 0.0, 220.0, 0.1, 100.0)
+    t = feed(w, t, 20.0, 0.1, 300.0)                        # one 20 s dash: 1/12 of the window
+    st = w.stats()
+    assert st.peak_w == pytest.approx(100.0)                # less than RECENT_PEAK_HOLD_S: not the mix's peak
+    assert st.mean_w == pytest.approx((220.0 * 100.0 + 20.0 * 300.0) / 240.0, rel=1e-3)
+    t = feed(w, t, 200.0, 0.1, 100.0)
+    t = feed(w, t, 40.0, 0.1, 300.0)                        # a dash held longer than two blocks: the mix's peak
+    assert w.stats().peak_w == pytest.approx(300.0)
+    # Ground time is not in it, and the levels age with the window's air time.
+    t = feed(w, t, 60.0, 0.1, 1000.0, airborne=False)
+    t = feed(w, t, 240.0, 0.1, 150.0)
+    assert w.stats().peak_w == pytest.approx(150.0)
+
+
+def test_weighted_percentile_weighs_each_value_by_its_time():
+    v, wt = np.array([3.0, 1.0, 2.0]), np.array([1.0, 8.0, 1.0])
+    assert pred.weighted_percentile(v, wt, 50.0) == 1.0     # 80 % of the time at 1
+    assert pred.weighted_percentile(v, wt, 85.0) == 2.0
+    assert pred.weighted_percentile(v, wt, 95.0) == 3.0
+    assert math.isnan(pred.weighted_percentile(v, np.zeros(3), 50.0))
+    assert pred.RECENT_PEAK_PERCENTILE == pytest.approx(87.5)
+
+
 # ------------------------------------------------------------------ the engine
 @pytest.fixture(scope="module")
 def dash_flight():
-    return synth_flight(pattern="mixed", duration_s=1000.0, kp_truth=1.1, seed=4, dash=Dash(DASH_START_S, 20.0, 18.0))
+    return synth_flight(pattern="mixed", duration_s=1000.0, kp_truth=1.1, seed=4, dash=Dash(DASH_START_S, DASH_S, 20.0))
 
 
 @pytest.fixture(scope="module")
@@ -160,22 +187,29 @@ def test_recent_unknown_with_a_reason_before_there_is_a_mix(dash_records):
 
 
 def _end_shift(records, name: str) -> tuple[float, float]:
-    """Largest move of the predicted end (flight time + p50) during the dash, and the time left before it."""
+    """Largest move of the predicted end (flight time + p50) during the dash and the two minutes after it
+    (``current``'s peak window, which holds the dash that long), and the time left before it."""
     before = [(ft, p) for ft, p in records if DASH_START_S - 5.0 <= ft < DASH_START_S]
-    during = [(ft, p) for ft, p in records if DASH_START_S <= ft <= DASH_START_S + 20.0]
+    during = [(ft, p) for ft, p in records if DASH_START_S <= ft <= DASH_START_S + DASH_S + pred.PEAK_WINDOW_S]
     ft0, p0 = before[-1]
     end0 = ft0 + p0.time_remaining_s[name].p50
     shift = max(abs(ft + p.time_remaining_s[name].p50 - end0) for ft, p in during)
     return shift, p0.time_remaining_s[name].p50
 
 
-def test_recent_does_not_swing_when_a_dash_interrupts_the_mix(dash_records):
-    # The dash at 18 m/s draws ~1.4x the mix's mean power: a 15 s window follows it (current), a 4 min
-    # window moves by (20 / 240) x 0.4 ~ 3 % plus the dash's peak in the cutoff check.
+def test_recent_does_not_swing_when_a_dash_interrupts_the_mix(dash_flight, dash_records):
+    # The dash at 20 m/s draws ~1.7x the mix's mean power. A 15 s window follows it (current). The 4 min mix
+    # moves by (20 / 240) x 0.7 ~ 6 %, and the energy the dash really spends (20 s x 0.7 of the mix's power,
+    # ~6 % of the time left) moves the end as much: ~12 % in all, a little more with the sag. The dash is not
+    # the mix's peak (it is held for less than RECENT_PEAK_HOLD_S), so the cutoff check does not add to it.
+    ft = dash_flight.t_s - 5.0
+    mix_w = float(np.mean(dash_flight.power_w[(ft > DASH_START_S - pred.RECENT_WINDOW_S) & (ft < DASH_START_S)]))
+    dash_w = float(np.mean(dash_flight.power_w[(ft > DASH_START_S + 4.0) & (ft < DASH_START_S + DASH_S - 4.0)]))
+    assert 1.5 < dash_w / mix_w < 2.0
     rec_shift, rec_left = _end_shift(dash_records, "recent")
     cur_shift, cur_left = _end_shift(dash_records, "current")
     assert cur_shift > 0.2 * cur_left            # current swings: the failure the scenario is for
-    assert rec_shift < 0.12 * rec_left
+    assert rec_shift < 0.14 * rec_left           # with current's peak in its cutoff check it moved by 16 %
     assert rec_shift < 0.5 * cur_shift
 
 

@@ -364,6 +364,8 @@ class ScenarioPilot:
         self._t0 = 0.0
         self.done = False
         self.failsafe = False
+        #: The flight is over (a failsafe took the vehicle, or the cutoff came in the takeoff): wait for the disarm.
+        self._ending = False
         self.log: list[tuple[float, str]] = []
         self.leg_log: list[tuple[float, float, str]] = []  # (t_start, t_end, step description)
 
@@ -440,21 +442,44 @@ class ScenarioPilot:
     def _in_repeat_until_cutoff(self) -> bool:
         return any(fr[2] is not None and fr[2]["until"] == "cutoff" for fr in self._stack)
 
+    def _end_flight(self, t: float, s) -> bool:
+        """The flight is over: wait until the vehicle has landed and disarmed (the commander's landing: a
+        disarm may leave LAND for another mode in the same tick, so the mode is not waited for), then stop."""
+        if not s.armed:
+            self._note(t, "disarmed after failsafe; scenario ends" if self.failsafe else "disarmed; scenario ends")
+            if self._active is not None:
+                self.leg_log.append((self._t0, t, str(self._active)))
+                self._active = None
+            self.done = True
+        return self.done
+
+    def _cutoff_in_takeoff(self, t: float, s) -> bool:
+        """The cutoff came before the takeoff reached its altitude: no step after it can be flown (a repeat
+        until the cutoff is over before it began), so the flight ends here: landed by the commander's cutoff
+        failsafe, or by the pilot where the failsafe does not act (still on the ground)."""
+        self._note(t, "battery cutoff during the takeoff: the flight ends")
+        if s.mode not in (FlightMode.LAND, FlightMode.RTL):
+            self.v.land()
+        self._ending = True
+        return self._end_flight(t, self.v.snapshot())
+
     def update(self, t: float) -> bool:
         if self.done:
             return True
         s = self.v.snapshot()
+        if self._ending:
+            return self._end_flight(t, s)
         if self._active is not None:
             (kind, _), = self._active.items()
+            if kind == "takeoff" and s.battery.cutoff_reached and s.armed:
+                return self._cutoff_in_takeoff(t, s)
             # A failsafe took the vehicle: let it finish, then stop.
             if kind not in ("land", "rtl") and s.mode in (FlightMode.LAND, FlightMode.RTL):
                 if not self.failsafe:
                     self.failsafe = True
                     self._note(t, f"failsafe {s.mode.name} took over")
-                if not s.armed:
-                    self._note(t, "disarmed after failsafe; scenario ends")
-                    self.done = True
-                return self.done
+                self._ending = True
+                return self._end_flight(t, s)
             if self._in_repeat_until_cutoff() and s.battery.cutoff_reached:
                 # Leave the loop at once: pop to the frame below the repeat.
                 while self._stack and not (self._stack[-1][2] is not None and self._stack[-1][2]["until"] == "cutoff"):

@@ -135,6 +135,25 @@ def test_scenario_to_cutoff_ends_landed_and_disarmed(cutoff_run):
     assert arrs["battery_consumed_wh"][-1] == pytest.approx(meta["energy_integral_wh"], rel=0.005)
 
 
+def test_cutoff_during_the_takeoff_ends_the_flight_landed_and_disarmed(tmp_path):
+    # generic-1500 (4S, 3.5 V/cell cutoff) at 7 % charge: it arms (above BAT_EMERGEN_THR) but reaches the cutoff in the
+    # climb to 60 m (40 s at MPC_TKO_SPEED 1.5 m/s). The repeat until the cutoff cannot be flown; the pilot ends the
+    # flight there, well within the duration, instead of waiting for a takeoff that never completes.
+    sc = _write(tmp_path, "[vehicle]\nprofile = \"generic-1500\"\ninitial_soc = 0.07\n[[steps]]\ntakeoff = { alt_m = 60 }\n"
+                          "[[steps]]\nrepeat = { until = \"cutoff\", steps = [ { hover = { s = 10 } } ] }\n"
+                          "[[steps]]\nland = {}\n")
+    truth = tmp_path / "t.npz"
+    assert cli.main(["--scenario", str(sc), "--truth", str(truth), "--duration", "300"]) == 0
+    arrs, meta = load_truth(truth)
+    t_cut, t_land = meta["cutoff_time_s"], meta["landing_time_s"]
+    assert t_cut is not None and t_land is not None and t_cut < t_land
+    alt_at_cut = -float(arrs["pos_ned_m"][int(np.searchsorted(arrs["t_s"], t_cut)), 2])
+    assert 0.5 < alt_at_cut < 55.0                     # in the climb, short of the takeoff altitude
+    assert arrs["t_s"][-1] < 150.0                      # ended after the landing, not at the duration
+    assert not bool(arrs["armed"][-1]) and int(arrs["landed_state"][-1]) == 1
+    assert float(np.max(-arrs["pos_ned_m"][:, 2])) < 60.0
+
+
 def test_scenario_tlog_has_px4_heartbeats(cutoff_run):
     from pymavlink import mavutil
 

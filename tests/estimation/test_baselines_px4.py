@@ -182,3 +182,19 @@ def test_coulomb_baseline_counts_down_from_px4s_boot_soc():
     # d = 10 A x 10 ms = 1/36 mAh per update and w = 0.015.
     assert feed(PX4Baseline(B, params=params), stream).soc == pytest.approx(0.5 - (1.0 / 36.0) / C_MAH / 0.015,
                                                                           abs=1e-9)
+
+
+def test_the_boot_reset_takes_the_raw_current_and_skips_an_unknown_one():
+    # battery.cpp: resetInternalResistanceEstimation(_voltage_v, _current_a) while not yet initialized; the
+    # cell-voltage filter restarts at V / n + R I with the current as measured (charging: negative).
+    params = PX4Params(n_cells=N, r_internal_ohm=0.01)
+    px4 = PX4Baseline(B, params=params)
+    px4.update(TelemetrySample(t_s=0.0, voltage_v=pack_v(3.825), current_a=-2.0))
+    assert px4.v_cell_filtered_v == pytest.approx(3.825 - 0.01 * 2.0, abs=1e-12)
+    assert px4.rls.ocv_v == pytest.approx(pack_v(3.825), abs=1e-12)
+    # An unknown current: no reset (the RLS keeps its updateParams() state), the filter starts at V / n.
+    unknown = PX4Baseline(B, params=params)
+    ocv0 = unknown.rls.ocv_v
+    unknown.update(TelemetrySample(t_s=0.0, voltage_v=pack_v(3.825), current_a=math.nan))
+    assert unknown.rls.ocv_v == ocv0 != pytest.approx(pack_v(3.825))
+    assert unknown.v_cell_filtered_v == pytest.approx(3.825, abs=1e-12)

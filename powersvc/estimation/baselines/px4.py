@@ -279,10 +279,11 @@ class PX4Baseline:
         if not self.connected or not math.isfinite(self.t_unconnected_s):
             self.t_unconnected_s = r.t_s
         self.initialized = self.connected and r.t_s > self.t_unconnected_s + PX4_INIT_DELAY_S
-        if self.connected and not self.initialized and math.isfinite(r.voltage_v):
-            i0 = r.current_a if math.isfinite(r.current_a) and r.current_a >= 0.0 else 0.0
-            self.rls.reset(r.voltage_v, i0)
-            self.v_cell_filtered_v = r.voltage_v / self.n_cells + self.r_internal_ohm_per_cell * i0
+        if self.connected and not self.initialized and math.isfinite(r.voltage_v) and math.isfinite(r.current_a):
+            # resetInternalResistanceEstimation(_voltage_v, _current_a): the raw current, a negative (charging)
+            # one too. PX4 would pass a NaN on and poison its filters; an unknown current skips the reset here.
+            self.rls.reset(r.voltage_v, r.current_a)
+            self.v_cell_filtered_v = r.voltage_v / self.n_cells + self.r_internal_ohm_per_cell * r.current_a
 
     def _sum_discharged(self, current_a: float, dt_s: float) -> float:
         """``sumDischarged``: the current of this update over the real time since the last one (-1 A is

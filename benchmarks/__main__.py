@@ -255,13 +255,14 @@ def markdown(ctx: dict[str, Any]) -> str:
                   "the cutoff), so only the energy forecast below is scored.", "",
                   "Energy forecast over horizon H: predicted = `VehicleEngine.power_forecast_w(H)` × H "
                   "(benchmarks/power_forecast.py); measured = the log's ∫ V·I dt over [t, t + H]; in the air only. "
-                  "Persistence = the measured mean power of the last 15 s × H (the naive forecast), at the same "
-                  "instants.", "",
-                  "| H | instants | ours median | ours p95 | persistence median | persistence p95 |",
+                  "Persistence = the measured mean power of the last W s × H, the strongest W (lowest median) of "
+                  "the windows of `benchmarks.power_forecast.PERSISTENCE_WINDOWS_S`, at the same instants.", "",
+                  "| H | instants | ours median | ours p95 | persistence median (window) | persistence p95 |",
                   "|---|---|---|---|---|---|"]
             for h, d in r["energy_forecast"].items():
-                L.append(f"| {h} s | {d['n']} | {_pct(d['ours_median'])} | {_pct(d['ours_p95'])} | "
-                         f"{_pct(d['persistence_median'])} | {_pct(d['persistence_p95'])} |")
+                L.append(f"| {h} s | {d['n']} | {_pct(d['ours_median'], 2)} | {_pct(d['ours_p95'])} | "
+                         f"{_pct(d['persistence_median'], 2)} ({d['persistence_window_s']:g} s) | "
+                         f"{_pct(d['persistence_p95'])} |")
             lacks = r.get("capabilities_lacks", {})
             if lacks:
                 L += ["", "What the log lacks (open_log's capabilities): " + "; ".join(

@@ -422,7 +422,7 @@ class ReplayTrace:
     bands: dict[str, np.ndarray]
     #: baseline name -> its time_remaining_s (or what ``answer`` asked of it).
     baselines: dict[str, np.ndarray]
-    #: Per sample: measured V*I, the engine's power forecast per horizon and persistence's (energy scoring).
+    #: Per sample: measured V*I and the engine's power forecast per horizon (energy scoring).
     forecast: Any  # benchmarks.power_forecast.ForecastSeries
     n_samples: int
     n_messages: int
@@ -459,7 +459,7 @@ def replay(tlog: Path, engine, baselines: dict[str, Any], seq_of=None, answer=No
             engine.update(s)
             for b in baselines.values():
                 b.update(s)
-            samples.append((s.t_s, s.voltage_v * s.current_a, float(s.in_air is True), engine.measured_window.mean_w,
+            samples.append((s.t_s, s.voltage_v * s.current_a, float(s.in_air is True),
                             *(engine.power_forecast_w(h) for h in ENERGY_HORIZONS_S)))
             if s.t_s >= next_t:
                 next_t = s.t_s + SCORE_PERIOD_S
@@ -478,12 +478,11 @@ def replay(tlog: Path, engine, baselines: dict[str, Any], seq_of=None, answer=No
 
 
 def _forecast_series(samples: list[tuple[float, ...]]):
-    """Rows (t, V*I, in air, persistence, forecast per ENERGY_HORIZONS_S) -> a ForecastSeries."""
+    """Rows (t, V*I, in air, forecast per ENERGY_HORIZONS_S) -> a ForecastSeries."""
     from benchmarks.power_forecast import ForecastSeries
 
-    st = np.array(samples, dtype=float).reshape(-1, 4 + len(ENERGY_HORIZONS_S))
-    return ForecastSeries(st[:, 0], st[:, 1], st[:, 2] > 0, {h: st[:, 4 + i] for i, h in enumerate(ENERGY_HORIZONS_S)},
-                          st[:, 3])
+    st = np.array(samples, dtype=float).reshape(-1, 3 + len(ENERGY_HORIZONS_S))
+    return ForecastSeries(st[:, 0], st[:, 1], st[:, 2] > 0, {h: st[:, 3 + i] for i, h in enumerate(ENERGY_HORIZONS_S)})
 
 
 def evaluate(flight: BenchFlight, files: FlightFiles) -> FlightResult:
@@ -662,7 +661,7 @@ def real_log(cache_dir: Path) -> dict[str, Any]:
         eng.update(s)
         p = eng.prediction()
         cur = p.time_remaining_s.get("current")
-        forecasts.append((s.t_s, s.voltage_v * s.current_a, float(s.in_air is True), eng.measured_window.mean_w,
+        forecasts.append((s.t_s, s.voltage_v * s.current_a, float(s.in_air is True),
                           *(eng.power_forecast_w(h) for h in ENERGY_HORIZONS_S)))
         rows.append((s.t_s, s.voltage_v * s.current_a, s.autopilot_time_remaining_s,
                      cur.p50 if cur is not None else math.nan,

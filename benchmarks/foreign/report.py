@@ -17,7 +17,7 @@ def _p(x: float | None, nd: int = 1) -> str:
 
 
 def _met(ok: bool | None) -> str:
-    return "pending" if ok is None else ("**MET**" if ok else "**NOT MET**")
+    return "not measured (no scored instants)" if ok is None else ("**MET**" if ok else "**NOT MET**")
 
 
 def _label(k: str) -> str:
@@ -32,13 +32,13 @@ def targets_table(rows: list[tuple[str, str, bool | None]]) -> list[str]:
 
 def _overall(s: dict[str, Any], keys: list[str]) -> list[str]:
     ov, px4 = s["overall"], s["overall"]["px4"]["median"]
-    out = ["| predictor | median | p95 | scored instants | flights | median / PX4's |", "|---|---|---|---|---|---|"]
+    out = ["| predictor | median | p95 | common instants | flights | answers at | median / PX4's |",
+           "|---|---|---|---|---|---|---|"]
     for k in keys:
         o = ov[k]
         ratio = o["median"] / px4 if px4 and math.isfinite(px4) and math.isfinite(o["median"]) else math.nan
         out.append(f"| {_label(k)} | {_p(o['median'])} | {_p(o['p95'])} | {o['n']} | {o['flights']} | "
-                   f"{ratio:.2f} |" if math.isfinite(ratio) else
-                   f"| {_label(k)} | {_p(o['median'])} | {_p(o['p95'])} | {o['n']} | {o['flights']} | — |")
+                   f"{_p(o['answers'])} | " + (f"{ratio:.2f} |" if math.isfinite(ratio) else "— |"))
     return out + [""]
 
 
@@ -59,30 +59,33 @@ def _draws_cell(d: dict[str, Any]) -> str:
 
 
 def _per_flight(s: dict[str, Any], keys: list[str], battery_only: bool) -> list[str]:
-    head = ["flight", "end s", "draws"] + [LABELS[k] for k in keys]
+    head = ["flight", "end s", "common instants", "draws"] + [LABELS[k] for k in keys]
     head += ["true SoC at the limit"] if battery_only else ["band cov.", "last 20 %: median / false lows"]
     out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in s["per_flight"]:
         if (r["set"] == "battery_only") != battery_only:
             continue
         if "error" in r:
-            out.append(f"| {r['name']} | failed: {r['error']} | {_draws_cell(r['draws'])} |" + " |" * (len(head) - 3))
+            out.append(f"| {r['name']} | failed: {r['error']} | | {_draws_cell(r['draws'])} |" + " |" * (len(head) - 4))
             continue
         cells = [f"{_p(r['pred'][k]['median'])} / {_p(r['pred'][k]['p95'])}" if r["pred"][k]["n"] else "—"
                  for k in keys]
         tail = [f"{r['true_soc_at_end']:.2f}"] if battery_only else [
             _p(r["coverage"], 0), f"{_p(r['last20']['median'])} / {r['last20']['false_lows_whole_flight']}"]
-        out.append(f"| {r['name']} | {r['end_s']:.0f} | {_draws_cell(r['draws'])} | " + " | ".join(cells + tail) + " |")
+        out.append(f"| {r['name']} | {r['end_s']:.0f} | {r['common']} | {_draws_cell(r['draws'])} | "
+                   + " | ".join(cells + tail) + " |")
     return out + [""]
 
 
 def _power(pw: dict[str, Any], real: dict[str, Any] | None) -> list[str]:
-    out = ["| where | H | instants | ours median | ours p95 | persistence median | persistence p95 |",
-           "|---|---|---|---|---|---|---|"]
+    out = ["| where | H | instants | ours median | ours p95 | strongest persistence: median (window) | its p95 | "
+           "persistence median by window |", "|---|---|---|---|---|---|---|---|"]
     for where, d in (("foreign suite", pw), ("real PX4 log", real or {})):
         for h, x in d.items():
-            out.append(f"| {where} | {h} s | {x['n']} | {_p(x['ours_median'])} | {_p(x['ours_p95'])} | "
-                       f"{_p(x['persistence_median'])} | {_p(x['persistence_p95'])} |")
+            by = ", ".join(f"{w} s {_p(m, 2)}" for w, m in x["persistence_medians"].items())
+            out.append(f"| {where} | {h} s | {x['n']} | {_p(x['ours_median'], 2)} | {_p(x['ours_p95'])} | "
+                       f"{_p(x['persistence_median'], 2)} ({x['persistence_window_s']:g} s) | "
+                       f"{_p(x['persistence_p95'])} | {by} |")
     return out + [""]
 
 
@@ -115,7 +118,9 @@ def markdown_lines(fx: dict[str, Any], real_power: dict[str, Any] | None) -> lis
           "offset, voltage offset, wind and gusts). The autopilot baselines are configured with the pack's true "
           "capacity and cell count, PX4's BAT1_V_EMPTY/BAT1_V_CHARGED on the chemistry's curve, their defaults "
           "otherwise; † = a misconfigured row (PX4's LiPo voltages on every pack; the label capacity), never a "
-          "headline. Each predictor is scored where it gives a figure (its scored instants are listed).", "",
+          "headline. The predictors are compared on common instants: on each flight, the scored instants where every "
+          "predictor that answers on that flight gives a figure (the intersection; `answers at` is the share of the "
+          "scored instants where a predictor gives one, so one that withholds a figure shows).", "",
          "Scoring: once per second, |predicted − true| / true with true = the truth's end − t; from takeoff + "
          f"{acc.SKIP_START_S:.0f} s to end − {acc.SKIP_END_S:.0f} s; pooled over flights. End = the truth vehicle's "
          "cutoff (loaded voltage at the nameplate's cutoff per cell) or, battery-only, the time its TRUE SoC "
@@ -130,13 +135,14 @@ def markdown_lines(fx: dict[str, Any], real_power: dict[str, Any] | None) -> lis
     L += _per_flight(s, keys, battery_only=False)
     L += ["### Battery telemetry only: time to the SoC limit", "",
           "HEARTBEAT and BATTERY_STATUS every 12 s (voltage, current, temperature, remaining), no kinematics; the "
-          "packs flown on to near empty. " + ("Pending: " + "; ".join(s["battery_only_pending"]) + "."
-                                              if s["battery_only_pending"] else ""), ""]
+          "packs flown on to near empty.", ""]
     L += _per_flight(s, keys, battery_only=True)
     L += ["### Power forecast (energy over H: forecast power × H vs ∫ V·I dt)", "",
           "Ours: `VehicleEngine.power_forecast_w(H)` (the present power relaxing to the recent mix's, "
-          "docs/estimation.md); persistence: the measured mean power of the last 15 s. Same instants for both (every "
-          "sample in the air, from takeoff + 60 s to the truth's end).", ""]
+          "docs/estimation.md); persistence: the measured mean power over the last W s, for each window W (0 = the "
+          "last sample); the target compares with the strongest window (lowest median, chosen after the fact on the "
+          "same instants, in the baseline's favour). Same instants for all (every sample in the air, from takeoff + "
+          "60 s to the truth's end; the real log: every sample in the air). Medians compared unrounded.", ""]
     L += _power(s["power"], real_power)
     applied = next((r.get("applied") for r in s["per_flight"] if r.get("applied")), {})
     if applied:

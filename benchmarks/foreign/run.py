@@ -69,12 +69,11 @@ class ForeignResult:
     pred: dict[str, np.ndarray]
     bands: dict[str, tuple[np.ndarray, np.ndarray]]
     in_window: np.ndarray
-    #: Per sample: measured power, our power forecast per horizon, persistence (benchmarks.power_forecast).
+    #: Per sample: measured power and our power forecast per horizon (benchmarks.power_forecast).
     forecast: Any
     true_soc_at_end: float = math.nan
     eval_wall_s: float = 0.0
     notes: list[str] = field(default_factory=list)
-    pending: dict[str, str] = field(default_factory=dict)
     applied: dict[str, str] = field(default_factory=dict)
     error: str = ""
 
@@ -169,7 +168,6 @@ def evaluate(flight: ForeignFlight, files: acc.FlightFiles) -> ForeignResult:
     eng, prof = service_engine(flight)
     baselines = foreign_baselines(flight, prof.battery)
     limit = configured_limit(flight, prof.battery)
-    pending: dict[str, str] = {}
     seq_of = None if flight.battery_only else acc._mission_seq_fn(files.legs)
     tr = acc.replay(files.tlog, eng, baselines, seq_of, answer=lambda b: b.time_to_limit_s(limit))
     # A log without a boot clock (HEARTBEAT + BATTERY_STATUS only) is timed by its tlog records: the face's fixed
@@ -180,14 +178,11 @@ def evaluate(flight: ForeignFlight, files: acc.FlightFiles) -> ForeignResult:
     pred.update(tr.baselines)
     for k in PREDICTORS:
         pred.setdefault(k, np.full(len(t), np.nan))
-    if "ours" in pending:
-        for k in OURS:
-            pred[k] = np.full(len(t), np.nan)   # not the question asked: not scored until it can be
     bands = {k: (tr.bands[sc][:, 0], tr.bands[sc][:, 2]) for k, sc in OURS.items()}
     win = (t >= takeoff + acc.SKIP_START_S) & (t <= end - acc.SKIP_END_S)
     forecast = dataclasses.replace(tr.forecast, t_s=tr.forecast.t_s - offset)
     return ForeignResult(flight.name, flight.draw.set, flight.draw, end, takeoff, t, end - t, pred, bands, win,
-                         forecast, soc_end, time.perf_counter() - t0, notes + tr.notes, pending,
+                         forecast, soc_end, time.perf_counter() - t0, notes + tr.notes,
                          applied_perturbations(flight.draw))
 
 
@@ -197,7 +192,7 @@ def _failed(flight: ForeignFlight, err: str) -> ForeignResult:
     z = np.zeros(0)
     return ForeignResult(flight.name, flight.draw.set, flight.draw, math.nan, math.nan, z, z,
                          {k: z for k in PREDICTORS}, {k: (z, z) for k in OURS}, z.astype(bool),
-                         ForecastSeries(z, z, z.astype(bool), {h: z for h in acc.ENERGY_HORIZONS_S}, z), error=err)
+                         ForecastSeries(z, z, z.astype(bool), {h: z for h in acc.ENERGY_HORIZONS_S}), error=err)
 
 
 def _eval_worker(args) -> ForeignResult:

@@ -1,7 +1,11 @@
 """Scores of the foreign suite (pure numpy over :class:`benchmarks.foreign.run.ForeignResult`).
 
-Relative error ``|pred - true| / true`` at the scored instants (once per second, takeoff + 60 s to end - 30 s,
-the same for every predictor); pooled over flights. Phases: first, middle and last third of each flight's
+Relative error ``|pred - true| / true`` at the scored instants (once per second, takeoff + 60 s to end - 30 s);
+pooled over flights. The predictors are compared on common instants: on each flight, the scored instants where
+every predictor that answers on that flight gives a figure (a predictor that gives none on a flight, such as
+``mission`` without a mission, is left out of that flight's intersection and has no figure for it). How often
+each predictor answers at the scored instants is reported beside its errors (``answers``), so a predictor that
+withholds a figure is seen, not hidden by the intersection. Phases: first, middle and last third of each flight's
 time from takeoff to its end; the last 20 % likewise. A *false low* is an instant where the headline p50
 says under 30 s while more than 90 s remain (a needless low-battery return).
 """
@@ -18,8 +22,9 @@ from benchmarks.foreign.run import LABELS, MISCONFIGURED, OURS, PREDICTORS, Fore
 
 __all__ = [
     "PHASES", "LAST_FRACTION", "FALSE_LOW_SAYS_S", "FALSE_LOW_REMAINS_S", "TARGET_MEDIAN", "TARGET_RATIO_PX4",
-    "TARGET_P95", "TARGET_COVERAGE", "TARGET_BATTERY_RATIO", "TARGET_LAST_MEDIAN", "headline_key", "rel_errors",
-    "stats", "coverage", "false_lows", "summarize_flight", "summarize", "targets",
+    "TARGET_P95", "TARGET_COVERAGE", "TARGET_BATTERY_RATIO", "TARGET_LAST_MEDIAN", "headline_key", "answers",
+    "common_instants", "availability", "rel_errors", "stats", "coverage", "false_lows", "summarize_flight", "summarize",
+    "targets",
 ]
 
 PHASES = {"first third": (0.0, 1.0 / 3.0), "middle third": (1.0 / 3.0, 2.0 / 3.0), "last third": (2.0 / 3.0, 1.0)}
@@ -46,9 +51,32 @@ def _scored(r: ForeignResult, mask: np.ndarray | None = None) -> np.ndarray:
     return m if mask is None else m & mask
 
 
+def answers(r: ForeignResult, key: str) -> bool:
+    """The predictor gives a figure at some scored instant of this flight."""
+    return bool(np.isfinite(r.pred[key][_scored(r)]).any())
+
+
+def common_instants(r: ForeignResult, mask: np.ndarray | None = None) -> np.ndarray:
+    """The scored instants (and ``mask``) where every predictor that answers on this flight gives a figure."""
+    m = _scored(r, mask)
+    for k in PREDICTORS:
+        if answers(r, k):
+            m = m & np.isfinite(r.pred[k])
+    return m
+
+
+def availability(r: ForeignResult, key: str) -> tuple[int, int]:
+    """(scored instants where the predictor gives a figure, scored instants)."""
+    m = _scored(r)
+    return int(np.isfinite(r.pred[key][m]).sum()), int(m.sum())
+
+
 def rel_errors(r: ForeignResult, key: str, mask: np.ndarray | None = None) -> np.ndarray:
+    """Relative errors at the common instants (empty when the predictor gives no figure on this flight)."""
+    if not answers(r, key):
+        return np.zeros(0)
     p = r.pred[key]
-    m = _scored(r, mask) & np.isfinite(p)
+    m = common_instants(r, mask)
     return np.abs(p[m] - r.true_s[m]) / r.true_s[m]
 
 
@@ -59,13 +87,15 @@ def stats(e: np.ndarray) -> dict[str, Any]:
 
 
 def coverage(r: ForeignResult, key: str, mask: np.ndarray | None = None) -> tuple[int, int]:
-    """(instants inside the p05-p95 band, instants with a band)."""
+    """(common instants inside the p05-p95 band, common instants with a band)."""
     lo, hi = r.bands[key]
-    m = _scored(r, mask) & np.isfinite(lo) & np.isfinite(hi)
+    m = common_instants(r, mask) & np.isfinite(lo) & np.isfinite(hi)
     return int(((r.true_s[m] >= lo[m]) & (r.true_s[m] <= hi[m])).sum()), int(m.sum())
 
 
 def false_lows(r: ForeignResult, key: str, mask: np.ndarray | None = None) -> int:
+    """False lows at every scored instant where ``key`` gives a figure (a count of its own, not a comparison:
+    the more instants, the stricter)."""
     p = r.pred[key]
     m = _scored(r, mask) & np.isfinite(p)
     return int(((p[m] < FALSE_LOW_SAYS_S) & (r.true_s[m] > FALSE_LOW_REMAINS_S)).sum())
@@ -95,31 +125,36 @@ def summarize_flight(r: ForeignResult, head: str) -> dict[str, Any]:
     last = r.flight_frac >= LAST_FRACTION
     hits, tot = coverage(r, head) if head in OURS else (0, 0)
     return {"name": r.name, "set": r.set, "end_s": r.end_s - r.takeoff_s, "scored": int(_scored(r).sum()),
-            "draws": _draws_row(r), "true_soc_at_end": r.true_soc_at_end, "notes": r.notes, "pending": r.pending,
+            "common": int(common_instants(r).sum()),
+            "draws": _draws_row(r), "true_soc_at_end": r.true_soc_at_end, "notes": r.notes,
             "applied": r.applied, "coverage": hits / tot if tot else math.nan,
-            "pred": {k: stats(rel_errors(r, k)) for k in PREDICTORS},
+            "pred": {k: {**stats(rel_errors(r, k)), "answers": _fraction(*availability(r, k))} for k in PREDICTORS},
             "last20": {"median": stats(rel_errors(r, head, last))["median"], "false_lows": false_lows(r, head, last),
                        "false_lows_whole_flight": false_lows(r, head)},
             "eval_wall_s": r.eval_wall_s}
 
 
+def _fraction(hits: int, total: int) -> float:
+    return hits / total if total else math.nan
+
+
 def _pooled(results: list[ForeignResult], key: str, mask_fn=None) -> dict[str, Any]:
     es = [rel_errors(r, key, mask_fn(r) if mask_fn else None) for r in results]
+    avail = [availability(r, key) for r in results]
     return {**stats(np.concatenate(es) if es else np.zeros(0)),
-            "flights": sum(1 for e in es if len(e))}
+            "flights": sum(1 for e in es if len(e)),
+            "answers": _fraction(sum(a for a, _ in avail), sum(n for _, n in avail))}
 
 
 def _power(results: list[ForeignResult]) -> dict[str, Any]:
     """Energy over each horizon, pooled: in the air, from takeoff + SKIP_START_S to the truth's end."""
-    from benchmarks.power_forecast import forecast_errors, score_of
+    from benchmarks.power_forecast import forecast_errors, pooled_errors, score_of
 
     out = {}
     for h in acc.ENERGY_HORIZONS_S:
         errs = [forecast_errors(r.forecast, h, (r.forecast.t_s >= r.takeoff_s + acc.SKIP_START_S)
                                 & (r.forecast.t_s <= r.end_s)) for r in results]
-        eo = np.concatenate([e[0] for e in errs]) if errs else np.zeros(0)
-        ep = np.concatenate([e[1] for e in errs]) if errs else np.zeros(0)
-        out[f"{h:.0f}"] = dataclasses.asdict(score_of(h, eo, ep))
+        out[f"{h:.0f}"] = dataclasses.asdict(score_of(pooled_errors(errs, h)))
     return out
 
 
@@ -141,7 +176,8 @@ def summarize(results: list[ForeignResult]) -> dict[str, Any]:
                    "false_lows": sum(false_lows(r, head, last(r)) for r in full),
                    "false_lows_whole_flight": sum(false_lows(r, head) for r in full)},
         "battery_only": {k: _pooled(bo, k) for k in PREDICTORS},
-        "battery_only_pending": sorted({v for r in bo for v in r.pending.values()}),
+        "common_instants": {"full": sum(int(common_instants(r).sum()) for r in full),
+                            "battery_only": sum(int(common_instants(r).sum()) for r in bo)},
         "power": _power(full),
         "per_flight": [summarize_flight(r, head) for r in results],
         "misconfigured": list(MISCONFIGURED),
@@ -162,7 +198,7 @@ def targets(s: dict[str, Any], real_power: dict[str, Any] | None = None) -> list
     rows.append((f"battery-only packs, {LABELS[head]}, time to the SoC limit: median <= 1/2 of PX4-style coulomb "
                  "counting's",
                  f"{_p(bo['median'])} vs {_p(coul['median'])}" if bo["n"] and coul["n"] else
-                 "pending: " + "; ".join(s["battery_only_pending"]),
+                 "no battery-only pack scored",
                  _ok(bo["median"] <= TARGET_BATTERY_RATIO * coul["median"], bo, coul)))
     l20 = s["last20"]
     rows.append(("last 20 % of each flight: median <= 10 %", _p(l20["median"]),
@@ -180,8 +216,9 @@ def targets(s: dict[str, Any], real_power: dict[str, Any] | None = None) -> list
             cmp = "<" if better else "<="
             ok = None if not d["n"] else (d["ours_median"] < d["persistence_median"] if better
                                           else d["ours_median"] <= d["persistence_median"])
-            rows.append((f"{where}: energy forecast over {h} s {cmp} persistence (median)",
-                         f"{_p(d['ours_median'])} vs {_p(d['persistence_median'])}", ok))
+            rows.append((f"{where}: energy forecast over {h} s {cmp} the strongest persistence (median)",
+                         f"{_p(d['ours_median'], 2)} vs {_p(d['persistence_median'], 2)} "
+                         f"(last {d['persistence_window_s']:g} s)", ok))
     return rows
 
 
@@ -189,5 +226,5 @@ def _ok(cond: bool, *parts: dict[str, Any]) -> bool | None:
     return None if any(not p["n"] for p in parts) else bool(cond)
 
 
-def _p(x: float) -> str:
-    return f"{100 * x:.1f} %" if x is not None and math.isfinite(x) else "—"
+def _p(x: float, nd: int = 1) -> str:
+    return f"{100 * x:.{nd}f} %" if x is not None and math.isfinite(x) else "—"

@@ -26,7 +26,7 @@ def _result(pred_s, true_end_s: float = 400.0, takeoff_s: float = 0.0, band=None
     return R.ForeignResult(fl.name, fl.draw.set, fl.draw, true_end_s, takeoff_s, t, true_end_s - t,
                            {k: p.copy() for k in R.PREDICTORS}, {k: (lo, hi) for k in R.OURS},
                            (t >= takeoff_s + acc.SKIP_START_S) & (t <= true_end_s - acc.SKIP_END_S),
-                           ForecastSeries(z, z, z.astype(bool), {h: z for h in acc.ENERGY_HORIZONS_S}, z))
+                           ForecastSeries(z, z, z.astype(bool), {h: z for h in acc.ENERGY_HORIZONS_S}))
 
 
 def test_relative_error_phases_and_last_fifth():
@@ -56,6 +56,26 @@ def test_false_low_counts_instants_saying_under_30_s_with_over_90_s_left():
 def test_band_coverage_counts_the_truth_inside_p05_p95():
     r = _result(lambda t: 400 - t, band=(lambda t: (400 - t + 5, 400 - t + 10))(np.arange(0.0, 400.0)))
     assert S.coverage(r, "ours_current") == (0, int(r.in_window.sum()))
+
+
+def test_predictors_are_compared_on_common_instants_and_their_answer_rate_is_reported():
+    # PX4 gives no figure in the first 100 s of the window; ours is 10 % off there and exact afterwards. On
+    # common instants ours is exact (as PX4), and both are scored on the same n; PX4's answer rate shows the gap.
+    r = _result(lambda t: np.where(t < 160, 1.1 * (400 - t), 400 - t))
+    r.pred["px4"] = np.where(r.t < 160, np.nan, r.true_s)
+    r.pred["ours_mission"][:] = np.nan       # answers nowhere on this flight: left out of the intersection
+    s = S.summarize([r])
+    ov = s["overall"]
+    common = int((r.in_window & (r.t >= 160)).sum())
+    assert ov["ours_current"]["n"] == ov["px4"]["n"] == common == s["common_instants"]["full"]
+    assert ov["ours_current"]["median"] == pytest.approx(0.0)
+    assert ov["px4"]["answers"] == pytest.approx(common / int(r.in_window.sum()))
+    assert ov["ours_current"]["answers"] == pytest.approx(1.0)
+    assert ov["ours_mission"]["n"] == 0 and ov["ours_mission"]["answers"] == 0.0
+    # A false low is counted wherever ours gives a figure (not only where PX4 does).
+    r2 = _result(lambda t: np.where((t >= 100) & (t < 110), 20.0, 400 - t))
+    r2.pred["px4"] = np.where(r2.t < 160, np.nan, r2.true_s)
+    assert S.false_lows(r2, "ours_current") == 10
 
 
 def test_soc_limit_time_interpolates_between_truth_samples():

@@ -116,6 +116,7 @@ def test_foreign_section_end_to_end(tmp_path):
     assert row["end_s"] > acc.SKIP_START_S + acc.SKIP_END_S
     med = fx["overall"]["ours_current"]["median"]
     assert math.isfinite(med) and med >= 0          # a relative error (its size is the benchmark's, not a test's)
-    assert fx["overall"]["ours_current"]["n"] == row["scored"]   # an estimate at every scored instant
+    assert fx["overall"]["ours_current"]["answers"] == 1.0        # an estimate at every scored instant
+    assert fx["overall"]["ours_current"]["n"] == fx["overall"]["px4"]["n"] == row["common"] <= row["scored"]
     assert fx["overall"]["px4"]["n"] > 0
     assert row["draws"]["curve"] in text and "lipo_chen2006" in text

@@ -4,8 +4,9 @@ The service (``VehicleEngine``) is given the nameplate profile of ``powersvc pro
 (the flight's steps, unrolled as in :func:`benchmarks.accuracy.mission_plan_of_steps`); nothing of the draws.
 The autopilot baselines are configured as a careful user would: the pack's cell count and its TRUE capacity
 (label x the drawn capacity factor), BAT1_V_EMPTY/BAT1_V_CHARGED on the chemistry's curve (PX4's defaults on
-LiPo), PX4's defaults otherwise. Two extra PX4 rows are misconfigured (labelled, never the headline): PX4's
-LiPo voltage defaults on every pack, and PX4 told the label capacity. Every baseline is asked the
+LiPo; coulomb counting and linear SoC too), the autopilots' defaults otherwise. Two extra PX4 rows are
+misconfigured (``MISCONFIGURED``: labelled, never the headline or a target's reference): PX4's LiPo voltage
+defaults on every pack, and PX4 told the label capacity (with the pack's voltages: only the capacity is off). Every baseline is asked the
 service's question: ``time_to_limit_s`` of the configured limit (the nameplate's cutoff per cell, or the SoC
 limit of the battery-only set), by the autopilot's own model.
 

@@ -4,7 +4,7 @@
 #   sim_cutoff/           a simulator flight from a full pack to the battery cutoff
 # Run from the repository root: sh docs/report/make_reports.sh   (about a minute)
 set -eu
-BIN=${BIN:-.venv/bin}
+BIN=$(cd "${BIN:-.venv/bin}" && pwd)   # absolute: the sim replay runs from another folder
 WORK=$(mktemp -d)
 trap 'rm -rf "$WORK"' EXIT
 
@@ -18,9 +18,10 @@ rm -rf docs/report/px4_quadrotor_local
 
 # The simulator: sim/scenarios/fly_to_cutoff.toml (laps until the battery's cutoff voltage, then the
 # emergency landing) from a full pack, its tlog replayed with the profile the simulator flew.
-"$BIN/powersim" --scenario sim/scenarios/fly_to_cutoff.toml --initial-soc 1.0 --tlog "$WORK/cutoff.tlog" > /dev/null
+"$BIN/powersim" --scenario sim/scenarios/fly_to_cutoff.toml --initial-soc 1.0 --tlog "$WORK/fly_to_cutoff.tlog" > /dev/null
 rm -rf docs/report/sim_cutoff
-"$BIN/powersvc" replay "$WORK/cutoff.tlog" --profile generic-1500 --no-progress --jobs 1 \
-    --report docs/report/sim_cutoff > /dev/null
-# the report names its log by file name; the tlog lived in a temporary folder
+ROOT=$(pwd)
+# replayed from the temporary folder, so that the report's summary names the log without a machine path
+(cd "$WORK" && "$BIN/powersvc" replay fly_to_cutoff.tlog --profile generic-1500 --no-progress --jobs 1 \
+    --report "$ROOT/docs/report/sim_cutoff" > /dev/null)
 echo "wrote docs/report/px4_quadrotor_local/index.md and docs/report/sim_cutoff/index.md"

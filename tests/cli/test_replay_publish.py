@@ -34,6 +34,17 @@ def test_speed_parses_max_and_zero_as_fast_as_possible():
         replay_speed("-1")
 
 
+def test_publish_defaults_to_flight_pace_and_plain_replay_to_as_fast_as_possible():
+    from types import SimpleNamespace
+
+    from powersvc.cli_service import _replay_speed
+
+    assert _replay_speed(SimpleNamespace(speed=None, publish=True)) == 1.0
+    assert _replay_speed(SimpleNamespace(speed=None, publish=False)) is None
+    assert _replay_speed(SimpleNamespace(speed=AS_FAST_AS_POSSIBLE, publish=True)) is None
+    assert _replay_speed(SimpleNamespace(speed=4.0, publish=True)) == 4.0
+
+
 def test_negative_speed_is_one_line_usage_error(tmp_path, capsys):
     log = tmp_path / "f.tlog"
     log.write_bytes(tlog_bytes(20))

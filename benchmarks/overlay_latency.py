@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import socket
 import subprocess
@@ -148,18 +149,23 @@ def _cpu_s(pid: int) -> float:
 
 
 def _latencies(n: int, run_s: float, sent: dict[tuple[str, float], float], renders: list) -> dict[str, Any]:
-    first: dict[tuple[str, float], tuple[float, float]] = {}
-    for vehicle, t_s, rendered_ms, received_ms in renders:
+    first: dict[tuple[str, float], tuple[float, float, float]] = {}
+    for vehicle, t_s, rendered_ms, received_ms, server_ms in renders:
         if t_s is not None:
-            first.setdefault((vehicle, round(t_s, 6)), (rendered_ms / 1000.0, received_ms / 1000.0))
+            first.setdefault((vehicle, round(t_s, 6)),
+                             (rendered_ms, received_ms, math.nan if server_ms is None else server_ms))
     keys = [k for k in sent if k in first]
-    lat_ms = np.array([1000.0 * (first[k][0] - sent[k]) for k in keys])
-    page_ms = np.array([1000.0 * (first[k][0] - first[k][1]) for k in keys])
+    at = np.array([first[k] for k in keys]).reshape(-1, 3)  # rendered, received, server sent (unix ms)
+    lat_ms = at[:, 0] - 1000.0 * np.array([sent[k] for k in keys])
     out: dict[str, Any] = {"vehicles": n, "published": len(sent), "rendered": int(lat_ms.size), "run_s": run_s}
     if lat_ms.size:
+        hops = {"overlay": at[:, 2] - (at[:, 0] - lat_ms), "websocket": at[:, 1] - at[:, 2], "page": at[:, 0] - at[:, 1]}
         out.update(p50_ms=float(np.percentile(lat_ms, 50)), p99_ms=float(np.percentile(lat_ms, 99)),
-                   max_ms=float(lat_ms.max()), page_p50_ms=float(np.percentile(page_ms, 50)),
-                   page_p99_ms=float(np.percentile(page_ms, 99)))
+                   max_ms=float(lat_ms.max()))
+        for name, ms in hops.items():
+            ms = ms[np.isfinite(ms)]
+            out[f"{name}_p50_ms"] = float(np.percentile(ms, 50)) if ms.size else math.nan
+            out[f"{name}_p99_ms"] = float(np.percentile(ms, 99)) if ms.size else math.nan
     return out
 
 
@@ -188,19 +194,25 @@ def markdown_lines(ov: dict[str, Any]) -> list[str]:
           f"({ov['publish_hz']:g} Hz per vehicle, phases spread over the period) -> `powersvc overlay` (a subprocess, "
           "Zenoh peer on loopback TCP) -> WebSocket -> the page in Debian's headless Chromium. Latency = the time the "
           "page's script had written the card (`Date.now()`) - the record's publish time (wall clock of the same "
-          "machine), first render of each record; the paint after it is not included. *In the page*: from the WebSocket "
-          "message's arrival to the card written (the strip charts are redrawn apart, at most 4 times a second). "
+          "machine), first render of each record; the paint after it is not included. The hops: publish to the overlay server's "
+          "WebSocket send (`sent_unix_ms` of the update), from there to the page's `onmessage`, and from there to the "
+          "card written (the strip charts are redrawn apart, once a second, one at a time). "
           f"Run of {ov.get('started', '?')}, load average at its start {ov.get('load_at_start', '?')} on this "
-          "machine's cores: the overlay needs a few per cent of a core (last column), so on a loaded machine the "
-          "latency is mostly waiting for a CPU at each of the hops (publisher, the overlay's Zenoh and web threads, "
-          "Chromium's processes), more of it the busier the processes are (20 vehicles: 40 records/s).", "",
-          "| vehicles | records published | rendered | p50 | p99 | max | of which in the page (p50 / p99) | "
-          "overlay process CPU |", "|---|---|---|---|---|---|---|---|"]
+          "machine's cores. The overlay itself needs a few per cent of a core and adds milliseconds (Zenoh + overlay "
+          "column); what grows with 20 vehicles (40 records/s) is the hop from the server's send to the page's "
+          "script, Chromium's own delivery (its network, browser and renderer processes, and a renderer main "
+          "thread that lays out and paints after every update): on a machine this loaded each of those processes "
+          "waits for a CPU, the more so the busier it is. Repeated runs of the 20-vehicle case on this shared "
+          "machine varied by a factor of two or more.", "",
+          "| vehicles | records published | rendered | p50 | p99 | max | Zenoh + overlay (p50 / p99) | "
+          "WebSocket to the page's script | in the page | overlay process CPU |",
+          "|---|---|---|---|---|---|---|---|---|---|"]
     for r in ov["rows"]:
         if "p50_ms" in r:
+            hops = " | ".join(f"{r[f'{h}_p50_ms']:.1f} / {r[f'{h}_p99_ms']:.1f} ms" for h in ("overlay", "websocket", "page"))
             L.append(f"| {r['vehicles']} | {r['published']} | {r['rendered']} | **{r['p50_ms']:.1f} ms** | "
-                     f"**{r['p99_ms']:.1f} ms** | {r['max_ms']:.1f} ms | {r['page_p50_ms']:.1f} / "
-                     f"{r['page_p99_ms']:.1f} ms | {100 * r['overlay_cpu_fraction']:.0f} % of a core |")
+                     f"**{r['p99_ms']:.1f} ms** | {r['max_ms']:.1f} ms | {hops} | "
+                     f"{100 * r['overlay_cpu_fraction']:.0f} % of a core |")
         else:
-            L.append(f"| {r['vehicles']} | {r['published']} | 0 | — | — | — | — | — |")
+            L.append(f"| {r['vehicles']} | {r['published']} | 0 | — | — | — | — | — | — | — |")
     return L + [""]

@@ -7,7 +7,7 @@ WebSocket messages (JSON text), server to page:
 
 * ``{"type": "snapshot", "vehicles": [view, ...], "history": {vehicle: [point, ...]}}`` at connect;
 * ``{"type": "update", "vehicles": [view, ...], "points": {vehicle: [point, ...]}, "reset": [vehicle, ...],
-  "order": [vehicle, ...]}`` after records (the changed vehicles, coalesced within one loop turn) and once a
+  "order": [vehicle, ...], "sent_unix_ms": ...}`` after records (the changed vehicles, coalesced within one loop turn) and once a
   second for all vehicles (their age, and the overlay's own stale state, move without records).
 
 A view is :class:`powersvc.overlay.view.VehicleView` as JSON (``dataclasses.asdict``), a point a
@@ -21,6 +21,7 @@ import dataclasses
 import json
 import logging
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -140,7 +141,8 @@ class OverlayServer:
         self._pending, self._points, self._resets = {}, {}, set()
         views = self.fleet.views(fresh=all_vehicles)
         msg = {"type": "update", "vehicles": [self._json(v) for v in views if all_vehicles or v.vehicle in changed],
-               "points": points, "reset": sorted(resets), "order": [v.vehicle for v in views]}
+               "points": points, "reset": sorted(resets), "order": [v.vehicle for v in views],
+               "sent_unix_ms": time.time() * 1000.0}
         await self._broadcast(json.dumps(msg))
 
     def _json(self, view) -> dict[str, Any]:

@@ -10,7 +10,7 @@
   const template = document.getElementById("card-template");
   const cards = new Map();   // vehicle -> {el, chart, data: [t, p50, p05, p95, ideal], maxRotorW}
   // Render log for diagnostics and the latency benchmark: [vehicle, t_s, rendered unix ms, message received
-  // unix ms], bounded.
+  // unix ms, message sent by the server unix ms (null for a snapshot)], bounded.
   const RENDER_LOG_MAX = 5000;
   const renders = [];
   window.powersvcOverlay = { renders: renders, cards: cards };
@@ -89,22 +89,24 @@
     entry.anchors = {};
     entry.data = [[], [], [], [], []];
   }
-  // Charts are redrawn at most every CHART_REDRAW_MS (all dirty ones together): the numbers above them are
-  // written at once, the strip chart does not need every 2 Hz record of 20 vehicles drawn separately.
-  const CHART_REDRAW_MS = 250;
+  // Charts are redrawn at most every CHART_REDRAW_MS, one at a time with the event loop free in between: the
+  // numbers above them are written at once, and a WebSocket message never waits for 20 charts drawn in a row
+  // (benchmarks/overlay_latency.py). A strip chart over a whole flight needs no more than that.
+  const CHART_REDRAW_MS = 1000;
   const dirtyCharts = new Set();
   let chartTimer = null;
-  function redrawDirty() {
-    chartTimer = null;
-    for (const entry of dirtyCharts) {
-      if (!entry.chart) makeChart(entry);
-      else entry.chart.setData(entry.data);
-    }
-    dirtyCharts.clear();
+  function redrawNext() {
+    const it = dirtyCharts.values().next();
+    if (it.done) { chartTimer = null; return; }
+    const entry = it.value;
+    dirtyCharts.delete(entry);
+    if (!entry.chart) makeChart(entry);
+    else entry.chart.setData(entry.data);
+    chartTimer = setTimeout(redrawNext, 0);
   }
   function redrawChart(entry) {
     dirtyCharts.add(entry);
-    if (chartTimer === null) chartTimer = setTimeout(redrawDirty, CHART_REDRAW_MS);
+    if (chartTimer === null) chartTimer = setTimeout(redrawNext, entry.chart ? CHART_REDRAW_MS : 0);
   }
 
   // ------------------------------------------------------------------------------------- cards
@@ -138,18 +140,31 @@
     }
     role(el, "headline-note").textContent = v.headline_note || "";
   }
-  function renderScenarios(el, v) {
-    const box = role(el, "scenarios");
-    box.textContent = "";
-    for (const s of v.scenarios) {
-      if (s.name === v.headline.name) continue;
-      const d = document.createElement("div");
-      d.className = "scn"; d.dataset.scenario = s.name;
-      const k = document.createElement("span"); k.className = "k"; k.textContent = s.label;
-      const val = document.createElement("span"); val.className = "v";
-      setFigure(val, fmtDuration(s.band.p50), s.band.reason);
-      d.append(k, val); box.appendChild(d);
+  // Boxes and bars are made once per card (and again only when their set changes), then written in place:
+  // 20 cards at 2 Hz must not rebuild the page's layout 40 times a second.
+  function keyed(box, keys, make) {
+    const want = keys.join("\u0000");
+    if (box.dataset.keys !== want) {
+      box.textContent = "";
+      for (const k of keys) box.appendChild(make(k));
+      box.dataset.keys = want;
     }
+    return Array.from(box.children);
+  }
+  function renderScenarios(el, v) {
+    const shown = v.scenarios.filter((s) => s.name !== v.headline.name);
+    const boxes = keyed(role(el, "scenarios"), shown.map((s) => s.name), (name) => {
+      const d = document.createElement("div");
+      d.className = "scn"; d.dataset.scenario = name;
+      const k = document.createElement("span"); k.className = "k";
+      const val = document.createElement("span"); val.className = "v";
+      d.append(k, val);
+      return d;
+    });
+    shown.forEach((s, i) => {
+      boxes[i].firstChild.textContent = s.label;
+      setFigure(boxes[i].lastChild, fmtDuration(s.band.p50), s.band.reason);
+    });
   }
   function renderReturn(el, v) {
     const r = role(el, "return");
@@ -170,9 +185,12 @@
   }
   function renderAlerts(el, v) {
     const ul = role(el, "alerts");
+    const shown = v.alerts.filter((a) => a.code !== "return_infeasible" && a.code !== "return_at_risk");  // the return line says it
+    const sig = shown.map((a) => `${a.level}|${a.text}`).join("\u0000");
+    if (ul.dataset.sig === sig) return;
+    ul.dataset.sig = sig;
     ul.textContent = "";
-    for (const a of v.alerts) {
-      if (a.code === "return_infeasible" || a.code === "return_at_risk") continue;  // the return line says it
+    for (const a of shown) {
       const li = document.createElement("li");
       li.dataset.level = a.level; li.dataset.code = a.code; li.textContent = a.text;
       ul.appendChild(li);
@@ -193,29 +211,34 @@
     role(el, "bar-model").style.width = model === null ? "0" : `${Math.max(0, model) / scale * 100}%`;
     setFigure(role(el, "p-measured"), fmtNum(meas, 0, " W"), v.power_measured_w.reason);
     setFigure(role(el, "p-model"), fmtNum(model, 0, " W"), v.power_model_w.reason);
-    const box = role(el, "rotors");
-    box.textContent = "";
     for (const r of v.rotors) entry.maxRotorW = Math.max(entry.maxRotorW, r.power_w.value || 0);
-    for (const r of v.rotors) {
+    const bars = keyed(role(el, "rotors"), v.rotors.map((r) => String(r.index)), (index) => {
       const d = document.createElement("div");
-      d.className = "rotor"; d.dataset.saturated = String(r.saturated); d.dataset.rotor = String(r.index);
+      d.className = "rotor"; d.dataset.rotor = index;
       const bar = document.createElement("div"); bar.className = "rbar";
       const fill = document.createElement("div"); fill.className = "rfill";
-      fill.style.height = r.power_w.value === null ? "0" : `${Math.max(0, r.power_w.value) / (entry.maxRotorW * 1.1) * 100}%`;
       bar.appendChild(fill);
       const lab = document.createElement("span"); lab.className = "rlab";
+      d.append(bar, lab);
+      return d;
+    });
+    v.rotors.forEach((r, i) => {
+      const d = bars[i];
+      d.dataset.saturated = String(r.saturated);
+      d.firstChild.firstChild.style.height = r.power_w.value === null ? "0"
+        : `${Math.max(0, r.power_w.value) / (entry.maxRotorW * 1.1) * 100}%`;
+      const lab = d.lastChild;
       lab.textContent = `M${r.index + 1} ` + (r.power_w.value === null ? "unknown" : `${r.power_w.value.toFixed(0)} W`)
         + (r.saturated ? " SAT" : "");
       lab.title = r.power_w.value === null ? (r.power_w.reason || "") : "";
-      d.append(bar, lab); box.appendChild(d);
-    }
+    });
   }
   function renderFoot(el, v) {
     const t = v.t_s === null ? "unknown" : `${v.t_s.toFixed(0)} s`;
     const age = v.age_s === null ? "no record yet" : `last record ${v.age_s.toFixed(0)} s ago`;
     role(el, "foot").textContent = `t = ${t} \u00b7 ${age}` + (v.stale_reason ? ` \u00b7 ${v.stale_reason}` : "");
   }
-  function render(v, receivedMs) {
+  function render(v, receivedMs, sentMs) {
     const entry = card(v.vehicle);
     const el = entry.el;
     el.dataset.level = v.level;
@@ -229,7 +252,7 @@
     const now = Date.now();
     el.dataset.tS = v.t_s === null ? "" : String(v.t_s);
     el.dataset.renderedUnixMs = String(now);
-    renders.push([v.vehicle, v.t_s, now, receivedMs]);
+    renders.push([v.vehicle, v.t_s, now, receivedMs, sentMs === undefined ? null : sentMs]);
     if (renders.length > RENDER_LOG_MAX) renders.splice(0, renders.length - RENDER_LOG_MAX);
   }
   function reorder(order) {
@@ -252,7 +275,7 @@
   }
   function onUpdate(msg, rx) {
     for (const vid of msg.reset || []) { const e = cards.get(vid); if (e) resetPoints(e); }
-    for (const v of msg.vehicles) render(v, rx);
+    for (const v of msg.vehicles) render(v, rx, msg.sent_unix_ms);
     for (const [vid, pts] of Object.entries(msg.points || {})) {
       const entry = card(vid);
       addPoints(entry, pts);

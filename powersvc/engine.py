@@ -596,7 +596,7 @@ class VehicleEngine:
                                  capacity_configured=self.capacity_configured)
         pack = learned_pack(ekf, kp * demand.current_w)
         forward = ForwardModelInput(pack.params, pack.x, _band_covariance(pack, demand), built.scenarios,
-                                    pred.RunOptions(dt_s=self.config.prediction_dt_s), self._t_engine)
+                                    pred.RunOptions(dt_s=self.config.prediction_dt_s), self._t_engine, pack.thermal)
         return PredictionJob(dataclasses.replace(context, reasons=reasons, flags=tuple(flags), battery=battery), forward)
 
     def _measured_w(self) -> float:

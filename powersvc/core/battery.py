@@ -33,7 +33,7 @@ __all__ = [
     "R0_MIN_OHM", "CHARGE_TOLERANCE_AH", "BatteryState", "initial_state", "ocv_v", "docv_dsoc_v", "r0_ohm_at",
     "root_current_a", "solve_current", "Circuit", "effective_circuit", "rc_decay", "step", "step_current",
     "terminal_voltage_v", "cutoff_reached", "remaining_charge_ah", "reserve_reached", "remaining_fraction",
-    "pack_heat_w", "pack_temperature_rate_c_s", "pack_temperature_step_c",
+    "pack_heat_w", "pack_temperature_rate_c_s", "pack_temperature_step_c", "pack_temperature_coefficients",
 ]
 
 #: Below this pack resistance the quadratic is replaced by its R0 -> 0 limit I = P / E (the
@@ -377,6 +377,19 @@ def pack_temperature_rate_c_s(params: BatteryParams, temperature_c, ambient_c, h
     """dT/dt [K/s] = (Q - G (T - T_amb)) / C_th with C_th = ``thermal_mass_j_k`` and G =
     ``thermal_conductance_w_k``: 0 for an isothermal pack (C_th = inf)."""
     return (heat_w - params.thermal_conductance_w_k * (temperature_c - ambient_c)) / params.thermal_mass_j_k
+
+
+def pack_temperature_coefficients(params: BatteryParams, dt_s: float) -> tuple[float, float]:
+    """:func:`pack_temperature_step_c` as a linear recurrence, for the solvers that carry the temperature of a
+    batch along a grid: T' - T_amb = d (T - T_amb) + g Q with d = exp(-G dt / C_th) and g = (1 - d) / G (the
+    same T_eq + (T - T_eq) d), g = dt / C_th without cooling; (1, 0) for an isothermal pack. Returns (d, g)."""
+    c_th, g = float(params.thermal_mass_j_k), float(params.thermal_conductance_w_k)
+    if c_th == math.inf:
+        return 1.0, 0.0
+    if g == 0.0:
+        return 1.0, dt_s / c_th
+    d = math.exp(-g * dt_s / c_th)
+    return d, (1.0 - d) / g
 
 
 def pack_temperature_step_c(params: BatteryParams, temperature_c: float, ambient_c: float, heat_w: float,

@@ -263,6 +263,9 @@ class BatteryEKF:
         self._r0_unit = dataclasses.replace(r0_shape_params(params), r0_ohm=1.0)  # r0_ohm_at of it: the shape alone
         #: Last measured pack temperature, degC (NaN: unknown, the reference temperature of r0_ohm_at).
         self.temperature_c = math.nan
+        #: Lowest pack temperature measured, degC (NaN: none): the air's, for a pack soaked at it before the
+        #: flight (in flight it runs above the air; a pack warm from the charger cools towards it).
+        self.temperature_min_c = math.nan
         self._scale = np.array([1.0, 0.05 * n, self.r0_prior_ohm, self.q0_ah, 1.0])
         # Inverse OCV on a fine grid of the same OCV function the measurement model uses.
         self._soc_grid = np.linspace(0.0, 1.0, 2001)
@@ -679,6 +682,8 @@ class BatteryEKF:
         temperature_c = self._admit(temperature_c, limits.BATTERY_TEMPERATURE_C)
         if math.isfinite(temperature_c):
             self.temperature_c = float(temperature_c)
+            self.temperature_min_c = min(self.temperature_c, self.temperature_min_c) \
+                if math.isfinite(self.temperature_min_c) else self.temperature_c
         if not self.initialized:
             if math.isfinite(voltage_v):
                 self.initialize(t_s, voltage_v, current_a)

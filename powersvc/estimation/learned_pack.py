@@ -21,11 +21,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..core.endurance import soc_at_energy_left
+from ..core.endurance import PackThermal, soc_at_energy_left
 from ..core.profile import BatteryParams
-from .battery_ekf import Q, R0, SOC, BatteryEKF
+from .battery_ekf import Q, R0, SOC, BatteryEKF, r0_shape_params
 
-__all__ = ["END_SLOPE_WINDOW_SOC", "MIN_END_SLOPE_V_PER_CELL", "LearnedPack", "learned_pack", "end_soc"]
+__all__ = ["END_SLOPE_WINDOW_SOC", "MIN_END_SLOPE_V_PER_CELL", "LearnedPack", "learned_pack", "end_soc", "pack_thermal"]
 
 #: The curve's slope at the end is averaged over this SoC window (the end is not known to better than that).
 END_SLOPE_WINDOW_SOC = 0.05
@@ -48,6 +48,9 @@ class LearnedPack:
     end_soc: float
     #: Last measured pack temperature, degC (NaN: unknown).
     temperature_c: float
+    #: The pack's temperature and R0(SoC, T) for the forward model to carry along the flight, None where
+    #: nothing would vary (an isothermal pack without a rise of R0 near empty) or the temperature is unknown.
+    thermal: PackThermal | None = None
 
 
 def end_soc(ekf: BatteryEKF, power_w: float) -> float:
@@ -90,10 +93,26 @@ def learned_pack(ekf: BatteryEKF, power_w: float) -> LearnedPack:
                       if ekf.params.reserve_wh > 0 else 0.0)
     if math.isfinite(s_end) and s_end > reserve_soc:
         P[SOC, SOC] += _curve_soc_variance(ekf, s_end)
-    shape_end = float(ekf.r0_shape(max(s_end if math.isfinite(s_end) else 0.0, reserve_soc)))
+    r0_soc = max(s_end if math.isfinite(s_end) else 0.0, reserve_soc)
+    shape_end = float(ekf.r0_shape(r0_soc))
     x[R0] *= shape_end
     P[R0, :] *= shape_end
     P[:, R0] *= shape_end
     params = dataclasses.replace(ekf.params, capacity_ah=float(x[Q]), r0_ohm=float(x[R0]), r0_low_soc_gain=0.0,
                                  r0_arrhenius_k=0.0)
-    return LearnedPack(params=params, x=x, P=P, end_soc=s_end, temperature_c=ekf.temperature_c)
+    return LearnedPack(params=params, x=x, P=P, end_soc=s_end, temperature_c=ekf.temperature_c,
+                       thermal=pack_thermal(ekf, r0_soc))
+
+
+def pack_thermal(ekf: BatteryEKF, r0_soc: float) -> PackThermal | None:
+    """The pack's temperature for the forward model (:class:`PackThermal`): measured now, the air's the lowest
+    measured (``BatteryEKF.temperature_min_c``), the profile's heat capacity and loss to the air and the
+    filter's R0 shape (``r0_shape_params``), the members' R0 given at ``r0_soc`` and the temperature now (where
+    the learned pack puts it). None, today's constant R0, where the temperature is unknown or nothing varies."""
+    t_now, t_air = ekf.temperature_c, ekf.temperature_min_c
+    shape = r0_shape_params(ekf.params)
+    if not (math.isfinite(t_now) and math.isfinite(t_air)):
+        return None
+    if shape.thermal_mass_j_k == math.inf and shape.r0_low_soc_gain == 0.0:
+        return None
+    return PackThermal(temperature_c=t_now, ambient_c=t_air, pack=shape, r0_soc=r0_soc, r0_temperature_c=t_now)

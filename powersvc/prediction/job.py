@@ -22,6 +22,7 @@ from typing import Mapping
 import numpy as np
 
 from ..core.battery_limit import BatteryLimit
+from ..core.endurance import PackThermal
 from ..core.profile import BatteryParams
 from . import predictor as pred
 from .record import Band, OutputLimits, Prediction, checked
@@ -212,10 +213,12 @@ class ForwardModelInput:
     options: pred.RunOptions
     #: Engine time of the state (s): the warm start's clock.
     t_s: float
+    #: The pack's temperature and R0(SoC, T) along the flight (None: R0 constant).
+    thermal: PackThermal | None = None
 
     def run(self, warm: pred.WarmStart | None = None) -> "ForwardRun":
         results, _dt = pred.predict_scenarios(self.params, self.x, self.P, self.scenarios, options=self.options,
-                                              warm=warm, t_s=self.t_s)
+                                              warm=warm, t_s=self.t_s, thermal=self.thermal)
         return ForwardRun(results, self.t_s)
 
 

@@ -802,11 +802,15 @@ def predict_scenarios(
     options: RunOptions = RunOptions(),
     warm: WarmStart | None = None,
     t_s: float = math.nan,
+    thermal: endurance.PackThermal | None = None,
 ) -> tuple[dict[str, ScenarioResult], float]:
     """Push every scenario x every sigma point through ``simulate_piecewise_to_cutoff`` as one batch.
 
     ``warm`` / ``t_s``: a :class:`WarmStart` kept between calls and the time of this call (s, any
     clock that does not jump), to start from the previous solution.
+
+    ``thermal``: the pack's temperature and R0(SoC, T) carried along every member's flight
+    (:class:`endurance.PackThermal`; R0 of the members is where it says); None: R0 constant.
 
     ``x``/``P``: battery filter mean (5,) and covariance (5, 5), order (SoC, V_rc, R0, Q, k_p).
     Returns per-scenario results and the time step used.
@@ -849,9 +853,9 @@ def predict_scenarios(
     guess = warm.guess(key, t_s, dt_s) if warm is not None else None
     solver = endurance.BlockOptions(max_s=max_s, voltage_guess_v=guess, scheme="trapezoid", block_steps=BLOCK_STEPS,
                                     block_growth=BLOCK_GROWTH, current_rtol=PREDICTION_CURRENT_RTOL)
-    res = endurance.simulate_piecewise_to_cutoff(bp, ends_b[:, :n_leg], kp_b[:, None] * pw_b, dt_s, state=state0,
-                                                 peak_power_w=kp_b[:, None] * pk_b if has_peaks else None,
-                                                 options=solver)
+    demand = endurance.PiecewiseDemand.of(ends_b[:, :n_leg], kp_b[:, None] * pw_b,
+                                          kp_b[:, None] * pk_b if has_peaks else None)
+    res = endurance.solve_piecewise(bp, demand, dt_s, state=state0, options=solver, thermal=thermal)
     if warm is not None:
         warm.remember(key, t_s, dt_s, res.block_voltage_v)
     return _scenario_results(params, scenarios, res, kp, options.z), dt_s

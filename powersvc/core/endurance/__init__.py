@@ -16,7 +16,7 @@ The solvers carry a :class:`~.state.MemberState` per batch member and return an
 """
 from __future__ import annotations
 
-from . import block, crossing, demand, events, piecewise, result, state, stepwise, stop, summary
+from . import block, crossing, demand, events, piecewise, result, state, stepwise, stop, summary, thermal
 from .block import (BLOCK_CURRENT_ATOL_A, BLOCK_CURRENT_RTOL, BLOCK_MAX_ITERS, BLOCK_STEPS, RC_SCALED_MAX_EXPONENT,
                     BlockOptions)
 from .crossing import CROSSING_ITERS
@@ -27,6 +27,7 @@ from .result import DEFAULT_MAX_S, REASONS, EnduranceResult
 from .stepwise import flight_time_to_cutoff_s, simulate_to_cutoff
 from .stop import bound_limit, configured_limits, energy_left_wh, soc_at_energy_left
 from .summary import EnduranceSummary, endurance, flight_time_ideal_s
+from .thermal import PackThermal
 
 __all__ = [
     "DEFAULT_MAX_S", "REASONS", "EnduranceResult", "flight_time_ideal_s", "simulate_to_cutoff",
@@ -34,5 +35,6 @@ __all__ = [
     "PiecewiseDemand", "step_power", "EnduranceSummary", "endurance", "BLOCK_STEPS", "RC_SCALED_MAX_EXPONENT",
     "BLOCK_CURRENT_RTOL", "BLOCK_CURRENT_ATOL_A", "BLOCK_MAX_ITERS", "CROSSING_ITERS", "SUBSTEP_ITERS",
     "bound_limit", "configured_limits", "energy_left_wh", "soc_at_energy_left",
-    "block", "crossing", "demand", "events", "piecewise", "result", "state", "stepwise", "stop", "summary",
+    "PackThermal",
+    "block", "crossing", "demand", "events", "piecewise", "result", "state", "stepwise", "stop", "summary", "thermal",
 ]

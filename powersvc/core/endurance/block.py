@@ -3,6 +3,7 @@ flying, their currents iterated together to the fixed point of the discrete mode
 voltage the end-of-flight events need."""
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -17,6 +18,7 @@ from .crossing import current_for_power_a
 from .demand import PiecewiseDemand, leg_power, step_power
 from .result import DEFAULT_MAX_S
 from .state import MemberState, PackArrays
+from .thermal import PackThermal
 
 __all__ = [
     "BLOCK_STEPS", "RC_SCALED_MAX_EXPONENT", "BLOCK_CURRENT_RTOL", "BLOCK_CURRENT_ATOL_A", "BLOCK_MAX_ITERS",
@@ -79,17 +81,20 @@ class BlockModel:
     #: R1 C1, 0 without the pair.
     tau_rc_s: float
     options: BlockOptions
+    #: The pack's temperature and R0(SoC, T) along the flight (None: R0 constant, ``pack.r0_ohm``).
+    thermal: PackThermal | None = None
 
     @classmethod
     def of(cls, params: BatteryParams, demand: PiecewiseDemand, effects: EffectConfig | None,
-           options: BlockOptions) -> "BlockModel":
+           options: BlockOptions, thermal: PackThermal | None = None) -> "BlockModel":
         r0, r1, c1, rc_on = bat.effective_circuit(params, effects)
         if np.ndim(r1) or np.ndim(c1):
             raise ValueError("simulate_piecewise_to_cutoff needs one scalar RC pair (R1, C1) for the batch")
         r1 = float(r1) if rc_on else 0.0
         tau_rc = r1 * float(c1) if r1 > 0 else 0.0
         options.check()
-        return cls(params, demand, PackArrays.of(params, r0, (demand.n_members,)), rc_on, r1, c1, tau_rc, options)
+        return cls(params, demand, PackArrays.of(params, r0, (demand.n_members,)), rc_on, r1, c1, tau_rc, options,
+                   thermal)
 
     @property
     def trapezoid(self) -> bool:
@@ -177,6 +182,12 @@ class Block:
     pair: np.ndarray
     soc_e: np.ndarray
     v_rc_e_v: np.ndarray
+    #: With a :class:`PackThermal`: the temperature and R0 at the edges (buffers, (n_live, kb + 1)) and the
+    #: temperature's step coefficients (decay, K per J); None without (R0 is ``r0_ohm`` throughout).
+    temp_e_c: np.ndarray | None = None
+    r0_e_ohm: np.ndarray | None = None
+    temp_decay: float = 1.0
+    temp_gain_k_j: float = 0.0
 
     @property
     def n_live(self) -> int:
@@ -217,9 +228,38 @@ def open_block(model: BlockModel, ms: MemberState, live: np.ndarray, clock: Bloc
     vrc_e[:, :1] = vrc0
     pair = (np.arange(kb)[None, :] + np.arange(2)[:, None]) if trap else np.arange(kb)[None, :]
     pack = model.pack
-    return Block(live, demand, kb, h, t_k, decay, c_start, c_end, p, p_chk, p_chk_end, ms.soc[live, None], vrc0,
-                 pack.r0_ohm[live, None], pack.capacity_ah[live, None], pack.cutoff_v[live, None],
-                 rc_scaled, rc_up, rc_down, pair, soc_e, vrc_e)
+    blk = Block(live, demand, kb, h, t_k, decay, c_start, c_end, p, p_chk, p_chk_end, ms.soc[live, None], vrc0,
+                pack.r0_ohm[live, None], pack.capacity_ah[live, None], pack.cutoff_v[live, None],
+                rc_scaled, rc_up, rc_down, pair, soc_e, vrc_e)
+    return blk if model.thermal is None else _with_thermal(model, blk, ms)
+
+
+def _with_thermal(model: BlockModel, blk: Block, ms: MemberState) -> Block:
+    """``blk`` with its temperature and R0 buffers, every edge at the block's start state."""
+    th = model.thermal
+    temp0 = ms.temperature_c[blk.live, None]
+    temp_e = np.repeat(temp0, blk.kb + 1, axis=1)
+    r0_e = blk.r0_ohm * th.r0_factor(np.repeat(blk.soc0, blk.kb + 1, axis=1), temp_e)
+    decay, gain = th.step_coefficients(blk.h_s)
+    return dataclasses.replace(blk, temp_e_c=temp_e, r0_e_ohm=r0_e, temp_decay=decay, temp_gain_k_j=gain)
+
+
+def _thermal_edges(model: BlockModel, blk: Block, i_ab: np.ndarray) -> None:
+    """The temperature at the edges from the heat of each step (``battery.pack_heat_w`` = I (V_rc + R0 I) at
+    its start and, for the trapezoid, end: their mean), then R0 there (into the block's buffers). The heat
+    is taken with the R0 of the previous iteration: the fixed point converges on both."""
+    vrc_e, r0_e, temp_e = blk.v_rc_e_v, blk.r0_e_ohm, blk.temp_e_c
+    i_a = i_ab[:, 0]
+    q = i_a * (vrc_e[:, :-1] + r0_e[:, :-1] * i_a)
+    if model.trapezoid:
+        i_b = i_ab[:, 1]
+        q = 0.5 * (q + i_b * (vrc_e[:, 1:] + r0_e[:, 1:] * i_b))
+    th = model.thermal
+    if blk.temp_gain_k_j != 0.0:
+        y0 = temp_e[:, :1] - th.ambient_c
+        temp_e[:, 1:] = th.ambient_c + lfilter([blk.temp_gain_k_j], [1.0, -blk.temp_decay], q, axis=1,
+                                               zi=blk.temp_decay * y0)[0]
+    r0_e[:] = blk.r0_ohm * th.r0_factor(blk.soc_e, temp_e)
 
 
 def _edges_from(model: BlockModel, blk: Block, i_ab: np.ndarray) -> np.ndarray:
@@ -276,10 +316,16 @@ def _first_currents(model: BlockModel, blk: Block, first: bool) -> np.ndarray:
 def _fixed_point_currents(model: BlockModel, blk: Block, i_ab: np.ndarray) -> np.ndarray:
     """Iterate state from currents and currents from state until no current before a member's end moves."""
     p_pair = blk.power_w[:, None, :]
-    four_r0p = 4.0 * blk.r0_ohm[:, :, None] * p_pair  # 4 R0 P made once per block
+    thermal = blk.r0_e_ohm is not None
+    four_r0p = 4.0 * blk.r0_ohm[:, :, None] * p_pair  # 4 R0 P made once per block (R0 constant)
+    r0_start = blk.r0_ohm
     rtol = model.options.current_rtol
     for _it in range(max(BLOCK_MAX_ITERS, blk.kb + 1)):
         _edges_from(model, blk, i_ab)
+        if thermal:
+            _thermal_edges(model, blk, i_ab)
+            four_r0p = 4.0 * blk.r0_e_ohm[:, blk.pair] * p_pair
+            r0_start = blk.r0_e_ohm[:, :-1]
         emf = (bat.ocv_v(model.params, blk.soc_e) - blk.v_rc_e_v)[:, blk.pair]
         # battery.root_current_a on (B, 2, kb), the block's demand at both edges.
         new = bat.root_current_a(emf, emf * emf - four_r0p, p_pair)
@@ -288,7 +334,7 @@ def _fixed_point_currents(model: BlockModel, blk: Block, i_ab: np.ndarray) -> np
         # mean demand first falls to the cutoff (the peak check ends it there or earlier; a
         # NaN demand ends it too). Their state depends only on earlier steps, so once those
         # are converged the end is found exactly; what comes after never feeds back.
-        before_end = np.logical_and.accumulate(emf[:, 0] - blk.r0_ohm * new[:, 0] > blk.cutoff_v, axis=1)
+        before_end = np.logical_and.accumulate(emf[:, 0] - r0_start * new[:, 0] > blk.cutoff_v, axis=1)
         i_ab = new
         if not (moved & before_end).any():
             break
@@ -323,6 +369,12 @@ class BlockSolution:
     #: Trapezoid: the voltage (and feasibility) just before the step's end under the peak there.
     end_check_v: np.ndarray | None
     end_check_feasible: np.ndarray | None
+    #: R0 at each step's start (the crossings inside a step hold it), and the temperature at the block's
+    #: end (NaN without a :class:`PackThermal`).
+    r0_k_ohm: np.ndarray
+    temp_end_c: np.ndarray
+    #: R0 at each step's end where it varies (None: constant).
+    r0_after_ohm: np.ndarray | None = None
 
 
 def solve_block(model: BlockModel, blk: Block, ms: MemberState, first: bool) -> BlockSolution:
@@ -331,6 +383,8 @@ def solve_block(model: BlockModel, blk: Block, ms: MemberState, first: bool) -> 
     ``first``: the run's first block (the voltage guess applies)."""
     i_ab = _fixed_point_currents(model, blk, _first_currents(model, blk, first))
     dq = _edges_from(model, blk, i_ab)
+    if blk.r0_e_ohm is not None:
+        _thermal_edges(model, blk, i_ab)
     soc_e, vrc_e = blk.soc_e, blk.v_rc_e_v
     emf_e = bat.ocv_v(model.params, soc_e) - vrc_e
     n_live, kb, pair, p = blk.n_live, blk.kb, blk.pair, blk.power_w
@@ -339,7 +393,8 @@ def solve_block(model: BlockModel, blk: Block, ms: MemberState, first: bool) -> 
         demand = np.concatenate([p, p, blk.check_w, blk.check_end_w], axis=1).reshape(n_live, 4, kb)
     else:
         demand = np.concatenate([p, blk.check_w], axis=1).reshape(n_live, 2, kb)
-    cur_all, volt_all, feas_all = bat.solve_current(emf_e[:, idx], 0.0, blk.r0_ohm[:, :, None], demand)
+    r0_idx = blk.r0_ohm[:, :, None] if blk.r0_e_ohm is None else blk.r0_e_ohm[:, idx]
+    cur_all, volt_all, feas_all = bat.solve_current(emf_e[:, idx], 0.0, r0_idx, demand)
     half = pair.shape[0]
     cur, volt, feas = cur_all[:, 0], volt_all[:, 0], feas_all[:, 0]
     v_end = feas_end = None
@@ -354,5 +409,9 @@ def solve_block(model: BlockModel, blk: Block, ms: MemberState, first: bool) -> 
     de = (w_start * volt * cur + (w_end * volt_end * end if model.trapezoid else 0.0)) * (blk.h_s / S_PER_H)
     q_k = ms.charge_ah[blk.live, None] + _cumsum_before(dq)
     e_k = ms.energy_wh[blk.live, None] + _cumsum_before(de)
+    if blk.r0_e_ohm is None:
+        r0_k, r0_after, temp_end = np.broadcast_to(blk.r0_ohm, (n_live, kb)), None, np.full(n_live, np.nan)
+    else:
+        r0_k, r0_after, temp_end = blk.r0_e_ohm[:, :-1], blk.r0_e_ohm[:, 1:], blk.temp_e_c[:, -1].copy()
     return BlockSolution(dq, de, soc_e[:, :-1], vrc_e[:, :-1], soc_e[:, 1:], vrc_e[:, 1:], q_k, e_k,
-                         volt, v_chk, feas_chk, v_end, feas_end)
+                         volt, v_chk, feas_chk, v_end, feas_end, r0_k, temp_end, r0_after)

@@ -20,16 +20,35 @@ CROSSING_ITERS = 3
 
 @dataclass(frozen=True, slots=True)
 class StepSegment:
-    """The pack state at the two ends of a step (or of a part of it): SoC and V_rc at ``a`` and ``b``."""
+    """The pack state at the two ends of a step (or of a part of it): SoC and V_rc at ``a`` and ``b``, and R0
+    where it varies along the flight (:class:`~.thermal.PackThermal`; None: the load's R0 throughout)."""
 
     soc_a: np.ndarray
     soc_b: np.ndarray
     v_rc_a_v: np.ndarray
     v_rc_b_v: np.ndarray
+    r0_a_ohm: np.ndarray | None = None
+    r0_b_ohm: np.ndarray | None = None
 
     def at(self, x) -> tuple[np.ndarray, np.ndarray]:
         """(SoC, V_rc) at fraction ``x`` of the way from ``a`` to ``b``."""
         return self.soc_a + x * (self.soc_b - self.soc_a), self.v_rc_a_v + x * (self.v_rc_b_v - self.v_rc_a_v)
+
+    def r0_at(self, x) -> np.ndarray | None:
+        """R0 at fraction ``x`` (linear between the ends; None where it does not vary)."""
+        if self.r0_a_ohm is None:
+            return None
+        return self.r0_a_ohm + x * (self.r0_b_ohm - self.r0_a_ohm)
+
+    def part(self, xa, xb) -> "StepSegment":
+        """The part of this segment from fraction ``xa`` to ``xb``."""
+        (sa, va), (sb, vb) = self.at(xa), self.at(xb)
+        return StepSegment(sa, sb, va, vb, self.r0_at(xa), self.r0_at(xb))
+
+    def load_at(self, load: "CutoffLoad", x) -> "CutoffLoad":
+        """``load`` with this segment's R0 at fraction ``x`` where it varies."""
+        r0 = self.r0_at(x)
+        return load if r0 is None else CutoffLoad(r0, load.power_w, load.cutoff_v)
 
 
 @dataclass(frozen=True, slots=True)
@@ -78,7 +97,7 @@ def crossing_fraction(params: BatteryParams, seg: StepSegment, load: CutoffLoad,
     for _ in range(CROSSING_ITERS):
         x = np.where(f_lo > f_hi, (lo * f_hi - hi * f_lo) / (f_hi - f_lo), 0.5 * (lo + hi))
         x = np.minimum(np.maximum(x, lo), hi)  # (np.clip's wrapper costs more than the clamp here)
-        fx = cutoff_margin_v(params, *seg.at(x), load)
+        fx = cutoff_margin_v(params, *seg.at(x), seg.load_at(load, x))
         up = fx > 0  # still above: the crossing is later
         # Illinois: halve the retained end's value when the same end is kept twice (no stalling).
         f_hi = np.where(up & (side == 1), 0.5 * f_hi, f_hi)

@@ -108,32 +108,37 @@ class _Candidate:
 
 
 def _segment(sol: BlockSolution, r: np.ndarray, k: np.ndarray) -> StepSegment:
-    """The state along step k of members r."""
-    return StepSegment(sol.soc_k[r, k], sol.soc_after[r, k], sol.v_rc_k_v[r, k], sol.v_rc_after_v[r, k])
+    """The state along step k of members r (and R0 where it varies along the flight)."""
+    if sol.r0_after_ohm is None:
+        return StepSegment(sol.soc_k[r, k], sol.soc_after[r, k], sol.v_rc_k_v[r, k], sol.v_rc_after_v[r, k])
+    return StepSegment(sol.soc_k[r, k], sol.soc_after[r, k], sol.v_rc_k_v[r, k], sol.v_rc_after_v[r, k],
+                       sol.r0_k_ohm[r, k], sol.r0_after_ohm[r, k])
 
 
-def _load(model: BlockModel, g: np.ndarray, power_w: np.ndarray) -> CutoffLoad:
-    return CutoffLoad(model.pack.r0_ohm[g], power_w, model.pack.cutoff_v[g])
+def _load(model: BlockModel, sol: BlockSolution, r: np.ndarray, k: np.ndarray, g: np.ndarray,
+          power_w: np.ndarray) -> CutoffLoad:
+    """``power_w`` on members g (rows r of the block) in their step k: R0 of the step's start."""
+    return CutoffLoad(sol.r0_k_ohm[r, k], power_w, model.pack.cutoff_v[g])
 
 
 def _crossing_between(model: BlockModel, seg: StepSegment, load: CutoffLoad, ta, tb) -> np.ndarray:
     """Crossing fraction under ``load`` in the step ``seg`` between fractions ta < tb (or ta if already below)."""
-    soc_a, vrc_a = seg.at(ta)
-    soc_b, vrc_b = seg.at(tb)
-    part = StepSegment(soc_a, soc_b, vrc_a, vrc_b)
-    x = crossing_fraction(model.params, part, load, cutoff_margin_v(model.params, soc_a, vrc_a, load),
-                          cutoff_margin_v(model.params, soc_b, vrc_b, load))
+    part = seg.part(ta, tb)
+    x = crossing_fraction(model.params, part, load,
+                          cutoff_margin_v(model.params, part.soc_a, part.v_rc_a_v, part.load_at(load, 0.0)),
+                          cutoff_margin_v(model.params, part.soc_b, part.v_rc_b_v, part.load_at(load, 1.0)))
     return ta + x * (tb - ta)
 
 
-def _substep(model: BlockModel, seg: StepSegment, g: np.ndarray, h: float, ta, tb, p_mean) -> StepSegment:
-    """The state from fraction ta to fraction tb of the step ``seg`` of members g, drawing ``p_mean``
-    from ta (state there interpolated): one trapezoidal sub-step, its end current iterated (the
+def _substep(model: BlockModel, seg: StepSegment, g: np.ndarray, r0: np.ndarray, h: float, ta, tb,
+             p_mean) -> StepSegment:
+    """The state from fraction ta to fraction tb of the step ``seg`` of members g (R0 ``r0``), drawing
+    ``p_mean`` from ta (state there interpolated): one trapezoidal sub-step, its end current iterated (the
     scheme of the steps)."""
     sa, va_rc = seg.at(ta)
     dt = (tb - ta) * h
     decay, c_start, c_end, r1 = model.rc_substep_coefficients(dt)
-    r0, cap = model.pack.r0_ohm[g], model.pack.capacity_ah[g]
+    cap = model.pack.capacity_ah[g]
     i_a = current_for_power_a(bat.ocv_v(model.params, sa) - va_rc, r0, p_mean)
     i_b = i_a
     for _ in range(SUBSTEP_ITERS):
@@ -164,10 +169,13 @@ def _inside_from_leg_start(model: BlockModel, blk: Block, sol: BlockSolution, r,
     ro, ko = r[o], k[o]
     t0 = np.minimum(np.maximum((starts[ro, leg_end[o]] - t_k[ko]) / h, 0.0), 1.0)
     g = blk.live[ro]
-    sub = _substep(model, _segment(sol, ro, ko), g, h, np.zeros(ro.size), t0, blk.demand.power_w[ro, leg_start[o]])
-    load = _load(model, g, pe[o])
-    rest = StepSegment(sub.soc_b, sol.soc_after[ro, ko], sub.v_rc_b_v, sol.v_rc_after_v[ro, ko])
-    x = crossing_fraction(model.params, rest, load, cutoff_margin_v(model.params, sub.soc_b, sub.v_rc_b_v, load),
+    seg = _segment(sol, ro, ko)
+    sub = _substep(model, seg, g, sol.r0_k_ohm[ro, ko], h, np.zeros(ro.size), t0, blk.demand.power_w[ro, leg_start[o]])
+    load = _load(model, sol, ro, ko, g, pe[o])
+    rest = StepSegment(sub.soc_b, sol.soc_after[ro, ko], sub.v_rc_b_v, sol.v_rc_after_v[ro, ko], seg.r0_at(t0),
+                       seg.r0_b_ohm)
+    x = crossing_fraction(model.params, rest, load,
+                          cutoff_margin_v(model.params, sub.soc_b, sub.v_rc_b_v, rest.load_at(load, 0.0)),
                           _check_margin(blk, sol.end_check_v, sol.end_check_feasible, ro, ko))
     return o, t0 + x * (1.0 - t0)
 
@@ -188,12 +196,12 @@ def _inside_candidate(model: BlockModel, blk: Block, sol: BlockSolution, ev: Blo
         f = np.zeros(r.size)
         if same.any():
             rs, ks = r[same], k[same]
-            f[same] = crossing_fraction(model.params, _segment(sol, rs, ks), _load(model, blk.live[rs], pe[same]),
+            f[same] = crossing_fraction(model.params, _segment(sol, rs, ks), _load(model, sol, rs, ks, blk.live[rs], pe[same]),
                                         _check_margin(blk, sol.check_v, sol.check_feasible, rs, ks),
                                         _check_margin(blk, sol.end_check_v, sol.end_check_feasible, rs, ks))
         if (~same).any():
             rd, kd = r[~same], k[~same]
-            f[~same] = _crossing_between(model, _segment(sol, rd, kd), _load(model, blk.live[rd], pe[~same]),
+            f[~same] = _crossing_between(model, _segment(sol, rd, kd), _load(model, sol, rd, kd, blk.live[rd], pe[~same]),
                                          np.zeros((~same).sum()), np.ones((~same).sum()))
         if model.demand.breaks_s.shape[1]:
             o, f_o = _inside_from_leg_start(model, blk, sol, r, k, pe)
@@ -228,14 +236,18 @@ def _break_candidate(model: BlockModel, blk: Block, sol: BlockSolution) -> _Cand
     leg_start = np.where(j > 0, breaks[r, np.maximum(j - 1, 0)], 0.0)
     ta = np.minimum(np.maximum((leg_start - t_k[k]) / h, 0.0), tb)
     g = blk.live[r]
-    sub = _substep(model, _segment(sol, r, k), g, h, ta, tb, demand.power_w[r, j])
-    fb = cutoff_margin_v(model.params, sub.soc_b, sub.v_rc_b_v, _load(model, g, p))
+    seg = _segment(sol, r, k)
+    sub = _substep(model, seg, g, sol.r0_k_ohm[r, k], h, ta, tb, demand.power_w[r, j])
+    sub = StepSegment(sub.soc_a, sub.soc_b, sub.v_rc_a_v, sub.v_rc_b_v, seg.r0_at(ta), seg.r0_at(tb))
+    fb = cutoff_margin_v(model.params, sub.soc_b, sub.v_rc_b_v, sub.load_at(_load(model, sol, r, k, g, p), 1.0))
     hit = np.isfinite(p) & (fb <= 0)
     if hit.any():
         r, k, ta, tb, p, g = r[hit], k[hit], ta[hit], tb[hit], p[hit], g[hit]
-        sub = StepSegment(sub.soc_a[hit], sub.soc_b[hit], sub.v_rc_a_v[hit], sub.v_rc_b_v[hit])
-        load = _load(model, g, p)
-        x = crossing_fraction(model.params, sub, load, cutoff_margin_v(model.params, sub.soc_a, sub.v_rc_a_v, load), fb[hit])
+        sub = StepSegment(sub.soc_a[hit], sub.soc_b[hit], sub.v_rc_a_v[hit], sub.v_rc_b_v[hit],
+                          *((None, None) if sub.r0_a_ohm is None else (sub.r0_a_ohm[hit], sub.r0_b_ohm[hit])))
+        load = _load(model, sol, r, k, g, p)
+        x = crossing_fraction(model.params, sub, load,
+                              cutoff_margin_v(model.params, sub.soc_a, sub.v_rc_a_v, sub.load_at(load, 0.0)), fb[hit])
         fr = ta + x * (tb - ta)
         tt = t_k[k] + fr * h
         # The earliest break crossing of each member.
@@ -318,4 +330,5 @@ def carry_on(blk: Block, sol: BlockSolution, ms: MemberState, done: np.ndarray) 
     ms.charge_ah[g] = sol.q_k_ah[go, -1] + sol.dq_ah[go, -1]
     ms.energy_wh[g] = sol.e_k_wh[go, -1] + sol.de_wh[go, -1]
     ms.v_prev_v[g], ms.dq_prev_ah[g], ms.de_prev_wh[g] = sol.check_v[go, -1], sol.dq_ah[go, -1], sol.de_wh[go, -1]
+    ms.temperature_c[g] = sol.temp_end_c[go]
     return g

@@ -2,6 +2,8 @@
 steps at once (docs/physics.md §6)."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .. import battery as bat
@@ -13,6 +15,7 @@ from .events import carry_on, end_members_trapezoid, end_members_zoh, find_event
 from .result import MAX_TIME, EnduranceResult, reason_names
 from .state import MemberState
 from .stepwise import check_step_s
+from .thermal import PackThermal
 
 __all__ = ["simulate_piecewise_to_cutoff", "solve_piecewise"]
 
@@ -29,6 +32,7 @@ def simulate_piecewise_to_cutoff(
     options: BlockOptions = BlockOptions(),
 ) -> EnduranceResult:
     """:func:`simulate_to_cutoff` for a batch of piecewise-constant demands, solved a block of steps at once.
+    (:func:`solve_piecewise` takes the same on a typed demand, and a :class:`~.thermal.PackThermal`.)
 
     ``options``: how it solves, a :class:`BlockOptions` (``max_s``, ``voltage_guess_v``, ``scheme``,
     ``block_steps``, ``block_growth``, ``current_rtol``; each explained below).
@@ -76,13 +80,16 @@ def simulate_piecewise_to_cutoff(
 
 def solve_piecewise(params: BatteryParams, demand: PiecewiseDemand, dt_s: float, *,
                     state: bat.BatteryState | None = None, effects: EffectConfig | None = None,
-                    options: BlockOptions = BlockOptions()) -> EnduranceResult:
-    """:func:`simulate_piecewise_to_cutoff` on a validated demand and typed options."""
+                    options: BlockOptions = BlockOptions(), thermal: PackThermal | None = None) -> EnduranceResult:
+    """:func:`simulate_piecewise_to_cutoff` on a validated demand and typed options.
+
+    ``thermal``: the pack's temperature carried along the flight (heated by its losses, cooled to the air) and
+    R0(SoC, T) with it (:class:`~.thermal.PackThermal`); None: R0 is ``params``' throughout."""
     check_step_s(dt_s)
     start = bat.initial_state(params) if state is None else state
-    model = BlockModel.of(params, demand, effects, options)
+    model = BlockModel.of(params, demand, effects, options, thermal)
     nb = demand.n_members
-    ms = MemberState.at_start(start, model.rc_on, (nb,))
+    ms = MemberState.at_start(start, model.rc_on, (nb,), thermal.temperature_c if thermal is not None else math.nan)
     live = np.flatnonzero(~ms.end_at_reserve_already(model.pack))
     first_block = np.zeros((nb, 0))
     clock = BlockClock.start(dt_s, options.max_s)

@@ -1,6 +1,7 @@
 """The state the endurance solvers carry per batch member, and the pack's fields spread over the batch."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -56,15 +57,19 @@ class MemberState:
     v_prev_v: np.ndarray
     dq_prev_ah: np.ndarray
     de_prev_wh: np.ndarray
+    #: The pack's temperature, degC (NaN: not carried, :class:`~.thermal.PackThermal`).
+    temperature_c: np.ndarray
 
     @classmethod
-    def at_start(cls, start: bat.BatteryState, rc_on: bool, shape: tuple[int, ...]) -> "MemberState":
-        """Every member flying from ``start`` (V_rc = 0 without the RC pair)."""
+    def at_start(cls, start: bat.BatteryState, rc_on: bool, shape: tuple[int, ...],
+                 temperature_c: float = math.nan) -> "MemberState":
+        """Every member flying from ``start`` (V_rc = 0 without the RC pair) at ``temperature_c``."""
         return cls(
             soc=full_batch(start.soc, shape), v_rc_v=full_batch(start.v_rc_v if rc_on else 0.0, shape),
             charge_ah=full_batch(start.consumed_ah, shape), energy_wh=full_batch(start.consumed_wh, shape),
             time_s=np.full(shape, np.nan), reason=np.zeros(shape, dtype=np.int8),
             v_prev_v=np.full(shape, np.nan), dq_prev_ah=np.zeros(shape), de_prev_wh=np.zeros(shape),
+            temperature_c=np.full(shape, float(temperature_c)),
         )
 
     def end_at_reserve_already(self, pack: PackArrays) -> np.ndarray:

@@ -57,6 +57,7 @@ from .estimation import pack_state as ps
 from .estimation.battery_ekf import KP, MAX_GAP_S, BatteryEKF
 from .estimation.learned_pack import LearnedPack, learned_pack
 from .estimation.kinematics import KinematicEstimate, KinematicFilter, states_from_rows
+from .prediction import power_forecast as pf
 from .prediction import predictor as pred
 from .prediction.job import (POWER_MODEL_REL_SIGMA, BatteryFigures, ForwardModelInput, ForwardRun, PowerDemand,
                              PredictionJob, RecentMix, RecordContext, ReturnRoute, Whereabouts, band_covariance,
@@ -67,7 +68,8 @@ from . import samples as samples_mod  # its REBOOT_BACKSTEP_S, CLOCK_JUMP_S: the
 from .samples import SegmentClock, TelemetrySample, validated_sample
 
 __all__ = ["REBOOT_VOLTAGE_GATE_SIGMA", "PACK_MIN_V_PER_CELL", "PACK_FULL_MARGIN", "KP_AIRBORNE_SETTLE_S",
-           "KP_MIN_HOVER_POWER_FRACTION", "POWER_MODEL_REL_SIGMA", "EngineConfig", "PredictionJob", "VehicleEngine"]
+           "KP_MIN_HOVER_POWER_FRACTION", "KP_TAKEOFF_MAX_S", "POWER_MODEL_REL_SIGMA", "EngineConfig", "PredictionJob",
+           "VehicleEngine"]
 
 log = logging.getLogger(__name__)
 
@@ -82,8 +84,14 @@ PACK_MIN_V_PER_CELL = 2.5
 #: and the rotor model, which assumes it is, would teach k_p a spool-up ratio).
 KP_AIRBORNE_SETTLE_S = 5.0
 #: Without a landed state (some logs), hover-like measured power marks a vehicle carrying itself:
-#: at least this fraction of the model's hover power.
+#: at least this fraction of the model's hover power. With one, the vehicle carries itself once it has drawn
+#: such a power since the land detector said airborne: a land detector can say so while the vehicle still
+#: spools up on the ground (the real PX4 log: airborne at 20 W, 13 s before it draws its 570 W hover power).
 KP_MIN_HOVER_POWER_FRACTION = 0.6
+#: ... or once airborne this long without (a profile whose hover power is more than 1 / 0.6 of the true one
+#: must still learn k_p): any takeoff is over by then (PX4's takeoff: ~5 s, KP_AIRBORNE_SETTLE_S; a pilot's
+#: slow manual one in the real PX4 log: 13 s).
+KP_TAKEOFF_MAX_S = 30.0
 #: Pack voltage above full charge the profile still describes: 3 % (sensor tolerance, see PACK_MIN_V_PER_CELL).
 PACK_FULL_MARGIN = 1.03
 
@@ -186,8 +194,8 @@ class VehicleEngine:
         self.measured_window = pred.PowerWindow(self.config.current_window_s)
         #: The flight's recent mix (``recent``): model power, and measured power for a link without kinematics.
         self.model_mix = pred.MixWindow()
-        #: The maneuver model's power of the last seconds: the present power of the power forecast.
-        self.model_level_window = pred.PowerWindow(pred.LEVEL_WINDOW_S)
+        #: The present power of the power forecast (the vehicle carrying its weight only).
+        self.present_power = pf.PresentPower(self.config.current_window_s)
         self.measured_mix = pred.MixWindow()
         self.plan: pred.MissionPlan | None = None
         self._segment_log = limits.LogThrottle()  # a sender can repeat clock steps at will
@@ -205,6 +213,8 @@ class VehicleEngine:
         self._pack_v_range = (PACK_MIN_V_PER_CELL * bp.cells_series, PACK_FULL_MARGIN * bp.full_voltage_v)
         self._implausible_v = math.nan
         self._airborne_since = math.nan
+        self._hover_power_seen = False     # hover-like measured power since the land detector said airborne
+        self._in_air = False               # the last sample's landed state said airborne
         self._last_kin_key = None
         self._last_battery_t = math.nan
         self._last_on_ground = None
@@ -340,7 +350,7 @@ class VehicleEngine:
             self.peak_window.clear()
             self.measured_window.clear()
             self.model_mix.clear()
-            self.model_level_window.clear()
+            self.present_power.clear()
             self.measured_mix.clear()
             keep = False
             if self.ekf.initialized and math.isfinite(v) and math.isfinite(i):
@@ -428,7 +438,7 @@ class VehicleEngine:
         # flown, so a link without kinematics takes the measured power's mix.
         maneuver_w = self._model_w if self._model_source == "maneuver" else math.nan
         self.model_mix.add(t, maneuver_w, carrying)
-        self.model_level_window.add(t, maneuver_w)
+        self.present_power.add(t, float(sample.voltage_v) * i, carrying)
         self.measured_mix.add(t, float(sample.voltage_v) * i, carrying)
 
     def _plausible_voltage(self, v: float) -> float:
@@ -445,16 +455,24 @@ class VehicleEngine:
         return v
 
     def _carrying_weight(self, t: float, sample: TelemetrySample, power_w: float) -> bool:
-        """The vehicle carries its weight (k_p may learn): airborne for ``KP_AIRBORNE_SETTLE_S``, or,
-        without a landed state, drawing hover-like power (``KP_MIN_HOVER_POWER_FRACTION``)."""
+        """The vehicle carries its weight (k_p may learn): airborne for ``KP_AIRBORNE_SETTLE_S`` and drawing
+        hover-like power (``KP_MIN_HOVER_POWER_FRACTION``) since, or airborne for ``KP_TAKEOFF_MAX_S``;
+        without a landed state, drawing hover-like power."""
+        hover_like = math.isfinite(power_w) and \
+            power_w >= KP_MIN_HOVER_POWER_FRACTION * self._hover_model_w(sample.alt_amsl_m)
+        self._in_air = sample.in_air is True
         if sample.in_air is True:
             if not math.isfinite(self._airborne_since):
                 self._airborne_since = t
+            self._hover_power_seen = self._hover_power_seen or hover_like
         else:
             self._airborne_since = math.nan
+            self._hover_power_seen = False
         if sample.in_air is None:
-            return math.isfinite(power_w) and power_w >= KP_MIN_HOVER_POWER_FRACTION * self._hover_model_w(sample.alt_amsl_m)
-        return sample.in_air is True and t - self._airborne_since >= KP_AIRBORNE_SETTLE_S
+            return hover_like
+        airborne_s = t - self._airborne_since
+        return sample.in_air is True and airborne_s >= KP_AIRBORNE_SETTLE_S and \
+            (self._hover_power_seen or airborne_s >= KP_TAKEOFF_MAX_S)
 
     def _battery_step(self, t: float, sample: TelemetrySample, v: float, i: float, carrying: bool) -> None:
         """One battery filter step (or the restore of an offered pack state) per battery measurement:
@@ -652,26 +670,30 @@ class VehicleEngine:
 
     # ------------------------------------------------------------------ power forecast
     def power_forecast_w(self, horizon_s: float) -> float:
-        """Forecast of the mean electrical power (W) over the next ``horizon_s`` seconds: the present
-        power (``power_level_w``) relaxing to the power of the flight's recent mix (``recent_power_w``)
-        with the time constant of one maneuver (``predictor.mean_reverting_power_w``). It is the
-        present power at short horizons (the measured power's, not the slow k_p's) and the ``recent``
-        scenario's power at long ones; NaN while neither is known."""
-        return pred.mean_reverting_power_w(self.power_level_w(), self.recent_power_w(), float(horizon_s))
+        """Forecast of the mean electrical power (W) over the next ``horizon_s`` seconds
+        (``prediction/power_forecast.py``, docs/estimation.md "The power forecast"): the present power
+        (``power_level_w``) relaxing to the power of the flight's recent mix (``recent_power_w``) with the
+        time constant of one maneuver (``predictor.mean_reverting_power_w``); in the takeoff transient, the
+        hover power about to be drawn; on the ground, the measured power. NaN while nothing is known."""
+        h = float(horizon_s)
+        if self.present_power.known:
+            return pred.mean_reverting_power_w(self.present_power.level_w(), self.recent_power_w(), h)
+        if self._in_air:
+            # Airborne, not yet carrying its weight: the takeoff transient, to the hover power (k_p: its prior,
+            # or what it has learned), from the last measured power.
+            hover_w = self.ekf.k_p * self._hover_model_w(self._last.alt_amsl_m if self._last else math.nan)
+            now_w = self._measured_w()
+            return pred.mean_reverting_power_w(now_w if math.isfinite(now_w) else hover_w, hover_w, h,
+                                               pf.TAKEOFF_TRANSIENT_S)
+        return self.power_level_w()
 
     def power_level_w(self) -> float:
-        """The electrical power now (W): the maneuver model's power of the last ``LEVEL_WINDOW_S`` times
-        the fast correction (the measured over the model power of the ``current`` window: it follows
-        the measured power within that window, where k_p, learned over the flight for the long
-        horizons, takes minutes), so a maneuver that just started counts at once; without maneuver
-        model power, the measured power of that window; without either, k_p times the model power
-        (NaN: none)."""
+        """The electrical power now (W): while the vehicle carries its weight, the measured power averaged
+        over the longest window without a level change (``prediction/power_forecast.PresentPower``); else
+        the measured mean of the ``current`` window; without either, k_p times the model power (NaN: none)."""
+        if self.present_power.known:
+            return self.present_power.level_w()
         meas_w = self.measured_window.mean_w
-        level_w = self.model_level_window.mean_w
-        if self._model_source == "maneuver" and math.isfinite(level_w):
-            model_win_w = self.model_window.mean_w
-            if math.isfinite(meas_w) and model_win_w > 0:
-                return level_w * meas_w / model_win_w
         if math.isfinite(meas_w):
             return meas_w
         return self.ekf.k_p * self._model_w

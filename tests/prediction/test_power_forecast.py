@@ -1,5 +1,6 @@
-"""The engine's power forecast (``VehicleEngine.power_forecast_w``): the measured power at short
-horizons, the recent mix's at long ones, the maneuver model's change at once."""
+"""The engine's power forecast (``VehicleEngine.power_forecast_w``, prediction/power_forecast.py): the
+measured power of the vehicle carrying its weight at short horizons (over the longest window without a level
+change), the recent mix's at long ones, the hover power in the takeoff transient."""
 from __future__ import annotations
 
 import math
@@ -10,6 +11,7 @@ import pytest
 from powersvc.core.profile import load_profile
 from powersvc.engine import VehicleEngine
 from powersvc.prediction import predictor as pred
+from powersvc.prediction.power_forecast import TAKEOFF_TRANSIENT_S, PresentPower
 from powersvc.samples import TelemetrySample
 from support.synthetic import synth_flight
 
@@ -40,10 +42,9 @@ def _engine_through(samples) -> VehicleEngine:
 def test_short_horizon_forecast_is_the_measured_power_not_k_p_times_model(biased_flight):
     fl = biased_flight
     e = _engine_through(fl.samples[:int(np.searchsorted(fl.t_s, 5.0 + 80.0))])   # the recent mix known
-    meas, model_win = e.measured_window.mean_w, e.model_window.mean_w
     fast = e.power_forecast_w(1e-6)
-    # The fast correction: the model of the last seconds times measured / model over the current window.
-    assert fast == pytest.approx(e.model_level_window.mean_w * meas / model_win, rel=1e-6)
+    # The present power: the measured power of the vehicle carrying its weight (PresentPower's level).
+    assert fast == pytest.approx(e.present_power.level_w(), rel=1e-6)
     long = e.power_forecast_w(1e7)
     # k_p (the long horizon's correction) says nothing at short horizons: a k_p twice as large leaves
     # the short forecast as it was and doubles the long one.
@@ -71,12 +72,59 @@ def test_short_horizon_forecast_follows_a_maneuver_change_at_once(biased_flight)
     assert np.median(ours) < 0.5 * np.median(pers)
 
 
-def test_forecast_without_model_power_converges_to_the_measured_mean():
+def test_forecast_without_model_power_is_the_measured_mean_of_its_steady_window():
+    # Battery telemetry only, 10 Hz, carrying its weight (in_air unknown, hover-like power): 150 W with white
+    # sensor noise, then a step to 200 W. Steady, the present power is the mean of the whole current window
+    # (the noise averaged); 4 s after the step, the mean since the step (the level before it is gone).
+    rng = np.random.default_rng(14)
     e = VehicleEngine(load_profile("f450"), vehicle="4")
-    for k in range(300):   # battery telemetry only, 10 Hz, 150 W with a slow 10 W wobble
-        e.update(TelemetrySample(t_s=k * 0.1, voltage_v=15.0, current_a=(150.0 + 10.0 * math.sin(k / 50.0)) / 15.0))
-    assert e.power_forecast_w(0.01) == pytest.approx(e.measured_window.mean_w, rel=1e-3)
-    assert e.power_forecast_w(10.0) == pytest.approx(e.measured_window.mean_w, rel=0.02)
+    noise = rng.normal(0.0, 10.0, 600)
+
+    def feed(k0, k1, level_w):
+        for k in range(k0, k1):
+            e.update(TelemetrySample(t_s=k * 0.1, voltage_v=15.0, current_a=(level_w + noise[k]) / 15.0))
+    feed(0, 300, 150.0)
+    window = 150.0 + noise[150:300]                # the samples of the last 15 s (t >= 15 s)
+    assert e.power_forecast_w(0.01) == pytest.approx(np.mean(window), rel=1e-9)
+    assert e.power_forecast_w(10.0) == pytest.approx(np.mean(window), rel=1e-9)   # no mix yet: it persists
+    feed(300, 340, 200.0)
+    since_step = 200.0 + noise[300:340]
+    assert e.power_forecast_w(0.01) == pytest.approx(np.mean(since_step), abs=2.0 * 10.0 / math.sqrt(20))
+
+
+def test_present_power_takes_the_longest_window_without_a_level_change():
+    pp = PresentPower(window_s=15.0, recent_s=2.0)
+    for k in range(151):
+        pp.add(0.1 * k, 100.0 + (1.0 if k % 2 else -1.0), True)
+    assert pp.level_w() == pytest.approx(100.0, abs=0.01)      # 15 s of one level, +-1 W noise
+    for k in range(151, 181):                                   # 3 s at 130 W
+        pp.add(0.1 * k, 130.0 + (1.0 if k % 2 else -1.0), True)
+    assert pp.level_w() == pytest.approx(130.0, abs=0.1)       # from the change on: 3 s, not 15
+    pp.add(18.1, 130.0, False)                                  # landed: cleared
+    assert not pp.known and math.isnan(pp.level_w())
+
+
+def test_takeoff_transient_forecast_is_the_hover_power_and_k_p_waits_for_hover_power():
+    # The land detector says airborne while the vehicle still spools up (the real PX4 log): 20 W for 10 s, then
+    # the hover power. Until it draws hover-like power it does not carry its weight: k_p learns nothing from
+    # the spool-up, and the forecast over a minute is close to the model's hover power, not the 20 W.
+    prof = load_profile("f450")
+    e = VehicleEngine(prof, vehicle="7")
+    hover_w = e._hover_model_w(math.nan)
+    for k in range(150):
+        e.update(TelemetrySample(t_s=0.1 * k, voltage_v=15.0, current_a=20.0 / 15.0, in_air=k >= 50,
+                                 vel_ned_m_s=(0.0, 0.0, 0.0), q_wxyz=(1.0, 0.0, 0.0, 0.0),
+                                 rates_frd_rad_s=(0.0, 0.0, 0.0)))
+    assert not e.present_power.known                            # 10 s airborne at 20 W: not carrying
+    assert e.ekf.k_p == pytest.approx(1.0)                      # nothing learned from the spool-up
+    f60 = e.power_forecast_w(60.0)
+    relax = pred.mean_reverting_power_w(20.0, hover_w, 60.0, TAKEOFF_TRANSIENT_S)
+    assert f60 == pytest.approx(relax, rel=1e-9) and f60 > 0.85 * hover_w
+    for k in range(150, 200):                                   # hover power drawn: it carries its weight
+        e.update(TelemetrySample(t_s=0.1 * k, voltage_v=15.0, current_a=hover_w / 15.0, in_air=True,
+                                 vel_ned_m_s=(0.0, 0.0, 0.0), q_wxyz=(1.0, 0.0, 0.0, 0.0),
+                                 rates_frd_rad_s=(0.0, 0.0, 0.0)))
+    assert e.present_power.known and e.power_forecast_w(1e-6) == pytest.approx(hover_w, rel=1e-6)
 
 
 def test_long_horizon_forecast_is_the_recent_mix(biased_flight):

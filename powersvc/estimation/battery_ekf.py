@@ -483,12 +483,10 @@ class BatteryEKF:
 
     def _start_fitter(self, soc0: float, soc0_sigma: float) -> None:
         """A new pack fitter from the present SoC (mean, sigma) and capacity prior; the charge count from 0."""
-        self.params = self._profile_params
-        self._ocv_grid = np.asarray(battery.ocv_v(self.params, self._soc_grid), dtype=float)
+        self._use_profile_curve()
         q, q_sig = float(self.kf.x[Q, 0]), self.sigma(Q)
         self.fitter = PackFitter(self.params, soc0=soc0, soc0_sigma=soc0_sigma, q0_ah=q, q0_sigma_ah=q_sig)
         self.fit = None
-        self.taken_fit = None
         self.charge_ah = 0.0
         self._fit_t_s = self.t_s
 
@@ -504,14 +502,33 @@ class BatteryEKF:
         if not self.t_s - self._fit_t_s >= PACK_FIT_INTERVAL_S:
             return
         self._fit_t_s = self.t_s
-        fit = self.fitter.fit(self.charge_ah, float(self.kf.x[SOC, 0]), float(self.kf.x[Q, 0]))
+        self.take_fit(self.fitter.fit(self.charge_ah, float(self.kf.x[SOC, 0]), float(self.kf.x[Q, 0])))
+
+    def take_fit(self, fit: PackFit) -> None:
+        """A fit of the pack fitter, by the hypothesis its evidence favours: the pack's own curve (its curve, SoC and
+        capacity taken) or the profile's (the filter's own estimate on it; after an own curve, the profile's curve
+        back with the fit's SoC and capacity on it)."""
         self.fit = fit
-        if fit.bins < MIN_FIT_BINS or fit.own_curve_probability < 0.5:
-            return  # the pack follows the profile's curve: the filter's own estimate (on it, at the sample rate)
+        if fit.bins < MIN_FIT_BINS:
+            return
+        if not fit.own_curve:
+            if self.taken_fit is not None:
+                # The evidence no longer favours the pack's own curve: back to the profile's, with the fitter's SoC
+                # and capacity on it (not the own curve's, which the filter ran on so far).
+                self._use_profile_curve()
+                self.take_pack_fit(fit.soc, fit.capacity_ah, fit.cov_soc_q)
+            # The pack follows the profile's curve: the filter's own estimate (on it, at the sample rate).
+            return
         self.taken_fit = fit
         table = np.maximum.accumulate(self.curve.table_v_per_cell(fit.correction_v_per_cell))
         self.set_curve(tuple(float(s) for s in self.curve.grid_soc), tuple(float(v) for v in table))
         self.take_pack_fit(fit.soc, fit.capacity_ah, fit.cov_soc_q)
+
+    def _use_profile_curve(self) -> None:
+        """The profile's curve as the measurement model's again; no fit taken."""
+        self.params = self._profile_params
+        self._ocv_grid = np.asarray(battery.ocv_v(self.params, self._soc_grid), dtype=float)
+        self.taken_fit = None
 
     def reset(self) -> None:
         self.initialized = False

@@ -124,6 +124,16 @@ class OcvCorrection:
         return self.prior_scale**2 * (OCV_OFFSET_SIGMA_V_PER_CELL**2 + tilt**2 * np.outer(below_full, below_full)
                                       + np.outer(sig, sig) * np.exp(-0.5 * (d / OCV_CORRELATION_SOC) ** 2))
 
+    def soc_sigma_of_curve(self, soc: float, window_soc: float, min_slope_v_per_cell: float) -> float:
+        """1-sigma of the SoC read from a voltage on the base curve at ``soc`` when the pack's curve is its own: the
+        prior's sigma of the curve there over the base curve's mean slope within +- ``window_soc`` (at least
+        ``min_slope_v_per_cell``)."""
+        row = self.basis(soc)
+        lo, hi = max(soc - window_soc, 0.0), min(soc + window_soc, 1.0)
+        v = np.interp([lo, hi], self.grid_soc, self.base_on_grid_v)
+        slope = max(float((v[1] - v[0]) / max(hi - lo, 1e-9)), min_slope_v_per_cell)
+        return float(math.sqrt(max(float(row @ self.prior_covariance() @ row), 0.0)) / slope)
+
     def basis(self, soc: float) -> np.ndarray:
         """(K,) hat-function values at ``soc``."""
         return hat_matrix(self.nodes_soc, np.array([soc]))[0]

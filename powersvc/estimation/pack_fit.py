@@ -17,9 +17,18 @@ look alike and the posterior stays as wide as the prior; the knee near empty, wh
 makes, narrows it (docs/estimation.md "Learned pack").
 
 Whether the pack has a curve of its own at all is judged too: the evidence (marginal likelihood) of "the base
-curve itself, up to hysteresis" (the prior scaled by ``OWN_CURVE_PRIOR_SCALE``) against "the base curve plus a correction from the prior" (``PackFit.own_curve_probability``). On
-a pack that follows its profile's curve the first wins (a correction would be paid for and buy nothing), and the
-battery filter keeps its own estimate, which on that premise learns the capacity on the plateau already.
+curve itself, up to hysteresis" (the prior scaled by ``OWN_CURVE_PRIOR_SCALE``) against "the base curve plus a
+correction from the prior" (``PackFit.own_curve_probability``, equal prior odds: model selection by the evidence,
+which pays for the correction's freedom). On a pack that follows its profile's curve the first wins (a correction
+would be paid for and buy nothing), and the battery filter keeps its own estimate, which on that premise learns
+the capacity on the plateau already. The fit carries the moments under the hypothesis it did not pick as well
+(``PackFit.alternative``): the band mixes the two by their probabilities (``learned_pack``), so a hypothesis the
+evidence has not ruled out still widens it.
+
+The first voltage's SoC (the prior of SoC_0) is read on the base curve; under a curve of the pack's own it is
+known only to the curve prior's sigma at that SoC over the curve's slope there, which widens the SoC_0 prior
+(and grid) accordingly: a pack whose curve sits 0.1 V below the table starts 0.1-0.2 higher in SoC than the
+table says.
 """
 from __future__ import annotations
 
@@ -32,12 +41,8 @@ import numpy as np
 from ..core.profile import BatteryParams
 from .ocv_learning import OWN_CURVE_PRIOR_SCALE, OcvCorrection, hat_matrix
 
-#: Scale of the correction's prior for "the base curve exactly": 5 % of it (2-3 mV on the plateau), the
-#: resolution of the fine (SoC_0, Q) grid on the LiPo plateau (0.007 SoC x 0.3 V/unit).
-EXACT_CURVE_PRIOR_SCALE = 0.05
-
 __all__ = [
-    "EXACT_CURVE_PRIOR_SCALE", "BIN_CAPACITY_FRACTION", "POINT_MODEL_SIGMA_V_PER_CELL", "POINT_NOISE_SIGMA_V_PER_CELL", "MIN_FIT_BINS",
+    "BIN_CAPACITY_FRACTION", "PRIOR_OWN_CURVE_PROBABILITY", "MIN_SOC0_SLOPE_V_PER_CELL", "SOC0_SLOPE_WINDOW_SOC", "POINT_MODEL_SIGMA_V_PER_CELL", "POINT_NOISE_SIGMA_V_PER_CELL", "MIN_FIT_BINS",
     "CAPACITY_GRID_REL", "SOC0_GRID_SIGMAS", "SOC0_GRID_MAX_HALF_WIDTH", "SOC0_GRID_POINTS", "FINE_GRID_POINTS",
     "FINE_GRID_HALF_STEPS", "FINE_GRID_MIN_WEIGHT", "SOC0_SIGMA_FLOOR", "PackFit", "PackFitter",
 ]
@@ -49,8 +54,17 @@ BIN_CAPACITY_FRACTION = 0.02
 POINT_MODEL_SIGMA_V_PER_CELL = 0.012
 #: White voltage noise of one sample, V per cell (the filter's, battery_ekf.VOLTAGE_SIGMA_V_PER_CELL).
 POINT_NOISE_SIGMA_V_PER_CELL = 0.012
+#: Prior probability of "a curve of the pack's own" against "the base curve itself": even odds (the base curve is
+#: a chemistry's typical table, which a pack of that chemistry may or may not follow).
+PRIOR_OWN_CURVE_PROBABILITY = 0.5
 #: Bins below which the fit is the prior.
 MIN_FIT_BINS = 3
+#: Floor of the base curve's slope where the first voltage's SoC is read, V per cell per unit SoC (the flattest
+#: stretch of the LiPo table, 0.2 V/unit: learned_pack.MIN_END_SLOPE_V_PER_CELL), so a flat stretch does not
+#: make the SoC_0 prior unbounded (the grid's half width bounds it anyway).
+MIN_SOC0_SLOPE_V_PER_CELL = 0.2
+#: The slope there is the mean over +- this SoC (the SoC read is not known to better than that).
+SOC0_SLOPE_WINDOW_SOC = 0.05
 #: Capacity grid, relative to its centre (the filter's present capacity): 1/1.6 to 1.6 in 2.1 % steps,
 #: log-spaced (the configured prior's +-20 % at 1 sigma twice over, and a pack one size off).
 CAPACITY_GRID_REL = np.geomspace(1.0 / 1.6, 1.6, 45)
@@ -83,10 +97,16 @@ class PackFit:
     correction_v_per_cell: np.ndarray
     correction_cov: np.ndarray
     bins: int
-    #: Posterior probability that the pack's curve is its own, not the base curve (0 before the fit has points).
+    #: Posterior probability that the pack's curve is its own, not the base curve (``PRIOR_OWN_CURVE_PROBABILITY``
+    #: before the fit has points).
     own_curve_probability: float = 0.0
-    #: Posterior probability that the pack follows the base curve exactly (rather than up to hysteresis).
-    exact_curve_probability: float = 0.0
+    #: True when the moments are the own curve's (the more likely hypothesis; never before the fit has points).
+    own_curve: bool = False
+    #: The charge drawn the fit is at, Ah (its ``soc`` is the SoC then).
+    charge_ah: float = 0.0
+    #: The moments under the hypothesis not picked (the pack's own curve when the base curve is the more likely,
+    #: and the other way; None before the fit has points): what the band mixes in with its probability.
+    alternative: "PackFit | None" = None
 
 
 class PackFitter:
@@ -94,7 +114,9 @@ class PackFitter:
 
     def __init__(self, params: BatteryParams, *, soc0: float, soc0_sigma: float, q0_ah: float, q0_sigma_ah: float):
         self.curve = OcvCorrection.for_params(params)
-        self.soc0, self.soc0_sigma = float(soc0), max(float(soc0_sigma), SOC0_SIGMA_FLOOR)
+        self.soc0 = float(soc0)
+        self.soc0_sigma = math.hypot(max(float(soc0_sigma), SOC0_SIGMA_FLOOR), self.curve.soc_sigma_of_curve(
+            self.soc0, SOC0_SLOPE_WINDOW_SOC, MIN_SOC0_SLOPE_V_PER_CELL))
         self.q0_ah, self.q0_sigma_ah = float(q0_ah), float(q0_sigma_ah)
         self.bin_ah = BIN_CAPACITY_FRACTION * self.q0_ah
         self._sum_c: dict[int, float] = {}
@@ -144,14 +166,19 @@ class PackFitter:
         on a grid around the filter's present SoC and capacity (``soc_now``, ``q_ah``)."""
         s0, q, ds = self._grid(min(max(soc_now + charge_now_ah / q_ah, 0.0), 1.0), q_ah)
         logp = self._log_prior(s0, q)
-        if self.bins < MIN_FIT_BINS:
+        if self.bins < MIN_FIT_BINS:  # the prior: the base curve (its scaled prior), the pack's own beside it
             c_mean = np.zeros((len(q), self.curve.size))
-            return _moments(s0, q, logp, charge_now_ah, c_mean, np.linalg.inv(self._prior_c_inv), self.bins, 0.0)
+            prior = np.linalg.inv(self._prior_c_inv)
+            p = PRIOR_OWN_CURVE_PROBABILITY
+            return dataclasses.replace(
+                _moments(s0, q, logp, charge_now_ah, c_mean, prior * OWN_CURVE_PRIOR_SCALE**2, self.bins, p),
+                alternative=_moments(s0, q, logp, charge_now_ah, c_mean, prior, self.bins, p))
         m = self._marginal(s0, q)
         own = _own_curve_probability(logp, m)
-        exact = _exact_curve_probability(logp, m) if own < 0.5 else 0.0
-        pick = (lambda mm: mm.own) if own >= 0.5 else (lambda mm: mm.table)  # the more likely hypothesis
-        logp = logp - 0.5 * pick(m).quad
+        picked, other = (m.own, m.table) if own >= 0.5 else (m.table, m.own)  # the more likely hypothesis first
+        alternative = _moments(s0, q, logp - 0.5 * other.quad, charge_now_ah, other.c_mean,
+                               np.linalg.inv(other.a[int(np.argmax(logp - 0.5 * other.quad))]), self.bins, own)
+        logp = logp - 0.5 * picked.quad
         best = int(np.argmax(logp))
         w = np.exp(logp - logp[best])
         if w[best] / w.sum() >= FINE_GRID_MIN_WEIGHT:
@@ -160,10 +187,12 @@ class PackFitter:
             fs, fq = np.meshgrid(np.clip(s0[best] + k * ds, 0.0, 1.0), q[best] * ratio**k, indexing="ij")
             s0, q = fs.ravel(), fq.ravel()
             m = self._marginal(s0, q)
-            logp = self._log_prior(s0, q) - 0.5 * pick(m).quad
-        h = pick(m)
-        fit = _moments(s0, q, logp, charge_now_ah, h.c_mean, np.linalg.inv(h.a[int(np.argmax(logp))]), self.bins, own)
-        return dataclasses.replace(fit, exact_curve_probability=exact)
+            picked = m.own if own >= 0.5 else m.table
+            logp = self._log_prior(s0, q) - 0.5 * picked.quad
+        fit = _moments(s0, q, logp, charge_now_ah, picked.c_mean, np.linalg.inv(picked.a[int(np.argmax(logp))]),
+                       self.bins, own)
+        return dataclasses.replace(fit, alternative=dataclasses.replace(alternative, own_curve=own < 0.5),
+                                   own_curve=own >= 0.5)
 
     def _marginal(self, s0: np.ndarray, q: np.ndarray) -> "_Likelihoods":
         """The likelihoods of the bins at every grid point (constants common to all dropped)."""
@@ -179,11 +208,11 @@ class PackFitter:
         b = (phi_w @ r[:, :, None])[:, :, 0]
         chi2 = (r * r) @ dinv
         own = _Gaussian.of(self._prior_c_inv, self._prior_c_logdet, gram, b, chi2)
-        # The profile's curve itself, up to hysteresis (the prior scaled by OWN_CURVE_PRIOR_SCALE), and exactly (up
-        # to the grid's resolution: EXACT_CURVE_PRIOR_SCALE): their evidences.
-        scaled = [_Gaussian.of(self._prior_c_inv / k**2, self._prior_c_logdet + 2.0 * self.curve.size * math.log(k),
-                               gram, b, chi2) for k in (OWN_CURVE_PRIOR_SCALE, EXACT_CURVE_PRIOR_SCALE)]
-        return _Likelihoods(own=own, table=scaled[0], exact=scaled[1])
+        # The profile's curve itself, up to hysteresis: the prior scaled by OWN_CURVE_PRIOR_SCALE.
+        k = OWN_CURVE_PRIOR_SCALE
+        table = _Gaussian.of(self._prior_c_inv / k**2, self._prior_c_logdet + 2.0 * self.curve.size * math.log(k),
+                             gram, b, chi2)
+        return _Likelihoods(own=own, table=table)
 
 
 @dataclass(frozen=True)
@@ -212,7 +241,6 @@ class _Likelihoods:
 
     own: "_Gaussian"
     table: "_Gaussian"
-    exact: "_Gaussian"
 
 
 def _moments(s0: np.ndarray, q: np.ndarray, logp: np.ndarray, charge_now_ah: float, c_mean: np.ndarray,
@@ -228,7 +256,7 @@ def _moments(s0: np.ndarray, q: np.ndarray, logp: np.ndarray, charge_now_ah: flo
     dc = c_mean - c_bar
     return PackFit(soc=float(mean[0]), capacity_ah=float(mean[1]), cov_soc_q=(d * w) @ d.T,
                    correction_v_per_cell=c_bar, correction_cov=c_cov_best + (dc.T * w) @ dc, bins=bins,
-                   own_curve_probability=own)
+                   own_curve_probability=own, charge_ah=float(charge_now_ah))
 
 
 def _log_sum_exp(x: np.ndarray) -> float:
@@ -238,18 +266,11 @@ def _log_sum_exp(x: np.ndarray) -> float:
 
 def _own_curve_probability(log_prior: np.ndarray, m: _Likelihoods) -> float:
     """Posterior probability that the pack has a curve of its own (the correction's prior) rather than the base
-    curve itself, equal prior odds: the evidence of each, summed over the (SoC_0, Q) grid. Within each hypothesis
+    curve itself, at the prior odds ``PRIOR_OWN_CURVE_PROBABILITY``: the evidence of each, summed over the (SoC_0, Q) grid. Within each hypothesis
     (SoC_0, Q) are judged by the profile likelihood: the marginal one's Occam factor, right to
     compare the two hypotheses, would favour the capacity under which the points span the least of the curve
     (fewer nodes to pay for), a large one, even on the curve itself."""
     e_own = _log_sum_exp(log_prior + m.own.marginal_ll)
     e_table = _log_sum_exp(log_prior + m.table.marginal_ll)
-    return float(1.0 / (1.0 + math.exp(min(max(e_table - e_own, -700.0), 700.0))))
-
-
-def _exact_curve_probability(log_prior: np.ndarray, m: _Likelihoods) -> float:
-    """Posterior probability that the pack follows the base curve exactly (to the grid's resolution) rather than
-    up to hysteresis, equal prior odds."""
-    e_exact = _log_sum_exp(log_prior + m.exact.marginal_ll)
-    e_table = _log_sum_exp(log_prior + m.table.marginal_ll)
-    return float(1.0 / (1.0 + math.exp(min(max(e_table - e_exact, -700.0), 700.0))))
+    log_odds = e_table - e_own + math.log((1.0 - PRIOR_OWN_CURVE_PROBABILITY) / PRIOR_OWN_CURVE_PROBABILITY)
+    return float(1.0 / (1.0 + math.exp(min(max(log_odds, -700.0), 700.0))))

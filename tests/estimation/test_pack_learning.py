@@ -57,12 +57,10 @@ def test_learned_capacity_is_the_packs(foreign_run):
     assert abs(tr.capacity_ah[-1] - truth_ah) < abs(pack.nameplate.capacity_ah - truth_ah)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "the OCV prior is now derived from curves the suite does not use (powersvc/estimation/prior_cells.toml); the "
-    "former prior cited this very curve (LG M50's plateau slope), and on held-out priors the band holds the truth "
-    "51 % of the time here: the Li-ion band is too narrow (docs/estimation.md 'Where the priors come from')"))
 def test_band_covers_the_truth(foreign_run):
-    """The p05-p95 band holds the truth at most instants (~90 % is its meaning; >= 75 % here on one flight)."""
+    """The p05-p95 band holds the truth at most instants (~90 % is its meaning; >= 75 % here on one flight): the band
+    mixes in the curve hypothesis the filter does not run on (with the held-out priors of prior_cells.toml the
+    filter's band alone held the truth 51 % of the time here)."""
     _pack_, _flight, tr = foreign_run
     assert score(tr).coverage_p05_p95 >= 0.75
 

@@ -12,6 +12,7 @@ import pytest
 
 from powersvc.core.profile import load_profile
 from powersvc.engine import VehicleEngine
+from powersvc.estimation.battery_ekf import KP_PRIOR_SIGMA
 from powersvc.prediction import predictor as pred
 from powersvc.prediction.job import RECENT_MEASURED_FLAG
 from powersvc.samples import TelemetrySample
@@ -232,8 +233,10 @@ def test_battery_telemetry_only_gives_recent_from_measured_power():
     p = e.prediction()
     b = p.time_remaining_s["recent"]
     assert b.known and RECENT_MEASURED_FLAG in p.flags and "recent" not in p.reasons
-    # A measured power's band carries the mix's spread and the pack's, not k_p's (that of a hover stand-in here).
-    assert b.p95 - b.p05 < 0.5 * b.p50
+    # A measured power's band carries the mix's spread and the pack's (its SoC, and the curve's uncertainty at the
+    # end), not k_p's (that of a hover stand-in here): k_p's prior alone would make it 2 x 1.645 x KP_PRIOR_SIGMA
+    # of p50 wide, on top of the pack's.
+    assert b.p95 - b.p05 < 2.0 * 1.645 * KP_PRIOR_SIGMA * b.p50
     # The power it assumes is the measured mix's: the time is the pack's energy left at that power.
     meas = e.measured_mix.stats().mean_w
     assert meas == pytest.approx(float(np.mean(fl.power_w[fl.t_s > 5.0 + 10.0 + 5.0])), rel=0.1)

@@ -143,7 +143,9 @@ def test_telemetry_fans_out_through_mavproxy_and_powersvc_values_go_to_the_vehic
     assert {n for (t, n) in companion if t == "NAMED_VALUE_FLOAT"} == PSV_NAMES
     assert min(companion[("NAMED_VALUE_FLOAT", n)] for n in PSV_NAMES) >= 3
     # 3. MAVProxy sends them to the vehicle link only: a GCS on another --out does not see them
-    assert sum(gcs_seen.values()) > 1000   # the GCS side was listening all the while
+    # the GCS side was listening all the while: as much as the wait above asked for (a count, not a rate, so a
+    # loaded machine does not fail it)
+    assert sum(gcs_seen.values()) > 500
     assert not any(c == COMPANION_COMPONENT for (_, c, _) in gcs_seen), dict(gcs_seen)
     # 4. what a GCS would show: PSV_SOC a fraction; a time left a positive number or NaN, never a 0 placeholder
     soc = [v for v in values["PSV_SOC"] if math.isfinite(v)]

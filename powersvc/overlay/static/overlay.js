@@ -198,7 +198,8 @@
   }
   function renderBattery(el, v) {
     const soc = v.soc.value === null ? null
-      : `${(v.soc.value * 100).toFixed(0)} %` + (v.soc_sigma.value === null ? "" : ` \u00b1${(v.soc_sigma.value * 100).toFixed(v.soc_sigma.value < 0.01 ? 1 : 0)}`);
+      // the sigma in percentage points beside the value, so "89 ± 0.7 %" reads as one figure with its spread
+      : `${(v.soc.value * 100).toFixed(0)}` + (v.soc_sigma.value === null ? "" : ` \u00b1 ${(v.soc_sigma.value * 100).toFixed(v.soc_sigma.value < 0.01 ? 1 : 0)}`) + " %";
     setFigure(role(el, "soc"), soc, v.soc.reason);
     setFigure(role(el, "energy"), fmtNum(v.energy_wh.value, 1, " Wh"), v.energy_wh.reason);
   }

@@ -20,7 +20,7 @@ from powersvc.argtypes import nonneg_float, pos_float
 from powersvc.core import effects as fx
 from powersvc.core.profile import ProfileError, shipped_profile_names
 
-from .mavlink_face import MavlinkFace, NoiseConfig, TelemetryConfig, TlogOutput
+from .mavlink_face import MavlinkFace, NoiseConfig, Output, TelemetryConfig, TlogOutput
 from .runner import Pacing, Runner, offset_url
 from .scenario import (Scenario, ScenarioError, ScenarioPilot, VehicleConfig, build_profile, environment_of,
                        load_scenario, telemetry_of)
@@ -81,6 +81,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", action="append", metavar="URL",
                    help=f"MAVLink output (pymavlink URL), repeatable; default {' '.join(DEFAULT_OUT)} "
                         "(with --scenario: none); vehicle i uses port + i except 14550")
+    p.add_argument("--mavlink-forward", choices=("on", "off"), default="on",
+                   help="forward what one output receives from another system or component (not addressed to "
+                        "this vehicle's autopilot alone) unchanged to the other outputs, as PX4 does between its "
+                        "MAVLink instances with MAV_x_FORWARD; on by default, like PX4's first instance "
+                        "(MAV_0_FORWARD), so a companion's messages reach a GCS on another output; never back to "
+                        "the output it came from, so with one output it changes nothing")
     pace = p.add_mutually_exclusive_group()
     pace.add_argument("--speedup", type=pos_float, default=None, metavar="N",
                       help="run N x faster than real time (default: 1 without --scenario)")
@@ -152,7 +158,8 @@ def _open_faces(args, vehicles: list[SimVehicle], outs: list[str], cfg: VehicleC
         for i, v in enumerate(vehicles):
             kw = {} if clock is None else {"clock": clock}
             tlog = TlogOutput(str(_path_for(args.tlog, i, len(vehicles), ".tlog"))) if args.tlog else None
-            faces.append(MavlinkFace(v, [offset_url(u, i) for u in outs], sysid=v.sysid, tlog=tlog,
+            links = [Output(offset_url(u, i), forward=args.mavlink_forward == "on") for u in outs]
+            faces.append(MavlinkFace(v, links, sysid=v.sysid, tlog=tlog,
                                      rng=np.random.default_rng(cfg.seed + 1000 + i),
                                      telemetry=_telemetry(args, cfg, v.profile, base), signing_key=signing_key,
                                      **kw))

@@ -56,10 +56,20 @@ STATUSTEXT_LEN = 50
 MAX_MSGS_PER_LINK = 500
 
 
+@dataclass(frozen=True)
+class Output:
+    """One MAVLink output: a pymavlink connection string and whether it takes part in forwarding (PX4's
+    per-instance ``MAV_x_FORWARD``). A plain string in ``outputs`` is an ``Output`` with forwarding on."""
+
+    url: str
+    forward: bool = True
+
+
 @dataclass
 class _Link:
     url: str
     conn: object
+    forward: bool = True
 
 
 @dataclass(frozen=True)
@@ -80,7 +90,7 @@ class MavlinkFace:
     #: The face is the vehicle's autopilot component (common.xml MAV_COMP_ID_AUTOPILOT1).
     compid = mavlink2.MAV_COMP_ID_AUTOPILOT1
 
-    def __init__(self, vehicle: VehicleLike, outputs: Sequence[str] | None = None, *, sysid: int | None = None,
+    def __init__(self, vehicle: VehicleLike, outputs: Sequence[str | Output] | None = None, *, sysid: int | None = None,
                  telemetry: TelemetryConfig = TelemetryConfig(), signing_key: bytes | None = None,
                  tlog: TlogOutput | None = None, rng: np.random.Generator | None = None,
                  clock: Callable[[], float] = time.monotonic):
@@ -104,7 +114,7 @@ class MavlinkFace:
                                           reporter=reporter_for(telemetry.battery_reporting, telemetry.battery))
         #: Counters for tests and diagnostics.
         self.stats = {"rx": 0, "tx": 0, "rejected_signature": 0, "bad_data": 0, "handler_errors": 0,
-                      "commands": 0}
+                      "commands": 0, "forwarded": 0}
         self.commands = CommandServer(vehicle, self._mav, self._send, schedule=self.streams, encoder=self.telemetry,
                                       snapshot=self._snapshot, stats=self.stats)
         self._now = 0.0
@@ -113,18 +123,19 @@ class MavlinkFace:
         self._last_mission_current: int | None = None
         self._statustext_id = 0
 
-    def _open_links(self, outputs: Sequence[str] | None, signing_key: bytes | None) -> list[_Link]:
-        """One pymavlink connection per output URL, signing every outgoing message when a key is given (and then
+    def _open_links(self, outputs: Sequence[str | Output] | None, signing_key: bytes | None) -> list[_Link]:
+        """One pymavlink connection per output, signing every outgoing message when a key is given (and then
         accepting only signed ones)."""
         if signing_key is not None and len(signing_key) != 32:
             raise ValueError("MAVLink 2 signing key must be 32 bytes")
         links: list[_Link] = []
-        for url in (DEFAULT_OUTPUTS if outputs is None else outputs):
-            conn = mavutil.mavlink_connection(url, source_system=self.sysid, source_component=self.compid,
+        for out in (DEFAULT_OUTPUTS if outputs is None else outputs):
+            out = out if isinstance(out, Output) else Output(str(out))
+            conn = mavutil.mavlink_connection(out.url, source_system=self.sysid, source_component=self.compid,
                                               dialect="ardupilotmega")
             if signing_key is not None:
                 conn.setup_signing(signing_key, sign_outgoing=True, allow_unsigned_callback=lambda *a: False)
-            links.append(_Link(url, conn))
+            links.append(_Link(out.url, conn, out.forward))
         return links
 
     # ---- public ---------------------------------------------------------------------------------------------
@@ -265,6 +276,8 @@ class MavlinkFace:
         self._log_tlog(msg.get_msgbuf())
         if msg.get_srcSystem() == self.sysid and msg.get_srcComponent() == self.compid:
             return  # our own packet echoed back
+        if link.forward and not self._only_for_us(msg):
+            self._forward(link, msg)
         ts = getattr(msg, "target_system", None)
         if ts is not None and ts not in (0, self.sysid):
             return
@@ -289,7 +302,30 @@ class MavlinkFace:
             self.stats["handler_errors"] += 1
             log.exception("error handling %s from %d/%d", mtype, msg.get_srcSystem(), msg.get_srcComponent())
 
-    # ---- commands -------------------------------------------------------------------------------------------
+    # ---- forwarding -----------------------------------------------------------------------------------------
+    def _only_for_us(self, msg) -> bool:
+        """Addressed to this vehicle's autopilot alone: our system and our component (or no component field).
+        PX4 keeps exactly these (mavlink_main.cpp ``forward_message``); a component broadcast (0) or a message
+        for another system is forwarded, since its target may sit on another link."""
+        ts = getattr(msg, "target_system", None)
+        if ts is None or ts != self.sysid:
+            return False
+        tc = getattr(msg, "target_component", None)
+        return tc is None or tc == self.compid
+
+    def _forward(self, src: _Link, msg) -> None:
+        """Write a received packet unchanged (its raw bytes: sequence, source and signature as they came) to every
+        other link with forwarding on, never back to ``src``. Bounded by the receive loop's MAX_MSGS_PER_LINK."""
+        raw = bytes(msg.get_msgbuf())
+        for lk in self._links:
+            if lk is src or not lk.forward:
+                continue
+            try:
+                lk.conn.write(raw)
+                self.stats["forwarded"] += 1
+            except OSError as exc:
+                log.debug("forward on %s failed: %s", lk.url, exc)
+
     # ---- events ---------------------------------------------------------------------------------------------
     def _statustext(self, severity: int, text: str) -> None:
         raw = text.encode("utf-8", errors="replace")
@@ -331,7 +367,7 @@ class MavlinkFace:
 
 
 __all__ = [
-    "MavlinkFace", "TlogOutput", "TelemetryConfig", "NoiseConfig", "ned_to_geodetic", "geodetic_to_ned",
+    "MavlinkFace", "Output", "TlogOutput", "TelemetryConfig", "NoiseConfig", "ned_to_geodetic", "geodetic_to_ned",
     "EARTH_RADIUS_M", "encode_custom_mode", "decode_custom_mode", "battery_cell_fields", "DEFAULT_RATES_HZ",
     "DEFAULT_OUTPUTS", "MODE_TO_PX4", "DEFAULT_HOME_LAT_DEG", "DEFAULT_HOME_LON_DEG", "DEFAULT_HOME_ALT_AMSL_M",
     "LandedState",

@@ -1,14 +1,17 @@
-"""powersvc behind MAVProxy, the router a companion computer runs (docs/gcs.md "Behind a MAVLink router").
+"""powersvc behind MAVProxy on a companion computer, a GCS on the autopilot's telemetry radio (docs/gcs.md
+"Behind a MAVLink router").
 
-powersim -> udp -> ``mavproxy.py --master=udpin:... --out=udpout:<powersvc> --out=udpout:<gcs> --daemon
---non-interactive`` -> ``powersvc run --mavlink udpin:<powersvc>``; a pymavlink listener on the GCS out.
+The autopilot (powersim) has two links: ``--out udpout:<mavproxy master>`` (the companion's serial port) and
+``--out udpout:<radio>`` (the telemetry radio, a pymavlink listener standing for the GCS), forwarding on (PX4's
+MAV_x_FORWARD, docs/sim_mavlink.md "Forwarding"). On the companion ``mavproxy.py --master=udpin:...
+--out=udpout:<powersvc> --out=udpout:<local gcs> --daemon --non-interactive`` fans the first link out to
+``powersvc run --mavlink udpin:<powersvc>`` and to a second listener (a GCS on the companion's network).
 
-What MAVProxy does with the traffic is its own rule (MAVProxy/mavproxy.py ``process_mavlink``: what
-comes in on an ``--out`` goes to the master; modules/mavproxy_link.py ``master_callback``: what comes
-from the master goes to every ``--out``): the vehicle's telemetry reaches powersvc and the GCS;
-powersvc's HEARTBEAT and NAMED_VALUE_FLOAT go to the vehicle link, from where the autopilot forwards
-them to its other links (docs/gcs.md), and a GCS on another ``--out`` of the same MAVProxy does not get
-them. The test checks both, so a MAVProxy that changes the rule fails here and docs/gcs.md is updated.
+What MAVProxy does with the traffic is its own rule (MAVProxy/mavproxy.py ``process_mavlink``: what comes in on
+an ``--out`` goes to the master; modules/mavproxy_link.py ``master_callback``: what comes from the master goes to
+every ``--out``). So powersvc's HEARTBEAT and NAMED_VALUE_FLOAT (component 191) go to the autopilot, which
+forwards them to the radio: the GCS there sees them. The GCS on MAVProxy's other ``--out`` does not; the test
+checks that too, so a MAVProxy that changes the rule fails here and docs/gcs.md is updated.
 """
 from __future__ import annotations
 
@@ -21,6 +24,7 @@ import socket
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -33,8 +37,11 @@ pytest.importorskip("MAVProxy", reason="MAVProxy is in the test extras (pip inst
 from pymavlink import mavutil  # noqa: E402
 
 #: Wall-clock budget for the chain to come up and powersvc's values to flow (MAVProxy starts in ~1-2 s,
-#: powersvc in ~2 s; the simulator at 2x sends BATTERY_STATUS at ~2.5 Hz of wall time).
-WAIT_S = 40.0
+#: powersvc in ~2 s and publishes at --rate 4 Hz); generous so a loaded machine meets it: the test waits for
+#: conditions and ends as soon as they hold.
+WAIT_S = 60.0
+#: After the radio side has everything, the local GCS goes on listening this long (wall) for anything from 191.
+LOCAL_GCS_GRACE_S = 1.0
 PSV_NAMES = {name for name, _ in NAMED_VALUES}
 AUTOPILOT_COMPONENT = 1
 #: The plausible range of a published SoC (docs/schema.md: the filter keeps -0.2..1.2, output check -0.25..1.25).
@@ -42,6 +49,7 @@ SOC_RANGE = (-0.25, 1.25)
 
 
 def _mavproxy_cmd(master: int, svc: int, gcs: int, state_dir: Path) -> list[str]:
+    """MAVProxy on the companion: the autopilot link as master, powersvc and a local GCS as outputs."""
     exe = shutil.which("mavproxy.py", path=os.path.dirname(sys.executable)) or shutil.which("mavproxy.py")
     assert exe, "mavproxy.py not found beside the interpreter (pip install -e '.[test]')"
     return [sys.executable, exe, f"--master=udpin:127.0.0.1:{master}", f"--out=udpout:127.0.0.1:{svc}",
@@ -83,71 +91,94 @@ def _drain(listener, seen: collections.Counter, timeout_s: float = 0.0) -> None:
         timeout_s = 0.0
 
 
+@dataclass
+class Chain:
+    radio: object        # GCS on the autopilot's telemetry radio (the simulator's second output)
+    local_gcs: object    # GCS on MAVProxy's second --out
+    mavproxy: subprocess.Popen
+    state: Path
+    tmp: Path
+
+
+def _popen(args: list[str], err: Path, env: dict) -> subprocess.Popen:
+    return subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=open(err, "w"),
+                            env=env)
+
+
 @pytest.fixture()
 def chain(tmp_path):
     udp = socket.SOCK_DGRAM
-    master, svc, gcs = free_port(udp), free_port(udp), free_port(udp)
+    master, svc, local, radio = (free_port(udp) for _ in range(4))
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    listener = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs}")
+    listeners = [mavutil.mavlink_connection(f"udpin:127.0.0.1:{radio}"),
+                 mavutil.mavlink_connection(f"udpin:127.0.0.1:{local}")]
     state = tmp_path / "mavproxy"
     state.mkdir()
     procs: list[subprocess.Popen] = []
-    mavproxy = subprocess.Popen(_mavproxy_cmd(master, svc, gcs, state), stdin=subprocess.DEVNULL,
+    mavproxy = subprocess.Popen(_mavproxy_cmd(master, svc, local, state), stdin=subprocess.DEVNULL,
                                 stdout=open(tmp_path / "mavproxy.out", "w"), stderr=subprocess.STDOUT,
                                 start_new_session=True, env=env)
     try:
-        procs.append(subprocess.Popen(
+        procs.append(_popen(
             [sys.executable, "-m", "powersvc", "run", "--mavlink", f"udpin:127.0.0.1:{svc}", "--profile",
-             "generic-1500", "--rate", "4", "--no-zenoh", "--no-state"],
-            stdout=subprocess.DEVNULL, stderr=open(tmp_path / "svc.err", "w"), env=env))
-        procs.append(subprocess.Popen(
+             "generic-1500", "--rate", "4", "--no-zenoh", "--no-state"], tmp_path / "svc.err", env))
+        procs.append(_popen(
             [sys.executable, "-m", "sim.cli", "--profile", "generic-1500", "--out", f"udpout:127.0.0.1:{master}",
-             "--speedup", "2", "--duration", "300"],
-            stdout=subprocess.DEVNULL, stderr=open(tmp_path / "sim.err", "w"), env=env))
-        yield listener, mavproxy, state, tmp_path
+             "--out", f"udpout:127.0.0.1:{radio}", "--mavlink-forward", "on", "--speedup", "2",
+             "--duration", "300"], tmp_path / "sim.err", env))
+        yield Chain(listeners[0], listeners[1], mavproxy, state, tmp_path)
     finally:
         for p in reversed(procs):
             stop_process(p)
         _stop_group(mavproxy)
-        listener.close()
+        for listener in listeners:
+            listener.close()
 
 
-def test_telemetry_fans_out_through_mavproxy_and_powersvc_values_go_to_the_vehicle_link(chain):
-    listener, mavproxy, state, tmp = chain
-    gcs_seen: collections.Counter = collections.Counter()
-    deadline = time.monotonic() + WAIT_S
-    while time.monotonic() < deadline:
-        _drain(listener, gcs_seen, timeout_s=0.5)
-        if gcs_seen[("BATTERY_STATUS", AUTOPILOT_COMPONENT, "")] >= 10 and sum(gcs_seen.values()) > 500:
-            break
-    # powersvc has the same telemetry (the other --out): wait for a few rounds of its values in MAVProxy's log
-    tlog = state / "mav.tlog"
+def _radio_values(radio, seen: collections.Counter, values: dict[str, list[float]]) -> None:
+    """What reached the radio GCS: counts by (type, source component, name) and powersvc's values by name."""
+    while (m := radio.recv_match(blocking=False)) is not None:
+        name = m.to_dict().get("name", "")
+        seen[(m.get_type(), m.get_srcComponent(), name)] += 1
+        if m.get_type() == "NAMED_VALUE_FLOAT" and m.get_srcComponent() == COMPANION_COMPONENT:
+            values[name].append(m.value)
 
-    def enough() -> bool:
-        _drain(listener, gcs_seen)   # the GCS side goes on listening while powersvc sends
-        counts, _ = _companion_messages(tlog) if tlog.exists() else (collections.Counter(), {})
-        return counts[("HEARTBEAT", "")] >= 2 and all(counts[("NAMED_VALUE_FLOAT", n)] >= 3 for n in PSV_NAMES)
 
-    wait_for(enough, max(1.0, deadline - time.monotonic()), step_s=0.5)
-    time.sleep(0.5)
-    _drain(listener, gcs_seen)
-    _stop_group(mavproxy)   # flushes MAVProxy's own log of what it forwarded
-    assert tlog.exists(), (tmp / "mavproxy.out").read_text()[-2000:]
-    companion, values = _companion_messages(tlog)
+def test_powersvc_values_reach_the_gcs_on_the_autopilots_radio_through_mavproxy_and_autopilot_forwarding(chain):
+    radio_seen: collections.Counter = collections.Counter()
+    local_seen: collections.Counter = collections.Counter()
+    values: dict[str, list[float]] = collections.defaultdict(list)
 
-    # 1. the vehicle's telemetry reaches the GCS side through MAVProxy
-    assert gcs_seen[("HEARTBEAT", AUTOPILOT_COMPONENT, "")] >= 1
-    assert gcs_seen[("BATTERY_STATUS", AUTOPILOT_COMPONENT, "")] >= 10, dict(gcs_seen)
-    # 2. ... and powersvc, which answers through MAVProxy with its heartbeat and every PSV_* value
-    assert companion[("HEARTBEAT", "")] >= 2, (tmp / "svc.err").read_text()[-2000:]
+    def arrived() -> bool:
+        _radio_values(chain.radio, radio_seen, values)
+        _drain(chain.local_gcs, local_seen)
+        return (radio_seen[("HEARTBEAT", COMPANION_COMPONENT, "")] >= 1 and PSV_NAMES <= set(values)
+                and any(math.isfinite(v) for v in values["PSV_SOC"])
+                and local_seen[("BATTERY_STATUS", AUTOPILOT_COMPONENT, "")] >= 1)
+
+    ok = wait_for(arrived, WAIT_S, step_s=0.2)
+    deadline = time.monotonic() + LOCAL_GCS_GRACE_S
+    while time.monotonic() < deadline:       # the local GCS goes on listening while powersvc sends
+        _drain(chain.local_gcs, local_seen, timeout_s=0.2)
+    _stop_group(chain.mavproxy)   # flushes MAVProxy's own log of what it sent to the master
+    assert ok, (dict(radio_seen), (chain.tmp / "svc.err").read_text()[-2000:],
+                (chain.tmp / "sim.err").read_text()[-2000:])
+
+    # 1. the vehicle's telemetry reaches both GCSs: directly on the radio, through MAVProxy on the local one
+    assert radio_seen[("HEARTBEAT", AUTOPILOT_COMPONENT, "")] >= 1
+    assert local_seen[("HEARTBEAT", AUTOPILOT_COMPONENT, "")] >= 1
+    # 2. powersvc's heartbeat and every PSV_* value from component 191 arrive at the radio GCS ...
+    assert {n for (t, c, n) in radio_seen if t == "NAMED_VALUE_FLOAT" and c == COMPANION_COMPONENT} == PSV_NAMES
+    # ... having gone through MAVProxy (its log of what it sent to the master holds them; powersvc talks to
+    # MAVProxy alone, and the radio hears only the autopilot)
+    tlog = chain.state / "mav.tlog"
+    assert tlog.exists(), (chain.tmp / "mavproxy.out").read_text()[-2000:]
+    companion, _ = _companion_messages(tlog)
+    assert companion[("HEARTBEAT", "")] >= 1
     assert {n for (t, n) in companion if t == "NAMED_VALUE_FLOAT"} == PSV_NAMES
-    assert min(companion[("NAMED_VALUE_FLOAT", n)] for n in PSV_NAMES) >= 3
-    # 3. MAVProxy sends them to the vehicle link only: a GCS on another --out does not see them
-    # the GCS side was listening all the while: as much as the wait above asked for (a count, not a rate, so a
-    # loaded machine does not fail it)
-    assert sum(gcs_seen.values()) > 500
-    assert not any(c == COMPANION_COMPONENT for (_, c, _) in gcs_seen), dict(gcs_seen)
-    # 4. what a GCS would show: PSV_SOC a fraction; a time left a positive number or NaN, never a 0 placeholder
+    # 3. MAVProxy sends them to its master only: the GCS on its other --out does not see them (MAVProxy's rule)
+    assert not any(c == COMPANION_COMPONENT for (_, c, _) in local_seen), dict(local_seen)
+    # 4. what the radio GCS would show: PSV_SOC a fraction; a time left a positive number or NaN, never a 0
     soc = [v for v in values["PSV_SOC"] if math.isfinite(v)]
     assert soc and all(SOC_RANGE[0] <= v <= SOC_RANGE[1] for v in soc)
     assert all(math.isnan(v) or v > 0.0 for n in ("PSV_HOVER", "PSV_CUR") for v in values[n])

@@ -2,7 +2,9 @@
 MAVSDK, QGroundControl and pymavlink (MAVLink 2, ``ardupilotmega`` dialect).
 
 The runner owns the clock: after each physics step it calls ``face.service(t_sim_s)``, which drains and answers
-incoming messages on every output, forwards vehicle events and sends the telemetry streams that are due.
+incoming messages on every output (passing what others send on to the other outputs, as PX4 forwards between
+its MAVLink instances: docs/sim_mavlink.md "Forwarding"), forwards vehicle events and sends the telemetry
+streams that are due.
 Stream rates and every timestamp sent (time_boot_ms, time_usec, .tlog records) are SIMULATION time; only
 protocol retries/timeouts (mission transfer, a stale time-remaining prediction) use the injected wall ``clock``.
 
@@ -304,14 +306,12 @@ class MavlinkFace:
 
     # ---- forwarding -----------------------------------------------------------------------------------------
     def _only_for_us(self, msg) -> bool:
-        """Addressed to this vehicle's autopilot alone: our system and our component (or no component field).
-        PX4 keeps exactly these (mavlink_main.cpp ``forward_message``); a component broadcast (0) or a message
-        for another system is forwarded, since its target may sit on another link."""
-        ts = getattr(msg, "target_system", None)
-        if ts is None or ts != self.sysid:
-            return False
-        tc = getattr(msg, "target_component", None)
-        return tc is None or tc == self.compid
+        """Addressed to this vehicle's autopilot alone: our system and our component. PX4 keeps exactly these
+        (mavlink_main.cpp ``forward_message``, a missing target field read as 0); a component broadcast (0), a
+        message with no component target or one for another system is forwarded, since its target may sit on
+        another link."""
+        return (getattr(msg, "target_system", 0) == self.sysid
+                and getattr(msg, "target_component", 0) == self.compid)
 
     def _forward(self, src: _Link, msg) -> None:
         """Write a received packet unchanged (its raw bytes: sequence, source and signature as they came) to every

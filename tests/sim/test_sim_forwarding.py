@@ -118,6 +118,13 @@ def test_a_command_for_another_component_or_system_is_forwarded(links):
     assert sorted((m.target_system, m.target_component) for m in fwd) == [(1, 100), (2, 1)]
 
 
+def test_a_set_mode_for_this_system_is_forwarded_and_handled(links):
+    # SET_MODE has a system target only: PX4 reads the missing component as 0 (broadcast) and forwards it
+    links.clients["b"].mav.set_mode_send(1, mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4 << 16 | 3 << 24)
+    links.run(0.1)
+    assert [m.target_system for m in links.received("a", "SET_MODE", GCS)] == [1]
+
+
 def test_the_vehicles_own_messages_are_not_forwarded(links):
     # a packet from 1/1 (this autopilot) coming back on link A, e.g. a router echoing it, is not passed on
     own = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)

@@ -16,8 +16,9 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/powersvc demo
 
+# POWERSVC_REQUIRE_BROWSER: the browser test fails, never skips, when Chromium or Playwright is missing
 test: $(STAMP) chromium
-	$(BIN)/python -m pytest -q
+	POWERSVC_REQUIRE_BROWSER=1 $(BIN)/python -m pytest -q
 
 # The overlay's browser test (tests/overlay) and benchmark drive Debian's chromium through Playwright (never a
 # browser download): installed from Debian's packages when missing, as root or with sudo.

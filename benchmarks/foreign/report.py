@@ -128,8 +128,10 @@ def markdown_lines(fx: dict[str, Any], real_power: dict[str, Any] | None) -> lis
          f"{FALSE_LOW_REMAINS_S:.0f} s remain. Last 20 %: t ≥ takeoff + {LAST_FRACTION:g} × (end − takeoff).", "",
          "### Overall (flights to the cutoff)", ""]
     L += _overall(s, keys)
-    L += [f"Band coverage ({s['headline_label']} p05–p95 contains the truth): {_p(s['coverage'])} of the scored "
-          "instants.", "", "### Per phase (median / p95; thirds of each flight from takeoff to the cutoff)", ""]
+    own = s["headline_own"]
+    L += [f"On all of its own scored instants (n {own['n']}, not only the common ones), {s['headline_label']} has a "
+          f"median of {_p(own['median'])} and a p95 of {_p(own['p95'])}; its band (p05–p95) contains the truth at "
+          f"{_p(s['coverage'])} of them.", "", "### Per phase (median / p95; thirds of each flight from takeoff to the cutoff)", ""]
     L += _phases(s, keys)
     L += ["### Per flight (median / p95 of the relative error; the draws of each flight)", ""]
     L += _per_flight(s, keys, battery_only=False)

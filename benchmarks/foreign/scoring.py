@@ -5,7 +5,10 @@ pooled over flights. The predictors are compared on common instants: on each fli
 every predictor that answers on that flight gives a figure (a predictor that gives none on a flight, such as
 ``mission`` without a mission, is left out of that flight's intersection and has no figure for it). How often
 each predictor answers at the scored instants is reported beside its errors (``answers``), so a predictor that
-withholds a figure is seen, not hidden by the intersection. Phases: first, middle and last third of each flight's
+withholds a figure is seen, not hidden by the intersection. The headline's own targets (its median and p95, band
+coverage, the last 20 %, false lows) are scored at every scored instant where the headline gives a figure
+(``own_errors``), not only at the common ones: an instant another predictor leaves blank must not drop out of
+our own score. Phases: first, middle and last third of each flight's
 time from takeoff to its end; the last 20 % likewise. A *false low* is an instant where the headline p50
 says under 30 s while more than 90 s remain (a needless low-battery return).
 """
@@ -22,7 +25,8 @@ from benchmarks.foreign.run import LABELS, MISCONFIGURED, OURS, PREDICTORS, Fore
 
 __all__ = [
     "PHASES", "LAST_FRACTION", "FALSE_LOW_SAYS_S", "FALSE_LOW_REMAINS_S", "TARGET_MEDIAN", "TARGET_RATIO_PX4",
-    "TARGET_P95", "TARGET_COVERAGE", "TARGET_BATTERY_RATIO", "TARGET_LAST_MEDIAN", "headline_key", "answers",
+    "TARGET_P95", "TARGET_COVERAGE", "TARGET_BATTERY_RATIO", "TARGET_LAST_MEDIAN", "PERSISTENCE_REFERENCE_WINDOW_S",
+    "headline_key", "answers", "own_instants", "own_errors",
     "common_instants", "availability", "rel_errors", "stats", "coverage", "false_lows", "summarize_flight", "summarize",
     "targets",
 ]
@@ -80,6 +84,17 @@ def rel_errors(r: ForeignResult, key: str, mask: np.ndarray | None = None) -> np
     return np.abs(p[m] - r.true_s[m]) / r.true_s[m]
 
 
+def own_instants(r: ForeignResult, key: str, mask: np.ndarray | None = None) -> np.ndarray:
+    """The scored instants (and ``mask``) where ``key`` gives a figure, whatever the others do."""
+    return _scored(r, mask) & np.isfinite(r.pred[key])
+
+
+def own_errors(r: ForeignResult, key: str, mask: np.ndarray | None = None) -> np.ndarray:
+    """Relative errors of ``key`` at all its own scored instants (for its absolute targets)."""
+    m = own_instants(r, key, mask)
+    return np.abs(r.pred[key][m] - r.true_s[m]) / r.true_s[m]
+
+
 def stats(e: np.ndarray) -> dict[str, Any]:
     if not len(e):
         return {"median": math.nan, "p95": math.nan, "n": 0}
@@ -87,9 +102,9 @@ def stats(e: np.ndarray) -> dict[str, Any]:
 
 
 def coverage(r: ForeignResult, key: str, mask: np.ndarray | None = None) -> tuple[int, int]:
-    """(common instants inside the p05-p95 band, common instants with a band)."""
+    """(own scored instants inside the p05-p95 band, own scored instants with a band)."""
     lo, hi = r.bands[key]
-    m = common_instants(r, mask) & np.isfinite(lo) & np.isfinite(hi)
+    m = own_instants(r, key, mask) & np.isfinite(lo) & np.isfinite(hi)
     return int(((r.true_s[m] >= lo[m]) & (r.true_s[m] <= hi[m])).sum()), int(m.sum())
 
 
@@ -129,7 +144,7 @@ def summarize_flight(r: ForeignResult, head: str) -> dict[str, Any]:
             "draws": _draws_row(r), "true_soc_at_end": r.true_soc_at_end, "notes": r.notes,
             "applied": r.applied, "coverage": hits / tot if tot else math.nan,
             "pred": {k: {**stats(rel_errors(r, k)), "answers": _fraction(*availability(r, k))} for k in PREDICTORS},
-            "last20": {"median": stats(rel_errors(r, head, last))["median"], "false_lows": false_lows(r, head, last),
+            "last20": {"median": stats(own_errors(r, head, last))["median"], "false_lows": false_lows(r, head, last),
                        "false_lows_whole_flight": false_lows(r, head)},
             "eval_wall_s": r.eval_wall_s}
 
@@ -144,6 +159,12 @@ def _pooled(results: list[ForeignResult], key: str, mask_fn=None) -> dict[str, A
     return {**stats(np.concatenate(es) if es else np.zeros(0)),
             "flights": sum(1 for e in es if len(e)),
             "answers": _fraction(sum(a for a, _ in avail), sum(n for _, n in avail))}
+
+
+def _own_pooled(results: list[ForeignResult], key: str, mask_fn=None) -> dict[str, Any]:
+    """``key``'s errors pooled over all its own scored instants (its absolute targets)."""
+    es = [own_errors(r, key, mask_fn(r) if mask_fn else None) for r in results]
+    return stats(np.concatenate(es) if es else np.zeros(0))
 
 
 def _power(results: list[ForeignResult]) -> dict[str, Any]:
@@ -169,10 +190,11 @@ def summarize(results: list[ForeignResult]) -> dict[str, Any]:
     return {
         "headline": head, "headline_label": LABELS[head],
         "overall": {k: _pooled(full, k) for k in PREDICTORS},
+        "headline_own": _own_pooled(full, head),
         "coverage": hits / tot if tot else math.nan,
         "phases": {ph: {k: _pooled(full, k, lambda r, a=a, b=b: _phase_mask(r, a, b)) for k in PREDICTORS}
                    for ph, (a, b) in PHASES.items()},
-        "last20": {"median": _pooled(full, head, last)["median"],
+        "last20": {"median": _own_pooled(full, head, last)["median"],
                    "false_lows": sum(false_lows(r, head, last(r)) for r in full),
                    "false_lows_whole_flight": sum(false_lows(r, head) for r in full)},
         "battery_only": {k: _pooled(bo, k) for k in PREDICTORS},
@@ -187,11 +209,12 @@ def summarize(results: list[ForeignResult]) -> dict[str, Any]:
 def targets(s: dict[str, Any], real_power: dict[str, Any] | None = None) -> list[tuple[str, str, bool | None]]:
     """The Must-show rows: (what, measured, met / not met / None = not measurable yet)."""
     ov, head = s["overall"], s["headline"]
-    ours, px4 = ov[head], ov["px4"]
-    rows = [(f"foreign suite, {LABELS[head]}: median <= 1/3 of PX4's and <= 5 %",
-             f"{_p(ours['median'])} vs PX4 {_p(px4['median'])}",
-             _ok(ours["median"] <= min(TARGET_MEDIAN, TARGET_RATIO_PX4 * px4["median"]), ours, px4)),
-            (f"foreign suite, {LABELS[head]}: p95 <= 15 %", _p(ours["p95"]), _ok(ours["p95"] <= TARGET_P95, ours)),
+    ours, px4, own = ov[head], ov["px4"], s["headline_own"]
+    rows = [(f"foreign suite, {LABELS[head]}: median <= 1/3 of PX4's (common instants) and <= 5 % (all its instants)",
+             f"{_p(own['median'])} (n {own['n']}); common instants {_p(ours['median'])} vs PX4 {_p(px4['median'])}",
+             _ok(own["median"] <= TARGET_MEDIAN and ours["median"] <= TARGET_RATIO_PX4 * px4["median"], own, ours, px4)),
+            (f"foreign suite, {LABELS[head]}: p95 <= 15 % (all its instants)", _p(own["p95"]),
+             _ok(own["p95"] <= TARGET_P95, own)),
             ("p05-p95 band coverage between 85 and 95 %", _p(s["coverage"]),
              None if not math.isfinite(s["coverage"]) else TARGET_COVERAGE[0] <= s["coverage"] <= TARGET_COVERAGE[1])]
     bo, coul = s["battery_only"][head], s["battery_only"]["px4_coulomb"]
@@ -207,19 +230,34 @@ def targets(s: dict[str, Any], real_power: dict[str, Any] | None = None) -> list
                  f"{l20['false_lows_whole_flight']} instants ({l20['false_lows']} in the last 20 %)",
                  l20["false_lows_whole_flight"] == 0 if ours["n"] else None))
     for where, pw in (("foreign suite", s["power"]), ("real PX4 log", real_power)):
-        if not pw:
-            continue
         for h, better in (("10", False), ("60", True)):
-            d = pw.get(h)
-            if d is None:
-                continue
-            cmp = "<" if better else "<="
-            ok = None if not d["n"] else (d["ours_median"] < d["persistence_median"] if better
-                                          else d["ours_median"] <= d["persistence_median"])
-            rows.append((f"{where}: energy forecast over {h} s {cmp} the strongest persistence (median)",
-                         f"{_p(d['ours_median'], 2)} vs {_p(d['persistence_median'], 2)} "
-                         f"(last {d['persistence_window_s']:g} s)", ok))
+            d = (pw or {}).get(h)
+            if d is not None:
+                rows += _power_rows(where, h, better, d)
     return rows
+
+
+#: The persistence the issue measured against: the measured mean power of the last 15 s (the ``current``
+#: window), fixed before any figure was seen. The strongest window per horizon is chosen after the fact on the
+#: scored instants themselves, so it is a stricter row beside it, not the reference.
+PERSISTENCE_REFERENCE_WINDOW_S = 15.0
+
+
+def _power_rows(where: str, h: str, better: bool, d: dict[str, Any]) -> list[tuple[str, str, bool | None]]:
+    """The forecast rows of one place and horizon: against the reference persistence, then the strongest."""
+    cmp = "<" if better else "<="
+    ref = d["persistence_medians"].get(f"{PERSISTENCE_REFERENCE_WINDOW_S:g}", math.nan)
+
+    def ok(other: float) -> bool | None:
+        if not d["n"] or not math.isfinite(other):
+            return None
+        return d["ours_median"] < other if better else d["ours_median"] <= other
+
+    return [(f"{where}: energy forecast over {h} s {cmp} persistence (median; the measured mean of the last "
+             f"{PERSISTENCE_REFERENCE_WINDOW_S:g} s)", f"{_p(d['ours_median'], 2)} vs {_p(ref, 2)}", ok(ref)),
+            (f"{where}: the same against the strongest persistence window (chosen after the fact; stricter)",
+             f"{_p(d['ours_median'], 2)} vs {_p(d['persistence_median'], 2)} (last {d['persistence_window_s']:g} s)",
+             ok(d["persistence_median"]))]
 
 
 def _ok(cond: bool, *parts: dict[str, Any]) -> bool | None:

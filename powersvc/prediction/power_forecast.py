@@ -91,7 +91,7 @@ class PresentPower:
         # The sample noise: successive differences hold twice its variance (a level that drifts slowly adds little).
         noise_var = 0.5 * float(np.mean(np.diff(p) ** 2))
         m_recent, n_recent = float(np.mean(p[recent])), int(recent.sum())
-        for w in LEVEL_WINDOWS_S[:-1]:
+        for w in LEVEL_WINDOWS_S:   # 15, 13, ... 3 s; when each shows a level change, the onset window alone
             before = (t >= t[-1] - w) & ~recent
             n_before = int(before.sum())
             if n_before == 0:

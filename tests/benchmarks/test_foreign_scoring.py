@@ -78,6 +78,19 @@ def test_predictors_are_compared_on_common_instants_and_their_answer_rate_is_rep
     assert S.false_lows(r2, "ours_current") == 10
 
 
+def test_our_absolute_targets_count_the_instants_a_baseline_leaves_blank():
+    # Ours is 10 % off in the first 100 s of the window, where PX4 gives no figure, and exact afterwards: the
+    # comparison (common instants) sees 0 %, our own median/p95 and coverage must still see the 10 % instants.
+    r = _result(lambda t: np.where(t < 160, 1.1 * (400 - t), 400 - t), band=None)
+    r.pred["px4"] = np.where(r.t < 160, np.nan, r.true_s)
+    s = S.summarize([r])
+    own = s["headline_own"]
+    n_all, n_off = int(r.in_window.sum()), int((r.in_window & (r.t < 160)).sum())
+    assert own["n"] == n_all and s["overall"][s["headline"]]["n"] == n_all - n_off
+    assert own["p95"] == pytest.approx(0.10)          # more than 5 % of the instants are 10 % off
+    assert s["overall"][s["headline"]]["p95"] == pytest.approx(0.0)
+
+
 def test_soc_limit_time_interpolates_between_truth_samples():
     t = np.array([0.0, 10.0, 20.0, 30.0])
     soc = np.array([0.30, 0.20, 0.10, 0.05])
@@ -120,3 +133,14 @@ def test_foreign_section_end_to_end(tmp_path):
     assert fx["overall"]["ours_current"]["n"] == fx["overall"]["px4"]["n"] == row["common"] <= row["scored"]
     assert fx["overall"]["px4"]["n"] > 0
     assert row["draws"]["curve"] in text and "lipo_chen2006" in text
+
+
+def test_forecast_targets_use_the_fixed_persistence_window_with_the_strongest_beside_it():
+    # ours 6 %; the 15 s persistence 7 % (the reference: met); the strongest window, 60 s, 5 % (not met)
+    d = {"n": 100, "ours_median": 0.06, "persistence_median": 0.05, "persistence_window_s": 60.0,
+         "persistence_medians": {"0": 0.09, "15": 0.07, "60": 0.05}}
+    rows = S._power_rows("foreign suite", "60", True, d)
+    assert [ok for _w, _m, ok in rows] == [True, False]
+    assert "15 s" in rows[0][0] and "after the fact" in rows[1][0]
+    d_missing = {**d, "persistence_medians": {"0": 0.09}}
+    assert S._power_rows("real PX4 log", "10", False, d_missing)[0][2] is None   # no reference: not measurable

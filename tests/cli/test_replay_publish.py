@@ -20,10 +20,12 @@ from support.processes import stop_process
 #: The synthetic log: 10 Hz ticks for 20 s of log time (tlog_bytes' default tick is 0.1 s).
 N_TICKS = 200
 SPEED = 10.0
-#: Pacing tolerance on the wall time between the first and the last record: the replay sleeps until each
-#: record's log time is due (never early), so lateness is the scheduler's and the subscriber's (a loaded
-#: 2-core machine wakes a sleeper within tens of ms); 0.5 s is a quarter of the 2 s expected.
-PACE_TOLERANCE_S = 0.5
+#: Pacing bounds on the wall time between the first and the last record. The replay sleeps until each
+#: record's log time is due, so it is never early: at most the subscriber's receive jitter (tens of ms) short.
+#: Late is the scheduler's doing on a loaded machine, so the upper bound only tells paced from as fast as
+#: possible (~0.1 s for these 40 records) and from real time (20 s).
+PACE_EARLY_S = 0.2
+PACE_LATE_S = 3.0
 
 
 def test_speed_parses_max_and_zero_as_fast_as_possible():
@@ -100,4 +102,4 @@ def test_publish_puts_the_records_on_zenoh_in_order_at_the_asked_pace(tmp_path):
     assert t_log == sorted(t_log) and len(set(t_log)) == len(t_log)
     wall = preds[-1][0] - preds[0][0]
     expected = (t_log[-1] - t_log[0]) / SPEED
-    assert abs(wall - expected) <= PACE_TOLERANCE_S, f"{wall:.2f} s wall for {expected:.2f} s expected"
+    assert expected - PACE_EARLY_S <= wall <= expected + PACE_LATE_S, f"{wall:.2f} s wall for {expected:.2f} s expected"

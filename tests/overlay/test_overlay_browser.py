@@ -27,6 +27,8 @@ WAIT_S = 60.0
 PAGE_WAIT_S = 60.0
 #: Vehicle time (s) by which hover.toml's takeoff to 10 m is over.
 HOVERING_AFTER_T_S = 20.0
+#: Vehicle time over which the hover's time left must fall, s.
+FALLS_OVER_S = 30.0
 
 
 @pytest.fixture(scope="module")
@@ -34,8 +36,10 @@ def page():
     try:
         browser_available()
     except BrowserMissing as exc:
-        if os.environ.get("CI", "").lower() == "true":
-            pytest.fail(f"CI without a browser: {exc}")
+        # `make test` (the README's test command, which CI runs) and CI require the browser: a skip there would
+        # hide that the page was never seen
+        if os.environ.get("CI", "").lower() == "true" or os.environ.get("POWERSVC_REQUIRE_BROWSER") == "1":
+            pytest.fail(f"the browser test needs a browser here: {exc}")
         pytest.skip(str(exc))
     with chromium_page() as pg:
         yield pg
@@ -92,7 +96,9 @@ def test_card_time_left_decreases_with_band_then_stale(page, stack_for):
     st = stack_for(HERE / "hover.toml")
     assert network.wait_for(lambda: _loads(page, st.url), PAGE_WAIT_S, 0.5), st.logs()
     # past the takeoff (10 m at the simulator's climb rate: well within 20 s), hovering
-    first = wait_card(page, lambda c: (c["t_s"] or 0) > HOVERING_AFTER_T_S and DURATION.match(c["time_left"] or ""))
+    # ... and with the headline a pilot acts on (keep flying: `recent`, once the mix is known)
+    first = wait_card(page, lambda c: (c["t_s"] or 0) > HOVERING_AFTER_T_S and c["headline"] == "recent"
+                      and DURATION.match(c["time_left"] or ""))
     assert first["visible"] and first["vehicle"] == "Vehicle 1"
     # early in the flight the battery filter may still be learning: said in words, not hidden
     assert (first["level"], first["status"]) == ("ok", "OK") or (
@@ -100,9 +106,10 @@ def test_card_time_left_decreases_with_band_then_stale(page, stack_for):
     # the band: "lo – hi (5–95 %)" around the big number
     lo, hi = re.match(r"^(\S+) \u2013 (\S+) \(5\u201395 %\)$", first["band"]).groups()
     assert _seconds(lo) <= _seconds(first["time_left"]) <= _seconds(hi), first
-    # hovering at 5x real time: 6 s on the wall are 30 s of flight; the displayed time left goes down
-    t0 = time.monotonic()
-    later = wait_card(page, lambda c: time.monotonic() - t0 > 6.0 and DURATION.match(c["time_left"] or ""))
+    # the same headline scenario 30 s of flight later (vehicle time, so a slow machine only waits longer): a
+    # hover's time left falls by about that much, far more than a filter's correction moves it
+    later = wait_card(page, lambda c: (c["t_s"] or 0) > first["t_s"] + FALLS_OVER_S
+                      and c["headline"] == first["headline"] and DURATION.match(c["time_left"] or ""))
     assert _seconds(later["time_left"]) < _seconds(first["time_left"]), (first, later)
     # the simulator stops: the card says STALE with the reason, the number struck through (not 0, not gone)
     st.stop("sim")

@@ -210,6 +210,9 @@
     const scale = entry.maxPowerW * 1.1;
     role(el, "bar-measured").style.width = meas === null ? "0" : `${Math.max(0, meas) / scale * 100}%`;
     role(el, "bar-model").style.width = model === null ? "0" : `${Math.max(0, model) / scale * 100}%`;
+    // an unknown power is a hatched bar, never an empty one that reads as 0 W
+    role(el, "bar-measured").parentElement.dataset.unknown = String(meas === null);
+    role(el, "bar-model").parentElement.dataset.unknown = String(model === null);
     setFigure(role(el, "p-measured"), fmtNum(meas, 0, " W"), v.power_measured_w.reason);
     setFigure(role(el, "p-model"), fmtNum(model, 0, " W"), v.power_model_w.reason);
     for (const r of v.rotors) entry.maxRotorW = Math.max(entry.maxRotorW, r.power_w.value || 0);
@@ -226,6 +229,7 @@
     v.rotors.forEach((r, i) => {
       const d = bars[i];
       d.dataset.saturated = String(r.saturated);
+      d.dataset.unknown = String(r.power_w.value === null);
       d.firstChild.firstChild.style.height = r.power_w.value === null ? "0"
         : `${Math.max(0, r.power_w.value) / (entry.maxRotorW * 1.1) * 100}%`;
       const lab = d.lastChild;

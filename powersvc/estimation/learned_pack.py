@@ -80,8 +80,9 @@ def _end_on(ekf: BatteryEKF, ocv_v: np.ndarray, power_w: float) -> float:
         return math.nan
     r0 = float(ekf.kf.x[R0, 0]) * np.asarray(ekf.r0_shape(_END_GRID), dtype=float)
     disc = ocv_v * ocv_v - 4.0 * r0 * power_w
-    v_loaded = np.where(disc >= 0, 0.5 * (ocv_v + np.sqrt(np.maximum(disc, 0.0))), 0.0)
-    below = np.flatnonzero(v_loaded <= ekf.params.cutoff_voltage_v)
+    # where the pack cannot deliver the power at all (disc < 0) there is no loaded voltage: NaN, and past the end
+    v_loaded = np.where(disc >= 0, 0.5 * (ocv_v + np.sqrt(np.maximum(disc, 0.0))), np.nan)
+    below = np.flatnonzero((disc < 0) | (v_loaded <= ekf.params.cutoff_voltage_v))
     return float(_END_GRID[below[-1]]) if below.size else math.nan
 
 
@@ -189,7 +190,7 @@ def pack_thermal(ekf: BatteryEKF, r0_soc: float) -> PackThermal | None:
     """The pack's temperature for the forward model (:class:`PackThermal`): measured now, the air's the lowest
     measured (``BatteryEKF.temperature_min_c``), the profile's heat capacity and loss to the air and the
     filter's R0 shape (``r0_shape_params``), the members' R0 given at ``r0_soc`` and the temperature now (where
-    the learned pack puts it). None, today's constant R0, where the temperature is unknown or nothing varies."""
+    the learned pack puts it). None (a constant R0, no thermal model) where the temperature is unknown or nothing varies."""
     t_now, t_air = ekf.temperature_c, ekf.temperature_min_c
     shape = r0_shape_params(ekf.params)
     if not (math.isfinite(t_now) and math.isfinite(t_air)):

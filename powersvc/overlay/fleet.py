@@ -17,7 +17,7 @@ from powersvc.overlay.view import (
     OVERLAY_STALE_AFTER_S, HistoryPoint, VehicleInputs, VehicleView, fleet_order, history_point, vehicle_view,
 )
 
-__all__ = ["HISTORY_POINTS", "MAX_VEHICLES", "PREDICTION_SCHEMA", "POWER_SCHEMA", "Fleet", "Ingested"]
+__all__ = ["HISTORY_POINTS", "MAX_VEHICLES", "EVICT_AFTER_STALE_PERIODS", "PREDICTION_SCHEMA", "POWER_SCHEMA", "Fleet", "Ingested"]
 
 PREDICTION_SCHEMA = "powersvc/prediction/v1"
 POWER_SCHEMA = "powersvc/power/v1"
@@ -26,6 +26,9 @@ POWER_SCHEMA = "powersvc/power/v1"
 HISTORY_POINTS = 14_400
 #: Vehicles shown at once: MAVLink has 255 system ids (a peer publishing under made-up ids gains no memory).
 MAX_VEHICLES = 255
+#: A full store drops a vehicle silent for this many stale periods (60 at the default 5 s: five minutes, longer
+#: than a GCS link dropout a pilot waits out), so made-up or long-gone ids do not lock real vehicles out.
+EVICT_AFTER_STALE_PERIODS = 60
 
 
 @dataclass
@@ -64,9 +67,21 @@ class Fleet:
 
     def _slot(self, vehicle: str) -> _Vehicle | None:
         v = self._vehicles.get(vehicle)
+        if v is None and len(self._vehicles) >= self._max:
+            self._evict_longest_silent()
         if v is None and len(self._vehicles) < self._max:
             v = self._vehicles[vehicle] = _Vehicle()
         return v
+
+    def _evict_longest_silent(self) -> None:
+        """Make room for a new vehicle: drop the one silent longest, if it has been silent for
+        ``EVICT_AFTER_STALE_PERIODS`` stale periods (a full store of live vehicles takes no newcomer)."""
+        now = self._clock()
+        silent = {k: now - v.received_s for k, v in self._vehicles.items() if v.received_s is not None}
+        if silent:
+            oldest = max(silent, key=silent.get)
+            if silent[oldest] > EVICT_AFTER_STALE_PERIODS * self.stale_after_s:
+                del self._vehicles[oldest]
 
     def ingest(self, key: str, schema: str | None, record: Any) -> Ingested | None:
         """Take one record; None when it is not one the page shows (other schema, not an object, key and

@@ -6,6 +6,7 @@ benchmark (benchmarks/overlay_latency.py). Playwright is a test extra (``pip ins
 from __future__ import annotations
 
 import contextlib
+import os
 import shutil
 import tempfile
 from pathlib import Path
@@ -13,7 +14,8 @@ from typing import Iterator
 
 __all__ = ["CHROMIUM", "CHROMIUM_FLAGS", "BrowserMissing", "browser_available", "chromium_page"]
 
-CHROMIUM = "/usr/bin/chromium"
+#: Debian's chromium package installs the browser here; POWERSVC_CHROMIUM names another one.
+CHROMIUM = os.environ.get("POWERSVC_CHROMIUM", "/usr/bin/chromium")
 #: A quiet, offline headless Chromium: no GPU, no QUIC, no first-run, update or sync traffic; no sandbox
 #: (CI runs as root, where Chromium's sandbox refuses to start).
 CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",

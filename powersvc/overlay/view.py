@@ -21,7 +21,7 @@ __all__ = [
 ]
 
 #: The scenario a ground station should display (docs/schema.md, "Which scenario a ground station
-#: should display"): ``recent``; before it is known (the first minute in the air), ``current``.
+#: should display"): ``recent``; before it is known (``RECENT_MIN_S`` of air time past the climb), ``current``.
 HEADLINE_SCENARIO = "recent"
 HEADLINE_FALLBACK = "current"
 #: Labels on the page, in the order shown beside the headline.

@@ -148,3 +148,17 @@ def test_fleet_ignores_what_it_does_not_show():
     assert fleet.ingest("powersvc/1/prediction", None, "not json") is None
     assert fleet.vehicles() == []
     assert fleet.ingest("powersvc/1/power", "powersvc/power/v1", {"vehicle": "1", "rotors": []}) is not None
+
+
+def test_a_full_fleet_drops_the_vehicle_silent_longest_but_never_a_live_one():
+    now = [0.0]
+    fleet = Fleet(stale_after_s=5.0, clock=lambda: now[0], max_vehicles=2)
+    assert fleet.ingest("powersvc/1/prediction", None, record(vehicle="1")) is not None
+    now[0] = 10.0
+    assert fleet.ingest("powersvc/2/prediction", None, record(vehicle="2")) is not None
+    # full, and vehicle 1 silent for 10 s only (< 60 stale periods of 5 s): the newcomer is refused
+    assert fleet.ingest("powersvc/3/prediction", None, record(vehicle="3")) is None
+    assert sorted(fleet.vehicles()) == ["1", "2"]
+    now[0] = 10.0 + 60 * 5.0 + 1.0   # vehicle 1 silent past the limit (vehicle 2 too, but for less long)
+    assert fleet.ingest("powersvc/3/prediction", None, record(vehicle="3")) is not None
+    assert sorted(fleet.vehicles()) == ["2", "3"]

@@ -9,7 +9,7 @@ simulator's truth uses them.
 The members' R0 is given at one point (``r0_soc``, ``r0_temperature_c``: for the predictor the learned pack's
 R0 where its flight ends, at the temperature measured now); along the flight it is that R0 times
 ``r0_ohm_at(shape, soc, T) / r0_ohm_at(shape, r0_soc, r0_temperature_c)``. An isothermal pack
-(``thermal_mass_j_k`` = inf) at its SoC point is today's constant R0.
+(``thermal_mass_j_k`` = inf) at its SoC point is a constant R0 (no thermal model).
 """
 from __future__ import annotations
 

@@ -17,8 +17,9 @@
 
   function fmtDuration(s) {
     if (s === null || s === undefined) return null;
-    const sign = s < 0 ? "\u2212" : "";
     let a = Math.round(Math.abs(s));
+    // the sign of what rounds to a whole second: -0.4 s reads 0:00, not "-0:00"
+    const sign = s < 0 && a > 0 ? "\u2212" : "";
     const h = Math.floor(a / 3600); a -= h * 3600;
     const m = Math.floor(a / 60); const sec = a - m * 60;
     const ss = String(sec).padStart(2, "0");

@@ -5,7 +5,8 @@ from __future__ import annotations
 import argparse
 import math
 
-__all__ = ["AS_FAST_AS_POSSIBLE", "pos_float", "nonneg_float", "pos_int", "replay_speed", "soc_fraction"]
+__all__ = ["AS_FAST_AS_POSSIBLE", "pos_float", "nonneg_float", "pos_int", "replay_speed", "soc_fraction",
+           "port_number"]
 
 #: ``replay_speed``'s value for "as fast as possible" (``0`` or ``max`` on the command line).
 AS_FAST_AS_POSSIBLE = math.inf
@@ -62,3 +63,14 @@ def replay_speed(text: str) -> float:
     if v < 0:
         raise argparse.ArgumentTypeError(f"expected a speed > 0, or 0 / 'max' for as fast as possible, got {text!r}")
     return AS_FAST_AS_POSSIBLE if v == 0 else v
+
+
+def port_number(text: str) -> int:
+    """A TCP/UDP port, 0..65535 (0: the system picks a free one)."""
+    try:
+        port = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"port out of range 0..65535: {port}")
+    return port

@@ -12,21 +12,11 @@ import sys
 import threading
 import time
 
-from powersvc.argtypes import pos_float
+from powersvc.argtypes import port_number, pos_float
 from powersvc.cli import UsageError
 from powersvc.cli_service import add_zenoh_flags, zenoh_options_from_args
 
-__all__ = ["cmd_overlay", "configure", "port_number"]
-
-
-def port_number(text: str) -> int:
-    try:
-        port = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
-    if not 0 <= port <= 65535:
-        raise argparse.ArgumentTypeError(f"port out of range 0..65535: {port}")
-    return port
+__all__ = ["cmd_overlay", "configure"]
 
 
 def cmd_overlay(args) -> int:

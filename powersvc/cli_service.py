@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from powersvc.argtypes import nonneg_float, pos_float, pos_int, replay_speed, soc_fraction
+from powersvc.argtypes import nonneg_float, port_number, pos_float, pos_int, replay_speed, soc_fraction
 from powersvc.cli import UsageError
 
 __all__ = [
@@ -584,7 +584,7 @@ def _configure_demo(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate", "--rate-hz", dest="rate_hz", type=pos_float, default=DEMO_RATE_HZ, metavar="HZ",
                    help=f"publish rate, wall clock (default {DEMO_RATE_HZ:g} Hz)")
     p.add_argument("--seed", type=int, default=0, help="simulator seed")
-    p.add_argument("--overlay-port", type=int, default=8080, metavar="PORT",
+    p.add_argument("--overlay-port", type=port_number, default=8080, metavar="PORT",
                    help="HTTP port of the overlay page on 127.0.0.1 (default 8080; when taken, a free one; the "
                         "address is printed)")
     p.add_argument("--no-overlay", action="store_true", help="do not serve the overlay page")
